@@ -1,0 +1,59 @@
+"""The graph contract between export/ (torch → ONNX) and the runtime (ONNX → numpy).
+
+One definition of every deployed graph's input and output names and layouts. Shapes use
+``B`` clips, ``F`` frames, ``N`` = B·F images, ``H×W`` pixels, ``h×w`` = H/8 × W/8 latents.
+
+vae_encoder   image  [N, 3, H, W] float32 in [−1, 1]          → latent [N, 4, h, w] (posterior mean, *unscaled*)
+vae_decoder   latent [N, 4, h, w] (*unscaled*)                  → image  [N, 3, H, W]
+env_encoder   env    [B, F, 12, h, w] (scaled latents of ldr‖log‖dir)
+                                                               → env_feat_0 [B, F, C0, h, w], env_feat_1 [B, F, C1, h/2, w/2], …
+inverse_unet  x [B, F, 4, h, w] (= c_in·x_σ), c_noise [B], cond [B, F, 4, h, w] (scaled RGB latent),
+              domain [B] int64 (index into GBUFFERS)            → F_x [B, F, 4, h, w]
+forward_unet  x [B, F, 4, h, w] (= c_in·x_σ), c_noise [B], cond [B, F, 5·(4+1), h, w]
+              (per G-buffer in GBUFFERS order: its 4 scaled latent channels then its mask),
+              env_feat_0 … env_feat_{L−1}                        → F_x [B, F, 4, h, w]
+
+The UNet graphs are the raw network F_θ; the EDM preconditioning
+D(x; σ) = c_skip·x + c_out·F_θ(c_in·x; c_noise) is applied by the caller in float64
+(runtime/edm.py), never inside a graph. "Scaled latent" = latent × latent_scale (manifest).
+"""
+from __future__ import annotations
+
+from .formats import GBUFFERS
+
+LATENT_CHANNELS = 4
+VAE_DOWNSAMPLE = 8
+#: Per G-buffer condition of the forward model: latent channels + 1 mask channel.
+FORWARD_COND_CHANNELS = len(GBUFFERS) * (LATENT_CHANNELS + 1)
+ENV_CHANNELS = 3 * LATENT_CHANNELS  # ldr ‖ log ‖ dir latents
+BUNDLE_FORMAT = "diffren-bundle/1"
+
+GRAPH_NAMES = ("vae_encoder", "vae_decoder", "env_encoder", "inverse_unet", "forward_unet")
+
+GRAPH_IO: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "vae_encoder": (("image",), ("latent",)),
+    "vae_decoder": (("latent",), ("image",)),
+    # env_encoder / forward_unet list env_feat_{k} for k < n_levels (manifest "env_levels")
+    "env_encoder": (("env",), ("env_feat_*",)),
+    "inverse_unet": (("x", "c_noise", "cond", "domain"), ("F_x",)),
+    "forward_unet": (("x", "c_noise", "cond", "env_feat_*"), ("F_x",)),
+}
+
+
+def env_feat_names(n_levels: int) -> list[str]:
+    return [f"env_feat_{k}" for k in range(n_levels)]
+
+
+def graph_inputs(name: str, n_levels: int) -> list[str]:
+    return _expand(GRAPH_IO[name][0], n_levels)
+
+
+def graph_outputs(name: str, n_levels: int) -> list[str]:
+    return _expand(GRAPH_IO[name][1], n_levels)
+
+
+def _expand(names, n_levels):
+    out = []
+    for n in names:
+        out.extend(env_feat_names(n_levels) if n == "env_feat_*" else [n])
+    return out

@@ -1,0 +1,229 @@
+"""Encodings shared by torch training and the runtime (one definition, DESIGN §3.3, §4).
+
+* G-buffer ↔ 3-channel image in [−1, 1] (what the VAE encodes),
+* HDR radiance ↔ [−1, 1] (the RGB video the VAE encodes and the forward model renders),
+* the equirectangular direction convention and env-map resampling / rotation,
+* the three env encodings of the official code (ldr, log, dir) projected per frame.
+
+All functions are numpy, channels last (``[..., H, W, C]``), float32 out.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import ClipError
+
+# --------------------------------------------------------------------------- colour
+
+
+def srgb_encode(x: np.ndarray) -> np.ndarray:
+    """Linear → sRGB transfer (IEC 61966-2-1, via colour-science); input clipped to ≥ 0."""
+    import colour
+
+    return np.asarray(colour.cctf_encoding(np.maximum(x, 0.0), function="sRGB"), dtype=np.float32)
+
+
+def srgb_decode(y: np.ndarray) -> np.ndarray:
+    """sRGB → linear transfer (IEC 61966-2-1, via colour-science); input clipped to [0, 1]."""
+    import colour
+
+    return np.asarray(colour.cctf_decoding(np.clip(y, 0.0, 1.0), function="sRGB"), dtype=np.float32)
+
+
+# --------------------------------------------------------------------------- radiance
+
+#: Largest tone-mapped value decoded back to radiance (y/(1−y) at y = 1 − 1/1024 → 1023).
+_RGB_Y_MAX = 1.0 - 1.0 / 1024.0
+
+
+def tonemap(radiance: np.ndarray) -> np.ndarray:
+    """The documented display transform for HDR frames: sRGB(Reinhard x/(1+x)) in [0, 1].
+
+    Used for RGB latents and for every PSNR/SSIM on HDR frames.
+    """
+    x = np.maximum(np.asarray(radiance, dtype=np.float32), 0.0)
+    return srgb_encode(x / (1.0 + x))
+
+
+def rgb_encode(radiance: np.ndarray) -> np.ndarray:
+    """HDR radiance ``[..., 3]`` → [−1, 1]: 2·tonemap − 1 (invertible)."""
+    return 2.0 * tonemap(radiance) - 1.0
+
+
+def rgb_decode(img: np.ndarray) -> np.ndarray:
+    """[−1, 1] → HDR radiance, the inverse of :func:`rgb_encode` (saturates at ~1023)."""
+    y = np.clip(srgb_decode((np.asarray(img, np.float32) + 1.0) * 0.5), 0.0, _RGB_Y_MAX)
+    return (y / (1.0 - y)).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- G-buffers
+
+
+def depth_range(depth: np.ndarray, alpha: np.ndarray | None = None) -> tuple[float, float]:
+    """Per-clip (near, far) of view-space depth over covered pixels (``depth [..., 1]``)."""
+    d = np.asarray(depth, np.float32)[..., 0]
+    cover = d > 0 if alpha is None else (np.asarray(alpha)[..., 0] > 0.5) & (d > 0)
+    if not np.any(cover):
+        return 1.0, 2.0
+    # divide out partial coverage: buffers are premultiplied by A (DESIGN §3.2)
+    z = d[cover] if alpha is None else d[cover] / np.maximum(np.asarray(alpha)[..., 0][cover], 1e-6)
+    near, far = float(z.min()), float(z.max())
+    if far - near < 1e-6 * max(1.0, far):
+        far = near + max(1e-3, 1e-3 * near)
+    return near, far
+
+
+def gbuffer_encode(name: str, buf: np.ndarray, depth_near_far: tuple[float, float] | None = None) -> np.ndarray:
+    """A G-buffer ``[..., C]`` (clip convention) → 3-channel image in [−1, 1].
+
+    albedo: sRGB-encoded; normal: xyz as is; roughness / metallic: repeated to 3 channels;
+    depth: per-clip normalised to [−1, 1] between (near, far), background (Z = 0) at +1.
+    """
+    buf = np.asarray(buf, dtype=np.float32)
+    if name == "albedo":
+        out = 2.0 * srgb_encode(np.clip(buf, 0.0, 1.0)) - 1.0
+    elif name == "normal":
+        out = np.clip(buf, -1.0, 1.0)
+    elif name in ("roughness", "metallic"):
+        out = np.repeat(2.0 * np.clip(buf, 0.0, 1.0) - 1.0, 3, axis=-1)
+    elif name == "depth":
+        near, far = depth_near_far if depth_near_far is not None else depth_range(buf)
+        z = buf[..., 0]
+        t = np.where(z > 0, (z - near) / (far - near), 1.0)
+        out = np.repeat((2.0 * np.clip(t, 0.0, 1.0) - 1.0)[..., None], 3, axis=-1)
+    else:
+        raise ValueError(f"unknown G-buffer '{name}'")
+    return out.astype(np.float32)
+
+
+def gbuffer_decode(name: str, img: np.ndarray, depth_near_far: tuple[float, float] = (1.0, 2.0)) -> np.ndarray:
+    """3-channel image in [−1, 1] → G-buffer in the clip convention (inverse of the encode).
+
+    normal: renormalised (a decoded length below 0.5 is background and becomes 0);
+    depth: mapped back to (near, far) — for estimated depth this is *relative* depth.
+    """
+    img = np.clip(np.asarray(img, dtype=np.float32), -1.0, 1.0)
+    if name == "albedo":
+        return srgb_decode((img + 1.0) * 0.5)
+    if name == "normal":
+        n = np.linalg.norm(img, axis=-1, keepdims=True)
+        return np.where(n > 0.5, img / np.maximum(n, 1e-6), 0.0).astype(np.float32)
+    if name in ("roughness", "metallic"):
+        return ((img.mean(axis=-1, keepdims=True) + 1.0) * 0.5).astype(np.float32)
+    if name == "depth":
+        near, far = depth_near_far
+        t = (img.mean(axis=-1, keepdims=True) + 1.0) * 0.5
+        return (near + t * (far - near)).astype(np.float32)
+    raise ValueError(f"unknown G-buffer '{name}'")
+
+
+# --------------------------------------------------------------------------- env directions
+
+
+def equirect_directions(height: int, width: int) -> np.ndarray:
+    """Unit direction of every texel centre of an equirect map, ``[H, W, 3]`` (DESIGN §3.3).
+
+    u = (i + 0.5)/W, v = (j + 0.5)/H; φ = 2πu, θ = πv;
+    d = (sin θ sin φ, cos θ, −sin θ cos φ): u = 0.25 on the horizon is +X, row 0 is +Y.
+    """
+    u = (np.arange(width, dtype=np.float64) + 0.5) / width
+    v = (np.arange(height, dtype=np.float64) + 0.5) / height
+    phi = 2.0 * np.pi * u[None, :]
+    theta = np.pi * v[:, None]
+    d = np.stack(
+        [np.sin(theta) * np.sin(phi), np.cos(theta) * np.ones_like(phi), -np.sin(theta) * np.cos(phi)], axis=-1
+    )
+    return d
+
+
+def direction_to_uv(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of the convention: unit directions ``[..., 3]`` → (u, v) in [0, 1)."""
+    d = np.asarray(d, dtype=np.float64)
+    theta = np.arccos(np.clip(d[..., 1], -1.0, 1.0))
+    phi = np.arctan2(d[..., 0], -d[..., 2])
+    u = np.mod(phi / (2.0 * np.pi), 1.0)
+    return u, theta / np.pi
+
+
+def sample_env(env: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of an equirect map ``[He, We, 3]`` in directions ``[..., 3]`` (wraps in u)."""
+    env = np.asarray(env, dtype=np.float32)
+    He, We = env.shape[:2]
+    u, v = direction_to_uv(dirs)
+    x = u * We - 0.5
+    y = np.clip(v * He - 0.5, 0.0, He - 1.0)
+    x0 = np.floor(x).astype(np.int64)
+    y0 = np.floor(y).astype(np.int64)
+    fx = (x - x0)[..., None].astype(np.float32)
+    fy = (y - y0)[..., None].astype(np.float32)
+    x0w, x1w = np.mod(x0, We), np.mod(x0 + 1, We)
+    y1 = np.minimum(y0 + 1, He - 1)
+    top = env[y0, x0w] * (1 - fx) + env[y0, x1w] * fx
+    bot = env[y1, x0w] * (1 - fx) + env[y1, x1w] * fx
+    return (top * (1 - fy) + bot * fy).astype(np.float32)
+
+
+def resample_env(env: np.ndarray, height: int, width: int, env_to_world: np.ndarray | None = None) -> np.ndarray:
+    """The world-space equirect map of size (height, width) seen through ``env_to_world``.
+
+    A texel with world direction d_w shows radiance E(R⁻¹ d_w), R = env_to_world.
+    Downsampling first area-averages with OpenCV so small hot texels keep their energy.
+    """
+    env = np.asarray(env, dtype=np.float32)
+    He, We = env.shape[:2]
+    if He > 2 * height and We > 2 * width:
+        import cv2
+
+        env = cv2.resize(env, (max(2 * width, 2), max(2 * height, 1)), interpolation=cv2.INTER_AREA)
+    d = equirect_directions(height, width)
+    if env_to_world is not None:
+        d = d @ np.asarray(env_to_world, dtype=np.float64)  # row-vector form of Rᵀ d
+    return sample_env(env, d)
+
+
+def rotation_y(angle_rad: float) -> np.ndarray:
+    """Rotation about world +Y (the env maps' up axis) by ``angle_rad``."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+# --------------------------------------------------------------------------- env encodings
+
+ENV_ENCODINGS: tuple[str, ...] = ("ldr", "log", "dir")
+
+
+def reinhard(x: np.ndarray, max_white: float = 16.0) -> np.ndarray:
+    """Extended Reinhard of the official code: x·(1 + x/w²)/(1 + x), w = 16."""
+    return x * (1.0 + x / (max_white**2)) / (1.0 + x)
+
+
+def env_encodings(
+    env: np.ndarray,
+    height: int,
+    width: int,
+    cam_to_world: np.ndarray,
+    env_to_world: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
+    """The three env encodings of one frame, each ``[height, width, 3]`` in [−1, 1].
+
+    The panorama is world-aligned (rotated by env_to_world) and squeezed to the frame's
+    resolution; ``dir`` holds each texel's world direction expressed in the frame's
+    OpenGL camera frame, so both camera motion and env rotation are visible.
+
+    ldr = sRGB(clip(reinhard(E), 0, 1)); log = clip(sRGB(log1p(E)/log1p(10000)), 0, 1)
+    (nv-tlabs/cosmos1-diffusion-renderer, ``rendering_utils.py``).
+    """
+    E = resample_env(env, height, width, env_to_world)
+    if not np.all(np.isfinite(E)):
+        raise ClipError("env map holds NaN/Inf after resampling")
+    E = np.maximum(E, 0.0)
+    ldr = srgb_encode(np.clip(reinhard(E), 0.0, 1.0))
+    log = np.clip(srgb_encode(np.log1p(E) / np.log1p(10000.0)), 0.0, 1.0)
+    R_cam = np.asarray(cam_to_world, dtype=np.float64)[:3, :3]
+    d_world = equirect_directions(height, width)
+    d_cam = d_world @ R_cam  # row-vector form of R_camᵀ d_world
+    return {
+        "ldr": (2.0 * ldr - 1.0).astype(np.float32),
+        "log": (2.0 * log - 1.0).astype(np.float32),
+        "dir": np.clip(d_cam, -1.0, 1.0).astype(np.float32),
+    }
