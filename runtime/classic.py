@@ -1,0 +1,242 @@
+"""Classic image-based lighting of G-buffers (numpy): the split-sum approximation.
+
+The paper's forward-rendering baseline (Table 1, "SplitSum") and the runtime's zero-step
+quality tier (``--quality preview``). Formulas:
+
+* Karis, "Real Shading in Unreal Engine 4", SIGGRAPH 2013 course notes: the split-sum
+  L_spec ≈ PrefilteredRadiance(R, α) · (F0·A + B), with (A, B) = the DFG / environment-BRDF
+  integral over (n·v, roughness) under GGX + Smith (Schlick-GGX, k = α/2 for IBL) and
+  Schlick Fresnel; prefiltering weights source directions by D(h)·(n·l) with n = v = r.
+* Filament ("Physically Based Rendering in Filament", §5.3 / §9): metallic workflow
+  F0 = mix(0.04, base_color, metallic), diffuse colour = (1 − metallic)·base_color.
+* Ramamoorthi & Hanrahan 2001, "An efficient representation for irradiance environment
+  maps": diffuse irradiance from 9 SH coefficients, Â_0 = π, Â_1 = 2π/3, Â_2 = π/4.
+
+Inputs follow the clip convention (DESIGN §3.2): buffers premultiplied by coverage A,
+normals in OpenGL camera space; the env map is world-space equirect (DESIGN §3.3) turned
+by ``env_to_world``. Background pixels (A = 0) show the env map along the camera ray.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from .encodings import equirect_directions, resample_env, sample_env
+
+#: Roughness of each prefiltered level; level 0 is the (downsampled) map itself.
+PREFILTER_ROUGHNESS = (0.0, 0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875, 1.0)
+_PREFILTER_SRC = (32, 64)  # source resolution the GGX convolution integrates over
+
+
+# --------------------------------------------------------------------------- GGX pieces
+
+
+def ggx_d(n_dot_h: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """GGX / Trowbridge-Reitz normal distribution D(h), α = roughness² (Karis 2013 eq. 3)."""
+    a2 = np.maximum(alpha, 1e-4) ** 2
+    d = n_dot_h**2 * (a2 - 1.0) + 1.0
+    return a2 / (np.pi * d * d)
+
+
+@lru_cache(maxsize=4)
+def dfg_lut(size: int = 32, samples: int = 512) -> np.ndarray:
+    """The environment-BRDF table (A, B)[roughness_idx, nov_idx] (Karis 2013, IntegrateBRDF).
+
+    GGX importance sampling with a Hammersley set, Smith-Schlick G with k = α/2.
+    """
+    i = np.arange(samples)
+    xi1 = (i + 0.5) / samples
+    xi2 = np.array([int(f"{k:032b}"[::-1], 2) for k in i], dtype=np.float64) / 2.0**32  # radical inverse
+    out = np.zeros((size, size, 2))
+    for ri in range(size):
+        rough = (ri + 0.5) / size
+        alpha = rough * rough
+        phi = 2.0 * np.pi * xi1
+        cos_t = np.sqrt((1.0 - xi2) / (1.0 + (alpha * alpha - 1.0) * xi2))
+        sin_t = np.sqrt(1.0 - cos_t**2)
+        h = np.stack([sin_t * np.cos(phi), sin_t * np.sin(phi), cos_t], -1)  # around n = +z
+        for vi in range(size):
+            nov = (vi + 0.5) / size
+            v = np.array([np.sqrt(1.0 - nov * nov), 0.0, nov])
+            voh = h @ v
+            l = 2.0 * voh[:, None] * h - v
+            nol = np.clip(l[:, 2], 0.0, 1.0)
+            noh = np.clip(h[:, 2], 0.0, 1.0)
+            voh = np.clip(voh, 0.0, 1.0)
+            k = alpha / 2.0
+            g = (nov / (nov * (1 - k) + k)) * (nol / (nol * (1 - k) + k))
+            g_vis = np.where(nol > 0, g * voh / np.maximum(noh * nov, 1e-8), 0.0)
+            fc = (1.0 - voh) ** 5
+            out[ri, vi, 0] = np.mean((1.0 - fc) * g_vis)
+            out[ri, vi, 1] = np.mean(fc * g_vis)
+    return out
+
+
+def _lut_lookup(lut: np.ndarray, rough: np.ndarray, nov: np.ndarray) -> np.ndarray:
+    size = lut.shape[0]
+    ri = np.clip(rough * size - 0.5, 0, size - 1)
+    vi = np.clip(nov * size - 0.5, 0, size - 1)
+    r0, v0 = np.floor(ri).astype(int), np.floor(vi).astype(int)
+    r1, v1 = np.minimum(r0 + 1, size - 1), np.minimum(v0 + 1, size - 1)
+    fr, fv = (ri - r0)[..., None], (vi - v0)[..., None]
+    top = lut[r0, v0] * (1 - fv) + lut[r0, v1] * fv
+    bot = lut[r1, v0] * (1 - fv) + lut[r1, v1] * fv
+    return top * (1 - fr) + bot * fr
+
+
+# --------------------------------------------------------------------------- env precomputation
+
+
+def _solid_angles(height: int, width: int) -> np.ndarray:
+    v = (np.arange(height) + 0.5) / height
+    return (np.sin(np.pi * v) * (np.pi / height) * (2.0 * np.pi / width))[:, None] * np.ones((1, width))
+
+
+def sh9_basis(d: np.ndarray) -> np.ndarray:
+    """Real SH basis Y_lm, l ≤ 2, of unit directions ``[..., 3]`` → ``[..., 9]``."""
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    return np.stack(
+        [
+            0.282095 * np.ones_like(x),
+            0.488603 * y, 0.488603 * z, 0.488603 * x,
+            1.092548 * x * y, 1.092548 * y * z, 0.315392 * (3 * z * z - 1), 1.092548 * x * z,
+            0.546274 * (x * x - y * y),
+        ],
+        axis=-1,
+    )
+
+
+_SH_BAND = np.array([np.pi] + [2.0 * np.pi / 3.0] * 3 + [np.pi / 4.0] * 5)
+
+
+@dataclass
+class PreparedEnv:
+    """An env map prepared for split-sum shading (in env-local coordinates)."""
+
+    sh_irradiance: np.ndarray  # [9, 3]: Â_l · L_lm, so E(n) = Y(n) @ sh_irradiance
+    levels: list  # prefiltered equirect maps, one per PREFILTER_ROUGHNESS entry
+    env: np.ndarray  # the map itself (background lookups)
+
+
+def prepare_env(env: np.ndarray) -> PreparedEnv:
+    """SH9 irradiance and the GGX-prefiltered radiance pyramid of an env map."""
+    env = np.asarray(env, dtype=np.float64)
+    Hs, Ws = _PREFILTER_SRC
+    src = resample_env(env.astype(np.float32), Hs, Ws).astype(np.float64)  # area-averaged
+    d_src = equirect_directions(Hs, Ws).reshape(-1, 3)
+    dw = _solid_angles(Hs, Ws).reshape(-1)
+    L = src.reshape(-1, 3)
+    sh = (sh9_basis(d_src) * dw[:, None]).T @ L  # [9, 3] radiance coefficients L_lm
+    levels = [resample_env(env.astype(np.float32), 64, 128)]
+    for rough in PREFILTER_ROUGHNESS[1:]:
+        h, w = (32, 64) if rough < 0.3 else (16, 32)
+        d_t = equirect_directions(h, w).reshape(-1, 3)
+        alpha = rough * rough
+        cos = d_t @ d_src.T  # [T, S] r·l
+        nol = np.maximum(cos, 0.0)
+        noh = np.sqrt(np.clip((1.0 + cos) * 0.5, 0.0, 1.0))  # r·h with h = (r + l)/|r + l|
+        wgt = ggx_d(noh, alpha) * nol * dw[None, :]
+        pre = (wgt @ L) / np.maximum(wgt.sum(axis=1, keepdims=True), 1e-12)
+        levels.append(pre.reshape(h, w, 3).astype(np.float32))
+    return PreparedEnv((sh * _SH_BAND[:, None]).astype(np.float64), levels, env.astype(np.float32))
+
+
+def _prefiltered(prep: PreparedEnv, dirs: np.ndarray, rough: np.ndarray) -> np.ndarray:
+    """Radiance prefiltered at per-pixel roughness: linear blend of the two nearest levels."""
+    grid = np.asarray(PREFILTER_ROUGHNESS)
+    pos = np.interp(rough, grid, np.arange(len(grid)))
+    lo = np.floor(pos).astype(int)
+    hi = np.minimum(lo + 1, len(grid) - 1)
+    t = (pos - lo)[..., None]
+    out = np.zeros(dirs.shape, np.float32)
+    for k in np.unique(np.concatenate([lo.ravel(), hi.ravel()])):
+        w = np.where(lo == k, 1.0 - t[..., 0], 0.0) + np.where(hi == k, t[..., 0], 0.0)
+        m = w > 0
+        if np.any(m):
+            out[m] += w[m][:, None] * sample_env(prep.levels[k], dirs[m])
+    return out
+
+
+# --------------------------------------------------------------------------- camera rays
+
+
+def camera_rays(height: int, width: int, fov_y_deg: float) -> np.ndarray:
+    """OpenGL camera-space unit ray directions of pixel centres, ``[H, W, 3]`` (looks down −Z)."""
+    t = np.tan(np.radians(fov_y_deg) / 2.0)
+    aspect = width / height
+    x = ((np.arange(width) + 0.5) / width * 2.0 - 1.0) * t * aspect
+    y = (1.0 - (np.arange(height) + 0.5) / height * 2.0) * t
+    d = np.stack(np.broadcast_arrays(x[None, :], y[:, None], -np.ones((height, width))), axis=-1)
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+# --------------------------------------------------------------------------- shading
+
+
+def splitsum_frame(
+    gbuf: dict,
+    prep: PreparedEnv,
+    cam_to_world: np.ndarray,
+    fov_y_deg: float,
+    env_to_world: np.ndarray | None = None,
+    alpha: np.ndarray | None = None,
+) -> np.ndarray:
+    """Shade one frame's G-buffers (each ``[H, W, C]``) with split-sum IBL → HDR ``[H, W, 3]``.
+
+    Missing roughness → 0.5, metallic → 0; albedo and normal are required.
+    """
+    albedo = np.asarray(gbuf["albedo"], np.float64)
+    H, W = albedo.shape[:2]
+    n_c = np.asarray(gbuf["normal"], np.float64)
+    if alpha is None:
+        alpha = np.clip(np.linalg.norm(n_c, axis=-1, keepdims=True), 0.0, 1.0)
+    a = np.asarray(alpha, np.float64)
+    inv_a = np.where(a > 1e-4, 1.0 / np.maximum(a, 1e-4), 0.0)
+    base = np.clip(albedo * inv_a, 0.0, 1.0)
+    rough = np.clip(np.asarray(gbuf.get("roughness", 0.5 * a), np.float64) * inv_a, 0.0, 1.0)[..., 0]
+    metal = np.clip(np.asarray(gbuf.get("metallic", 0.0 * a), np.float64) * inv_a, 0.0, 1.0)[..., 0]
+    nlen = np.linalg.norm(n_c, axis=-1, keepdims=True)
+    n_c = np.where(nlen > 1e-6, n_c / np.maximum(nlen, 1e-6), np.array([0.0, 0.0, 1.0]))
+
+    R_cam = np.asarray(cam_to_world, np.float64)[:3, :3]
+    R_env = np.eye(3) if env_to_world is None else np.asarray(env_to_world, np.float64)
+    to_env = R_env.T @ R_cam  # camera space → env-local coordinates
+    ray_c = camera_rays(H, W, fov_y_deg)
+    v_c = -ray_c
+    nov = np.sum(n_c * v_c, axis=-1)
+    # back-facing normals (estimated buffers): flip toward the viewer, as a renderer would
+    n_c = np.where((nov < 0)[..., None], n_c - 2.0 * nov[..., None] * v_c, n_c)
+    nov = np.clip(np.abs(nov), 1e-4, 1.0)
+    r_c = 2.0 * nov[..., None] * n_c - v_c
+    n_e = n_c @ to_env.T
+    r_e = r_c @ to_env.T
+
+    irradiance = sh9_basis(n_e) @ prep.sh_irradiance  # E(n)
+    diffuse = (1.0 - metal)[..., None] * base * np.maximum(irradiance, 0.0) / np.pi
+    f0 = 0.04 * (1.0 - metal)[..., None] + base * metal[..., None]
+    ab = _lut_lookup(dfg_lut(), rough, nov)
+    spec = _prefiltered(prep, r_e, rough) * (f0 * ab[..., :1] + ab[..., 1:2])
+    surface = diffuse + spec
+    background = sample_env(prep.env, ray_c @ to_env.T)
+    out = a * surface + (1.0 - a) * background
+    return np.maximum(out, 0.0).astype(np.float32)
+
+
+def render_splitsum(gbuffers: dict, env: np.ndarray, cameras, env_to_world=None, alpha=None) -> np.ndarray:
+    """Split-sum render of a clip's G-buffers (each ``[F, H, W, C]``) → HDR ``[F, H, W, 3]``."""
+    missing = [b for b in ("albedo", "normal") if b not in gbuffers]
+    if missing:
+        from .errors import ClipError
+
+        raise ClipError(f"split-sum rendering needs G-buffer(s) {', '.join(missing)}")
+    prep = prepare_env(env)
+    F = gbuffers["albedo"].shape[0]
+    frames = []
+    for f in range(F):
+        g = {k: v[f] for k, v in gbuffers.items()}
+        e2w = None if env_to_world is None else env_to_world[f]
+        a = None if alpha is None else alpha[f]
+        frames.append(splitsum_frame(g, prep, cameras[f].cam_to_world, cameras[f].fov_y_deg, e2w, a))
+    return np.stack(frames)
