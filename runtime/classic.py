@@ -240,3 +240,195 @@ def render_splitsum(gbuffers: dict, env: np.ndarray, cameras, env_to_world=None,
         a = None if alpha is None else alpha[f]
         frames.append(splitsum_frame(g, prep, cameras[f].cam_to_world, cameras[f].fov_y_deg, e2w, a))
     return np.stack(frames)
+
+
+# --------------------------------------------------------------------------- SSRT
+
+#: Number of env light samples for shadow rays, indirect rays per pixel, march steps.
+SSRT_LIGHTS = 48
+SSRT_INDIRECT = 8
+SSRT_STEPS = 16
+
+
+def env_light_samples(env: np.ndarray, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Importance-sample ``n`` directions of an env map ∝ luminance·sinθ (stratified, seeded).
+
+    Returns (dirs [n, 3] env-local, weights [n, 3]) with Σ_j w_j f(l_j) ≈ ∫ L(l) f(l) dω.
+    """
+    Hs, Ws = 32, 64
+    src = resample_env(env, Hs, Ws).astype(np.float64)
+    dw = _solid_angles(Hs, Ws)
+    lum = src @ np.array([0.2126, 0.7152, 0.0722])
+    p = (lum + 1e-3 * max(lum.mean(), 1e-12)) * dw
+    p = p.ravel() / p.sum()
+    cdf = np.cumsum(p)
+    rng = np.random.Generator(np.random.PCG64(seed))
+    u = (np.arange(n) + rng.random(n)) / n
+    idx = np.minimum(np.searchsorted(cdf, u), p.size - 1)
+    dirs = equirect_directions(Hs, Ws).reshape(-1, 3)[idx]
+    # weight: L·dω / (n · p) — the pmf is over texels, so the estimator integrates each texel
+    w = src.reshape(-1, 3)[idx] * dw.ravel()[idx, None] / (n * p[idx, None])
+    return dirs, w
+
+
+def _view_positions(depth: np.ndarray, fov_y_deg: float) -> np.ndarray:
+    """View-space positions ``[H, W, 3]`` from view-space depth Z (OpenGL: P.z = −Z)."""
+    H, W = depth.shape[:2]
+    ray = camera_rays(H, W, fov_y_deg)
+    return ray * (depth[..., None] / np.maximum(-ray[..., 2:3], 1e-6))
+
+
+def _march(P, dirs, depth, fov_y_deg, max_dist, thickness):
+    """Screen-space ray march from points P ``[M, 3]`` along dirs ``[M, 3]`` (view space).
+
+    Returns (hit [M] bool, hit pixel (row, col) [M, 2]). A step is a hit where the ray
+    point lies behind the depth buffer by less than ``thickness``.
+    """
+    H, W = depth.shape
+    t_fov = np.tan(np.radians(fov_y_deg) / 2.0)
+    aspect = W / H
+    hit = np.zeros(P.shape[0], bool)
+    where = np.zeros((P.shape[0], 2), np.int64)
+    ts = max_dist * (np.arange(1, SSRT_STEPS + 1) / SSRT_STEPS) ** 1.5
+    for t in ts:
+        Q = P + dirs * t
+        z = -Q[:, 2]
+        ok = (z > 1e-4) & ~hit
+        xn = Q[:, 0] / np.maximum(z, 1e-6) / (t_fov * aspect)
+        yn = Q[:, 1] / np.maximum(z, 1e-6) / t_fov
+        col = np.floor((xn + 1.0) * 0.5 * W).astype(np.int64)
+        row = np.floor((1.0 - yn) * 0.5 * H).astype(np.int64)
+        ok &= (col >= 0) & (col < W) & (row >= 0) & (row < H)
+        zb = np.zeros_like(z)
+        zb[ok] = depth[row[ok], col[ok]]
+        h = ok & (zb > 0) & (z > zb + 1e-3 * zb) & (z < zb + thickness)
+        where[h] = np.stack([row[h], col[h]], -1)
+        hit |= h
+    return hit, where
+
+
+def ssrt_frame(
+    gbuf: dict,
+    prep: PreparedEnv,
+    cam_to_world: np.ndarray,
+    fov_y_deg: float,
+    env_to_world: np.ndarray | None = None,
+    alpha: np.ndarray | None = None,
+    seed: int = 0,
+) -> np.ndarray:
+    """Split-sum plus screen-space ray-traced visibility and one indirect bounce → HDR.
+
+    * direct diffuse: SH9 irradiance × the shadowed fraction of ``SSRT_LIGHTS`` env light
+      samples (shadow rays marched through the depth buffer — a ratio estimator, so an
+      unoccluded pixel gets exactly split-sum's irradiance);
+    * one bounce: ``SSRT_INDIRECT`` cosine-distributed rays; a hit gathers the hit pixel's
+      direct radiance;
+    * specular: the mirror ray is marched; a hit replaces the prefiltered env radiance.
+    Needs ``depth`` besides albedo and normal.
+    """
+    albedo = np.asarray(gbuf["albedo"], np.float64)
+    H, W = albedo.shape[:2]
+    n_c = np.asarray(gbuf["normal"], np.float64)
+    if alpha is None:
+        alpha = np.clip(np.linalg.norm(n_c, axis=-1, keepdims=True), 0.0, 1.0)
+    a = np.asarray(alpha, np.float64)
+    inv_a = np.where(a > 1e-4, 1.0 / np.maximum(a, 1e-4), 0.0)
+    base = np.clip(albedo * inv_a, 0.0, 1.0)
+    rough = np.clip(np.asarray(gbuf.get("roughness", 0.5 * a), np.float64) * inv_a, 0.0, 1.0)[..., 0]
+    metal = np.clip(np.asarray(gbuf.get("metallic", 0.0 * a), np.float64) * inv_a, 0.0, 1.0)[..., 0]
+    depth = (np.asarray(gbuf["depth"], np.float64) * inv_a)[..., 0]
+    nlen = np.linalg.norm(n_c, axis=-1, keepdims=True)
+    n_c = np.where(nlen > 1e-6, n_c / np.maximum(nlen, 1e-6), np.array([0.0, 0.0, 1.0]))
+
+    R_cam = np.asarray(cam_to_world, np.float64)[:3, :3]
+    R_env = np.eye(3) if env_to_world is None else np.asarray(env_to_world, np.float64)
+    to_env = R_env.T @ R_cam  # camera → env-local
+    ray_c = camera_rays(H, W, fov_y_deg)
+    v_c = -ray_c
+    nov = np.sum(n_c * v_c, axis=-1)
+    n_c = np.where((nov < 0)[..., None], n_c - 2.0 * nov[..., None] * v_c, n_c)
+    nov = np.clip(np.abs(nov), 1e-4, 1.0)
+    r_c = 2.0 * nov[..., None] * n_c - v_c
+
+    covered = a[..., 0] > 0.5
+    zc = depth[covered]
+    extent = float(zc.max() - zc.min()) if zc.size else 1.0
+    scale = max(extent, 0.1 * float(zc.mean()) if zc.size else 1.0)
+    max_dist, thickness = 1.0 * scale, 0.5 * scale
+    P = _view_positions(depth, fov_y_deg)
+    P_off = P + n_c * (2e-3 * np.maximum(depth, 1e-3))[..., None]  # avoid self-hits
+    pix = np.nonzero(covered)
+    Pm, nm = P_off[pix], n_c[pix]
+
+    # direct diffuse with shadow rays toward env light samples
+    l_env, w_env = env_light_samples(prep.env, SSRT_LIGHTS, seed)
+    l_cam = l_env @ to_env  # env-local → camera: row form of to_envᵀ l
+    cos = np.maximum(nm @ l_cam.T, 0.0)  # [M, L]
+    lum_w = w_env @ np.array([0.2126, 0.7152, 0.0722])
+    vis = np.ones_like(cos)
+    for j in range(SSRT_LIGHTS):
+        m = cos[:, j] > 0
+        if np.any(m):
+            hit, _ = _march(Pm[m], np.broadcast_to(l_cam[j], (int(m.sum()), 3)), depth, fov_y_deg, max_dist, thickness)
+            vis[np.nonzero(m)[0][hit], j] = 0.0
+    num = (cos * vis) @ lum_w
+    den = cos @ lum_w
+    shadow = np.where(den > 1e-12, num / np.maximum(den, 1e-12), 1.0)
+
+    n_e = n_c @ to_env.T
+    irradiance = np.maximum(sh9_basis(n_e) @ prep.sh_irradiance, 0.0)
+    kd = (1.0 - metal)[..., None] * base
+    direct_diffuse = kd * irradiance / np.pi
+    direct_diffuse[pix] *= shadow[:, None]
+
+    f0 = 0.04 * (1.0 - metal)[..., None] + base * metal[..., None]
+    ab = _lut_lookup(dfg_lut(), rough, nov)
+    spec_scale = f0 * ab[..., :1] + ab[..., 1:2]
+    spec_env = _prefiltered(prep, r_c @ to_env.T, rough)
+    direct = direct_diffuse + spec_env * spec_scale  # first pass: what a hit pixel emits
+
+    # one diffuse bounce: cosine-distributed rays, hits gather the first-pass radiance
+    rng = np.random.Generator(np.random.PCG64(seed + 1))
+    indirect = np.zeros((len(pix[0]), 3))
+    t1 = np.where(np.abs(nm[:, 0:1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    t1 = np.cross(nm, t1)
+    t1 /= np.linalg.norm(t1, axis=-1, keepdims=True)
+    t2 = np.cross(nm, t1)
+    for k in range(SSRT_INDIRECT):
+        u1 = (k + rng.random(len(nm))) / SSRT_INDIRECT
+        u2 = rng.random(len(nm))
+        r, ph = np.sqrt(u1), 2 * np.pi * u2
+        d = t1 * (r * np.cos(ph))[:, None] + t2 * (r * np.sin(ph))[:, None] + nm * np.sqrt(1 - u1)[:, None]
+        hit, where = _march(Pm, d, depth, fov_y_deg, max_dist, thickness)
+        indirect[hit] += direct[where[hit, 0], where[hit, 1]]
+    indirect /= SSRT_INDIRECT
+
+    # specular: marched mirror ray; a hit shows the hit pixel's radiance instead of the env
+    hit, where = _march(Pm, r_c[pix], depth, fov_y_deg, max_dist, thickness)
+    spec = spec_env.copy()
+    hp = (pix[0][hit], pix[1][hit])
+    spec[hp] = direct[where[hit, 0], where[hit, 1]]
+
+    surface = direct_diffuse + spec * spec_scale
+    surface[pix] += kd[pix] * indirect
+    background = sample_env(prep.env, ray_c @ to_env.T)
+    out = a * surface + (1.0 - a) * background
+    return np.maximum(out, 0.0).astype(np.float32)
+
+
+def render_ssrt(gbuffers: dict, env: np.ndarray, cameras, env_to_world=None, alpha=None, seed: int = 0) -> np.ndarray:
+    """SSRT render of a clip's G-buffers (each ``[F, H, W, C]``) → HDR ``[F, H, W, 3]``."""
+    missing = [b for b in ("albedo", "normal", "depth") if b not in gbuffers]
+    if missing:
+        from .errors import ClipError
+
+        raise ClipError(f"SSRT rendering needs G-buffer(s) {', '.join(missing)}")
+    prep = prepare_env(env)
+    F = gbuffers["albedo"].shape[0]
+    frames = []
+    for f in range(F):
+        g = {k: v[f] for k, v in gbuffers.items()}
+        e2w = None if env_to_world is None else env_to_world[f]
+        a = None if alpha is None else alpha[f]
+        frames.append(ssrt_frame(g, prep, cameras[f].cam_to_world, cameras[f].fov_y_deg, e2w, a, seed))
+    return np.stack(frames)

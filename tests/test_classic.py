@@ -68,3 +68,25 @@ def test_background_shows_env_along_ray():
     alpha = np.zeros((8, 8, 1))
     out = splitsum_frame(g, prepare_env(env), np.eye(4), 40.0, alpha=alpha)
     assert np.isfinite(out).all() and out.max() > 0
+
+
+def test_ssrt_shadow_falls_away_from_light():
+    """A raised block lit from camera-space +X casts its shadow on the −X side only."""
+    from runtime.classic import ssrt_frame
+
+    H = W = 64
+    depth = np.full((H, W, 1), 5.0)
+    depth[24:40, 24:40] = 4.0
+    g = _flat(H, W, rough=0.8, albedo=0.8)
+    g["depth"] = depth
+    d = equirect_directions(64, 128)
+    L = np.array([1.0, 0.0, 1.0]) / np.sqrt(2.0)
+    env = np.repeat(np.where((d @ L > 0.99)[..., None], 500.0, 0.05), 3, -1).astype(np.float32)
+    prep = prepare_env(env)
+    one = np.ones((H, W, 1))
+    ss = splitsum_frame(g, prep, np.eye(4), 40.0, alpha=one)
+    rt = ssrt_frame(g, prep, np.eye(4), 40.0, alpha=one)
+    assert np.isfinite(rt).all()
+    assert rt[32, 20, 0] < 0.3 * ss[32, 20, 0]  # in the shadow
+    assert abs(rt[32, 46, 0] - ss[32, 46, 0]) < 0.1 * ss[32, 46, 0]  # lit side ≈ split-sum
+    assert abs(rt[32, 2, 0] - ss[32, 2, 0]) < 0.1 * ss[32, 2, 0]  # far from the block
