@@ -79,24 +79,74 @@ def sample_euler(denoise: Denoiser, x: np.ndarray, sigmas: np.ndarray, callback=
     return x.astype(np.float32)
 
 
-def sample_heun(denoise: Denoiser, x: np.ndarray, sigmas: np.ndarray, callback=None) -> np.ndarray:
-    """Heun's 2nd-order ODE sampler (EDM Algorithm 1); Euler on the final step to σ = 0."""
+def sample_heun(
+    denoise: Denoiser,
+    x: np.ndarray,
+    sigmas: np.ndarray,
+    callback=None,
+    s_churn: float = 0.0,
+    s_tmin: float = 0.0,
+    s_tmax: float = float("inf"),
+    s_noise: float = 1.0,
+    rng: np.random.Generator | None = None,
+) -> np.ndarray:
+    """Heun's 2nd-order sampler, EDM Algorithm 2 (stochastic when ``s_churn`` > 0).
+
+    γ = min(S_churn/N, √2 − 1) for σ in [S_tmin, S_tmax]; σ̂ = σ(1 + γ);
+    x̂ = x + √(σ̂² − σ²)·S_noise·ε. Euler on the final step to σ = 0.
+    """
     x = np.asarray(x, dtype=np.float64)
+    n = len(sigmas) - 1
+    if s_churn > 0 and rng is None:
+        raise ValueError("s_churn > 0 needs a seeded rng")
+    for i in range(n):
+        s, s_next = float(sigmas[i]), float(sigmas[i + 1])
+        gamma = min(s_churn / n, np.sqrt(2.0) - 1.0) if s_tmin <= s <= s_tmax else 0.0
+        s_hat = s * (1.0 + gamma)
+        if gamma > 0:
+            x = x + np.sqrt(s_hat**2 - s**2) * s_noise * rng.standard_normal(x.shape)
+        denoised = _call(denoise, x, s_hat)
+        if callback is not None:
+            callback(i, s_hat, denoised)
+        d = to_d(x, s_hat, denoised)
+        x_next = x + d * (s_next - s_hat)
+        if s_next > 0:
+            d2 = to_d(x_next, s_next, _call(denoise, x_next, s_next))
+            x_next = x + 0.5 * (d + d2) * (s_next - s_hat)
+        x = x_next
+    return x.astype(np.float32)
+
+
+def sample_dpmpp_2m(denoise: Denoiser, x: np.ndarray, sigmas: np.ndarray, callback=None) -> np.ndarray:
+    """DPM-Solver++(2M) (Lu et al. 2022, arXiv 2211.01095, Alg. 2; k-diffusion's form).
+
+    Multistep in t = −ln σ: one network call per step, second order from the previous
+    step's denoised estimate; first order on the first step and on the final step to 0.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    old_denoised = None
     for i in range(len(sigmas) - 1):
         s, s_next = float(sigmas[i]), float(sigmas[i + 1])
         denoised = _call(denoise, x, s)
         if callback is not None:
             callback(i, s, denoised)
-        d = to_d(x, s, denoised)
-        x_next = x + d * (s_next - s)
-        if s_next > 0:
-            d2 = to_d(x_next, s_next, _call(denoise, x_next, s_next))
-            x_next = x + 0.5 * (d + d2) * (s_next - s)
-        x = x_next
+        if s_next == 0.0:
+            x = denoised
+        else:
+            h = np.log(s) - np.log(s_next)  # t_next − t with t = −ln σ
+            if old_denoised is None:
+                d = denoised
+            else:
+                r = (np.log(float(sigmas[i - 1])) - np.log(s)) / h  # h_last / h
+                d = (1.0 + 1.0 / (2.0 * r)) * denoised - (1.0 / (2.0 * r)) * old_denoised
+            x = (s_next / s) * x - np.expm1(-h) * d
+        old_denoised = denoised
     return x.astype(np.float32)
 
 
-SAMPLERS = {"euler": sample_euler, "heun": sample_heun}
+SAMPLERS = {"euler": sample_euler, "heun": sample_heun, "dpmpp_2m": sample_dpmpp_2m}
+#: Network evaluations per step (Heun: 2 except the last step).
+NFE_PER_STEP = {"euler": 1, "heun": 2, "dpmpp_2m": 1}
 
 
 def get_sampler(name: str):
