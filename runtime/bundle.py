@@ -1,0 +1,327 @@
+"""The model bundle (DESIGN §3.4): ONNX graphs + manifest.json, run on onnxruntime's CPU provider.
+
+``load_bundle(dir)`` checks the manifest (format versions, the constants the runtime
+needs, every graph file's sha256, graph I/O names against :mod:`runtime.contract`) and
+refuses a bad bundle with one :class:`BundleError` line naming the file. Sessions are
+created lazily, on the first run of each graph, with deliberate options:
+
+* ``intra_op_num_threads`` = ``threads`` (default ``os.cpu_count()``), ``inter_op`` = 1
+  (the graphs are one chain of ops; parallel branches buy nothing);
+* ``session.intra_op.allow_spinning = 0``: numpy works between ``run()`` calls (the
+  sampler arithmetic, the env encodings), and a spinning pool would steal those cores;
+* ``ORT_ENABLE_ALL`` graph optimisation, optionally cached: with ``cache_dir`` the
+  optimised graph is saved once as ``<cache_dir>/<sha256>-<ort version>-<machine>.onnx``
+  (never inside the bundle; keyed by the graph's checksum, so a changed graph never
+  meets a stale cache, and by the CPU's feature flags) and later sessions load it with
+  optimisation switched off. Measured on the tiny test bundle: creating all five sessions
+  takes ~1.0 s uncached, ~0.18 s from the cache.
+
+Every run is counted and timed per graph (``Bundle.stats``): the pipeline's encode-once
+guarantees are tested on these counts, and ``diffren demo`` prints the timings.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__, contract
+from .errors import BundleError
+from .formats import CLIP_FORMAT, GBUFFERS
+
+#: Where the default bundle ships (DESIGN §3.4: the main job runs with no training).
+DEFAULT_BUNDLE = Path(__file__).resolve().parent / "assets" / "bundle"
+MANIFEST = "manifest.json"
+#: Optional graphs: the deterministic one-step inverse model ("det." in the paper's tables).
+OPTIONAL_GRAPHS = ("inverse_unet_det",)
+#: Manifest keys the runtime reads (each must be present).
+_REQUIRED_KEYS = (
+    "format", "clip_format", "latent_scale", "sigma_data", "sigma_min", "sigma_max", "rho",
+    "gbuffers", "env_levels", "graphs",
+)
+_ORT_TYPES = {
+    "tensor(float)": np.float32,
+    "tensor(float16)": np.float16,
+    "tensor(double)": np.float64,
+    "tensor(int64)": np.int64,
+    "tensor(int32)": np.int32,
+}
+
+
+@dataclass
+class GraphStats:
+    """Runs and seconds spent in ``session.run`` of one graph (session creation excluded)."""
+
+    runs: int = 0
+    seconds: float = 0.0
+    #: input shapes of every run, in order (name → shape); tests read them (e.g. padding)
+    shapes: list = field(default_factory=list)
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            b = f.read(chunk)
+            if not b:
+                break
+            h.update(b)
+    return h.hexdigest()
+
+
+class Bundle:
+    """A checked model bundle; graphs run through :meth:`run`. Build it with :func:`load_bundle`."""
+
+    def __init__(self, path: Path, manifest: dict, threads: int | None = None, cache_dir: Path | None = None):
+        self.path = path
+        self.manifest = manifest
+        self.threads = int(threads) if threads else (os.cpu_count() or 1)
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else None
+        self.stats: dict[str, GraphStats] = defaultdict(GraphStats)
+        self._sessions: dict[str, object] = {}
+        self._lock = threading.Lock()
+
+    # ---------------------------------------------------------------- constants
+
+    @property
+    def latent_scale(self) -> float:
+        return float(self.manifest["latent_scale"])
+
+    @property
+    def sigma_min(self) -> float:
+        return float(self.manifest["sigma_min"])
+
+    @property
+    def sigma_max(self) -> float:
+        return float(self.manifest["sigma_max"])
+
+    @property
+    def rho(self) -> float:
+        return float(self.manifest["rho"])
+
+    @property
+    def sigma_data(self) -> float:
+        return float(self.manifest["sigma_data"])
+
+    @property
+    def sigma_det(self) -> float:
+        from .edm import SIGMA_DET
+
+        return float(self.manifest.get("sigma_det", SIGMA_DET))
+
+    @property
+    def env_levels(self) -> int:
+        """Number of UNet resolution levels (= env-encoder feature levels)."""
+        return int(self.manifest["env_levels"])
+
+    @property
+    def pad_multiple(self) -> int:
+        """Frame sizes must be multiples of this: 8 (VAE) × 2^(levels − 1) (UNet downsampling)."""
+        return contract.VAE_DOWNSAMPLE * 2 ** (self.env_levels - 1)
+
+    def has_graph(self, name: str) -> bool:
+        return name in self.manifest["graphs"]
+
+    def graph_file(self, name: str) -> Path:
+        try:
+            return self.path / self.manifest["graphs"][name]["file"]
+        except KeyError:
+            raise BundleError(f"{self.path / MANIFEST}: bundle has no graph '{name}'") from None
+
+    # ---------------------------------------------------------------- sessions
+
+    def session_options(self):
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = self.threads
+        so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        so.log_severity_level = 3  # warnings from ORT are not the user's business
+        return so
+
+    def _cache_path(self, name: str) -> Path | None:
+        if self.cache_dir is None:
+            return None
+        import onnxruntime as ort
+
+        sha = self.manifest["graphs"][name]["sha256"]
+        return self.cache_dir / f"{sha}-ort{ort.__version__}-{platform.machine()}-{_cpu_fingerprint()}-opt.onnx"
+
+    def session(self, name: str):
+        """The InferenceSession of graph ``name`` (created on first use, CPU provider only)."""
+        with self._lock:
+            sess = self._sessions.get(name)
+            if sess is None:
+                sess = self._make_session(name)
+                self._sessions[name] = sess
+            return sess
+
+    def _make_session(self, name: str):
+        import onnxruntime as ort
+
+        path = self.graph_file(name)
+        so = self.session_options()
+        cached = self._cache_path(name)
+        model = path
+        if cached is not None and cached.is_file():
+            model = cached  # already optimised for this machine type
+            so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+        elif cached is not None:
+            try:
+                cached.parent.mkdir(parents=True, exist_ok=True)
+                tmp = cached.with_name(f".{cached.name}.tmp-{os.getpid()}")
+                so.optimized_model_filepath = str(tmp)
+            except OSError:
+                cached = None  # an unwritable cache is not an error; run uncached
+        try:
+            sess = ort.InferenceSession(str(model), sess_options=so, providers=["CPUExecutionProvider"])
+        except Exception as e:  # ORT raises its own Fail/InvalidGraph types
+            raise BundleError(f"{path}: onnxruntime cannot load graph '{name}' ({_first_line(e)})") from None
+        if cached is not None and model == path:
+            tmp = Path(so.optimized_model_filepath)
+            if tmp.is_file():
+                os.replace(tmp, cached)
+        expect_in = set(contract.graph_inputs(_contract_name(name), self.env_levels))
+        expect_out = set(contract.graph_outputs(_contract_name(name), self.env_levels))
+        got_in = {i.name for i in sess.get_inputs()}
+        got_out = {o.name for o in sess.get_outputs()}
+        if got_in != expect_in or not expect_out <= got_out:
+            raise BundleError(
+                f"{path}: graph '{name}' has inputs {sorted(got_in)} / outputs {sorted(got_out)}, the contract "
+                f"(runtime/contract.py) wants {sorted(expect_in)} / {sorted(expect_out)}"
+            )
+        return sess
+
+    def run(self, name: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Run graph ``name``; inputs are cast to the graph's dtypes, outputs returned by name."""
+        sess = self.session(name)
+        cast = {}
+        for i in sess.get_inputs():
+            if i.name not in feeds:
+                raise BundleError(f"{self.graph_file(name)}: graph '{name}' input '{i.name}' was not fed")
+            dt = _ORT_TYPES.get(i.type)
+            if dt is None:
+                raise BundleError(f"{self.graph_file(name)}: graph '{name}' input '{i.name}' has unsupported type {i.type}")
+            cast[i.name] = np.ascontiguousarray(feeds[i.name], dtype=dt)
+        names = [o.name for o in sess.get_outputs()]
+        t0 = time.perf_counter()
+        try:
+            outs = sess.run(names, cast)
+        except Exception as e:
+            shapes = ", ".join(f"{k}{list(v.shape)}" for k, v in cast.items())
+            raise BundleError(f"{self.graph_file(name)}: running graph '{name}' on {shapes} failed ({_first_line(e)})") from None
+        st = self.stats[name]
+        st.runs += 1
+        st.seconds += time.perf_counter() - t0
+        st.shapes.append({k: tuple(v.shape) for k, v in cast.items()})
+        return dict(zip(names, outs))
+
+    def reset_stats(self) -> None:
+        self.stats.clear()
+
+    def __repr__(self) -> str:
+        return f"Bundle({str(self.path)!r}, graphs={sorted(self.manifest['graphs'])}, threads={self.threads})"
+
+
+def _cpu_fingerprint() -> str:
+    """8 hex digits of the CPU's feature flags: an optimised graph may hold kernels chosen for
+    this instruction set (AVX2 / AVX-512 / AMX), so a cache shared between machines must not mix them."""
+    flags = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    flags = line
+                    break
+    except OSError:
+        pass
+    return hashlib.sha256(flags.encode()).hexdigest()[:8]
+
+
+def _contract_name(name: str) -> str:
+    return "inverse_unet" if name == "inverse_unet_det" else name
+
+
+def _first_line(e: BaseException) -> str:
+    s = str(e).strip().splitlines()
+    return (s[-1] if s else type(e).__name__)[:300]
+
+
+def load_bundle(path: str | os.PathLike | None = None, threads: int | None = None,
+                cache_dir: str | os.PathLike | None = None) -> Bundle:
+    """Read and check a bundle directory (default: the shipped ``runtime/assets/bundle``).
+
+    Refuses, with a :class:`BundleError` naming the file: a missing directory, manifest or
+    graph; a manifest of another format / clip format version; missing constants; a graph
+    whose sha256 differs from the manifest's. Sessions are not created here.
+    """
+    default = path is None
+    path = Path(path) if path is not None else DEFAULT_BUNDLE
+    mpath = path / MANIFEST
+    if not path.is_dir():
+        if default:
+            raise BundleError(f"{path}: the default model bundle is not installed (pass --bundle DIR)")
+        raise BundleError(f"{path}: model bundle directory not found")
+    if not mpath.is_file():
+        raise BundleError(f"{mpath}: missing (a model bundle needs manifest.json)")
+    try:
+        manifest = json.loads(mpath.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise BundleError(f"{mpath}: not valid JSON ({e})") from None
+    if not isinstance(manifest, dict):
+        raise BundleError(f"{mpath}: expected a JSON object")
+    fmt = manifest.get("format")
+    if fmt != contract.BUNDLE_FORMAT:
+        raise BundleError(f"{mpath}: bundle format '{fmt}' is not supported (this runtime {__version__} "
+                          f"reads '{contract.BUNDLE_FORMAT}')")
+    cfmt = manifest.get("clip_format")
+    if cfmt != CLIP_FORMAT:
+        raise BundleError(f"{mpath}: bundle was built for clip format '{cfmt}', this runtime reads '{CLIP_FORMAT}'")
+    missing = [k for k in _REQUIRED_KEYS if k not in manifest]
+    if missing:
+        raise BundleError(f"{mpath}: manifest lacks {', '.join(missing)}")
+    if list(manifest["gbuffers"]) != list(GBUFFERS):
+        raise BundleError(f"{mpath}: bundle's G-buffers {manifest['gbuffers']} differ from the runtime's {list(GBUFFERS)}")
+    try:
+        for k in ("latent_scale", "sigma_data", "sigma_min", "sigma_max", "rho"):
+            v = float(manifest[k])
+            if not np.isfinite(v) or v <= 0:
+                raise ValueError(f"{k} = {manifest[k]!r}")
+        from .edm import SIGMA_DATA
+
+        if abs(float(manifest["sigma_data"]) - SIGMA_DATA) > 1e-9:
+            raise ValueError(f"sigma_data = {manifest['sigma_data']!r}, the runtime's EDM preconditioning uses {SIGMA_DATA}")
+        if int(manifest["env_levels"]) < 1:
+            raise ValueError(f"env_levels = {manifest['env_levels']!r}")
+    except (TypeError, ValueError) as e:
+        raise BundleError(f"{mpath}: bad constant ({e})") from None
+    graphs = manifest["graphs"]
+    if not isinstance(graphs, dict):
+        raise BundleError(f"{mpath}: 'graphs' must map graph names to entries")
+    for name in contract.GRAPH_NAMES:
+        if name not in graphs:
+            raise BundleError(f"{mpath}: manifest lists no graph '{name}'")
+    for name, g in graphs.items():
+        if name not in contract.GRAPH_NAMES and name not in OPTIONAL_GRAPHS:
+            continue  # a graph this runtime does not use (e.g. a precision variant): not checked
+        if not isinstance(g, dict) or "file" not in g or "sha256" not in g:
+            raise BundleError(f"{mpath}: graph '{name}' needs 'file' and 'sha256'")
+        gpath = path / g["file"]
+        if not gpath.is_file():
+            raise BundleError(f"{gpath}: graph '{name}' listed in the manifest is missing")
+        digest = sha256_file(gpath)
+        if digest != str(g["sha256"]).lower():
+            raise BundleError(f"{gpath}: sha256 {digest[:12]}… does not match the manifest's "
+                              f"{str(g['sha256'])[:12]}… (file changed or corrupt)")
+    return Bundle(path, manifest, threads=threads, cache_dir=Path(cache_dir) if cache_dir else None)

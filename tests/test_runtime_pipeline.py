@@ -1,0 +1,259 @@
+"""The array API (runtime/pipeline.py): encode-once, only-what-is-asked, seeds, padding, finiteness."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime import contract
+from runtime.bundle import load_bundle
+from runtime.encodings import rotation_y
+from runtime.errors import BundleError, DiffrenError
+from runtime.formats import GBUFFERS
+from runtime.pipeline import Renderer, crop_frames, pad_frames, stream_seed
+from test_runtime_bundle import _handmade_bundle, tiny_bundle
+
+ROOT = Path(__file__).resolve().parents[1]
+F, H, W = 2, 40, 24  # neither 40 nor 24 is a multiple of 32
+
+
+@pytest.fixture(scope="module")
+def bundle_dir(tmp_path_factory):
+    return tiny_bundle(tmp_path_factory.getbasetemp())
+
+
+@pytest.fixture(scope="module")
+def shared_bundle(bundle_dir, tmp_path_factory):
+    return load_bundle(bundle_dir, threads=1, cache_dir=tmp_path_factory.getbasetemp() / "ort_cache")
+
+
+@pytest.fixture
+def renderer(shared_bundle):
+    shared_bundle.reset_stats()  # sessions are shared across the module's tests, counts are not
+    return Renderer(shared_bundle)
+
+
+def _rgb(seed=0, f=F, h=H, w=W):
+    return (np.random.default_rng(seed).random((f, h, w, 3)) * 4).astype(np.float32)
+
+
+def _env(seed=1):
+    return (np.random.default_rng(seed).random((16, 32, 3)) * 5).astype(np.float32)
+
+
+def _domains(bundle, graph="inverse_unet"):
+    return bundle.stats[graph].runs
+
+
+# --------------------------------------------------------------------------- decompose
+
+
+def test_decompose_computes_only_requested_buffers(renderer):
+    b = renderer.bundle
+    out = renderer.decompose(_rgb(), ["depth", "normal"], steps=4, sampler="euler", seed=3)
+    assert set(out) == {"depth", "normal", "alpha"}  # alpha estimated from the normal
+    assert b.stats["inverse_unet"].runs == 2 * 4  # Euler: one evaluation per step, two buffers
+    assert b.stats["vae_encoder"].runs == 1  # the RGB latent, once for both buffers
+    assert b.stats["vae_decoder"].runs == 2  # one decode per buffer
+    assert out["depth"].shape == (F, H, W, 1) and out["normal"].shape == (F, H, W, 3)
+
+
+def test_rgb_latent_encoded_once_across_steps_and_buffers(renderer):
+    b = renderer.bundle
+    renderer.decompose(_rgb(), GBUFFERS, steps=4, sampler="heun", seed=0)
+    assert b.stats["vae_encoder"].runs == 1
+    assert b.stats["inverse_unet"].runs == len(GBUFFERS) * (2 * 4 - 1)  # Heun: 2 evals/step, Euler last
+    conds = {s["cond"] for s in b.stats["inverse_unet"].shapes}
+    assert len(conds) == 1
+
+
+def test_buffer_result_independent_of_other_buffers(renderer):
+    rgb = _rgb()
+    alone = renderer.decompose(rgb, ["roughness"], steps=3, seed=5)["roughness"]
+    full = renderer.decompose(rgb, GBUFFERS, steps=3, seed=5)
+    # coverage differs (estimated from the normal only in the second run): compare where covered
+    covered = full["alpha"][..., 0] > 0
+    np.testing.assert_array_equal(alone[covered], full["roughness"][covered])
+
+
+def test_seeds_reproducible(renderer):
+    rgb = _rgb()
+    a = renderer.decompose(rgb, ["albedo", "depth"], steps=3, seed=11)
+    b = renderer.decompose(rgb, ["albedo", "depth"], steps=3, seed=11)
+    c = renderer.decompose(rgb, ["albedo", "depth"], steps=3, seed=12)
+    for k in a:
+        assert a[k].tobytes() == b[k].tobytes()
+    assert a["albedo"].tobytes() != c["albedo"].tobytes()
+    env = _env()
+    r1 = renderer.render(a, env, None, None, steps=3, seed=11)
+    r2 = renderer.render(b, env, None, None, steps=3, seed=11)
+    r3 = renderer.render(b, env, None, None, steps=3, seed=12)
+    assert r1.tobytes() == r2.tobytes() and r1.tobytes() != r3.tobytes()
+    assert stream_seed(11, 0, 1) != stream_seed(11, 0, 2) != stream_seed(11, 1)
+
+
+def test_det_one_step(bundle_dir):
+    bundle = load_bundle(bundle_dir, threads=1)
+    if not bundle.has_graph("inverse_unet_det"):
+        pytest.skip("bundle has no deterministic model")
+    r = Renderer(bundle)
+    a = r.decompose(_rgb(), ["albedo", "metallic"], seed=1, det=True)
+    b = r.decompose(_rgb(), ["albedo", "metallic"], seed=2, det=True)
+    assert bundle.stats["inverse_unet_det"].runs == 4 and bundle.stats["inverse_unet"].runs == 0
+    assert a["albedo"].tobytes() == b["albedo"].tobytes()  # no noise: seed-independent
+
+
+def test_det_noise_input_follows_the_manifest(shared_bundle):
+    import copy
+
+    from runtime.bundle import Bundle
+
+    if not shared_bundle.has_graph("inverse_unet_det"):
+        pytest.skip("bundle has no deterministic model")
+    m = copy.deepcopy(shared_bundle.manifest)
+    m.setdefault("training", {}).setdefault("inverse_det", {})["det_input"] = "noise"
+    r = Renderer(Bundle(shared_bundle.path, m, threads=1))
+    assert r.det_input == "noise"
+    a = r.decompose(_rgb(), ["albedo"], seed=1, det=True)["albedo"]
+    b = r.decompose(_rgb(), ["albedo"], seed=2, det=True)["albedo"]
+    assert a.tobytes() != b.tobytes()
+
+
+def test_given_alpha_is_applied(renderer):
+    alpha = np.zeros((F, H, W, 1), np.float32)
+    alpha[:, 5:30, 3:20] = 1.0
+    alpha[:, 30, 3:20] = 0.5
+    out = renderer.decompose(_rgb(), ["normal", "depth", "albedo"], steps=2, alpha=alpha)
+    assert np.array_equal(out["alpha"], alpha)
+    bg = alpha[..., 0] == 0
+    assert np.all(out["normal"][bg] == 0) and np.all(out["depth"][bg] == 0) and np.all(out["albedo"][bg] == 0)
+    z = out["depth"][..., 0][alpha[..., 0] == 1]
+    assert z.min() >= 1.0 and z.max() <= 2.0  # relative depth
+    n = np.linalg.norm(out["normal"], axis=-1)
+    np.testing.assert_allclose(n[alpha[..., 0] == 0.5], 0.5, atol=1e-5)  # premultiplied by coverage
+
+
+# --------------------------------------------------------------------------- render
+
+
+def test_render_encodes_once_per_clip(renderer):
+    """G-buffer latents, env encodings and env features are computed once, whatever the steps."""
+    b = renderer.bundle
+    gb = {"albedo": np.full((F, H, W, 3), 0.5, np.float32), "roughness": np.full((F, H, W, 1), 0.3, np.float32)}
+    counts = {}
+    for steps in (1, 4):
+        b.reset_stats()
+        rgb = renderer.render(gb, _env(), None, rotation_y(0.3), steps=steps, sampler="euler", seed=0)
+        assert rgb.shape == (F, H, W, 3) and np.all(np.isfinite(rgb))
+        counts[steps] = {g: b.stats[g].runs for g in ("vae_encoder", "env_encoder", "forward_unet", "vae_decoder")}
+    assert counts[4]["forward_unet"] == 4 and counts[1]["forward_unet"] == 1
+    for g in ("vae_encoder", "env_encoder", "vae_decoder"):
+        assert counts[1][g] == counts[4][g], g
+    assert counts[4]["env_encoder"] == 1
+    # 2 buffers × F frames, then one static view × 3 encodings: ceil(4/8) + ceil(3/8) VAE runs
+    assert counts[4]["vae_encoder"] == 2
+
+
+def test_env_encodings_once_per_distinct_view(renderer):
+    b = renderer.bundle
+    env = _env()
+    renderer.encode_env(env, 32, 32, None, None, frames=4)  # static camera, static light
+    assert b.stats["vae_encoder"].shapes[-1]["image"][0] == 3  # one view × (ldr, log, dir)
+    rots = np.stack([rotation_y(0.4 * f) for f in range(4)])
+    feats = renderer.encode_env(env, 32, 32, None, rots, frames=4)  # rotating light: 4 views
+    assert sum(s["image"][0] for s in b.stats["vae_encoder"].shapes[-2:]) == 12
+    assert len(feats) == b.env_levels and feats[0].shape[:2] == (1, 4)
+
+
+def test_missing_gbuffers_fed_as_zero_latent_and_mask(renderer):
+    gb = {"normal": np.tile(np.array([0, 0, 1], np.float32), (F, H, W, 1)),
+          "depth": np.full((F, H, W, 1), 2.0, np.float32)}
+    cond, pads, shape = renderer.encode_gbuffers(gb)
+    C = contract.LATENT_CHANNELS
+    assert cond.shape[2] == contract.FORWARD_COND_CHANNELS and shape == (F, H, W)
+    for k, name in enumerate(GBUFFERS):
+        lat, mask = cond[0, :, k * (C + 1):k * (C + 1) + C], cond[0, :, k * (C + 1) + C]
+        if name in gb:
+            assert np.all(mask == 1) and np.any(lat != 0)
+        else:
+            assert np.all(mask == 0) and np.all(lat == 0)
+    with pytest.raises(DiffrenError, match="at least one G-buffer"):
+        renderer.encode_gbuffers({})
+
+
+def test_relight_is_decompose_then_render(renderer):
+    rgb, env = _rgb(), _env()
+    relit, gb = renderer.relight(rgb, env, None, None, steps=2, seed=4)
+    ref = renderer.render(renderer.decompose(rgb, GBUFFERS, 2, seed=4), env, None, None, 2, seed=4)
+    assert relit.tobytes() == ref.tobytes() and set(gb) == set(GBUFFERS) | {"alpha"}
+
+
+# --------------------------------------------------------------------------- padding, finiteness
+
+
+@pytest.mark.parametrize("h, w", [(40, 24), (32, 32), (8, 72), (33, 1)])
+def test_pad_crop_round_trip(h, w):
+    x = np.random.default_rng(0).random((2, h, w, 3)).astype(np.float32)
+    p, pads = pad_frames(x, 32)
+    assert p.shape[1] % 32 == 0 and p.shape[2] % 32 == 0
+    assert np.array_equal(crop_frames(p, pads), x)
+
+
+def test_padding_reaches_the_graph_multiple(renderer):
+    """Frames of 40×24 are padded to multiples of 8·2^(levels−1) for the graphs and cropped back."""
+    b = renderer.bundle
+    m = b.pad_multiple
+    assert m == 8 * 2 ** (b.env_levels - 1)
+    out = renderer.decompose(_rgb(), ["albedo"], steps=1)
+    assert out["albedo"].shape == (F, H, W, 3)
+    assert b.stats["vae_encoder"].shapes[0]["image"][-2:] == (-(-H // m) * m, -(-W // m) * m)
+    hh, ww = b.stats["inverse_unet"].shapes[0]["x"][-2:]
+    assert (hh * 8) % m == 0 and (ww * 8) % m == 0
+    gb = {"albedo": out["albedo"]}
+    rgb = renderer.render(gb, _env(), None, None, steps=1)
+    assert rgb.shape == (F, H, W, 3)
+
+
+def test_padding_needed_by_a_strict_unet(tmp_path):
+    """With hand-built graphs that, like a UNet without internal padding, need latents divisible by
+    2^(levels−1): unpadded latents fail in onnxruntime, the padded pipeline runs."""
+    r = Renderer(load_bundle(_handmade_bundle(tmp_path / "strict"), threads=1))
+    x = np.zeros((1, F, 4, H // 8, W // 8), np.float32)
+    with pytest.raises(BundleError, match="inverse_unet"):
+        r.bundle.run("inverse_unet", {"x": x, "c_noise": np.zeros(1, np.float32), "cond": x,
+                                      "domain": np.zeros(1, np.int64)})
+    out = r.relight(_rgb(), _env(), None, None, steps=1)[0]
+    assert out.shape == (F, H, W, 3) and np.all(np.isfinite(out))
+
+
+def test_nonfinite_model_output_is_an_error(tmp_path):
+    r = Renderer(load_bundle(_handmade_bundle(tmp_path / "nan", nan_decoder=True), threads=1))
+    with pytest.raises(DiffrenError, match="NaN/Inf"):
+        r.decompose(_rgb(), ["albedo"], steps=1)
+
+
+def test_bad_inputs(renderer):
+    rgb = _rgb()
+    rgb[0, 3, 4, 1] = np.nan
+    with pytest.raises(DiffrenError, match="NaN"):
+        renderer.decompose(rgb, ["albedo"], steps=1)
+    with pytest.raises(DiffrenError, match="unknown G-buffer"):
+        renderer.decompose(_rgb(), ["specular"], steps=1)
+    with pytest.raises(DiffrenError, match="sampler"):
+        renderer.decompose(_rgb(), ["albedo"], steps=1, sampler="ddim")
+    with pytest.raises(DiffrenError, match="shape"):
+        renderer.decompose(_rgb()[0], ["albedo"], steps=1)
+
+
+# --------------------------------------------------------------------------- import hygiene
+
+
+def test_runtime_never_imports_torch_or_mitsuba():
+    code = ("import runtime.cli, runtime.pipeline, runtime.bundle, runtime.preview, sys; "
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'mitsuba', 'drjit')); "
+            "assert not bad, bad")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr

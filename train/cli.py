@@ -1,0 +1,167 @@
+"""``diffren train …``: build caches, train the VAE, the denoisers and the det. variant.
+
+    diffren train cache       --data DIR [--cache CACHE] [--workers W]
+    diffren train vae         --data DIR --out CKPT_DIR --steps N [--seed S] [--batch B] [--threads T]
+    diffren train latents     --data DIR --out CKPT_DIR [--vae CKPT_DIR] [--latents LAT_DIR]
+    diffren train inverse     --data DIR --out CKPT_DIR --steps N [...]
+    diffren train forward     --data DIR --out CKPT_DIR --steps N [...]
+    diffren train inverse-det --data DIR --out CKPT_DIR --steps N [--init CKPT_DIR] [...]
+    diffren train eval-vae    --data EVAL_DIR --out CKPT_DIR
+
+``--data`` is a clip directory (its image cache ``DIR.cache`` is built or updated first),
+an image cache, or (denoisers) a latent cache. Model sizes are the model classes' default
+configs; ``--small`` picks tiny ones (tests). All checkpoints of a run family share one
+``CKPT_DIR`` (vae, inverse, forward, env_encoder, inverse_det), as export expects.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from runtime.errors import DiffrenError
+
+
+def _common(p: argparse.ArgumentParser, steps_default: int, batch_default: int) -> None:
+    p.add_argument("--data", required=True, help="clip directory, image cache, or latent cache")
+    p.add_argument("--out", required=True, help="checkpoint directory")
+    p.add_argument("--steps", type=int, default=steps_default, help="total training steps (a resumed run continues to N)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch", type=int, default=batch_default)
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--ckpt-every", type=int, default=500)
+    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--small", action="store_true", help="tiny model configs (tests)")
+    p.add_argument("--cache", default=None, help="image cache dir (default: DATA.cache)")
+    p.add_argument("--workers", type=int, default=1, help="processes reading EXRs when building a cache")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="diffren train", description="train diffren's models (torch, CPU)")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    p = sub.add_parser("cache", help="encode a clip directory into an image cache")
+    p.add_argument("--data", required=True)
+    p.add_argument("--cache", default=None, help="output dir (default: DATA.cache)")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--max-clips", type=int, default=None)
+
+    p = sub.add_parser("vae", help="train the VAE")
+    _common(p, 20000, 8)
+    p.add_argument("--crop", type=int, default=64, help="random crop size (0 = full frames)")
+    p.add_argument("--loss", choices=("l1", "l2"), default="l1")
+    p.add_argument("--kl-weight", type=float, default=1e-6)
+    p.add_argument("--eval-data", default=None, help="held-out clip dir or image cache for the PSNR report")
+    p.add_argument("--holdout", type=float, default=0.05, help="held-out fraction/count when no --eval-data")
+    p.add_argument("--eval-clips", type=int, default=16)
+    p.add_argument("--eval-frames", type=int, default=2)
+
+    p = sub.add_parser("eval-vae", help="reconstruction PSNR per kind of a trained VAE")
+    p.add_argument("--data", required=True, help="clip dir or image cache")
+    p.add_argument("--out", required=True, help="checkpoint dir holding vae")
+    p.add_argument("--clips", type=int, default=16)
+    p.add_argument("--frames", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--cache", default=None)
+    p.add_argument("--workers", type=int, default=1)
+
+    p = sub.add_parser("latents", help="encode an image cache with the trained VAE into a latent cache")
+    p.add_argument("--data", required=True, help="clip dir or image cache")
+    p.add_argument("--out", required=True, help="checkpoint dir holding vae (unless --vae)")
+    p.add_argument("--vae", default=None)
+    p.add_argument("--latents", default=None, help="output dir (default: CACHE.latents/<vae id>)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--cache", default=None)
+    p.add_argument("--workers", type=int, default=1)
+
+    for mode, help_ in (("inverse", "train the inverse renderer"), ("forward", "train the forward renderer + env encoder"),
+                        ("inverse-det", "fine-tune the inverse model into the one-step deterministic variant")):
+        p = sub.add_parser(mode, help=help_)
+        _common(p, 20000 if mode != "inverse-det" else 2000, 2)
+        p.add_argument("--frames", type=int, default=8, help="frames per clip window")
+        p.add_argument("--vae", default=None, help="dir with the VAE checkpoint (default: --out)")
+        p.add_argument("--latents", default=None, help="latent cache dir (default: CACHE.latents/<vae id>)")
+        p.add_argument("--ema", type=float, default=0.999)
+        p.add_argument("--warmup", type=int, default=100)
+        p.add_argument("--grad-clip", type=float, default=1.0)
+        if mode == "forward":
+            p.add_argument("--cond-dropout", type=float, default=0.05)
+        if mode == "inverse-det":
+            p.add_argument("--init", default=None, help="dir with the inverse checkpoint (default: --out)")
+            p.add_argument("--det-input", choices=("zeros", "noise"), default="zeros",
+                           help="x_σ at σ_det: zeros (as the runtime runs it) or σ_det·ε")
+    return ap
+
+
+def main(argv: list[str]) -> int:
+    ap = _parser()
+    args = ap.parse_args(argv)
+    command = ["diffren", "train", *argv]
+    try:
+        return _run(args, command)
+    except DiffrenError as e:
+        print(f"diffren train: {e}", file=sys.stderr)
+        return 1
+
+
+def _run(args, command) -> int:
+    from . import data as D
+
+    if args.cmd == "cache":
+        store = D.build_image_cache(args.data, args.cache, workers=args.workers, max_clips=args.max_clips)
+        rate = D.cache_read_rate(store)
+        D.log(f"cache read: {rate:.0f} images/s (random single-image reads)")
+        return 0
+
+    from . import train_vae as TV
+
+    if args.cmd == "vae":
+        a = TV.VAETrainArgs(
+            data=args.data, out=args.out, steps=args.steps, seed=args.seed, batch=args.batch, threads=args.threads,
+            small=args.small, crop=args.crop or None, loss=args.loss, kl_weight=args.kl_weight,
+            ckpt_every=args.ckpt_every, log_every=args.log_every, cache=args.cache, workers=args.workers,
+            eval_data=args.eval_data, holdout=args.holdout, eval_clips=args.eval_clips, eval_frames=args.eval_frames,
+            command=command, progress=not args.no_progress,
+        )
+        if args.lr is not None:
+            a.lr = args.lr
+        print(json.dumps(TV.train_vae(a)))
+        return 0
+    if args.cmd == "eval-vae":
+        TV.set_threads(args.threads)
+        vae, _, _ = TV.load_vae(args.out)
+        store = D.resolve_image_cache(args.data, args.cache, workers=args.workers)
+        ids = list(range(len(store)))[: args.clips]
+        print(json.dumps(TV.evaluate_vae(vae, store, ids, args.frames)))
+        return 0
+    if args.cmd == "latents":
+        store = D.resolve_image_cache(args.data, args.cache, workers=args.workers)
+        lat = TV.build_latents(store, args.vae or args.out, args.latents, args.threads)
+        D.log(f"latent cache {lat.path}: {len(lat)} clips (latent_scale {lat.index['latent_scale']:.4f})")
+        print(lat.path)
+        return 0
+
+    from . import train_denoiser as TD
+
+    a = TD.DenoiserTrainArgs(
+        mode=args.cmd, data=args.data, out=args.out, steps=args.steps, seed=args.seed, batch=args.batch,
+        frames=args.frames, threads=args.threads, small=args.small, ema=args.ema, warmup=args.warmup,
+        grad_clip=args.grad_clip, ckpt_every=args.ckpt_every, log_every=args.log_every, vae=args.vae,
+        cache=args.cache, latents=args.latents, workers=args.workers, command=command,
+        progress=not args.no_progress,
+    )
+    if args.lr is not None:
+        a.lr = args.lr
+    if args.cmd == "forward":
+        a.cond_dropout = args.cond_dropout
+    if args.cmd == "inverse-det":
+        a.init = args.init
+        a.det_input = args.det_input
+    print(json.dumps(TD.train_denoiser(a)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
