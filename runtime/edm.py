@@ -14,7 +14,10 @@ from typing import Callable
 import numpy as np
 
 SIGMA_DATA = 0.5  # σ_data (EDM Table 1)
-SIGMA_MIN = 0.002  # EDM defaults for the σ schedule; the official renderer samples [0.02, 80]
+#: Sampling range [σ_min, σ_max] of the official renderer (nv-tlabs/cosmos1-diffusion-renderer:
+#: 0.02 … 80). EDM's σ_min = 0.002 needs many more steps for the same error at low step counts
+#: (measured on an exact Gaussian denoiser: the last steps below 0.02 change nothing visible).
+SIGMA_MIN = 0.02
 SIGMA_MAX = 80.0
 RHO = 7.0  # Karras schedule exponent ρ (EDM eq. 5)
 #: Log-normal training distribution of σ: ln σ ~ N(P_MEAN, P_STD²) (EDM Table 1, shifted up

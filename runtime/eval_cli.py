@@ -1,0 +1,42 @@
+"""`diffren eval SPLIT --out DIR`: the paper's tables on a held-out split (runtime/evaluate.py)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .errors import DiffrenError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise DiffrenError(f"diffren eval: {message}")
+
+
+def main(argv: list[str]) -> int:
+    p = _Parser(prog="diffren eval", description="Tables 1–3 of the paper (forward, relighting, inverse) on a split")
+    p.add_argument("split", help="directory of eval clips (synth --relit writes the relighting targets)")
+    p.add_argument("--out", required=True, help="directory for eval.json, eval.md and image grids")
+    p.add_argument("--bundle", default=None, help="model bundle (default: the shipped one)")
+    p.add_argument("--baselines-only", action="store_true", help="only split-sum and SSRT (no model)")
+    p.add_argument("--steps", type=int, default=15)
+    p.add_argument("--sampler", default="euler")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-clips", type=int, default=None)
+    p.add_argument("--no-image-variant", action="store_true", help="skip the per-frame (image) variants")
+    p.add_argument("--threads", type=int, default=None)
+    a = p.parse_args(argv)
+    renderer = None
+    if not a.baselines_only:
+        from .bundle import load_bundle
+        from .pipeline import Renderer
+
+        renderer = Renderer(load_bundle(a.bundle, threads=a.threads))
+    from .evaluate import evaluate_split, to_markdown
+
+    r = evaluate_split(a.split, renderer, a.out, steps=a.steps, sampler=a.sampler, seed=a.seed,
+                       max_clips=a.max_clips, image_variant=not a.no_image_variant,
+                       progress=sys.stderr.isatty())
+    print(to_markdown(r))
+    print(f"wrote {a.out}/eval.json, eval.md and grids; seconds: {json.dumps({k: round(v, 2) for k, v in r['seconds_total'].items()})}")
+    return 0
