@@ -1,19 +1,26 @@
 """``diffren`` command line (DESIGN §5, contract): a thin layer over :mod:`runtime.pipeline`.
 
     diffren decompose CLIP --out DIR [--buffers albedo,normal,depth,roughness,metallic] [--det]
+                                     [--no-metal] [--constant metallic=0,roughness=0.5,albedo=0.8/0.7/0.6]
     diffren render    CLIP --env ENV --out DIR [--quality preview|fast|balanced|best]   (preview: split-sum)
-    diffren relight   CLIP --env ENV --out DIR
+    diffren relight   CLIP --env ENV --out DIR [--no-metal] [--constant …]
     diffren demo      [--out DIR]
     diffren synth|train|export …      (the training side; needs the [train] extras)
     common: --bundle DIR --steps N --sampler euler|heun --seed S --threads T [--quality Q] [--ort-cache DIR]
+            --window N --overlap K   (frames per denoiser window / shared between windows;
+                                      default: the bundle's train_frames and half of it)
 
-Outputs are clip directories (DESIGN §3.1) written atomically, with a PNG contact sheet
-(``preview.png``) inside. A user error (bad argument, bad clip, bad bundle) exits
-non-zero with one line on stderr and no traceback, and leaves no output behind.
+Outputs are clip directories (DESIGN §3.1) written atomically (the clip and its PNG
+contact sheet ``preview.png`` are assembled in a temporary sibling, then renamed into
+place). A user error (bad argument, bad clip, bad bundle, unwritable output, frames too
+large for the memory budget) exits non-zero with one line on stderr and no traceback,
+and leaves no output behind; the output location and the frame size are checked before
+any model runs.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import os
@@ -28,7 +35,7 @@ from .errors import ClipError, DiffrenError
 from .formats import GBUFFERS
 
 #: Subcommands served by other packages: name → module whose ``main(argv) -> int`` runs it.
-DELEGATED = {"synth": "synth.cli", "train": "train.cli", "export": "export.cli"}
+DELEGATED = {"synth": "synth.cli", "train": "train.cli", "export": "export.cli", "eval": "runtime.eval_cli"}
 #: Packages of the ``[train]`` extra (a missing one gets a hint to install the extras).
 _TRAIN_EXTRAS = {"torch", "mitsuba", "drjit", "onnx", "onnxscript", "safetensors", "skimage"}
 ASSETS = Path(__file__).resolve().parent / "assets"
@@ -80,6 +87,39 @@ def _buffers(s: str) -> list[str]:
     return list(dict.fromkeys(names))
 
 
+def _constants(s: str) -> dict[str, tuple[float, ...]]:
+    """``metallic=0,roughness=0.5,albedo=0.8/0.7/0.6`` → {name: values} (checked by pipeline.parse_constants)."""
+    from .pipeline import CONSTANT_BUFFERS
+
+    out = {}
+    for item in (i.strip() for i in s.split(",")):
+        if not item:
+            continue
+        name, eq, value = item.partition("=")
+        name = name.strip()
+        if not eq or name not in CONSTANT_BUFFERS:
+            raise argparse.ArgumentTypeError(
+                f"expected NAME=VALUE with NAME one of {','.join(CONSTANT_BUFFERS)}, got '{item}'")
+        try:
+            vals = tuple(float(v) for v in value.split("/"))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"'{item}': not a number") from None
+        out[name] = vals
+    if not out:
+        raise argparse.ArgumentTypeError("no constant named")
+    return out
+
+
+def _nonneg_int(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer ≥ 0, got '{s}'") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer ≥ 0, got '{s}'")
+    return v
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .edm import SAMPLERS
     from .pipeline import QUALITY_PRESETS
@@ -98,13 +138,23 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--ort-cache", type=Path, default=os.environ.get("DIFFREN_ORT_CACHE") or None, metavar="DIR",
                    help="cache onnxruntime-optimised graphs here (per machine type; never inside the bundle; "
                         "default: $DIFFREN_ORT_CACHE, else no cache)")
+    g.add_argument("--window", type=_positive_int, default=None, metavar="N",
+                   help="frames per denoiser window for long clips (default: the bundle's train_frames)")
+    g.add_argument("--overlap", type=_nonneg_int, default=None, metavar="K",
+                   help="frames shared by consecutive windows, blended at every step (default: window // 2)")
+
+    known = _Parser(add_help=False)
+    k = known.add_argument_group("known buffers (skip their sampling pass)")
+    k.add_argument("--constant", type=_constants, action="append", default=[], metavar="NAME=V,…",
+                   help="declare buffers constant, e.g. metallic=0,roughness=0.5,albedo=0.8/0.7/0.6")
+    k.add_argument("--no-metal", action="store_true", help="the scene has no metals: metallic = 0, not estimated")
 
     p = _Parser(prog="diffren", description="DiffusionRenderer on onnxruntime CPU: decompose, render, relight.")
     p.add_argument("--version", action="version", version=f"diffren {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
-    d = sub.add_parser("decompose", parents=[common], help="video → G-buffers (inverse rendering)")
+    d = sub.add_parser("decompose", parents=[common, known], help="video → G-buffers (inverse rendering)")
     d.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with R,G,B")
     d.add_argument("--out", type=Path, required=True, help="output clip directory")
     d.add_argument("--buffers", type=_buffers, default=list(GBUFFERS),
@@ -118,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", type=Path, required=True, help="output clip directory")
     r.set_defaults(func=cmd_render)
 
-    rl = sub.add_parser("relight", parents=[common], help="video + new env map → relit video")
+    rl = sub.add_parser("relight", parents=[common, known], help="video + new env map → relit video")
     rl.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with R,G,B")
     rl.add_argument("--env", type=Path, required=True, help="equirectangular HDR env map (.exr or .hdr)")
     rl.add_argument("--out", type=Path, required=True, help="output clip directory")
@@ -130,7 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
     dm.set_defaults(func=cmd_demo)
 
     for name, mod in DELEGATED.items():  # listed for --help; dispatched before parsing
-        sub.add_parser(name, help=f"{name} … (training side, {mod}; needs the [train] extras)", add_help=False)
+        side = "" if mod.startswith("runtime.") else "; needs the [train] extras"
+        sub.add_parser(name, help=f"{name} … ({mod}{side})", add_help=False)
     return p
 
 
@@ -155,7 +206,8 @@ def _sampling(args, default_quality: str = "balanced") -> tuple[str, int] | None
 
 
 def _check_out(out: Path, inputs: list[Path]) -> Path:
-    """Refuse an output path that would overwrite an input or a directory that is not ours."""
+    """Refuse an output path that would overwrite an input, a directory that is not ours, or
+    a location where nothing can be written (probed with a temporary directory, removed)."""
     out_r = out.resolve()
     for i in inputs:
         i_r = i.resolve()
@@ -166,6 +218,15 @@ def _check_out(out: Path, inputs: list[Path]) -> Path:
             raise UsageError(f"{out}: exists and is not a clip directory; refusing to replace it")
     if out_r.name in ("", ".", ".."):
         raise UsageError(f"{out}: not a usable output directory name")
+    anc = out_r.parent
+    while not anc.exists():
+        anc = anc.parent
+    if not anc.is_dir():
+        raise DiffrenError(f"{out}: cannot write output here ({anc} is not a directory)")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".diffren-probe-", dir=anc))
+    except OSError as e:
+        raise DiffrenError(f"{out}: cannot write output here ({anc}: {e.strerror or e})") from None
     return out
 
 
@@ -174,28 +235,138 @@ def _load(args):
     from .pipeline import Renderer
 
     bundle = load_bundle(args.bundle, threads=args.threads, cache_dir=args.ort_cache)
-    return Renderer(bundle)
+    return Renderer(bundle, window=args.window, overlap=args.overlap)
+
+
+def _check_clip_size(renderer, clip_path: Path) -> None:
+    """The memory guard on clip.json's declared size, before any frame is read (a clip.json
+    that cannot be read here is left to read_clip, which names the problem)."""
+    try:
+        meta = json.loads((clip_path / "clip.json").read_text())
+        frames, height, width = int(meta["frames"]), int(meta["height"]), int(meta["width"])
+    except Exception:
+        return
+    if frames >= 1 and height >= 1 and width >= 1:
+        try:
+            renderer.check_size(frames, height, width)
+        except DiffrenError as e:
+            raise DiffrenError(f"{clip_path}: {e}") from None
+
+
+@contextlib.contextmanager
+def _c_output_muted():
+    """Silence file descriptors 1 and 2 while C libraries read user files: on a corrupt file
+    the OpenEXR core prints ``(EXR_ERR_BAD_CHUNK_LEADER) …`` to fd 2 and its Python binding
+    ``Warning: Exception raised reading pixel data …`` to fd 1, next to the one-line error
+    the reader raises. Python exceptions are unaffected."""
+    saved = []
+    try:
+        for fd, stream in ((1, sys.stdout), (2, sys.stderr)):
+            stream.flush()
+            saved.append((fd, os.dup(fd)))
+    except (OSError, ValueError, AttributeError):  # no real descriptors (embedded): nothing to mute
+        for _, dup in saved:
+            os.close(dup)
+        yield
+        return
+    try:
+        with open(os.devnull, "w") as null:
+            for fd, _ in saved:
+                os.dup2(null.fileno(), fd)
+        yield
+    finally:
+        for fd, dup in saved:
+            os.dup2(dup, fd)
+            os.close(dup)
 
 
 def _read_clip(path: Path, need_env: bool = False):
     from .formats import read_clip
 
-    return read_clip(path, load_env=need_env)
+    try:
+        with _c_output_muted():
+            return read_clip(path, load_env=need_env)
+    except (TypeError, ValueError, AttributeError, OverflowError) as e:
+        # read_clip does not yet type-check every clip.json value (tests/test_runtime_fuzz.py's
+        # xfail lists them); until it does, such a value is still one clear line here
+        raise ClipError(f"{path / 'clip.json'}: malformed value ({type(e).__name__}: {e})") from None
+
+
+def _read_env(path: Path):
+    from .formats import read_env
+
+    with _c_output_muted():
+        return read_env(path)
+
+
+def _known(args) -> dict:
+    """Constant buffers from --constant (repeatable) and --no-metal."""
+    consts: dict = {}
+    for d in getattr(args, "constant", []) or []:
+        for name, v in d.items():
+            if name in consts and consts[name] != v:
+                raise UsageError(f"diffren {args.command}: --constant gives {name} twice ({consts[name]} and {v})")
+            consts[name] = v
+    if getattr(args, "no_metal", False):
+        if consts.get("metallic", (0.0,)) not in ((0.0,), (0.0, 0.0, 0.0)):
+            shown = "/".join(map(str, consts["metallic"]))
+            raise UsageError(f"diffren {args.command}: --no-metal contradicts --constant metallic={shown}")
+        consts["metallic"] = (0.0,)
+    from .pipeline import parse_constants
+
+    parse_constants(consts)  # range check before any work
+    return consts
 
 
 def _provenance(args, sampler: str, steps: int, renderer, **extra) -> dict:
     return {"diffren": {"command": args.command, "version": __version__, "bundle": str(renderer.bundle.path),
-                        "sampler": sampler, "steps": steps, "seed": args.seed, **extra}}
+                        "sampler": sampler, "steps": steps, "seed": args.seed, "window": renderer.window,
+                        "overlap": renderer.overlap, **extra}}
 
 
 def _write_outputs(out: Path, clip, sheet_rows) -> None:
-    """Write the clip (atomic) and its contact sheet ``preview.png`` (temp + rename)."""
+    """Write the clip and its contact sheet ``preview.png`` atomically: both are assembled in a
+    temporary sibling directory, which then replaces ``out``; on failure nothing is left
+    (not even parent directories this call created)."""
     from .formats import atomic_write_bytes, write_clip
     from .preview import contact_sheet, encode_png
 
     png = encode_png(contact_sheet(sheet_rows))  # before anything touches the disk
-    write_clip(out, clip)
-    atomic_write_bytes(out / "preview.png", png)
+    out = Path(os.path.abspath(out))
+    created = []  # parent directories made here, removed again on failure
+    p = out.parent
+    while not p.exists():
+        created.append(p)
+        p = p.parent
+    tmp = None
+    try:
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+            staged = write_clip(tmp / out.name, clip)
+            atomic_write_bytes(staged / "preview.png", png)
+            if out.exists():
+                old = out.with_name(f".{out.name}.old-{os.getpid()}")
+                os.replace(out, old)
+                os.replace(staged, out)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(staged, out)
+        except OSError as e:
+            raise ClipError(f"{out}: writing the output failed ({e.strerror or e})") from None
+    except BaseException:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp = None
+        for d in created:  # innermost first
+            try:
+                d.rmdir()
+            except OSError:
+                break
+        raise
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 # --------------------------------------------------------------------------- subcommands
@@ -207,14 +378,17 @@ def cmd_decompose(args) -> int:
     from .preview import buffer_rows
 
     sampler, steps = _sampling(args)
+    consts = _known(args)
     _check_out(args.out, [args.clip])
     renderer = _load(args)
+    _check_clip_size(renderer, args.clip)
     clip = _read_clip(args.clip)
     clip.require("rgb")
     gb = renderer.decompose(clip.buffers["rgb"], args.buffers, steps, sampler, args.seed, det=args.det,
-                            alpha=clip.buffers.get("alpha"))
+                            alpha=clip.buffers.get("alpha"), constants=consts)
     meta = _provenance(args, sampler, steps, renderer, buffers=args.buffers, det=args.det,
-                       depth="relative: Z in [%g, %g] on surfaces" % RELATIVE_DEPTH)
+                       depth="relative: Z in [%g, %g] on surfaces" % RELATIVE_DEPTH,
+                       constants={k: list(v) for k, v in consts.items()})
     out_clip = Clip(gb, clip.cameras, clip.fps, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb)
     _write_outputs(args.out, out_clip, rows)
@@ -225,17 +399,19 @@ def cmd_decompose(args) -> int:
 def cmd_render(args) -> int:
     import numpy as np
 
-    from .formats import Clip, read_env
+    from .formats import Clip
     from .preview import buffer_rows
 
     preset = _sampling(args)
     _check_out(args.out, [args.clip])
     renderer = _load(args) if preset is not None else None
+    if renderer is not None:
+        _check_clip_size(renderer, args.clip)
     clip = _read_clip(args.clip)
     gb = {b: clip.buffers[b] for b in (*GBUFFERS, "alpha") if b in clip.buffers}
     if not any(b in gb for b in GBUFFERS):
         raise ClipError(f"{args.clip}: has none of the G-buffers {','.join(GBUFFERS)}; render needs at least one")
-    env = read_env(args.env)
+    env = _read_env(args.env)
     if preset is None:  # zero steps: split-sum image-based lighting of the G-buffers (runtime/classic.py)
         from .classic import render_splitsum
 
@@ -260,18 +436,21 @@ def cmd_render(args) -> int:
 
 
 def cmd_relight(args) -> int:
-    from .formats import Clip, read_env
+    from .formats import Clip
     from .preview import buffer_rows
 
     sampler, steps = _sampling(args)
+    consts = _known(args)
     _check_out(args.out, [args.clip])
     renderer = _load(args)
+    _check_clip_size(renderer, args.clip)
     clip = _read_clip(args.clip)
     clip.require("rgb")
-    env = read_env(args.env)
+    env = _read_env(args.env)
     rgb, gb = renderer.relight(clip.buffers["rgb"], env, clip.cameras, clip.env_to_world, steps, sampler,
-                               args.seed, alpha=clip.buffers.get("alpha"), det=args.det)
-    meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env), det=args.det)
+                               args.seed, alpha=clip.buffers.get("alpha"), det=args.det, constants=consts)
+    meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env), det=args.det,
+                       constants={k: list(v) for k, v in consts.items()})
     out_clip = Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=clip.env_to_world, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb) + [("relit", "rgb", rgb)]
     _write_outputs(args.out, out_clip, rows)
@@ -283,7 +462,7 @@ def cmd_demo(args) -> int:
     import numpy as np
 
     from .encodings import rotation_y
-    from .formats import Clip, read_env, write_clip
+    from .formats import Clip, write_clip
     from .pipeline import GBUFFERS as GB
     from .preview import buffer_rows, contact_sheet, write_png
 
@@ -308,7 +487,7 @@ def cmd_demo(args) -> int:
     e2w = clip.env_to_world if clip.env_to_world is not None else np.repeat(np.eye(3)[None], clip.frames, 0)
     envs.append(("own env rotated 180", clip.env, np.einsum("ij,fjk->fik", rotation_y(np.pi), e2w)))
     for p in sorted(DEMO_ENVS.glob("*.exr")) if DEMO_ENVS.is_dir() else []:
-        envs.append((p.stem, read_env(p), e2w))
+        envs.append((p.stem, _read_env(p), e2w))
     t_read = time.perf_counter() - t0
 
     rows_t = [("load bundle + sessions", t_load, ""), ("read sample clip", t_read, "")]
@@ -402,6 +581,10 @@ def main(argv: list[str] | None = None) -> int:
         return _EXIT_ERROR
     except MemoryError:
         _say("out of memory (try fewer frames or a smaller resolution)")
+        return _EXIT_ERROR
+    except OSError as e:  # the environment, not a bug: disk full, permissions, a vanished file
+        where = f"{e.filename}: " if e.filename else ""
+        _say(f"{where}{e.strerror or e}")
         return _EXIT_ERROR
     except KeyboardInterrupt:
         _say("interrupted")

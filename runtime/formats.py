@@ -225,12 +225,10 @@ def read_clip(path: str | os.PathLike, buffers: tuple[str, ...] | None = None, l
     fmt = meta.get("format")
     if fmt != CLIP_FORMAT:
         raise ClipError(f"{meta_path}: format '{fmt}' is not supported (expected '{CLIP_FORMAT}')")
-    try:
-        n_frames, width, height = int(meta["frames"]), int(meta["width"]), int(meta["height"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise ClipError(f"{meta_path}: needs integer 'frames', 'width', 'height' ({e})") from None
+    n_frames, width, height = (_meta_int(meta, k, meta_path) for k in ("frames", "width", "height"))
     if n_frames < 1:
         raise ClipError(f"{meta_path}: clip has no frames")
+    fps = _meta_number(meta, "fps", meta_path, default=8.0)
 
     per_buffer: dict[str, list[np.ndarray]] = {}
     for i in range(n_frames):
@@ -263,30 +261,55 @@ def read_clip(path: str | os.PathLike, buffers: tuple[str, ...] | None = None, l
         raise ClipError(f"{path / _frame_name(0)}: holds none of the clip channels {sorted(BUFFER_CHANNELS)}")
 
     cams_json = meta.get("cameras") or []
+    if not isinstance(cams_json, list) or not all(isinstance(c, dict) for c in cams_json):
+        raise ClipError(f"{meta_path}: 'cameras' must be a list of objects")
     if len(cams_json) not in (0, 1, n_frames):
         raise ClipError(f"{meta_path}: {len(cams_json)} cameras for {n_frames} frames")
     cameras = []
     for c in cams_json:
-        m = np.asarray(c.get("cam_to_world", np.eye(4)), dtype=np.float64)
-        if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-            raise ClipError(f"{meta_path}: cam_to_world must be a finite 4x4 matrix")
-        cameras.append(Camera(float(c.get("fov_y_deg", 40.0)), m))
+        m = _meta_array(c.get("cam_to_world", np.eye(4).tolist()), (4, 4), f"{meta_path}: cam_to_world")
+        cameras.append(Camera(_meta_number(c, "fov_y_deg", meta_path, default=40.0), m))
     if len(cameras) == 1:
         cameras = cameras * n_frames
     if not cameras:
         cameras = [Camera(40.0, np.eye(4)) for _ in range(n_frames)]
 
     env = None
-    if load_env and meta.get("env"):
-        env = read_env(path / meta["env"])
+    env_name = meta.get("env")
+    if env_name is not None and not isinstance(env_name, str):
+        raise ClipError(f"{meta_path}: 'env' must be a file name, got {type(env_name).__name__}")
+    if load_env and env_name:
+        env = read_env(path / env_name)
     e2w = None
     if meta.get("env_to_world") is not None:
-        e2w = np.asarray(meta["env_to_world"], dtype=np.float64)
-        if e2w.shape != (n_frames, 3, 3):
-            raise ClipError(f"{meta_path}: env_to_world must be {n_frames} 3x3 matrices, got shape {e2w.shape}")
+        e2w = _meta_array(meta["env_to_world"], (n_frames, 3, 3), f"{meta_path}: env_to_world")
     known = {"format", "width", "height", "frames", "fps", "cameras", "env", "env_to_world"}
     extra = {k: v for k, v in meta.items() if k not in known}
-    return Clip(bufs, cameras, float(meta.get("fps", 8)), env, e2w, extra, path)
+    return Clip(bufs, cameras, fps, env, e2w, extra, path)
+
+
+def _meta_int(meta: dict, key: str, where: Path) -> int:
+    v = meta.get(key)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v != int(v):
+        raise ClipError(f"{where}: '{key}' must be an integer, got {v!r}")
+    return int(v)
+
+
+def _meta_number(meta: dict, key: str, where: Path, default: float) -> float:
+    v = meta.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
+        raise ClipError(f"{where}: '{key}' must be a positive number, got {v!r}")
+    return float(v)
+
+
+def _meta_array(value, shape: tuple, what: str) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ClipError(f"{what} must be numeric, shape {shape}") from None
+    if a.shape != shape or not np.all(np.isfinite(a)):
+        raise ClipError(f"{what} must be finite numbers of shape {shape}, got shape {a.shape}")
+    return a
 
 
 def write_clip(path: str | os.PathLike, clip: Clip, env_name: str = "env.exr") -> Path:

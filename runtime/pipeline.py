@@ -26,12 +26,34 @@ SeedSequence([S, 0, k]) and the forward render from SeedSequence([S, 1]), so the
 gives identical bytes, and a buffer's result does not depend on which other buffers
 were asked for.
 
+Long videos (DESIGN §5, "chunk long videos into overlapping windows"): the denoisers see
+at most ``window`` frames at a time (manifest ``train_frames``, the clip length the UNets
+were trained on). A clip of F > window frames is covered by windows of exactly ``window``
+frames, consecutive windows sharing ``overlap`` frames (the last window is aligned to the
+clip's end, so it may share more). The sampler integrates the whole clip's latent
+``[1, F, 4, h, w]`` (small: 1/48 of the RGB frames' float32 bytes); at *every* network
+evaluation each window's F_θ is computed on its frames and the windows' outputs are
+blended frame by frame with linear ramps over the shared frames (weights summing to 1),
+so a shared frame follows one ODE trajectory that both neighbouring windows agree on:
+no seam, network memory bounded by one window, time linear in F (MultiDiffusion,
+Bar-Tal et al. 2023, arXiv 2302.08113, applied along time). Because D = c_skip·x +
+c_out·F_θ is affine in F_θ at fixed x, blending F_θ is blending the denoised latents.
+VAE and env-encoder runs are per image / per frame in batches of ``batch``; inputs are
+encoded in streamed chunks, so the only O(F) arrays are the clip itself, its latents
+and the outputs.
+
+Constant buffers: ``decompose(..., constants={"metallic": 0.0})`` declares a buffer known
+(e.g. a scene without metals); it is written as that value (coverage applied) and its
+sampling pass is skipped entirely. When every requested buffer is constant the RGB
+latent is not even computed.
+
 Depth from :meth:`Renderer.decompose` is *relative*: the model predicts per-clip
 normalised depth, decoded with ``gbuffer_decode('depth', …, (1.0, 2.0))`` to Z ∈ [1, 2]
 on surfaces (0 where the coverage A is 0).
 """
 from __future__ import annotations
 
+import os
 import time
 from contextlib import contextmanager
 from typing import Iterable, Sequence
@@ -56,6 +78,12 @@ QUALITY_PRESETS: dict[str, tuple[str, int] | None] = {
 DEFAULT_QUALITY = "balanced"
 #: Relative depth range of decomposed depth (see module docstring).
 RELATIVE_DEPTH = (1.0, 2.0)
+#: Frames per denoiser window when the manifest has no ``train_frames`` (DESIGN §4: clips of 8).
+DEFAULT_WINDOW = 8
+#: Largest frame accepted (pixels): 2048 × 2048. Larger frames are refused before any work.
+MAX_FRAME_PIXELS = 2048 * 2048
+#: Buffers that may be declared constant, with their number of values (DESIGN §3.2 ranges [0, 1]).
+CONSTANT_BUFFERS = {"albedo": 3, "roughness": 1, "metallic": 1}
 
 
 def quality_preset(name: str) -> tuple[str, int] | None:
@@ -104,6 +132,79 @@ def crop_frames(x: np.ndarray, pads: tuple[int, int, int, int]) -> np.ndarray:
     t, b, l, r = pads
     H, W = x.shape[1], x.shape[2]
     return x[:, t:H - b, l:W - r]
+
+
+# --------------------------------------------------------------------------- temporal windows
+
+
+def temporal_windows(frames: int, window: int, overlap: int) -> list[tuple[int, int]]:
+    """Frame ranges ``[(start, end), …]`` covering ``frames`` with windows of ``window`` frames.
+
+    Consecutive windows share ``overlap`` frames (stride window − overlap); the last one is
+    aligned to the end so every window is full (the UNets were trained on ``window``
+    frames). A clip no longer than a window is one window.
+    """
+    window, overlap = int(window), int(overlap)
+    if window < 1:
+        raise DiffrenError(f"window must be ≥ 1 frame, got {window}")
+    if not 0 <= overlap < window:
+        raise DiffrenError(f"overlap must be in [0, window − 1] = [0, {window - 1}], got {overlap}")
+    if frames <= window:
+        return [(0, frames)]
+    starts = list(range(0, frames - window + 1, window - overlap))
+    if starts[-1] + window < frames:
+        starts.append(frames - window)
+    return [(s, s + window) for s in starts]
+
+
+def window_weights(windows: list[tuple[int, int]]) -> list[np.ndarray]:
+    """Per window, blend weights of its frames, summing to 1 over the windows holding a frame.
+
+    Linear ramps over the frames shared with the previous / next window: frame j of an
+    L-frame overlap gets (j+1)/(L+1) in the later window and (L−j)/(L+1) in the earlier
+    (they sum to 1, and a window's edge frame — the one with the least temporal context —
+    weighs least), 1 elsewhere; then normalised per frame (which matters only when an
+    overlap ≥ window/2 puts a frame in three windows).
+    """
+    raw = []
+    for i, (s, e) in enumerate(windows):
+        w = np.ones(e - s)
+        if i > 0 and (L := windows[i - 1][1] - s) > 0:
+            w[:L] = np.minimum(w[:L], (np.arange(L) + 1.0) / (L + 1.0))
+        if i + 1 < len(windows) and (L := e - windows[i + 1][0]) > 0:
+            w[-L:] = np.minimum(w[-L:], (L - np.arange(L)) / (L + 1.0))
+        raw.append(w)
+    total = np.zeros(windows[-1][1])
+    for (s, e), w in zip(windows, raw):
+        total[s:e] += w
+    return [w / total[s:e] for (s, e), w in zip(windows, raw)]
+
+
+# --------------------------------------------------------------------------- constants
+
+
+def parse_constants(constants) -> dict[str, np.ndarray]:
+    """``{"metallic": 0, "albedo": (0.8, 0.2, 0.1), …}`` → buffer → float32 values of its channels.
+
+    Only material buffers may be constant (a constant normal or depth is geometry, not a
+    scene property); values must lie in [0, 1]; a scalar albedo is grey.
+    """
+    out: dict[str, np.ndarray] = {}
+    for name, value in dict(constants or {}).items():
+        shown = "/".join(map(str, value)) if isinstance(value, (tuple, list)) else str(value)
+        if name not in CONSTANT_BUFFERS:
+            raise DiffrenError(f"buffer '{name}' cannot be declared constant; only {', '.join(CONSTANT_BUFFERS)} can")
+        try:
+            v = np.asarray(value, np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise DiffrenError(f"constant {name}={shown}: not a number") from None
+        n = CONSTANT_BUFFERS[name]
+        if v.size == 1:
+            v = np.repeat(v, n)
+        if v.size != n or not np.all(np.isfinite(v)) or np.any(v < 0) or np.any(v > 1):
+            raise DiffrenError(f"constant {name}={shown}: needs {'1 or 3 values' if n == 3 else 'one value'} in [0, 1]")
+        out[name] = v.astype(np.float32)
+    return out
 
 
 # --------------------------------------------------------------------------- helpers
@@ -161,13 +262,57 @@ class Renderer:
     """Inverse and forward rendering with one bundle. Stateless between calls except ``timings``.
 
     ``batch``: images per VAE run (memory stays flat as clips grow).
+    ``window`` / ``overlap``: frames per denoiser window and frames shared by consecutive
+    windows (module docstring); default the manifest's ``train_frames`` (else 8) and a
+    half of it (the seam measured on the tiny bundle, tests/test_runtime_windows.py).
+    ``max_pixels`` / ``memory_budget``: frames larger than ``max_pixels`` or whose estimated
+    working set (:meth:`working_set_bytes`) exceeds ``memory_budget`` bytes (default 80 %
+    of physical memory) are refused before any work.
     ``timings``: (stage, seconds) of the calls so far, in order; :meth:`reset_timings`.
     """
 
-    def __init__(self, bundle: Bundle, batch: int = 8):
+    def __init__(self, bundle: Bundle, batch: int = 8, window: int | None = None, overlap: int | None = None,
+                 max_pixels: int = MAX_FRAME_PIXELS, memory_budget: int | None = None):
         self.bundle = bundle
         self.batch = max(1, int(batch))
+        self.window = int(window) if window is not None else _manifest_int(bundle, "train_frames", DEFAULT_WINDOW)
+        self.overlap = int(overlap) if overlap is not None else self.window // 2
+        temporal_windows(self.window + 1, self.window, self.overlap)  # validate now, not mid-run
+        self.max_pixels = int(max_pixels)
+        self.memory_budget = int(memory_budget) if memory_budget is not None else _default_memory_budget()
         self.timings: list[tuple[str, float]] = []
+
+    # ---------------------------------------------------------------- size guard
+
+    def working_set_bytes(self, frames: int, height: int, width: int) -> int:
+        """Estimated peak bytes of decomposing / rendering ``frames`` frames of ``height × width``.
+
+        An estimate, deliberately on the high side: the clip's float32 arrays (input RGB,
+        the five decoded buffers and coverage, their temporaries: ~24 values a pixel); one
+        VAE batch at full resolution (~6 live feature maps of the VAE's first width); one
+        denoiser window on latents (~24 live feature maps of the UNet's first width). The
+        widths come from the manifest's training configs (SD-like 128 / 320 if absent).
+        """
+        m = self.bundle.pad_multiple
+        Hp, Wp = -(-int(height) // m) * m, -(-int(width) // m) * m
+        vae_w, unet_w = _model_widths(self.bundle)
+        clip = int(frames) * int(height) * int(width) * 4 * 24
+        vae = min(self.batch, int(frames) * 3) * Hp * Wp * 4 * vae_w * 6
+        unet = min(self.window, int(frames)) * (Hp // 8) * (Wp // 8) * 4 * unet_w * 24
+        return clip + vae + unet
+
+    def check_size(self, frames: int, height: int, width: int, what: str = "frames") -> None:
+        """Refuse (DiffrenError) frames above ``max_pixels`` or an estimated working set above the budget."""
+        px = int(height) * int(width)
+        if px > self.max_pixels:
+            side = int(round(self.max_pixels ** 0.5))
+            raise DiffrenError(f"{what} of {width}x{height} ({px / 1e6:.1f} Mpixel) exceed the runtime's limit of "
+                               f"{self.max_pixels / 1e6:.1f} Mpixel ({side}x{side}); downscale the clip")
+        need = self.working_set_bytes(frames, height, width)
+        if need > self.memory_budget:
+            raise DiffrenError(f"{what}: {frames} frames of {width}x{height} need an estimated "
+                               f"{need / 2**30:.1f} GiB, over the memory budget of {self.memory_budget / 2**30:.1f} GiB; "
+                               f"use fewer frames or a smaller resolution")
 
     @property
     def det_input(self) -> str:
@@ -208,6 +353,23 @@ class Renderer:
         lat = np.concatenate(out, axis=0) * np.float32(self.bundle.latent_scale)  # [N, 4, h, w]
         return _finite("vae_encoder", lat)
 
+    def _encode_stream(self, chunks: Iterable[np.ndarray]) -> np.ndarray:
+        """Scaled latents ``[N, 4, h, w]`` of images arriving as chunks ``[n, H, W, 3]`` (as
+        :meth:`encode_images`), run in VAE batches of ``batch`` across chunk boundaries: the
+        same batches as one call on the concatenation, without holding it."""
+        out, pending = [], []
+        for c in chunks:
+            pending.append(np.asarray(c, np.float32))
+            n = sum(len(p) for p in pending)
+            while n >= self.batch:
+                cat = np.concatenate(pending) if len(pending) > 1 else pending[0]
+                out.append(self.encode_images(cat[:self.batch]))
+                pending = [cat[self.batch:]] if n > self.batch else []
+                n -= self.batch
+        if pending:
+            out.append(self.encode_images(np.concatenate(pending)))
+        return np.concatenate(out, axis=0)
+
     def decode_latents(self, lat: np.ndarray) -> np.ndarray:
         """Scaled latents ``[N, 4, h, w]`` → images ``[N, 8h, 8w, 3]`` (nominally in [−1, 1])."""
         lat = np.asarray(lat, np.float32) / np.float32(self.bundle.latent_scale)
@@ -217,21 +379,46 @@ class Renderer:
             out.append(np.asarray(img, np.float32).transpose(0, 2, 3, 1))  # [n, H, W, 3]
         return _finite("vae_decoder", np.concatenate(out, axis=0))
 
+    def _decode_into(self, lat: np.ndarray, pads: tuple, out: np.ndarray, fn) -> np.ndarray:
+        """Decode scaled latents ``[F, 4, h, w]`` in VAE batches of ``batch`` frames, crop each
+        batch to the frame size and store ``fn(images [n, H, W, 3], i)`` into ``out[i:i + n]``:
+        no full-clip intermediate image is held."""
+        for i in range(0, lat.shape[0], self.batch):
+            img = crop_frames(self.decode_latents(lat[i:i + self.batch]), pads)
+            out[i:i + len(img)] = fn(img, i)
+        return out
+
     # ---------------------------------------------------------------- denoisers
 
-    def _denoiser(self, graph: str, feeds: dict[str, np.ndarray], label: str):
-        """k-diffusion style ``denoise(x, σ)`` around the raw graph F_θ (EDM preconditioning, float64)."""
+    def _denoiser(self, graph: str, feeds: dict[str, np.ndarray], label: str, frames: int):
+        """k-diffusion style ``denoise(x, σ)`` around the raw graph F_θ (EDM preconditioning, float64).
+
+        F_θ runs on temporal windows of ``frames`` (module docstring): feeds of rank 5
+        (``[B, F, C, h, w]``: cond, env features) are sliced with ``x``; the windows' F_θ
+        are blended with :func:`window_weights`.
+        """
+        windows = temporal_windows(frames, self.window, self.overlap)
+        weights = window_weights(windows)
+
+        def run_graph(x_in: np.ndarray, c_noise: float, s: int, e: int) -> np.ndarray:
+            run = {k: (v[:, s:e] if np.ndim(v) == 5 else v) for k, v in feeds.items()}
+            run["x"] = np.ascontiguousarray(x_in[:, s:e])
+            run["c_noise"] = np.full((x_in.shape[0],), c_noise, np.float32)
+            F_x = np.asarray(self.bundle.run(graph, run)["F_x"], np.float64)
+            if F_x.shape != run["x"].shape:
+                raise DiffrenError(f"{self.bundle.graph_file(graph)}: F_x of shape {F_x.shape}, expected {run['x'].shape}")
+            return F_x
 
         def denoise(x: np.ndarray, sigma: float) -> np.ndarray:
             c_skip, c_out, c_in, c_noise = precondition(sigma)
             x64 = np.asarray(x, np.float64)
-            B = x64.shape[0]
-            run = dict(feeds)
-            run["x"] = (c_in * x64).astype(np.float32)
-            run["c_noise"] = np.full((B,), c_noise, np.float32)
-            F_x = np.asarray(self.bundle.run(graph, run)["F_x"], np.float64)
-            if F_x.shape != x64.shape:
-                raise DiffrenError(f"{self.bundle.graph_file(graph)}: F_x of shape {F_x.shape}, expected {x64.shape}")
+            x_in = (c_in * x64).astype(np.float32)
+            if len(windows) == 1:
+                F_x = run_graph(x_in, c_noise, 0, frames)
+            else:
+                F_x = np.zeros_like(x64)  # Σ_windows w·F_θ (weights sum to 1 per frame)
+                for (s, e), w in zip(windows, weights):
+                    F_x[:, s:e] += w[None, :, None, None, None] * run_graph(x_in, c_noise, s, e)
             return _finite(f"{label} (σ = {sigma:.4g})", c_skip * x64 + c_out * F_x)
 
         return denoise
@@ -248,11 +435,16 @@ class Renderer:
     # ---------------------------------------------------------------- inverse rendering
 
     def encode_rgb(self, rgb: np.ndarray) -> tuple[np.ndarray, tuple[int, int, int, int]]:
-        """HDR frames ``[F, H, W, 3]`` → (the scaled RGB latent ``[1, F, 4, h, w]``, padding)."""
+        """HDR frames ``[F, H, W, 3]`` → (the scaled RGB latent ``[1, F, 4, h, w]``, padding).
+
+        Encoded in streamed chunks of ``batch`` frames (tone map + pad per chunk)."""
         rgb = _check_frames("rgb", rgb, 3)
-        padded, pads = pad_frames(rgb_encode(rgb), self.bundle.pad_multiple)
+        F, H, W, _ = rgb.shape
+        m = self.bundle.pad_multiple
+        pads = pad_amounts(H, m) + pad_amounts(W, m)
         with self._stage("encode rgb"):
-            lat = self.encode_images(padded)
+            lat = self._encode_stream(pad_frames(rgb_encode(rgb[i:i + self.batch]), m)[0]
+                                      for i in range(0, F, self.batch))
         return lat[None], pads
 
     def decompose(
@@ -265,6 +457,7 @@ class Renderer:
         det: bool = False,
         alpha: np.ndarray | None = None,
         rgb_latent: tuple[np.ndarray, tuple] | None = None,
+        constants: dict | None = None,
     ) -> dict[str, np.ndarray]:
         """Estimate G-buffers of HDR frames ``rgb [F, H, W, 3]``; only ``buffers`` are computed.
 
@@ -274,32 +467,43 @@ class Renderer:
         Z ∈ [1, 2] (module docstring). ``det``: the one-step deterministic model (needs
         ``inverse_unet_det`` in the bundle; ``steps``/``sampler``/``seed`` unused).
         ``rgb_latent``: the result of :meth:`encode_rgb` for these frames, to reuse it.
+        ``constants``: buffer → known value (:func:`parse_constants`); such a buffer is
+        returned as that value (coverage applied) without a sampling pass, whether or not
+        it is in ``buffers``.
         """
+        consts = parse_constants(constants)
         buffers = list(dict.fromkeys(buffers))
         bad = [b for b in buffers if b not in GBUFFERS]
-        if bad or not buffers:
+        if bad or not (buffers or consts):
             raise DiffrenError(f"unknown G-buffer '{bad[0] if bad else ''}'; choose from {', '.join(GBUFFERS)}")
+        # fixed order: results do not depend on the order asked
+        sampled = [b for b in GBUFFERS if b in buffers and b not in consts]
         get_sampler(sampler)  # fail before any work
         if not det and int(steps) < 1:
             raise DiffrenError(f"steps must be ≥ 1, got {steps}")
+        shape = np.shape(rgb)
+        if len(shape) == 4:
+            self.check_size(shape[0], shape[1], shape[2], "rgb")
         rgb = _check_frames("rgb", rgb, 3)
         if alpha is not None:
             alpha = _check_frames("alpha", alpha, 1)
             if alpha.shape[:3] != rgb.shape[:3]:
                 raise DiffrenError(f"alpha: shape {alpha.shape} does not match rgb {rgb.shape}")
         graph = "inverse_unet_det" if det else "inverse_unet"
-        if det and not self.bundle.has_graph(graph):
+        if det and sampled and not self.bundle.has_graph(graph):
             raise DiffrenError(f"{self.bundle.path}: bundle has no deterministic model (inverse_unet_det)")
 
-        cond, pads = rgb_latent if rgb_latent is not None else self.encode_rgb(rgb)  # [1, F, 4, h, w], once
+        F, H, W = rgb.shape[:3]
         out: dict[str, np.ndarray] = {}
-        images: dict[str, np.ndarray] = {}
-        for b in GBUFFERS:  # fixed order: results do not depend on the order asked
-            if b not in buffers:
-                continue
+        if sampled:
+            cond, pads = rgb_latent if rgb_latent is not None else self.encode_rgb(rgb)  # [1, F, 4, h, w], once
+        estimate_alpha = alpha is None and "normal" in sampled
+        if estimate_alpha:
+            alpha = np.empty((F, H, W, 1), np.float32)
+        for b in sampled:
             k = GBUFFERS.index(b)
             feeds = {"cond": cond, "domain": np.full((1,), k, np.int64)}
-            denoise = self._denoiser(graph, feeds, f"decompose {b}")
+            denoise = self._denoiser(graph, feeds, f"decompose {b}", F)
             with self._stage(f"{b}: sampling"):
                 if det:
                     x_det = (initial_noise(cond.shape, self.bundle.sigma_det, stream_seed(seed, 0, k))
@@ -307,19 +511,25 @@ class Renderer:
                     lat = denoise(x_det.astype(np.float32), self.bundle.sigma_det).astype(np.float32)
                 else:
                     lat = self._sample(denoise, cond.shape, steps, sampler, stream_seed(seed, 0, k))
+            buf = np.empty((F, H, W, len(BUFFER_CHANNELS[b])), np.float32)
             with self._stage(f"{b}: vae decode"):
-                img = crop_frames(self.decode_latents(lat[0]), pads)  # [F, H, W, 3] in [−1, 1]
-            images[b] = img
-            out[b] = gbuffer_decode(b, img, RELATIVE_DEPTH)
-
-        if alpha is None and "normal" in images:
-            length = np.linalg.norm(np.clip(images["normal"], -1.0, 1.0), axis=-1, keepdims=True)
-            alpha = (length > 0.5).astype(np.float32)  # gbuffer_decode's background threshold
+                if b == "normal":  # coverage is known or estimated here: unit normals where covered
+                    def fn(img, i):
+                        img = np.clip(img, -1.0, 1.0)  # [n, H, W, 3] in [−1, 1]
+                        length = np.linalg.norm(img, axis=-1, keepdims=True)
+                        if estimate_alpha:
+                            alpha[i:i + len(img)] = length > 0.5  # gbuffer_decode's background threshold
+                        return img / np.maximum(length, 1e-6)
+                else:
+                    def fn(img, i, b=b):
+                        return gbuffer_decode(b, img, RELATIVE_DEPTH)
+                out[b] = self._decode_into(lat[0], pads, buf, fn)
+        for b, v in consts.items():  # known buffers: no pass
+            out[b] = np.broadcast_to(v, (F, H, W, len(BUFFER_CHANNELS[b]))).astype(np.float32)
+        out = {b: out[b] for b in GBUFFERS if b in out}
         if alpha is not None:
-            if "normal" in out:  # where A says covered, trust A over gbuffer_decode's length threshold
-                img = np.clip(images["normal"], -1.0, 1.0)
-                out["normal"] = (img / np.maximum(np.linalg.norm(img, axis=-1, keepdims=True), 1e-6)).astype(np.float32)
-            out = {b: _apply_coverage(b, v, alpha) for b, v in out.items()}
+            for b, v in out.items():
+                _apply_coverage(b, v, alpha)
             out["alpha"] = alpha
         for b, v in out.items():
             _finite(f"decompose {b}", v)
@@ -339,6 +549,10 @@ class Renderer:
             raise DiffrenError(f"unknown buffer '{unknown[0]}'; G-buffers are {', '.join(GBUFFERS)}")
         if not present:
             raise DiffrenError(f"render needs at least one G-buffer ({', '.join(GBUFFERS)})")
+        shapes = {b: np.shape(gbuffers[b]) for b in present}
+        for b, sh in shapes.items():
+            if len(sh) == 4:
+                self.check_size(sh[0], sh[1], sh[2], b)
         arrays = {b: _check_frames(b, gbuffers[b], len(BUFFER_CHANNELS[b])) for b in present}
         F, H, W = arrays[present[0]].shape[:3]
         for b, a in arrays.items():
@@ -347,14 +561,17 @@ class Renderer:
         alpha = gbuffers.get("alpha")
         if alpha is not None:
             alpha = _check_frames("alpha", alpha, 1)
-        imgs = []
-        for b in present:
-            nf = depth_range(arrays[b], alpha) if b == "depth" else None
-            imgs.append(gbuffer_encode(b, arrays[b], nf))
-        stacked = np.concatenate(imgs, axis=0)  # [len(present)·F, H, W, 3], buffer-major
-        padded, pads = pad_frames(stacked, self.bundle.pad_multiple)
+        m = self.bundle.pad_multiple
+        pads = pad_amounts(H, m) + pad_amounts(W, m)
+
+        def chunks():  # buffer-major, ``batch`` frames at a time
+            for b in present:
+                nf = depth_range(arrays[b], alpha) if b == "depth" else None
+                for i in range(0, F, self.batch):
+                    yield pad_frames(gbuffer_encode(b, arrays[b][i:i + self.batch], nf), m)[0]
+
         with self._stage("render: encode g-buffers"):
-            lat = self.encode_images(padded)  # [len(present)·F, 4, h, w]
+            lat = self._encode_stream(chunks())  # [len(present)·F, 4, h, w]
         h, w = lat.shape[-2:]
         C = contract.LATENT_CHANNELS
         cond = np.zeros((1, F, contract.FORWARD_COND_CHANNELS, h, w), np.float32)
@@ -370,7 +587,9 @@ class Renderer:
 
         The three encodings (ldr, log, dir) are computed per frame at the (padded) frame
         size ``height × width`` — once per distinct (camera rotation, env rotation) —
-        VAE-encoded, and fed to env_encoder once.
+        VAE-encoded as they are made (streamed), and fed to env_encoder in runs of
+        ``window`` frames (the env encoder is per frame: train/env_encoder.py folds F into
+        the batch), so one run for a clip no longer than a window.
         """
         env = np.asarray(env, np.float32)
         if env.ndim != 3 or env.shape[-1] != 3:
@@ -385,20 +604,17 @@ class Renderer:
             key = np.round(np.concatenate([cams[f, :3, :3].ravel(), rots[f].ravel()]), 9).tobytes()
             keys.append(first.setdefault(key, len(first)))
         uniq = [keys.index(u) for u in range(len(first))]  # frame index of each distinct view
-        with self._stage("render: env encodings"):
-            imgs = []
-            for f in uniq:
-                enc = env_encodings(env, height, width, cams[f], rots[f])
-                imgs.extend(enc[n] for n in ENV_ENCODINGS)
-            imgs = np.stack(imgs)  # [U·3, H, W, 3]
-        with self._stage("render: encode env"):
-            lat = self.encode_images(imgs)  # [U·3, 4, h, w]
+        with self._stage("render: env encodings + encode env"):  # streamed: 3 images per distinct view
+            lat = self._encode_stream(
+                np.stack([enc[n] for n in ENV_ENCODINGS])
+                for enc in (env_encodings(env, height, width, cams[f], rots[f]) for f in uniq))  # [U·3, 4, h, w]
         h, w = lat.shape[-2:]
         lat = lat.reshape(len(uniq), contract.ENV_CHANNELS, h, w)[np.asarray(keys)]  # [F, 12, h, w]: ldr‖log‖dir
-        with self._stage("render: env encoder"):
-            feats = self.bundle.run("env_encoder", {"env": lat[None]})
         names = contract.env_feat_names(self.bundle.env_levels)
-        return [_finite("env_encoder", np.asarray(feats[n], np.float32)) for n in names]
+        with self._stage("render: env encoder"):  # a per-frame network (train/env_encoder.py): window-sized runs
+            parts = [self.bundle.run("env_encoder", {"env": lat[None, s:s + self.window]}) for s in range(0, F, self.window)]
+            feats = {n: np.concatenate([np.asarray(p[n], np.float32) for p in parts], axis=1) for n in names}
+        return [_finite("env_encoder", feats[n]) for n in names]
 
     def render(
         self,
@@ -427,13 +643,13 @@ class Renderer:
         feats = env_features if env_features is not None else self.encode_env(env, Hp, Wp, cameras, env_to_world, frames=F)
         feeds = {"cond": cond}
         feeds.update(zip(contract.env_feat_names(self.bundle.env_levels), feats))
-        denoise = self._denoiser("forward_unet", feeds, "render")
+        denoise = self._denoiser("forward_unet", feeds, "render", F)
         shape = (1, F, contract.LATENT_CHANNELS) + cond.shape[-2:]
         with self._stage("render: sampling"):
             lat = self._sample(denoise, shape, steps, sampler, stream_seed(seed, 1))
         with self._stage("render: vae decode"):
-            img = crop_frames(self.decode_latents(lat[0]), pads)
-        return _finite("render", rgb_decode(img))
+            rgb = self._decode_into(lat[0], pads, np.empty((F, H, W, 3), np.float32), lambda img, i: rgb_decode(img))
+        return _finite("render", rgb)
 
     def relight(
         self,
@@ -446,25 +662,60 @@ class Renderer:
         seed: int = 0,
         alpha: np.ndarray | None = None,
         det: bool = False,
+        constants: dict | None = None,
     ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """Decompose ``rgb`` into all G-buffers, then render them under ``env``.
+        """Decompose ``rgb`` into all G-buffers (``constants`` skip their pass), then render them under ``env``.
 
         Returns (relit radiance ``[F, H, W, 3]``, the G-buffers used).
         """
-        gb = self.decompose(rgb, GBUFFERS, steps, sampler, seed, det=det, alpha=alpha)
+        gb = self.decompose(rgb, GBUFFERS, steps, sampler, seed, det=det, alpha=alpha, constants=constants)
         return self.render(gb, env, cameras, env_to_world, steps, sampler, seed), gb
 
 
+def _manifest_int(bundle: Bundle, key: str, default: int) -> int:
+    try:
+        v = int(bundle.manifest.get(key, default))
+    except (TypeError, ValueError):
+        raise DiffrenError(f"{bundle.path}: manifest '{key}' = {bundle.manifest.get(key)!r} is not an integer") from None
+    if v < 1:
+        raise DiffrenError(f"{bundle.path}: manifest '{key}' = {v} must be ≥ 1")
+    return v
+
+
+def _model_widths(bundle: Bundle) -> tuple[int, int]:
+    """First feature width of the VAE and of the inverse UNet, from the manifest's training configs."""
+    tr = bundle.manifest.get("training") or {}
+    try:
+        vc = tr["vae"]["config"]
+        vae_w = int(vc["base_channels"]) * int(vc.get("channel_mult", [1])[0])
+    except (KeyError, TypeError, ValueError, IndexError):
+        vae_w = 128  # Stable Diffusion's VAE
+    try:
+        unet_w = int(tr["inverse"]["config"]["channels"][0])
+    except (KeyError, TypeError, ValueError, IndexError):
+        unet_w = 320  # Stable Diffusion's UNet
+    return max(vae_w, 1), max(unet_w, 1)
+
+
+def _default_memory_budget() -> int:
+    """80 % of physical memory (POSIX sysconf), 8 GiB where unknown."""
+    try:
+        return int(0.8 * os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return 8 << 30
+
+
 def _apply_coverage(name: str, buf: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """Impose DESIGN §3.2 on a decoded buffer: 0 where A = 0; normal = A × unit normal;
-    depth = A × Z (buffers are premultiplied by coverage)."""
-    covered = alpha > 0
+    """Impose DESIGN §3.2 on a decoded buffer, in place: 0 where A = 0; normal = A × unit
+    normal; depth = A × Z (buffers are premultiplied by coverage)."""
     if name in ("normal", "depth"):
-        return np.where(covered, buf * alpha, 0.0).astype(np.float32)
-    return np.where(covered, buf, 0.0).astype(np.float32)
+        np.multiply(buf, alpha, out=buf)
+    buf[np.broadcast_to(alpha <= 0, buf.shape)] = 0.0
+    return buf
 
 
 __all__: Sequence[str] = (
     "QUALITY_PRESETS", "DEFAULT_QUALITY", "RELATIVE_DEPTH", "Renderer", "quality_preset", "stream_seed",
-    "pad_frames", "crop_frames", "pad_amounts",
+    "pad_frames", "crop_frames", "pad_amounts", "temporal_windows", "window_weights", "parse_constants",
+    "MAX_FRAME_PIXELS", "CONSTANT_BUFFERS",
 )

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -10,44 +11,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import CLIP_F as F, CLIP_H as H, CLIP_W as W, make_clip
 from runtime import cli
 from runtime.encodings import rotation_y
-from runtime.formats import BUFFER_CHANNELS, Camera, Clip, read_clip, read_exr, write_clip, write_env
-from test_runtime_bundle import tiny_bundle
+from runtime.formats import BUFFER_CHANNELS, read_clip, read_exr, write_clip, write_env
 
 ROOT = Path(__file__).resolve().parents[1]
-F, H, W = 2, 40, 24
-
-
-@pytest.fixture(scope="module")
-def bundle_dir(tmp_path_factory):
-    return tiny_bundle(tmp_path_factory.getbasetemp())
 
 
 @pytest.fixture(autouse=True)
-def _ort_cache(monkeypatch, tmp_path_factory):
+def _ort_cache(monkeypatch, ort_cache_dir):
     """Optimised graphs cached across the CLI runs (each main() call makes fresh sessions)."""
-    monkeypatch.setenv("DIFFREN_ORT_CACHE", str(tmp_path_factory.getbasetemp() / "ort_cache"))
-
-
-def make_clip(path: Path, seed=0, rgb=True, gbuffers=True, alpha=False, env=True, frames=F) -> Path:
-    rng = np.random.default_rng(seed)
-    bufs = {}
-    if rgb:
-        bufs["rgb"] = (rng.random((frames, H, W, 3)) * 3).astype(np.float32)
-    if gbuffers:
-        n = rng.normal(size=(frames, H, W, 3))
-        bufs["normal"] = (n / np.linalg.norm(n, axis=-1, keepdims=True)).astype(np.float32)
-        bufs["albedo"] = rng.random((frames, H, W, 3)).astype(np.float32)
-        bufs["depth"] = (rng.random((frames, H, W, 1)) + 1).astype(np.float32)
-    if alpha:
-        bufs["alpha"] = np.ones((frames, H, W, 1), np.float32)
-    cams = [Camera(40.0, np.eye(4)) for _ in range(frames)]
-    for f, c in enumerate(cams):
-        c.cam_to_world[:3, 3] = [0.1 * f, 0.0, 2.0]
-    clip = Clip(bufs, cams, env=(rng.random((8, 16, 3)) * 4).astype(np.float32) if env else None,
-                env_to_world=np.stack([rotation_y(0.2 * f) for f in range(frames)]))
-    return write_clip(path, clip)
+    monkeypatch.setenv("DIFFREN_ORT_CACHE", str(ort_cache_dir))
 
 
 @pytest.fixture(scope="module")
@@ -189,6 +164,85 @@ def _tampered_bundle(src, dst, how):
     return dst
 
 
+def _inf_clip(path):
+    make_clip(path)
+    exr = path / "frame_0000.exr"
+    ch = read_exr(exr)
+    ch["R"][0, 0] = np.inf
+    import OpenEXR
+
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, dict(ch)) as f:
+        f.write(str(exr))
+    return path
+
+
+def _drop_channel(path, channel="B"):
+    make_clip(path)
+    for exr in sorted(path.glob("frame_*.exr")):
+        ch = read_exr(exr)
+        del ch[channel]
+        import OpenEXR
+
+        with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, dict(ch)) as f:
+            f.write(str(exr))
+    return path
+
+
+def _truncated_exr(path):
+    make_clip(path)
+    exr = path / "frame_0001.exr"
+    exr.write_bytes(exr.read_bytes()[: exr.stat().st_size // 2])
+    return path
+
+
+def _garbage_exr(path):
+    make_clip(path)
+    (path / "frame_0001.exr").write_bytes(np.random.default_rng(0).bytes(3000))
+    return path
+
+
+def _resized_frame(path):
+    make_clip(path)
+    other = make_clip(path.with_name(path.name + "_big"), height=H + 8)
+    shutil.copy(other / "frame_0001.exr", path / "frame_0001.exr")
+    return path
+
+
+def _edit_meta(path, **changes):
+    make_clip(path)
+    meta = json.loads((path / "clip.json").read_text())
+    meta.update(changes)
+    (path / "clip.json").write_text(json.dumps(meta))
+    return path
+
+
+def _no_frames(path):
+    make_clip(path)
+    for p in path.glob("frame_*.exr"):
+        p.unlink()
+    return path
+
+
+def _corrupt_onnx_bundle(src, dst):
+    """inverse_unet.onnx replaced by garbage and its sha256 updated: the checksum passes, onnxruntime fails."""
+    import hashlib
+
+    shutil.copytree(src, dst)
+    p = dst / "inverse_unet.onnx"
+    data = bytearray(p.read_bytes())
+    data[16:4096] = np.random.default_rng(1).bytes(4080)
+    p.write_bytes(bytes(data))
+    m = json.loads((dst / "manifest.json").read_text())
+    m["graphs"]["inverse_unet"]["sha256"] = hashlib.sha256(bytes(data)).hexdigest()
+    (dst / "manifest.json").write_text(json.dumps(m))
+    return dst
+
+
+def _a_file(path):
+    path.write_text("not a directory")
+    return path
+
+
 CASES = {
     "missing clip dir": (lambda t, b, c, e: ["decompose", t / "nope", "--out", t / "out", "--bundle", b],
                          "not a clip directory"),
@@ -221,12 +275,52 @@ CASES = {
     "out is the input": (lambda t, b, c, e: ["decompose", c, "--out", c, "--bundle", b], "overwrite"),
     "missing bundle": (lambda t, b, c, e: ["decompose", c, "--out", t / "out", "--bundle", t / "nob"],
                        "bundle directory not found"),
+    # bad input: each names the file and the problem (third item: the path the line must name)
+    "inf pixel": (lambda t, b, c, e: ["decompose", _inf_clip(t / "inf"), "--out", t / "out", "--bundle", b,
+                                      "--steps", "1"], "channel R holds NaN/Inf", lambda t: t / "inf" / "frame_0000.exr"),
+    "missing B channel": (lambda t, b, c, e: ["relight", _drop_channel(t / "nob"), "--env", e, "--out", t / "out",
+                                              "--bundle", b], "buffer 'rgb' (EXR channels R,G,B) is missing",
+                          lambda t: t / "nob"),
+    "truncated exr": (lambda t, b, c, e: ["decompose", _truncated_exr(t / "tr"), "--out", t / "out", "--bundle", b],
+                      "not a readable OpenEXR file", lambda t: t / "tr" / "frame_0001.exr"),
+    "garbage exr": (lambda t, b, c, e: ["render", _garbage_exr(t / "gx"), "--env", e, "--out", t / "out",
+                                        "--bundle", b], "not a readable OpenEXR file",
+                    lambda t: t / "gx" / "frame_0001.exr"),
+    "corrupt env": (lambda t, b, c, e: ["relight", c, "--env", _a_file(t / "env.exr"), "--out", t / "out",
+                                        "--bundle", b], "not a readable OpenEXR file", lambda t: t / "env.exr"),
+    "corrupt onnx, checksum ok": (lambda t, b, c, e: ["decompose", c, "--out", t / "out", "--steps", "1",
+                                                      "--bundle", _corrupt_onnx_bundle(b, t / "cb")],
+                                  "onnxruntime cannot load graph 'inverse_unet'",
+                                  lambda t: t / "cb" / "inverse_unet.onnx"),
+    "frame of another size": (lambda t, b, c, e: ["decompose", _resized_frame(t / "rs"), "--out", t / "out",
+                                                  "--bundle", b], f"frame is {W}x{H + 8}, clip.json says {W}x{H}",
+                              lambda t: t / "rs" / "frame_0001.exr"),
+    "malformed clip.json value": (lambda t, b, c, e: ["decompose", _edit_meta(t / "mj", fps="fast"), "--out",
+                                                      t / "out", "--bundle", b], "'fps' must be a positive number",
+                                  lambda t: t / "mj" / "clip.json"),
+    "frames: 0": (lambda t, b, c, e: ["decompose", _edit_meta(t / "f0", frames=0), "--out", t / "out",
+                                      "--bundle", b], "clip has no frames", lambda t: t / "f0" / "clip.json"),
+    "no frame files": (lambda t, b, c, e: ["decompose", _no_frames(t / "nf"), "--out", t / "out", "--bundle", b],
+                       "file not found", lambda t: t / "nf" / "frame_0000.exr"),
+    "output under a file": (lambda t, b, c, e: ["decompose", c, "--out", _a_file(t / "afile") / "out", "--bundle", b],
+                            "cannot write output here", lambda t: t / "afile"),
+    "frames over the size limit": (lambda t, b, c, e: ["decompose", _edit_meta(t / "big", width=4096, height=4096),
+                                                       "--out", t / "out", "--bundle", b], "Mpixel",
+                                   lambda t: t / "big"),
+    "bad --constant": (lambda t, b, c, e: ["decompose", c, "--out", t / "out", "--constant", "normal=0",
+                                           "--bundle", b], "expected NAME=VALUE"),
+    "constant out of range": (lambda t, b, c, e: ["relight", c, "--env", e, "--out", t / "out", "--constant",
+                                                  "roughness=2", "--bundle", b], "in [0, 1]"),
+    "--no-metal contradiction": (lambda t, b, c, e: ["decompose", c, "--out", t / "out", "--no-metal",
+                                                     "--constant", "metallic=1", "--bundle", b], "contradicts"),
+    "overlap not below window": (lambda t, b, c, e: ["decompose", c, "--out", t / "out", "--window", "4",
+                                                     "--overlap", "4", "--bundle", b], "overlap must be"),
 }
 
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_user_errors_one_line_no_output(case, capsys, tmp_path, bundle_dir, clip_dir, env_file):
-    make_args, expect = CASES[case]
+    make_args, expect, *names = CASES[case]
     argv = make_args(tmp_path, bundle_dir, clip_dir, env_file)
     before = set(tmp_path.iterdir())
     code, out, err = run(capsys, *argv)
@@ -234,8 +328,39 @@ def test_user_errors_one_line_no_output(case, capsys, tmp_path, bundle_dir, clip
     lines = err.strip().splitlines()
     assert len(lines) == 1, err
     assert "Traceback" not in err and expect in lines[0], lines[0]
+    for name in names:
+        assert str(name(tmp_path)) in lines[0], lines[0]
     assert not (tmp_path / "out").exists()
     assert not [p for p in set(tmp_path.iterdir()) - before if p.name.startswith(".")]
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0, reason="root writes into read-only directories")
+def test_read_only_output_directory(capsys, tmp_path, bundle_dir, clip_dir):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        code, _, err = run(capsys, "decompose", clip_dir, "--out", ro / "out", "--bundle", bundle_dir)
+    finally:
+        ro.chmod(0o755)
+    assert code == 1 and "cannot write output here" in err and len(err.strip().splitlines()) == 1
+    assert list(ro.iterdir()) == []
+
+
+def test_failed_write_leaves_nothing(capsys, tmp_path, bundle_dir, clip_dir, monkeypatch):
+    """A write that fails half-way (here: the contact sheet) leaves neither the output nor the
+    parent directories it created, nor temporaries."""
+    from runtime import formats
+
+    def fail(path, data):
+        raise OSError(28, "No space left on device", str(path))
+
+    monkeypatch.setattr(formats, "atomic_write_bytes", fail)
+    out = tmp_path / "new" / "deeper" / "out"
+    code, _, err = run(capsys, "decompose", clip_dir, "--out", out, "--buffers", "albedo", "--bundle", bundle_dir,
+                       "--steps", "1")
+    assert code == 1 and "No space left on device" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "new").exists() and list(tmp_path.iterdir()) == []
 
 
 def test_user_error_as_a_process(tmp_path, bundle_dir):
@@ -254,6 +379,53 @@ def test_user_error_as_a_process(tmp_path, bundle_dir):
                        cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "o" / "clip.json").is_file()
+
+
+@pytest.mark.parametrize("case", ["truncated exr", "corrupt onnx, checksum ok", "frames over the size limit"])
+def test_bad_input_as_a_process(case, tmp_path, bundle_dir, clip_dir, env_file):
+    """Through a real process, so that what C libraries print to fds 1 and 2 counts too (the
+    OpenEXR core and binding report corrupt chunks there themselves): exactly one stderr
+    line, nothing on stdout, exit 1, no output."""
+    argv = [str(a) for a in CASES[case][0](tmp_path, bundle_dir, clip_dir, env_file)]
+    r = subprocess.run([sys.executable, "-m", "runtime.cli", *argv], cwd=ROOT, capture_output=True, text=True,
+                       timeout=120)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 1 and len(lines) == 1, r.stderr
+    assert CASES[case][1] in lines[0] and "Traceback" not in r.stderr and r.stdout == ""
+    assert not (tmp_path / "out").exists()
+
+
+def test_same_seed_same_bytes_in_windows(capsys, tmp_path, bundle_dir, env_file):
+    """decompose and render of a 10-frame clip in windows of 4 (overlap 2): two runs with one
+    seed write identical EXR bytes; the window settings are recorded."""
+    clip = make_clip(tmp_path / "long", frames=10)
+    outs = {}
+    for cmd in ("decompose", "render"):
+        for i in range(2):
+            o = tmp_path / f"{cmd}{i}"
+            extra = ["--env", env_file] if cmd == "render" else ["--buffers", "albedo,roughness"]
+            code, _, err = run(capsys, cmd, clip, "--out", o, *extra, "--bundle", bundle_dir, "--steps", "2",
+                               "--seed", "4", "--window", "4", "--overlap", "2")
+            assert code == 0, err
+            outs[cmd, i] = {p.name: p.read_bytes() for p in sorted(o.glob("*.exr"))}
+        assert len(outs[cmd, 0]) >= 10 and outs[cmd, 0] == outs[cmd, 1], cmd
+    meta = json.loads((tmp_path / "render0" / "clip.json").read_text())["diffren"]
+    assert meta["window"] == 4 and meta["overlap"] == 2
+
+
+def test_constant_buffers_through_the_cli(capsys, tmp_path, bundle_dir, clip_dir, env_file):
+    out = tmp_path / "known"
+    code, _, err = run(capsys, "decompose", clip_dir, "--out", out, "--no-metal", "--constant", "roughness=0.25",
+                       "--bundle", bundle_dir, "--steps", "1")
+    assert code == 0, err
+    c = read_clip(out)
+    cov = c.buffers["alpha"][..., 0] > 0
+    assert np.all(c.buffers["metallic"] == 0) and np.all(c.buffers["roughness"][cov] == 0.25)
+    assert json.loads((out / "clip.json").read_text())["diffren"]["constants"] == {"roughness": [0.25],
+                                                                                  "metallic": [0.0]}
+    code, _, err = run(capsys, "relight", clip_dir, "--env", env_file, "--out", tmp_path / "rl", "--no-metal",
+                       "--bundle", bundle_dir, "--steps", "1")
+    assert code == 0, err
 
 
 def test_delegated_subcommands(capsys, monkeypatch):

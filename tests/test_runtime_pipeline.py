@@ -14,20 +14,15 @@ from runtime.encodings import rotation_y
 from runtime.errors import BundleError, DiffrenError
 from runtime.formats import GBUFFERS
 from runtime.pipeline import Renderer, crop_frames, pad_frames, stream_seed
-from test_runtime_bundle import _handmade_bundle, tiny_bundle
+from conftest import _handmade_bundle
 
 ROOT = Path(__file__).resolve().parents[1]
 F, H, W = 2, 40, 24  # neither 40 nor 24 is a multiple of 32
 
 
 @pytest.fixture(scope="module")
-def bundle_dir(tmp_path_factory):
-    return tiny_bundle(tmp_path_factory.getbasetemp())
-
-
-@pytest.fixture(scope="module")
-def shared_bundle(bundle_dir, tmp_path_factory):
-    return load_bundle(bundle_dir, threads=1, cache_dir=tmp_path_factory.getbasetemp() / "ort_cache")
+def shared_bundle(bundle_dir, ort_cache_dir):
+    return load_bundle(bundle_dir, threads=1, cache_dir=ort_cache_dir)
 
 
 @pytest.fixture
