@@ -175,17 +175,26 @@ def camera_rays(height: int, width: int, fov_y_deg: float) -> np.ndarray:
 # --------------------------------------------------------------------------- shading
 
 
-def splitsum_frame(
-    gbuf: dict,
-    prep: PreparedEnv,
-    cam_to_world: np.ndarray,
-    fov_y_deg: float,
-    env_to_world: np.ndarray | None = None,
-    alpha: np.ndarray | None = None,
-) -> np.ndarray:
-    """Shade one frame's G-buffers (each ``[H, W, C]``) with split-sum IBL → HDR ``[H, W, 3]``.
+@dataclass
+class _Surface:
+    """Per-pixel shading inputs of one frame, unpremultiplied, in camera and env coordinates."""
 
-    Missing roughness → 0.5, metallic → 0; albedo and normal are required.
+    a: np.ndarray  # [H, W, 1] coverage
+    base: np.ndarray  # [H, W, 3] base colour
+    rough: np.ndarray  # [H, W]
+    metal: np.ndarray  # [H, W]
+    inv_a: np.ndarray  # [H, W, 1] 1/A on covered pixels, else 0
+    n_c: np.ndarray  # [H, W, 3] unit normal, camera space, flipped toward the viewer
+    ray_c: np.ndarray  # [H, W, 3] camera ray
+    nov: np.ndarray  # [H, W] clamped n·v
+    r_c: np.ndarray  # [H, W, 3] mirror direction, camera space
+    to_env: np.ndarray  # [3, 3] camera → env-local rotation
+
+
+def _surface(gbuf: dict, cam_to_world, fov_y_deg: float, env_to_world=None, alpha=None) -> _Surface:
+    """Unpack one frame's G-buffers (DESIGN §3.2: premultiplied by A, camera-space normals).
+
+    Missing roughness → 0.5, metallic → 0; coverage from the normal's length if not given.
     """
     albedo = np.asarray(gbuf["albedo"], np.float64)
     H, W = albedo.shape[:2]
@@ -199,10 +208,8 @@ def splitsum_frame(
     metal = np.clip(np.asarray(gbuf.get("metallic", 0.0 * a), np.float64) * inv_a, 0.0, 1.0)[..., 0]
     nlen = np.linalg.norm(n_c, axis=-1, keepdims=True)
     n_c = np.where(nlen > 1e-6, n_c / np.maximum(nlen, 1e-6), np.array([0.0, 0.0, 1.0]))
-
     R_cam = np.asarray(cam_to_world, np.float64)[:3, :3]
     R_env = np.eye(3) if env_to_world is None else np.asarray(env_to_world, np.float64)
-    to_env = R_env.T @ R_cam  # camera space → env-local coordinates
     ray_c = camera_rays(H, W, fov_y_deg)
     v_c = -ray_c
     nov = np.sum(n_c * v_c, axis=-1)
@@ -210,36 +217,61 @@ def splitsum_frame(
     n_c = np.where((nov < 0)[..., None], n_c - 2.0 * nov[..., None] * v_c, n_c)
     nov = np.clip(np.abs(nov), 1e-4, 1.0)
     r_c = 2.0 * nov[..., None] * n_c - v_c
-    n_e = n_c @ to_env.T
-    r_e = r_c @ to_env.T
+    return _Surface(a, base, rough, metal, inv_a, n_c, ray_c, nov, r_c, R_env.T @ R_cam)
 
-    irradiance = sh9_basis(n_e) @ prep.sh_irradiance  # E(n)
-    diffuse = (1.0 - metal)[..., None] * base * np.maximum(irradiance, 0.0) / np.pi
-    f0 = 0.04 * (1.0 - metal)[..., None] + base * metal[..., None]
-    ab = _lut_lookup(dfg_lut(), rough, nov)
-    spec = _prefiltered(prep, r_e, rough) * (f0 * ab[..., :1] + ab[..., 1:2])
-    surface = diffuse + spec
-    background = sample_env(prep.env, ray_c @ to_env.T)
-    out = a * surface + (1.0 - a) * background
-    return np.maximum(out, 0.0).astype(np.float32)
+
+def _spec_scale(sf: _Surface) -> np.ndarray:
+    """F0·A + B of the split sum, F0 = mix(0.04, base, metallic) (Filament §4.8)."""
+    f0 = 0.04 * (1.0 - sf.metal)[..., None] + sf.base * sf.metal[..., None]
+    ab = _lut_lookup(dfg_lut(), sf.rough, sf.nov)
+    return f0 * ab[..., :1] + ab[..., 1:2]
+
+
+def _composite(sf: _Surface, prep: PreparedEnv, surface: np.ndarray) -> np.ndarray:
+    background = sample_env(prep.env, sf.ray_c @ sf.to_env.T)
+    return np.maximum(sf.a * surface + (1.0 - sf.a) * background, 0.0).astype(np.float32)
+
+
+def _render_clip(frame_fn, gbuffers: dict, env, cameras, env_to_world, alpha, need, what, **kw) -> np.ndarray:
+    missing = [b for b in need if b not in gbuffers]
+    if missing:
+        from .errors import ClipError
+
+        raise ClipError(f"{what} rendering needs G-buffer(s) {', '.join(missing)}")
+    prep = prepare_env(env)
+    frames = []
+    for f in range(gbuffers["albedo"].shape[0]):
+        g = {k: v[f] for k, v in gbuffers.items()}
+        e2w = None if env_to_world is None else env_to_world[f]
+        a = None if alpha is None else alpha[f]
+        frames.append(frame_fn(g, prep, cameras[f].cam_to_world, cameras[f].fov_y_deg, e2w, a, **kw))
+    return np.stack(frames)
+
+
+
+
+def splitsum_frame(
+    gbuf: dict,
+    prep: PreparedEnv,
+    cam_to_world: np.ndarray,
+    fov_y_deg: float,
+    env_to_world: np.ndarray | None = None,
+    alpha: np.ndarray | None = None,
+) -> np.ndarray:
+    """Shade one frame's G-buffers (each ``[H, W, C]``) with split-sum IBL → HDR ``[H, W, 3]``.
+
+    Missing roughness → 0.5, metallic → 0; albedo and normal are required.
+    """
+    sf = _surface(gbuf, cam_to_world, fov_y_deg, env_to_world, alpha)
+    irradiance = sh9_basis(sf.n_c @ sf.to_env.T) @ prep.sh_irradiance  # E(n)
+    diffuse = (1.0 - sf.metal)[..., None] * sf.base * np.maximum(irradiance, 0.0) / np.pi
+    spec = _prefiltered(prep, sf.r_c @ sf.to_env.T, sf.rough) * _spec_scale(sf)
+    return _composite(sf, prep, diffuse + spec)
 
 
 def render_splitsum(gbuffers: dict, env: np.ndarray, cameras, env_to_world=None, alpha=None) -> np.ndarray:
     """Split-sum render of a clip's G-buffers (each ``[F, H, W, C]``) → HDR ``[F, H, W, 3]``."""
-    missing = [b for b in ("albedo", "normal") if b not in gbuffers]
-    if missing:
-        from .errors import ClipError
-
-        raise ClipError(f"split-sum rendering needs G-buffer(s) {', '.join(missing)}")
-    prep = prepare_env(env)
-    F = gbuffers["albedo"].shape[0]
-    frames = []
-    for f in range(F):
-        g = {k: v[f] for k, v in gbuffers.items()}
-        e2w = None if env_to_world is None else env_to_world[f]
-        a = None if alpha is None else alpha[f]
-        frames.append(splitsum_frame(g, prep, cameras[f].cam_to_world, cameras[f].fov_y_deg, e2w, a))
-    return np.stack(frames)
+    return _render_clip(splitsum_frame, gbuffers, env, cameras, env_to_world, alpha, ("albedo", "normal"), "split-sum")
 
 
 # --------------------------------------------------------------------------- SSRT
@@ -326,29 +358,9 @@ def ssrt_frame(
     * specular: the mirror ray is marched; a hit replaces the prefiltered env radiance.
     Needs ``depth`` besides albedo and normal.
     """
-    albedo = np.asarray(gbuf["albedo"], np.float64)
-    H, W = albedo.shape[:2]
-    n_c = np.asarray(gbuf["normal"], np.float64)
-    if alpha is None:
-        alpha = np.clip(np.linalg.norm(n_c, axis=-1, keepdims=True), 0.0, 1.0)
-    a = np.asarray(alpha, np.float64)
-    inv_a = np.where(a > 1e-4, 1.0 / np.maximum(a, 1e-4), 0.0)
-    base = np.clip(albedo * inv_a, 0.0, 1.0)
-    rough = np.clip(np.asarray(gbuf.get("roughness", 0.5 * a), np.float64) * inv_a, 0.0, 1.0)[..., 0]
-    metal = np.clip(np.asarray(gbuf.get("metallic", 0.0 * a), np.float64) * inv_a, 0.0, 1.0)[..., 0]
-    depth = (np.asarray(gbuf["depth"], np.float64) * inv_a)[..., 0]
-    nlen = np.linalg.norm(n_c, axis=-1, keepdims=True)
-    n_c = np.where(nlen > 1e-6, n_c / np.maximum(nlen, 1e-6), np.array([0.0, 0.0, 1.0]))
-
-    R_cam = np.asarray(cam_to_world, np.float64)[:3, :3]
-    R_env = np.eye(3) if env_to_world is None else np.asarray(env_to_world, np.float64)
-    to_env = R_env.T @ R_cam  # camera → env-local
-    ray_c = camera_rays(H, W, fov_y_deg)
-    v_c = -ray_c
-    nov = np.sum(n_c * v_c, axis=-1)
-    n_c = np.where((nov < 0)[..., None], n_c - 2.0 * nov[..., None] * v_c, n_c)
-    nov = np.clip(np.abs(nov), 1e-4, 1.0)
-    r_c = 2.0 * nov[..., None] * n_c - v_c
+    sf = _surface(gbuf, cam_to_world, fov_y_deg, env_to_world, alpha)
+    a, base, n_c, to_env = sf.a, sf.base, sf.n_c, sf.to_env
+    depth = (np.asarray(gbuf["depth"], np.float64) * sf.inv_a)[..., 0]
 
     covered = a[..., 0] > 0.5
     zc = depth[covered]
@@ -375,16 +387,13 @@ def ssrt_frame(
     den = cos @ lum_w
     shadow = np.where(den > 1e-12, num / np.maximum(den, 1e-12), 1.0)
 
-    n_e = n_c @ to_env.T
-    irradiance = np.maximum(sh9_basis(n_e) @ prep.sh_irradiance, 0.0)
-    kd = (1.0 - metal)[..., None] * base
+    irradiance = np.maximum(sh9_basis(n_c @ to_env.T) @ prep.sh_irradiance, 0.0)
+    kd = (1.0 - sf.metal)[..., None] * base
     direct_diffuse = kd * irradiance / np.pi
     direct_diffuse[pix] *= shadow[:, None]
 
-    f0 = 0.04 * (1.0 - metal)[..., None] + base * metal[..., None]
-    ab = _lut_lookup(dfg_lut(), rough, nov)
-    spec_scale = f0 * ab[..., :1] + ab[..., 1:2]
-    spec_env = _prefiltered(prep, r_c @ to_env.T, rough)
+    spec_scale = _spec_scale(sf)
+    spec_env = _prefiltered(prep, sf.r_c @ to_env.T, sf.rough)
     direct = direct_diffuse + spec_env * spec_scale  # first pass: what a hit pixel emits
 
     # one diffuse bounce: cosine-distributed rays, hits gather the first-pass radiance
@@ -404,31 +413,17 @@ def ssrt_frame(
     indirect /= SSRT_INDIRECT
 
     # specular: marched mirror ray; a hit shows the hit pixel's radiance instead of the env
-    hit, where = _march(Pm, r_c[pix], depth, fov_y_deg, max_dist, thickness)
+    hit, where = _march(Pm, sf.r_c[pix], depth, fov_y_deg, max_dist, thickness)
     spec = spec_env.copy()
     hp = (pix[0][hit], pix[1][hit])
     spec[hp] = direct[where[hit, 0], where[hit, 1]]
 
     surface = direct_diffuse + spec * spec_scale
     surface[pix] += kd[pix] * indirect
-    background = sample_env(prep.env, ray_c @ to_env.T)
-    out = a * surface + (1.0 - a) * background
-    return np.maximum(out, 0.0).astype(np.float32)
+    return _composite(sf, prep, surface)
 
 
 def render_ssrt(gbuffers: dict, env: np.ndarray, cameras, env_to_world=None, alpha=None, seed: int = 0) -> np.ndarray:
     """SSRT render of a clip's G-buffers (each ``[F, H, W, C]``) → HDR ``[F, H, W, 3]``."""
-    missing = [b for b in ("albedo", "normal", "depth") if b not in gbuffers]
-    if missing:
-        from .errors import ClipError
-
-        raise ClipError(f"SSRT rendering needs G-buffer(s) {', '.join(missing)}")
-    prep = prepare_env(env)
-    F = gbuffers["albedo"].shape[0]
-    frames = []
-    for f in range(F):
-        g = {k: v[f] for k, v in gbuffers.items()}
-        e2w = None if env_to_world is None else env_to_world[f]
-        a = None if alpha is None else alpha[f]
-        frames.append(ssrt_frame(g, prep, cameras[f].cam_to_world, cameras[f].fov_y_deg, e2w, a, seed))
-    return np.stack(frames)
+    return _render_clip(ssrt_frame, gbuffers, env, cameras, env_to_world, alpha, ("albedo", "normal", "depth"), "SSRT",
+                        seed=seed)
