@@ -1,11 +1,21 @@
 """``diffren synth``: render a dataset of procedural clips (resumable, shardable).
 
     diffren synth --out DIR --clips N --seed S [--kind objects|scenes|mixed] [--res 128]
-                  [--frames 8] [--spp 32] [--aov-spp 16] [--shard k/n] [--threads T]
+                  [--frames 8] [--spp 32] [--aov-spp 16] [--shard k/n] [--threads T] [--relit]
+    diffren synth stats DIR [--out stats.json] [--disjoint-from OTHER]
+    diffren synth preview DIR --out sheet.png [--clips 6]
 
 Clip k (0-based) is ``DIR/clip_{k:05d}``; its scene seed is a pure function of (S, k), so
 any sharding renders the same clips. A clip whose ``clip.json`` exists (clips are written
 atomically, so it is complete) is skipped. ``DIR/index.json`` lists every complete clip.
+A dataset holds one generator version (``synth.scene.SYNTH_VERSION``): resuming into a
+directory rendered by another version stops with a message before anything is written.
+
+Splits are held out by seed: clip seeds are ``SeedSequence([S, k])`` draws (63 bits), so
+datasets with different base seeds S (train 1000, eval 900000) share no scene with
+overwhelming probability, and ``diffren synth stats DIR --disjoint-from OTHER`` checks it.
+``--kind objects`` gives single objects under a static camera with a rotating env map,
+``scenes`` 2–5 objects under a moving camera (orbit, dolly or pan), ``mixed`` 40/60.
 """
 from __future__ import annotations
 
@@ -112,6 +122,11 @@ def _settings(args, seed: int) -> dict:
     return {"seed": seed, "res": args.res, "frames": args.frames, "spp": args.spp}
 
 
+def _version_of(meta: dict):
+    s = meta.get("synth", {})
+    return s.get("version") if isinstance(s, dict) else None
+
+
 def _matches(meta: dict, want: dict) -> bool:
     s = meta.get("synth", {})
     return (s.get("seed") == want["seed"] and meta.get("width") == want["res"] and meta.get("frames") == want["frames"]
@@ -131,7 +146,8 @@ def write_index(out: Path) -> dict:
             continue
         s = m.get("synth", {})
         clips.append({"name": d.name, "seed": s.get("seed"), "kind": s.get("kind"), "frames": m.get("frames"),
-                      "width": m.get("width"), "height": m.get("height"), "env_kind": s.get("env", {}).get("kind")})
+                      "width": m.get("width"), "height": m.get("height"), "env_kind": s.get("env", {}).get("kind"),
+                      "version": s.get("version")})
     index = {"format": INDEX_FORMAT, "clips": clips}
     atomic_write_bytes(out / "index.json", (json.dumps(index, indent=1) + "\n").encode())
     return index
@@ -153,10 +169,16 @@ def run(args) -> int:
     from .render import render_clip
     from .scene import make_scene
 
+    from .scene import SYNTH_VERSION
+
     todo = []
     for k in range(shard_k, args.clips, shard_n):
         seed = clip_seed(args.seed, k)
         meta = _existing(out / clip_name(k))
+        if meta is not None and _version_of(meta) != SYNTH_VERSION:
+            raise DiffrenError(
+                f"{out / clip_name(k)}: was rendered by synth version {_version_of(meta)}, this is version "
+                f"{SYNTH_VERSION} (other scenes for the same seeds); a dataset holds one version: use another --out")
         if meta is None or (args.relit and _existing(out / (clip_name(k) + ".relit")) is None):
             todo.append((k, seed))
         elif not _matches(meta, _settings(args, seed)):
@@ -193,7 +215,19 @@ def run(args) -> int:
 
 
 def main(argv: list[str]) -> int:
-    """Entry point of ``diffren synth`` (the top-level CLI prints DiffrenError as one line)."""
+    """Entry point of ``diffren synth`` (the top-level CLI prints DiffrenError as one line).
+
+    ``stats`` / ``preview`` as the first argument run those sub-commands; anything else is
+    the generator's argument list."""
+    argv = list(argv)
+    if argv and argv[0] == "stats":
+        from .stats import main as stats_main
+
+        return stats_main(argv[1:])
+    if argv and argv[0] == "preview":
+        from .preview import main as preview_main
+
+        return preview_main(argv[1:])
     args = _parser().parse_args(argv)
     return run(args)
 

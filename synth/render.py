@@ -6,8 +6,13 @@ sample lands in exactly one pixel and all buffers are plain per-pixel sample ave
 1. beauty — ``path`` integrator (max_depth 6, env visible) → ``R, G, B``;
 2. albedo — ``aov`` integrator on the same scene → base colour of the principled BSDFs;
 3. substitute scene — the same shapes with ``diffuse`` BSDFs of reflectance
-   (roughness, metallic, 1): its ``albedo`` AOV gives roughness, metallic and (third
-   channel) coverage ``A``; its ``sh_normal`` and ``position`` AOVs give normals and depth.
+   (roughness, metallic, 1) — a bitmap of those three channels, with the material's uv
+   transform, wrap mode and bilinear filter, where roughness or metallic are textured —:
+   its ``albedo`` AOV gives roughness, metallic and (third channel) coverage ``A``; its
+   ``sh_normal`` and ``position`` AOVs give normals and depth.
+
+Procedural meshes become ``mi.Mesh`` objects (vertex normals and uvs from
+:mod:`synth.meshes`) carrying a loaded BSDF; the disk plate is Mitsuba's ``disk``.
 
 Passes 2 and 3 use the same seed, spp and sensor, so they trace identical primary rays and
 their coverage agrees. Conversions to the clip convention (DESIGN §3.2):
@@ -30,7 +35,7 @@ import numpy as np
 from runtime.encodings import sample_env
 from runtime.formats import Clip
 
-from .scene import SceneDesc, Shape
+from .scene import SceneDesc, Shape, _frame_z_to
 
 #: OpenGL camera frame (x right, y up, z back) ↔ Mitsuba look_at frame (x left, y up, z forward).
 _GL_TO_MI = np.diag([-1.0, 1.0, -1.0, 1.0])
@@ -87,39 +92,70 @@ def _rot4(R: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- scene dicts
 
 
-def _texture(mi, tex: np.ndarray, repeat: float) -> dict:
+def _texture(mi, tex: np.ndarray, repeat: float, wrap: str = "repeat") -> dict:
+    tex = np.asarray(tex, dtype=np.float32)
+    if tex.ndim == 2:
+        tex = tex[..., None]  # one channel: a float texture (roughness, metallic)
     return {
         "type": "bitmap",
-        "bitmap": mi.Bitmap(np.ascontiguousarray(tex, dtype=np.float32)),
+        "bitmap": mi.Bitmap(np.ascontiguousarray(tex)),
         "raw": True,
         "filter_type": "bilinear",
-        "wrap_mode": "repeat",
+        "wrap_mode": wrap,
         "to_uv": mi.ScalarTransform4f().scale([repeat, repeat, 1.0]),
     }
 
 
+def substitute_tile(m) -> np.ndarray | None:
+    """The (roughness, metallic, 1) tile of a material with textured roughness or metallic."""
+    if not m.textured_params:
+        return None
+    ref = m.rough_tex if m.rough_tex is not None else m.metal_tex
+    rough = m.rough_tex if m.rough_tex is not None else np.full(ref.shape, m.roughness, np.float32)
+    metal = m.metal_tex if m.metal_tex is not None else np.full(ref.shape, m.metallic, np.float32)
+    if rough.shape != metal.shape:
+        raise ValueError(f"roughness tile {rough.shape} and metallic tile {metal.shape} differ in size")
+    return np.stack([rough, metal, np.ones_like(rough)], -1).astype(np.float32)
+
+
 def _bsdf(mi, shape: Shape, substitute: bool) -> dict:
+    """The shape's BSDF; ``substitute``: a diffuse BSDF whose albedo AOV is (roughness,
+    metallic, 1) — looked up in the same tiles, with the same uv transform and filter, as
+    the principled BSDF's parameters, so the G-buffer holds what was shaded."""
     m = shape.material
     if substitute:  # roughness, metallic, coverage read through the albedo AOV
-        return {"type": "diffuse", "reflectance": {"type": "rgb", "value": [m.roughness, m.metallic, 1.0]}}
-    base = _texture(mi, m.texture, m.tex_repeat) if m.texture is not None else {
+        tile = substitute_tile(m)
+        refl = {"type": "rgb", "value": [m.roughness, m.metallic, 1.0]} if tile is None else \
+            _texture(mi, tile, m.tex_repeat, m.wrap)
+        return {"type": "diffuse", "reflectance": refl}
+    base = _texture(mi, m.texture, m.tex_repeat, m.wrap) if m.texture is not None else {
         "type": "rgb", "value": [float(c) for c in m.base_color]}
-    return {"type": "principled", "base_color": base, "roughness": float(m.roughness),
-            "metallic": float(m.metallic), "specular": 0.5}
+    if m.model == "diffuse":
+        return {"type": "diffuse", "reflectance": base}
+    rough = _texture(mi, m.rough_tex, m.tex_repeat, m.wrap) if m.rough_tex is not None else float(m.roughness)
+    metal = _texture(mi, m.metal_tex, m.tex_repeat, m.wrap) if m.metal_tex is not None else float(m.metallic)
+    return {"type": "principled", "base_color": base, "roughness": rough, "metallic": metal, "specular": 0.5}
 
 
-def _frame_z_to(axis: np.ndarray) -> np.ndarray:
-    """A rotation taking +z to the unit vector ``axis``."""
-    z = axis / np.linalg.norm(axis)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    return np.stack([x, y, z], axis=1)
+def mi_mesh(mi, name: str, mesh, bsdf):
+    """A Mitsuba triangle mesh (vertex normals and uvs) of :class:`synth.meshes.MeshData`."""
+    props = mi.Properties()
+    props["bsdf"] = bsdf
+    m = mi.Mesh(name, len(mesh.positions), len(mesh.faces), props, has_vertex_normals=True, has_vertex_texcoords=True)
+    p = mi.traverse(m)
+    for key, arr, dt in (("vertex_positions", mesh.positions, np.float32), ("faces", mesh.faces, np.uint32),
+                         ("vertex_normals", mesh.normals, np.float32), ("vertex_texcoords", mesh.uv, np.float32)):
+        p[key] = type(p[key])(np.ascontiguousarray(arr, dt).ravel())  # the variant's own array type
+    p.update()
+    return m
 
 
-def _shape_dicts(mi, shape: Shape, bsdf_id: str) -> dict:
+def _shape_dicts(mi, shape: Shape, bsdf_id: str, bsdf_obj=None) -> dict:
     ref = {"type": "ref", "id": bsdf_id}
+    if shape.type == "mesh":
+        return {"": mi_mesh(mi, bsdf_id + "_mesh", shape.mesh, bsdf_obj)}
+    if shape.type == "disk":
+        return {"": {"type": "disk", "to_world": _transform(mi, shape.to_world), "bsdf": ref}}
     if shape.type == "sphere":
         return {"": {"type": "sphere", "center": shape.center.tolist(), "radius": float(shape.radius), "bsdf": ref}}
     if shape.type == "cube":
@@ -144,9 +180,14 @@ def scene_dict(mi, desc: SceneDesc, substitute: bool = False, env_to_world: np.n
     """Mitsuba scene dict of ``desc`` (no sensor, no integrator: both are passed to render)."""
     d: dict = {"type": "scene"}
     for i, s in enumerate(desc.shapes):
-        d[f"mat{i}"] = {**_bsdf(mi, s, substitute), "id": f"mat{i}"}
-        for suffix, sd in _shape_dicts(mi, s, f"mat{i}").items():
-            d[f"shape{i}{suffix}"] = sd
+        bsdf = _bsdf(mi, s, substitute)
+        if s.type == "mesh":  # an mi.Mesh object takes a loaded BSDF, not a reference
+            sd = _shape_dicts(mi, s, f"mat{i}", mi.load_dict(bsdf))
+        else:
+            d[f"mat{i}"] = {**bsdf, "id": f"mat{i}"}
+            sd = _shape_dicts(mi, s, f"mat{i}")
+        for suffix, v in sd.items():
+            d[f"shape{i}{suffix}"] = v
     if not substitute:
         grid = mitsuba_env_grid(desc.env) if env_grid is None else env_grid
         R = np.eye(3) if env_to_world is None else np.asarray(env_to_world, float)
@@ -220,9 +261,9 @@ def render_frame(mi, scene_main, scene_sub, integrators: dict, cam_to_world: np.
     return {k: np.nan_to_num(np.asarray(v, dtype=np.float32)) for k, v in out.items()}
 
 
-def make_integrators(mi) -> dict:
+def make_integrators(mi, max_depth: int = MAX_DEPTH) -> dict:
     return {
-        "path": mi.load_dict({"type": "path", "max_depth": MAX_DEPTH, "hide_emitters": False,
+        "path": mi.load_dict({"type": "path", "max_depth": int(max_depth), "hide_emitters": False,
                               "block_size": BLOCK_SIZE}),
         "albedo": mi.load_dict({"type": "aov", "aovs": "alb:albedo", "block_size": BLOCK_SIZE}),
         "sub": mi.load_dict({"type": "aov", "aovs": "rma:albedo,nn:sh_normal,pos:position",
