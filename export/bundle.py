@@ -77,17 +77,29 @@ def load_models(ckpt_dir) -> dict[str, tuple]:
     return out
 
 
-def export_bundle(ckpt_dir, out_dir, opset: int = DEFAULT_OPSET, verify: bool = True, log=print) -> dict:
+def export_bundle(ckpt_dir, out_dir, opset: int = DEFAULT_OPSET, verify: bool = True, log=print,
+                  precisions=(), calib_clips=(), lora_scale: float | None = None) -> dict:
     """Export every graph from the checkpoints in ``ckpt_dir`` into the bundle ``out_dir``.
 
     Returns the manifest. With ``verify`` each graph is run by onnxruntime and torch on a
     random input of a shape other than the export example (B=1, F=2) and the max error
     printed; a relative error above PARITY_REL_TOL is an :class:`ExportError`.
+    ``precisions`` (e.g. ``("fp16w", "int8")``): also write those variants of every graph
+    (export/precision.py; int8 is calibrated on ``calib_clips``) before the bundle is moved
+    into place. ``lora_scale``: when ``ckpt_dir`` holds ``forward_lora`` (train/lora.py), it
+    is merged into the forward UNet at this scale first (None → 1.0; 0 → its co-trained
+    base alone) and recorded as manifest ``training.forward.lora``.
     """
     torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
     out_dir = Path(out_dir)
     ckpts = load_models(ckpt_dir)
     _check_models(ckpts)
+    from train.lora import apply_forward_lora  # the real-domain LoRA, merged before export
+
+    try:
+        lora_info = apply_forward_lora(ckpts, ckpt_dir, lora_scale)
+    except (ValueError, RuntimeError) as e:
+        raise ExportError(f"forward_lora: {e}") from None
     vae_extra = ckpts["vae"][2]
     if "latent_scale" in vae_extra:
         latent_scale = float(vae_extra["latent_scale"])
@@ -118,6 +130,8 @@ def export_bundle(ckpt_dir, out_dir, opset: int = DEFAULT_OPSET, verify: bool = 
             graphs[graph] = graph_entry(path)
         training = {name: {"class": type(m).__name__, "config": _asdict(cfg), **extra}
                     for name, (m, cfg, extra) in ckpts.items()}
+        if lora_info is not None:
+            training["forward"]["lora"] = lora_info
         inv_extra = ckpts["inverse"][2]
         manifest = build_manifest(
             graphs, latent_scale=latent_scale, env_levels=n_levels, training=training,
@@ -127,6 +141,10 @@ def export_bundle(ckpt_dir, out_dir, opset: int = DEFAULT_OPSET, verify: bool = 
         if verify:
             manifest["export_parity"] = report
         write_manifest(tmp, manifest)
+        if precisions:
+            from .precision import make_variants
+
+            manifest = make_variants(tmp, precisions, calib_clips, log=log)
         if out_dir.exists():
             old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
             os.replace(out_dir, old)

@@ -1,4 +1,4 @@
-"""``diffren export --ckpt DIR --out BUNDLE_DIR [--opset 18] [--no-verify]``: checkpoints → bundle."""
+"""``diffren export --ckpt DIR --out BUNDLE_DIR [--opset 18] [--no-verify] [--lora-scale S]``: checkpoints → bundle."""
 from __future__ import annotations
 
 import argparse
@@ -13,6 +13,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="bundle directory to write (replaced if it exists)")
     p.add_argument("--opset", type=int, default=18, help="ONNX opset (default 18)")
     p.add_argument("--no-verify", action="store_true", help="skip the onnxruntime-vs-torch check of each graph")
+    p.add_argument("--precision", default="", metavar="P[,P]",
+                   help="also write precision variants: fp16w (fp16-stored weights) and/or int8 (static QDQ, "
+                        "calibrated on --calib clips), e.g. --precision fp16w,int8")
+    p.add_argument("--calib", nargs="+", default=[], metavar="CLIP",
+                   help="calibration clip directories (or split directories holding clips) for int8")
+    p.add_argument("--lora-scale", type=float, default=None,
+                   help="merge CKPT/forward_lora into the forward UNet at this scale (default 1.0 when it exists)")
     return p
 
 
@@ -23,18 +30,38 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from pathlib import Path
 
+    from runtime.errors import DiffrenError
+
     from .bundle import ExportError, export_bundle
 
     if not Path(args.ckpt).is_dir():
         print(f"diffren export: {args.ckpt}: not a directory", file=sys.stderr)
         return 2
     try:
-        manifest = export_bundle(args.ckpt, args.out, opset=args.opset, verify=not args.no_verify)
-    except (ExportError, FileNotFoundError, ValueError) as e:
+        precisions = [p.strip() for p in args.precision.split(",") if p.strip()]
+        calib = _calib_clips(args.calib)
+        manifest = export_bundle(args.ckpt, args.out, opset=args.opset, verify=not args.no_verify,
+                                 precisions=precisions, calib_clips=calib, lora_scale=args.lora_scale)
+    except (ExportError, FileNotFoundError, ValueError, DiffrenError) as e:
         print(f"diffren export: {e}", file=sys.stderr)
         return 1
     print(f"wrote {args.out}: {', '.join(manifest['graphs'])}")
     return 0
+
+
+def _calib_clips(paths) -> list:
+    """Clip directories from --calib: each path is a clip (has clip.json) or a folder of clips."""
+    from pathlib import Path
+
+    out = []
+    for p in map(Path, paths):
+        if (p / "clip.json").is_file():
+            out.append(p)
+        elif p.is_dir():
+            out.extend(sorted(c for c in p.iterdir() if (c / "clip.json").is_file() and not c.name.endswith(".relit")))
+        else:
+            raise ValueError(f"{p}: not a clip directory")
+    return out
 
 
 if __name__ == "__main__":

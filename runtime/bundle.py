@@ -16,6 +16,20 @@ created lazily, on the first run of each graph, with deliberate options:
   optimisation switched off. Measured on the tiny test bundle: creating all five sessions
   takes ~1.0 s uncached, ~0.18 s from the cache.
 
+Measured and *not* adopted (tiny bundle, inverse_unet on [1, 8, 4, 16, 16], 2 threads, on
+a 2-core machine busy with training, so ±10 %): free-dimension overrides (B = 1, or B, F,
+h, w all fixed: 11.1 / 11.1 ms vs 10.8 ms dynamic) and IO binding with a preallocated
+output (10.7 ms) change nothing measurable — onnxruntime already wraps contiguous numpy
+inputs without a copy, and the shape arithmetic the overrides would fold is not where the
+time goes. ``diffren bench`` re-measures both on any bundle (its "session tuning" table).
+
+Precision (``load_bundle(..., precision=…)``): "fp32" (the graphs themselves), "fp16w"
+(fp16-stored weights, Cast to fp32 and folded by onnxruntime at session creation: fp32
+compute, half the file) or "int8" (static QDQ), as written by export/precision.py and
+listed per graph under ``variants`` in the manifest; also a mapping graph → precision.
+A graph without the asked variant runs in fp32 and the fallback is noted in
+``Bundle.notes``. Every file that will be loaded is sha256-checked.
+
 Every run is counted and timed per graph (``Bundle.stats``): the pipeline's encode-once
 guarantees are tested on these counts, and ``diffren demo`` prints the timings.
 """
@@ -42,6 +56,8 @@ DEFAULT_BUNDLE = Path(__file__).resolve().parent / "assets" / "bundle"
 MANIFEST = "manifest.json"
 #: Optional graphs: the deterministic one-step inverse model ("det." in the paper's tables).
 OPTIONAL_GRAPHS = ("inverse_unet_det",)
+#: Graph precisions (export/precision.py writes the variants; "fp32" is the graph itself).
+PRECISIONS = ("fp32", "fp16w", "int8")
 #: Manifest keys the runtime reads (each must be present).
 _REQUIRED_KEYS = (
     "format", "clip_format", "latent_scale", "sigma_data", "sigma_min", "sigma_max", "rho",
@@ -80,9 +96,14 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
 class Bundle:
     """A checked model bundle; graphs run through :meth:`run`. Build it with :func:`load_bundle`."""
 
-    def __init__(self, path: Path, manifest: dict, threads: int | None = None, cache_dir: Path | None = None):
+    def __init__(self, path: Path, manifest: dict, threads: int | None = None, cache_dir: Path | None = None,
+                 entries: dict[str, dict] | None = None, notes: list[str] | None = None):
         self.path = path
         self.manifest = manifest
+        #: graph name → the manifest entry actually loaded (fp32 entry or one of its variants)
+        self.entries: dict[str, dict] = dict(entries) if entries is not None else dict(manifest["graphs"])
+        #: precision fallbacks and similar remarks made at load time (one line each)
+        self.notes: list[str] = list(notes or [])
         self.threads = int(threads) if threads else (os.cpu_count() or 1)
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         self.stats: dict[str, GraphStats] = defaultdict(GraphStats)
@@ -132,9 +153,17 @@ class Bundle:
 
     def graph_file(self, name: str) -> Path:
         try:
-            return self.path / self.manifest["graphs"][name]["file"]
+            return self.path / self.entries[name]["file"]
         except KeyError:
             raise BundleError(f"{self.path / MANIFEST}: bundle has no graph '{name}'") from None
+
+    def graph_precision(self, name: str) -> str:
+        """Precision of the graph file loaded for ``name`` ("fp32", "fp16w", "int8")."""
+        return str(self.entries.get(name, {}).get("precision", "fp32"))
+
+    @property
+    def precisions(self) -> dict[str, str]:
+        return {n: self.graph_precision(n) for n in self.entries}
 
     # ---------------------------------------------------------------- sessions
 
@@ -155,7 +184,7 @@ class Bundle:
             return None
         import onnxruntime as ort
 
-        sha = self.manifest["graphs"][name]["sha256"]
+        sha = self.entries[name]["sha256"]
         return self.cache_dir / f"{sha}-ort{ort.__version__}-{platform.machine()}-{_cpu_fingerprint()}-opt.onnx"
 
     def session(self, name: str):
@@ -231,7 +260,9 @@ class Bundle:
         self.stats.clear()
 
     def __repr__(self) -> str:
-        return f"Bundle({str(self.path)!r}, graphs={sorted(self.manifest['graphs'])}, threads={self.threads})"
+        prec = sorted(set(self.precisions.values()))
+        return (f"Bundle({str(self.path)!r}, graphs={sorted(self.manifest['graphs'])}, threads={self.threads}, "
+                f"precision={'/'.join(prec)})")
 
 
 def _cpu_fingerprint() -> str:
@@ -259,13 +290,23 @@ def _first_line(e: BaseException) -> str:
 
 
 def load_bundle(path: str | os.PathLike | None = None, threads: int | None = None,
-                cache_dir: str | os.PathLike | None = None) -> Bundle:
+                cache_dir: str | os.PathLike | None = None, precision: str | dict = "fp32") -> Bundle:
     """Read and check a bundle directory (default: the shipped ``runtime/assets/bundle``).
 
     Refuses, with a :class:`BundleError` naming the file: a missing directory, manifest or
     graph; a manifest of another format / clip format version; missing constants; a graph
-    whose sha256 differs from the manifest's. Sessions are not created here.
+    (or the precision variant chosen for it) whose sha256 differs from the manifest's.
+    ``precision``: one of :data:`PRECISIONS` for every graph, or a mapping graph → precision
+    (graphs not named, or named ``"default"``'s value, run fp32); a graph without that
+    variant falls back to fp32 with a line in ``Bundle.notes``. Sessions are not created here.
     """
+    if isinstance(precision, dict):
+        per_graph = {str(k): str(v) for k, v in precision.items()}
+    else:
+        per_graph = {"default": str(precision)}
+    for p in per_graph.values():
+        if p not in PRECISIONS:
+            raise BundleError(f"unknown precision '{p}'; choose one of {', '.join(PRECISIONS)}")
     default = path is None
     path = Path(path) if path is not None else DEFAULT_BUNDLE
     mpath = path / MANIFEST
@@ -324,4 +365,29 @@ def load_bundle(path: str | os.PathLike | None = None, threads: int | None = Non
         if digest != str(g["sha256"]).lower():
             raise BundleError(f"{gpath}: sha256 {digest[:12]}… does not match the manifest's "
                               f"{str(g['sha256'])[:12]}… (file changed or corrupt)")
-    return Bundle(path, manifest, threads=threads, cache_dir=Path(cache_dir) if cache_dir else None)
+    entries, notes = {}, []
+    for name, g in graphs.items():
+        if name not in contract.GRAPH_NAMES and name not in OPTIONAL_GRAPHS:
+            continue
+        want = per_graph.get(name, per_graph.get("default", "fp32"))
+        entries[name] = g
+        if want == "fp32":
+            continue
+        variants = g.get("variants") or {}
+        v = variants.get(want) if isinstance(variants, dict) else None
+        if v is None:
+            notes.append(f"graph '{name}' has no {want} variant in {mpath}; running it in fp32")
+            continue
+        if not isinstance(v, dict) or "file" not in v or "sha256" not in v:
+            raise BundleError(f"{mpath}: graph '{name}' variant '{want}' needs 'file' and 'sha256'")
+        vpath = path / v["file"]
+        if not vpath.is_file():
+            raise BundleError(f"{vpath}: {want} variant of graph '{name}' listed in the manifest is missing")
+        digest = sha256_file(vpath)
+        if digest != str(v["sha256"]).lower():
+            raise BundleError(f"{vpath}: sha256 {digest[:12]}… does not match the manifest's "
+                              f"{str(v['sha256'])[:12]}… ({want} variant of '{name}' changed or corrupt)")
+        entries[name] = {**v, "precision": v.get("precision", want), "inputs": g.get("inputs"),
+                         "outputs": g.get("outputs")}
+    return Bundle(path, manifest, threads=threads, cache_dir=Path(cache_dir) if cache_dir else None,
+                  entries=entries, notes=notes)

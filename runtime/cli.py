@@ -7,6 +7,7 @@
     diffren demo      [--out DIR]
     diffren synth|train|export …      (the training side; needs the [train] extras)
     common: --bundle DIR --steps N --sampler euler|heun --seed S --threads T [--quality Q] [--ort-cache DIR]
+            --precision fp32|fp16w|int8   (graph variants written by `diffren export --precision`)
             --window N --overlap K   (frames per denoiser window / shared between windows;
                                       default: the bundle's train_frames and half of it)
 
@@ -35,7 +36,8 @@ from .errors import ClipError, DiffrenError
 from .formats import GBUFFERS
 
 #: Subcommands served by other packages: name → module whose ``main(argv) -> int`` runs it.
-DELEGATED = {"synth": "synth.cli", "train": "train.cli", "export": "export.cli", "eval": "runtime.eval_cli"}
+DELEGATED = {"synth": "synth.cli", "train": "train.cli", "export": "export.cli", "eval": "runtime.eval_cli",
+             "bench": "export.bench"}
 #: Packages of the ``[train]`` extra (a missing one gets a hint to install the extras).
 _TRAIN_EXTRAS = {"torch", "mitsuba", "drjit", "onnx", "onnxscript", "safetensors", "skimage"}
 ASSETS = Path(__file__).resolve().parent / "assets"
@@ -135,6 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--sampler", choices=sorted(SAMPLERS), default=None, help="ODE sampler (overrides --quality)")
     g.add_argument("--seed", type=_seed, default=0, help="noise seed; the same seed gives the same bytes")
     g.add_argument("--threads", type=_positive_int, default=None, help="onnxruntime intra-op threads (default: all cores)")
+    g.add_argument("--precision", choices=["fp32", "fp16w", "int8"], default="fp32",
+                   help="graph precision: fp32, fp16w (fp16-stored weights, fp32 compute) or int8 (static QDQ); "
+                        "graphs without the variant run fp32 (default fp32)")
     g.add_argument("--ort-cache", type=Path, default=os.environ.get("DIFFREN_ORT_CACHE") or None, metavar="DIR",
                    help="cache onnxruntime-optimised graphs here (per machine type; never inside the bundle; "
                         "default: $DIFFREN_ORT_CACHE, else no cache)")
@@ -234,7 +239,10 @@ def _load(args):
     from .bundle import load_bundle
     from .pipeline import Renderer
 
-    bundle = load_bundle(args.bundle, threads=args.threads, cache_dir=args.ort_cache)
+    bundle = load_bundle(args.bundle, threads=args.threads, cache_dir=args.ort_cache,
+                         precision=getattr(args, "precision", "fp32"))
+    for note in bundle.notes:
+        print(f"diffren: note: {note}", file=sys.stderr)
     return Renderer(bundle, window=args.window, overlap=args.overlap)
 
 
@@ -321,7 +329,8 @@ def _known(args) -> dict:
 def _provenance(args, sampler: str, steps: int, renderer, **extra) -> dict:
     return {"diffren": {"command": args.command, "version": __version__, "bundle": str(renderer.bundle.path),
                         "sampler": sampler, "steps": steps, "seed": args.seed, "window": renderer.window,
-                        "overlap": renderer.overlap, **extra}}
+                        "overlap": renderer.overlap,
+                        "precision": renderer.bundle.precisions, **extra}}
 
 
 def _write_outputs(out: Path, clip, sheet_rows) -> None:

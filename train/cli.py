@@ -7,6 +7,10 @@
     diffren train forward     --data DIR --out CKPT_DIR --steps N [...]
     diffren train inverse-det --data DIR --out CKPT_DIR --steps N [--init CKPT_DIR] [...]
     diffren train eval-vae    --data EVAL_DIR --out CKPT_DIR
+    diffren train real-clips   --out DIR [--photos a,b] [--clips-per-photo K]     (train/real.py)
+    diffren train pseudo-label --clips DIR --bundle BUNDLE --out DIR [--steps N]  (train/real.py)
+    diffren train forward-lora --data SYNTH_DIR --real REAL_DIR --out CKPT_DIR --steps N [--init DIR]
+                                                                       (train/train_lora.py)
 
 ``--data`` is a clip directory (its image cache ``DIR.cache`` is built or updated first),
 an image cache, or (denoisers) a latent cache. Model sizes are the model classes' default
@@ -92,6 +96,9 @@ def _parser() -> argparse.ArgumentParser:
             p.add_argument("--init", default=None, help="dir with the inverse checkpoint (default: --out)")
             p.add_argument("--det-input", choices=("zeros", "noise"), default="zeros",
                            help="x_σ at σ_det: zeros (as the runtime runs it) or σ_det·ε")
+    from .real_cli import add_parsers  # real domain: real-clips, pseudo-label, forward-lora
+
+    add_parsers(sub, _common)
     return ap
 
 
@@ -114,6 +121,13 @@ def _run(args, command) -> int:
         rate = D.cache_read_rate(store)
         D.log(f"cache read: {rate:.0f} images/s (random single-image reads)")
         return 0
+
+    from .real_cli import REAL_COMMANDS
+
+    if args.cmd in REAL_COMMANDS:
+        from .real_cli import run as run_real
+
+        return run_real(args, command)
 
     from . import train_vae as TV
 

@@ -1,0 +1,990 @@
+"""``diffren bench SPLIT --out DIR``: the speed/accuracy ladder, measured (DESIGN §1, §5).
+
+Lives in export/ (not runtime/) because it also runs the graphs under torch eager for the
+comparison the issue asks for; the runtime itself never imports torch.
+
+On a bundle and an eval split (clip directories with path-traced ground truth, e.g. what
+``diffren synth`` writes for eval), for every combination of precision × resolution ×
+sampler × steps (plus the one-step det. model and the zero-step classic renderers):
+
+* **decompose** — latency of estimating all five G-buffers; albedo PSNR / si-PSNR, normal
+  angular error, roughness / metallic RMSE against the ground truth;
+* **render** — latency of forward rendering the ground-truth G-buffers under the clip's
+  env map; PSNR / SSIM against the path-traced frames;
+* **relight** — decompose + render under the env map of the clip's ``.relit`` twin (the
+  same scene path-traced under another light), PSNR against it; a clip without a twin is
+  relit under its own env map (target = its own frames; the table says which). Its latency
+  is the decompose latency plus the render latency under the new light (what
+  :meth:`Renderer.relight` runs).
+
+Protocol as ``diffren eval`` (runtime/evaluate.py): frames compared after
+:func:`runtime.encodings.tonemap`, PSNR over surface pixels (GT A > 0.5). Resolution R
+means every buffer of the clip area-resampled to height R (width in proportion).
+
+Then, on one denoiser step (forward_unet, B = 1, F = the clip's frames, at the first
+resolution), with the inputs the pipeline really feeds it:
+
+* achieved GFLOP/s per precision: 2 × the graph's Conv/MatMul/Gemm MACs (counted from
+  tensor shapes given by ONNX shape inference; needs the ``onnx`` package) ÷ the step's
+  median time, against this machine's measured fp32 GEMM peak (numpy and onnxruntime on a
+  large square matmul);
+* onnxruntime vs torch eager on the *same graph* (the ONNX graph executed op by op with
+  torch functions, same weights; torch is optional, skipped with a note; imported only
+  here, never by the runtime proper) and vs OpenVINO on the same ONNX files (optional);
+* true fp16 compute (the graph converted to fp16 ops) vs fp32 and fp16w: the DESIGN's
+  claim that fp16 is a storage format on this provider, measured;
+* session tuning: free-dimension overrides, IO binding, spinning on/off;
+* peak RSS of the process after each section.
+
+Writes BENCH.md, bench.json and bench.png (latency vs quality per task; matplotlib when
+installed, else drawn with OpenCV) into --out. ``--quick``: one clip, its first 2 frames,
+resolution 64, Euler 1 and 2 steps, every available precision (seconds on the tiny test
+bundle).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from runtime.errors import DiffrenError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise DiffrenError(f"diffren bench: {message}")
+
+
+def _csv(cast):
+    def parse(s):
+        try:
+            return [cast(v.strip()) for v in s.split(",") if v.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"bad list '{s}'") from None
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="diffren bench", description="Latency vs quality over sampler × steps × precision × "
+                                                  "resolution, denoiser GFLOP/s, torch / OpenVINO comparison.")
+    p.add_argument("split", help="directory of eval clips with ground truth (or one clip directory)")
+    p.add_argument("--out", required=True, help="directory for BENCH.md, bench.json, bench.png")
+    p.add_argument("--bundle", default=None, help="model bundle (default: the shipped one)")
+    p.add_argument("--quick", action="store_true", help="1 clip, 2 frames, 64 px, euler 1,2 steps")
+    p.add_argument("--tasks", type=_csv(str), default=None, help="decompose,render,relight (default all)")
+    p.add_argument("--samplers", type=_csv(str), default=None, help="default euler,heun,dpmpp_2m")
+    p.add_argument("--steps", type=_csv(int), default=None, help="default 1,4,15")
+    p.add_argument("--precisions", type=_csv(str), default=None,
+                   help="default: fp32 and every variant the bundle has")
+    p.add_argument("--resolutions", type=_csv(int), default=None, help="frame heights, default: the clips' own")
+    p.add_argument("--max-clips", type=int, default=None)
+    p.add_argument("--frames", type=int, default=None, help="first N frames of each clip (default all)")
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default all cores)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--repeats", type=int, default=None, help="timed runs of one denoiser step (default 10, quick 3)")
+    p.add_argument("--no-torch", action="store_true", help="skip the torch eager comparison")
+    p.add_argument("--no-openvino", action="store_true", help="skip the OpenVINO comparison")
+    p.add_argument("--no-classic", action="store_true", help="skip the split-sum / SSRT rows")
+    p.add_argument("--plot", choices=["auto", "matplotlib", "cv2"], default="auto", help="plot backend")
+    p.add_argument("--label", default="", help="a note written into BENCH.md (e.g. 'machine under load')")
+    return p
+
+
+# --------------------------------------------------------------------------- data
+
+
+def _clips(split: Path, max_clips: int | None) -> list[Path]:
+    if (split / "clip.json").is_file():
+        return [split]
+    from runtime.evaluate import list_clips
+
+    return list_clips(split)[: max_clips or None]
+
+
+def _resize_clip(clip, frames: int | None, height: int | None):
+    """(buffers, cameras, env_to_world) of the first ``frames`` frames, area-resampled to ``height``.
+
+    Premultiplied buffers stay premultiplied (a box filter averages A·x); normals are
+    renormalised to A × unit mean normal (DESIGN §3.2)."""
+    import cv2
+
+    F = clip.frames if not frames else min(frames, clip.frames)
+    bufs = {k: v[:F] for k, v in clip.buffers.items()}
+    cams = clip.cameras[:F] if clip.cameras is not None else None
+    e2w = clip.env_to_world[:F] if clip.env_to_world is not None else None
+    if height and height != clip.height:
+        W = max(8, int(round(clip.width * height / clip.height)))
+        interp = cv2.INTER_AREA if height < clip.height else cv2.INTER_LINEAR
+
+        def rs(a):
+            out = np.stack([cv2.resize(f, (W, height), interpolation=interp) for f in a])
+            return out.reshape(out.shape[:3] + (a.shape[-1],)).astype(np.float32)
+
+        bufs = {k: rs(v) for k, v in bufs.items()}
+        if "normal" in bufs and "alpha" in bufs:
+            n = bufs["normal"]
+            n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-6)
+            bufs["normal"] = (n * bufs["alpha"]).astype(np.float32)
+    return bufs, cams, e2w
+
+
+def _load_cases(paths, frames, height):
+    from runtime.formats import read_clip
+
+    out = []
+    for p in paths:
+        clip = read_clip(p)
+        clip.require("rgb", "alpha", "albedo", "normal")
+        if clip.env is None:
+            raise DiffrenError(f"{p}: bench clips need an env map")
+        bufs, cams, e2w = _resize_clip(clip, frames, height)
+        relit = Path(str(p) + ".relit")
+        target = None
+        if relit.is_dir():
+            t = read_clip(relit)
+            tb, tc, te = _resize_clip(t, frames, height)
+            target = {"rgb": tb["rgb"], "alpha": tb.get("alpha", bufs["alpha"]), "env": t.env, "cameras": tc,
+                      "env_to_world": te, "kind": "relit twin"}
+        if target is None:
+            target = {"rgb": bufs["rgb"], "alpha": bufs["alpha"], "env": clip.env, "cameras": cams,
+                      "env_to_world": e2w, "kind": "own env (no .relit twin)"}
+        out.append({"name": p.name, "bufs": bufs, "cams": cams, "e2w": e2w, "env": clip.env, "target": target})
+    return out
+
+
+# --------------------------------------------------------------------------- the ladder
+
+
+def _timed(fn, *a, **k):
+    t = time.perf_counter()
+    r = fn(*a, **k)
+    return r, time.perf_counter() - t
+
+
+def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threads, seed, classic=True, log=print):
+    from runtime.bundle import load_bundle
+    from runtime.classic import render_splitsum, render_ssrt
+    from runtime.edm import NFE_PER_STEP
+    from runtime.evaluate import gbuffer_scores, image_scores
+    from runtime.formats import GBUFFERS
+    from runtime.pipeline import Renderer
+
+    rows, notes = [], []
+
+    def add(task, precision, sampler, steps, nfe, res, secs, scores, clip):
+        rows.append({"task": task, "precision": precision, "sampler": sampler, "steps": steps, "nfe": nfe,
+                     "resolution": res, "seconds": secs, "clip": clip, **scores})
+
+    for prec in precisions:
+        bundle = load_bundle(bundle_dir, threads=threads, precision=prec)
+        notes += [f"{prec}: {n}" for n in bundle.notes]
+        r = Renderer(bundle)
+        configs = [(s, n) for s in samplers for n in steps_list]
+        if bundle.has_graph("inverse_unet_det"):
+            configs.append(("det", 1))
+        for res, cs in cases.items():
+            for c in cs:
+                b = c["bufs"]
+                gb = {k: b[k] for k in GBUFFERS if k in b}
+                gba = dict(gb, alpha=b["alpha"])
+                r.decompose(b["rgb"][:1], ["albedo"], 1, "euler", seed)  # sessions created outside the timings
+                r.render({"albedo": gb["albedo"][:1]}, c["env"], c["cams"][:1] if c["cams"] else None, steps=1)
+                for sampler, steps in configs:
+                    det = sampler == "det"
+                    nfe = 1 if det else (2 * steps - 1 if sampler == "heun" else steps * NFE_PER_STEP[sampler])
+                    est = None
+                    if "decompose" in tasks or "relight" in tasks:
+                        est, t_dec = _timed(r.decompose, b["rgb"], GBUFFERS, steps, "euler" if det else sampler,
+                                            seed, det=det, alpha=b["alpha"])
+                        if "decompose" in tasks:
+                            add("decompose", prec, sampler, steps, nfe, res, t_dec, gbuffer_scores(est, gb, b["alpha"]),
+                                c["name"])
+                    if det:
+                        sampler_r, steps_r = "euler", 1  # the forward model has no one-step variant
+                    else:
+                        sampler_r, steps_r = sampler, steps
+                    if "render" in tasks and not det:
+                        img, t = _timed(r.render, gba, c["env"], c["cams"], c["e2w"], steps=steps_r,
+                                        sampler=sampler_r, seed=seed)
+                        add("render", prec, sampler, steps, nfe, res, t, image_scores(img, b["rgb"], b["alpha"]),
+                            c["name"])
+                    if "relight" in tasks:
+                        tg = c["target"]
+                        img, t = _timed(r.render, dict(est), tg["env"], tg["cameras"], tg["env_to_world"],
+                                        steps=steps_r, sampler=sampler_r, seed=seed)
+                        sc = image_scores(img, tg["rgb"], tg["alpha"])
+                        sc["target"] = tg["kind"]
+                        add("relight", prec, f"{sampler}+euler1" if det else sampler, steps, nfe, res, t_dec + t, sc,
+                            c["name"])
+                    log(f"bench: {prec} {res}px {sampler} {steps}: done")
+    if classic and "render" in tasks:
+        for res, cs in cases.items():
+            for c in cs:
+                b = c["bufs"]
+                gb = {k: b[k] for k in GBUFFERS if k in b}
+                for name, fn in (("splitsum", render_splitsum), ("ssrt", render_ssrt)):
+                    try:
+                        img, t = _timed(fn, gb, c["env"], c["cams"], c["e2w"], b["alpha"])
+                    except DiffrenError as e:
+                        notes.append(f"classic {name}: skipped ({e})")
+                        continue
+                    add("render", "classic", name, 0, 0, res, t, image_scores(img, b["rgb"], b["alpha"]), c["name"])
+    return _aggregate(rows), rows, notes
+
+
+def _aggregate(rows):
+    """Mean over clips per (task, precision, sampler, steps, resolution)."""
+    groups: dict[tuple, list] = {}
+    for r in rows:
+        groups.setdefault((r["task"], r["precision"], r["sampler"], r["steps"], r["resolution"]), []).append(r)
+    out = []
+    for (task, prec, sampler, steps, res), rs in groups.items():
+        agg = {"task": task, "precision": prec, "sampler": sampler, "steps": steps, "resolution": res,
+               "nfe": rs[0]["nfe"], "clips": len(rs)}
+        for k in rs[0]:
+            if k in agg or k == "clip":
+                continue
+            vals = [x[k] for x in rs if isinstance(x.get(k), (int, float))]
+            if vals:
+                agg[k] = float(np.nanmean(vals)) if not all(np.isnan(vals)) else float("nan")
+            elif isinstance(rs[0].get(k), str):
+                agg[k] = rs[0][k]
+        out.append(agg)
+    return out
+
+
+# --------------------------------------------------------------------------- one denoiser step
+
+
+def record_step_feeds(bundle_dir, case, threads, seed) -> dict:
+    """The forward_unet inputs the pipeline feeds at one step (recorded from a 1-step render)."""
+    from runtime.bundle import load_bundle
+    from runtime.formats import GBUFFERS
+    from runtime.pipeline import Renderer
+
+    bundle = load_bundle(bundle_dir, threads=threads)
+    rec = {}
+    orig = bundle.run
+
+    def run(name, feeds):
+        if name == "forward_unet" and not rec:
+            rec.update({k: np.array(v, copy=True) for k, v in feeds.items()})
+        return orig(name, feeds)
+
+    bundle.run = run
+    b = case["bufs"]
+    Renderer(bundle).render(dict({k: b[k] for k in GBUFFERS if k in b}, alpha=b["alpha"]), case["env"], case["cams"],
+                            case["e2w"], steps=1, seed=seed)
+    return rec
+
+
+def _ort_session(path, threads, overrides=None, spinning=False):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+    so.log_severity_level = 3
+    for k, v in (overrides or {}).items():
+        so.add_free_dimension_override_by_name(k, int(v))
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
+def _time_calls(fn, repeats: int) -> dict:
+    fn()  # warm-up
+    ts = []
+    for _ in range(max(1, repeats)):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return {"median_s": float(np.median(ts)), "min_s": float(np.min(ts)), "runs": len(ts)}
+
+
+def count_macs(path, feeds: dict) -> dict:
+    """Conv / MatMul / Gemm multiply-accumulates of the graph at the shapes of ``feeds``.
+
+    Shapes come from ONNX shape inference (with data propagation, on the graph with its
+    inputs fixed to these shapes); any Conv/MatMul/Gemm whose shapes inference leaves
+    unknown is reported in ``unresolved``."""
+    import onnx
+    from onnx import numpy_helper, shape_inference
+
+    m = onnx.load(str(path))
+    for i in m.graph.input:
+        if i.name in feeds:
+            dims = i.type.tensor_type.shape.dim
+            for d, n in zip(dims, np.shape(feeds[i.name])):
+                d.ClearField("dim_param")
+                d.dim_value = int(n)
+    m = shape_inference.infer_shapes(m, data_prop=True)
+    shapes = {}
+    for v in list(m.graph.value_info) + list(m.graph.input) + list(m.graph.output):
+        dims = v.type.tensor_type.shape.dim
+        if all(d.HasField("dim_value") for d in dims):
+            shapes[v.name] = [int(d.dim_value) for d in dims]
+    for init in m.graph.initializer:
+        shapes[init.name] = list(init.dims)
+    for n in m.graph.node:
+        if n.op_type == "Constant" and n.attribute and n.attribute[0].name == "value":
+            shapes[n.output[0]] = list(numpy_helper.to_array(n.attribute[0].t).shape)
+    macs = {"Conv": 0, "MatMul": 0, "Gemm": 0}
+    wanted = [t for n in m.graph.node if n.op_type in macs for t in (n.input[0], n.input[1], n.output[0])]
+    missing = sorted({t for t in wanted if t not in shapes})
+    method = "onnx shape inference (data_prop)"
+    if missing:  # Reshapes fed by Shape arithmetic defeat onnx's inference: read those shapes off one run
+        shapes.update(_shapes_from_run(path, feeds, missing))
+        method += f" + one onnxruntime run for {len(missing)} tensors it left unknown"
+    unresolved = []
+    for n in m.graph.node:
+        if n.op_type not in macs:
+            continue
+        a, b, y = shapes.get(n.input[0]), shapes.get(n.input[1]), shapes.get(n.output[0])
+        if a is None or b is None or y is None:
+            unresolved.append(n.name or n.op_type)
+            continue
+        if n.op_type == "Conv":  # W [Cout, Cin/g, k...]: each output value takes Cin/g·Πk MACs
+            macs["Conv"] += int(np.prod(y)) * int(np.prod(b[1:]))
+        elif n.op_type == "MatMul":
+            macs["MatMul"] += int(np.prod(y)) * int(a[-1])
+        else:
+            trans_a = next((at.i for at in n.attribute if at.name == "transA"), 0)
+            macs["Gemm"] += int(np.prod(y)) * int(a[0] if trans_a else a[-1])
+    return {"macs": macs, "total_macs": int(sum(macs.values())), "gflop": 2 * sum(macs.values()) / 1e9,
+            "unresolved": unresolved, "shape_method": method}
+
+
+def _shapes_from_run(path, feeds: dict, names: list[str]) -> dict:
+    """Shapes of the tensors ``names`` from one onnxruntime run with them added as graph outputs
+    (graph optimisation off, so every named tensor still exists)."""
+    import onnx
+    import onnxruntime as ort
+
+    m = onnx.load(str(path))
+    known = {o.name for o in m.graph.output}
+    for t in names:
+        if t not in known:
+            m.graph.output.append(onnx.ValueInfoProto(name=t))
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    so.log_severity_level = 3
+    s = ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    types = {i.name: (np.int64 if "int64" in i.type else np.float32) for i in s.get_inputs()}
+    outs = s.run(names, {k: np.asarray(feeds[k], types[k]) for k in types})
+    return {k: list(np.shape(v)) for k, v in zip(names, outs)}
+
+
+def gemm_peak(n: int, threads: int, repeats: int = 5) -> dict:
+    """Measured fp32 GEMM throughput of an n×n×n matmul: numpy (its BLAS) and onnxruntime."""
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((n, n)).astype(np.float32)
+    b = rng.standard_normal((n, n)).astype(np.float32)
+    flop = 2.0 * n ** 3
+    t_np = _time_calls(lambda: a @ b, repeats)
+    out = {"n": n, "numpy_gflops": flop / t_np["min_s"] / 1e9}
+    try:
+        import onnx
+        from onnx import TensorProto, helper
+
+        g = helper.make_graph([helper.make_node("MatMul", ["A", "B"], ["C"])], "gemm",
+                              [helper.make_tensor_value_info("A", TensorProto.FLOAT, [n, n]),
+                               helper.make_tensor_value_info("B", TensorProto.FLOAT, [n, n])],
+                              [helper.make_tensor_value_info("C", TensorProto.FLOAT, [n, n])])
+        model = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+        model.ir_version = 8
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        s = ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
+        t = _time_calls(lambda: s.run(None, {"A": a, "B": b}), repeats)
+        out["ort_gflops"] = flop / t["min_s"] / 1e9
+        del onnx
+    except ImportError:
+        out["ort_gflops"] = None
+    out["peak_gflops"] = max(v for v in (out["numpy_gflops"], out["ort_gflops"]) if v)
+    return out
+
+
+def bench_step(bundle_dir, feeds, precisions, threads, repeats, want_torch, want_ov, log=print) -> dict:
+    """One forward_unet evaluation: ORT per precision, true fp16, session tuning, torch, OpenVINO."""
+    from runtime.bundle import load_bundle
+
+    res: dict = {"graph": "forward_unet", "shapes": {k: list(np.shape(v)) for k, v in feeds.items()},
+                 "threads": threads, "ort": {}, "notes": []}
+    fp32 = load_bundle(bundle_dir, threads=threads)
+    path32 = fp32.graph_file("forward_unet")
+    try:
+        res["flops"] = count_macs(path32, feeds)
+    except ImportError:
+        res["flops"] = None
+        res["notes"].append("FLOP count skipped: the onnx package is not installed")
+    ref = None
+    for prec in precisions:
+        b = load_bundle(bundle_dir, threads=threads, precision=prec)
+        if b.graph_precision("forward_unet") != prec:
+            continue
+        out = b.run("forward_unet", feeds)["F_x"]
+        ref = out if prec == "fp32" else ref
+        t = _time_calls(lambda: b.run("forward_unet", feeds), repeats)
+        t["file_bytes"] = b.graph_file("forward_unet").stat().st_size
+        if ref is not None:
+            t["max_abs_diff_vs_fp32"] = float(np.max(np.abs(out - ref)))
+        res["ort"][prec] = t
+    if res["flops"]:
+        for prec, t in res["ort"].items():
+            t["gflops"] = res["flops"]["gflop"] / t["median_s"]
+
+    sess32 = _ort_session(path32, threads)
+    cast = {i.name: np.ascontiguousarray(feeds[i.name], np.float32 if i.type == "tensor(float)" else np.int64)
+            for i in sess32.get_inputs()}
+    # true fp16 compute: the DESIGN's "fp16 is a storage format on the CPU provider", measured
+    try:
+        import onnx
+        from onnxruntime.transformers.float16 import DEFAULT_OP_BLOCK_LIST, convert_float_to_float16
+        from onnx import TensorProto, numpy_helper
+
+        m16 = convert_float_to_float16(onnx.load(str(path32)), keep_io_types=True, disable_shape_infer=True,
+                                       op_block_list=list(DEFAULT_OP_BLOCK_LIST) + ["Resize"])
+        consts = {n.output[0]: n for n in m16.graph.node if n.op_type == "Constant"}
+        for node in m16.graph.node:
+            if node.op_type == "Resize":
+                for k in (1, 2):
+                    c = consts.get(node.input[k]) if len(node.input) > k else None
+                    if c is not None and c.attribute[0].t.data_type == TensorProto.FLOAT16:
+                        a = numpy_helper.to_array(c.attribute[0].t).astype(np.float32)
+                        c.attribute[0].t.CopyFrom(numpy_helper.from_array(a, c.attribute[0].t.name))
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        so.log_severity_level = 3
+        s16 = ort.InferenceSession(m16.SerializeToString(), so, providers=["CPUExecutionProvider"])
+        o16 = s16.run(None, cast)[0]
+        t = _time_calls(lambda: s16.run(None, cast), repeats)
+        t["max_abs_diff_vs_fp32"] = float(np.max(np.abs(o16 - ref))) if ref is not None else None
+        t["casts_in_graph"] = sum(1 for n in m16.graph.node if n.op_type == "Cast")
+        res["true_fp16"] = t
+    except Exception as e:  # onnx missing, or a converter that cannot handle the graph
+        res["true_fp16"] = None
+        res["notes"].append(f"true fp16 compute not measured ({type(e).__name__}: {str(e)[:120]})")
+
+    # session tuning (measured, not assumed)
+    tuning = {}
+    dims = {"B": cast["x"].shape[0], "F": cast["x"].shape[1], "h": cast["x"].shape[3], "w": cast["x"].shape[4]}
+    for name, kw in (("dynamic (shipped)", {}), ("override B=1", {"overrides": {"B": dims["B"]}}),
+                     ("override B,F,h,w", {"overrides": dims}), ("allow_spinning=1", {"spinning": True})):
+        try:
+            s = _ort_session(path32, threads, **kw)
+            tuning[name] = _time_calls(lambda s=s: s.run(None, cast), repeats)
+        except Exception as e:
+            tuning[name] = {"error": str(e)[:200]}
+    io = sess32.io_binding()
+    for k, v in cast.items():
+        io.bind_cpu_input(k, v)
+    out_buf = np.empty(cast["x"].shape, np.float32)
+    io.bind_output("F_x", "cpu", 0, np.float32, list(out_buf.shape), out_buf.ctypes.data)
+    tuning["io binding (preallocated output)"] = _time_calls(lambda: sess32.run_with_iobinding(io), repeats)
+    res["session_tuning"] = tuning
+
+    if want_torch:
+        try:
+            import torch  # noqa: F401  (optional: only this comparison uses it)
+        except ImportError:
+            res["torch"] = None
+            res["notes"].append("torch eager skipped: torch is not installed")
+        else:
+            try:
+                res["torch"] = _torch_eager(path32, cast, threads, repeats, ref)
+            except Exception as e:
+                res["torch"] = None
+                res["notes"].append(f"torch eager failed ({type(e).__name__}: {str(e)[:160]})")
+    else:
+        res["notes"].append("torch eager skipped (--no-torch)")
+    if want_ov:
+        res["openvino"] = _openvino(bundle_dir, res, cast, threads, repeats, ref, precisions)
+    else:
+        res["notes"].append("OpenVINO skipped (--no-openvino)")
+    log("bench: denoiser step measured")
+    return res
+
+
+def _openvino(bundle_dir, res, cast, threads, repeats, ref, precisions):
+    try:
+        import openvino as ov
+    except ImportError:
+        res["notes"].append("OpenVINO skipped: not installed (pip install openvino)")
+        return None
+    from runtime.bundle import load_bundle
+
+    out = {"version": ov.__version__}
+    core = ov.Core()
+    for prec in precisions:
+        b = load_bundle(bundle_dir, precision=prec)
+        if b.graph_precision("forward_unet") != prec:
+            continue
+        try:
+            model = core.read_model(str(b.graph_file("forward_unet")))
+            model.reshape({k: list(v.shape) for k, v in cast.items()})
+            cfg = {"INFERENCE_NUM_THREADS": int(threads), "INFERENCE_PRECISION_HINT": "f32",
+                   "PERFORMANCE_HINT": "LATENCY"}
+            compiled = core.compile_model(model, "CPU", cfg)
+            req = compiled.create_infer_request()
+            feeds = {k: v for k, v in cast.items()}
+            r = req.infer(feeds)
+            o = np.asarray(r[compiled.output("F_x")])
+            t = _time_calls(lambda: req.infer(feeds), repeats)
+            t["max_abs_diff_vs_ort_fp32"] = float(np.max(np.abs(o - ref))) if ref is not None else None
+            out[prec] = t
+        except Exception as e:
+            out[prec] = {"error": f"{type(e).__name__}: {str(e)[:200]}"}
+    res["notes"].append("OpenVINO: CPU plugin, INFERENCE_PRECISION_HINT=f32 (no silent bf16), static shapes, "
+                        "LATENCY hint, same thread count")
+    return out
+
+
+# --------------------------------------------------------------------------- torch eager on the ONNX graph
+
+
+def _torch_eager(path, feeds, threads, repeats, ref) -> dict:
+    """Execute the ONNX graph op by op with torch functions (eager), same weights and inputs."""
+    import onnx
+    import torch
+
+    torch.set_num_threads(int(threads))
+    run = _torch_program(onnx.load(str(path)))
+    tfeeds = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in feeds.items()}
+    with torch.inference_mode():
+        out = run(tfeeds)[0].numpy()
+        t = _time_calls(lambda: run(tfeeds), repeats)
+    # the graph's shape arithmetic (Shape/Gather/Concat…) runs as torch ops too, one Python call each:
+    # a fair account of eager execution of *this* graph, an upper bound on a hand-written module's
+    t["max_abs_diff_vs_ort"] = float(np.max(np.abs(out - ref))) if ref is not None else None
+    t["torch"] = torch.__version__
+    t["ops"] = run.n_ops
+    return t
+
+
+def _torch_program(model):
+    import torch
+    import torch.nn.functional as F
+    from onnx import numpy_helper
+
+    g = model.graph
+    consts = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in g.initializer}
+    dt = {1: torch.float32, 10: torch.float16, 11: torch.float64, 7: torch.int64, 6: torch.int32, 9: torch.bool}
+
+    def attrs(n):
+        from onnx import helper
+
+        return {a.name: helper.get_attribute_value(a) for a in n.attribute}
+
+    def ints(t):
+        return [int(v) for v in t.tolist()]
+
+    def div(a, b):
+        return torch.div(a, b, rounding_mode="trunc") if not a.is_floating_point() else a / b
+
+    def slice_(x, starts, ends, axes=None, steps=None):
+        starts, ends = ints(starts), ints(ends)
+        axes = ints(axes) if axes is not None else list(range(len(starts)))
+        steps = ints(steps) if steps is not None else [1] * len(starts)
+        idx = [slice(None)] * x.dim()
+        for s, e, a, st in zip(starts, ends, axes, steps):
+            if st != 1:
+                raise NotImplementedError("Slice with step ≠ 1")
+            n = x.shape[a]
+            s = max(0, min(n, s + n if s < 0 else s))
+            e = max(0, min(n, e + n if e < 0 else e))
+            idx[a] = slice(s, e)
+        return x[tuple(idx)]
+
+    def gather(x, i, axis=0):
+        axis = axis % x.dim()
+        i = torch.where(i < 0, i + x.shape[axis], i)
+        out = torch.index_select(x, axis, i.reshape(-1))
+        return out.reshape(tuple(x.shape[:axis]) + tuple(i.shape) + tuple(x.shape[axis + 1:]))
+
+    def reshape(x, shape, allowzero=0):
+        s = ints(shape)
+        if not allowzero:
+            s = [x.shape[k] if v == 0 else v for k, v in enumerate(s)]
+        return x.reshape(s)
+
+    def unsqueeze(x, axes):
+        r = x.dim() + len(axes)
+        for a in sorted(v % r for v in ints(axes)):
+            x = x.unsqueeze(a)
+        return x
+
+    def conv(x, w, b=None, pads=None, strides=None, dilations=None, group=1, **_):
+        nd = w.dim() - 2
+        pads = list(pads or [0] * (2 * nd))
+        fn = {1: F.conv1d, 2: F.conv2d, 3: F.conv3d}[nd]
+        if pads[:nd] != pads[nd:]:
+            x = F.pad(x, [p for k in reversed(range(nd)) for p in (pads[k], pads[k + nd])])
+            pads = [0] * (2 * nd)
+        return fn(x, w, b, stride=strides or 1, padding=pads[:nd], dilation=dilations or 1, groups=group)
+
+    def gemm(a, b, c=None, alpha=1.0, beta=1.0, transA=0, transB=0):
+        y = alpha * ((a.t() if transA else a) @ (b.t() if transB else b))
+        return y + beta * c if c is not None else y
+
+    def resize(x, roi=None, scales=None, sizes=None, mode="nearest", coordinate_transformation_mode="half_pixel",
+               nearest_mode="round_prefer_floor", **_):
+        mode = mode.decode() if isinstance(mode, bytes) else mode
+        ctm = coordinate_transformation_mode
+        ctm = ctm.decode() if isinstance(ctm, bytes) else ctm
+        if mode != "nearest" or ctm != "asymmetric":
+            raise NotImplementedError(f"Resize mode={mode} ctm={ctm}")
+        if sizes is not None and sizes.numel():
+            return F.interpolate(x, size=ints(sizes)[2:], mode="nearest")
+        return F.interpolate(x, scale_factor=[float(v) for v in scales.tolist()[2:]], mode="nearest")
+
+    ops = {
+        "Add": lambda a, b: a + b, "Sub": lambda a, b: a - b, "Mul": lambda a, b: a * b, "Div": div,
+        "Sqrt": torch.sqrt, "Sigmoid": torch.sigmoid, "Sin": torch.sin, "Cos": torch.cos, "Exp": torch.exp,
+        "Tanh": torch.tanh, "Neg": torch.neg, "Erf": torch.erf, "Pow": torch.pow, "Equal": torch.eq,
+        "Where": torch.where, "MatMul": torch.matmul, "Identity": lambda x: x,
+        "Shape": lambda x: torch.tensor(list(x.shape), dtype=torch.int64),
+        "Concat": lambda *xs, axis: torch.cat(xs, axis),
+        "Gather": gather, "Reshape": reshape, "Unsqueeze": unsqueeze, "Slice": slice_,
+        "Transpose": lambda x, perm: x.permute(*perm),
+        "Cast": lambda x, to: x.to(dt[to]),
+        "Softmax": lambda x, axis=-1: torch.softmax(x, axis),
+        "Expand": lambda x, s: torch.broadcast_to(x, torch.broadcast_shapes(tuple(x.shape), tuple(ints(s)))),
+        "ConstantOfShape": lambda s, value=None: torch.full(
+            ints(s), float(numpy_helper.to_array(value).reshape(-1)[0]) if value is not None else 0.0,
+            dtype=dt[value.data_type] if value is not None else torch.float32),
+        "Conv": conv, "Gemm": gemm, "Resize": resize,
+        "InstanceNormalization": lambda x, s, b, epsilon=1e-5: F.instance_norm(x, weight=s, bias=b, eps=epsilon),
+        "LayerNormalization": lambda x, s, b=None, axis=-1, epsilon=1e-5: F.layer_norm(
+            x, tuple(x.shape[axis % x.dim():]), s, b, epsilon),
+    }
+    program = []
+    for n in g.node:
+        a = attrs(n)
+        if n.op_type == "Constant":
+            consts[n.output[0]] = torch.from_numpy(numpy_helper.to_array(a["value"]).copy())
+            continue
+        if n.op_type not in ops:
+            raise NotImplementedError(f"op {n.op_type}")
+        program.append((ops[n.op_type], list(n.input), list(n.output), a))
+    outputs = [o.name for o in g.output]
+
+    def run(feeds):
+        env = dict(consts)
+        env.update(feeds)
+        for fn, ins, outs, a in program:
+            args = [env[i] if i else None for i in ins]
+            while args and args[-1] is None:
+                args.pop()
+            r = fn(*args, **a)
+            env[outs[0]] = r
+        return [env[o] for o in outputs]
+
+    run.n_ops = len(program)
+    return run
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _rss_mb() -> float:
+    """Peak resident set size of this process so far, MB (getrusage; NaN where unavailable)."""
+    try:
+        import resource
+    except ImportError:  # not POSIX
+        return float("nan")
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return r / 1024.0 if sys.platform != "darwin" else r / 2**20
+
+
+def _quality_key(task):
+    return {"decompose": ("albedo_si_psnr", "albedo si-PSNR (dB)"), "render": ("psnr", "PSNR (dB)"),
+            "relight": ("psnr", "PSNR (dB)")}[task]
+
+
+def _fmt(v, nd=2):
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "—"
+    return f"{v:.{nd}f}" if isinstance(v, float) else str(v)
+
+
+def to_markdown(r: dict) -> str:
+    L = ["# diffren bench", "", f"Bundle `{r['bundle']}`, split `{r['split']}` ({r['clips']} clips, "
+         f"{r['frames'] or 'all'} frames), {r['threads']} threads, {r['machine']}.", ""]
+    if r.get("label"):
+        L += [f"**{r['label']}**", ""]
+    L += [f"Protocol: {r['protocol']}", ""]
+    for task in ("decompose", "render", "relight"):
+        rows = [x for x in r["ladder"] if x["task"] == task]
+        if not rows:
+            continue
+        L += [f"## {task}", ""]
+        if task == "decompose":
+            L += ["| precision | res | sampler | steps | NFE | s / clip | albedo PSNR | albedo si-PSNR | normal ° | "
+                  "rough RMSE | metal RMSE |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+            for x in rows:
+                L.append(f"| {x['precision']} | {x['resolution']} | {x['sampler']} | {x['steps']} | {x['nfe']} | "
+                         f"{_fmt(x['seconds'], 3)} | {_fmt(x.get('albedo_psnr'))} | {_fmt(x.get('albedo_si_psnr'))} | "
+                         f"{_fmt(x.get('normal_angular_deg'))} | {_fmt(x.get('roughness_rmse'), 3)} | "
+                         f"{_fmt(x.get('metallic_rmse'), 3)} |")
+        else:
+            L += ["| precision | res | sampler | steps | NFE | s / clip | PSNR | SSIM | flicker |" +
+                  (" target |" if task == "relight" else ""),
+                  "|---|---|---|---|---|---|---|---|---|" + ("---|" if task == "relight" else "")]
+            for x in rows:
+                L.append(f"| {x['precision']} | {x['resolution']} | {x['sampler']} | {x['steps']} | {x['nfe']} | "
+                         f"{_fmt(x['seconds'], 3)} | {_fmt(x.get('psnr'))} | {_fmt(x.get('ssim'), 3)} | "
+                         f"{_fmt(x.get('flicker'), 4)} |" + (f" {x.get('target', '')} |" if task == "relight" else ""))
+        L.append("")
+    s = r.get("step")
+    if s:
+        L += ["## One denoiser step (forward_unet)", "",
+              f"Inputs {', '.join(f'{k} {v}' for k, v in s['shapes'].items())}; {s['threads']} threads.", ""]
+        if s.get("flops"):
+            f = s["flops"]
+            L += [f"Graph FLOPs (2 × MACs of Conv {f['macs']['Conv']:,}, MatMul {f['macs']['MatMul']:,}, Gemm "
+                  f"{f['macs']['Gemm']:,}; shapes from {f['shape_method']}): **{f['gflop']:.4f} GFLOP**"
+                  + (f" ({len(f['unresolved'])} ops with unresolved shapes not counted)" if f["unresolved"] else "")
+                  + ".", ""]
+        pk = r.get("gemm_peak") or {}
+        if pk:
+            L += [f"Measured fp32 GEMM peak ({pk['n']}³): numpy {_fmt(pk['numpy_gflops'], 1)} GFLOP/s, onnxruntime "
+                  f"{_fmt(pk.get('ort_gflops'), 1)} GFLOP/s.", ""]
+        L += ["| engine | precision | median ms | min ms | GFLOP/s | % of GEMM peak | file MB | max abs Δ vs ORT fp32 |",
+              "|---|---|---|---|---|---|---|---|"]
+        peak = pk.get("peak_gflops")
+
+        def row(engine, prec, t, diff_key):
+            gf = s["flops"]["gflop"] / t["median_s"] if s.get("flops") else None
+            pct = 100 * gf / peak if gf and peak else None
+            mb = t.get("file_bytes", 0) / 1e6 if t.get("file_bytes") else None
+            return (f"| {engine} | {prec} | {t['median_s'] * 1e3:.2f} | {t['min_s'] * 1e3:.2f} | {_fmt(gf, 1)} | "
+                    f"{_fmt(pct, 1)} | {_fmt(mb, 2)} | {_fmt(t.get(diff_key), 6) if t.get(diff_key) is not None else '—'} |")
+
+        for prec, t in s["ort"].items():
+            L.append(row("onnxruntime", prec, t, "max_abs_diff_vs_fp32"))
+        if s.get("true_fp16"):
+            L.append(row("onnxruntime", "true fp16 compute (not offered)", s["true_fp16"], "max_abs_diff_vs_fp32"))
+        if s.get("torch"):
+            L.append(row(f"torch {s['torch']['torch']} eager (same graph, {s['torch']['ops']} ops)", "fp32", s["torch"],
+                         "max_abs_diff_vs_ort"))
+        for prec, t in (s.get("openvino") or {}).items():
+            if prec == "version":
+                continue
+            if "error" in t:
+                L.append(f"| OpenVINO {s['openvino']['version']} | {prec} | failed: {t['error'][:80]} | | | | | |")
+            else:
+                L.append(row(f"OpenVINO {s['openvino']['version']}", prec, t, "max_abs_diff_vs_ort_fp32"))
+        L += ["", "Session tuning (fp32, same inputs):", "", "| option | median ms | min ms |", "|---|---|---|"]
+        for k, t in s["session_tuning"].items():
+            L.append(f"| {k} | {t['median_s'] * 1e3:.2f} | {t['min_s'] * 1e3:.2f} |" if "median_s" in t
+                     else f"| {k} | error: {t.get('error', '')[:80]} | |")
+        L.append("")
+        for n in s["notes"]:
+            L.append(f"* {n}")
+        L.append("")
+    L += ["## Memory", "", "| after | peak RSS MB |", "|---|---|"]
+    for k, v in r["peak_rss_mb"].items():
+        L.append(f"| {k} | {v:.0f} |")
+    if r["notes"]:
+        L += ["", "## Notes", ""] + [f"* {n}" for n in r["notes"]]
+    L += ["", f"Total bench time {r['seconds']:.1f} s. Plot: bench.png.", ""]
+    return "\n".join(L)
+
+
+_COLORS = {"fp32": (31, 119, 180), "fp16w": (44, 160, 44), "int8": (214, 39, 40), "classic": (90, 90, 90)}
+_MARKERS = {"euler": "o", "heun": "s", "dpmpp_2m": "^", "det": "D", "det+euler1": "D", "splitsum": "x", "ssrt": "+"}
+
+
+def plot(r: dict, path: Path, backend: str = "auto") -> str:
+    """Latency (log x) vs quality per task → PNG. Returns the backend used."""
+    tasks = [t for t in ("decompose", "render", "relight") if any(x["task"] == t for x in r["ladder"])]
+    if backend in ("auto", "matplotlib"):
+        try:
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+        except ImportError:
+            if backend == "matplotlib":
+                raise DiffrenError("diffren bench: --plot matplotlib: matplotlib is not installed") from None
+        else:
+            fig, axes = plt.subplots(1, max(1, len(tasks)), figsize=(5 * max(1, len(tasks)), 4), squeeze=False)
+            for ax, task in zip(axes[0], tasks):
+                key, label = _quality_key(task)
+                lines: dict = {}  # one line per (precision, sampler, resolution) through its step counts
+                for x in r["ladder"]:
+                    if x["task"] == task and np.isfinite(x.get(key, np.nan)):
+                        lines.setdefault((x["precision"], x["sampler"], x["resolution"]), []).append(x)
+                for (prec, _, _), xs in lines.items():
+                    if len(xs) > 1:
+                        xs = sorted(xs, key=lambda x: x["steps"])
+                        ax.plot([x["seconds"] for x in xs], [x[key] for x in xs], lw=0.6, alpha=0.5,
+                                color=np.array(_COLORS.get(prec, (0, 0, 0))) / 255)
+                for x in r["ladder"]:
+                    if x["task"] != task or not np.isfinite(x.get(key, np.nan)):
+                        continue
+                    c = np.array(_COLORS.get(x["precision"], (0, 0, 0))) / 255
+                    ax.scatter(x["seconds"], x[key], color=c, marker=_MARKERS.get(x["sampler"], "o"))
+                    ax.annotate(f"{x['sampler']}{x['steps'] or ''}@{x['resolution']}", (x["seconds"], x[key]),
+                                fontsize=6, xytext=(3, 3), textcoords="offset points")
+                ax.set_xscale("log")
+                ax.set_xlabel("seconds per clip")
+                ax.set_ylabel(label)
+                ax.set_title(task)
+                ax.grid(alpha=0.3)
+            handles = [plt.Line2D([], [], color=np.array(c) / 255, marker="o", ls="", label=p)
+                       for p, c in _COLORS.items() if any(x["precision"] == p for x in r["ladder"])]
+            fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8)
+            fig.tight_layout(rect=(0, 0.06, 1, 1))
+            tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
+            fig.savefig(tmp, dpi=110)
+            plt.close(fig)
+            os.replace(tmp, path)
+            return "matplotlib"
+    _plot_cv2(r, tasks, path)
+    return "cv2"
+
+
+def _plot_cv2(r, tasks, path: Path) -> None:
+    import cv2
+
+    from runtime.formats import atomic_write_bytes
+
+    W, H, m = 420, 340, 50
+    canvas = np.full((H, W * max(1, len(tasks)), 3), 255, np.uint8)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for k, task in enumerate(tasks):
+        key, label = _quality_key(task)
+        pts = [x for x in r["ladder"] if x["task"] == task and np.isfinite(x.get(key, np.nan)) and x["seconds"] > 0]
+        x0 = k * W
+        cv2.rectangle(canvas, (x0 + m, 20), (x0 + W - 15, H - m), (0, 0, 0), 1)
+        cv2.putText(canvas, task, (x0 + W // 2 - 30, 15), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(canvas, "seconds per clip (log)", (x0 + m + 60, H - 12), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(canvas, label, (x0 + 2, 32), font, 0.33, (0, 0, 0), 1, cv2.LINE_AA)
+        if not pts:
+            continue
+        lx = np.log10([p["seconds"] for p in pts])
+        ys = np.array([p[key] for p in pts])
+        xlo, xhi = lx.min() - 0.1, lx.max() + 0.1
+        ylo, yhi = ys.min() - 0.5, ys.max() + 0.5
+        for t, v in ((xlo, 10 ** xlo), (xhi, 10 ** xhi)):
+            px = int(x0 + m + (t - xlo) / (xhi - xlo) * (W - m - 15))
+            cv2.putText(canvas, f"{v:.3g}", (px - 10, H - m + 14), font, 0.3, (0, 0, 0), 1, cv2.LINE_AA)
+        for v in (ylo, yhi):
+            py = int(H - m - (v - ylo) / (yhi - ylo) * (H - m - 20))
+            cv2.putText(canvas, f"{v:.1f}", (x0 + 8, py + 4), font, 0.3, (0, 0, 0), 1, cv2.LINE_AA)
+        for p, xv, yv in zip(pts, lx, ys):
+            px = int(x0 + m + (xv - xlo) / (xhi - xlo) * (W - m - 15))
+            py = int(H - m - (yv - ylo) / (yhi - ylo) * (H - m - 20))
+            rgb = _COLORS.get(p["precision"], (0, 0, 0))
+            cv2.circle(canvas, (px, py), 4, rgb[::-1], -1, cv2.LINE_AA)
+            cv2.putText(canvas, f"{p['sampler'][:5]}{p['steps'] or ''}", (px + 5, py - 4), font, 0.28, (60, 60, 60), 1,
+                        cv2.LINE_AA)
+    y = H - 28
+    for i, (p, c) in enumerate(_COLORS.items()):
+        cv2.circle(canvas, (10 + 80 * i, y), 4, c[::-1], -1)
+        cv2.putText(canvas, p, (18 + 80 * i, y + 4), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    ok, buf = cv2.imencode(".png", canvas)
+    if not ok:
+        raise DiffrenError(f"{path}: could not encode the plot")
+    atomic_write_bytes(path, buf.tobytes())
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def run_bench(a) -> dict:
+    from runtime.bundle import PRECISIONS, load_bundle
+    from runtime.evaluate import PROTOCOL
+    from runtime.formats import atomic_write_bytes
+
+    t_start = time.perf_counter()
+    out = Path(a.out)
+    split = Path(a.split)
+    if not split.is_dir():
+        raise DiffrenError(f"diffren bench: {split}: not a directory")
+    threads = a.threads or os.cpu_count() or 1
+    base = load_bundle(a.bundle, threads=threads)
+    bundle_dir = base.path
+    have = ["fp32"] + [p for p in PRECISIONS[1:]
+                       if any(p in (g.get("variants") or {}) for g in base.manifest["graphs"].values())]
+    precisions = a.precisions or have
+    bad = [p for p in precisions if p not in PRECISIONS]
+    if bad:
+        raise DiffrenError(f"diffren bench: unknown precision '{bad[0]}'; choose from {', '.join(PRECISIONS)}")
+    tasks = a.tasks or ["decompose", "render", "relight"]
+    if any(t not in ("decompose", "render", "relight") for t in tasks):
+        raise DiffrenError(f"diffren bench: --tasks takes decompose,render,relight, got {','.join(tasks)}")
+    from runtime.edm import SAMPLERS
+
+    samplers = a.samplers or (["euler"] if a.quick else ["euler", "heun", "dpmpp_2m"])
+    if any(s not in SAMPLERS for s in samplers):
+        raise DiffrenError(f"diffren bench: samplers are {', '.join(sorted(SAMPLERS))}")
+    steps_list = a.steps or ([1, 2] if a.quick else [1, 4, 15])
+    if any(n < 1 for n in steps_list):
+        raise DiffrenError("diffren bench: steps must be ≥ 1")
+    frames = a.frames or (2 if a.quick else None)
+    max_clips = 1 if a.quick and a.max_clips is None else a.max_clips
+    paths = _clips(split, max_clips)
+    resolutions = a.resolutions or ([64] if a.quick else [None])
+    repeats = a.repeats or (3 if a.quick else 10)
+
+    rss, notes = {}, []
+    cases = {}
+    for res in resolutions:
+        cs = _load_cases(paths, frames, res)
+        cases[res or cs[0]["bufs"]["rgb"].shape[1]] = cs
+    rss["loading clips"] = _rss_mb()
+    summary, per_clip, ladder_notes = run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threads,
+                                                 a.seed, classic=not a.no_classic, log=lambda *x: None)
+    notes += ladder_notes
+    rss["ladder"] = _rss_mb()
+    first = next(iter(cases.values()))[0]
+    feeds = record_step_feeds(bundle_dir, first, threads, a.seed)
+    peak = gemm_peak(1024 if a.quick else 2048, threads, repeats=3 if a.quick else 5)
+    rss["GEMM peak"] = _rss_mb()
+    step = bench_step(bundle_dir, feeds, precisions, threads, repeats, not a.no_torch, not a.no_openvino,
+                      log=lambda *x: None)
+    rss["denoiser step (incl. torch / OpenVINO)"] = _rss_mb()
+    result = {
+        "bundle": str(bundle_dir), "split": str(split), "clips": len(paths), "frames": frames, "threads": threads,
+        "machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.processor() or platform.system()}",
+        "label": a.label, "protocol": PROTOCOL, "samplers": samplers, "steps": steps_list, "precisions": precisions,
+        "resolutions": list(cases), "tasks": tasks, "ladder": summary, "per_clip": per_clip, "gemm_peak": peak,
+        "step": step, "peak_rss_mb": rss, "notes": notes,
+        "variant_errors": {g: {p: {k: v.get(k) for k in ("max_abs_err_vs_fp32", "rel_err_vs_fp32",
+                                                          "rms_rel_err_vs_fp32")}
+                               for p, v in (e.get("variants") or {}).items()}
+                           for g, e in base.manifest["graphs"].items()},
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    result["plot_backend"] = plot(result, out / "bench.png", a.plot)
+    result["seconds"] = time.perf_counter() - t_start
+    atomic_write_bytes(out / "bench.json", json.dumps(result, indent=1, default=float).encode())
+    atomic_write_bytes(out / "BENCH.md", to_markdown(result).encode())
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
+    r = run_bench(a)
+    print(to_markdown(r))
+    print(f"wrote {a.out}/BENCH.md, bench.json, bench.png ({r['seconds']:.1f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
