@@ -815,6 +815,9 @@ def plot(r: dict, path: Path, backend: str = "auto") -> str:
         try:
             import matplotlib
 
+            # colour-science puts a MagicMock in sys.modules["matplotlib"] when it is missing
+            if not isinstance(getattr(matplotlib, "__version__", None), str):
+                raise ImportError("matplotlib is a stand-in module")
             matplotlib.use("Agg")
             import matplotlib.pyplot as plt
         except ImportError:

@@ -4,6 +4,9 @@
                                      [--no-metal] [--constant metallic=0,roughness=0.5,albedo=0.8/0.7/0.6]
     diffren render    CLIP --env ENV --out DIR [--quality preview|fast|balanced|best]   (preview: split-sum)
     diffren relight   CLIP --env ENV --out DIR [--no-metal] [--constant …]
+    diffren edit      CLIP --out DIR [--env ENV] [--mask PNG|DIR | --mask-where EXPR] [--albedo R/G/B]
+                      [--roughness V] [--metallic V] [--insert OBJ_CLIP [--depth-scale S]] [--decompose]
+                      (runtime/EDITING.md)
     diffren demo      [--out DIR]
     diffren synth|train|export …      (the training side; needs the [train] extras)
     common: --bundle DIR --steps N --sampler euler|heun --seed S --threads T [--quality Q] [--ort-cache DIR]
@@ -122,6 +125,44 @@ def _nonneg_int(s: str) -> int:
     return v
 
 
+def _unit_values(s: str) -> tuple[float, ...]:
+    """``0.8/0.2/0.1`` or ``0.5`` → values, each in [0, 1]."""
+    try:
+        vals = tuple(float(v) for v in s.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers in [0, 1] (R/G/B or one value), got '{s}'") from None
+    if len(vals) not in (1, 3) or not all(0.0 <= v <= 1.0 for v in vals):
+        raise argparse.ArgumentTypeError(f"expected 1 or 3 values in [0, 1], got '{s}'")
+    return vals
+
+
+def _unit(s: str) -> float:
+    vals = _unit_values(s)
+    if len(vals) != 1:
+        raise argparse.ArgumentTypeError(f"expected one value in [0, 1], got '{s}'")
+    return vals[0]
+
+
+def _positive_float(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got '{s}'") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got '{s}'")
+    return v
+
+
+def _where(s: str) -> str:
+    from .edit import parse_where
+
+    try:
+        parse_where(s)
+    except DiffrenError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return s
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .edm import SAMPLERS
     from .pipeline import QUALITY_PRESETS
@@ -179,6 +220,26 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument("--out", type=Path, required=True, help="output clip directory")
     rl.add_argument("--det", action="store_true", help="decompose with the deterministic one-step model")
     rl.set_defaults(func=cmd_relight)
+
+    ed = sub.add_parser("edit", parents=[common], help="edit materials / insert an object, then re-render")
+    ed.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with G-buffers (or R,G,B to decompose)")
+    ed.add_argument("--out", type=Path, required=True, help="output clip directory")
+    ed.add_argument("--env", type=Path, default=None, help="env map to render under (default: the clip's own env)")
+    mk = ed.add_mutually_exclusive_group()
+    mk.add_argument("--mask", type=Path, default=None, metavar="PNG|DIR",
+                    help="where materials change: a PNG (white = edit) or a folder of one PNG per frame")
+    mk.add_argument("--mask-where", type=_where, default=None, metavar="EXPR",
+                    help="where materials change, from the clip's buffers: e.g. metallic>0.5, roughness<0.3, alpha>0.5")
+    ed.add_argument("--albedo", type=_unit_values, default=None, metavar="R/G/B", help="new base color (linear)")
+    ed.add_argument("--roughness", type=_unit, default=None, metavar="V", help="new roughness in [0, 1]")
+    ed.add_argument("--metallic", type=_unit, default=None, metavar="V", help="new metallic in [0, 1]")
+    ed.add_argument("--insert", type=Path, default=None, metavar="OBJ_CLIP",
+                    help="composite this clip's G-buffers (scene camera and units; needs Z and A) by depth")
+    ed.add_argument("--depth-scale", type=_positive_float, default=1.0, metavar="S",
+                    help="multiply the inserted object's Z by S first (e.g. to the relative depth of a decomposed scene)")
+    ed.add_argument("--decompose", action="store_true",
+                    help="estimate all G-buffers from R,G,B even if the clip has them (else only missing ones)")
+    ed.set_defaults(func=cmd_edit)
 
     dm = sub.add_parser("demo", parents=[common], help="decompose + relight the shipped sample clip")
     dm.add_argument("--out", type=Path, default=Path("diffren_demo"), help="output directory (default ./diffren_demo)")
@@ -464,6 +525,99 @@ def cmd_relight(args) -> int:
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb) + [("relit", "rgb", rgb)]
     _write_outputs(args.out, out_clip, rows)
     print(f"wrote {args.out} ({clip.frames} frames, {sampler} × {steps})")
+    return 0
+
+
+def cmd_edit(args) -> int:
+    """Decompose if needed, insert / edit the G-buffers, render before and after under one env.
+
+    The env features and the unedited G-buffers' condition are encoded once; the edited
+    condition re-encodes only the buffers the edit changed (runtime/edit.py)."""
+    import numpy as np
+
+    from . import edit as E
+    from .formats import Clip
+    from .pipeline import RELATIVE_DEPTH
+    from .preview import buffer_rows
+
+    sampler, steps = _sampling(args)
+    materials = {k: v for k, v in (("albedo", args.albedo), ("roughness", args.roughness),
+                                   ("metallic", args.metallic)) if v is not None}
+    if not materials and args.insert is None:
+        raise UsageError("diffren edit: nothing to edit; give --albedo, --roughness, --metallic and/or --insert")
+    if (args.mask is not None or args.mask_where) and not materials:
+        raise UsageError("diffren edit: --mask/--mask-where select where materials change; "
+                         "give --albedo, --roughness or --metallic")
+    inputs = [args.clip] + [p for p in (args.insert, args.mask, args.env) if p is not None]
+    _check_out(args.out, inputs)
+    renderer = _load(args)
+    _check_clip_size(renderer, args.clip)
+    clip = _read_clip(args.clip, need_env=args.env is None)
+    if args.env is not None:
+        env = _read_env(args.env)
+    elif clip.env is None:
+        raise ClipError(f"{args.clip}: the clip has no env map (clip.json 'env'); give --env ENV")
+    else:
+        env = clip.env
+    F, H, W = clip.frames, clip.height, clip.width
+    mask = E.load_mask(args.mask, F, H, W) if args.mask is not None else None  # checked before any model runs
+    obj = None
+    if args.insert is not None:
+        obj_clip = _read_clip(args.insert)
+        obj = {b: obj_clip.buffers[b] for b in (*GBUFFERS, "alpha") if b in obj_clip.buffers}
+        if (obj_clip.frames, obj_clip.height, obj_clip.width) != (F, H, W):
+            raise ClipError(f"{args.insert}: {obj_clip.frames} frames of {obj_clip.width}x{obj_clip.height}, the "
+                            f"scene is {F} frames of {W}x{H}; the object must be in the scene's camera")
+
+    gb = {b: clip.buffers[b] for b in (*GBUFFERS, "alpha") if b in clip.buffers}
+    estimate = list(GBUFFERS) if args.decompose else [b for b in GBUFFERS if b not in gb]
+    if estimate:
+        clip.require("rgb")
+        gb.update(renderer.decompose(clip.buffers["rgb"], estimate, steps, sampler, args.seed,
+                                     alpha=gb.get("alpha")))
+    before = dict(gb)
+    edited, obj_mask = gb, None
+    try:
+        if obj is not None:
+            edited, obj_mask = E.insert_object(edited, obj, args.depth_scale)
+        if materials:
+            if args.mask_where:
+                mask = E.mask_where(edited, args.mask_where)
+            edited, _ = E.edit_materials(edited, mask, **materials)
+    except DiffrenError as e:
+        raise DiffrenError(f"diffren edit: {e}") from None
+    changed = E.changed_buffers(before, edited)
+
+    cond0 = renderer.encode_gbuffers(before)
+    cond1 = E.reencode_gbuffers(renderer, cond0, edited, changed)
+    pads = cond0[1]
+    feats = renderer.encode_env(env, H + pads[0] + pads[1], W + pads[2] + pads[3], clip.cameras,
+                                clip.env_to_world, frames=F)
+    rgb0 = renderer.render(before, env, clip.cameras, clip.env_to_world, steps, sampler, args.seed,
+                           gbuffer_cond=cond0, env_features=feats)
+    rgb1 = renderer.render(edited, env, clip.cameras, clip.env_to_world, steps, sampler, args.seed,
+                           gbuffer_cond=cond1, env_features=feats)
+    if not (np.all(np.isfinite(rgb0)) and np.all(np.isfinite(rgb1))):
+        raise DiffrenError(f"{args.clip}: the renderer produced NaN/Inf values")
+    meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env or "clip"),
+                       estimated=estimate, changed=list(changed),
+                       materials={k: list(v) if isinstance(v, tuple) else v for k, v in materials.items()},
+                       mask=str(args.mask) if args.mask is not None else args.mask_where,
+                       insert=str(args.insert) if args.insert is not None else None,
+                       depth_scale=args.depth_scale if args.insert is not None else None)
+    if "depth" in estimate:
+        meta["diffren"]["depth"] = "relative: Z in [%g, %g] on surfaces" % RELATIVE_DEPTH
+    out_clip = Clip({"rgb": rgb1, **{b: v for b, v in edited.items() if v is not None}}, clip.cameras, clip.fps,
+                    env=env, env_to_world=clip.env_to_world, meta=meta)
+    rows = [("input", "rgb", clip.buffers["rgb"])] if "rgb" in clip.buffers else []
+    rows += [("before", "rgb", rgb0)] + buffer_rows({b: before[b] for b in changed if b in before}, "before: ")
+    if mask is not None:
+        rows.append(("mask", "alpha", mask))
+    if obj_mask is not None:
+        rows.append(("object mask", "alpha", obj_mask))
+    rows += buffer_rows({b: edited[b] for b in changed if b in edited}, "after: ") + [("after", "rgb", rgb1)]
+    _write_outputs(args.out, out_clip, rows)
+    print(f"wrote {args.out} (changed {', '.join(changed) or 'nothing'}; {F} frames, {sampler} × {steps})")
     return 0
 
 

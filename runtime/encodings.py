@@ -16,16 +16,27 @@ from .errors import ClipError
 # --------------------------------------------------------------------------- colour
 
 
+def _colour():
+    """colour-science, imported once; its import-time notice that matplotlib is missing
+    (a ColourUsageWarning on stderr) is silenced: the runtime uses no plotting."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import colour
+    return colour
+
+
 def srgb_encode(x: np.ndarray) -> np.ndarray:
     """Linear → sRGB transfer (IEC 61966-2-1, via colour-science); input clipped to ≥ 0."""
-    import colour
+    colour = _colour()
 
     return np.asarray(colour.cctf_encoding(np.maximum(x, 0.0), function="sRGB"), dtype=np.float32)
 
 
 def srgb_decode(y: np.ndarray) -> np.ndarray:
     """sRGB → linear transfer (IEC 61966-2-1, via colour-science); input clipped to [0, 1]."""
-    import colour
+    colour = _colour()
 
     return np.asarray(colour.cctf_decoding(np.clip(y, 0.0, 1.0), function="sRGB"), dtype=np.float32)
 
