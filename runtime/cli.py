@@ -656,9 +656,13 @@ def cmd_demo(args) -> int:
     rows_t = [("load bundle + sessions", t_load, ""), ("read sample clip", t_read, "")]
     renderer.reset_timings()
     bundle.reset_stats()
-    gb = renderer.decompose(clip.buffers["rgb"], GB, steps, sampler, args.seed, alpha=clip.buffers.get("alpha"))
+    # the one-step det. model where the bundle has it: it measured better than sampling on the
+    # held-out split (README, Table 3), and costs one UNet call per buffer
+    det = bundle.has_graph("inverse_unet_det")
+    gb = renderer.decompose(clip.buffers["rgb"], GB, steps, sampler, args.seed, det=det,
+                            alpha=clip.buffers.get("alpha"))
     rows_t += [(s, t, "") for s, t in renderer.timings]
-    evals = bundle.stats["inverse_unet"].runs // len(GB)
+    evals = bundle.stats["inverse_unet_det" if det else "inverse_unet"].runs // len(GB)
     renderer.reset_timings()
     gb_cond = renderer.encode_gbuffers(gb)  # once, for every env map
     rows_t += [(s, t, "") for s, t in renderer.timings]
@@ -682,6 +686,7 @@ def cmd_demo(args) -> int:
         write_png(tmp / "relighting.png", contact_sheet([("input", "rgb", clip.buffers["rgb"])] +
                                                         [(f"relit: {lab}", "rgb", rgb) for lab, _, _, rgb in relit]))
         summary = {"sampler": sampler, "steps": steps, "seed": args.seed, "unet_evals_per_buffer": evals,
+                   "decompose": "det. one-step" if det else f"{sampler} × {steps}",
                    "envs": [lab for lab, *_ in relit], "timings_s": {s: round(t, 4) for s, t, _ in rows_t},
                    "bundle": str(bundle.path), "threads": bundle.threads}
         (tmp / "demo.json").write_text(json.dumps(summary, indent=1))
@@ -696,8 +701,9 @@ def cmd_demo(args) -> int:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
 
-    print(f"diffren demo: {clip.frames} frames {clip.width}x{clip.height}, {sampler} × {steps} steps "
-          f"({evals} UNet evaluations per buffer), {bundle.threads} threads")
+    how = "decompose: det. one-step" if det else f"decompose: {sampler} × {steps}"
+    print(f"diffren demo: {clip.frames} frames {clip.width}x{clip.height}, {how} ({evals} UNet evaluations "
+          f"per buffer), render: {sampler} × {steps}, {bundle.threads} threads")
     w = max(len(s) for s, _, _ in rows_t)
     print(f"  {'stage':<{w}}  seconds")
     for s, t, _ in rows_t:
