@@ -9,7 +9,6 @@ partial bundle.
 from __future__ import annotations
 
 import math
-import os
 import shutil
 import tempfile
 import warnings
@@ -18,7 +17,7 @@ from pathlib import Path
 import torch
 
 from runtime.contract import FORWARD_COND_CHANNELS, LATENT_CHANNELS
-from runtime.formats import GBUFFERS
+from runtime.formats import GBUFFERS, replace_dir
 from train.checkpoint import checkpoint_paths, load_checkpoint, save_checkpoint
 from train.env_encoder import EnvEncoder, EnvEncoderConfig
 from train.unet import SpatioTemporalUNet, UNetConfig
@@ -145,13 +144,7 @@ def export_bundle(ckpt_dir, out_dir, opset: int = DEFAULT_OPSET, verify: bool = 
             from .precision import make_variants
 
             manifest = make_variants(tmp, precisions, calib_clips, log=log)
-        if out_dir.exists():
-            old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
-            os.replace(out_dir, old)
-            os.replace(tmp, out_dir)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out_dir)
+        replace_dir(tmp, out_dir)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

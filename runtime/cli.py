@@ -36,7 +36,7 @@ from pathlib import Path
 
 from . import __version__
 from .errors import ClipError, DiffrenError
-from .formats import GBUFFERS
+from .formats import GBUFFERS, replace_dir
 
 #: Subcommands served by other packages: name → module whose ``main(argv) -> int`` runs it.
 DELEGATED = {"synth": "synth.cli", "train": "train.cli", "export": "export.cli", "eval": "runtime.eval_cli",
@@ -415,13 +415,7 @@ def _write_outputs(out: Path, clip, sheet_rows) -> None:
             tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
             staged = write_clip(tmp / out.name, clip)
             atomic_write_bytes(staged / "preview.png", png)
-            if out.exists():
-                old = out.with_name(f".{out.name}.old-{os.getpid()}")
-                os.replace(out, old)
-                os.replace(staged, out)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(staged, out)
+            replace_dir(staged, out)
         except OSError as e:
             raise ClipError(f"{out}: writing the output failed ({e.strerror or e})") from None
     except BaseException:
@@ -690,13 +684,7 @@ def cmd_demo(args) -> int:
                    "envs": [lab for lab, *_ in relit], "timings_s": {s: round(t, 4) for s, t, _ in rows_t},
                    "bundle": str(bundle.path), "threads": bundle.threads}
         (tmp / "demo.json").write_text(json.dumps(summary, indent=1))
-        if out.exists():
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
+        replace_dir(tmp, out)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

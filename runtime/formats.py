@@ -355,19 +355,26 @@ def write_clip(path: str | os.PathLike, clip: Clip, env_name: str = "env.exr") -
             meta["env_to_world"] = np.asarray(clip.env_to_world, float).tolist()
         meta.update(clip.meta)
         (tmp / "clip.json").write_text(json.dumps(meta, indent=1))
-        if path.exists():
-            old = path.with_name(f".{path.name}.old-{os.getpid()}")
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
+        replace_dir(tmp, path)
     except OSError as e:
         raise ClipError(f"{path}: writing the clip failed ({e.strerror or e})") from None
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return path
+
+
+def replace_dir(staged: Path, path: Path) -> None:
+    """Move a completely written directory ``staged`` to ``path``, replacing what is there
+    only at the very end (the old one is renamed aside, then removed)."""
+    staged, path = Path(staged), Path(path)
+    if path.exists():
+        old = path.with_name(f".{path.name}.old-{os.getpid()}")
+        os.replace(path, old)
+        os.replace(staged, path)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(staged, path)
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:

@@ -40,7 +40,7 @@ import numpy as np
 from runtime.contract import ENV_CHANNELS, FORWARD_COND_CHANNELS, LATENT_CHANNELS
 from runtime.encodings import ENV_ENCODINGS, depth_range, env_encodings, gbuffer_encode, rgb_encode
 from runtime.errors import ClipError, DiffrenError
-from runtime.formats import GBUFFERS, Clip, read_clip
+from runtime.formats import GBUFFERS, Clip, read_clip, replace_dir
 
 ENV_KINDS: tuple[str, ...] = tuple(f"env_{e}" for e in ENV_ENCODINGS)  # env_ldr, env_log, env_dir
 #: Every image kind the VAE sees, in a fixed order (cache files are named after them).
@@ -269,13 +269,7 @@ def _write_store(
             "skipped": extra_index.get("skipped", []) + skipped,
         }
         (tmp / "index.json").write_text(json.dumps(index, indent=1))
-        if out_dir.exists():
-            trash = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
-            os.replace(out_dir, trash)
-            os.replace(tmp, out_dir)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, out_dir)
+        replace_dir(tmp, out_dir)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
