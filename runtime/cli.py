@@ -205,7 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", type=Path, required=True, help="output clip directory")
     d.add_argument("--buffers", type=_buffers, default=list(GBUFFERS),
                    help=f"comma-separated subset of {','.join(GBUFFERS)} (default: all)")
-    d.add_argument("--det", action="store_true", help="the deterministic one-step model (if the bundle has it)")
+    d.add_argument("--det", action="store_true",
+                   help="the deterministic one-step model; also the default when the bundle has it and no "
+                        "--quality/--steps/--sampler is given (it measured better than sampling)")
     d.set_defaults(func=cmd_decompose)
 
     r = sub.add_parser("render", parents=[common], help="G-buffers + env map → video (forward rendering)")
@@ -218,7 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with R,G,B")
     rl.add_argument("--env", type=Path, required=True, help="equirectangular HDR env map (.exr or .hdr)")
     rl.add_argument("--out", type=Path, required=True, help="output clip directory")
-    rl.add_argument("--det", action="store_true", help="decompose with the deterministic one-step model")
+    rl.add_argument("--det", action="store_true",
+                    help="decompose with the deterministic one-step model (the default when the bundle has it "
+                         "and no --quality/--steps/--sampler is given)")
     rl.set_defaults(func=cmd_relight)
 
     ed = sub.add_parser("edit", parents=[common], help="edit materials / insert an object, then re-render")
@@ -269,6 +273,17 @@ def _sampling(args, default_quality: str = "balanced") -> tuple[str, int] | None
         raise UsageError(f"diffren {args.command}: --quality preview (classic renderer) applies to render only")
     sampler, steps = preset
     return args.sampler or sampler, args.steps or steps
+
+
+def _use_det(args, renderer) -> bool:
+    """The one-step det. inverse model: with --det, and by default (no --quality, --steps or
+    --sampler given) when the bundle has it — on the held-out split it measured better than
+    15-step sampling on every inverse metric (README, Table 3). Any of those flags selects
+    sampling instead."""
+    if args.det:
+        return True
+    explicit = args.quality is not None or bool(args.steps) or bool(args.sampler)
+    return not explicit and renderer.bundle.has_graph("inverse_unet_det")
 
 
 def _check_out(out: Path, inputs: list[Path]) -> Path:
@@ -448,15 +463,17 @@ def cmd_decompose(args) -> int:
     _check_clip_size(renderer, args.clip)
     clip = _read_clip(args.clip)
     clip.require("rgb")
-    gb = renderer.decompose(clip.buffers["rgb"], args.buffers, steps, sampler, args.seed, det=args.det,
+    det = _use_det(args, renderer)
+    gb = renderer.decompose(clip.buffers["rgb"], args.buffers, steps, sampler, args.seed, det=det,
                             alpha=clip.buffers.get("alpha"), constants=consts)
-    meta = _provenance(args, sampler, steps, renderer, buffers=args.buffers, det=args.det,
+    meta = _provenance(args, sampler, steps, renderer, buffers=args.buffers, det=det,
                        depth="relative: Z in [%g, %g] on surfaces" % RELATIVE_DEPTH,
                        constants={k: list(v) for k, v in consts.items()})
     out_clip = Clip(gb, clip.cameras, clip.fps, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb)
     _write_outputs(args.out, out_clip, rows)
-    print(f"wrote {args.out} ({', '.join(gb)}; {clip.frames} frames, {sampler} × {steps})")
+    how = "det. one-step" if det else f"{sampler} × {steps}"
+    print(f"wrote {args.out} ({', '.join(gb)}; {clip.frames} frames, {how})")
     return 0
 
 
@@ -511,14 +528,16 @@ def cmd_relight(args) -> int:
     clip = _read_clip(args.clip)
     clip.require("rgb")
     env = _read_env(args.env)
+    det = _use_det(args, renderer)
     rgb, gb = renderer.relight(clip.buffers["rgb"], env, clip.cameras, clip.env_to_world, steps, sampler,
-                               args.seed, alpha=clip.buffers.get("alpha"), det=args.det, constants=consts)
-    meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env), det=args.det,
+                               args.seed, alpha=clip.buffers.get("alpha"), det=det, constants=consts)
+    meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env), det=det,
                        constants={k: list(v) for k, v in consts.items()})
     out_clip = Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=clip.env_to_world, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb) + [("relit", "rgb", rgb)]
     _write_outputs(args.out, out_clip, rows)
-    print(f"wrote {args.out} ({clip.frames} frames, {sampler} × {steps})")
+    how = f"decompose det. one-step, render {sampler} × {steps}" if det else f"{sampler} × {steps}"
+    print(f"wrote {args.out} ({clip.frames} frames, {how})")
     return 0
 
 

@@ -492,3 +492,18 @@ def test_demo_without_sample_clip(capsys, tmp_path, monkeypatch, bundle_dir):
     monkeypatch.setattr(cli, "SAMPLE_CLIP", tmp_path / "none")
     code, _, err = run(capsys, "demo", "--out", tmp_path / "d", "--bundle", bundle_dir)
     assert code == 1 and "sample clip is not installed" in err and not (tmp_path / "d").exists()
+
+
+def test_decompose_defaults_to_det_when_bundle_has_it(capsys, tmp_path, bundle_dir):
+    """No --quality/--steps/--sampler: the one-step det. model (it measured better); any of
+    them selects sampling."""
+    clip = make_clip(tmp_path / "c", gbuffers=False)
+    code, out, err = run(capsys, "decompose", clip, "--out", tmp_path / "d1", "--bundle", bundle_dir,
+                         "--buffers", "normal")
+    assert code == 0, err
+    assert "det. one-step" in out
+    assert json.loads((tmp_path / "d1" / "clip.json").read_text())["diffren"]["det"] is True
+    code, out, err = run(capsys, "decompose", clip, "--out", tmp_path / "d2", "--bundle", bundle_dir,
+                         "--buffers", "normal", "--steps", "2")
+    assert code == 0, err
+    assert json.loads((tmp_path / "d2" / "clip.json").read_text())["diffren"]["det"] is False
