@@ -74,10 +74,15 @@ def save_checkpoint(path_dir, name: str, model: nn.Module, config, extra: dict |
     }
     text = json.dumps(meta, indent=1)  # fails early if extra is not JSON-serialisable
     tensors = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
+    return write_pair(st_path, js_path, tensors, text, {"class": cls_name, "format": CHECKPOINT_FORMAT})
+
+
+def write_pair(st_path: Path, js_path: Path, tensors: dict, text: str, metadata: dict) -> Path:
+    """Write ``NAME.safetensors`` + ``NAME.json`` through temporary names, then rename both."""
     pid = os.getpid()
     tmp_st, tmp_js = st_path.with_name(f".{st_path.name}.tmp-{pid}"), js_path.with_name(f".{js_path.name}.tmp-{pid}")
     try:
-        save_file(tensors, str(tmp_st), metadata={"class": cls_name, "format": CHECKPOINT_FORMAT})
+        save_file(tensors, str(tmp_st), metadata=metadata)
         tmp_js.write_text(text)
         os.replace(tmp_st, st_path)
         os.replace(tmp_js, js_path)

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -275,9 +274,7 @@ def save_forward_lora(ckpt_dir, adapters: LoRAAdapters, extra: dict, base_net: n
     the LoRA (train/train_lora.py's default), the co-trained forward UNet (``base.*``)
     and env encoder (``env.*``), so the synthetic-only ``forward`` checkpoint stays as it was.
     """
-    from safetensors.torch import save_file
-
-    from .checkpoint import _config_to_dict
+    from .checkpoint import _config_to_dict, write_pair
 
     st_path, js_path = lora_paths(ckpt_dir, name)
     st_path.parent.mkdir(parents=True, exist_ok=True)
@@ -292,18 +289,7 @@ def save_forward_lora(ckpt_dir, adapters: LoRAAdapters, extra: dict, base_net: n
         tensors.update({f"env.{k}": v.detach().to("cpu").contiguous() for k, v in env_encoder.state_dict().items()})
         meta["env_config"] = _config_to_dict(env_encoder.config)
     text = json.dumps(meta, indent=1)
-    pid = os.getpid()
-    tmp_st, tmp_js = st_path.with_name(f".{st_path.name}.tmp-{pid}"), js_path.with_name(f".{js_path.name}.tmp-{pid}")
-    try:
-        save_file(tensors, str(tmp_st), metadata={"format": LORA_FORMAT})
-        tmp_js.write_text(text)
-        os.replace(tmp_st, st_path)
-        os.replace(tmp_js, js_path)
-    finally:
-        for t in (tmp_st, tmp_js):
-            if t.exists():
-                t.unlink()
-    return js_path
+    return write_pair(st_path, js_path, tensors, text, {"format": LORA_FORMAT})
 
 
 def has_forward_lora(ckpt_dir, name: str = LORA_NAME) -> bool:
