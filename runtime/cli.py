@@ -451,11 +451,9 @@ def _write_outputs(out: Path, clip, sheet_rows) -> None:
 # --------------------------------------------------------------------------- subcommands
 
 
-def cmd_decompose(args) -> int:
-    from .formats import Clip
-    from .pipeline import RELATIVE_DEPTH
-    from .preview import buffer_rows
-
+def _open_rgb_clip(args):
+    """The shared start of decompose / relight: sampling choice, declared constants, output
+    check, bundle, and the input clip (which must have R,G,B), in that order (cheap checks first)."""
     sampler, steps = _sampling(args)
     consts = _known(args)
     _check_out(args.out, [args.clip])
@@ -463,6 +461,15 @@ def cmd_decompose(args) -> int:
     _check_clip_size(renderer, args.clip)
     clip = _read_clip(args.clip)
     clip.require("rgb")
+    return sampler, steps, consts, renderer, clip
+
+
+def cmd_decompose(args) -> int:
+    from .formats import Clip
+    from .pipeline import RELATIVE_DEPTH
+    from .preview import buffer_rows
+
+    sampler, steps, consts, renderer, clip = _open_rgb_clip(args)
     det = _use_det(args, renderer)
     gb = renderer.decompose(clip.buffers["rgb"], args.buffers, steps, sampler, args.seed, det=det,
                             alpha=clip.buffers.get("alpha"), constants=consts)
@@ -520,13 +527,7 @@ def cmd_relight(args) -> int:
     from .formats import Clip
     from .preview import buffer_rows
 
-    sampler, steps = _sampling(args)
-    consts = _known(args)
-    _check_out(args.out, [args.clip])
-    renderer = _load(args)
-    _check_clip_size(renderer, args.clip)
-    clip = _read_clip(args.clip)
-    clip.require("rgb")
+    sampler, steps, consts, renderer, clip = _open_rgb_clip(args)
     env = _read_env(args.env)
     det = _use_det(args, renderer)
     rgb, gb = renderer.relight(clip.buffers["rgb"], env, clip.cameras, clip.env_to_world, steps, sampler,
