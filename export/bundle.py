@@ -19,7 +19,9 @@ import torch
 from runtime.contract import FORWARD_COND_CHANNELS, LATENT_CHANNELS
 from runtime.formats import GBUFFERS, replace_dir
 from train.checkpoint import checkpoint_paths, load_checkpoint, save_checkpoint
+from train.data import vae_identity
 from train.env_encoder import EnvEncoder, EnvEncoderConfig
+from train.tiny_vae import TinyVAEConfig
 from train.unet import SpatioTemporalUNet, UNetConfig
 from train.vae import VAE, VAEConfig
 
@@ -34,7 +36,11 @@ GRAPH_SOURCES: dict[str, tuple[str, str]] = {
     "inverse_unet": ("inverse", "unet"),
     "forward_unet": ("forward", "unet"),
     "inverse_unet_det": ("inverse_det", "unet"),
+    "vae_encoder_tiny": ("vae_tiny", "vae"),
+    "vae_decoder_tiny": ("vae_tiny", "vae"),
 }
+#: Checkpoints a bundle may add to the required four (each makes optional graphs).
+OPTIONAL_CHECKPOINTS = ("inverse_det", "vae_tiny")
 #: Accept ORT − torch up to this fraction of the output's max |value| (fp32 graphs).
 PARITY_REL_TOL = 1e-4
 
@@ -43,7 +49,9 @@ class ExportError(RuntimeError):
     """Checkpoints that cannot make a valid bundle, or a graph that fails its parity check."""
 
 
-def _check_models(models: dict[str, tuple]) -> None:
+def _check_models(models: dict[str, tuple], vae_space: str | None = None) -> None:
+    """Refuse checkpoints that do not fit together. ``vae_space``: the VAE's latent-space
+    identity (train.data.vae_identity), which a tiny VAE must have been distilled into."""
     inv = models["inverse"][1]
     fwd = models["forward"][1]
     env = models["env_encoder"][1]
@@ -57,6 +65,13 @@ def _check_models(models: dict[str, tuple]) -> None:
         raise ExportError(f"env_encoder channels {env.channels} ≠ forward UNet env_channels {fwd.env_channels}")
     if "inverse_det" in models and models["inverse_det"][1] != inv:
         warnings.warn("inverse_det has a different config from inverse; exporting it as is")
+    if "vae_tiny" in models:
+        tiny, vae = models["vae_tiny"][2], models["vae"][2]
+        if tiny.get("latent_id") is None or (vae_space is not None and tiny["latent_id"] != vae_space):
+            raise ExportError(f"vae_tiny was distilled into the latent space {tiny.get('latent_id')}, the VAE's is "
+                              f"{vae_space}: retrain it with `diffren train vae-tiny --vae` on this VAE")
+        if abs(float(tiny.get("latent_scale", 0)) - float(vae.get("latent_scale", -1))) > 1e-6:
+            raise ExportError(f"vae_tiny latent_scale {tiny.get('latent_scale')} ≠ the VAE's {vae.get('latent_scale')}")
     for name, unet_cfg in (("inverse", inv), ("forward", fwd)):
         if unet_cfg.in_channels != LATENT_CHANNELS or unet_cfg.out_channels != LATENT_CHANNELS:
             raise ExportError(f"{name}: in/out channels must be {LATENT_CHANNELS}")
@@ -65,8 +80,7 @@ def _check_models(models: dict[str, tuple]) -> None:
 def load_models(ckpt_dir) -> dict[str, tuple]:
     """{checkpoint name: (model, config, extra)} for every checkpoint a bundle uses."""
     names = ["vae", "env_encoder", "inverse", "forward"]
-    if checkpoint_paths(ckpt_dir, "inverse_det")[1].is_file():
-        names.append("inverse_det")
+    names += [n for n in OPTIONAL_CHECKPOINTS if checkpoint_paths(ckpt_dir, n)[1].is_file()]
     out = {}
     for n in names:
         try:
@@ -92,7 +106,7 @@ def export_bundle(ckpt_dir, out_dir, opset: int = DEFAULT_OPSET, verify: bool = 
     torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
     out_dir = Path(out_dir)
     ckpts = load_models(ckpt_dir)
-    _check_models(ckpts)
+    _check_models(ckpts, vae_identity(ckpt_dir))
     from train.lora import apply_forward_lora  # the real-domain LoRA, merged before export
 
     try:
@@ -161,6 +175,7 @@ def _asdict(cfg) -> dict:
 
 
 TINY_VAE = VAEConfig(base_channels=8, channel_mult=(1, 1, 2, 2), n_res_blocks=1)
+TINY_TINY_VAE = TinyVAEConfig(channels=(8, 8, 16), blocks=(1, 1, 1))
 TINY_ENV = EnvEncoderConfig(channels=(8, 16, 16))
 TINY_UNET = dict(channels=(16, 16, 32), head_channels=8, emb_channels=32, fourier_channels=16)
 
@@ -183,9 +198,9 @@ def randomize_(model: torch.nn.Module, generator: torch.Generator) -> torch.nn.M
     return model
 
 
-def make_tiny_checkpoints(path_dir, seed: int = 0, with_det: bool = False) -> Path:
+def make_tiny_checkpoints(path_dir, seed: int = 0, with_det: bool = False, with_tiny_vae: bool = False) -> Path:
     """Tiny random models (a few channels) saved as vae, env_encoder, inverse, forward
-    (and inverse_det) checkpoints in ``path_dir``: enough to build a small bundle fast.
+    (and inverse_det, vae_tiny) checkpoints in ``path_dir``: enough to build a small bundle fast.
 
     The VAE's latent_scale is measured as for a trained one (1/std of posterior means of
     random images), so it is the honest value for these weights.
@@ -206,4 +221,9 @@ def make_tiny_checkpoints(path_dir, seed: int = 0, with_det: bool = False) -> Pa
     save_checkpoint(d, "forward", randomize_(SpatioTemporalUNet(fwd_cfg), g), fwd_cfg, prov)
     if with_det:
         save_checkpoint(d, "inverse_det", randomize_(SpatioTemporalUNet(inv_cfg), g), inv_cfg, prov)
+    if with_tiny_vae:
+        from train.tiny_vae import TinyVAE
+
+        save_checkpoint(d, "vae_tiny", randomize_(TinyVAE(TINY_TINY_VAE), g), TINY_TINY_VAE,
+                        {**prov, "latent_scale": latent_scale, "latent_id": vae_identity(d, "vae")})
     return d

@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from runtime.contract import (
-    ENV_CHANNELS, FORWARD_COND_CHANNELS, LATENT_CHANNELS, VAE_DOWNSAMPLE, env_feat_names, graph_inputs,
+    ENV_CHANNELS, FORWARD_COND_CHANNELS, LATENT_CHANNELS, VAE_DOWNSAMPLE, base_graph, env_feat_names, graph_inputs,
     graph_outputs,
 )
 from runtime.formats import GBUFFERS
@@ -103,6 +103,7 @@ def example_inputs(graph: str, models: dict, B: int = 2, F: int = 3, h: int | No
     Defaults: h = 3·2^(L−1), w = 5·2^(L−1) latents, so no level has a size-1 dimension.
     """
     g = generator if generator is not None else torch.Generator().manual_seed(0)
+    graph = base_graph(graph)
     L = _n_levels(models)
     h = h if h is not None else 3 * 2 ** max(L - 1, 0)
     w = w if w is not None else 5 * 2 ** max(L - 1, 0)
@@ -119,7 +120,7 @@ def example_inputs(graph: str, models: dict, B: int = 2, F: int = 3, h: int | No
     sigma = torch.exp(torch.rand(B, generator=g) * (math.log(80.0) - math.log(0.002)) + math.log(0.002))
     c_noise = 0.25 * torch.log(sigma)
     x = randn(B, F, LATENT_CHANNELS, h, w)
-    if graph in ("inverse_unet", "inverse_unet_det"):
+    if graph == "inverse_unet":
         domain = torch.randint(0, len(GBUFFERS), (B,), generator=g, dtype=torch.int64)
         return x, c_noise, randn(B, F, LATENT_CHANNELS, h, w), domain
     if graph == "forward_unet":
@@ -142,14 +143,15 @@ def _n_levels(models: dict) -> int:
 
 
 def contract_names(graph: str, n_levels: int) -> tuple[list[str], list[str]]:
-    """Input and output names of ``graph`` (inverse_unet_det has inverse_unet's I/O)."""
-    base = "inverse_unet" if graph == "inverse_unet_det" else graph
+    """Input and output names of ``graph`` (an optional graph has its base graph's I/O)."""
+    base = base_graph(graph)
     return graph_inputs(base, n_levels), graph_outputs(base, n_levels)
 
 
 def dynamic_axes(graph: str, n_levels: int) -> dict[str, dict[int, str]]:
     """Symbolic dims: N, H, W for VAE images; B, F, h, w (and h_l, w_l per env level l ≥ 1) otherwise."""
     video = {0: "B", 1: "F", 3: "h", 4: "w"}
+    graph = base_graph(graph)
     if graph == "vae_encoder":
         return {"image": {0: "N", 2: "H", 3: "W"}, "latent": {0: "N", 2: "h", 3: "w"}}
     if graph == "vae_decoder":
@@ -159,7 +161,7 @@ def dynamic_axes(graph: str, n_levels: int) -> dict[str, dict[int, str]]:
     if graph == "env_encoder":
         return {"env": video, **feats}
     axes = {"x": video, "c_noise": {0: "B"}, "cond": video, "F_x": video}
-    if graph in ("inverse_unet", "inverse_unet_det"):
+    if graph == "inverse_unet":
         axes["domain"] = {0: "B"}
     elif graph == "forward_unet":
         axes.update(feats)
@@ -169,13 +171,14 @@ def dynamic_axes(graph: str, n_levels: int) -> dict[str, dict[int, str]]:
 
 
 def graph_module(graph: str, models: dict) -> nn.Module:
+    graph = base_graph(graph)
     if graph == "vae_encoder":
         return VAEEncoderGraph(models["vae"])
     if graph == "vae_decoder":
         return VAEDecoderGraph(models["vae"])
     if graph == "env_encoder":
         return EnvEncoderGraph(models["env_encoder"])
-    if graph in ("inverse_unet", "inverse_unet_det"):
+    if graph == "inverse_unet":
         return InverseUNetGraph(models["unet"])
     if graph == "forward_unet":
         return ForwardUNetGraph(models["unet"])

@@ -54,8 +54,8 @@ from .formats import CLIP_FORMAT, GBUFFERS
 #: Where the default bundle ships (DESIGN §3.4: the main job runs with no training).
 DEFAULT_BUNDLE = Path(__file__).resolve().parent / "assets" / "bundle"
 MANIFEST = "manifest.json"
-#: Optional graphs: the deterministic one-step inverse model ("det." in the paper's tables).
-OPTIONAL_GRAPHS = ("inverse_unet_det",)
+#: Optional graphs (runtime/contract.py): det. one-step inverse model, tiny VAE.
+OPTIONAL_GRAPHS = tuple(contract.OPTIONAL_GRAPHS)
 #: Graph precisions (export/precision.py writes the variants; "fp32" is the graph itself).
 PRECISIONS = ("fp32", "fp16w", "int8")
 #: Manifest keys the runtime reads (each must be present).
@@ -281,7 +281,7 @@ def _cpu_fingerprint() -> str:
 
 
 def _contract_name(name: str) -> str:
-    return "inverse_unet" if name == "inverse_unet_det" else name
+    return contract.base_graph(name)
 
 
 def _first_line(e: BaseException) -> str:

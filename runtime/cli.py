@@ -10,6 +10,7 @@
     diffren demo      [--out DIR]
     diffren synth|train|export …      (the training side; needs the [train] extras)
     common: --bundle DIR --steps N --sampler euler|heun --seed S --threads T [--quality Q] [--ort-cache DIR]
+            [--precision fp32|fp16w|int8] [--vae full|tiny-decoder|tiny]
             --precision fp32|fp16w|int8   (graph variants written by `diffren export --precision`)
             --window N --overlap K   (frames per denoiser window / shared between windows;
                                       default: the bundle's train_frames and half of it)
@@ -165,7 +166,7 @@ def _where(s: str) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     from .edm import SAMPLERS
-    from .pipeline import QUALITY_PRESETS
+    from .pipeline import QUALITY_PRESETS, VAE_CHOICES
 
     common = _Parser(add_help=False)
     g = common.add_argument_group("model and sampling")
@@ -181,6 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--precision", choices=["fp32", "fp16w", "int8"], default="fp32",
                    help="graph precision: fp32, fp16w (fp16-stored weights, fp32 compute) or int8 (static QDQ); "
                         "graphs without the variant run fp32 (default fp32)")
+    g.add_argument("--vae", choices=list(VAE_CHOICES), default="full",
+                   help="VAE: full, tiny-decoder (full encoder, distilled tiny decoder) or tiny (both tiny): "
+                        "faster encode/decode at a measured loss (results/BENCH.md; default full)")
     g.add_argument("--ort-cache", type=Path, default=os.environ.get("DIFFREN_ORT_CACHE") or None, metavar="DIR",
                    help="cache onnxruntime-optimised graphs here (per machine type; never inside the bundle; "
                         "default: $DIFFREN_ORT_CACHE, else no cache)")
@@ -319,7 +323,7 @@ def _load(args):
                          precision=getattr(args, "precision", "fp32"))
     for note in bundle.notes:
         print(f"diffren: note: {note}", file=sys.stderr)
-    return Renderer(bundle, window=args.window, overlap=args.overlap)
+    return Renderer(bundle, window=args.window, overlap=args.overlap, vae=getattr(args, "vae", "full"))
 
 
 def _check_clip_size(renderer, clip_path: Path) -> None:
@@ -405,7 +409,7 @@ def _known(args) -> dict:
 def _provenance(args, sampler: str, steps: int, renderer, **extra) -> dict:
     return {"diffren": {"command": args.command, "version": __version__, "bundle": str(renderer.bundle.path),
                         "sampler": sampler, "steps": steps, "seed": args.seed, "window": renderer.window,
-                        "overlap": renderer.overlap,
+                        "overlap": renderer.overlap, "vae": renderer.vae,
                         "precision": renderer.bundle.precisions, **extra}}
 
 

@@ -29,6 +29,19 @@ ENV_CHANNELS = 3 * LATENT_CHANNELS  # ldr ‖ log ‖ dir latents
 BUNDLE_FORMAT = "diffren-bundle/1"
 
 GRAPH_NAMES = ("vae_encoder", "vae_decoder", "env_encoder", "inverse_unet", "forward_unet")
+#: Optional graphs, each with the I/O of a required one: the deterministic one-step inverse
+#: model ("det." in the paper's tables) and the tiny VAE (train/tiny_vae.py: the same latent
+#: space at a fraction of the cost).
+OPTIONAL_GRAPHS: dict[str, str] = {
+    "inverse_unet_det": "inverse_unet",
+    "vae_encoder_tiny": "vae_encoder",
+    "vae_decoder_tiny": "vae_decoder",
+}
+
+
+def base_graph(name: str) -> str:
+    """The required graph whose inputs and outputs ``name`` has (itself for a required one)."""
+    return OPTIONAL_GRAPHS.get(name, name)
 
 GRAPH_IO: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "vae_encoder": (("image",), ("latent",)),
@@ -45,11 +58,11 @@ def env_feat_names(n_levels: int) -> list[str]:
 
 
 def graph_inputs(name: str, n_levels: int) -> list[str]:
-    return _expand(GRAPH_IO[name][0], n_levels)
+    return _expand(GRAPH_IO[base_graph(name)][0], n_levels)
 
 
 def graph_outputs(name: str, n_levels: int) -> list[str]:
-    return _expand(GRAPH_IO[name][1], n_levels)
+    return _expand(GRAPH_IO[base_graph(name)][1], n_levels)
 
 
 def _expand(names, n_levels):

@@ -82,6 +82,14 @@ RELATIVE_DEPTH = (1.0, 2.0)
 DEFAULT_WINDOW = 8
 #: Largest frame accepted (pixels): 2048 × 2048. Larger frames are refused before any work.
 MAX_FRAME_PIXELS = 2048 * 2048
+#: VAE choices → (encoder graph, decoder graph). "tiny": the distilled tiny VAE
+#: (train/tiny_vae.py, same latent space, a fraction of the cost); "tiny-decoder": the full
+#: encoder with the tiny decoder (decoding is the larger cost). Measured in results/BENCH.md.
+VAE_CHOICES: dict[str, tuple[str, str]] = {
+    "full": ("vae_encoder", "vae_decoder"),
+    "tiny-decoder": ("vae_encoder", "vae_decoder_tiny"),
+    "tiny": ("vae_encoder_tiny", "vae_decoder_tiny"),
+}
 #: Buffers that may be declared constant, with their number of values (DESIGN §3.2 ranges [0, 1]).
 CONSTANT_BUFFERS = {"albedo": 3, "roughness": 1, "metallic": 1}
 
@@ -269,11 +277,20 @@ class Renderer:
     working set (:meth:`working_set_bytes`) exceeds ``memory_budget`` bytes (default 80 %
     of physical memory) are refused before any work.
     ``timings``: (stage, seconds) of the calls so far, in order; :meth:`reset_timings`.
+    ``vae``: one of :data:`VAE_CHOICES` (the bundle must hold its graphs).
     """
 
     def __init__(self, bundle: Bundle, batch: int = 8, window: int | None = None, overlap: int | None = None,
-                 max_pixels: int = MAX_FRAME_PIXELS, memory_budget: int | None = None):
+                 max_pixels: int = MAX_FRAME_PIXELS, memory_budget: int | None = None, vae: str = "full"):
         self.bundle = bundle
+        if vae not in VAE_CHOICES:
+            raise DiffrenError(f"vae must be one of {', '.join(VAE_CHOICES)}, got '{vae}'")
+        missing = [g for g in VAE_CHOICES[vae] if not bundle.has_graph(g)]
+        if missing:
+            raise DiffrenError(f"{bundle.path}: bundle has no {' / '.join(missing)} graph for --vae {vae} "
+                               f"(export one from a `diffren train vae-tiny` checkpoint)")
+        self.vae = vae
+        self._vae_encoder, self._vae_decoder = VAE_CHOICES[vae]
         self.batch = max(1, int(batch))
         self.window = int(window) if window is not None else _manifest_int(bundle, "train_frames", DEFAULT_WINDOW)
         self.overlap = int(overlap) if overlap is not None else self.window // 2
@@ -349,9 +366,9 @@ class Renderer:
         out = []
         for i in range(0, N, self.batch):
             x = np.ascontiguousarray(imgs[i:i + self.batch].transpose(0, 3, 1, 2))  # [n, 3, H, W]
-            out.append(self.bundle.run("vae_encoder", {"image": x})["latent"].astype(np.float32))
+            out.append(self.bundle.run(self._vae_encoder, {"image": x})["latent"].astype(np.float32))
         lat = np.concatenate(out, axis=0) * np.float32(self.bundle.latent_scale)  # [N, 4, h, w]
-        return _finite("vae_encoder", lat)
+        return _finite(self._vae_encoder, lat)
 
     def _encode_stream(self, chunks: Iterable[np.ndarray]) -> np.ndarray:
         """Scaled latents ``[N, 4, h, w]`` of images arriving as chunks ``[n, H, W, 3]`` (as
@@ -375,9 +392,9 @@ class Renderer:
         lat = np.asarray(lat, np.float32) / np.float32(self.bundle.latent_scale)
         out = []
         for i in range(0, lat.shape[0], self.batch):
-            img = self.bundle.run("vae_decoder", {"latent": np.ascontiguousarray(lat[i:i + self.batch])})["image"]
+            img = self.bundle.run(self._vae_decoder, {"latent": np.ascontiguousarray(lat[i:i + self.batch])})["image"]
             out.append(np.asarray(img, np.float32).transpose(0, 2, 3, 1))  # [n, H, W, 3]
-        return _finite("vae_decoder", np.concatenate(out, axis=0))
+        return _finite(self._vae_decoder, np.concatenate(out, axis=0))
 
     def _decode_into(self, lat: np.ndarray, pads: tuple, out: np.ndarray, fn) -> np.ndarray:
         """Decode scaled latents ``[F, 4, h, w]`` in VAE batches of ``batch`` frames, crop each

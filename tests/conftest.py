@@ -193,7 +193,7 @@ def tiny_bundle(base: Path, seed: int = 0) -> Path:
         import export
 
         ckpt = Path(base) / f"tiny_ckpt_{seed}"
-        export.make_tiny_checkpoints(ckpt, seed, with_det=True)
+        export.make_tiny_checkpoints(ckpt, seed, with_det=True, with_tiny_vae=True)
         export.export_bundle(ckpt, out, verify=False, log=lambda *a, **k: None)  # parity: export's tests
     else:
         _handmade_bundle(out, seed)

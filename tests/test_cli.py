@@ -65,6 +65,17 @@ def test_decompose_writes_requested_buffers(capsys, tmp_path, bundle_dir, clip_d
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporaries left
 
 
+def test_decompose_with_the_tiny_vae(capsys, tmp_path, bundle_dir, clip_dir):
+    out = tmp_path / "gb"
+    code, _, err = run(capsys, "decompose", clip_dir, "--out", out, "--buffers", "albedo", "--vae", "tiny",
+                       "--bundle", bundle_dir, "--steps", "1", "--threads", "1")
+    assert code == 0, err
+    assert json.loads((out / "clip.json").read_text())["diffren"]["vae"] == "tiny"
+    assert np.all(np.isfinite(read_clip(out).buffers["albedo"]))
+    code, _, err = run(capsys, "decompose", clip_dir, "--out", tmp_path / "x", "--vae", "small", "--bundle", bundle_dir)
+    assert code == 2 and "--vae" in err and "Traceback" not in err
+
+
 def test_decompose_keeps_given_alpha(capsys, tmp_path, bundle_dir):
     clip = make_clip(tmp_path / "c", alpha=True)
     code, _, err = run(capsys, "decompose", clip, "--out", tmp_path / "o", "--buffers", "albedo",

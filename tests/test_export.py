@@ -14,7 +14,7 @@ from export.bundle import PARITY_REL_TOL, ExportError, export_bundle, load_model
 from export.cli import main as export_main
 from export.manifest import sha256_file
 from export.onnx_export import parity
-from runtime.contract import BUNDLE_FORMAT, GRAPH_NAMES, graph_inputs, graph_outputs
+from runtime.contract import BUNDLE_FORMAT, GRAPH_NAMES, base_graph, graph_inputs, graph_outputs
 from runtime.formats import CLIP_FORMAT, GBUFFERS
 from train.checkpoint import load_checkpoint, save_checkpoint
 
@@ -27,7 +27,7 @@ SHAPES = [(1, 1, 4, 4), (2, 3, 6, 10), (3, 2, 8, 4)]
 @pytest.fixture(scope="module")
 def ckpt_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("ckpt")
-    make_tiny_checkpoints(d, seed=0, with_det=True)
+    make_tiny_checkpoints(d, seed=0, with_det=True, with_tiny_vae=True)
     return d
 
 
@@ -39,13 +39,15 @@ def bundle(ckpt_dir, tmp_path_factory):
 
 
 GRAPH_CKPT = {"vae_encoder": ("vae", "vae"), "vae_decoder": ("vae", "vae"), "env_encoder": ("env_encoder", "env_encoder"),
-              "inverse_unet": ("inverse", "unet"), "forward_unet": ("forward", "unet")}
+              "inverse_unet": ("inverse", "unet"), "forward_unet": ("forward", "unet"),
+              "inverse_unet_det": ("inverse_det", "unet"), "vae_encoder_tiny": ("vae_tiny", "vae"),
+              "vae_decoder_tiny": ("vae_tiny", "vae")}
 
 
-@pytest.mark.parametrize("graph", list(GRAPH_CKPT) + ["inverse_unet_det"])
+@pytest.mark.parametrize("graph", list(GRAPH_CKPT))
 def test_graph_parity(graph, ckpt_dir, bundle):
     """Each graph of the exported bundle against its torch model, at every shape in SHAPES."""
-    ckpt, role = GRAPH_CKPT.get(graph, ("inverse_det", "unet"))
+    ckpt, role = GRAPH_CKPT[graph]
     models = {role: load_checkpoint(ckpt_dir, ckpt)[0]}
     path = bundle[0] / f"{graph}.onnx"
     for rec in parity(path, graph, models, shapes=SHAPES):
@@ -62,7 +64,7 @@ def test_bundle_manifest(bundle, ckpt_dir):
     assert m["sigma_data"] == 0.5 and m["sigma_max"] == 80.0 and m["rho"] == 7.0
     vae_extra = load_checkpoint(ckpt_dir, "vae")[2]
     assert m["latent_scale"] == vae_extra["latent_scale"] != 1.0
-    assert set(m["graphs"]) == set(GRAPH_NAMES) | {"inverse_unet_det"}
+    assert set(m["graphs"]) == set(GRAPH_NAMES) | {"inverse_unet_det", "vae_encoder_tiny", "vae_decoder_tiny"}
     for name, g in m["graphs"].items():
         assert (out / g["file"]).is_file() and g["sha256"] == sha256_file(out / g["file"])
         assert g["precision"] == "fp32"
@@ -132,20 +134,21 @@ def test_missing_latent_scale_warns_and_mismatch_fails(tmp_path):
     assert set(load_models(tmp_path)) == {"vae", "env_encoder", "inverse", "forward"}
 
 
-@pytest.mark.parametrize("graph", list(GRAPH_CKPT))
+@pytest.mark.parametrize("graph", [g for g in GRAPH_CKPT if g != "inverse_unet_det"])
 def test_default_config_parity(graph, tmp_path):
     """The full-size default models (random weights) export and match torch too."""
     from export.bundle import randomize_
     from export.onnx_export import export_graph
     from train.env_encoder import EnvEncoder
+    from train.tiny_vae import TinyVAE
     from train.unet import SpatioTemporalUNet, UNetConfig
     from train.vae import VAE
 
-    make = {"vae": VAE, "env_encoder": EnvEncoder,
+    make = {"vae": VAE, "vae_tiny": TinyVAE, "env_encoder": EnvEncoder,
             "inverse_unet": lambda: SpatioTemporalUNet(UNetConfig.inverse()),
             "forward_unet": lambda: SpatioTemporalUNet(UNetConfig.forward())}
-    role = GRAPH_CKPT[graph][1]
-    key = graph if role == "unet" else role
+    ckpt, role = GRAPH_CKPT[graph]
+    key = graph if role == "unet" else ckpt
     models = {role: randomize_(make[key](), torch.Generator().manual_seed(3)).eval()}
     path = export_graph(graph, models, tmp_path / f"{graph}.onnx")
     for rec in parity(path, graph, models, shapes=[(1, 1, 4, 4), (2, 3, 6, 10)]):

@@ -56,6 +56,35 @@ def test_decompose_computes_only_requested_buffers(renderer):
     assert out["depth"].shape == (F, H, W, 1) and out["normal"].shape == (F, H, W, 3)
 
 
+@pytest.mark.parametrize("vae, graphs", [("tiny", ("vae_encoder_tiny", "vae_decoder_tiny")),
+                                         ("tiny-decoder", ("vae_encoder", "vae_decoder_tiny"))])
+def test_tiny_vae_choices_run_their_graphs(shared_bundle, vae, graphs):
+    """--vae tiny / tiny-decoder: the same pipeline through the tiny graphs only, same shapes,
+    finite; the result differs from the full VAE's (other weights) but is as deterministic."""
+    if not shared_bundle.has_graph("vae_decoder_tiny"):
+        pytest.skip("hand-built bundle (no training extras): no tiny VAE graphs")
+    rgb, env = _rgb(), _env()
+    shared_bundle.reset_stats()
+    r = Renderer(shared_bundle, vae=vae)
+    out = r.relight(rgb, env, None, None, steps=2, seed=1)[0]
+    enc, dec = graphs
+    other = {"vae_encoder", "vae_decoder", "vae_encoder_tiny", "vae_decoder_tiny"} - {enc, dec}
+    assert shared_bundle.stats[enc].runs > 0 and shared_bundle.stats[dec].runs > 0
+    assert all(shared_bundle.stats[g].runs == 0 for g in other if g in shared_bundle.stats)
+    assert out.shape == (F, H, W, 3) and np.all(np.isfinite(out))
+    full = Renderer(shared_bundle).relight(rgb, env, None, None, steps=2, seed=1)[0]
+    assert not np.allclose(out, full)
+    assert np.array_equal(out, Renderer(shared_bundle, vae=vae).relight(rgb, env, None, None, steps=2, seed=1)[0])
+
+
+def test_tiny_vae_missing_or_unknown_is_one_clear_error(tmp_path):
+    b = load_bundle(_handmade_bundle(tmp_path / "plain"), threads=1)
+    with pytest.raises(DiffrenError, match="vae_encoder_tiny / vae_decoder_tiny.*--vae tiny"):
+        Renderer(b, vae="tiny")
+    with pytest.raises(DiffrenError, match="vae must be one of"):
+        Renderer(b, vae="small")
+
+
 def test_rgb_latent_encoded_once_across_steps_and_buffers(renderer):
     b = renderer.bundle
     renderer.decompose(_rgb(), GBUFFERS, steps=4, sampler="heun", seed=0)

@@ -285,3 +285,59 @@ def test_tiny_models_overfit_a_fixed_batch(image_cache):
         opt.step()
         losses.append(loss.item())
     assert all(math.isfinite(v) for v in losses) and losses[-1] < 0.6 * losses[0], losses
+
+
+# --------------------------------------------------------------------------- decoder fine-tune, tiny VAE
+
+
+def test_decoder_only_finetune_keeps_the_latent_space(ckpt, image_cache, tmp_path):
+    """`train vae --decoder-from`: encoder weights bit-identical, decoder changed, the
+    latent identity and scale of the source VAE kept, so its latent cache is reused."""
+    from train.checkpoint import load_checkpoint
+    from train.train_vae import build_latents
+
+    out = tmp_path / "dec"
+    rc = train_main(["vae", "--data", str(image_cache.path), "--out", str(out), "--steps", "3", "--small",
+                     "--batch", "4", "--crop", "16", "--log-every", "1", "--no-progress", "--decoder-from", str(ckpt)])
+    assert rc == 0
+    src, _, src_extra = load_checkpoint(ckpt, "vae")
+    new, _, extra = load_checkpoint(out, "vae")
+    for (k, a), (_, b) in zip(src.encoder.state_dict().items(), new.encoder.state_dict().items()):
+        assert torch.equal(a, b), k
+    assert any(not torch.equal(a, b) for a, b in zip(src.decoder.state_dict().values(), new.decoder.state_dict().values()))
+    assert extra["latent_id"] == D.vae_identity(ckpt) == D.vae_identity(out)
+    assert extra["latent_scale"] == src_extra["latent_scale"]
+    assert build_latents(image_cache, out, progress=False).path == build_latents(image_cache, ckpt, progress=False).path
+    # a full VAE run in the same dir is refused rather than mixed in
+    with pytest.raises(Exception, match="already holds a full VAE run"):
+        from train.train_vae import VAETrainArgs, train_vae
+
+        train_vae(VAETrainArgs(data=str(image_cache.path), out=str(ckpt), steps=5, small=True, batch=2, crop=16,
+                               decoder_from=str(out), progress=False))
+
+
+def test_tiny_vae_distils_into_the_vae_latent_space(ckpt, image_cache, tmp_path):
+    """`train vae-tiny`: checkpoints, resumes, records the latent space it was distilled
+    into, reports held-out PSNRs; and the loss falls on a fixed budget."""
+    out = tmp_path / "tiny"
+    args = ["vae-tiny", "--data", str(image_cache.path), "--out", str(out), "--vae", str(ckpt), "--small",
+            "--batch", "4", "--crop", "16", "--log-every", "1", "--no-progress", "--lr", "3e-3"]
+    assert train_main(args + ["--steps", "40", "--ckpt-every", "20"]) == 0
+    meta = json.loads((out / "vae_tiny.json").read_text())
+    ex = meta["extra"]
+    assert meta["class"] == "TinyVAE" and ex["step"] == 40
+    assert ex["latent_id"] == D.vae_identity(ckpt)
+    assert ex["latent_scale"] == json.loads((ckpt / "vae.json").read_text())["extra"]["latent_scale"]
+    ev = json.loads((out / "vae_tiny.eval.json").read_text())["psnr"]
+    assert ev and all(math.isfinite(v[k]) for v in ev.values() for k in ("full", "tiny_decoder", "tiny", "latent_rmse"))
+    rows = _log_rows(out / "vae_tiny.log.csv")
+    first = np.mean([float(r["loss"]) for r in rows[:5]])
+    last = np.mean([float(r["loss"]) for r in rows[-5:]])
+    assert last < first, (first, last)
+    assert train_main(args + ["--steps", "42"]) == 0  # resume
+    assert [int(r["step"]) for r in _log_rows(out / "vae_tiny.log.csv")] == list(range(1, 43))
+    with pytest.raises(Exception, match="multiple of 8"):
+        from train.train_tiny_vae import TinyVAETrainArgs, train_tiny_vae
+
+        train_tiny_vae(TinyVAETrainArgs(data=str(image_cache.path), out=str(tmp_path / "t2"), vae=str(ckpt), crop=12,
+                                        small=True, progress=False))

@@ -17,6 +17,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from .env_encoder import EnvEncoder, EnvEncoderConfig
+from .tiny_vae import TinyVAE, TinyVAEConfig
 from .unet import SpatioTemporalUNet, UNetConfig
 from .vae import VAE, VAEConfig
 
@@ -25,6 +26,7 @@ CHECKPOINT_FORMAT = "diffren-checkpoint/1"
 #: class name → (model class, config class): the only classes a checkpoint may name.
 MODEL_CLASSES: dict[str, tuple[type[nn.Module], type]] = {
     "VAE": (VAE, VAEConfig),
+    "TinyVAE": (TinyVAE, TinyVAEConfig),
     "SpatioTemporalUNet": (SpatioTemporalUNet, UNetConfig),
     "EnvEncoder": (EnvEncoder, EnvEncoderConfig),
 }

@@ -2,6 +2,8 @@
 
     diffren train cache       --data DIR [--cache CACHE] [--workers W]
     diffren train vae         --data DIR --out CKPT_DIR --steps N [--seed S] [--batch B] [--threads T]
+    diffren train vae --decoder-from VAE_DIR ...   (decoder-only fine-tune: latents stay valid)
+    diffren train vae-tiny    --data DIR --out CKPT_DIR [--vae VAE_DIR] --steps N  (train/train_tiny_vae.py)
     diffren train latents     --data DIR --out CKPT_DIR [--vae CKPT_DIR] [--latents LAT_DIR]
     diffren train inverse     --data DIR --out CKPT_DIR --steps N [...]
     diffren train forward     --data DIR --out CKPT_DIR --steps N [...]
@@ -61,6 +63,17 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--holdout", type=float, default=0.05, help="held-out fraction/count when no --eval-data")
     p.add_argument("--eval-clips", type=int, default=16)
     p.add_argument("--eval-frames", type=int, default=2)
+    p.add_argument("--decoder-from", default=None, metavar="CKPT_DIR",
+                   help="fine-tune only the decoder of this VAE (encoder frozen: its latents and the denoisers stay valid)")
+
+    p = sub.add_parser("vae-tiny", help="distil the tiny VAE (fast encode/decode) into a trained VAE's latent space")
+    _common(p, 4000, 16)
+    p.add_argument("--vae", default=None, help="dir with the full VAE checkpoint (default: --out)")
+    p.add_argument("--latents", default=None, help="latent cache dir (default: CACHE.latents/<vae id>)")
+    p.add_argument("--crop", type=int, default=64, help="decoder crop in pixels, a multiple of 8 (0 = full frames)")
+    p.add_argument("--enc-weight", type=float, default=1.0, help="weight of the encoder's latent MSE")
+    p.add_argument("--eval-data", default=None, help="held-out clip dir or image cache for the PSNR report")
+    p.add_argument("--eval-clips", type=int, default=32)
 
     p = sub.add_parser("eval-vae", help="reconstruction PSNR per kind of a trained VAE")
     p.add_argument("--data", required=True, help="clip dir or image cache")
@@ -137,11 +150,25 @@ def _run(args, command) -> int:
             small=args.small, crop=args.crop or None, loss=args.loss, kl_weight=args.kl_weight,
             ckpt_every=args.ckpt_every, log_every=args.log_every, cache=args.cache, workers=args.workers,
             eval_data=args.eval_data, holdout=args.holdout, eval_clips=args.eval_clips, eval_frames=args.eval_frames,
-            command=command, progress=not args.no_progress,
+            decoder_from=args.decoder_from, command=command, progress=not args.no_progress,
         )
         if args.lr is not None:
             a.lr = args.lr
         print(json.dumps(TV.train_vae(a)))
+        return 0
+    if args.cmd == "vae-tiny":
+        from . import train_tiny_vae as TT
+
+        t = TT.TinyVAETrainArgs(
+            data=args.data, out=args.out, vae=args.vae, steps=args.steps, seed=args.seed, batch=args.batch,
+            threads=args.threads, crop=args.crop, enc_weight=args.enc_weight, small=args.small,
+            ckpt_every=args.ckpt_every, log_every=args.log_every, cache=args.cache, latents=args.latents,
+            workers=args.workers, eval_data=args.eval_data, eval_clips=args.eval_clips, command=command,
+            progress=not args.no_progress,
+        )
+        if args.lr is not None:
+            t.lr = args.lr
+        print(json.dumps(TT.train_tiny_vae(t)))
         return 0
     if args.cmd == "eval-vae":
         TV.set_threads(args.threads)

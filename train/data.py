@@ -469,10 +469,17 @@ def split_clips(n: int, holdout: float | int, seed: int = 0) -> tuple[list[int],
 
 
 def vae_identity(vae_ckpt_dir: str | os.PathLike, name: str = "vae") -> str:
-    """sha256 (first 16 hex) of the VAE checkpoint's weights file."""
+    """The identity of the latent space a VAE checkpoint encodes to: sha256 (first 16 hex)
+    of its weights file, or, for a decoder-only fine-tune (`train vae --decoder-from`),
+    the identity of the VAE whose frozen encoder and latent scale it kept."""
     p = Path(vae_ckpt_dir) / f"{name}.safetensors"
     if not p.is_file():
         raise DiffrenError(f"{p}: VAE checkpoint not found (train it with `diffren train vae`)")
+    js = p.with_suffix(".json")
+    if js.is_file():
+        lid = json.loads(js.read_text()).get("extra", {}).get("latent_id")
+        if lid:
+            return str(lid)
     h = hashlib.sha256()
     with open(p, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):

@@ -163,6 +163,7 @@ class VAETrainArgs:
     eval_clips: int = 16
     eval_frames: int = 2  # frames per held-out clip per kind (evenly spaced)
     scale_images: int = 288  # images across kinds for the latent-scale estimate
+    decoder_from: str | None = None  # fine-tune only the decoder of the VAE in this checkpoint dir
     command: list[str] | None = None
     progress: bool = True
 
@@ -233,7 +234,7 @@ def evaluate_vae(vae, store: D.ClipStore, clip_ids: list[int], frames_per_clip: 
 
 def train_vae(a: VAETrainArgs) -> dict:
     """Train (or resume) the VAE; returns a summary (steps, s/step, latent scale, PSNR)."""
-    from .checkpoint import load_checkpoint, save_checkpoint
+    from .checkpoint import load_checkpoint, read_checkpoint_meta, save_checkpoint
     from .vae import VAE, VAEConfig
 
     set_threads(a.threads)
@@ -269,13 +270,32 @@ def train_vae(a: VAETrainArgs) -> dict:
                 raise DiffrenError(f"{out}: {VAE_NAME}.json is at step {step}, {VAE_NAME}.state.pt at {state['step']}")
             vae.load_state_dict(state["model"])
             log_msg = f"resuming {out / VAE_NAME} at step {step}"
+    elif a.decoder_from:
+        vae, cfg, init_extra = load_checkpoint(a.decoder_from, VAE_NAME)
+        log_msg = (f"decoder fine-tune of {Path(a.decoder_from) / VAE_NAME} (step {init_extra.get('step')}); "
+                   "encoder frozen, so its latents stay valid")
     else:
         cfg = small_vae_config() if a.small else VAEConfig()
         vae = VAE(cfg)
         log_msg = f"new VAE ({sum(p.numel() for p in vae.parameters()) / 1e6:.2f} M parameters)"
     D.log(log_msg)
+    # A decoder-only run keeps the encoder (and so every latent and every denoiser trained on
+    # them) of the VAE it started from: latent_id names that VAE, latent_scale is its scale.
+    frozen = None
+    if resume and a.decoder_from and "latent_id" not in extra:
+        raise DiffrenError(f"{out / VAE_NAME}: already holds a full VAE run; use a new --out for --decoder-from")
+    if resume and "latent_id" in extra:
+        frozen = {k: extra[k] for k in ("latent_id", "latent_scale", "decoder_from")}
+    elif a.decoder_from:
+        frozen = {"latent_id": D.vae_identity(a.decoder_from, VAE_NAME),
+                  "latent_scale": float(read_checkpoint_meta(a.decoder_from, VAE_NAME)["extra"]["latent_scale"]),
+                  "decoder_from": str(Path(a.decoder_from).resolve())}
+    if frozen is not None:
+        vae.encoder.requires_grad_(False)
     vae.train()
-    opt = torch.optim.Adam(vae.parameters(), lr=a.lr)
+    if frozen is not None:
+        vae.encoder.eval()  # no dropout/norm-statistics drift in the frozen half
+    opt = torch.optim.Adam([p for p in vae.parameters() if p.requires_grad], lr=a.lr)
     if state is not None:
         opt.load_state_dict(state["optimizer"])
         set_rng_state(rng, state["rng"])
@@ -292,8 +312,9 @@ def train_vae(a: VAETrainArgs) -> dict:
         extra = {
             **info,
             "step": step,
-            "latent_scale": measure_latent_scale(vae, scale_imgs),
+            "latent_scale": frozen["latent_scale"] if frozen else measure_latent_scale(vae, scale_imgs),
             "latent_scale_images": int(len(scale_imgs)),
+            **(frozen or {}),
             "kinds": list(D.KINDS),
             "image_cache": str(store.path),
             "train_clips": len(train_ids),
