@@ -91,7 +91,7 @@ def load_models(ckpt_dir) -> dict[str, tuple]:
 
 
 def export_bundle(ckpt_dir, out_dir, opset: int = DEFAULT_OPSET, verify: bool = True, log=print,
-                  precisions=(), calib_clips=(), lora_scale: float | None = None) -> dict:
+                  precisions=(), calib_clips=(), lora_scale: float | None = None, storage: str = "fp32") -> dict:
     """Export every graph from the checkpoints in ``ckpt_dir`` into the bundle ``out_dir``.
 
     Returns the manifest. With ``verify`` each graph is run by onnxruntime and torch on a
@@ -101,8 +101,12 @@ def export_bundle(ckpt_dir, out_dir, opset: int = DEFAULT_OPSET, verify: bool = 
     (export/precision.py; int8 is calibrated on ``calib_clips``) before the bundle is moved
     into place. ``lora_scale``: when ``ckpt_dir`` holds ``forward_lora`` (train/lora.py), it
     is merged into the forward UNet at this scale first (None → 1.0; 0 → its co-trained
-    base alone) and recorded as manifest ``training.forward.lora``.
+    base alone) and recorded as manifest ``training.forward.lora``. ``storage="fp16w"``: the
+    graphs themselves are then stored with fp16 weights (export/precision.py store_fp16w),
+    after every variant has been made from the fp32 graphs.
     """
+    if storage not in ("fp32", "fp16w"):
+        raise ExportError(f"storage must be fp32 or fp16w, got {storage!r}")
     torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
     out_dir = Path(out_dir)
     ckpts = load_models(ckpt_dir)
@@ -158,6 +162,10 @@ def export_bundle(ckpt_dir, out_dir, opset: int = DEFAULT_OPSET, verify: bool = 
             from .precision import make_variants
 
             manifest = make_variants(tmp, precisions, calib_clips, log=log)
+        if storage == "fp16w":
+            from .precision import store_fp16w
+
+            manifest = store_fp16w(tmp, log=log)
         replace_dir(tmp, out_dir)
     finally:
         if tmp.exists():

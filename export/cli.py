@@ -1,4 +1,5 @@
-"""``diffren export --ckpt DIR --out BUNDLE_DIR [--opset 18] [--no-verify] [--lora-scale S]``: checkpoints → bundle."""
+"""``diffren export --ckpt DIR --out BUNDLE_DIR [--opset 18] [--no-verify] [--lora-scale S] [--storage fp32|fp16w]
+[--precision fp16w,int8 --calib CLIPS]``: checkpoints → bundle."""
 from __future__ import annotations
 
 import argparse
@@ -16,6 +17,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", default="", metavar="P[,P]",
                    help="also write precision variants: fp16w (fp16-stored weights) and/or int8 (static QDQ, "
                         "calibrated on --calib clips), e.g. --precision fp16w,int8")
+    p.add_argument("--storage", choices=("fp32", "fp16w"), default="fp32",
+                   help="how the bundle's own graphs are stored: fp32, or fp16w (fp16 weights folded back to fp32 "
+                        "by onnxruntime at load: half the bytes, fp32 compute; the shipped bundle's choice)")
     p.add_argument("--calib", nargs="+", default=[], metavar="CLIP",
                    help="calibration clip directories (or split directories holding clips) for int8")
     p.add_argument("--lora-scale", type=float, default=None,
@@ -41,7 +45,8 @@ def main(argv: list[str] | None = None) -> int:
         precisions = [p.strip() for p in args.precision.split(",") if p.strip()]
         calib = _calib_clips(args.calib)
         manifest = export_bundle(args.ckpt, args.out, opset=args.opset, verify=not args.no_verify,
-                                 precisions=precisions, calib_clips=calib, lora_scale=args.lora_scale)
+                                 precisions=precisions, calib_clips=calib, lora_scale=args.lora_scale,
+                                 storage=args.storage)
     except (ExportError, FileNotFoundError, ValueError, DiffrenError) as e:
         print(f"diffren export: {e}", file=sys.stderr)
         return 1

@@ -16,8 +16,10 @@ know ``variants`` still reads the fp32 ``file``)::
   float32 initializers at session creation, so the optimised graph — and the latency — are
   fp32's; :func:`fp16w_folded` checks that on the optimised graph and the manifest records
   it (``casts_folded``). The only change is the rounding of the weights to fp16.
-* ``int8`` — static QDQ quantisation (``quantize_static``, ``QuantFormat.QDQ``, S8S8,
-  per-channel weights) of Conv / MatMul / Gemm only: GroupNorm (InstanceNormalization),
+* ``int8`` — static QDQ quantisation (``quantize_static``, ``QuantFormat.QDQ``, U8S8:
+  asymmetric uint8 activations, symmetric per-channel int8 weights — the operand types of
+  the x86 VNNI / AMX integer kernels of onnxruntime's MLAS; S8S8, measured 1.6× slower
+  than fp32 in the first bench, is converted by MLAS at run time) of Conv / MatMul / Gemm only: GroupNorm (InstanceNormalization),
   LayerNorm, Softmax and all elementwise ops stay float. Calibrated on the graphs' *real*
   inputs: the fp32 bundle is run through :class:`runtime.pipeline.Renderer` on the
   calibration clips (decompose every buffer, the one-step model if present, forward render
@@ -192,7 +194,8 @@ def record_graph_inputs(bundle_dir, clips: Sequence, steps: int = 8, sampler: st
 
     Per clip: decompose all G-buffers (``steps`` steps of ``sampler`` on the bundle's Karras
     schedule), the one-step deterministic model if the bundle has it, and a forward render
-    from the clip's own G-buffers under its env map. At most ``max_frames`` frames (default:
+    from the clip's own G-buffers under its env map; with a tiny VAE, its decoder on the full
+    encoder's RGB latents, then a decomposition and the G-buffers' encoding through it. At most ``max_frames`` frames (default:
     the bundle's ``train_frames``) of each clip are used.
     """
     from runtime.formats import GBUFFERS, read_clip
@@ -200,6 +203,7 @@ def record_graph_inputs(bundle_dir, clips: Sequence, steps: int = 8, sampler: st
 
     bundle = load_bundle(bundle_dir)  # fp32
     renderer = Renderer(bundle)
+    tiny = Renderer(bundle, vae="tiny") if bundle.has_graph("vae_encoder_tiny") and bundle.has_graph("vae_decoder_tiny") else None
     frames = int(max_frames or renderer.window)
     records: dict[str, list[dict]] = {}
     orig = bundle.run
@@ -224,6 +228,11 @@ def record_graph_inputs(bundle_dir, clips: Sequence, steps: int = 8, sampler: st
             if "alpha" in bufs:
                 gb["alpha"] = bufs["alpha"]
             renderer.render(gb, clip.env, cams, e2w, steps=steps, sampler=sampler, seed=seed)
+        if tiny is not None and "rgb" in bufs:  # the tiny VAE's inputs: images in, full-VAE-space latents out
+            tiny.decode_latents(renderer.encode_rgb(bufs["rgb"])[0][0])
+            tiny.decompose(bufs["rgb"], GBUFFERS, steps, sampler, seed, alpha=bufs.get("alpha"))  # G-buffer latents
+            if gb:
+                tiny.encode_gbuffers(gb)
         log(f"calibration: {path}: {sum(map(len, records.values()))} graph runs recorded "
             f"({time.perf_counter() - t0:.1f} s)")
     missing = [g for g in bundle.manifest["graphs"] if g not in records]
@@ -250,9 +259,11 @@ def split_records(recs: list[dict], max_calib: int, max_eval: int = 4, seed: int
 # --------------------------------------------------------------------------- int8
 
 
-def quantize_int8(src, dst, calib_feeds: list[dict], per_channel: bool = True) -> dict:
-    """Static QDQ int8 (S8S8, per-channel weights) of Conv/MatMul/Gemm in ``src`` → ``dst``,
-    with activation ranges (MinMax) over ``calib_feeds``. Returns a summary dict."""
+def quantize_int8(src, dst, calib_feeds: list[dict], per_channel: bool = True, activation: str = "uint8",
+                  op_types: Sequence[str] = INT8_OP_TYPES) -> dict:
+    """Static QDQ int8 (``activation`` uint8 (U8S8, default) or int8 (S8S8); per-channel int8
+    weights) of ``op_types`` in ``src`` → ``dst``, with activation ranges (MinMax) over
+    ``calib_feeds``. Returns a summary dict."""
     import onnx
     from onnxruntime.quantization import (
         CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static,
@@ -265,6 +276,9 @@ def quantize_int8(src, dst, calib_feeds: list[dict], per_channel: bool = True) -
         def get_next(self):
             return next(self._it, None)
 
+    if activation not in ("uint8", "int8"):
+        raise ValueError(f"activation must be uint8 or int8, got {activation!r}")
+    act_type = QuantType.QUInt8 if activation == "uint8" else QuantType.QInt8
     model = onnx.load(str(src))
     input_types = {i.name: onnx.helper.tensor_dtype_to_np_dtype(i.type.tensor_type.elem_type) for i in model.graph.input}
     feeds = [{k: np.ascontiguousarray(v, dtype=input_types[k]) for k, v in f.items() if k in input_types}
@@ -280,21 +294,21 @@ def quantize_int8(src, dst, calib_feeds: list[dict], per_channel: bool = True) -
             inp = Path(src)
         quantize_static(
             str(inp), str(dst), Reader(feeds),
-            quant_format=QuantFormat.QDQ, op_types_to_quantize=list(INT8_OP_TYPES), per_channel=per_channel,
-            activation_type=QuantType.QInt8, weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax,
+            quant_format=QuantFormat.QDQ, op_types_to_quantize=list(op_types), per_channel=per_channel,
+            activation_type=act_type, weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax,
             # MinMax calibration keeps only per-tensor ReduceMin/ReduceMax scalars per sample, so
             # memory does not grow with the activations (CalibMaxIntermediateOutputs would be of no
             # use, and onnxruntime 1.32 drops the collected ranges when it is set)
             # outputs of Conv/MatMul/Gemm stay float unless the next op is itself quantised (another
             # Conv/MatMul): so no normalisation, Softmax or residual add is fed int8-rounded values
             extra_options={"ActivationSymmetric": False, "WeightSymmetric": True,
-                           "OpTypesToExcludeOutputQuantization": list(INT8_OP_TYPES)},
+                           "OpTypesToExcludeOutputQuantization": list(op_types)},
         )
     q = onnx.load(str(dst), load_external_data=False)
     ops = {}
     for n in q.graph.node:
         ops[n.op_type] = ops.get(n.op_type, 0) + 1
-    return {"quantized_op_types": list(INT8_OP_TYPES), "quant_format": "QDQ", "activation_type": "int8",
+    return {"quantized_op_types": list(op_types), "quant_format": "QDQ", "activation_type": activation,
             "weight_type": "int8", "per_channel": bool(per_channel), "calibrate_method": "MinMax",
             "calib_samples": len(feeds), "quantize_linear_nodes": ops.get("QuantizeLinear", 0),
             "dequantize_linear_nodes": ops.get("DequantizeLinear", 0)}
@@ -424,6 +438,53 @@ def make_variants(bundle_dir, precisions: Iterable[str] = PRECISIONS, calib_clip
                 f"{rec['max_abs_err_vs_fp32']:.3g} (relative {rec['rel_err_vs_fp32']:.2g}), "
                 f"{time.perf_counter() - t0:.1f} s")
         entry["variants"] = variants
+    tmp = mpath.with_name(f".{MANIFEST}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(manifest, indent=1))
+    os.replace(tmp, mpath)
+    return manifest
+
+
+def store_fp16w(bundle_dir, log=print) -> dict:
+    """Make fp16w the bundle's *storage*: each graph's own file is replaced by its fp16w form
+    (half the bytes; onnxruntime folds the weights back to fp32 at load, so compute and
+    latency are fp32's — checked per graph, ``casts_folded``). The graph entry records
+    ``precision: "fp16w"``, ``weights: "fp16"`` and the error against the fp32 graph it
+    replaced (random inputs of the manifest's shapes; tests/test_precision.py and the bench
+    measure the end-to-end quality). An existing fp16w variant file becomes redundant and is
+    removed; other variants (int8, made from the fp32 graphs before) are kept. Returns the
+    updated manifest (written atomically)."""
+    import onnx
+
+    bundle_dir = Path(bundle_dir)
+    mpath = bundle_dir / MANIFEST
+    manifest = json.loads(mpath.read_text())
+    for g, entry in manifest["graphs"].items():
+        if entry.get("precision") == "fp16w":
+            continue
+        src = bundle_dir / entry["file"]
+        model, stats = fp16w_model(onnx.load(str(src)))
+        tmp = src.with_name(f".{src.name}.fp16w-{os.getpid()}")
+        try:
+            _atomic_save(model, tmp)
+            rec = compare_to_fp32(src, tmp, [_random_feeds(entry, manifest, seed=i) for i in range(2)])
+            rec.update(fp16w_folded(tmp), stats=stats, bytes_fp32=src.stat().st_size)
+            os.replace(tmp, src)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+        variants = dict(entry.get("variants") or {})
+        old = variants.pop("fp16w", None)
+        if old and (bundle_dir / old["file"]).is_file():
+            (bundle_dir / old["file"]).unlink()
+        entry.update(sha256=sha256_file(src), bytes=src.stat().st_size, precision="fp16w", weights="fp16",
+                     storage=rec)
+        if variants:
+            entry["variants"] = variants
+        else:
+            entry.pop("variants", None)
+        log(f"{g}: stored fp16w, {entry['bytes'] / 1e6:.2f} MB (fp32 {rec['bytes_fp32'] / 1e6:.2f} MB), "
+            f"max |Δ| vs fp32 {rec['max_abs_err_vs_fp32']:.3g} (relative {rec['rel_err_vs_fp32']:.2g})"
+            + ("" if rec["casts_folded"] else ", warning: weight casts left unfolded"))
     tmp = mpath.with_name(f".{MANIFEST}.tmp-{os.getpid()}")
     tmp.write_text(json.dumps(manifest, indent=1))
     os.replace(tmp, mpath)

@@ -371,7 +371,7 @@ def load_bundle(path: str | os.PathLike | None = None, threads: int | None = Non
             continue
         want = per_graph.get(name, per_graph.get("default", "fp32"))
         entries[name] = g
-        if want == "fp32":
+        if want == "fp32" or want == g.get("precision"):  # fp32 = the graph itself (fp16w storage included)
             continue
         variants = g.get("variants") or {}
         v = variants.get(want) if isinstance(variants, dict) else None

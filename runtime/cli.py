@@ -180,8 +180,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=_seed, default=0, help="noise seed; the same seed gives the same bytes")
     g.add_argument("--threads", type=_positive_int, default=None, help="onnxruntime intra-op threads (default: all cores)")
     g.add_argument("--precision", choices=["fp32", "fp16w", "int8"], default="fp32",
-                   help="graph precision: fp32, fp16w (fp16-stored weights, fp32 compute) or int8 (static QDQ); "
-                        "graphs without the variant run fp32 (default fp32)")
+                   help="graph precision: fp32 (the bundle's own graphs; the shipped bundle stores their weights "
+                        "as fp16, computed in fp32), fp16w (fp16-stored weights, fp32 compute) or int8 (static QDQ); "
+                        "graphs without the variant run as stored (default fp32)")
     g.add_argument("--vae", choices=list(VAE_CHOICES), default="full",
                    help="VAE: full, tiny-decoder (full encoder, distilled tiny decoder) or tiny (both tiny): "
                         "faster encode/decode at a measured loss (results/BENCH.md; default full)")

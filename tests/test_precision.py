@@ -32,7 +32,8 @@ precision = pytest.importorskip("export.precision")
 from conftest import real_export_available, tiny_bundle  # noqa: E402
 from runtime.bundle import load_bundle  # noqa: E402
 from runtime.errors import BundleError  # noqa: E402
-from runtime.formats import GBUFFERS, Camera, Clip, write_clip  # noqa: E402
+from runtime.formats import GBUFFERS, Camera, Clip, read_clip, write_clip  # noqa: E402
+from runtime.pipeline import Renderer  # noqa: E402
 
 FP16W_REL_TOL = 3e-3
 INT8_REL_TOL = 0.5
@@ -254,3 +255,35 @@ def test_fp16_compute_graph_builds_and_runs(variant_bundle, calib_clip, tmp_path
     ref = precision.run_feeds(precision._session(src), feeds)[0]
     assert got.dtype == np.float32 and np.all(np.isfinite(got))
     assert float(np.max(np.abs(got - ref))) <= 0.05 * float(np.max(np.abs(ref)))
+
+
+def test_fp16w_storage_bundle(tmp_path_factory, calib_clip):
+    """`diffren export --storage fp16w`: every graph file is its fp16w form (about half the
+    bytes, casts folded by onnxruntime), the manifest says so, int8 variants made from the
+    fp32 graphs survive, and the pipeline's output stays within fp16 weight rounding of fp32."""
+    if not real_export_available():
+        pytest.skip("needs the training extras (export)")
+    from export.cli import main
+
+    base = tmp_path_factory.getbasetemp()
+    tiny_bundle(base)
+    ckpt = base / "tiny_ckpt_0"
+    fp32 = tmp_path_factory.mktemp("st32") / "bundle"
+    half = tmp_path_factory.mktemp("st16") / "bundle"
+    assert main(["--ckpt", str(ckpt), "--out", str(fp32), "--no-verify"]) == 0
+    assert main(["--ckpt", str(ckpt), "--out", str(half), "--no-verify", "--storage", "fp16w", "--precision", "int8",
+                 "--calib", str(calib_clip)]) == 0
+    g32, g16 = _graphs(fp32), _graphs(half)
+    assert set(g32) == set(g16)
+    for name, e in g16.items():
+        assert e["precision"] == "fp16w" and e["weights"] == "fp16" and e["storage"]["casts_folded"], name
+        assert e["bytes"] == (half / e["file"]).stat().st_size < 0.75 * (fp32 / g32[name]["file"]).stat().st_size
+        assert set(e["variants"]) == {"int8"} and (half / e["variants"]["int8"]["file"]).is_file()
+        assert not (half / precision.variant_file(e["file"], "fp16w")).exists()
+    b16 = load_bundle(half, threads=1)
+    assert set(b16.precisions.values()) == {"fp16w"} and not b16.notes
+    assert load_bundle(half, threads=1, precision="fp16w").precisions == b16.precisions
+    rgb = read_clip(calib_clip).buffers["rgb"]
+    ref = Renderer(load_bundle(fp32, threads=1)).decompose(rgb, ["albedo"], steps=2, seed=0)["albedo"]
+    got = Renderer(b16).decompose(rgb, ["albedo"], steps=2, seed=0)["albedo"]
+    assert np.all(np.isfinite(got)) and np.max(np.abs(got - ref)) < 0.05 and not np.array_equal(got, ref)
