@@ -38,8 +38,10 @@ resolution), with the inputs the pipeline really feeds it:
 
 Writes BENCH.md, bench.json and bench.png (latency vs quality per task; matplotlib when
 installed, else drawn with OpenCV) into --out. ``--quick``: one clip, its first 2 frames,
-resolution 64, Euler 1 and 2 steps, every available precision (seconds on the tiny test
-bundle).
+resolution 64, Euler 1 and 2 steps, every available precision, the full and the tiny VAE
+(seconds on the tiny test bundle). ``--vaes``: the VAE choices (runtime/pipeline.py
+VAE_CHOICES) crossed with the precisions; rows of a non-full VAE are labelled
+``precision+vae``. A last table times each VAE graph against one denoiser step.
 """
 from __future__ import annotations
 
@@ -82,6 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=_csv(int), default=None, help="default 1,4,15")
     p.add_argument("--precisions", type=_csv(str), default=None,
                    help="default: fp32 and every variant the bundle has")
+    p.add_argument("--vaes", type=_csv(str), default=None,
+                   help="full,tiny-decoder,tiny (default: full and every tiny choice the bundle has)")
     p.add_argument("--resolutions", type=_csv(int), default=None, help="frame heights, default: the clips' own")
     p.add_argument("--max-clips", type=int, default=None)
     p.add_argument("--frames", type=int, default=None, help="first N frames of each clip (default all)")
@@ -167,7 +171,8 @@ def _timed(fn, *a, **k):
     return r, time.perf_counter() - t
 
 
-def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threads, seed, classic=True, log=print):
+def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threads, seed, classic=True, log=print,
+               vaes=("full",)):
     from runtime.bundle import load_bundle
     from runtime.classic import render_splitsum, render_ssrt
     from runtime.edm import NFE_PER_STEP
@@ -177,14 +182,19 @@ def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threa
 
     rows, notes = [], []
 
-    def add(task, precision, sampler, steps, nfe, res, secs, scores, clip):
-        rows.append({"task": task, "precision": precision, "sampler": sampler, "steps": steps, "nfe": nfe,
-                     "resolution": res, "seconds": secs, "clip": clip, **scores})
+    def add(task, precision, sampler, steps, nfe, res, secs, scores, clip, vae="full"):
+        # the row label carries the VAE choice when it is not the full VAE ("fp32+tiny")
+        rows.append({"task": task, "precision": precision if vae == "full" else f"{precision}+{vae}", "vae": vae,
+                     "sampler": sampler, "steps": steps, "nfe": nfe, "resolution": res, "seconds": secs,
+                     "clip": clip, **scores})
 
-    for prec in precisions:
+    for prec, vae in [(p, v) for p in precisions for v in vaes]:
         bundle = load_bundle(bundle_dir, threads=threads, precision=prec)
         notes += [f"{prec}: {n}" for n in bundle.notes]
-        r = Renderer(bundle)
+        r = Renderer(bundle, vae=vae)
+        label = prec
+        if prec == "fp32" and set(bundle.precisions.values()) == {"fp16w"}:
+            label = "fp16w"  # a bundle stored fp16w: its own graphs are the fp16w ones
         configs = [(s, n) for s in samplers for n in steps_list]
         if bundle.has_graph("inverse_unet_det"):
             configs.append(("det", 1))
@@ -203,8 +213,8 @@ def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threa
                         est, t_dec = _timed(r.decompose, b["rgb"], GBUFFERS, steps, "euler" if det else sampler,
                                             seed, det=det, alpha=b["alpha"])
                         if "decompose" in tasks:
-                            add("decompose", prec, sampler, steps, nfe, res, t_dec, gbuffer_scores(est, gb, b["alpha"]),
-                                c["name"])
+                            add("decompose", label, sampler, steps, nfe, res, t_dec,
+                                gbuffer_scores(est, gb, b["alpha"]), c["name"], vae)
                     if det:
                         sampler_r, steps_r = "euler", 1  # the forward model has no one-step variant
                     else:
@@ -212,17 +222,17 @@ def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threa
                     if "render" in tasks and not det:
                         img, t = _timed(r.render, gba, c["env"], c["cams"], c["e2w"], steps=steps_r,
                                         sampler=sampler_r, seed=seed)
-                        add("render", prec, sampler, steps, nfe, res, t, image_scores(img, b["rgb"], b["alpha"]),
-                            c["name"])
+                        add("render", label, sampler, steps, nfe, res, t, image_scores(img, b["rgb"], b["alpha"]),
+                            c["name"], vae)
                     if "relight" in tasks:
                         tg = c["target"]
                         img, t = _timed(r.render, dict(est), tg["env"], tg["cameras"], tg["env_to_world"],
                                         steps=steps_r, sampler=sampler_r, seed=seed)
                         sc = image_scores(img, tg["rgb"], tg["alpha"])
                         sc["target"] = tg["kind"]
-                        add("relight", prec, f"{sampler}+euler1" if det else sampler, steps, nfe, res, t_dec + t, sc,
-                            c["name"])
-                    log(f"bench: {prec} {res}px {sampler} {steps}: done")
+                        add("relight", label, f"{sampler}+euler1" if det else sampler, steps, nfe, res, t_dec + t, sc,
+                            c["name"], vae)
+                    log(f"bench: {label} {vae} {res}px {sampler} {steps}: done")
     if classic and "render" in tasks:
         for res, cs in cases.items():
             for c in cs:
@@ -262,8 +272,9 @@ def _aggregate(rows):
 # --------------------------------------------------------------------------- one denoiser step
 
 
-def record_step_feeds(bundle_dir, case, threads, seed) -> dict:
-    """The forward_unet inputs the pipeline feeds at one step (recorded from a 1-step render)."""
+def record_step_feeds(bundle_dir, case, threads, seed, decompose: bool = False) -> dict:
+    """The forward_unet inputs the pipeline feeds at one step (recorded from a 1-step render);
+    with ``decompose``, the inverse_unet inputs of a 1-step decomposition of one buffer."""
     from runtime.bundle import load_bundle
     from runtime.formats import GBUFFERS
     from runtime.pipeline import Renderer
@@ -272,16 +283,58 @@ def record_step_feeds(bundle_dir, case, threads, seed) -> dict:
     rec = {}
     orig = bundle.run
 
+    want = "inverse_unet" if decompose else "forward_unet"
+
     def run(name, feeds):
-        if name == "forward_unet" and not rec:
+        if name == want and not rec:
             rec.update({k: np.array(v, copy=True) for k, v in feeds.items()})
         return orig(name, feeds)
 
     bundle.run = run
     b = case["bufs"]
+    if decompose:
+        Renderer(bundle).decompose(b["rgb"], ["albedo"], 1, "euler", seed)
+        return rec
     Renderer(bundle).render(dict({k: b[k] for k in GBUFFERS if k in b}, alpha=b["alpha"]), case["env"], case["cams"],
                             case["e2w"], steps=1, seed=seed)
     return rec
+
+
+def bench_vae_graphs(bundle_dir, rgb: np.ndarray, threads: int, repeats: int, peak_gflops=None) -> dict:
+    """Median time and FLOPs of one call of each VAE graph (full and tiny) on the clip's frames,
+    as the pipeline feeds them (one batch of ``Renderer.batch`` frames, padded size)."""
+    from runtime.bundle import load_bundle
+    from runtime.encodings import rgb_encode
+    from runtime.pipeline import Renderer, pad_frames
+
+    bundle = load_bundle(bundle_dir, threads=threads)
+    r = Renderer(bundle)
+    x, _ = pad_frames(rgb_encode(rgb[: r.batch]), bundle.pad_multiple)
+    img = np.ascontiguousarray(x.transpose(0, 3, 1, 2), np.float32)
+    lat = np.asarray(bundle.run("vae_encoder", {"image": img})["latent"], np.float32)
+    unet = None
+    out = {"frames": int(img.shape[0]), "height": int(img.shape[2]), "width": int(img.shape[3]), "threads": threads,
+           "repeats": max(1, repeats), "graphs": {}}
+    for g in ("vae_encoder", "vae_encoder_tiny", "vae_decoder", "vae_decoder_tiny"):
+        if not bundle.has_graph(g):
+            continue
+        feeds = {"image": img} if "encoder" in g else {"latent": lat}
+        t = _time_calls(lambda g=g, feeds=feeds: bundle.run(g, feeds), repeats)
+        try:
+            t["gflop"] = count_macs(bundle.graph_file(g), feeds)["gflop"]
+            t["gflops"] = t["gflop"] / t["median_s"]
+            t["pct_peak"] = 100 * t["gflops"] / peak_gflops if peak_gflops else None
+        except Exception as e:  # onnx missing or shapes unresolved: time only
+            t["flops_error"] = str(e)[:200]
+        out["graphs"][g] = t
+    rec = record_step_feeds(bundle_dir, {"bufs": {"rgb": rgb[: r.batch]}, "env": None, "cams": None, "e2w": None},
+                            threads, 0, decompose=True) if bundle.has_graph("inverse_unet") else None
+    if rec:
+        unet = _time_calls(lambda: bundle.run("inverse_unet", rec), repeats)["median_s"]
+        out["inverse_unet_step_s"] = unet
+        for t in out["graphs"].values():
+            t["unet_steps"] = t["median_s"] / unet
+    return out
 
 
 def _ort_session(path, threads, overrides=None, spinning=False):
@@ -732,7 +785,7 @@ def to_markdown(r: dict) -> str:
             continue
         L += [f"## {task}", ""]
         if task == "decompose":
-            L += ["| precision | res | sampler | steps | NFE | s / clip | albedo PSNR | albedo si-PSNR | normal ° | "
+            L += ["| precision[+VAE] | res | sampler | steps | NFE | s / clip | albedo PSNR | albedo si-PSNR | normal ° | "
                   "rough RMSE | metal RMSE |", "|---|---|---|---|---|---|---|---|---|---|---|"]
             for x in rows:
                 L.append(f"| {x['precision']} | {x['resolution']} | {x['sampler']} | {x['steps']} | {x['nfe']} | "
@@ -740,7 +793,7 @@ def to_markdown(r: dict) -> str:
                          f"{_fmt(x.get('normal_angular_deg'))} | {_fmt(x.get('roughness_rmse'), 3)} | "
                          f"{_fmt(x.get('metallic_rmse'), 3)} |")
         else:
-            L += ["| precision | res | sampler | steps | NFE | s / clip | PSNR | SSIM | flicker |" +
+            L += ["| precision[+VAE] | res | sampler | steps | NFE | s / clip | PSNR | SSIM | flicker |" +
                   (" target |" if task == "relight" else ""),
                   "|---|---|---|---|---|---|---|---|---|" + ("---|" if task == "relight" else "")]
             for x in rows:
@@ -795,6 +848,16 @@ def to_markdown(r: dict) -> str:
         for n in s["notes"]:
             L.append(f"* {n}")
         L.append("")
+    vg = r.get("vae_graphs")
+    if vg:
+        L += ["## VAE graphs", "", f"One call on {vg['frames']} frames of {vg['height']}×{vg['width']} "
+              f"({vg['threads']} threads), median of {vg['repeats']} runs; GFLOP from the graph (2 × Conv/MatMul/Gemm MACs).",
+              "", "| graph | median ms | GFLOP | GFLOP/s | % of GEMM peak | forward_unet steps of the same time |",
+              "|---|---|---|---|---|---|"]
+        for g, t in vg["graphs"].items():
+            L.append(f"| {g} | {t['median_s'] * 1e3:.1f} | {_fmt(t.get('gflop'), 2)} | {_fmt(t.get('gflops'), 1)} | "
+                     f"{_fmt(t.get('pct_peak'), 1)} | {_fmt(t.get('unet_steps'), 1)} |")
+        L.append("")
     L += ["## Memory", "", "| after | peak RSS MB |", "|---|---|"]
     for k, v in r["peak_rss_mb"].items():
         L.append(f"| {k} | {v:.0f} |")
@@ -804,7 +867,10 @@ def to_markdown(r: dict) -> str:
     return "\n".join(L)
 
 
-_COLORS = {"fp32": (31, 119, 180), "fp16w": (44, 160, 44), "int8": (214, 39, 40), "classic": (90, 90, 90)}
+_COLORS = {"fp32": (31, 119, 180), "fp16w": (44, 160, 44), "int8": (214, 39, 40), "classic": (90, 90, 90),
+           "fp32+tiny-decoder": (148, 103, 189), "fp32+tiny": (227, 119, 194),
+           "fp16w+tiny-decoder": (140, 86, 75), "fp16w+tiny": (188, 189, 34),
+           "int8+tiny-decoder": (255, 127, 14), "int8+tiny": (23, 190, 207)}
 _MARKERS = {"euler": "o", "heun": "s", "dpmpp_2m": "^", "det": "D", "det+euler1": "D", "splitsum": "x", "ssrt": "+"}
 
 
@@ -928,6 +994,13 @@ def run_bench(a) -> dict:
     bad = [p for p in precisions if p not in PRECISIONS]
     if bad:
         raise DiffrenError(f"diffren bench: unknown precision '{bad[0]}'; choose from {', '.join(PRECISIONS)}")
+    from runtime.pipeline import VAE_CHOICES
+
+    vaes = a.vaes or [v for v, gs in VAE_CHOICES.items() if all(base.has_graph(g) for g in gs)
+                      and (not a.quick or v != "tiny-decoder")]
+    bad = [v for v in vaes if v not in VAE_CHOICES]
+    if bad:
+        raise DiffrenError(f"diffren bench: unknown VAE '{bad[0]}'; choose from {', '.join(VAE_CHOICES)}")
     tasks = a.tasks or ["decompose", "render", "relight"]
     if any(t not in ("decompose", "render", "relight") for t in tasks):
         raise DiffrenError(f"diffren bench: --tasks takes decompose,render,relight, got {','.join(tasks)}")
@@ -952,7 +1025,7 @@ def run_bench(a) -> dict:
         cases[res or cs[0]["bufs"]["rgb"].shape[1]] = cs
     rss["loading clips"] = _rss_mb()
     summary, per_clip, ladder_notes = run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threads,
-                                                 a.seed, classic=not a.no_classic, log=lambda *x: None)
+                                                 a.seed, classic=not a.no_classic, log=lambda *x: None, vaes=vaes)
     notes += ladder_notes
     rss["ladder"] = _rss_mb()
     first = next(iter(cases.values()))[0]
@@ -962,12 +1035,14 @@ def run_bench(a) -> dict:
     step = bench_step(bundle_dir, feeds, precisions, threads, repeats, not a.no_torch, not a.no_openvino,
                       log=lambda *x: None)
     rss["denoiser step (incl. torch / OpenVINO)"] = _rss_mb()
+    vae_graphs = bench_vae_graphs(bundle_dir, first["bufs"]["rgb"], threads, repeats, peak.get("peak_gflops"))
     result = {
         "bundle": str(bundle_dir), "split": str(split), "clips": len(paths), "frames": frames, "threads": threads,
         "machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.processor() or platform.system()}",
         "label": a.label, "protocol": PROTOCOL, "samplers": samplers, "steps": steps_list, "precisions": precisions,
+        "vaes": vaes,
         "resolutions": list(cases), "tasks": tasks, "ladder": summary, "per_clip": per_clip, "gemm_peak": peak,
-        "step": step, "peak_rss_mb": rss, "notes": notes,
+        "step": step, "vae_graphs": vae_graphs, "peak_rss_mb": rss, "notes": notes,
         "variant_errors": {g: {p: {k: v.get(k) for k in ("max_abs_err_vs_fp32", "rel_err_vs_fp32",
                                                           "rms_rel_err_vs_fp32")}
                                for p, v in (e.get("variants") or {}).items()}

@@ -54,6 +54,11 @@ def test_quick_bench_writes_table_json_and_plot(bench_inputs, tmp_path):
                 assert (task, p, "euler", n) in seen, (task, p, n)
     assert ("render", "classic", "splitsum", 0) in seen and ("render", "classic", "ssrt", 0) in seen
     assert ("decompose", "fp32", "det", 1) in seen  # the tiny bundle has the one-step model
+    assert r["vaes"] == ["full", "tiny"] and ("relight", "fp32+tiny", "det+euler1", 1) in seen
+    vg = r["vae_graphs"]
+    assert set(vg["graphs"]) == {"vae_encoder", "vae_decoder", "vae_encoder_tiny", "vae_decoder_tiny"}
+    assert all(t["median_s"] > 0 and t["gflop"] > 0 and t["unet_steps"] > 0 for t in vg["graphs"].values())
+    assert "## VAE graphs" in md
     for x in r["ladder"]:
         assert x["seconds"] > 0 and np.isfinite(x["seconds"])
         key = "albedo_si_psnr" if x["task"] == "decompose" else "psnr"
