@@ -602,6 +602,23 @@ def _openvino(bundle_dir, res, cast, threads, repeats, ref, precisions):
             out[prec] = {"error": f"{type(e).__name__}: {str(e)[:200]}"}
     res["notes"].append("OpenVINO: CPU plugin, INFERENCE_PRECISION_HINT=f32 (no silent bf16), static shapes, "
                         "LATENCY hint, same thread count")
+    try:  # bf16 compute where the CPU has it (AVX512-BF16 / AMX): the same file, a measured accuracy cost
+        if "BF16" in core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
+            b = load_bundle(bundle_dir)
+            model = core.read_model(str(b.graph_file("forward_unet")))
+            model.reshape({k: list(v.shape) for k, v in cast.items()})
+            compiled = core.compile_model(model, "CPU", {"INFERENCE_NUM_THREADS": int(threads),
+                                                         "INFERENCE_PRECISION_HINT": "bf16",
+                                                         "PERFORMANCE_HINT": "LATENCY"})
+            req = compiled.create_infer_request()
+            o = np.asarray(req.infer(dict(cast))[compiled.output("F_x")])
+            t = _time_calls(lambda: req.infer(dict(cast)), repeats)
+            t["max_abs_diff_vs_ort_fp32"] = float(np.max(np.abs(o - ref))) if ref is not None else None
+            out["bf16 compute"] = t
+            res["notes"].append("OpenVINO bf16 compute: INFERENCE_PRECISION_HINT=bf16 on the stored graph (this CPU "
+                                "reports BF16); % of peak is against the fp32 GEMM peak; not offered by the runtime")
+    except Exception as e:
+        out["bf16 compute"] = {"error": f"{type(e).__name__}: {str(e)[:200]}"}
     return out
 
 

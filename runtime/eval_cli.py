@@ -25,13 +25,14 @@ def main(argv: list[str]) -> int:
     p.add_argument("--max-clips", type=int, default=None)
     p.add_argument("--no-image-variant", action="store_true", help="skip the per-frame (image) variants")
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--vae", default="full", help="full, tiny-decoder or tiny (runtime/pipeline.py VAE_CHOICES)")
     a = p.parse_args(argv)
     renderer = None
     if not a.baselines_only:
         from .bundle import load_bundle
         from .pipeline import Renderer
 
-        renderer = Renderer(load_bundle(a.bundle, threads=a.threads))
+        renderer = Renderer(load_bundle(a.bundle, threads=a.threads), vae=a.vae)
     from .evaluate import evaluate_split, to_markdown
 
     r = evaluate_split(a.split, renderer, a.out, steps=a.steps, sampler=a.sampler, seed=a.seed,

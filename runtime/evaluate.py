@@ -168,6 +168,7 @@ def evaluate_split(
         "clips": len(clips),
         "protocol": PROTOCOL,
         "sampler": sampler,
+        "vae": renderer.vae if renderer is not None else None,
         "steps": steps,
         "seed": seed,
         "table1_forward": {k: _mean_rows(v) for k, v in t1.items() if v},
@@ -189,7 +190,8 @@ def _fmt(v, nd=2):
 
 
 def to_markdown(r: dict) -> str:
-    lines = [f"Split `{r['split']}`, {r['clips']} clips; sampler {r['sampler']}, {r['steps']} steps, seed {r['seed']}.",
+    lines = [f"Split `{r['split']}`, {r['clips']} clips; sampler {r['sampler']}, {r['steps']} steps, seed {r['seed']}"
+             + (f", VAE {r['vae']}" if r.get("vae") not in (None, "full") else "") + ".",
              f"Protocol: {r['protocol']}.", ""]
     lines += ["**Table 1 — forward rendering from ground-truth G-buffers**", "",
               "| method | PSNR ↑ | SSIM ↑ | flicker ↓ |", "|---|---|---|---|"]
