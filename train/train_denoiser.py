@@ -36,7 +36,7 @@ from runtime.errors import DiffrenError
 from runtime.formats import GBUFFERS
 
 from . import data as D
-from .train_vae import (CSVLog, build_latents, load_state, progress, rng_state, run_info, save_state,
+from .train_vae import (CSVLog, build_latents, load_state, optimizer_step, progress, rng_state, run_info, save_state,
                         set_rng_state, set_threads)
 
 MODES = ("inverse", "forward", "inverse-det")
@@ -298,13 +298,7 @@ def train_denoiser(a: DenoiserTrainArgs) -> dict:
             g["lr"] = _lr_at(step, a)
         b = batches.sample(a.batch, rng)
         loss = loss_of(b)
-        if not torch.isfinite(loss):
-            raise DiffrenError(f"{a.mode} loss is {loss.item()} at step {step}; lower --lr")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if a.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(params, a.grad_clip)
-        opt.step()
+        optimizer_step(opt, loss, a.mode, step, params, a.grad_clip)
         step += 1
         ema.update(unet, step)
         if env_ema is not None:

@@ -40,7 +40,8 @@ from runtime.errors import DiffrenError
 from . import data as D
 from .lora import LORA_NAME, LoRAAdapters, LoRAConfig, attach, load_forward_lora, save_forward_lora
 from .train_denoiser import EMA, ENV_NAME, Batches, DenoiserTrainArgs, resolve_latents
-from .train_vae import CSVLog, load_state, progress, rng_state, run_info, save_state, set_rng_state, set_threads
+from .train_vae import (CSVLog, load_state, optimizer_step, progress, rng_state, run_info, save_state, set_rng_state,
+                        set_threads)
 
 
 @dataclass
@@ -222,13 +223,7 @@ def train_forward_lora(a: LoRATrainArgs) -> dict:
         else:
             l_synth = domain_loss(bs, False)
             loss = l_synth + a.real_weight * l_real
-        if not torch.isfinite(loss):
-            raise DiffrenError(f"forward-lora loss is {loss.item()} at step {step}; lower --lr / --lora-lr")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if a.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(params, a.grad_clip)
-        opt.step()
+        optimizer_step(opt, loss, "forward-lora", step, params, a.grad_clip, hint="lower --lr / --lora-lr")
         step += 1
         ema_l.update(adapters, step)
         for e, m in base_emas:

@@ -32,8 +32,8 @@ from runtime.errors import DiffrenError
 
 from . import data as D
 from .train_vae import (
-    VAE_NAME, CSVLog, _jsonable, build_latents, load_state, load_vae, progress, psnr01, rng_state, run_info,
-    save_state, set_rng_state, set_threads,
+    VAE_NAME, CSVLog, _jsonable, build_latents, load_state, load_vae, optimizer_step, progress, psnr01, rng_state,
+    run_info, save_state, set_rng_state, set_threads,
 )
 
 TINY_NAME = "vae_tiny"
@@ -232,11 +232,7 @@ def train_tiny_vae(a: TinyVAETrainArgs) -> dict:
         dec_l1 = (tiny.decode(torch.from_numpy(cl) / latent_scale) - torch.from_numpy(ci)).abs().mean()
         enc_mse = (tiny.encode(torch.from_numpy(img_np))[0] * latent_scale - torch.from_numpy(lat_np)).pow(2).mean()
         loss = dec_l1 + a.enc_weight * enc_mse
-        if not torch.isfinite(loss):
-            raise DiffrenError(f"tiny VAE loss is {loss.item()} at step {step}; lower --lr")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        optimizer_step(opt, loss, "tiny VAE", step)
         step += 1
         dt = time.perf_counter() - t0
         times.append(dt)

@@ -119,6 +119,18 @@ class CSVLog:
             )
 
 
+def optimizer_step(opt, loss, what: str, step: int, params=None, grad_clip: float = 0.0, hint: str = "lower --lr") -> None:
+    """One optimiser step on ``loss``: refuse a non-finite loss (naming ``what`` and the step),
+    zero the grads, backward, clip the grad norm of ``params`` to ``grad_clip`` (if > 0), step."""
+    if not torch.isfinite(loss):
+        raise DiffrenError(f"{what} loss is {loss.item()} at step {step}; {hint}")
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    opt.step()
+
+
 def progress(total: int, initial: int, desc: str):
     from tqdm import tqdm
 
@@ -345,11 +357,7 @@ def train_vae(a: VAETrainArgs) -> dict:
         rec = err.sum(dim=(1, 2, 3)).mean()
         kl = vae.kl(mean, logvar).mean()
         loss = rec + a.kl_weight * kl
-        if not torch.isfinite(loss):
-            raise DiffrenError(f"VAE loss is {loss.item()} at step {step}; lower --lr")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        optimizer_step(opt, loss, "VAE", step)
         step += 1
         dt = time.perf_counter() - t0
         times.append(dt)
