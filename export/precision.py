@@ -202,7 +202,7 @@ def record_graph_inputs(bundle_dir, clips: Sequence, steps: int = 8, sampler: st
     from runtime.pipeline import Renderer
 
     bundle = load_bundle(bundle_dir)  # fp32
-    renderer = Renderer(bundle)
+    renderer = Renderer(bundle, vae="full")
     tiny = Renderer(bundle, vae="tiny") if bundle.has_graph("vae_encoder_tiny") and bundle.has_graph("vae_decoder_tiny") else None
     frames = int(max_frames or renderer.window)
     records: dict[str, list[dict]] = {}
@@ -230,7 +230,9 @@ def record_graph_inputs(bundle_dir, clips: Sequence, steps: int = 8, sampler: st
             renderer.render(gb, clip.env, cams, e2w, steps=steps, sampler=sampler, seed=seed)
         if tiny is not None and "rgb" in bufs:  # the tiny VAE's inputs: images in, full-VAE-space latents out
             tiny.decode_latents(renderer.encode_rgb(bufs["rgb"])[0][0])
-            tiny.decompose(bufs["rgb"], GBUFFERS, steps, sampler, seed, alpha=bufs.get("alpha"))  # G-buffer latents
+            # decoder inputs of G-buffer latents: the one-step model's (no second sampling run)
+            use_det = bundle.has_graph("inverse_unet_det")
+            tiny.decompose(bufs["rgb"], GBUFFERS, 1, sampler, seed, det=use_det, alpha=bufs.get("alpha"))
             if gb:
                 tiny.encode_gbuffers(gb)
         log(f"calibration: {path}: {sum(map(len, records.values()))} graph runs recorded "

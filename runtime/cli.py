@@ -183,9 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="graph precision: fp32 (the bundle's own graphs; the shipped bundle stores their weights "
                         "as fp16, computed in fp32), fp16w (fp16-stored weights, fp32 compute) or int8 (static QDQ); "
                         "graphs without the variant run as stored (default fp32)")
-    g.add_argument("--vae", choices=list(VAE_CHOICES), default="full",
-                   help="VAE: full, tiny-decoder (full encoder, distilled tiny decoder) or tiny (both tiny): "
-                        "faster encode/decode at a measured loss (results/BENCH.md; default full)")
+    g.add_argument("--vae", choices=list(VAE_CHOICES), default=None,
+                   help="VAE: tiny (distilled encoder + decoder, same latent space), tiny-decoder (full encoder, "
+                        "tiny decoder) or full; measured in results/BENCH.md (default: tiny when the bundle has it)")
     g.add_argument("--ort-cache", type=Path, default=os.environ.get("DIFFREN_ORT_CACHE") or None, metavar="DIR",
                    help="cache onnxruntime-optimised graphs here (per machine type; never inside the bundle; "
                         "default: $DIFFREN_ORT_CACHE, else no cache)")
@@ -324,7 +324,7 @@ def _load(args):
                          precision=getattr(args, "precision", "fp32"))
     for note in bundle.notes:
         print(f"diffren: note: {note}", file=sys.stderr)
-    return Renderer(bundle, window=args.window, overlap=args.overlap, vae=getattr(args, "vae", "full"))
+    return Renderer(bundle, window=args.window, overlap=args.overlap, vae=getattr(args, "vae", None))
 
 
 def _check_clip_size(renderer, clip_path: Path) -> None:

@@ -25,7 +25,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--max-clips", type=int, default=None)
     p.add_argument("--no-image-variant", action="store_true", help="skip the per-frame (image) variants")
     p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--vae", default="full", help="full, tiny-decoder or tiny (runtime/pipeline.py VAE_CHOICES)")
+    p.add_argument("--vae", default=None,
+                   help="full, tiny-decoder or tiny (runtime/pipeline.py VAE_CHOICES; default: tiny when the bundle has it)")
     a = p.parse_args(argv)
     renderer = None
     if not a.baselines_only:

@@ -84,12 +84,16 @@ DEFAULT_WINDOW = 8
 MAX_FRAME_PIXELS = 2048 * 2048
 #: VAE choices → (encoder graph, decoder graph). "tiny": the distilled tiny VAE
 #: (train/tiny_vae.py, same latent space, a fraction of the cost); "tiny-decoder": the full
-#: encoder with the tiny decoder (decoding is the larger cost). Measured in results/BENCH.md.
+#: encoder with the tiny decoder (decoding is the larger cost). Measured in results/BENCH.md:
+#: on the shipped bundle the tiny VAE is as accurate as the full one at several times the
+#: speed, so it is the default (:data:`DEFAULT_VAE`) wherever a bundle has it.
 VAE_CHOICES: dict[str, tuple[str, str]] = {
     "full": ("vae_encoder", "vae_decoder"),
     "tiny-decoder": ("vae_encoder", "vae_decoder_tiny"),
     "tiny": ("vae_encoder_tiny", "vae_decoder_tiny"),
 }
+#: The VAE used when none is asked for: the first of these the bundle has.
+DEFAULT_VAE = ("tiny", "full")
 #: Buffers that may be declared constant, with their number of values (DESIGN §3.2 ranges [0, 1]).
 CONSTANT_BUFFERS = {"albedo": 3, "roughness": 1, "metallic": 1}
 
@@ -277,12 +281,15 @@ class Renderer:
     working set (:meth:`working_set_bytes`) exceeds ``memory_budget`` bytes (default 80 %
     of physical memory) are refused before any work.
     ``timings``: (stage, seconds) of the calls so far, in order; :meth:`reset_timings`.
-    ``vae``: one of :data:`VAE_CHOICES` (the bundle must hold its graphs).
+    ``vae``: one of :data:`VAE_CHOICES` (the bundle must hold its graphs); None: the first of
+    :data:`DEFAULT_VAE` the bundle has.
     """
 
     def __init__(self, bundle: Bundle, batch: int = 8, window: int | None = None, overlap: int | None = None,
-                 max_pixels: int = MAX_FRAME_PIXELS, memory_budget: int | None = None, vae: str = "full"):
+                 max_pixels: int = MAX_FRAME_PIXELS, memory_budget: int | None = None, vae: str | None = None):
         self.bundle = bundle
+        if vae is None:
+            vae = next(v for v in DEFAULT_VAE if all(bundle.has_graph(g) for g in VAE_CHOICES[v]))
         if vae not in VAE_CHOICES:
             raise DiffrenError(f"vae must be one of {', '.join(VAE_CHOICES)}, got '{vae}'")
         missing = [g for g in VAE_CHOICES[vae] if not bundle.has_graph(g)]
@@ -290,7 +297,8 @@ class Renderer:
             raise DiffrenError(f"{bundle.path}: bundle has no {' / '.join(missing)} graph for --vae {vae} "
                                f"(export one from a `diffren train vae-tiny` checkpoint)")
         self.vae = vae
-        self._vae_encoder, self._vae_decoder = VAE_CHOICES[vae]
+        #: the graphs this renderer encodes and decodes with (per ``vae``)
+        self.vae_encoder_graph, self.vae_decoder_graph = VAE_CHOICES[vae]
         self.batch = max(1, int(batch))
         self.window = int(window) if window is not None else _manifest_int(bundle, "train_frames", DEFAULT_WINDOW)
         self.overlap = int(overlap) if overlap is not None else self.window // 2
@@ -366,9 +374,9 @@ class Renderer:
         out = []
         for i in range(0, N, self.batch):
             x = np.ascontiguousarray(imgs[i:i + self.batch].transpose(0, 3, 1, 2))  # [n, 3, H, W]
-            out.append(self.bundle.run(self._vae_encoder, {"image": x})["latent"].astype(np.float32))
+            out.append(self.bundle.run(self.vae_encoder_graph, {"image": x})["latent"].astype(np.float32))
         lat = np.concatenate(out, axis=0) * np.float32(self.bundle.latent_scale)  # [N, 4, h, w]
-        return _finite(self._vae_encoder, lat)
+        return _finite(self.vae_encoder_graph, lat)
 
     def _encode_stream(self, chunks: Iterable[np.ndarray]) -> np.ndarray:
         """Scaled latents ``[N, 4, h, w]`` of images arriving as chunks ``[n, H, W, 3]`` (as
@@ -392,9 +400,9 @@ class Renderer:
         lat = np.asarray(lat, np.float32) / np.float32(self.bundle.latent_scale)
         out = []
         for i in range(0, lat.shape[0], self.batch):
-            img = self.bundle.run(self._vae_decoder, {"latent": np.ascontiguousarray(lat[i:i + self.batch])})["image"]
+            img = self.bundle.run(self.vae_decoder_graph, {"latent": np.ascontiguousarray(lat[i:i + self.batch])})["image"]
             out.append(np.asarray(img, np.float32).transpose(0, 2, 3, 1))  # [n, H, W, 3]
-        return _finite(self._vae_decoder, np.concatenate(out, axis=0))
+        return _finite(self.vae_decoder_graph, np.concatenate(out, axis=0))
 
     def _decode_into(self, lat: np.ndarray, pads: tuple, out: np.ndarray, fn) -> np.ndarray:
         """Decode scaled latents ``[F, 4, h, w]`` in VAE batches of ``batch`` frames, crop each

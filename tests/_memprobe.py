@@ -1,5 +1,6 @@
 """Peak memory of one relight (decompose + render) in a fresh process:
-``python _memprobe.py BUNDLE F H W WINDOW STEPS`` (WINDOW 0: the manifest's).
+``python _memprobe.py BUNDLE F H W WINDOW STEPS [VAE]`` (WINDOW 0: the manifest's; VAE: full,
+tiny, tiny-decoder, default the renderer's).
 
 Prints one JSON line: peak RSS (``VmHWM`` of /proc/self/status: ``ru_maxrss`` would not do,
 Linux carries it over from the parent across fork + exec), RSS after the sessions were made (the
@@ -28,14 +29,14 @@ def peak_rss() -> int:
     raise RuntimeError("no VmHWM in /proc/self/status")
 
 
-def main(bundle, frames, height, width, window, steps):
+def main(bundle, frames, height, width, window, steps, vae=None):
     from runtime.bundle import load_bundle
     from runtime.pipeline import Renderer
 
     b = load_bundle(bundle, threads=1)
-    for g in ("vae_encoder", "vae_decoder", "inverse_unet", "env_encoder", "forward_unet"):
+    r = Renderer(b, window=window or None, vae=vae)
+    for g in (r.vae_encoder_graph, r.vae_decoder_graph, "inverse_unet", "env_encoder", "forward_unet"):
         b.session(g)
-    r = Renderer(b, window=window or None)
     rng = np.random.default_rng(0)
     rgb = (rng.random((frames, height, width, 3)) * 2).astype(np.float32)
     env = (rng.random((16, 32, 3)) * 3).astype(np.float32)
@@ -51,10 +52,10 @@ def main(bundle, frames, height, width, window, steps):
     tracemalloc.stop()
     assert np.all(np.isfinite(relit))
     peak = peak_rss()
-    print(json.dumps({"frames": frames, "window": r.window, "overlap": r.overlap, "peak_rss": peak,
+    print(json.dumps({"frames": frames, "window": r.window, "overlap": r.overlap, "vae": r.vae, "peak_rss": peak,
                       "base_rss": base, "py_peak": py_peak, "seconds": dt,
                       "unet_runs": b.stats["inverse_unet"].runs + b.stats["forward_unet"].runs}))
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], *map(int, sys.argv[2:7]))
+    main(sys.argv[1], *map(int, sys.argv[2:7]), *(sys.argv[7:8]))

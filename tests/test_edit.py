@@ -172,9 +172,9 @@ def test_reencode_only_changed_buffers(bundle_dir, ort_cache_dir):
 
     r.bundle.reset_stats()
     cond1 = E.reencode_gbuffers(r, cond0, edited, changed)
-    st = r.bundle.stats["vae_encoder"]
+    st = r.bundle.stats[r.vae_encoder_graph]
     assert sum(s["image"][0] for s in st.shapes) == F  # F albedo images, nothing else
-    assert set(r.bundle.stats) == {"vae_encoder"}
+    assert set(r.bundle.stats) == {r.vae_encoder_graph}
     np.testing.assert_array_equal(cond0[0], keep)  # the previous condition is left alone
     full = r.encode_gbuffers(edited)
     assert cond1[1:] == full[1:]
@@ -189,7 +189,7 @@ def test_reencode_only_changed_buffers(bundle_dir, ort_cache_dir):
     gb2 = dict(gb, alpha=a2)
     r.bundle.reset_stats()
     cond2 = E.reencode_gbuffers(r, cond0, gb2, ("alpha",))
-    assert sum(s["image"][0] for s in r.bundle.stats["vae_encoder"].shapes) == F
+    assert sum(s["image"][0] for s in r.bundle.stats[r.vae_encoder_graph].shapes) == F
     np.testing.assert_allclose(cond2[0], r.encode_gbuffers(gb2)[0], rtol=1e-5, atol=1e-5)
 
 

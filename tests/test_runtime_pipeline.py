@@ -51,8 +51,8 @@ def test_decompose_computes_only_requested_buffers(renderer):
     out = renderer.decompose(_rgb(), ["depth", "normal"], steps=4, sampler="euler", seed=3)
     assert set(out) == {"depth", "normal", "alpha"}  # alpha estimated from the normal
     assert b.stats["inverse_unet"].runs == 2 * 4  # Euler: one evaluation per step, two buffers
-    assert b.stats["vae_encoder"].runs == 1  # the RGB latent, once for both buffers
-    assert b.stats["vae_decoder"].runs == 2  # one decode per buffer
+    assert b.stats[renderer.vae_encoder_graph].runs == 1  # the RGB latent, once for both buffers
+    assert b.stats[renderer.vae_decoder_graph].runs == 2  # one decode per buffer
     assert out["depth"].shape == (F, H, W, 1) and out["normal"].shape == (F, H, W, 3)
 
 
@@ -72,9 +72,15 @@ def test_tiny_vae_choices_run_their_graphs(shared_bundle, vae, graphs):
     assert shared_bundle.stats[enc].runs > 0 and shared_bundle.stats[dec].runs > 0
     assert all(shared_bundle.stats[g].runs == 0 for g in other if g in shared_bundle.stats)
     assert out.shape == (F, H, W, 3) and np.all(np.isfinite(out))
-    full = Renderer(shared_bundle).relight(rgb, env, None, None, steps=2, seed=1)[0]
+    full = Renderer(shared_bundle, vae="full").relight(rgb, env, None, None, steps=2, seed=1)[0]
     assert not np.allclose(out, full)
     assert np.array_equal(out, Renderer(shared_bundle, vae=vae).relight(rgb, env, None, None, steps=2, seed=1)[0])
+
+
+def test_default_vae_is_tiny_when_the_bundle_has_it(shared_bundle, tmp_path):
+    if shared_bundle.has_graph("vae_decoder_tiny"):
+        assert Renderer(shared_bundle).vae == "tiny"
+    assert Renderer(load_bundle(_handmade_bundle(tmp_path / "plain"), threads=1)).vae == "full"
 
 
 def test_tiny_vae_missing_or_unknown_is_one_clear_error(tmp_path):
@@ -88,7 +94,7 @@ def test_tiny_vae_missing_or_unknown_is_one_clear_error(tmp_path):
 def test_rgb_latent_encoded_once_across_steps_and_buffers(renderer):
     b = renderer.bundle
     renderer.decompose(_rgb(), GBUFFERS, steps=4, sampler="heun", seed=0)
-    assert b.stats["vae_encoder"].runs == 1
+    assert b.stats[renderer.vae_encoder_graph].runs == 1
     assert b.stats["inverse_unet"].runs == len(GBUFFERS) * (2 * 4 - 1)  # Heun: 2 evals/step, Euler last
     conds = {s["cond"] for s in b.stats["inverse_unet"].shapes}
     assert len(conds) == 1
@@ -172,23 +178,24 @@ def test_render_encodes_once_per_clip(renderer):
         b.reset_stats()
         rgb = renderer.render(gb, _env(), None, rotation_y(0.3), steps=steps, sampler="euler", seed=0)
         assert rgb.shape == (F, H, W, 3) and np.all(np.isfinite(rgb))
-        counts[steps] = {g: b.stats[g].runs for g in ("vae_encoder", "env_encoder", "forward_unet", "vae_decoder")}
+        enc, dec = renderer.vae_encoder_graph, renderer.vae_decoder_graph
+        counts[steps] = {g: b.stats[g].runs for g in (enc, "env_encoder", "forward_unet", dec)}
     assert counts[4]["forward_unet"] == 4 and counts[1]["forward_unet"] == 1
-    for g in ("vae_encoder", "env_encoder", "vae_decoder"):
+    for g in (enc, "env_encoder", dec):
         assert counts[1][g] == counts[4][g], g
     assert counts[4]["env_encoder"] == 1
     # 2 buffers × F frames, then one static view × 3 encodings: ceil(4/8) + ceil(3/8) VAE runs
-    assert counts[4]["vae_encoder"] == 2
+    assert counts[4][enc] == 2
 
 
 def test_env_encodings_once_per_distinct_view(renderer):
     b = renderer.bundle
     env = _env()
     renderer.encode_env(env, 32, 32, None, None, frames=4)  # static camera, static light
-    assert b.stats["vae_encoder"].shapes[-1]["image"][0] == 3  # one view × (ldr, log, dir)
+    assert b.stats[renderer.vae_encoder_graph].shapes[-1]["image"][0] == 3  # one view × (ldr, log, dir)
     rots = np.stack([rotation_y(0.4 * f) for f in range(4)])
     feats = renderer.encode_env(env, 32, 32, None, rots, frames=4)  # rotating light: 4 views
-    assert sum(s["image"][0] for s in b.stats["vae_encoder"].shapes[-2:]) == 12
+    assert sum(s["image"][0] for s in b.stats[renderer.vae_encoder_graph].shapes[-2:]) == 12
     assert len(feats) == b.env_levels and feats[0].shape[:2] == (1, 4)
 
 
@@ -233,7 +240,7 @@ def test_padding_reaches_the_graph_multiple(renderer):
     assert m == 8 * 2 ** (b.env_levels - 1)
     out = renderer.decompose(_rgb(), ["albedo"], steps=1)
     assert out["albedo"].shape == (F, H, W, 3)
-    assert b.stats["vae_encoder"].shapes[0]["image"][-2:] == (-(-H // m) * m, -(-W // m) * m)
+    assert b.stats[renderer.vae_encoder_graph].shapes[0]["image"][-2:] == (-(-H // m) * m, -(-W // m) * m)
     hh, ww = b.stats["inverse_unet"].shapes[0]["x"][-2:]
     assert (hh * 8) % m == 0 and (ww * 8) % m == 0
     gb = {"albedo": out["albedo"]}

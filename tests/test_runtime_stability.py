@@ -91,7 +91,7 @@ def test_odd_frame_size_padded_and_cropped(renderer):
     rgb = (np.random.default_rng(1).random((3, 37, 53, 3)) * 3).astype(np.float32)
     out = renderer.decompose(rgb, ["albedo", "normal"], steps=2, seed=0)
     assert out["albedo"].shape == (3, 37, 53, 3) and out["alpha"].shape == (3, 37, 53, 1)
-    assert b.stats["vae_encoder"].shapes[0]["image"][-2:] == (64, 64)
+    assert b.stats[renderer.vae_encoder_graph].shapes[0]["image"][-2:] == (64, 64)
     assert b.stats["inverse_unet"].shapes[0]["x"][-2:] == (8, 8)
     relit = renderer.render(out, _envs()["peak/median 1e6"], None, None, steps=2)
     assert relit.shape == (3, 37, 53, 3) and np.all(np.isfinite(relit))

@@ -122,11 +122,12 @@ def test_seam_metric_overlap_removes_most_of_the_seam(bundle):
     """
     F = 22
     rgb = _ramp_video(F)
-    ref = Renderer(bundle, window=F, overlap=0).decompose(rgb, ["albedo"], det=True)["albedo"]
+    # the full VAE, with which the numbers below were measured (the decoder is per frame either way)
+    ref = Renderer(bundle, window=F, overlap=0, vae="full").decompose(rgb, ["albedo"], det=True)["albedo"]
     ratios = {}
     for k in (0, 2, 4):
         wins = temporal_windows(F, 8, k)
-        out = Renderer(bundle, window=8, overlap=k).decompose(rgb, ["albedo"], det=True)["albedo"]
+        out = Renderer(bundle, window=8, overlap=k, vae="full").decompose(rgb, ["albedo"], det=True)["albedo"]
         ratios[k] = (seam_ratio(out, wins), seam_ratio(ref, wins))
     print("seam ratio (windowed, one window):", {k: tuple(round(v, 3) for v in r) for k, r in ratios.items()})
     assert ratios[0][0] > 3.0  # no overlap: a visible jump at each hand-over
@@ -143,23 +144,30 @@ def test_seam_with_the_sampler(bundle):
     assert abs(seam_ratio(out, wins) - 1.0) < 0.1
 
 
-def _memprobe(bundle_dir, frames, h, w, window=0, steps=1):
+def _memprobe(bundle_dir, frames, h, w, window=0, steps=1, vae=None):
     r = subprocess.run([sys.executable, str(ROOT / "tests" / "_memprobe.py"), str(bundle_dir), str(frames), str(h),
-                        str(w), str(window), str(steps)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+                        str(w), str(window), str(steps)] + ([vae] if vae else []), cwd=ROOT, capture_output=True,
+                       text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def test_peak_memory_flat_in_frames(bundle_dir):
+@pytest.mark.parametrize("vae", ["full", "tiny"])
+def test_peak_memory_flat_in_frames(bundle_dir, vae):
     """relight (decompose all buffers + render, 2 Euler steps) of 8 vs 64 frames at 128×128, each
-    in a fresh process: peak RSS of 64 frames ≤ 1.2 × that of 8 (measured 387 vs 456 MB; one
-    64-frame window instead: 576–658 MB). What still grows is the clip itself, which the API
-    holds: input RGB, the five G-buffers + coverage, the relit output (16 floats a pixel)."""
-    p8 = _memprobe(bundle_dir, 8, 128, 128, steps=2)
-    p64 = _memprobe(bundle_dir, 64, 128, 128, steps=2)
+    in a fresh process: with the full VAE, peak RSS of 64 frames ≤ 1.2 × that of 8 (measured
+    387 vs 456 MB; one 64-frame window instead: 576–658 MB). What still grows is the clip
+    itself, which the API holds: input RGB, the five G-buffers + coverage, the relit output
+    (16 floats a pixel). The tiny VAE's smaller working set lowers the 8-frame peak, so the
+    same growth is a larger ratio (measured 1.25 on the tiny test bundle); the growth bound
+    below holds for both."""
+    p8 = _memprobe(bundle_dir, 8, 128, 128, steps=2, vae=vae)
+    p64 = _memprobe(bundle_dir, 64, 128, 128, steps=2, vae=vae)
     print("peak RSS MB 8 / 64 frames:", p8["peak_rss"] / 2**20, p64["peak_rss"] / 2**20,
           "python/numpy peak MB:", p8["py_peak"] / 2**20, p64["py_peak"] / 2**20)
-    assert p64["peak_rss"] <= 1.2 * p8["peak_rss"]
+    assert p8["vae"] == p64["vae"] == vae
+    if vae == "full":
+        assert p64["peak_rss"] <= 1.2 * p8["peak_rss"]
     clip_bytes = (64 - 8) * 128 * 128 * 16 * 4
     assert p64["peak_rss"] - p8["peak_rss"] <= 1.5 * clip_bytes  # growth: the clip's own arrays, little else
     assert p64["unet_runs"] == 15 * 2 * 6 and p8["unet_runs"] == 2 * 6  # 15 windows of 8 (overlap 4)
@@ -175,7 +183,7 @@ def test_constant_buffers_skip_their_pass(bundle):
     out = r.decompose(rgb, GBUFFERS, steps=3, seed=1, constants={"metallic": 0, "roughness": 0.5})
     assert bundle.stats["inverse_unet"].runs == 3 * 3  # albedo, normal, depth only
     assert {s["domain"] for s in bundle.stats["inverse_unet"].shapes} == {(1,)}
-    assert bundle.stats["vae_decoder"].runs == 3
+    assert bundle.stats[r.vae_decoder_graph].runs == 3
     cov = out["alpha"][..., 0] > 0
     assert np.all(out["metallic"][cov] == 0) and np.all(out["roughness"][cov] == 0.5)
     assert np.all(out["roughness"][~cov] == 0)  # coverage applied to constants too
