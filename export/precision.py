@@ -18,9 +18,14 @@ know ``variants`` still reads the fp32 ``file``)::
   it (``casts_folded``). The only change is the rounding of the weights to fp16.
 * ``int8`` — static QDQ quantisation (``quantize_static``, ``QuantFormat.QDQ``, U8S8:
   asymmetric uint8 activations, symmetric per-channel int8 weights — the operand types of
-  the x86 VNNI / AMX integer kernels of onnxruntime's MLAS; S8S8, measured 1.6× slower
-  than fp32 in the first bench, is converted by MLAS at run time) of Conv / MatMul / Gemm only: GroupNorm (InstanceNormalization),
-  LayerNorm, Softmax and all elementwise ops stay float. Calibrated on the graphs' *real*
+  the x86 VNNI / AMX integer kernels of onnxruntime's MLAS) of the Conv ops only, *with*
+  their outputs quantised, so that onnxruntime fuses every DQ → Conv → Q into one
+  QLinearConv (checked: :func:`int8_fused`). Measured on the shipped forward UNet (one
+  thread): that graph 1.25× faster than fp32, where the first variant (S8S8, Conv + MatMul +
+  Gemm, outputs left float so that no normalisation saw a rounded input) was 1.4× *slower*:
+  with no Q after a Conv there is nothing to fuse, and the graph ran float convs plus the
+  (de)quantisation. The attention MatMuls stay float (quantising them too measured no
+  faster). Calibrated on the graphs' *real*
   inputs: the fp32 bundle is run through :class:`runtime.pipeline.Renderer` on the
   calibration clips (decompose every buffer, the one-step model if present, forward render
   from the clip's G-buffers under its env map) with a Karras schedule of ``calib_steps``
@@ -54,7 +59,7 @@ from runtime.bundle import MANIFEST, load_bundle, sha256_file
 #: Precisions this module makes (fp32 is the bundle's own graph).
 PRECISIONS = ("fp16w", "int8")
 #: Op types quantised by the int8 variant (everything else stays float).
-INT8_OP_TYPES = ("Conv", "MatMul", "Gemm")
+INT8_OP_TYPES = ("Conv",)
 #: Smallest float tensor stored as fp16 in the fp16w variant (scalars stay fp32: no gain).
 FP16W_MIN_ELEMENTS = 16
 _FP16_MAX = 65504.0
@@ -301,10 +306,9 @@ def quantize_int8(src, dst, calib_feeds: list[dict], per_channel: bool = True, a
             # MinMax calibration keeps only per-tensor ReduceMin/ReduceMax scalars per sample, so
             # memory does not grow with the activations (CalibMaxIntermediateOutputs would be of no
             # use, and onnxruntime 1.32 drops the collected ranges when it is set)
-            # outputs of Conv/MatMul/Gemm stay float unless the next op is itself quantised (another
-            # Conv/MatMul): so no normalisation, Softmax or residual add is fed int8-rounded values
-            extra_options={"ActivationSymmetric": False, "WeightSymmetric": True,
-                           "OpTypesToExcludeOutputQuantization": list(op_types)},
+            # Conv outputs are quantised too: DQ → Conv → Q is the pattern onnxruntime fuses into
+            # QLinearConv (left float, the graph runs float convs between Q/DQ pairs: slower)
+            extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
         )
     q = onnx.load(str(dst), load_external_data=False)
     ops = {}
@@ -314,6 +318,23 @@ def quantize_int8(src, dst, calib_feeds: list[dict], per_channel: bool = True, a
             "weight_type": "int8", "per_channel": bool(per_channel), "calibrate_method": "MinMax",
             "calib_samples": len(feeds), "quantize_linear_nodes": ops.get("QuantizeLinear", 0),
             "dequantize_linear_nodes": ops.get("DequantizeLinear", 0)}
+
+
+def int8_fused(path) -> dict:
+    """How many Conv ops onnxruntime runs as QLinearConv in the optimised int8 graph, and how
+    many stay float ``Conv``/``FusedConv`` (an unfused DQ → Conv pair runs as float)."""
+    import onnx
+    import onnxruntime as ort
+
+    with tempfile.TemporaryDirectory(prefix="diffren-q8-") as d:
+        so = ort.SessionOptions()
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED  # portable, no NCHWc layout
+        so.intra_op_num_threads = 1
+        so.log_severity_level = 3
+        so.optimized_model_filepath = os.path.join(d, "opt.onnx")
+        ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        ops = [n.op_type for n in onnx.load(so.optimized_model_filepath).graph.node]
+    return {"qlinear_conv": ops.count("QLinearConv"), "float_conv": ops.count("Conv") + ops.count("FusedConv")}
 
 
 # --------------------------------------------------------------------------- errors vs fp32
@@ -422,6 +443,7 @@ def make_variants(bundle_dir, precisions: Iterable[str] = PRECISIONS, calib_clip
                 tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
                 try:
                     rec.update(quantize_int8(src, tmp, calib))
+                    rec.update(int8_fused(tmp))
                     os.replace(tmp, dst)
                 finally:
                     if tmp.exists():

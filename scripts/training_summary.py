@@ -31,13 +31,24 @@ def main(argv):
     ckpt = Path(argv[1])
     print("| checkpoint | steps | loss (mean of first → last 10 % of logged steps) | s/step (median) | seed | command |")
     print("|---|---|---|---|---|---|")
-    for name in ("vae", "inverse", "forward", "inverse_det"):
+    for name in ("vae", "vae_tiny", "inverse", "forward", "inverse_det"):
         line = summary(ckpt, name)
         if line:
             print(line)
     for ev in sorted(ckpt.glob("vae*.eval.json")):
         e = json.loads(ev.read_text())
-        psnr = {k: (v["psnr"] if isinstance(v, dict) else v) for k, v in e.get("psnr", {}).items()}
+        rows = e.get("psnr", {})
+        if any(isinstance(v, dict) and "tiny" in v for v in rows.values()):  # vae_tiny.eval.json
+            print()
+            print(f"Tiny VAE ({ev.name}: {e.get('eval_data')}, {len(e.get('clips', []))} clips), PSNR dB per kind — "
+                  "full VAE / tiny decoder on full latents / tiny round trip:")
+            print()
+            print("| kind | full | tiny decoder | tiny | latent RMSE (scaled) |")
+            print("|---|---|---|---|---|")
+            for k, v in rows.items():
+                print(f"| {k} | {v['full']:.2f} | {v['tiny_decoder']:.2f} | {v['tiny']:.2f} | {v['latent_rmse']:.3f} |")
+            continue
+        psnr = {k: (v["psnr"] if isinstance(v, dict) else v) for k, v in rows.items()}
         n = {v.get("images") for v in e.get("psnr", {}).values() if isinstance(v, dict)}
         print()
         print(f"VAE reconstruction PSNR ({ev.name}: {e.get('eval_data')}, {len(e.get('clips', []))} clips, "

@@ -13,9 +13,10 @@ so rounding errors are amplified layer after layer more than in a trained networ
   its weights rounded to fp16 and computed in fp32 (tested), i.e. onnxruntime folds the
   casts and computes in fp32. The brief's 1e-3 holds for the env encoder and the inverse
   UNet; the VAE and forward UNet of the random bundle reach 1.9e-3, hence FP16W_REL_TOL.
-* int8: 0.02 … 0.38 (max-relative), 0.01 … 0.11 (RMS-relative); the VAE encoder is worst (0.38 on
-  the 32×32 test clip, 4 calibration batches; 0.11 calibrated on a 128×128 training clip):
-  INT8_REL_TOL, INT8_RMS_TOL.
+* int8 (Conv only, outputs quantised so that onnxruntime fuses QLinearConv): 0.02 … 0.34
+  (max-relative), 0.01 … 0.22 (RMS-relative); the two VAE encoders are worst (0.34 / 0.22 on
+  the 32×32 test clip with 4 calibration batches of a random model): INT8_REL_TOL,
+  INT8_RMS_TOL. The end-to-end quality of the trained int8 bundle is measured by the bench.
 """
 from __future__ import annotations
 
@@ -37,7 +38,7 @@ from runtime.pipeline import Renderer  # noqa: E402
 
 FP16W_REL_TOL = 3e-3
 INT8_REL_TOL = 0.5
-INT8_RMS_TOL = 0.2
+INT8_RMS_TOL = 0.3
 
 
 def make_full_clip(path: Path, seed: int = 0, frames: int = 2, height: int = 32, width: int = 32) -> Path:
@@ -124,10 +125,11 @@ def test_manifest_records_every_variant(variant_bundle):
         m = onnx.load(str(variant_bundle / q["file"]))
         ops = [n.op_type for n in m.graph.node]
         assert "ConvInteger" not in ops and "MatMulInteger" not in ops  # QDQ, not the dynamic path
-        produced_by = {o: n.op_type for n in m.graph.node for o in n.output}
-        for n in m.graph.node:  # normalisation and softmax stay float: never fed by a DequantizeLinear
-            if n.op_type in ("InstanceNormalization", "LayerNormalization", "Softmax"):
-                assert produced_by.get(n.input[0]) != "DequantizeLinear", (name, n.name)
+        assert q["quantized_op_types"] == ["Conv"] and q["activation_type"] == "uint8"
+        # every Conv runs as onnxruntime's fused QLinearConv, none as a float Conv between Q/DQ
+        n_conv = sum(1 for n in onnx.load(str(variant_bundle / g["file"])).graph.node if n.op_type == "Conv")
+        assert q["qlinear_conv"] == n_conv > 0 and q["float_conv"] == 0, (name, q["qlinear_conv"], q["float_conv"])
+        assert "MatMul" in ops or name.startswith("vae") or name == "env_encoder"  # attention MatMuls stay float
 
 
 def test_calibration_spans_sigma(variant_bundle, calib_clip):
