@@ -483,10 +483,12 @@ def bench_step(bundle_dir, feeds, precisions, threads, repeats, want_torch, want
     ref = None
     for prec in precisions:
         b = load_bundle(bundle_dir, threads=threads, precision=prec)
-        if b.graph_precision("forward_unet") != prec:
+        stored = prec == "fp32"  # the bundle's own graph, whatever its storage (fp32 or fp16w)
+        if b.graph_precision("forward_unet") != prec and not stored:
             continue
         out = b.run("forward_unet", feeds)["F_x"]
-        ref = out if prec == "fp32" else ref
+        ref = out if stored else ref
+        prec = b.graph_precision("forward_unet")
         t = _time_calls(lambda: b.run("forward_unet", feeds), repeats)
         t["file_bytes"] = b.graph_file("forward_unet").stat().st_size
         if ref is not None:
@@ -583,8 +585,9 @@ def _openvino(bundle_dir, res, cast, threads, repeats, ref, precisions):
     core = ov.Core()
     for prec in precisions:
         b = load_bundle(bundle_dir, precision=prec)
-        if b.graph_precision("forward_unet") != prec:
+        if b.graph_precision("forward_unet") != prec and prec != "fp32":
             continue
+        prec = b.graph_precision("forward_unet")
         try:
             model = core.read_model(str(b.graph_file("forward_unet")))
             model.reshape({k: list(v.shape) for k, v in cast.items()})

@@ -25,7 +25,7 @@ know ``variants`` still reads the fp32 ``file``)::
   Gemm, outputs left float so that no normalisation saw a rounded input) was 1.4× *slower*:
   with no Q after a Conv there is nothing to fuse, and the graph ran float convs plus the
   (de)quantisation. The attention MatMuls stay float (quantising them too measured no
-  faster). Calibrated on the graphs' *real*
+  faster); their weights are stored as fp16 (as fp16w, folded back to fp32 at load). Calibrated on the graphs' *real*
   inputs: the fp32 bundle is run through :class:`runtime.pipeline.Renderer` on the
   calibration clips (decompose every buffer, the one-step model if present, forward render
   from the clip's G-buffers under its env map) with a Karras schedule of ``calib_steps``
@@ -74,8 +74,12 @@ def variant_file(graph_file: str, precision: str) -> str:
 # --------------------------------------------------------------------------- fp16 storage
 
 
-def fp16w_model(model, min_elements: int = FP16W_MIN_ELEMENTS):
+def fp16w_model(model, min_elements: int = FP16W_MIN_ELEMENTS, skip_qdq: bool = True):
     """A copy of ``model`` whose float32 weights are stored as float16 + Cast-to-float32.
+
+    ``skip_qdq``: initializers read by QuantizeLinear / DequantizeLinear (the scales of an
+    int8 graph) stay float32, so onnxruntime's QDQ fusion sees them as they were; the float
+    weights of an int8 graph's unquantised ops (attention and linear layers) are converted.
 
     Returns (model, stats) with stats = {"tensors": n converted, "values": their element count,
     "kept_fp32": n too large for fp16}. Graph inputs/outputs and their dtypes are unchanged.
@@ -101,8 +105,9 @@ def fp16w_model(model, min_elements: int = FP16W_MIN_ELEMENTS):
         return a.size >= min_elements and np.all(np.isfinite(a)) and float(np.max(np.abs(a), initial=0.0)) <= _FP16_MAX
 
     graph_inputs = {i.name for i in g.input}
+    qdq = {x for n in g.node if n.op_type in ("QuantizeLinear", "DequantizeLinear") for x in n.input} if skip_qdq else set()
     for init in g.initializer:
-        if init.data_type != TensorProto.FLOAT or init.name in graph_inputs:
+        if init.data_type != TensorProto.FLOAT or init.name in graph_inputs or init.name in qdq:
             continue
         a = numpy_helper.to_array(init)
         if a.size < min_elements:
@@ -443,6 +448,12 @@ def make_variants(bundle_dir, precisions: Iterable[str] = PRECISIONS, calib_clip
                 tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
                 try:
                     rec.update(quantize_int8(src, tmp, calib))
+                    # the float weights left (attention / linear layers) stored as fp16, as fp16w
+                    import onnx
+
+                    model, st = fp16w_model(onnx.load(str(tmp)))
+                    _atomic_save(model, tmp)
+                    rec["fp16_weights"] = {**st, **fp16w_folded(tmp)}
                     rec.update(int8_fused(tmp))
                     os.replace(tmp, dst)
                 finally:

@@ -657,8 +657,12 @@ def cmd_demo(args) -> int:
     t0 = time.perf_counter()
     renderer = _load(args)
     bundle = renderer.bundle
-    for name in ("vae_encoder", "vae_decoder", "inverse_unet", "env_encoder", "forward_unet"):
-        bundle.session(name)
+    det_graph = "inverse_unet_det" if bundle.has_graph("inverse_unet_det") else "inverse_unet"
+    for name in (renderer.vae_encoder_graph, renderer.vae_decoder_graph, det_graph, "env_encoder", "forward_unet"):
+        bundle.session(name)  # every session the demo uses, made before the timed stages
+    from .encodings import tonemap
+
+    tonemap(np.ones((1, 1, 3), np.float32))  # imports colour-science (~0.8 s, once per process) here, not in a stage
     t_load = time.perf_counter() - t0
     t0 = time.perf_counter()
     clip = _read_clip(SAMPLE_CLIP, need_env=True)
@@ -672,7 +676,7 @@ def cmd_demo(args) -> int:
         envs.append((p.stem, _read_env(p), e2w))
     t_read = time.perf_counter() - t0
 
-    rows_t = [("load bundle + sessions", t_load, ""), ("read sample clip", t_read, "")]
+    rows_t = [("load bundle + sessions + imports", t_load, ""), ("read sample clip", t_read, "")]
     renderer.reset_timings()
     bundle.reset_stats()
     # the one-step det. model where the bundle has it: it measured better than sampling on the

@@ -126,6 +126,7 @@ def test_manifest_records_every_variant(variant_bundle):
         ops = [n.op_type for n in m.graph.node]
         assert "ConvInteger" not in ops and "MatMulInteger" not in ops  # QDQ, not the dynamic path
         assert q["quantized_op_types"] == ["Conv"] and q["activation_type"] == "uint8"
+        assert q["fp16_weights"]["casts_folded"]  # the float weights left are fp16-stored, folded at load
         # every Conv runs as onnxruntime's fused QLinearConv, none as a float Conv between Q/DQ
         n_conv = sum(1 for n in onnx.load(str(variant_bundle / g["file"])).graph.node if n.op_type == "Conv")
         assert q["qlinear_conv"] == n_conv > 0 and q["float_conv"] == 0, (name, q["qlinear_conv"], q["float_conv"])

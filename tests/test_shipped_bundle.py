@@ -18,13 +18,15 @@ from runtime.pipeline import Renderer
 
 SAMPLE = DEFAULT_BUNDLE.parent / "sample_clip"
 
-#: Floors (measured at export, see TRAINING.md "Regression floors"; margin included).
+#: Floors: measured on the sample clip at export (2026-12-13: det. normals 17.0° full VAE /
+#: 18.3° tiny, albedo si-PSNR 18.3 / 18.1 dB; Euler × 4 render 16.95 / 16.65 dB), minus a margin
+#: of about 1.5 dB / 3° for other CPUs' rounding and small re-exports.
 FLOORS = {
     "det_normal_deg_max": 20.0,
-    "det_albedo_si_psnr_min": 9.0,
-    "det_tiny_normal_deg_max": 24.0,
-    "render_euler4_psnr_min": 15.0,
-    "render_euler4_tiny_psnr_min": 13.0,
+    "det_tiny_normal_deg_max": 21.5,
+    "det_albedo_si_psnr_min": 16.5,
+    "render_euler4_psnr_min": 15.5,
+    "render_euler4_tiny_psnr_min": 15.2,
 }
 
 
@@ -43,7 +45,9 @@ def test_shipped_bundle_loads_with_its_optional_graphs(shipped):
         assert shipped.has_graph(g), g
     assert set(shipped.precisions.values()) <= {"fp32", "fp16w"}
     training = shipped.manifest["training"]
-    assert training["vae_tiny"]["latent_id"] == training["vae"].get("latent_id", training["vae_tiny"]["latent_id"])
+    # the tiny VAE was distilled into the latent space of the full VAE's (frozen) encoder
+    assert training["vae_tiny"]["latent_id"] == training["vae"]["latent_id"]
+    assert training["vae_tiny"]["latent_scale"] == training["vae"]["latent_scale"] == shipped.latent_scale
 
 
 @pytest.mark.parametrize("vae, key", [("full", "det_normal_deg_max"), ("tiny", "det_tiny_normal_deg_max")])
@@ -53,8 +57,7 @@ def test_det_decompose_quality_floor(shipped, clip, vae, key):
     sc = gbuffer_scores(est, {k: b[k] for k in GBUFFERS}, b["alpha"])
     assert all(np.all(np.isfinite(v)) for v in est.values())
     assert sc["normal_angular_deg"] <= FLOORS[key], sc
-    if vae == "full":
-        assert sc["albedo_si_psnr"] >= FLOORS["det_albedo_si_psnr_min"], sc
+    assert sc["albedo_si_psnr"] >= FLOORS["det_albedo_si_psnr_min"], sc
 
 
 @pytest.mark.parametrize("vae, key", [("full", "render_euler4_psnr_min"), ("tiny", "render_euler4_tiny_psnr_min")])
