@@ -32,7 +32,7 @@ from runtime.errors import DiffrenError
 
 from . import data as D
 from .train_vae import (
-    VAE_NAME, CSVLog, _jsonable, build_latents, load_state, load_vae, optimizer_step, progress, psnr01, rng_state,
+    VAE_NAME, CSVLog, _jsonable, build_latents, eval_split, load_state, load_vae, optimizer_step, progress, psnr01, rng_state,
     run_info, save_state, set_rng_state, set_threads,
 )
 
@@ -161,16 +161,7 @@ def train_tiny_vae(a: TinyVAETrainArgs) -> dict:
     vae, latent_scale, vae_id = load_vae(vae_dir)
     images = D.resolve_image_cache(a.data, a.cache, workers=a.workers)
     latents = D.open_latent_cache(build_latents(images, vae_dir, a.latents, a.threads, a.progress).path)
-    if a.eval_data:
-        train_ids = list(range(len(images)))
-        eval_store = D.resolve_image_cache(a.eval_data, None, workers=a.workers)
-        eval_ids = list(range(len(eval_store)))
-    else:
-        train_ids, eval_ids = D.split_clips(len(images), a.holdout, a.seed)
-        if len(images) >= 2 and not eval_ids:
-            train_ids, eval_ids = D.split_clips(len(images), 1, a.seed)
-        eval_store = images
-    eval_ids = eval_ids[: a.eval_clips]
+    train_ids, eval_store, eval_ids = eval_split(images, a.eval_data, a.holdout, a.seed, a.eval_clips, a.workers)
     sampler = PairSampler(images, latents, train_ids)
 
     torch.manual_seed(a.seed)

@@ -192,6 +192,19 @@ def _vae_encode_fn(vae, batch: int = 16):
     return encode
 
 
+def eval_split(store: D.ClipStore, eval_data, holdout: float, seed: int, eval_clips: int, workers: int = 1):
+    """(train clip ids, held-out store, its clip ids ≤ ``eval_clips``): every clip of ``store``
+    trains when ``eval_data`` (a clip dir or image cache) is given; otherwise ``holdout``
+    (a fraction, or a count ≥ 1; at least one clip when there are two) is held out of it."""
+    if eval_data:
+        eval_store = D.resolve_image_cache(eval_data, None, workers=workers)
+        return list(range(len(store))), eval_store, list(range(len(eval_store)))[:eval_clips]
+    train_ids, eval_ids = D.split_clips(len(store), holdout, seed)
+    if len(store) >= 2 and not eval_ids:
+        train_ids, eval_ids = D.split_clips(len(store), 1, seed)
+    return train_ids, store, eval_ids[:eval_clips]
+
+
 def fixed_images(store: D.ClipStore, clip_ids: list[int], n: int, seed: int) -> np.ndarray:
     """A fixed sample of full images spread evenly over kinds (for the latent scale)."""
     sampler = D.VAEImageSampler(store, clip_ids)
@@ -253,16 +266,7 @@ def train_vae(a: VAETrainArgs) -> dict:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     store = D.resolve_image_cache(a.data, a.cache, workers=a.workers)
-    if a.eval_data:
-        train_ids = list(range(len(store)))
-        eval_store = D.resolve_image_cache(a.eval_data, None, workers=a.workers)
-        eval_ids = list(range(len(eval_store)))
-    else:
-        train_ids, eval_ids = D.split_clips(len(store), a.holdout, a.seed)
-        if len(store) >= 2 and not eval_ids:
-            train_ids, eval_ids = D.split_clips(len(store), 1, a.seed)
-        eval_store = store
-    eval_ids = eval_ids[: a.eval_clips]
+    train_ids, eval_store, eval_ids = eval_split(store, a.eval_data, a.holdout, a.seed, a.eval_clips, a.workers)
     sampler = D.VAEImageSampler(store, train_ids)
     scale_imgs = fixed_images(store, train_ids, a.scale_images, a.seed)
 
