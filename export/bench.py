@@ -894,6 +894,16 @@ _COLORS = {"fp32": (31, 119, 180), "fp16w": (44, 160, 44), "int8": (214, 39, 40)
 _MARKERS = {"euler": "o", "heun": "s", "dpmpp_2m": "^", "det": "D", "det+euler1": "D", "splitsum": "x", "ssrt": "+"}
 
 
+def _annotated_series(ladder) -> set[str]:
+    """The series whose points get text labels: the runtime's default (tiny VAE, as stored)
+    if the bench ran it, else the first precision; plus the classic renderers."""
+    have = [x["precision"] for x in ladder]
+    for want in ("fp16w+tiny", "fp32+tiny", "fp16w", "fp32"):
+        if want in have:
+            return {want, "classic"}
+    return {have[0], "classic"} if have else {"classic"}
+
+
 def plot(r: dict, path: Path, backend: str = "auto") -> str:
     """Latency (log x) vs quality per task → PNG. Returns the backend used."""
     tasks = [t for t in ("decompose", "render", "relight") if any(x["task"] == t for x in r["ladder"])]
@@ -922,15 +932,18 @@ def plot(r: dict, path: Path, backend: str = "auto") -> str:
                         xs = sorted(xs, key=lambda x: x["steps"])
                         ax.plot([x["seconds"] for x in xs], [x[key] for x in xs], lw=0.6, alpha=0.5,
                                 color=np.array(_COLORS.get(prec, (0, 0, 0))) / 255)
+                named = _annotated_series(r["ladder"])
                 for x in r["ladder"]:
                     if x["task"] != task or not np.isfinite(x.get(key, np.nan)):
                         continue
                     c = np.array(_COLORS.get(x["precision"], (0, 0, 0))) / 255
                     ax.scatter(x["seconds"], x[key], color=c, marker=_MARKERS.get(x["sampler"], "o"))
-                    ax.annotate(f"{x['sampler']}{x['steps'] or ''}@{x['resolution']}", (x["seconds"], x[key]),
-                                fontsize=6, xytext=(3, 3), textcoords="offset points")
+                    if x["precision"] in named:  # labels on one series (and the classic rows) only: legible
+                        ax.annotate(f"{x['sampler']}{x['steps'] or ''}", (x["seconds"], x[key]),
+                                    fontsize=6, xytext=(3, 3), textcoords="offset points")
                 ax.set_xscale("log")
-                ax.set_xlabel("seconds per clip")
+                ax.xaxis.set_minor_formatter(plt.NullFormatter())  # no overlapping minor tick labels
+                ax.set_xlabel("seconds per clip (log); labels: " + " / ".join(sorted(named - {"classic"})))
                 ax.set_ylabel(label)
                 ax.set_title(task)
                 ax.grid(alpha=0.3)
