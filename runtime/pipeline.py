@@ -84,9 +84,10 @@ DEFAULT_WINDOW = 8
 MAX_FRAME_PIXELS = 2048 * 2048
 #: VAE choices → (encoder graph, decoder graph). "tiny": the distilled tiny VAE
 #: (train/tiny_vae.py, same latent space, a fraction of the cost); "tiny-decoder": the full
-#: encoder with the tiny decoder (decoding is the larger cost). Measured in results/BENCH.md:
-#: on the shipped bundle the tiny VAE is as accurate as the full one at several times the
-#: speed, so it is the default (:data:`DEFAULT_VAE`) wherever a bundle has it.
+#: encoder with the tiny decoder (decoding is the larger cost). Measured (README, results/):
+#: on the shipped bundle the tiny VAE is within 0.6 dB of the full one on forward rendering
+#: and better on normals, with 5.6× / 11× cheaper encode / decode, so it is the default
+#: (:data:`DEFAULT_VAE`) wherever a bundle has it.
 VAE_CHOICES: dict[str, tuple[str, str]] = {
     "full": ("vae_encoder", "vae_decoder"),
     "tiny-decoder": ("vae_encoder", "vae_decoder_tiny"),
