@@ -50,6 +50,7 @@ import json
 import os
 import platform
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -204,6 +205,8 @@ def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threa
                 gb = {k: b[k] for k in GBUFFERS if k in b}
                 gba = dict(gb, alpha=b["alpha"])
                 r.decompose(b["rgb"][:1], ["albedo"], 1, "euler", seed)  # sessions created outside the timings
+                if bundle.has_graph("inverse_unet_det"):
+                    r.decompose(b["rgb"][:1], ["albedo"], det=True)
                 r.render({"albedo": gb["albedo"][:1]}, c["env"], c["cams"][:1] if c["cams"] else None, steps=1)
                 for sampler, steps in configs:
                     det = sampler == "det"
@@ -334,6 +337,82 @@ def bench_vae_graphs(bundle_dir, rgb: np.ndarray, threads: int, repeats: int, pe
         out["inverse_unet_step_s"] = unet
         for t in out["graphs"].values():
             t["unet_steps"] = t["median_s"] / unet
+    return out
+
+
+#: Ops that only compute shapes (dynamic-shape bookkeeping), grouped in the op profile.
+_SHAPE_OPS = ("Shape", "Gather", "Unsqueeze", "Squeeze", "Concat", "Slice", "Reshape", "ConstantOfShape", "Range",
+              "Expand", "Cast", "Equal", "Where")
+
+
+def profile_ops(path, feeds: dict, threads: int, runs: int = 10) -> dict:
+    """Share of onnxruntime kernel time per op type over ``runs`` calls (its own profiler):
+    where a denoiser step's time goes besides the GEMM-like Conv / MatMul / Gemm."""
+    import onnxruntime as ort
+
+    with tempfile.TemporaryDirectory() as tmp:
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        so.log_severity_level = 3
+        so.enable_profiling = True
+        so.profile_file_prefix = str(Path(tmp) / "prof")
+        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        cast = {i.name: np.ascontiguousarray(feeds[i.name], np.float32 if i.type == "tensor(float)" else np.int64)
+                for i in sess.get_inputs()}
+        sess.run(None, cast)  # warm-up, in the profile but dropped below by run count
+        for _ in range(max(1, runs)):
+            sess.run(None, cast)
+        events = json.loads(Path(sess.end_profiling()).read_text())
+    per_op: dict[str, float] = {}
+    for e in events:
+        if e.get("cat") == "Node" and str(e.get("name", "")).endswith("_kernel_time"):
+            op = e.get("args", {}).get("op_name", "?")
+            per_op[op] = per_op.get(op, 0.0) + float(e["dur"])
+    total = sum(per_op.values()) or 1.0
+    out = {"runs": runs + 1, "kernel_ms_per_run": total / (runs + 1) / 1e3, "share": {}}
+    shape_share = sum(v for k, v in per_op.items() if k in _SHAPE_OPS) / total
+    for op, v in sorted(per_op.items(), key=lambda kv: -kv[1]):
+        if op not in _SHAPE_OPS:
+            out["share"][op] = v / total
+    out["share"]["shape ops (" + "/".join(k for k in _SHAPE_OPS if k in per_op) + ")"] = shape_share
+    out["gemm_like_share"] = sum(out["share"].get(k, 0.0) for k in ("Conv", "MatMul", "Gemm", "FusedConv",
+                                                                      "FusedMatMul", "QLinearConv"))
+    return out
+
+
+def bench_buffer_batch(bundle_dir, rgb: np.ndarray, threads: int, repeats: int, peak_gflops=None) -> dict:
+    """The inverse denoiser as decompose runs it: one buffer per call (B = 1) against all five
+    G-buffers in one call (B = 5, the pipeline's default ``buffer_batch``): ms per buffer
+    evaluation, GFLOP/s and % of the GEMM peak, for the sampled and the det. graph."""
+    from runtime.bundle import load_bundle
+    from runtime.formats import GBUFFERS
+
+    rec = record_step_feeds(bundle_dir, {"bufs": {"rgb": rgb}, "env": None, "cams": None, "e2w": None},
+                            threads, 0, decompose=True)
+    bundle = load_bundle(bundle_dir, threads=threads)
+    n = len(GBUFFERS)
+    rng = np.random.default_rng(0)
+    out = {"frames": int(rec["x"].shape[1]), "latent": list(rec["x"].shape[-2:]), "threads": threads, "rows": []}
+    for graph in ("inverse_unet", "inverse_unet_det"):
+        if not bundle.has_graph(graph):
+            continue
+        for B in (1, n):
+            feeds = {"x": rng.standard_normal((B,) + rec["x"].shape[1:]).astype(np.float32),
+                     "c_noise": np.full((B,), rec["c_noise"][0], np.float32),
+                     "cond": np.repeat(rec["cond"], B, axis=0), "domain": np.arange(B, dtype=np.int64)}
+            t = _time_calls(lambda g=graph, f=feeds: bundle.run(g, f), repeats)
+            row = {"graph": graph, "B": B, **t, "ms_per_buffer": 1e3 * t["median_s"] / B}
+            try:
+                row["gflop"] = count_macs(bundle.graph_file(graph), feeds)["gflop"]
+                row["gflops"] = row["gflop"] / t["median_s"]
+                row["pct_peak"] = 100 * row["gflops"] / peak_gflops if peak_gflops else None
+            except Exception as e:  # onnx missing or shapes unresolved: time only
+                row["flops_error"] = str(e)[:200]
+            out["rows"].append(row)
+            if graph == "inverse_unet" and B == n:
+                out["profile"] = profile_ops(bundle.graph_file(graph), feeds, threads, runs=max(3, repeats // 2))
     return out
 
 
@@ -868,6 +947,22 @@ def to_markdown(r: dict) -> str:
         for n in s["notes"]:
             L.append(f"* {n}")
         L.append("")
+        if s.get("profile"):
+            L += _profile_md(s["profile"], "forward_unet fp32, the inputs above")
+    bb = r.get("buffer_batch")
+    if bb and bb.get("rows"):
+        L += ["## G-buffers sampled as one batch (decompose)", "",
+              f"inverse_unet / inverse_unet_det on {bb['frames']} frames of {bb['latent'][0]}×{bb['latent'][1]} latents, "
+              f"{bb['threads']} threads: one buffer per call (B = 1) against the five buffers in one call "
+              f"(B = 5, `Renderer(buffer_batch=5)`, the default).", "",
+              "| graph | B | median ms / call | ms / buffer | GFLOP / call | GFLOP/s | % of GEMM peak |",
+              "|---|---|---|---|---|---|---|"]
+        for x in bb["rows"]:
+            L.append(f"| {x['graph']} | {x['B']} | {x['median_s'] * 1e3:.2f} | {x['ms_per_buffer']:.2f} | "
+                     f"{_fmt(x.get('gflop'), 3)} | {_fmt(x.get('gflops'), 1)} | {_fmt(x.get('pct_peak'), 1)} |")
+        L.append("")
+        if bb.get("profile"):
+            L += _profile_md(bb["profile"], "inverse_unet fp32, B = 5")
     vg = r.get("vae_graphs")
     if vg:
         L += ["## VAE graphs", "", f"One call on {vg['frames']} frames of {vg['height']}×{vg['width']} "
@@ -885,6 +980,22 @@ def to_markdown(r: dict) -> str:
         L += ["", "## Notes", ""] + [f"* {n}" for n in r["notes"]]
     L += ["", f"Total bench time {r['seconds']:.1f} s. Plot: bench.png.", ""]
     return "\n".join(L)
+
+
+def _profile_md(p: dict, what: str) -> list[str]:
+    L = [f"Where the time goes ({what}; onnxruntime profiler, {p['runs']} runs, "
+         f"{p['kernel_ms_per_run']:.1f} ms of kernels per run; GEMM-like ops "
+         f"{100 * p['gemm_like_share']:.0f} %):", "", "| op | share of kernel time |", "|---|---|"]
+    shown = list(p["share"].items())
+    top = [kv for kv in shown if not kv[0].startswith("shape ops")][:10]
+    rest = 1.0 - sum(v for _, v in top) - sum(v for k, v in shown if k.startswith("shape ops"))
+    for op, v in top + [kv for kv in shown if kv[0].startswith("shape ops")]:
+        L.append(f"| {op} | {100 * v:.1f} % |")
+    L += [f"| other | {100 * max(rest, 0.0):.1f} % |", "",
+          "The profiler times every node, so the many tiny shape ops carry its per-node overhead and their share "
+          "is an upper bound: a session with every dimension fixed (session tuning, `override B,F,h,w`) folds them "
+          "away and is not measurably faster.", ""]
+    return L
 
 
 _COLORS = {"fp32": (31, 119, 180), "fp16w": (44, 160, 44), "int8": (214, 39, 40), "classic": (90, 90, 90),
@@ -1069,13 +1180,18 @@ def run_bench(a) -> dict:
                       log=lambda *x: None)
     rss["denoiser step (incl. torch / OpenVINO)"] = _rss_mb()
     vae_graphs = bench_vae_graphs(bundle_dir, first["bufs"]["rgb"], threads, repeats, peak.get("peak_gflops"))
+    buffer_batch = bench_buffer_batch(bundle_dir, first["bufs"]["rgb"], threads, repeats, peak.get("peak_gflops"))
+    try:
+        step["profile"] = profile_ops(base.graph_file("forward_unet"), feeds, threads, runs=max(3, repeats // 2))
+    except Exception as e:  # a profiler that cannot run here: the table is left out, said so
+        notes.append(f"op profile skipped ({type(e).__name__}: {str(e)[:120]})")
     result = {
         "bundle": str(bundle_dir), "split": str(split), "clips": len(paths), "frames": frames, "threads": threads,
         "machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.processor() or platform.system()}",
         "label": a.label, "protocol": PROTOCOL, "samplers": samplers, "steps": steps_list, "precisions": precisions,
         "vaes": vaes,
         "resolutions": list(cases), "tasks": tasks, "ladder": summary, "per_clip": per_clip, "gemm_peak": peak,
-        "step": step, "vae_graphs": vae_graphs, "peak_rss_mb": rss, "notes": notes,
+        "step": step, "vae_graphs": vae_graphs, "buffer_batch": buffer_batch, "peak_rss_mb": rss, "notes": notes,
         "variant_errors": {g: {p: {k: v.get(k) for k in ("max_abs_err_vs_fp32", "rel_err_vs_fp32",
                                                           "rms_rel_err_vs_fp32")}
                                for p, v in (e.get("variants") or {}).items()}

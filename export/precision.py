@@ -212,8 +212,10 @@ def record_graph_inputs(bundle_dir, clips: Sequence, steps: int = 8, sampler: st
     from runtime.pipeline import Renderer
 
     bundle = load_bundle(bundle_dir)  # fp32
-    renderer = Renderer(bundle, vae="full")
-    tiny = Renderer(bundle, vae="tiny") if bundle.has_graph("vae_encoder_tiny") and bundle.has_graph("vae_decoder_tiny") else None
+    # one buffer per denoiser call (buffer_batch=1): one recorded run per buffer and σ, the
+    # calibration and held-out sets spread over both; the graphs take any batch at run time
+    renderer = Renderer(bundle, vae="full", buffer_batch=1)
+    tiny = Renderer(bundle, vae="tiny", buffer_batch=1) if bundle.has_graph("vae_encoder_tiny") and bundle.has_graph("vae_decoder_tiny") else None
     frames = int(max_frames or renderer.window)
     records: dict[str, list[dict]] = {}
     orig = bundle.run

@@ -81,6 +81,12 @@ class GraphStats:
     #: input shapes of every run, in order (name → shape); tests read them (e.g. padding)
     shapes: list = field(default_factory=list)
 
+    @property
+    def items(self) -> int:
+        """Batch items over all runs (the leading dimension of the first input of each run):
+        network evaluations for a denoiser, images for a VAE graph."""
+        return sum(next(iter(s.values()))[0] if s and next(iter(s.values())) else 1 for s in self.shapes)
+
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
     h = hashlib.sha256()

@@ -26,6 +26,14 @@ SeedSequence([S, 0, k]) and the forward render from SeedSequence([S, 1]), so the
 gives identical bytes, and a buffer's result does not depend on which other buffers
 were asked for.
 
+Buffers sampled together: the requested buffers of a decomposition share the RGB
+latent and differ only in their domain embedding and noise, so they are integrated as
+one batch ``[n, F, 4, h, w]`` (``Renderer(buffer_batch=…)`` buffers per denoiser call,
+default all five): one network call per step instead of n, with the GEMMs n times
+taller. Every sampler here is deterministic and acts on each batch item alone, so a
+buffer's trajectory is the one it has sampled alone up to the graph's float rounding
+across batch sizes (tested: ≤ 1e-5 of the output range).
+
 Long videos (DESIGN §5, "chunk long videos into overlapping windows"): the denoisers see
 at most ``window`` frames at a time (manifest ``train_frames``, the clip length the UNets
 were trained on). A clip of F > window frames is covered by windows of exactly ``window``
@@ -284,11 +292,16 @@ class Renderer:
     ``timings``: (stage, seconds) of the calls so far, in order; :meth:`reset_timings`.
     ``vae``: one of :data:`VAE_CHOICES` (the bundle must hold its graphs); None: the first of
     :data:`DEFAULT_VAE` the bundle has.
+    ``buffer_batch``: G-buffers :meth:`decompose` samples together in one denoiser batch
+    (1: one at a time, the smallest memory).
     """
 
     def __init__(self, bundle: Bundle, batch: int = 8, window: int | None = None, overlap: int | None = None,
-                 max_pixels: int = MAX_FRAME_PIXELS, memory_budget: int | None = None, vae: str | None = None):
+                 max_pixels: int = MAX_FRAME_PIXELS, memory_budget: int | None = None, vae: str | None = None,
+                 buffer_batch: int = len(GBUFFERS)):
         self.bundle = bundle
+        #: G-buffers sampled together in one denoiser batch by :meth:`decompose` (module docstring)
+        self.buffer_batch = max(1, int(buffer_batch))
         if vae is None:
             vae = next(v for v in DEFAULT_VAE if all(bundle.has_graph(g) for g in VAE_CHOICES[v]))
         if vae not in VAE_CHOICES:
@@ -316,7 +329,8 @@ class Renderer:
         An estimate, deliberately on the high side: the clip's float32 arrays (input RGB,
         the five decoded buffers and coverage, their temporaries: ~24 values a pixel); one
         VAE batch at full resolution (~6 live feature maps of the VAE's first width); one
-        denoiser window on latents (~24 live feature maps of the UNet's first width). The
+        denoiser window on latents for ``buffer_batch`` buffers (~24 live feature maps of the
+        UNet's first width each). The
         widths come from the manifest's training configs (SD-like 128 / 320 if absent).
         """
         m = self.bundle.pad_multiple
@@ -324,7 +338,7 @@ class Renderer:
         vae_w, unet_w = _model_widths(self.bundle)
         clip = int(frames) * int(height) * int(width) * 4 * 24
         vae = min(self.batch, int(frames) * 3) * Hp * Wp * 4 * vae_w * 6
-        unet = min(self.window, int(frames)) * (Hp // 8) * (Wp // 8) * 4 * unet_w * 24
+        unet = self.buffer_batch * min(self.window, int(frames)) * (Hp // 8) * (Wp // 8) * 4 * unet_w * 24
         return clip + vae + unet
 
     def check_size(self, frames: int, height: int, width: int, what: str = "frames") -> None:
@@ -449,13 +463,16 @@ class Renderer:
 
         return denoise
 
-    def _sample(self, denoise, shape, steps: int, sampler: str, seed: int) -> np.ndarray:
+    def _sample(self, denoise, shape, steps: int, sampler: str, seed: int | Sequence[int]) -> np.ndarray:
+        """Sample a latent of ``shape`` (``[1, F, 4, h, w]``) from seeded noise; with a list of
+        seeds, one such latent per seed, stacked on the batch axis and integrated together."""
         sample = get_sampler(sampler)
         if int(steps) < 1:
             raise DiffrenError(f"steps must be ≥ 1, got {steps}")
         b = self.bundle
         sigmas = karras_sigmas(int(steps), b.sigma_min, b.sigma_max, b.rho)
-        x = initial_noise(shape, sigmas[0], seed)
+        seeds = [seed] if np.ndim(seed) == 0 else list(seed)
+        x = np.concatenate([initial_noise(shape, sigmas[0], s) for s in seeds], axis=0)
         return sample(denoise, x, sigmas)
 
     # ---------------------------------------------------------------- inverse rendering
@@ -526,30 +543,23 @@ class Renderer:
         estimate_alpha = alpha is None and "normal" in sampled
         if estimate_alpha:
             alpha = np.empty((F, H, W, 1), np.float32)
-        for b in sampled:
-            k = GBUFFERS.index(b)
-            feeds = {"cond": cond, "domain": np.full((1,), k, np.int64)}
-            denoise = self._denoiser(graph, feeds, f"decompose {b}", F)
-            with self._stage(f"{b}: sampling"):
+        for g in range(0, len(sampled), self.buffer_batch):
+            group = sampled[g:g + self.buffer_batch]
+            ks = [GBUFFERS.index(b) for b in group]
+            n = len(group)
+            feeds = {"cond": np.repeat(cond, n, axis=0) if n > 1 else cond, "domain": np.asarray(ks, np.int64)}
+            names = "+".join(group)
+            denoise = self._denoiser(graph, feeds, f"decompose {names}", F)
+            seeds = [stream_seed(seed, 0, k) for k in ks]
+            with self._stage(f"{names}: sampling"):
                 if det:
-                    x_det = (initial_noise(cond.shape, self.bundle.sigma_det, stream_seed(seed, 0, k))
-                             if self.det_input == "noise" else np.zeros(cond.shape))
+                    x_det = (np.concatenate([initial_noise(cond.shape, self.bundle.sigma_det, s) for s in seeds])
+                             if self.det_input == "noise" else np.zeros((n,) + cond.shape[1:]))
                     lat = denoise(x_det.astype(np.float32), self.bundle.sigma_det).astype(np.float32)
                 else:
-                    lat = self._sample(denoise, cond.shape, steps, sampler, stream_seed(seed, 0, k))
-            buf = np.empty((F, H, W, len(BUFFER_CHANNELS[b])), np.float32)
-            with self._stage(f"{b}: vae decode"):
-                if b == "normal":  # coverage is known or estimated here: unit normals where covered
-                    def fn(img, i):
-                        img = np.clip(img, -1.0, 1.0)  # [n, H, W, 3] in [−1, 1]
-                        length = np.linalg.norm(img, axis=-1, keepdims=True)
-                        if estimate_alpha:
-                            alpha[i:i + len(img)] = length > 0.5  # gbuffer_decode's background threshold
-                        return img / np.maximum(length, 1e-6)
-                else:
-                    def fn(img, i, b=b):
-                        return gbuffer_decode(b, img, RELATIVE_DEPTH)
-                out[b] = self._decode_into(lat[0], pads, buf, fn)
+                    lat = self._sample(denoise, cond.shape, steps, sampler, seeds)
+            for j, b in enumerate(group):
+                out[b] = self._decode_buffer(b, lat[j], pads, (F, H, W), alpha if estimate_alpha else None)
         for b, v in consts.items():  # known buffers: no pass
             out[b] = np.broadcast_to(v, (F, H, W, len(BUFFER_CHANNELS[b]))).astype(np.float32)
         out = {b: out[b] for b in GBUFFERS if b in out}
@@ -560,6 +570,25 @@ class Renderer:
         for b, v in out.items():
             _finite(f"decompose {b}", v)
         return out
+
+    def _decode_buffer(self, b: str, lat: np.ndarray, pads: tuple, size: tuple[int, int, int],
+                       alpha_out: np.ndarray | None) -> np.ndarray:
+        """Decode buffer ``b``'s scaled latent ``[F, 4, h, w]`` to ``[F, H, W, C]`` (clip
+        convention); for the normal, unit vectors, and the coverage estimated from the
+        decoded length into ``alpha_out`` when given."""
+        buf = np.empty(size + (len(BUFFER_CHANNELS[b]),), np.float32)
+        with self._stage(f"{b}: vae decode"):
+            if b == "normal":  # coverage is known or estimated here: unit normals where covered
+                def fn(img, i):
+                    img = np.clip(img, -1.0, 1.0)  # [n, H, W, 3] in [−1, 1]
+                    length = np.linalg.norm(img, axis=-1, keepdims=True)
+                    if alpha_out is not None:
+                        alpha_out[i:i + len(img)] = length > 0.5  # gbuffer_decode's background threshold
+                    return img / np.maximum(length, 1e-6)
+            else:
+                def fn(img, i):
+                    return gbuffer_decode(b, img, RELATIVE_DEPTH)
+            return self._decode_into(lat, pads, buf, fn)
 
     # ---------------------------------------------------------------- forward rendering
 

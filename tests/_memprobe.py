@@ -54,7 +54,7 @@ def main(bundle, frames, height, width, window, steps, vae=None):
     peak = peak_rss()
     print(json.dumps({"frames": frames, "window": r.window, "overlap": r.overlap, "vae": r.vae, "peak_rss": peak,
                       "base_rss": base, "py_peak": py_peak, "seconds": dt,
-                      "unet_runs": b.stats["inverse_unet"].runs + b.stats["forward_unet"].runs}))
+                      "unet_runs": b.stats["inverse_unet"].items + b.stats["forward_unet"].items}))
 
 
 if __name__ == "__main__":

@@ -489,7 +489,7 @@ def test_demo(capsys, tmp_path, monkeypatch, bundle_dir):
     rot = read_clip(out / "relit_0_own_env_rotated_180")
     src = read_clip(sample)
     np.testing.assert_allclose(rot.env_to_world[1], rotation_y(np.pi) @ src.env_to_world[1], atol=1e-12)
-    assert "albedo: sampling" in stdout and "total" in stdout
+    assert "albedo+normal+depth+roughness+metallic: sampling" in stdout and "total" in stdout  # one batch
     assert "decompose: det. one-step" in stdout  # the tiny bundle has inverse_unet_det
     # a second run replaces the earlier demo output; a foreign directory is refused
     assert run(capsys, "demo", "--out", out, "--bundle", bundle_dir, "--steps", "1")[0] == 0

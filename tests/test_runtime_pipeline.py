@@ -50,7 +50,9 @@ def test_decompose_computes_only_requested_buffers(renderer):
     b = renderer.bundle
     out = renderer.decompose(_rgb(), ["depth", "normal"], steps=4, sampler="euler", seed=3)
     assert set(out) == {"depth", "normal", "alpha"}  # alpha estimated from the normal
-    assert b.stats["inverse_unet"].runs == 2 * 4  # Euler: one evaluation per step, two buffers
+    assert b.stats["inverse_unet"].items == 2 * 4  # Euler: one evaluation per step, two buffers
+    assert b.stats["inverse_unet"].runs == 4  # the two buffers sampled as one batch
+    assert {s["domain"] for s in b.stats["inverse_unet"].shapes} == {(2,)}
     assert b.stats[renderer.vae_encoder_graph].runs == 1  # the RGB latent, once for both buffers
     assert b.stats[renderer.vae_decoder_graph].runs == 2  # one decode per buffer
     assert out["depth"].shape == (F, H, W, 1) and out["normal"].shape == (F, H, W, 3)
@@ -95,18 +97,33 @@ def test_rgb_latent_encoded_once_across_steps_and_buffers(renderer):
     b = renderer.bundle
     renderer.decompose(_rgb(), GBUFFERS, steps=4, sampler="heun", seed=0)
     assert b.stats[renderer.vae_encoder_graph].runs == 1
-    assert b.stats["inverse_unet"].runs == len(GBUFFERS) * (2 * 4 - 1)  # Heun: 2 evals/step, Euler last
+    assert b.stats["inverse_unet"].items == len(GBUFFERS) * (2 * 4 - 1)  # Heun: 2 evals/step, Euler last
     conds = {s["cond"] for s in b.stats["inverse_unet"].shapes}
     assert len(conds) == 1
 
 
 def test_buffer_result_independent_of_other_buffers(renderer):
+    """A buffer's result is the one it gets alone: exactly with ``buffer_batch=1``, up to the
+    graph's float rounding across batch sizes when the buffers are sampled as one batch."""
     rgb = _rgb()
     alone = renderer.decompose(rgb, ["roughness"], steps=3, seed=5)["roughness"]
     full = renderer.decompose(rgb, GBUFFERS, steps=3, seed=5)
+    one_by_one = Renderer(renderer.bundle, buffer_batch=1).decompose(rgb, GBUFFERS, steps=3, seed=5)
     # coverage differs (estimated from the normal only in the second run): compare where covered
     covered = full["alpha"][..., 0] > 0
-    np.testing.assert_array_equal(alone[covered], full["roughness"][covered])
+    np.testing.assert_array_equal(alone[covered], one_by_one["roughness"][covered])
+    np.testing.assert_allclose(full["roughness"], one_by_one["roughness"], rtol=0, atol=1e-5)
+    for b in GBUFFERS:
+        np.testing.assert_allclose(full[b], one_by_one[b], rtol=0, atol=1e-5, err_msg=b)
+
+
+def test_buffer_batch_bounds_the_denoiser_batch(renderer):
+    b = renderer.bundle
+    b.reset_stats()
+    Renderer(b, buffer_batch=2).decompose(_rgb(), GBUFFERS, steps=2, seed=0)
+    assert [s["x"][0] for s in b.stats["inverse_unet"].shapes] == [2, 2, 2, 2, 1, 1]
+    r1, r5 = Renderer(b, buffer_batch=1), Renderer(b)
+    assert r5.working_set_bytes(8, 128, 128) > r1.working_set_bytes(8, 128, 128)
 
 
 def test_seeds_reproducible(renderer):
@@ -132,7 +149,8 @@ def test_det_one_step(bundle_dir):
     r = Renderer(bundle)
     a = r.decompose(_rgb(), ["albedo", "metallic"], seed=1, det=True)
     b = r.decompose(_rgb(), ["albedo", "metallic"], seed=2, det=True)
-    assert bundle.stats["inverse_unet_det"].runs == 4 and bundle.stats["inverse_unet"].runs == 0
+    assert bundle.stats["inverse_unet_det"].items == 4 and bundle.stats["inverse_unet"].runs == 0
+    assert bundle.stats["inverse_unet_det"].runs == 2  # both buffers in one call
     assert a["albedo"].tobytes() == b["albedo"].tobytes()  # no noise: seed-independent
 
 

@@ -181,8 +181,8 @@ def test_constant_buffers_skip_their_pass(bundle):
     bundle.reset_stats()
     rgb = _ramp_video(2, 40, 24)
     out = r.decompose(rgb, GBUFFERS, steps=3, seed=1, constants={"metallic": 0, "roughness": 0.5})
-    assert bundle.stats["inverse_unet"].runs == 3 * 3  # albedo, normal, depth only
-    assert {s["domain"] for s in bundle.stats["inverse_unet"].shapes} == {(1,)}
+    assert bundle.stats["inverse_unet"].items == 3 * 3  # albedo, normal, depth only
+    assert {s["domain"] for s in bundle.stats["inverse_unet"].shapes} == {(3,)}
     assert bundle.stats[r.vae_decoder_graph].runs == 3
     cov = out["alpha"][..., 0] > 0
     assert np.all(out["metallic"][cov] == 0) and np.all(out["roughness"][cov] == 0.5)
@@ -207,7 +207,7 @@ def test_relight_with_constants(bundle):
     bundle.reset_stats()
     env = np.ones((8, 16, 3), np.float32)
     relit, gb = r.relight(_ramp_video(2), env, steps=2, seed=0, constants={"metallic": 0.0})
-    assert bundle.stats["inverse_unet"].runs == 4 * 2 and np.all(np.isfinite(relit))
+    assert bundle.stats["inverse_unet"].items == 4 * 2 and np.all(np.isfinite(relit))
     assert np.all(gb["metallic"] == 0)
 
 
