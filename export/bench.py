@@ -87,6 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="default: fp32 and every variant the bundle has")
     p.add_argument("--vaes", type=_csv(str), default=None,
                    help="full,tiny-decoder,tiny (default: full and every tiny choice the bundle has)")
+    p.add_argument("--engines", type=_csv(str), default=None,
+                   help="onnxruntime,openvino,openvino-bf16 for the ladder (default: onnxruntime, plus openvino and, "
+                        "where the CPU has bf16, openvino-bf16 when installed and not --no-openvino; other engines "
+                        "run the stored graphs only)")
     p.add_argument("--resolutions", type=_csv(int), default=None, help="frame heights, default: the clips' own")
     p.add_argument("--max-clips", type=int, default=None)
     p.add_argument("--frames", type=int, default=None, help="first N frames of each clip (default all)")
@@ -173,7 +177,7 @@ def _timed(fn, *a, **k):
 
 
 def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threads, seed, classic=True, log=print,
-               vaes=("full",)):
+               vaes=("full",), engines=("onnxruntime",)):
     from runtime.bundle import load_bundle
     from runtime.classic import render_splitsum, render_ssrt
     from runtime.edm import NFE_PER_STEP
@@ -183,14 +187,19 @@ def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threa
 
     rows, notes = [], []
 
-    def add(task, precision, sampler, steps, nfe, res, secs, scores, clip, vae="full"):
-        # the row label carries the VAE choice when it is not the full VAE ("fp32+tiny")
-        rows.append({"task": task, "precision": precision if vae == "full" else f"{precision}+{vae}", "vae": vae,
+    def add(task, precision, sampler, steps, nfe, res, secs, scores, clip, vae="full", engine="onnxruntime"):
+        # the row label carries the VAE choice when it is not the full VAE ("fp32+tiny") and the
+        # engine when it is not onnxruntime ("fp16w+tiny@openvino")
+        label = (precision if vae == "full" else f"{precision}+{vae}") + ("" if engine == "onnxruntime" else f"@{engine}")
+        rows.append({"task": task, "precision": label, "vae": vae, "engine": engine,
                      "sampler": sampler, "steps": steps, "nfe": nfe, "resolution": res, "seconds": secs,
                      "clip": clip, **scores})
 
-    for prec, vae in [(p, v) for p in precisions for v in vaes]:
-        bundle = load_bundle(bundle_dir, threads=threads, precision=prec)
+    # onnxruntime over every precision × VAE; other engines on the stored graphs (their int8 is slower)
+    combos = [(p, v, "onnxruntime") for p in precisions for v in vaes]
+    combos += [("fp32", v, e) for e in engines if e != "onnxruntime" for v in vaes]
+    for prec, vae, engine in combos:
+        bundle = load_bundle(bundle_dir, threads=threads, precision=prec, engine=engine)
         notes += [f"{prec}: {n}" for n in bundle.notes]
         r = Renderer(bundle, vae=vae)
         label = prec
@@ -217,7 +226,7 @@ def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threa
                                             seed, det=det, alpha=b["alpha"])
                         if "decompose" in tasks:
                             add("decompose", label, sampler, steps, nfe, res, t_dec,
-                                gbuffer_scores(est, gb, b["alpha"]), c["name"], vae)
+                                gbuffer_scores(est, gb, b["alpha"]), c["name"], vae, engine)
                     if det:
                         sampler_r, steps_r = "euler", 1  # the forward model has no one-step variant
                     else:
@@ -226,7 +235,7 @@ def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threa
                         img, t = _timed(r.render, gba, c["env"], c["cams"], c["e2w"], steps=steps_r,
                                         sampler=sampler_r, seed=seed)
                         add("render", label, sampler, steps, nfe, res, t, image_scores(img, b["rgb"], b["alpha"]),
-                            c["name"], vae)
+                            c["name"], vae, engine)
                     if "relight" in tasks:
                         tg = c["target"]
                         img, t = _timed(r.render, dict(est), tg["env"], tg["cameras"], tg["env_to_world"],
@@ -234,8 +243,8 @@ def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threa
                         sc = image_scores(img, tg["rgb"], tg["alpha"])
                         sc["target"] = tg["kind"]
                         add("relight", label, f"{sampler}+euler1" if det else sampler, steps, nfe, res, t_dec + t, sc,
-                            c["name"], vae)
-                    log(f"bench: {label} {vae} {res}px {sampler} {steps}: done")
+                            c["name"], vae, engine)
+                    log(f"bench: {label} {vae} {engine} {res}px {sampler} {steps}: done")
     if classic and "render" in tasks:
         for res, cs in cases.items():
             for c in cs:
@@ -398,21 +407,33 @@ def bench_buffer_batch(bundle_dir, rgb: np.ndarray, threads: int, repeats: int, 
     for graph in ("inverse_unet", "inverse_unet_det"):
         if not bundle.has_graph(graph):
             continue
+        feeds = {}
         for B in (1, n):
-            feeds = {"x": rng.standard_normal((B,) + rec["x"].shape[1:]).astype(np.float32),
-                     "c_noise": np.full((B,), rec["c_noise"][0], np.float32),
-                     "cond": np.repeat(rec["cond"], B, axis=0), "domain": np.arange(B, dtype=np.int64)}
-            t = _time_calls(lambda g=graph, f=feeds: bundle.run(g, f), repeats)
-            row = {"graph": graph, "B": B, **t, "ms_per_buffer": 1e3 * t["median_s"] / B}
+            feeds[B] = {"x": rng.standard_normal((B,) + rec["x"].shape[1:]).astype(np.float32),
+                        "c_noise": np.full((B,), rec["c_noise"][0], np.float32),
+                        "cond": np.repeat(rec["cond"], B, axis=0), "domain": np.arange(B, dtype=np.int64)}
+            bundle.run(graph, feeds[B])  # warm-up
+        # interleaved: n calls of B = 1, then one call of B = n, ``repeats`` times (one machine state for both)
+        ts: dict[int, list] = {1: [], n: []}
+        for _ in range(max(1, repeats)):
+            for B, calls in ((1, n), (n, 1)):
+                t0 = time.perf_counter()
+                for _ in range(calls):
+                    bundle.run(graph, feeds[B])
+                ts[B].append((time.perf_counter() - t0) / calls)
+        for B in (1, n):
+            t = {"median_s": float(np.median(ts[B])), "min_s": float(np.min(ts[B])), "runs": len(ts[B])}
+            row = {"graph": graph, "B": B, **t, "ms_per_buffer": 1e3 * t["median_s"] / B,
+                   "speedup_per_buffer": (np.median(ts[1]) * n / np.median(ts[n])) if B == n else 1.0}
             try:
-                row["gflop"] = count_macs(bundle.graph_file(graph), feeds)["gflop"]
+                row["gflop"] = count_macs(bundle.graph_file(graph), feeds[B])["gflop"]
                 row["gflops"] = row["gflop"] / t["median_s"]
                 row["pct_peak"] = 100 * row["gflops"] / peak_gflops if peak_gflops else None
             except Exception as e:  # onnx missing or shapes unresolved: time only
                 row["flops_error"] = str(e)[:200]
             out["rows"].append(row)
-            if graph == "inverse_unet" and B == n:
-                out["profile"] = profile_ops(bundle.graph_file(graph), feeds, threads, runs=max(3, repeats // 2))
+        if graph == "inverse_unet":
+            out["profile"] = profile_ops(bundle.graph_file(graph), feeds[n], threads, runs=max(3, repeats // 2))
     return out
 
 
@@ -954,12 +975,13 @@ def to_markdown(r: dict) -> str:
         L += ["## G-buffers sampled as one batch (decompose)", "",
               f"inverse_unet / inverse_unet_det on {bb['frames']} frames of {bb['latent'][0]}×{bb['latent'][1]} latents, "
               f"{bb['threads']} threads: one buffer per call (B = 1) against the five buffers in one call "
-              f"(B = 5, `Renderer(buffer_batch=5)`, the default).", "",
-              "| graph | B | median ms / call | ms / buffer | GFLOP / call | GFLOP/s | % of GEMM peak |",
-              "|---|---|---|---|---|---|---|"]
+              f"(B = 5, `Renderer(buffer_batch=5)`, the default), timed interleaved.", "",
+              "| graph | B | median ms / call | ms / buffer | speed-up per buffer | GFLOP / call | GFLOP/s | "
+              "% of GEMM peak |", "|---|---|---|---|---|---|---|---|"]
         for x in bb["rows"]:
             L.append(f"| {x['graph']} | {x['B']} | {x['median_s'] * 1e3:.2f} | {x['ms_per_buffer']:.2f} | "
-                     f"{_fmt(x.get('gflop'), 3)} | {_fmt(x.get('gflops'), 1)} | {_fmt(x.get('pct_peak'), 1)} |")
+                     f"{_fmt(x.get('speedup_per_buffer'), 2)}× | {_fmt(x.get('gflop'), 3)} | {_fmt(x.get('gflops'), 1)} | "
+                     f"{_fmt(x.get('pct_peak'), 1)} |")
         L.append("")
         if bb.get("profile"):
             L += _profile_md(bb["profile"], "inverse_unet fp32, B = 5")
@@ -1145,6 +1167,23 @@ def run_bench(a) -> dict:
     bad = [v for v in vaes if v not in VAE_CHOICES]
     if bad:
         raise DiffrenError(f"diffren bench: unknown VAE '{bad[0]}'; choose from {', '.join(VAE_CHOICES)}")
+    from runtime.openvino_engine import ENGINES
+
+    engines, notes_pre = a.engines, []
+    if engines is None:
+        engines = ["onnxruntime"]
+        if not a.no_openvino and not a.quick:
+            try:
+                import openvino
+
+                engines.append("openvino")
+                if "BF16" in openvino.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
+                    engines.append("openvino-bf16")
+            except ImportError:
+                notes_pre.append("ladder: OpenVINO not installed, onnxruntime rows only")
+    bad = [e for e in engines if e not in ENGINES]
+    if bad:
+        raise DiffrenError(f"diffren bench: unknown engine '{bad[0]}'; choose from {', '.join(ENGINES)}")
     tasks = a.tasks or ["decompose", "render", "relight"]
     if any(t not in ("decompose", "render", "relight") for t in tasks):
         raise DiffrenError(f"diffren bench: --tasks takes decompose,render,relight, got {','.join(tasks)}")
@@ -1162,14 +1201,15 @@ def run_bench(a) -> dict:
     resolutions = a.resolutions or ([64] if a.quick else [None])
     repeats = a.repeats or (3 if a.quick else 10)
 
-    rss, notes = {}, []
+    rss, notes = {}, notes_pre
     cases = {}
     for res in resolutions:
         cs = _load_cases(paths, frames, res)
         cases[res or cs[0]["bufs"]["rgb"].shape[1]] = cs
     rss["loading clips"] = _rss_mb()
     summary, per_clip, ladder_notes = run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threads,
-                                                 a.seed, classic=not a.no_classic, log=lambda *x: None, vaes=vaes)
+                                                 a.seed, classic=not a.no_classic, log=lambda *x: None, vaes=vaes,
+                                                 engines=engines)
     notes += ladder_notes
     rss["ladder"] = _rss_mb()
     first = next(iter(cases.values()))[0]
@@ -1189,7 +1229,7 @@ def run_bench(a) -> dict:
         "bundle": str(bundle_dir), "split": str(split), "clips": len(paths), "frames": frames, "threads": threads,
         "machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.processor() or platform.system()}",
         "label": a.label, "protocol": PROTOCOL, "samplers": samplers, "steps": steps_list, "precisions": precisions,
-        "vaes": vaes,
+        "vaes": vaes, "engines": engines,
         "resolutions": list(cases), "tasks": tasks, "ladder": summary, "per_clip": per_clip, "gemm_peak": peak,
         "step": step, "vae_graphs": vae_graphs, "buffer_batch": buffer_batch, "peak_rss_mb": rss, "notes": notes,
         "variant_errors": {g: {p: {k: v.get(k) for k in ("max_abs_err_vs_fp32", "rel_err_vs_fp32",

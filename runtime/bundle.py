@@ -103,7 +103,13 @@ class Bundle:
     """A checked model bundle; graphs run through :meth:`run`. Build it with :func:`load_bundle`."""
 
     def __init__(self, path: Path, manifest: dict, threads: int | None = None, cache_dir: Path | None = None,
-                 entries: dict[str, dict] | None = None, notes: list[str] | None = None):
+                 entries: dict[str, dict] | None = None, notes: list[str] | None = None, engine: str = "onnxruntime"):
+        from .openvino_engine import ENGINES
+
+        if engine not in ENGINES:
+            raise BundleError(f"unknown engine '{engine}'; choose one of {', '.join(ENGINES)}")
+        #: what runs the graphs: "onnxruntime" (CPU provider) or an OpenVINO engine (runtime/openvino_engine.py)
+        self.engine = engine
         self.path = path
         self.manifest = manifest
         #: graph name → the manifest entry actually loaded (fp32 entry or one of its variants)
@@ -203,9 +209,13 @@ class Bundle:
             return sess
 
     def _make_session(self, name: str):
+        path = self.graph_file(name)
+        if self.engine != "onnxruntime":
+            from .openvino_engine import ENGINES, OpenVINOSession
+
+            return self._check_io(name, path, OpenVINOSession(path, self.threads, ENGINES[self.engine]))
         import onnxruntime as ort
 
-        path = self.graph_file(name)
         so = self.session_options()
         cached = self._cache_path(name)
         model = path
@@ -227,6 +237,10 @@ class Bundle:
             tmp = Path(so.optimized_model_filepath)
             if tmp.is_file():
                 os.replace(tmp, cached)
+        return self._check_io(name, path, sess)
+
+    def _check_io(self, name: str, path: Path, sess):
+        """``sess`` if its input / output names are the contract's for graph ``name``."""
         expect_in = set(contract.graph_inputs(_contract_name(name), self.env_levels))
         expect_out = set(contract.graph_outputs(_contract_name(name), self.env_levels))
         got_in = {i.name for i in sess.get_inputs()}
@@ -296,7 +310,8 @@ def _first_line(e: BaseException) -> str:
 
 
 def load_bundle(path: str | os.PathLike | None = None, threads: int | None = None,
-                cache_dir: str | os.PathLike | None = None, precision: str | dict = "fp32") -> Bundle:
+                cache_dir: str | os.PathLike | None = None, precision: str | dict = "fp32",
+                engine: str = "onnxruntime") -> Bundle:
     """Read and check a bundle directory (default: the shipped ``runtime/assets/bundle``).
 
     Refuses, with a :class:`BundleError` naming the file: a missing directory, manifest or
@@ -305,7 +320,15 @@ def load_bundle(path: str | os.PathLike | None = None, threads: int | None = Non
     ``precision``: one of :data:`PRECISIONS` for every graph, or a mapping graph → precision
     (graphs not named, or named ``"default"``'s value, run fp32); a graph without that
     variant falls back to fp32 with a line in ``Bundle.notes``. Sessions are not created here.
+    ``engine``: "onnxruntime" (default), "openvino" or "openvino-bf16" (runtime/openvino_engine.py;
+    needs the openvino package, checked here).
     """
+    from .openvino_engine import ENGINES, openvino_module
+
+    if engine not in ENGINES:
+        raise BundleError(f"unknown engine '{engine}'; choose one of {', '.join(ENGINES)}")
+    if engine != "onnxruntime":
+        openvino_module()
     if isinstance(precision, dict):
         per_graph = {str(k): str(v) for k, v in precision.items()}
     else:
@@ -396,4 +419,4 @@ def load_bundle(path: str | os.PathLike | None = None, threads: int | None = Non
         entries[name] = {**v, "precision": v.get("precision", want), "inputs": g.get("inputs"),
                          "outputs": g.get("outputs")}
     return Bundle(path, manifest, threads=threads, cache_dir=Path(cache_dir) if cache_dir else None,
-                  entries=entries, notes=notes)
+                  entries=entries, notes=notes, engine=engine)

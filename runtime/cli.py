@@ -186,6 +186,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--vae", choices=list(VAE_CHOICES), default=None,
                    help="VAE: tiny (distilled encoder + decoder, same latent space), tiny-decoder (full encoder, "
                         "tiny decoder) or full; measured in results/BENCH.md (default: tiny when the bundle has it)")
+    g.add_argument("--engine", choices=["onnxruntime", "openvino", "openvino-bf16"], default="onnxruntime",
+                   help="what runs the ONNX graphs: onnxruntime's CPU provider (default), or OpenVINO's CPU plugin "
+                        "on the same files (needs `pip install 'diffren[openvino]'`; openvino-bf16 computes in bf16 "
+                        "where the CPU has it); speed and quality of each in results/BENCH.md")
     g.add_argument("--ort-cache", type=Path, default=os.environ.get("DIFFREN_ORT_CACHE") or None, metavar="DIR",
                    help="cache onnxruntime-optimised graphs here (per machine type; never inside the bundle; "
                         "default: $DIFFREN_ORT_CACHE, else no cache)")
@@ -321,7 +325,7 @@ def _load(args):
     from .pipeline import Renderer
 
     bundle = load_bundle(args.bundle, threads=args.threads, cache_dir=args.ort_cache,
-                         precision=getattr(args, "precision", "fp32"))
+                         precision=getattr(args, "precision", "fp32"), engine=getattr(args, "engine", "onnxruntime"))
     for note in bundle.notes:
         print(f"diffren: note: {note}", file=sys.stderr)
     return Renderer(bundle, window=args.window, overlap=args.overlap, vae=getattr(args, "vae", None))

@@ -25,6 +25,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--max-clips", type=int, default=None)
     p.add_argument("--no-image-variant", action="store_true", help="skip the per-frame (image) variants")
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--engine", choices=["onnxruntime", "openvino", "openvino-bf16"], default="onnxruntime",
+                   help="what runs the graphs (default onnxruntime; OpenVINO needs the openvino package)")
     p.add_argument("--vae", default=None,
                    help="full, tiny-decoder or tiny (runtime/pipeline.py VAE_CHOICES; default: tiny when the bundle has it)")
     a = p.parse_args(argv)
@@ -33,7 +35,7 @@ def main(argv: list[str]) -> int:
         from .bundle import load_bundle
         from .pipeline import Renderer
 
-        renderer = Renderer(load_bundle(a.bundle, threads=a.threads), vae=a.vae)
+        renderer = Renderer(load_bundle(a.bundle, threads=a.threads, engine=a.engine), vae=a.vae)
     from .evaluate import evaluate_split, to_markdown
 
     r = evaluate_split(a.split, renderer, a.out, steps=a.steps, sampler=a.sampler, seed=a.seed,
