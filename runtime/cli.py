@@ -28,6 +28,7 @@ import argparse
 import contextlib
 import importlib
 import json
+import math
 import os
 import shutil
 import sys
@@ -164,6 +165,16 @@ def _where(s: str) -> str:
     return s
 
 
+def _churn(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number ≥ 0, got '{s}'") from None
+    if not math.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"expected a number ≥ 0, got '{s}'")
+    return v
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .edm import SAMPLERS
     from .pipeline import QUALITY_PRESETS, VAE_CHOICES
@@ -178,6 +189,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--steps", type=_positive_int, default=None, help="sampling steps (overrides --quality)")
     g.add_argument("--sampler", choices=sorted(SAMPLERS), default=None, help="ODE sampler (overrides --quality)")
     g.add_argument("--seed", type=_seed, default=0, help="noise seed; the same seed gives the same bytes")
+    g.add_argument("--churn", type=_churn, default=0.0, metavar="S",
+                   help="EDM S_churn for --sampler heun: fresh noise at every step (stochastic sampling; 0 = "
+                        "deterministic, the default)")
     g.add_argument("--threads", type=_positive_int, default=None, help="onnxruntime intra-op threads (default: all cores)")
     g.add_argument("--precision", choices=["fp32", "fp16w", "int8"], default="fp32",
                    help="graph precision: fp32 (the bundle's own graphs; the shipped bundle stores their weights "
@@ -328,7 +342,8 @@ def _load(args):
                          precision=getattr(args, "precision", "fp32"), engine=getattr(args, "engine", "onnxruntime"))
     for note in bundle.notes:
         print(f"diffren: note: {note}", file=sys.stderr)
-    return Renderer(bundle, window=args.window, overlap=args.overlap, vae=getattr(args, "vae", None))
+    return Renderer(bundle, window=args.window, overlap=args.overlap, vae=getattr(args, "vae", None),
+                    churn=getattr(args, "churn", 0.0))
 
 
 def _check_clip_size(renderer, clip_path: Path) -> None:
@@ -414,8 +429,8 @@ def _known(args) -> dict:
 def _provenance(args, sampler: str, steps: int, renderer, **extra) -> dict:
     return {"diffren": {"command": args.command, "version": __version__, "bundle": str(renderer.bundle.path),
                         "sampler": sampler, "steps": steps, "seed": args.seed, "window": renderer.window,
-                        "overlap": renderer.overlap, "vae": renderer.vae,
-                        "precision": renderer.bundle.precisions, **extra}}
+                        "overlap": renderer.overlap, "vae": renderer.vae, "churn": renderer.churn,
+                        "engine": renderer.bundle.engine, "precision": renderer.bundle.precisions, **extra}}
 
 
 def _write_outputs(out: Path, clip, sheet_rows) -> None:

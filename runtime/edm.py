@@ -9,7 +9,7 @@ network runs in its graph's precision; dtypes are converted where they meet.
 """
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -150,6 +150,21 @@ def sample_dpmpp_2m(denoise: Denoiser, x: np.ndarray, sigmas: np.ndarray, callba
 SAMPLERS = {"euler": sample_euler, "heun": sample_heun, "dpmpp_2m": sample_dpmpp_2m}
 #: Network evaluations per step (Heun: 2 except the last step).
 NFE_PER_STEP = {"euler": 1, "heun": 2, "dpmpp_2m": 1}
+
+
+class StackedRNG:
+    """One seeded generator per batch item: ``standard_normal(shape)`` draws item ``i``'s slice
+    ``[1, *shape[1:]]`` from generator ``i``, so a stochastic sampler's noise for an item does
+    not depend on which items share its batch."""
+
+    def __init__(self, generators: Sequence[np.random.Generator]):
+        self.generators = list(generators)
+
+    def standard_normal(self, shape) -> np.ndarray:
+        shape = tuple(shape)
+        if shape[0] != len(self.generators):
+            raise ValueError(f"StackedRNG of {len(self.generators)} generators asked for batch {shape[0]}")
+        return np.concatenate([g.standard_normal((1,) + shape[1:]) for g in self.generators], axis=0)
 
 
 def get_sampler(name: str):

@@ -24,7 +24,8 @@ seeded noise.
 Seeds: one seed S drives a run; buffer k of a decomposition samples from stream
 SeedSequence([S, 0, k]) and the forward render from SeedSequence([S, 1]), so the same S
 gives identical bytes, and a buffer's result does not depend on which other buffers
-were asked for.
+were asked for. Heun with churn (``Renderer(churn=S)``) draws its per-step noise for an
+item from SeedSequence([its stream seed, 2]), one generator per batch item.
 
 Buffers sampled together: the requested buffers of a decomposition share the RGB
 latent and differ only in their domain embedding and noise, so they are integrated as
@@ -70,7 +71,7 @@ import numpy as np
 
 from . import contract
 from .bundle import Bundle
-from .edm import get_sampler, initial_noise, karras_sigmas, precondition
+from .edm import StackedRNG, get_sampler, initial_noise, karras_sigmas, precondition
 from .encodings import ENV_ENCODINGS, depth_range, env_encodings, gbuffer_decode, gbuffer_encode, rgb_decode, rgb_encode
 from .errors import DiffrenError
 from .formats import BUFFER_CHANNELS, GBUFFERS, Camera
@@ -294,12 +295,20 @@ class Renderer:
     :data:`DEFAULT_VAE` the bundle has.
     ``buffer_batch``: G-buffers :meth:`decompose` samples together in one denoiser batch
     (1: one at a time, the smallest memory).
+    ``churn``: EDM's S_churn for the Heun sampler (stochastic sampling, Karras et al. 2022,
+    Alg. 2; γ = min(S_churn/N, √2 − 1) at every step); 0 keeps it deterministic. Other
+    samplers refuse a non-zero churn.
     """
 
     def __init__(self, bundle: Bundle, batch: int = 8, window: int | None = None, overlap: int | None = None,
                  max_pixels: int = MAX_FRAME_PIXELS, memory_budget: int | None = None, vae: str | None = None,
-                 buffer_batch: int = len(GBUFFERS)):
+                 buffer_batch: int = len(GBUFFERS), churn: float = 0.0):
         self.bundle = bundle
+        churn = float(churn)
+        if not np.isfinite(churn) or churn < 0:
+            raise DiffrenError(f"churn must be a finite number ≥ 0, got {churn}")
+        #: EDM S_churn of the Heun sampler (0: deterministic); module docstring "Seeds"
+        self.churn = churn
         #: G-buffers sampled together in one denoiser batch by :meth:`decompose` (module docstring)
         self.buffer_batch = max(1, int(buffer_batch))
         if vae is None:
@@ -473,6 +482,12 @@ class Renderer:
         sigmas = karras_sigmas(int(steps), b.sigma_min, b.sigma_max, b.rho)
         seeds = [seed] if np.ndim(seed) == 0 else list(seed)
         x = np.concatenate([initial_noise(shape, sigmas[0], s) for s in seeds], axis=0)
+        if self.churn > 0:
+            if sampler != "heun":
+                raise DiffrenError(f"churn applies to the heun sampler only (sampler '{sampler}' is deterministic)")
+            # churn noise: its own stream per item (SeedSequence([item seed, 2])), never the x_T stream
+            rng = StackedRNG([np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(s), 2]))) for s in seeds])
+            return sample(denoise, x, sigmas, s_churn=self.churn, rng=rng)
         return sample(denoise, x, sigmas)
 
     # ---------------------------------------------------------------- inverse rendering

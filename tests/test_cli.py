@@ -518,3 +518,19 @@ def test_decompose_defaults_to_det_when_bundle_has_it(capsys, tmp_path, bundle_d
                          "--buffers", "normal", "--steps", "2")
     assert code == 0, err
     assert json.loads((tmp_path / "d2" / "clip.json").read_text())["diffren"]["det"] is False
+
+
+def test_churn_and_engine_recorded_and_checked(capsys, tmp_path, bundle_dir, clip_dir):
+    out = tmp_path / "gb"
+    code, _, err = run(capsys, "decompose", clip_dir, "--out", out, "--buffers", "albedo", "--bundle", bundle_dir,
+                       "--sampler", "heun", "--steps", "2", "--churn", "5", "--threads", "1")
+    assert code == 0, err
+    prov = json.loads((out / "clip.json").read_text())["diffren"]
+    assert prov["churn"] == 5.0 and prov["engine"] == "onnxruntime" and prov["sampler"] == "heun"
+    code, _, err = run(capsys, "decompose", clip_dir, "--out", tmp_path / "x", "--bundle", bundle_dir,
+                       "--churn", "-2")
+    assert code == 2 and "--churn" in err and "≥ 0" in err and "Traceback" not in err
+    code, _, err = run(capsys, "decompose", clip_dir, "--out", tmp_path / "y", "--bundle", bundle_dir,
+                       "--sampler", "euler", "--steps", "2", "--churn", "1")
+    assert code != 0 and "heun sampler only" in err and "Traceback" not in err
+    assert not (tmp_path / "y").exists()

@@ -306,3 +306,43 @@ def test_runtime_never_imports_torch_or_mitsuba():
             "assert not bad, bad")
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
+
+
+# --------------------------------------------------------------------------- Heun with churn
+
+
+def test_heun_churn_is_seeded_and_stochastic(shared_bundle):
+    """S_churn > 0: fresh noise every step, from the seed (same seed ⇒ same bytes; another seed
+    or churn 0 ⇒ another result); a buffer's churn noise is its own (batch-independent)."""
+    rgb = _rgb()
+    r = Renderer(shared_bundle, churn=10.0)
+    a = r.decompose(rgb, ["albedo", "depth"], steps=4, sampler="heun", seed=3)
+    b = r.decompose(rgb, ["albedo", "depth"], steps=4, sampler="heun", seed=3)
+    c = r.decompose(rgb, ["albedo", "depth"], steps=4, sampler="heun", seed=4)
+    plain = Renderer(shared_bundle).decompose(rgb, ["albedo", "depth"], steps=4, sampler="heun", seed=3)
+    assert a["albedo"].tobytes() == b["albedo"].tobytes()
+    assert not np.array_equal(a["albedo"], c["albedo"]) and not np.array_equal(a["albedo"], plain["albedo"])
+    one = Renderer(shared_bundle, churn=10.0, buffer_batch=1).decompose(rgb, ["albedo", "depth"], steps=4,
+                                                                         sampler="heun", seed=3)
+    np.testing.assert_allclose(a["depth"], one["depth"], rtol=0, atol=1e-5)
+    out = r.render(a, _env(), None, None, steps=3, sampler="heun", seed=1)
+    assert np.all(np.isfinite(out))
+
+
+def test_churn_needs_heun_and_a_valid_value(shared_bundle):
+    with pytest.raises(DiffrenError, match="heun sampler only"):
+        Renderer(shared_bundle, churn=1.0).decompose(_rgb(), ["albedo"], steps=2, sampler="euler")
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(DiffrenError, match="churn must be"):
+            Renderer(shared_bundle, churn=bad)
+
+
+def test_stacked_rng_draws_per_item():
+    from runtime.edm import StackedRNG
+
+    gens = lambda: [np.random.Generator(np.random.PCG64(s)) for s in (1, 2)]  # noqa: E731
+    both = StackedRNG(gens()).standard_normal((2, 3, 4))
+    alone = np.random.Generator(np.random.PCG64(2)).standard_normal((1, 3, 4))
+    np.testing.assert_array_equal(both[1:], alone)
+    with pytest.raises(ValueError, match="batch 3"):
+        StackedRNG(gens()).standard_normal((3, 4))
