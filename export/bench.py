@@ -185,7 +185,7 @@ def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threa
     from runtime.formats import GBUFFERS
     from runtime.pipeline import Renderer
 
-    rows, notes = [], []
+    rows, notes, cold = [], [], []
 
     def add(task, precision, sampler, steps, nfe, res, secs, scores, clip, vae="full", engine="onnxruntime"):
         # the row label carries the VAE choice when it is not the full VAE ("fp32+tiny") and the
@@ -213,10 +213,15 @@ def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threa
                 b = c["bufs"]
                 gb = {k: b[k] for k in GBUFFERS if k in b}
                 gba = dict(gb, alpha=b["alpha"])
-                r.decompose(b["rgb"][:1], ["albedo"], 1, "euler", seed)  # sessions created outside the timings
+                # sessions created (OpenVINO: compiled for these shapes) outside the timings; the
+                # cold start is reported on its own
+                t0 = time.perf_counter()
+                r.decompose(b["rgb"], GBUFFERS, 1, "euler", seed, alpha=b["alpha"])
                 if bundle.has_graph("inverse_unet_det"):
-                    r.decompose(b["rgb"][:1], ["albedo"], det=True)
-                r.render({"albedo": gb["albedo"][:1]}, c["env"], c["cams"][:1] if c["cams"] else None, steps=1)
+                    r.decompose(b["rgb"], GBUFFERS, det=True, alpha=b["alpha"])
+                r.render(gba, c["env"], c["cams"], c["e2w"], steps=1)
+                cold.append({"precision": label if vae == "full" else f"{label}+{vae}", "engine": engine,
+                             "vae": vae, "resolution": res, "clip": c["name"], "seconds": time.perf_counter() - t0})
                 for sampler, steps in configs:
                     det = sampler == "det"
                     nfe = 1 if det else (2 * steps - 1 if sampler == "heun" else steps * NFE_PER_STEP[sampler])
@@ -257,7 +262,7 @@ def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threa
                         notes.append(f"classic {name}: skipped ({e})")
                         continue
                     add("render", "classic", name, 0, 0, res, t, image_scores(img, b["rgb"], b["alpha"]), c["name"])
-    return _aggregate(rows), rows, notes
+    return _aggregate(rows), rows, notes, cold
 
 
 def _aggregate(rows):
@@ -921,6 +926,14 @@ def to_markdown(r: dict) -> str:
                          f"{_fmt(x['seconds'], 3)} | {_fmt(x.get('psnr'))} | {_fmt(x.get('ssim'), 3)} | "
                          f"{_fmt(x.get('flicker'), 4)} |" + (f" {x.get('target', '')} |" if task == "relight" else ""))
         L.append("")
+    if r.get("cold_start"):
+        L += ["## Cold start", "",
+              "First decompose (sampled, then det.) + render of the clip by a fresh bundle: session creation, "
+              "onnxruntime graph optimisation / OpenVINO compilation for these shapes, first runs. Not in the rows "
+              "above.", "", "| precision[+VAE] | engine | res | s |", "|---|---|---|---|"]
+        for x in r["cold_start"]:
+            L.append(f"| {x['precision']} | {x['engine']} | {x['resolution']} | {x['seconds']:.2f} |")
+        L.append("")
     s = r.get("step")
     if s:
         L += ["## One denoiser step (forward_unet)", "",
@@ -1207,7 +1220,7 @@ def run_bench(a) -> dict:
         cs = _load_cases(paths, frames, res)
         cases[res or cs[0]["bufs"]["rgb"].shape[1]] = cs
     rss["loading clips"] = _rss_mb()
-    summary, per_clip, ladder_notes = run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threads,
+    summary, per_clip, ladder_notes, cold = run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threads,
                                                  a.seed, classic=not a.no_classic, log=lambda *x: None, vaes=vaes,
                                                  engines=engines)
     notes += ladder_notes
@@ -1231,7 +1244,7 @@ def run_bench(a) -> dict:
         "label": a.label, "protocol": PROTOCOL, "samplers": samplers, "steps": steps_list, "precisions": precisions,
         "vaes": vaes, "engines": engines,
         "resolutions": list(cases), "tasks": tasks, "ladder": summary, "per_clip": per_clip, "gemm_peak": peak,
-        "step": step, "vae_graphs": vae_graphs, "buffer_batch": buffer_batch, "peak_rss_mb": rss, "notes": notes,
+        "step": step, "vae_graphs": vae_graphs, "buffer_batch": buffer_batch, "cold_start": cold, "peak_rss_mb": rss, "notes": notes,
         "variant_errors": {g: {p: {k: v.get(k) for k in ("max_abs_err_vs_fp32", "rel_err_vs_fp32",
                                                           "rms_rel_err_vs_fp32")}
                                for p, v in (e.get("variants") or {}).items()}

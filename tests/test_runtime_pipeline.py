@@ -301,8 +301,10 @@ def test_bad_inputs(renderer):
 
 
 def test_runtime_never_imports_torch_or_mitsuba():
+    """… nor OpenVINO unless --engine asks for it (a default bundle load included)."""
     code = ("import runtime.cli, runtime.pipeline, runtime.bundle, runtime.preview, sys; "
-            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'mitsuba', 'drjit')); "
+            "runtime.bundle.load_bundle(); "
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'mitsuba', 'drjit', 'openvino')); "
             "assert not bad, bad")
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
