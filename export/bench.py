@@ -265,6 +265,91 @@ def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threa
     return _aggregate(rows), rows, notes, cold
 
 
+def bench_targets(bundle_dir, case, threads: int, repeats: int, engines=("onnxruntime",), log=print) -> dict:
+    """The issue's ratios measured head to head: each pair (or set) of settings runs on the same
+    clip *interleaved*, ``repeats`` rounds, so slow moments of the machine hit every side alike;
+    median seconds per setting, ratios of medians, and the quality of each setting.
+
+    * det. one-step vs Euler × 20 (decompose, same VAE and precision, the defaults);
+    * int8 vs the stored (fp16w / fp32) graphs (render Euler × 4, relight det. + Euler × 1);
+    * the five G-buffers sampled as one batch vs one at a time (decompose Euler × 4);
+    * each engine on the stored graphs (decompose det., render Euler × 4).
+    """
+    from runtime.bundle import load_bundle
+    from runtime.evaluate import gbuffer_scores, image_scores
+    from runtime.formats import GBUFFERS
+    from runtime.pipeline import Renderer
+
+    b, rgb, alpha = case["bufs"], case["bufs"]["rgb"], case["bufs"]["alpha"]
+    gb = {k: b[k] for k in GBUFFERS if k in b}
+    gba = dict(gb, alpha=alpha)
+    tg = case["target"]
+
+    def renderer(**kw):
+        r = Renderer(load_bundle(bundle_dir, threads=threads, precision=kw.pop("precision", "fp32"),
+                                 engine=kw.pop("engine", "onnxruntime")), **kw)
+        r.decompose(rgb, GBUFFERS, 1, "euler", 0, alpha=alpha)  # sessions / compilation for these shapes
+        if r.bundle.has_graph("inverse_unet_det"):
+            r.decompose(rgb, GBUFFERS, det=True, alpha=alpha)
+        r.render(gba, case["env"], case["cams"], case["e2w"], steps=1)
+        return r
+
+    def dec(r, det=False, steps=20):
+        return lambda: gbuffer_scores(r.decompose(rgb, GBUFFERS, steps, "euler", 0, det=det, alpha=alpha), gb, alpha)
+
+    def ren(r, steps=4):
+        return lambda: image_scores(r.render(gba, case["env"], case["cams"], case["e2w"], steps=steps), b["rgb"], alpha)
+
+    def relight(r):
+        def fn():
+            est = r.decompose(rgb, GBUFFERS, det=True, alpha=alpha)
+            img = r.render(est, tg["env"], tg["cameras"], tg["env_to_world"], steps=1)
+            return image_scores(img, tg["rgb"], tg["alpha"])
+        return fn
+
+    def race(name, settings: dict) -> dict:
+        ts = {k: [] for k in settings}
+        scores = {}
+        for _ in range(max(1, repeats)):
+            for k, fn in settings.items():
+                t0 = time.perf_counter()
+                scores[k] = fn()
+                ts[k].append(time.perf_counter() - t0)
+        med = {k: float(np.median(v)) for k, v in ts.items()}
+        first = next(iter(settings))
+        log(f"bench: targets {name} done")
+        return {"name": name, "repeats": max(1, repeats),
+                "settings": [{"setting": k, "median_s": med[k], "min_s": float(np.min(ts[k])),
+                              "vs_first": med[k] / med[first], **scores[k]} for k in settings]}
+
+    base = renderer()
+    out = {"vae": base.vae, "races": []}
+    has_det = base.bundle.has_graph("inverse_unet_det")
+    if has_det:
+        out["races"].append(race("decompose: det. one-step vs Euler × 20 (same VAE, same graphs)",
+                                 {"Euler × 20": dec(base), "det.": dec(base, det=True)}))
+    have_int8 = any("int8" in (g.get("variants") or {}) for g in base.bundle.manifest["graphs"].values())
+    if have_int8:
+        q = renderer(precision="int8")
+        out["races"].append(race("render Euler × 4: int8 vs stored graphs", {"stored": ren(base), "int8": ren(q)}))
+        if has_det:
+            out["races"].append(race("relight det. + Euler × 1: int8 vs stored graphs",
+                                     {"stored": relight(base), "int8": relight(q)}))
+        del q
+    one = renderer(buffer_batch=1)
+    out["races"].append(race("decompose Euler × 4: one buffer per call vs the five as one batch",
+                             {"buffer_batch=1": dec(one, steps=4), "buffer_batch=5 (default)": dec(base, steps=4)}))
+    del one
+    others = {e: renderer(engine=e) for e in engines if e != "onnxruntime"}
+    if others:
+        rs = {"onnxruntime": base, **others}
+        if has_det:
+            out["races"].append(race("decompose det.: engines on the stored graphs",
+                                     {e: dec(r, det=True) for e, r in rs.items()}))
+        out["races"].append(race("render Euler × 4: engines on the stored graphs", {e: ren(r) for e, r in rs.items()}))
+    return out
+
+
 def _aggregate(rows):
     """Mean over clips per (task, precision, sampler, steps, resolution)."""
     groups: dict[tuple, list] = {}
@@ -926,6 +1011,22 @@ def to_markdown(r: dict) -> str:
                          f"{_fmt(x['seconds'], 3)} | {_fmt(x.get('psnr'))} | {_fmt(x.get('ssim'), 3)} | "
                          f"{_fmt(x.get('flicker'), 4)} |" + (f" {x.get('target', '')} |" if task == "relight" else ""))
         L.append("")
+    tg = r.get("targets")
+    if tg and tg.get("races"):
+        L += ["## Head to head (the ratios quoted in the README)", "",
+              f"Each block runs its settings on the same clip interleaved, {tg['races'][0]['repeats']} rounds "
+              f"(a slow moment of the machine hits every side alike); median seconds, ratio of medians to the "
+              f"block's first setting. VAE {tg['vae']}; stored graphs unless named.", ""]
+        for race in tg["races"]:
+            L += [f"**{race['name']}**", "", "| setting | median s | min s | × first | quality |", "|---|---|---|---|---|"]
+            for x in race["settings"]:
+                if "psnr" in x:
+                    q = f"PSNR {_fmt(x['psnr'])} dB, SSIM {_fmt(x.get('ssim'), 3)}"
+                else:
+                    q = (f"albedo si-PSNR {_fmt(x.get('albedo_si_psnr'))} dB, normals {_fmt(x.get('normal_angular_deg'))}°, "
+                         f"rough RMSE {_fmt(x.get('roughness_rmse'), 3)}")
+                L.append(f"| {x['setting']} | {x['median_s']:.3f} | {x['min_s']:.3f} | {x['vs_first']:.3f} | {q} |")
+            L.append("")
     if r.get("cold_start"):
         L += ["## Cold start", "",
               "First decompose (sampled, then det.) + render of the clip by a fresh bundle: session creation, "
@@ -1225,6 +1326,9 @@ def run_bench(a) -> dict:
                                                  engines=engines)
     notes += ladder_notes
     rss["ladder"] = _rss_mb()
+    first_case = next(iter(cases.values()))[0]
+    targets = bench_targets(bundle_dir, first_case, threads, 2 if a.quick else 5, engines, log=lambda *x: None)
+    rss["targets"] = _rss_mb()
     first = next(iter(cases.values()))[0]
     feeds = record_step_feeds(bundle_dir, first, threads, a.seed)
     peak = gemm_peak(1024 if a.quick else 2048, threads, repeats=3 if a.quick else 5)
@@ -1244,7 +1348,7 @@ def run_bench(a) -> dict:
         "label": a.label, "protocol": PROTOCOL, "samplers": samplers, "steps": steps_list, "precisions": precisions,
         "vaes": vaes, "engines": engines,
         "resolutions": list(cases), "tasks": tasks, "ladder": summary, "per_clip": per_clip, "gemm_peak": peak,
-        "step": step, "vae_graphs": vae_graphs, "buffer_batch": buffer_batch, "cold_start": cold, "peak_rss_mb": rss, "notes": notes,
+        "step": step, "vae_graphs": vae_graphs, "buffer_batch": buffer_batch, "cold_start": cold, "targets": targets, "peak_rss_mb": rss, "notes": notes,
         "variant_errors": {g: {p: {k: v.get(k) for k in ("max_abs_err_vs_fp32", "rel_err_vs_fp32",
                                                           "rms_rel_err_vs_fp32")}
                                for p, v in (e.get("variants") or {}).items()}
