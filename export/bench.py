@@ -1138,6 +1138,21 @@ _COLORS = {"fp32": (31, 119, 180), "fp16w": (44, 160, 44), "int8": (214, 39, 40)
            "fp32+tiny-decoder": (148, 103, 189), "fp32+tiny": (227, 119, 194),
            "fp16w+tiny-decoder": (140, 86, 75), "fp16w+tiny": (188, 189, 34),
            "int8+tiny-decoder": (255, 127, 14), "int8+tiny": (23, 190, 207)}
+#: Colours for series without one above (other engines' rows, e.g. "fp16w+tiny@openvino"), in order.
+_EXTRA_COLORS = [(0, 0, 128), (128, 0, 128), (0, 128, 128), (128, 128, 0), (255, 0, 255), (0, 200, 0), (128, 64, 0),
+                 (0, 0, 0)]
+
+
+def _series_colors(ladder) -> dict:
+    """precision label → RGB for every series of the ladder (fixed ones first, then the extras)."""
+    out, extra = {}, iter(_EXTRA_COLORS * 4)
+    for x in ladder:
+        p = x["precision"]
+        if p not in out:
+            out[p] = _COLORS.get(p) or next(extra)
+    return out
+
+
 _MARKERS = {"euler": "o", "heun": "s", "dpmpp_2m": "^", "det": "D", "det+euler1": "D", "splitsum": "x", "ssrt": "+"}
 
 
@@ -1170,6 +1185,7 @@ def plot(r: dict, path: Path, backend: str = "auto") -> str:
             fig, axes = plt.subplots(1, max(1, len(tasks)), figsize=(5 * max(1, len(tasks)), 4), squeeze=False)
             for ax, task in zip(axes[0], tasks):
                 key, label = _quality_key(task)
+                colors = _series_colors(r["ladder"])
                 lines: dict = {}  # one line per (precision, sampler, resolution) through its step counts
                 for x in r["ladder"]:
                     if x["task"] == task and np.isfinite(x.get(key, np.nan)):
@@ -1178,12 +1194,12 @@ def plot(r: dict, path: Path, backend: str = "auto") -> str:
                     if len(xs) > 1:
                         xs = sorted(xs, key=lambda x: x["steps"])
                         ax.plot([x["seconds"] for x in xs], [x[key] for x in xs], lw=0.6, alpha=0.5,
-                                color=np.array(_COLORS.get(prec, (0, 0, 0))) / 255)
+                                color=np.array(colors[prec]) / 255)
                 named = _annotated_series(r["ladder"])
                 for x in r["ladder"]:
                     if x["task"] != task or not np.isfinite(x.get(key, np.nan)):
                         continue
-                    c = np.array(_COLORS.get(x["precision"], (0, 0, 0))) / 255
+                    c = np.array(colors[x["precision"]]) / 255
                     ax.scatter(x["seconds"], x[key], color=c, marker=_MARKERS.get(x["sampler"], "o"))
                     if x["precision"] in named:  # labels on one series (and the classic rows) only: legible
                         ax.annotate(f"{x['sampler']}{x['steps'] or ''}", (x["seconds"], x[key]),
@@ -1195,9 +1211,9 @@ def plot(r: dict, path: Path, backend: str = "auto") -> str:
                 ax.set_title(task)
                 ax.grid(alpha=0.3)
             handles = [plt.Line2D([], [], color=np.array(c) / 255, marker="o", ls="", label=p)
-                       for p, c in _COLORS.items() if any(x["precision"] == p for x in r["ladder"])]
-            fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8)
-            fig.tight_layout(rect=(0, 0.06, 1, 1))
+                       for p, c in _series_colors(r["ladder"]).items()]
+            fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 6), fontsize=8)
+            fig.tight_layout(rect=(0, 0.06 * -(-len(handles) // 6), 1, 1))
             tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
             fig.savefig(tmp, dpi=110)
             plt.close(fig)
@@ -1238,12 +1254,12 @@ def _plot_cv2(r, tasks, path: Path) -> None:
         for p, xv, yv in zip(pts, lx, ys):
             px = int(x0 + m + (xv - xlo) / (xhi - xlo) * (W - m - 15))
             py = int(H - m - (yv - ylo) / (yhi - ylo) * (H - m - 20))
-            rgb = _COLORS.get(p["precision"], (0, 0, 0))
+            rgb = _series_colors(r["ladder"])[p["precision"]]
             cv2.circle(canvas, (px, py), 4, rgb[::-1], -1, cv2.LINE_AA)
             cv2.putText(canvas, f"{p['sampler'][:5]}{p['steps'] or ''}", (px + 5, py - 4), font, 0.28, (60, 60, 60), 1,
                         cv2.LINE_AA)
     y = H - 28
-    for i, (p, c) in enumerate(_COLORS.items()):
+    for i, (p, c) in enumerate(_series_colors(r["ladder"]).items()):
         cv2.circle(canvas, (10 + 80 * i, y), 4, c[::-1], -1)
         cv2.putText(canvas, p, (18 + 80 * i, y + 4), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
     ok, buf = cv2.imencode(".png", canvas)
