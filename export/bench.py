@@ -330,12 +330,16 @@ def bench_targets(bundle_dir, case, threads: int, repeats: int, engines=("onnxru
                                  {"Euler × 20": dec(base), "det.": dec(base, det=True)}))
     have_int8 = any("int8" in (g.get("variants") or {}) for g in base.bundle.manifest["graphs"].values())
     if have_int8:
-        q = renderer(precision="int8")
-        out["races"].append(race("render Euler × 4: int8 vs stored graphs", {"stored": ren(base), "int8": ren(q)}))
+        # int8 on onnxruntime, and on OpenVINO when it is benched (its int8 kernels differ)
+        sides = {"stored": base, "int8": renderer(precision="int8")}
+        if "openvino" in engines:
+            sides.update({"stored @openvino": renderer(engine="openvino"),
+                          "int8 @openvino": renderer(precision="int8", engine="openvino")})
+        out["races"].append(race("render Euler × 4: int8 vs stored graphs", {k: ren(r) for k, r in sides.items()}))
         if has_det:
             out["races"].append(race("relight det. + Euler × 1: int8 vs stored graphs",
-                                     {"stored": relight(base), "int8": relight(q)}))
-        del q
+                                     {k: relight(r) for k, r in sides.items()}))
+        del sides
     one = renderer(buffer_batch=1)
     out["races"].append(race("decompose Euler × 4: one buffer per call vs the five as one batch",
                              {"buffer_batch=1": dec(one, steps=4), "buffer_batch=5 (default)": dec(base, steps=4)}))
