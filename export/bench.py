@@ -813,7 +813,7 @@ def _openvino(bundle_dir, res, cast, threads, repeats, ref, precisions):
             t["max_abs_diff_vs_ort_fp32"] = float(np.max(np.abs(o - ref))) if ref is not None else None
             out["bf16 compute"] = t
             res["notes"].append("OpenVINO bf16 compute: INFERENCE_PRECISION_HINT=bf16 on the stored graph (this CPU "
-                                "reports BF16); % of peak is against the fp32 GEMM peak; not offered by the runtime")
+                                "reports BF16); % of peak is against the fp32 GEMM peak; offered as --engine openvino-bf16")
     except Exception as e:
         out["bf16 compute"] = {"error": f"{type(e).__name__}: {str(e)[:200]}"}
     return out
