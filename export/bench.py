@@ -451,17 +451,8 @@ _SHAPE_OPS = ("Shape", "Gather", "Unsqueeze", "Squeeze", "Concat", "Slice", "Res
 def profile_ops(path, feeds: dict, threads: int, runs: int = 10) -> dict:
     """Share of onnxruntime kernel time per op type over ``runs`` calls (its own profiler):
     where a denoiser step's time goes besides the GEMM-like Conv / MatMul / Gemm."""
-    import onnxruntime as ort
-
     with tempfile.TemporaryDirectory() as tmp:
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = threads
-        so.inter_op_num_threads = 1
-        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        so.log_severity_level = 3
-        so.enable_profiling = True
-        so.profile_file_prefix = str(Path(tmp) / "prof")
-        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        sess = _ort_session(path, threads, profile_prefix=str(Path(tmp) / "prof"))
         cast = {i.name: np.ascontiguousarray(feeds[i.name], np.float32 if i.type == "tensor(float)" else np.int64)
                 for i in sess.get_inputs()}
         sess.run(None, cast)  # warm-up, in the profile but dropped below by run count
@@ -531,7 +522,7 @@ def bench_buffer_batch(bundle_dir, rgb: np.ndarray, threads: int, repeats: int, 
     return out
 
 
-def _ort_session(path, threads, overrides=None, spinning=False):
+def _ort_session(path, threads, overrides=None, spinning=False, profile_prefix=None):
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -540,6 +531,9 @@ def _ort_session(path, threads, overrides=None, spinning=False):
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     so.log_severity_level = 3
+    if profile_prefix is not None:
+        so.enable_profiling = True
+        so.profile_file_prefix = profile_prefix
     for k, v in (overrides or {}).items():
         so.add_free_dimension_override_by_name(k, int(v))
     return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
@@ -768,50 +762,39 @@ def bench_step(bundle_dir, feeds, precisions, threads, repeats, want_torch, want
 
 
 def _openvino(bundle_dir, res, cast, threads, repeats, ref, precisions):
+    """One forward_unet step on OpenVINO through the runtime's own engine
+    (runtime/openvino_engine.py: static shapes, LATENCY hint, explicit inference precision)."""
     try:
         import openvino as ov
     except ImportError:
         res["notes"].append("OpenVINO skipped: not installed (pip install openvino)")
         return None
     from runtime.bundle import load_bundle
+    from runtime.openvino_engine import OpenVINOSession
 
     out = {"version": ov.__version__}
-    core = ov.Core()
+
+    def step(path, precision):
+        sess = OpenVINOSession(path, threads, precision)
+        o = sess.run(["F_x"], cast)[0]  # compiles for these shapes
+        t = _time_calls(lambda: sess.run(["F_x"], cast), repeats)
+        t["max_abs_diff_vs_ort_fp32"] = float(np.max(np.abs(o - ref))) if ref is not None else None
+        return t
+
     for prec in precisions:
         b = load_bundle(bundle_dir, precision=prec)
         if b.graph_precision("forward_unet") != prec and prec != "fp32":
             continue
         prec = b.graph_precision("forward_unet")
         try:
-            model = core.read_model(str(b.graph_file("forward_unet")))
-            model.reshape({k: list(v.shape) for k, v in cast.items()})
-            cfg = {"INFERENCE_NUM_THREADS": int(threads), "INFERENCE_PRECISION_HINT": "f32",
-                   "PERFORMANCE_HINT": "LATENCY"}
-            compiled = core.compile_model(model, "CPU", cfg)
-            req = compiled.create_infer_request()
-            feeds = {k: v for k, v in cast.items()}
-            r = req.infer(feeds)
-            o = np.asarray(r[compiled.output("F_x")])
-            t = _time_calls(lambda: req.infer(feeds), repeats)
-            t["max_abs_diff_vs_ort_fp32"] = float(np.max(np.abs(o - ref))) if ref is not None else None
-            out[prec] = t
+            out[prec] = step(b.graph_file("forward_unet"), "f32")
         except Exception as e:
             out[prec] = {"error": f"{type(e).__name__}: {str(e)[:200]}"}
-    res["notes"].append("OpenVINO: CPU plugin, INFERENCE_PRECISION_HINT=f32 (no silent bf16), static shapes, "
-                        "LATENCY hint, same thread count")
+    res["notes"].append("OpenVINO: CPU plugin through runtime/openvino_engine.py (INFERENCE_PRECISION_HINT=f32, no "
+                        "silent bf16; static shapes; LATENCY hint; same thread count)")
     try:  # bf16 compute where the CPU has it (AVX512-BF16 / AMX): the same file, a measured accuracy cost
-        if "BF16" in core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
-            b = load_bundle(bundle_dir)
-            model = core.read_model(str(b.graph_file("forward_unet")))
-            model.reshape({k: list(v.shape) for k, v in cast.items()})
-            compiled = core.compile_model(model, "CPU", {"INFERENCE_NUM_THREADS": int(threads),
-                                                         "INFERENCE_PRECISION_HINT": "bf16",
-                                                         "PERFORMANCE_HINT": "LATENCY"})
-            req = compiled.create_infer_request()
-            o = np.asarray(req.infer(dict(cast))[compiled.output("F_x")])
-            t = _time_calls(lambda: req.infer(dict(cast)), repeats)
-            t["max_abs_diff_vs_ort_fp32"] = float(np.max(np.abs(o - ref))) if ref is not None else None
-            out["bf16 compute"] = t
+        if "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
+            out["bf16 compute"] = step(load_bundle(bundle_dir).graph_file("forward_unet"), "bf16")
             res["notes"].append("OpenVINO bf16 compute: INFERENCE_PRECISION_HINT=bf16 on the stored graph (this CPU "
                                 "reports BF16); % of peak is against the fp32 GEMM peak; offered as --engine openvino-bf16")
     except Exception as e:

@@ -85,7 +85,7 @@ class GraphStats:
     def items(self) -> int:
         """Batch items over all runs (the leading dimension of the first input of each run):
         network evaluations for a denoiser, images for a VAE graph."""
-        return sum(next(iter(s.values()))[0] if s and next(iter(s.values())) else 1 for s in self.shapes)
+        return sum((next(iter(s.values()), None) or (1,))[0] for s in self.shapes)
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:

@@ -177,6 +177,7 @@ def _churn(s: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     from .edm import SAMPLERS
+    from .openvino_engine import ENGINES
     from .pipeline import QUALITY_PRESETS, VAE_CHOICES
 
     common = _Parser(add_help=False)
@@ -200,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--vae", choices=list(VAE_CHOICES), default=None,
                    help="VAE: tiny (distilled encoder + decoder, same latent space), tiny-decoder (full encoder, "
                         "tiny decoder) or full; measured in results/BENCH.md (default: tiny when the bundle has it)")
-    g.add_argument("--engine", choices=["onnxruntime", "openvino", "openvino-bf16"], default="onnxruntime",
+    g.add_argument("--engine", choices=list(ENGINES), default="onnxruntime",
                    help="what runs the ONNX graphs: onnxruntime's CPU provider (default), or OpenVINO's CPU plugin "
                         "on the same files (needs `pip install 'diffren[openvino]'`; openvino-bf16 computes in bf16 "
                         "where the CPU has it); speed and quality of each in results/BENCH.md")

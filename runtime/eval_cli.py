@@ -6,6 +6,7 @@ import json
 import sys
 
 from .errors import DiffrenError
+from .openvino_engine import ENGINES
 
 
 class _Parser(argparse.ArgumentParser):
@@ -25,7 +26,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--max-clips", type=int, default=None)
     p.add_argument("--no-image-variant", action="store_true", help="skip the per-frame (image) variants")
     p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--engine", choices=["onnxruntime", "openvino", "openvino-bf16"], default="onnxruntime",
+    p.add_argument("--engine", choices=list(ENGINES), default="onnxruntime",
                    help="what runs the graphs (default onnxruntime; OpenVINO needs the openvino package)")
     p.add_argument("--vae", default=None,
                    help="full, tiny-decoder or tiny (runtime/pipeline.py VAE_CHOICES; default: tiny when the bundle has it)")
