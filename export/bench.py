@@ -270,7 +270,8 @@ def bench_targets(bundle_dir, case, threads: int, repeats: int, engines=("onnxru
     clip *interleaved*, ``repeats`` rounds, so slow moments of the machine hit every side alike;
     median seconds per setting, ratios of medians, and the quality of each setting.
 
-    * det. one-step vs Euler × 20 (decompose, same VAE and precision, the defaults);
+    * det. one-step vs Euler × 20 (decompose, same VAE, precision and engine), per precision
+      (stored, int8) and engine;
     * int8 vs the stored (fp16w / fp32) graphs (render Euler × 4, relight det. + Euler × 1);
     * the five G-buffers sampled as one batch vs one at a time (decompose Euler × 4);
     * each engine on the stored graphs (decompose det., render Euler × 4).
@@ -325,10 +326,21 @@ def bench_targets(bundle_dir, case, threads: int, repeats: int, engines=("onnxru
     base = renderer()
     out = {"vae": base.vae, "races": []}
     has_det = base.bundle.has_graph("inverse_unet_det")
-    if has_det:
-        out["races"].append(race("decompose: det. one-step vs Euler × 20 (same VAE, same graphs)",
-                                 {"Euler × 20": dec(base), "det.": dec(base, det=True)}))
     have_int8 = any("int8" in (g.get("variants") or {}) for g in base.bundle.manifest["graphs"].values())
+    if has_det:
+        # the ratio depends on how the VAE's cost compares with one UNet call, which differs per
+        # precision and engine: one interleaved pair per configuration, each at equal graphs
+        configs = [("stored", "onnxruntime")] + ([("int8", "onnxruntime")] if have_int8 else [])
+        for e in engines:
+            if e != "onnxruntime":
+                configs += [("stored", e)] + ([("int8", e)] if have_int8 and e == "openvino" else [])
+        for prec, e in configs:
+            r = base if (prec, e) == ("stored", "onnxruntime") else renderer(
+                precision="int8" if prec == "int8" else "fp32", engine=e)
+            tag = prec if e == "onnxruntime" else f"{prec} @{e}"
+            out["races"].append(race(f"decompose: det. one-step vs Euler × 20 ({tag}; same VAE, same graphs)",
+                                     {"Euler × 20": dec(r), "det.": dec(r, det=True)}))
+            del r
     if have_int8:
         # int8 on onnxruntime, and on OpenVINO when it is benched (its int8 kernels differ)
         sides = {"stored": base, "int8": renderer(precision="int8")}
@@ -652,7 +664,41 @@ def gemm_peak(n: int, threads: int, repeats: int = 5) -> dict:
     except ImportError:
         out["ort_gflops"] = None
     out["peak_gflops"] = max(v for v in (out["numpy_gflops"], out["ort_gflops"]) if v)
+    # bf16 keeps climbing past n (measured: 2048³ ≈ 250, 4096³ ≈ 460 GFLOP/s here): best of n and 2n
+    big = rng.standard_normal((2 * n, 2 * n)).astype(np.float32)
+    bf16 = [_bf16_gemm_peak(x, x, threads, repeats) for x in (a, big)]
+    out["bf16_gflops"] = max(bf16) if all(v is not None for v in bf16) else None
+    out["bf16_n"] = 2 * n if out["bf16_gflops"] is not None and bf16[1] >= bf16[0] else n
     return out
+
+
+def _bf16_gemm_peak(a: np.ndarray, b: np.ndarray, threads: int, repeats: int) -> float | None:
+    """bf16 GEMM throughput of ``a @ b`` (square) on OpenVINO (bf16 compute hint), where the CPU
+    has bf16 (AVX512-BF16 / AMX): the peak an OpenVINO bf16 step is held against. None if
+    OpenVINO or bf16 is missing."""
+    try:
+        import openvino as ov
+        import onnx
+        from onnx import TensorProto, helper
+    except ImportError:
+        return None
+    if "BF16" not in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
+        return None
+    from runtime.openvino_engine import OpenVINOSession
+
+    n = a.shape[0]
+    g = helper.make_graph([helper.make_node("MatMul", ["A", "B"], ["C"])], "gemm",
+                          [helper.make_tensor_value_info("A", TensorProto.FLOAT, [n, n]),
+                           helper.make_tensor_value_info("B", TensorProto.FLOAT, [n, n])],
+                          [helper.make_tensor_value_info("C", TensorProto.FLOAT, [n, n])])
+    model = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "gemm.onnx"
+        onnx.save(model, str(path))
+        sess = OpenVINOSession(path, threads, "bf16")
+        t = _time_calls(lambda: sess.run(["C"], {"A": a, "B": b}), repeats)
+    return 2.0 * n ** 3 / t["min_s"] / 1e9
 
 
 def bench_step(bundle_dir, feeds, precisions, threads, repeats, want_torch, want_ov, log=print) -> dict:
@@ -796,7 +842,7 @@ def _openvino(bundle_dir, res, cast, threads, repeats, ref, precisions):
         if "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
             out["bf16 compute"] = step(load_bundle(bundle_dir).graph_file("forward_unet"), "bf16")
             res["notes"].append("OpenVINO bf16 compute: INFERENCE_PRECISION_HINT=bf16 on the stored graph (this CPU "
-                                "reports BF16); % of peak is against the fp32 GEMM peak; offered as --engine openvino-bf16")
+                                "reports BF16); its % of peak is against the bf16 GEMM peak; offered as --engine openvino-bf16")
     except Exception as e:
         out["bf16 compute"] = {"error": f"{type(e).__name__}: {str(e)[:200]}"}
     return out
@@ -1035,13 +1081,16 @@ def to_markdown(r: dict) -> str:
         pk = r.get("gemm_peak") or {}
         if pk:
             L += [f"Measured fp32 GEMM peak ({pk['n']}³): numpy {_fmt(pk['numpy_gflops'], 1)} GFLOP/s, onnxruntime "
-                  f"{_fmt(pk.get('ort_gflops'), 1)} GFLOP/s.", ""]
+                  f"{_fmt(pk.get('ort_gflops'), 1)} GFLOP/s"
+                  + (f"; bf16 GEMM peak (OpenVINO, bf16 hint, {pk.get('bf16_n')}³): {_fmt(pk['bf16_gflops'], 1)} GFLOP/s"
+                     if pk.get("bf16_gflops") else "") + ".", ""]
         L += ["| engine | precision | median ms | min ms | GFLOP/s | % of GEMM peak | file MB | max abs Δ vs ORT fp32 |",
               "|---|---|---|---|---|---|---|---|"]
-        peak = pk.get("peak_gflops")
 
         def row(engine, prec, t, diff_key):
             gf = s["flops"]["gflop"] / t["median_s"] if s.get("flops") else None
+            # each compute type against its own peak: bf16 compute against the bf16 GEMM peak
+            peak = pk.get("bf16_gflops") if "bf16" in prec else pk.get("peak_gflops")
             pct = 100 * gf / peak if gf and peak else None
             mb = t.get("file_bytes", 0) / 1e6 if t.get("file_bytes") else None
             return (f"| {engine} | {prec} | {t['median_s'] * 1e3:.2f} | {t['min_s'] * 1e3:.2f} | {_fmt(gf, 1)} | "

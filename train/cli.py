@@ -9,6 +9,8 @@
     diffren train forward     --data DIR --out CKPT_DIR --steps N [...]
     diffren train inverse-det --data DIR --out CKPT_DIR --steps N [--init CKPT_DIR] [...]
     diffren train eval-vae    --data EVAL_DIR --out CKPT_DIR
+    diffren train recover     --out CKPT_DIR [--bundle BUNDLE] [--only a,b]   (train/recover.py: the
+                              checkpoints a bundle was exported from, rebuilt from its graphs)
     diffren train real-clips   --out DIR [--photos a,b] [--clips-per-photo K]     (train/real.py)
     diffren train pseudo-label --clips DIR --bundle BUNDLE --out DIR [--steps N]  (train/real.py)
     diffren train forward-lora --data SYNTH_DIR --real REAL_DIR --out CKPT_DIR --steps N [--init DIR]
@@ -109,6 +111,11 @@ def _parser() -> argparse.ArgumentParser:
             p.add_argument("--init", default=None, help="dir with the inverse checkpoint (default: --out)")
             p.add_argument("--det-input", choices=("zeros", "noise"), default="zeros",
                            help="x_σ at σ_det: zeros (as the runtime runs it) or σ_det·ε")
+    p = sub.add_parser("recover", help="rebuild the torch checkpoints of a bundle from its graphs (to train on)")
+    p.add_argument("--out", required=True, help="checkpoint directory to write")
+    p.add_argument("--bundle", default=None, help="model bundle (default: the shipped one)")
+    p.add_argument("--only", default=None, help="comma-separated checkpoint names (default: all the manifest records)")
+
     from .real_cli import add_parsers  # real domain: real-clips, pseudo-label, forward-lora
 
     add_parsers(sub, _common)
@@ -133,6 +140,13 @@ def _run(args, command) -> int:
         store = D.build_image_cache(args.data, args.cache, workers=args.workers, max_clips=args.max_clips)
         rate = D.cache_read_rate(store)
         D.log(f"cache read: {rate:.0f} images/s (random single-image reads)")
+        return 0
+
+    if args.cmd == "recover":
+        from .recover import recover_checkpoints
+
+        names = [n for n in args.only.split(",") if n] if args.only else None
+        print(json.dumps(recover_checkpoints(args.bundle, args.out, names, log=D.log)))
         return 0
 
     from .real_cli import REAL_COMMANDS
