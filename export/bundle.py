@@ -21,7 +21,7 @@ from runtime.formats import GBUFFERS, replace_dir
 from train.checkpoint import checkpoint_paths, load_checkpoint, save_checkpoint
 from train.data import vae_identity
 from train.env_encoder import EnvEncoder, EnvEncoderConfig
-from train.tiny_vae import TinyVAEConfig
+from train.tiny_vae import GBufferDecoderConfig, TinyVAEConfig
 from train.unet import SpatioTemporalUNet, UNetConfig
 from train.vae import VAE, VAEConfig
 
@@ -38,9 +38,10 @@ GRAPH_SOURCES: dict[str, tuple[str, str]] = {
     "inverse_unet_det": ("inverse_det", "unet"),
     "vae_encoder_tiny": ("vae_tiny", "vae"),
     "vae_decoder_tiny": ("vae_tiny", "vae"),
+    "gbuffer_decoder": ("gbuffer_decoder", "gbuffer_decoder"),
 }
 #: Checkpoints a bundle may add to the required four (each makes optional graphs).
-OPTIONAL_CHECKPOINTS = ("inverse_det", "vae_tiny")
+OPTIONAL_CHECKPOINTS = ("inverse_det", "vae_tiny", "gbuffer_decoder")
 #: Accept ORT − torch up to this fraction of the output's max |value| (fp32 graphs).
 PARITY_REL_TOL = 1e-4
 
@@ -65,13 +66,15 @@ def _check_models(models: dict[str, tuple], vae_space: str | None = None) -> Non
         raise ExportError(f"env_encoder channels {env.channels} ≠ forward UNet env_channels {fwd.env_channels}")
     if "inverse_det" in models and models["inverse_det"][1] != inv:
         warnings.warn("inverse_det has a different config from inverse; exporting it as is")
-    if "vae_tiny" in models:
-        tiny, vae = models["vae_tiny"][2], models["vae"][2]
+    for name, cmd in (("vae_tiny", "vae-tiny"), ("gbuffer_decoder", "gbuffer-decoder")):
+        if name not in models:
+            continue
+        tiny, vae = models[name][2], models["vae"][2]
         if tiny.get("latent_id") is None or (vae_space is not None and tiny["latent_id"] != vae_space):
-            raise ExportError(f"vae_tiny was distilled into the latent space {tiny.get('latent_id')}, the VAE's is "
-                              f"{vae_space}: retrain it with `diffren train vae-tiny --vae` on this VAE")
+            raise ExportError(f"{name} was trained in the latent space {tiny.get('latent_id')}, the VAE's is "
+                              f"{vae_space}: retrain it with `diffren train {cmd} --vae` on this VAE")
         if abs(float(tiny.get("latent_scale", 0)) - float(vae.get("latent_scale", -1))) > 1e-6:
-            raise ExportError(f"vae_tiny latent_scale {tiny.get('latent_scale')} ≠ the VAE's {vae.get('latent_scale')}")
+            raise ExportError(f"{name} latent_scale {tiny.get('latent_scale')} ≠ the VAE's {vae.get('latent_scale')}")
     for name, unet_cfg in (("inverse", inv), ("forward", fwd)):
         if unet_cfg.in_channels != LATENT_CHANNELS or unet_cfg.out_channels != LATENT_CHANNELS:
             raise ExportError(f"{name}: in/out channels must be {LATENT_CHANNELS}")
@@ -184,6 +187,7 @@ def _asdict(cfg) -> dict:
 
 TINY_VAE = VAEConfig(base_channels=8, channel_mult=(1, 1, 2, 2), n_res_blocks=1)
 TINY_TINY_VAE = TinyVAEConfig(channels=(8, 8, 16), blocks=(1, 1, 1))
+TINY_GBUFFER_DECODER = GBufferDecoderConfig(channels=(8, 8, 8), blocks=(1, 1, 1))
 TINY_ENV = EnvEncoderConfig(channels=(8, 16, 16))
 TINY_UNET = dict(channels=(16, 16, 32), head_channels=8, emb_channels=32, fourier_channels=16)
 
@@ -206,9 +210,11 @@ def randomize_(model: torch.nn.Module, generator: torch.Generator) -> torch.nn.M
     return model
 
 
-def make_tiny_checkpoints(path_dir, seed: int = 0, with_det: bool = False, with_tiny_vae: bool = False) -> Path:
+def make_tiny_checkpoints(path_dir, seed: int = 0, with_det: bool = False, with_tiny_vae: bool = False,
+                          with_gbuffer_decoder: bool = False) -> Path:
     """Tiny random models (a few channels) saved as vae, env_encoder, inverse, forward
-    (and inverse_det, vae_tiny) checkpoints in ``path_dir``: enough to build a small bundle fast.
+    (and inverse_det, vae_tiny, gbuffer_decoder) checkpoints in ``path_dir``: enough to build
+    a small bundle fast.
 
     The VAE's latent_scale is measured as for a trained one (1/std of posterior means of
     random images), so it is the honest value for these weights.
@@ -233,5 +239,10 @@ def make_tiny_checkpoints(path_dir, seed: int = 0, with_det: bool = False, with_
         from train.tiny_vae import TinyVAE
 
         save_checkpoint(d, "vae_tiny", randomize_(TinyVAE(TINY_TINY_VAE), g), TINY_TINY_VAE,
+                        {**prov, "latent_scale": latent_scale, "latent_id": vae_identity(d, "vae")})
+    if with_gbuffer_decoder:
+        from train.tiny_vae import GBufferDecoder
+
+        save_checkpoint(d, "gbuffer_decoder", randomize_(GBufferDecoder(TINY_GBUFFER_DECODER), g), TINY_GBUFFER_DECODER,
                         {**prov, "latent_scale": latent_scale, "latent_id": vae_identity(d, "vae")})
     return d

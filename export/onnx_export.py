@@ -85,6 +85,17 @@ class ForwardUNetGraph(nn.Module):
         return self.unet(x, c_noise, cond, env_feats=list(env_feats))
 
 
+class GBufferDecoderGraph(nn.Module):
+    """latents [N, 25, h, w] (scaled latents + masks) → gbuffers [N, 9, 8h, 8w]."""
+
+    def __init__(self, dec):
+        super().__init__()
+        self.dec = dec
+
+    def forward(self, latents):
+        return self.dec(latents)
+
+
 # --------------------------------------------------------------------------- example inputs
 
 
@@ -115,6 +126,10 @@ def example_inputs(graph: str, models: dict, B: int = 2, F: int = 3, h: int | No
         return (torch.rand((B * F, 3, VAE_DOWNSAMPLE * h, VAE_DOWNSAMPLE * w), generator=g) * 2 - 1,)
     if graph == "vae_decoder":
         return (randn(B * F, LATENT_CHANNELS, h, w),)
+    if graph == "gbuffer_decoder":
+        lat = randn(B * F, FORWARD_COND_CHANNELS, h, w)
+        lat[:, LATENT_CHANNELS::LATENT_CHANNELS + 1] = (torch.rand(B * F, len(GBUFFERS), 1, 1, generator=g) < 0.7).float()
+        return (lat,)
     if graph == "env_encoder":
         return (randn(B, F, ENV_CHANNELS, h, w),)
     sigma = torch.exp(torch.rand(B, generator=g) * (math.log(80.0) - math.log(0.002)) + math.log(0.002))
@@ -156,6 +171,8 @@ def dynamic_axes(graph: str, n_levels: int) -> dict[str, dict[int, str]]:
         return {"image": {0: "N", 2: "H", 3: "W"}, "latent": {0: "N", 2: "h", 3: "w"}}
     if graph == "vae_decoder":
         return {"latent": {0: "N", 2: "h", 3: "w"}, "image": {0: "N", 2: "H", 3: "W"}}
+    if graph == "gbuffer_decoder":
+        return {"latents": {0: "N", 2: "h", 3: "w"}, "gbuffers": {0: "N", 2: "H", 3: "W"}}
     feats = {n: {0: "B", 1: "F", 3: "h" if k == 0 else f"h_{k}", 4: "w" if k == 0 else f"w_{k}"}
              for k, n in enumerate(env_feat_names(n_levels))}
     if graph == "env_encoder":
@@ -176,6 +193,8 @@ def graph_module(graph: str, models: dict) -> nn.Module:
         return VAEEncoderGraph(models["vae"])
     if graph == "vae_decoder":
         return VAEDecoderGraph(models["vae"])
+    if graph == "gbuffer_decoder":
+        return GBufferDecoderGraph(models["gbuffer_decoder"])
     if graph == "env_encoder":
         return EnvEncoderGraph(models["env_encoder"])
     if graph == "inverse_unet":

@@ -178,7 +178,7 @@ def _churn(s: str) -> float:
 def build_parser() -> argparse.ArgumentParser:
     from .edm import SAMPLERS
     from .openvino_engine import ENGINES
-    from .pipeline import QUALITY_PRESETS, VAE_CHOICES
+    from .pipeline import GBUFFER_DECODERS, QUALITY_PRESETS, VAE_CHOICES
 
     common = _Parser(add_help=False)
     g = common.add_argument_group("model and sampling")
@@ -201,6 +201,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--vae", choices=list(VAE_CHOICES), default=None,
                    help="VAE: tiny (distilled encoder + decoder, same latent space), tiny-decoder (full encoder, "
                         "tiny decoder) or full; measured in results/BENCH.md (default: tiny when the bundle has it)")
+    g.add_argument("--gbuffer-decoder", choices=list(GBUFFER_DECODERS), default=None,
+                   help="decompose: decode all sampled G-buffers in one pass with the bundle's gbuffer_decoder "
+                        "(joint) or one VAE decode per buffer (per-buffer); default joint where the bundle has it "
+                        "and --vae is not full")
     g.add_argument("--engine", choices=list(ENGINES), default="onnxruntime",
                    help="what runs the ONNX graphs: onnxruntime's CPU provider (default), or OpenVINO's CPU plugin "
                         "on the same files (needs `pip install 'diffren[openvino]'`; openvino-bf16 computes in bf16 "
@@ -344,7 +348,7 @@ def _load(args):
     for note in bundle.notes:
         print(f"diffren: note: {note}", file=sys.stderr)
     return Renderer(bundle, window=args.window, overlap=args.overlap, vae=getattr(args, "vae", None),
-                    churn=getattr(args, "churn", 0.0))
+                    churn=getattr(args, "churn", 0.0), gbuffer_decoder=getattr(args, "gbuffer_decoder", None))
 
 
 def _check_clip_size(renderer, clip_path: Path) -> None:
@@ -430,7 +434,8 @@ def _known(args) -> dict:
 def _provenance(args, sampler: str, steps: int, renderer, **extra) -> dict:
     return {"diffren": {"command": args.command, "version": __version__, "bundle": str(renderer.bundle.path),
                         "sampler": sampler, "steps": steps, "seed": args.seed, "window": renderer.window,
-                        "overlap": renderer.overlap, "vae": renderer.vae, "churn": renderer.churn,
+                        "overlap": renderer.overlap, "vae": renderer.vae, "gbuffer_decoder": renderer.gbuffer_decoder,
+                        "churn": renderer.churn,
                         "engine": renderer.bundle.engine, "precision": renderer.bundle.precisions, **extra}}
 
 

@@ -13,13 +13,19 @@ forward_unet  x [B, F, 4, h, w] (= c_in·x_σ), c_noise [B], cond [B, F, 5·(4+1
               (per G-buffer in GBUFFERS order: its 4 scaled latent channels then its mask),
               env_feat_0 … env_feat_{L−1}                        → F_x [B, F, 4, h, w]
 
+Optional: gbuffer_decoder (train/tiny_vae.py GBufferDecoder: the five G-buffers decoded in one
+pass) latents [N, 5·(4+1), h, w] (scaled latents + masks, the forward cond layout; a buffer
+with mask 0 is zeros and not decoded) → gbuffers [N, 9, H, W] (per buffer in GBUFFERS order
+its BUFFER_CHANNELS images in [−1, 1]: albedo 3, normal 3, depth 1, roughness 1, metallic 1,
+each as runtime/encodings.py gbuffer_encode would give them, the scalars not repeated).
+
 The UNet graphs are the raw network F_θ; the EDM preconditioning
 D(x; σ) = c_skip·x + c_out·F_θ(c_in·x; c_noise) is applied by the caller in float64
 (runtime/edm.py), never inside a graph. "Scaled latent" = latent × latent_scale (manifest).
 """
 from __future__ import annotations
 
-from .formats import GBUFFERS
+from .formats import BUFFER_CHANNELS, GBUFFERS
 
 LATENT_CHANNELS = 4
 VAE_DOWNSAMPLE = 8
@@ -29,13 +35,16 @@ ENV_CHANNELS = 3 * LATENT_CHANNELS  # ldr ‖ log ‖ dir latents
 BUNDLE_FORMAT = "diffren-bundle/1"
 
 GRAPH_NAMES = ("vae_encoder", "vae_decoder", "env_encoder", "inverse_unet", "forward_unet")
-#: Optional graphs, each with the I/O of a required one: the deterministic one-step inverse
-#: model ("det." in the paper's tables) and the tiny VAE (train/tiny_vae.py: the same latent
-#: space at a fraction of the cost).
+#: Channels of the G-buffer decoder's output, per buffer in GBUFFERS order.
+GBUFFER_DECODER_CHANNELS: dict[str, int] = {b: len(BUFFER_CHANNELS[b]) for b in GBUFFERS}
+#: Optional graphs → the graph whose inputs and outputs they have: the deterministic one-step
+#: inverse model ("det." in the paper's tables), the tiny VAE (train/tiny_vae.py: the same
+#: latent space at a fraction of the cost), and the G-buffer decoder (its own I/O).
 OPTIONAL_GRAPHS: dict[str, str] = {
     "inverse_unet_det": "inverse_unet",
     "vae_encoder_tiny": "vae_encoder",
     "vae_decoder_tiny": "vae_decoder",
+    "gbuffer_decoder": "gbuffer_decoder",
 }
 
 
@@ -50,6 +59,7 @@ GRAPH_IO: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "env_encoder": (("env",), ("env_feat_*",)),
     "inverse_unet": (("x", "c_noise", "cond", "domain"), ("F_x",)),
     "forward_unet": (("x", "c_noise", "cond", "env_feat_*"), ("F_x",)),
+    "gbuffer_decoder": (("latents",), ("gbuffers",)),
 }
 
 

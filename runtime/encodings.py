@@ -128,6 +128,31 @@ def gbuffer_decode(name: str, img: np.ndarray, depth_near_far: tuple[float, floa
     raise ValueError(f"unknown G-buffer '{name}'")
 
 
+def pack_gbuffer_latents(latents: dict[str, np.ndarray], keep: np.ndarray | None = None) -> np.ndarray:
+    """Scaled G-buffer latents ``{buffer: [N, 4, h, w]}`` → ``[N, 5·(4+1), h, w]``: per buffer
+    in GBUFFERS order its 4 latent channels then a mask channel (DESIGN §4 "missing buffers"),
+    the layout of the forward model's condition and of the gbuffer_decoder's input
+    (runtime/contract.py). A buffer not given, or with ``keep[n, k] == 0`` (``keep [N, 5]``),
+    is zeros with mask 0."""
+    from .contract import FORWARD_COND_CHANNELS, LATENT_CHANNELS
+    from .formats import GBUFFERS
+
+    unknown = [b for b in latents if b not in GBUFFERS]
+    if unknown or not latents:
+        raise ValueError(f"pack_gbuffer_latents: need latents of some of {GBUFFERS}, got {sorted(latents)}")
+    first = np.asarray(next(iter(latents.values())))
+    N, h, w = first.shape[0], first.shape[-2], first.shape[-1]
+    out = np.zeros((N, FORWARD_COND_CHANNELS, h, w), np.float32)
+    C = LATENT_CHANNELS
+    for k, b in enumerate(GBUFFERS):
+        if b not in latents:
+            continue
+        m = np.ones((N,), np.float32) if keep is None else np.asarray(keep, np.float32)[:, k]
+        out[:, k * (C + 1):k * (C + 1) + C] = np.asarray(latents[b], np.float32) * m[:, None, None, None]
+        out[:, k * (C + 1) + C] = m[:, None, None]
+    return out
+
+
 # --------------------------------------------------------------------------- env directions
 
 

@@ -30,13 +30,16 @@ def main(argv: list[str]) -> int:
                    help="what runs the graphs (default onnxruntime; OpenVINO needs the openvino package)")
     p.add_argument("--vae", default=None,
                    help="full, tiny-decoder or tiny (runtime/pipeline.py VAE_CHOICES; default: tiny when the bundle has it)")
+    p.add_argument("--gbuffer-decoder", default=None, choices=["joint", "per-buffer"],
+                   help="G-buffer decoding (runtime/pipeline.py GBUFFER_DECODERS; default: joint when the bundle has it)")
     a = p.parse_args(argv)
     renderer = None
     if not a.baselines_only:
         from .bundle import load_bundle
         from .pipeline import Renderer
 
-        renderer = Renderer(load_bundle(a.bundle, threads=a.threads, engine=a.engine), vae=a.vae)
+        renderer = Renderer(load_bundle(a.bundle, threads=a.threads, engine=a.engine), vae=a.vae,
+                            gbuffer_decoder=a.gbuffer_decoder)
     from .evaluate import evaluate_split, to_markdown
 
     r = evaluate_split(a.split, renderer, a.out, steps=a.steps, sampler=a.sampler, seed=a.seed,

@@ -169,6 +169,7 @@ def evaluate_split(
         "protocol": PROTOCOL,
         "sampler": sampler,
         "vae": renderer.vae if renderer is not None else None,
+        "gbuffer_decoder": renderer.gbuffer_decoder if renderer is not None else None,
         "steps": steps,
         "seed": seed,
         "table1_forward": {k: _mean_rows(v) for k, v in t1.items() if v},
@@ -191,7 +192,8 @@ def _fmt(v, nd=2):
 
 def to_markdown(r: dict) -> str:
     lines = [f"Split `{r['split']}`, {r['clips']} clips; sampler {r['sampler']}, {r['steps']} steps, seed {r['seed']}"
-             + (f", VAE {r['vae']}" if r.get("vae") not in (None, "full") else "") + ".",
+             + (f", VAE {r['vae']}" if r.get("vae") not in (None, "full") else "")
+             + (f", G-buffers decoded {r['gbuffer_decoder']}" if r.get("gbuffer_decoder") == "joint" else "") + ".",
              f"Protocol: {r['protocol']}.", ""]
     lines += ["**Table 1 — forward rendering from ground-truth G-buffers**", "",
               "| method | PSNR ↑ | SSIM ↑ | flicker ↓ |", "|---|---|---|---|"]

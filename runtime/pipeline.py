@@ -72,7 +72,9 @@ import numpy as np
 from . import contract
 from .bundle import Bundle
 from .edm import StackedRNG, get_sampler, initial_noise, karras_sigmas, precondition
-from .encodings import ENV_ENCODINGS, depth_range, env_encodings, gbuffer_decode, gbuffer_encode, rgb_decode, rgb_encode
+from .encodings import (
+    ENV_ENCODINGS, depth_range, env_encodings, gbuffer_decode, gbuffer_encode, pack_gbuffer_latents, rgb_decode, rgb_encode,
+)
 from .errors import DiffrenError
 from .formats import BUFFER_CHANNELS, GBUFFERS, Camera
 
@@ -104,6 +106,14 @@ VAE_CHOICES: dict[str, tuple[str, str]] = {
 }
 #: The VAE used when none is asked for: the first of these the bundle has.
 DEFAULT_VAE = ("tiny", "full")
+#: How decompose decodes the G-buffer latents: "joint" — the bundle's optional
+#: ``gbuffer_decoder`` graph (train/tiny_vae.py GBufferDecoder) decodes every sampled buffer
+#: in one pass, at about the cost of one tiny decode instead of one decode per buffer; a
+#: buffer's pixels then depend slightly on which other buffers were decoded with it.
+#: "per-buffer" — the VAE's decoder once per buffer (each buffer independent of the others).
+#: Default: joint where the bundle has the graph and the VAE is not "full" (the full VAE is
+#: the quality setting); measured in results/BENCH.md.
+GBUFFER_DECODERS = ("joint", "per-buffer")
 #: Buffers that may be declared constant, with their number of values (DESIGN §3.2 ranges [0, 1]).
 CONSTANT_BUFFERS = {"albedo": 3, "roughness": 1, "metallic": 1}
 
@@ -298,11 +308,13 @@ class Renderer:
     ``churn``: EDM's S_churn for the Heun sampler (stochastic sampling, Karras et al. 2022,
     Alg. 2; γ = min(S_churn/N, √2 − 1) at every step); 0 keeps it deterministic. Other
     samplers refuse a non-zero churn.
+    ``gbuffer_decoder``: one of :data:`GBUFFER_DECODERS`; None: joint where the bundle has
+    the graph and ``vae`` is not "full", else per-buffer.
     """
 
     def __init__(self, bundle: Bundle, batch: int = 8, window: int | None = None, overlap: int | None = None,
                  max_pixels: int = MAX_FRAME_PIXELS, memory_budget: int | None = None, vae: str | None = None,
-                 buffer_batch: int = len(GBUFFERS), churn: float = 0.0):
+                 buffer_batch: int = len(GBUFFERS), churn: float = 0.0, gbuffer_decoder: str | None = None):
         self.bundle = bundle
         churn = float(churn)
         if not np.isfinite(churn) or churn < 0:
@@ -322,6 +334,16 @@ class Renderer:
         self.vae = vae
         #: the graphs this renderer encodes and decodes with (per ``vae``)
         self.vae_encoder_graph, self.vae_decoder_graph = VAE_CHOICES[vae]
+        has_joint = bundle.has_graph("gbuffer_decoder")
+        if gbuffer_decoder is None:
+            gbuffer_decoder = "joint" if has_joint and vae != "full" else "per-buffer"
+        if gbuffer_decoder not in GBUFFER_DECODERS:
+            raise DiffrenError(f"gbuffer_decoder must be one of {', '.join(GBUFFER_DECODERS)}, got '{gbuffer_decoder}'")
+        if gbuffer_decoder == "joint" and not has_joint:
+            raise DiffrenError(f"{bundle.path}: bundle has no gbuffer_decoder graph for --gbuffer-decoder joint "
+                               f"(export one from a `diffren train gbuffer-decoder` checkpoint)")
+        #: how decompose decodes G-buffer latents (:data:`GBUFFER_DECODERS`)
+        self.gbuffer_decoder = gbuffer_decoder
         self.batch = max(1, int(batch))
         self.window = int(window) if window is not None else _manifest_int(bundle, "train_frames", DEFAULT_WINDOW)
         self.overlap = int(overlap) if overlap is not None else self.window // 2
@@ -558,6 +580,8 @@ class Renderer:
         estimate_alpha = alpha is None and "normal" in sampled
         if estimate_alpha:
             alpha = np.empty((F, H, W, 1), np.float32)
+        joint = self.gbuffer_decoder == "joint"
+        lats: dict[str, np.ndarray] = {}  # joint decoding: every sampled latent first
         for g in range(0, len(sampled), self.buffer_batch):
             group = sampled[g:g + self.buffer_batch]
             ks = [GBUFFERS.index(b) for b in group]
@@ -574,7 +598,12 @@ class Renderer:
                 else:
                     lat = self._sample(denoise, cond.shape, steps, sampler, seeds)
             for j, b in enumerate(group):
-                out[b] = self._decode_buffer(b, lat[j], pads, (F, H, W), alpha if estimate_alpha else None)
+                if joint:
+                    lats[b] = lat[j]
+                else:
+                    out[b] = self._decode_buffer(b, lat[j], pads, (F, H, W), alpha if estimate_alpha else None)
+        if lats:
+            out.update(self._decode_joint(lats, pads, (F, H, W), alpha if estimate_alpha else None))
         for b, v in consts.items():  # known buffers: no pass
             out[b] = np.broadcast_to(v, (F, H, W, len(BUFFER_CHANNELS[b]))).astype(np.float32)
         out = {b: out[b] for b in GBUFFERS if b in out}
@@ -586,24 +615,46 @@ class Renderer:
             _finite(f"decompose {b}", v)
         return out
 
+    @staticmethod
+    def _buffer_from_image(b: str, img: np.ndarray, i: int, alpha_out: np.ndarray | None) -> np.ndarray:
+        """Decoded image(s) ``[n, H, W, C]`` of buffer ``b`` (frames ``i …``) → the clip
+        convention; for the normal, unit vectors, and the coverage estimated from the decoded
+        length into ``alpha_out[i:i + n]`` when given."""
+        if b == "normal":  # coverage is known or estimated here: unit normals where covered
+            img = np.clip(img, -1.0, 1.0)  # [n, H, W, 3] in [−1, 1]
+            length = np.linalg.norm(img, axis=-1, keepdims=True)
+            if alpha_out is not None:
+                alpha_out[i:i + len(img)] = length > 0.5  # gbuffer_decode's background threshold
+            return img / np.maximum(length, 1e-6)
+        return gbuffer_decode(b, img, RELATIVE_DEPTH)
+
     def _decode_buffer(self, b: str, lat: np.ndarray, pads: tuple, size: tuple[int, int, int],
                        alpha_out: np.ndarray | None) -> np.ndarray:
-        """Decode buffer ``b``'s scaled latent ``[F, 4, h, w]`` to ``[F, H, W, C]`` (clip
-        convention); for the normal, unit vectors, and the coverage estimated from the
-        decoded length into ``alpha_out`` when given."""
+        """Decode buffer ``b``'s scaled latent ``[F, 4, h, w]`` to ``[F, H, W, C]`` with the
+        VAE's decoder (:meth:`_buffer_from_image`)."""
         buf = np.empty(size + (len(BUFFER_CHANNELS[b]),), np.float32)
         with self._stage(f"{b}: vae decode"):
-            if b == "normal":  # coverage is known or estimated here: unit normals where covered
-                def fn(img, i):
-                    img = np.clip(img, -1.0, 1.0)  # [n, H, W, 3] in [−1, 1]
-                    length = np.linalg.norm(img, axis=-1, keepdims=True)
-                    if alpha_out is not None:
-                        alpha_out[i:i + len(img)] = length > 0.5  # gbuffer_decode's background threshold
-                    return img / np.maximum(length, 1e-6)
-            else:
-                def fn(img, i):
-                    return gbuffer_decode(b, img, RELATIVE_DEPTH)
-            return self._decode_into(lat, pads, buf, fn)
+            return self._decode_into(lat, pads, buf, lambda img, i: self._buffer_from_image(b, img, i, alpha_out))
+
+    def _decode_joint(self, lats: dict[str, np.ndarray], pads: tuple, size: tuple[int, int, int],
+                      alpha_out: np.ndarray | None) -> dict[str, np.ndarray]:
+        """Decode the scaled latents ``{buffer: [F, 4, h, w]}`` together with the bundle's
+        gbuffer_decoder (runtime/contract.py), ``batch`` frames per run; buffers not given are
+        masked out. Returns buffer → ``[F, H, W, C]`` (:meth:`_buffer_from_image`)."""
+        F = size[0]
+        names = [b for b in GBUFFERS if b in lats]
+        offs = np.cumsum([0] + [contract.GBUFFER_DECODER_CHANNELS[b] for b in GBUFFERS])
+        out = {b: np.empty(size + (len(BUFFER_CHANNELS[b]),), np.float32) for b in names}
+        with self._stage("+".join(names) + ": joint decode"):
+            for i in range(0, F, self.batch):
+                n = min(self.batch, F - i)
+                packed = pack_gbuffer_latents({b: lats[b][i:i + n] for b in names})
+                img = self.bundle.run("gbuffer_decoder", {"latents": packed})["gbuffers"]
+                img = crop_frames(_finite("gbuffer_decoder", np.asarray(img, np.float32).transpose(0, 2, 3, 1)), pads)
+                for b in names:
+                    k = GBUFFERS.index(b)
+                    out[b][i:i + n] = self._buffer_from_image(b, img[..., offs[k]:offs[k + 1]], i, alpha_out)
+        return out
 
     # ---------------------------------------------------------------- forward rendering
 
@@ -642,13 +693,7 @@ class Renderer:
 
         with self._stage("render: encode g-buffers"):
             lat = self._encode_stream(chunks())  # [len(present)·F, 4, h, w]
-        h, w = lat.shape[-2:]
-        C = contract.LATENT_CHANNELS
-        cond = np.zeros((1, F, contract.FORWARD_COND_CHANNELS, h, w), np.float32)
-        for i, b in enumerate(present):
-            k = GBUFFERS.index(b)
-            cond[0, :, k * (C + 1):k * (C + 1) + C] = lat[i * F:(i + 1) * F]
-            cond[0, :, k * (C + 1) + C] = 1.0  # mask: buffer present
+        cond = pack_gbuffer_latents({b: lat[i * F:(i + 1) * F] for i, b in enumerate(present)})[None]
         return cond, pads, (F, H, W)
 
     def encode_env(self, env: np.ndarray, height: int, width: int, cameras=None, env_to_world=None,

@@ -17,7 +17,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from .env_encoder import EnvEncoder, EnvEncoderConfig
-from .tiny_vae import TinyVAE, TinyVAEConfig
+from .tiny_vae import GBufferDecoder, GBufferDecoderConfig, TinyVAE, TinyVAEConfig
 from .unet import SpatioTemporalUNet, UNetConfig
 from .vae import VAE, VAEConfig
 
@@ -29,6 +29,7 @@ MODEL_CLASSES: dict[str, tuple[type[nn.Module], type]] = {
     "TinyVAE": (TinyVAE, TinyVAEConfig),
     "SpatioTemporalUNet": (SpatioTemporalUNet, UNetConfig),
     "EnvEncoder": (EnvEncoder, EnvEncoderConfig),
+    "GBufferDecoder": (GBufferDecoder, GBufferDecoderConfig),
 }
 
 

@@ -4,6 +4,8 @@
     diffren train vae         --data DIR --out CKPT_DIR --steps N [--seed S] [--batch B] [--threads T]
     diffren train vae --decoder-from VAE_DIR ...   (decoder-only fine-tune: latents stay valid)
     diffren train vae-tiny    --data DIR --out CKPT_DIR [--vae VAE_DIR] --steps N  (train/train_tiny_vae.py)
+    diffren train gbuffer-decoder --data DIR --out CKPT_DIR [--vae VAE_DIR] --steps N
+                              (the five G-buffers in one decode; train/train_gbuffer_decoder.py)
     diffren train latents     --data DIR --out CKPT_DIR [--vae CKPT_DIR] [--latents LAT_DIR]
     diffren train inverse     --data DIR --out CKPT_DIR --steps N [...]
     diffren train forward     --data DIR --out CKPT_DIR --steps N [...]
@@ -76,6 +78,17 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--enc-weight", type=float, default=1.0, help="weight of the encoder's latent MSE")
     p.add_argument("--eval-data", default=None, help="held-out clip dir or image cache for the PSNR report")
     p.add_argument("--eval-clips", type=int, default=32)
+
+    p = sub.add_parser("gbuffer-decoder", help="train the G-buffer decoder (five buffers in one decode) in a VAE's latent space")
+    _common(p, 4000, 16)
+    p.add_argument("--vae", default=None, help="dir with the full VAE checkpoint (and vae_tiny, compared; default: --out)")
+    p.add_argument("--latents", default=None, help="latent cache dir (default: CACHE.latents/<vae id>)")
+    p.add_argument("--crop", type=int, default=64, help="crop in pixels, a multiple of 8 (0 = full frames)")
+    p.add_argument("--keep", type=float, default=0.7, help="per-buffer keep probability of a partial sample")
+    p.add_argument("--p-all", type=float, default=0.5, help="probability that a sample has all five buffers")
+    p.add_argument("--eval-data", default=None, help="held-out clip dir or image cache for the PSNR report")
+    p.add_argument("--eval-clips", type=int, default=32)
+    p.add_argument("--eval-frames", type=int, default=2)
 
     p = sub.add_parser("eval-vae", help="reconstruction PSNR per kind of a trained VAE")
     p.add_argument("--data", required=True, help="clip dir or image cache")
@@ -183,6 +196,20 @@ def _run(args, command) -> int:
         if args.lr is not None:
             t.lr = args.lr
         print(json.dumps(TT.train_tiny_vae(t)))
+        return 0
+    if args.cmd == "gbuffer-decoder":
+        from . import train_gbuffer_decoder as TG
+
+        g = TG.GBufferDecoderTrainArgs(
+            data=args.data, out=args.out, vae=args.vae, steps=args.steps, seed=args.seed, batch=args.batch,
+            threads=args.threads, crop=args.crop, keep=args.keep, p_all=args.p_all, small=args.small,
+            ckpt_every=args.ckpt_every, log_every=args.log_every, cache=args.cache, latents=args.latents,
+            workers=args.workers, eval_data=args.eval_data, eval_clips=args.eval_clips, eval_frames=args.eval_frames,
+            command=command, progress=not args.no_progress,
+        )
+        if args.lr is not None:
+            g.lr = args.lr
+        print(json.dumps(TG.train_gbuffer_decoder(g)))
         return 0
     if args.cmd == "eval-vae":
         TV.set_threads(args.threads)

@@ -122,3 +122,72 @@ class TinyVAE(nn.Module):
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         return self.decoder(z)
 
+
+
+# --------------------------------------------------------------------------- the G-buffer decoder
+
+
+@dataclass(frozen=True)
+class GBufferDecoderConfig:
+    """The five G-buffers decoded in one pass (runtime/contract.py ``gbuffer_decoder``).
+
+    Input: the scaled latents of the buffers with one mask channel each (the forward
+    model's condition layout, FORWARD_COND_CHANNELS); output: per buffer its
+    GBUFFER_DECODER_CHANNELS images in [−1, 1] (the scalars as one channel)."""
+
+    channels: tuple[int, ...] = (64, 48, 24)  # at H/8, H/4, H/2
+    blocks: tuple[int, ...] = (2, 1, 1)
+    latent_clamp: float = 4.0  # scaled latents ← c·tanh(z/c); 0 = off
+
+    def __post_init__(self):
+        if len(self.channels) != len(self.blocks):
+            raise ValueError(f"channels {self.channels} and blocks {self.blocks} differ in length")
+        if 2 ** len(self.channels) != VAE_DOWNSAMPLE:
+            raise ValueError(f"{len(self.channels)} stages give 2^{len(self.channels)}× upsampling; "
+                             f"the contract needs {VAE_DOWNSAMPLE}×")
+
+
+class GBufferDecoder(nn.Module):
+    """All G-buffers from their latents in one TAESD-style pass (a cost near one tiny decode).
+
+    Decoding the five buffers one by one costs five decodes: in the one-step (det.)
+    decomposition that is more than the denoiser call itself. This decoder reads the five
+    latents together (with masks: any subset, a masked buffer's output is meaningless) and
+    writes the nine output channels with the tiny decoder's layout: convs at H/8 … H/2, a
+    pixel shuffle to full resolution. Trained on the full VAE's latents of true G-buffers
+    (train/train_gbuffer_decoder.py), so it decodes the latent space every denoiser uses.
+    """
+
+    def __init__(self, cfg: GBufferDecoderConfig = GBufferDecoderConfig()):
+        super().__init__()
+        from runtime.contract import FORWARD_COND_CHANNELS, GBUFFER_DECODER_CHANNELS
+
+        self.config = cfg
+        self.in_channels = FORWARD_COND_CHANNELS
+        self.out_channels = sum(GBUFFER_DECODER_CHANNELS.values())
+        c, n = cfg.channels, cfg.blocks
+        self.clamp = float(cfg.latent_clamp)
+        self.conv_in = nn.Conv2d(self.in_channels, c[0], 3, padding=1)
+        self.stages = nn.ModuleList()
+        for i, (ci, k) in enumerate(zip(c, n)):
+            up = nn.Conv2d(c[i - 1], ci, 3, padding=1) if i > 0 else nn.Identity()  # after a nearest ×2
+            self.stages.append(nn.ModuleDict({"up": up, "blocks": nn.Sequential(*[TinyBlock(ci) for _ in range(k)])}))
+        self.conv_out = nn.Conv2d(c[-1], 4 * self.out_channels, 3, padding=1)
+        self.shuffle = nn.PixelShuffle(2)
+        # which input channels are latents (the rest are masks), for the clamp
+        lat = torch.ones(self.in_channels)
+        lat[LATENT_CHANNELS::LATENT_CHANNELS + 1] = 0.0
+        self.register_buffer("latent_channel", lat.view(1, -1, 1, 1), persistent=False)
+
+    def forward(self, latents: torch.Tensor) -> torch.Tensor:
+        if not torch.jit.is_tracing() and (latents.dim() != 4 or latents.shape[1] != self.in_channels):
+            raise ValueError(f"GBufferDecoder expects [N, {self.in_channels}, h, w], got {tuple(latents.shape)}")
+        if self.clamp > 0:
+            z = self.clamp * torch.tanh(latents / self.clamp)
+            latents = self.latent_channel * z + (1 - self.latent_channel) * latents
+        h = F.relu(self.conv_in(latents))
+        for i, stage in enumerate(self.stages):
+            if i > 0:
+                h = F.relu(stage["up"](F.interpolate(h, scale_factor=2.0, mode="nearest")))
+            h = stage["blocks"](h)
+        return self.shuffle(self.conv_out(h))  # [N, 9, 8h, 8w]
