@@ -324,7 +324,7 @@ def bench_targets(bundle_dir, case, threads: int, repeats: int, engines=("onnxru
                               "vs_first": med[k] / med[first], **scores[k]} for k in settings]}
 
     base = renderer()
-    out = {"vae": base.vae, "races": []}
+    out = {"vae": base.vae, "gbuffer_decoder": base.gbuffer_decoder, "races": []}
     has_det = base.bundle.has_graph("inverse_unet_det")
     have_int8 = any("int8" in (g.get("variants") or {}) for g in base.bundle.manifest["graphs"].values())
     if has_det:
@@ -352,6 +352,14 @@ def bench_targets(bundle_dir, case, threads: int, repeats: int, engines=("onnxru
             out["races"].append(race("relight det. + Euler × 1: int8 vs stored graphs",
                                      {k: relight(r) for k, r in sides.items()}))
         del sides
+    if base.bundle.has_graph("gbuffer_decoder") and has_det:
+        per = renderer(gbuffer_decoder="per-buffer")
+        r_joint = base if base.gbuffer_decoder == "joint" else renderer(gbuffer_decoder="joint")
+        out["races"].append(race("decompose det.: G-buffers decoded one by one vs in one joint pass",
+                                 {"per-buffer": dec(per, det=True), "joint": dec(r_joint, det=True)}))
+        out["races"].append(race("decompose: det. one-step vs Euler × 20, G-buffers decoded one by one (per-buffer)",
+                                 {"Euler × 20": dec(per), "det.": dec(per, det=True)}))
+        del per, r_joint
     one = renderer(buffer_batch=1)
     out["races"].append(race("decompose Euler × 4: one buffer per call vs the five as one batch",
                              {"buffer_batch=1": dec(one, steps=4), "buffer_batch=5 (default)": dec(base, steps=4)}))
@@ -433,10 +441,17 @@ def bench_vae_graphs(bundle_dir, rgb: np.ndarray, threads: int, repeats: int, pe
     unet = None
     out = {"frames": int(img.shape[0]), "height": int(img.shape[2]), "width": int(img.shape[3]), "threads": threads,
            "repeats": max(1, repeats), "graphs": {}}
-    for g in ("vae_encoder", "vae_encoder_tiny", "vae_decoder", "vae_decoder_tiny"):
+    from runtime.encodings import pack_gbuffer_latents
+    from runtime.formats import GBUFFERS
+
+    scaled = lat * np.float32(bundle.latent_scale)
+    for g in ("vae_encoder", "vae_encoder_tiny", "vae_decoder", "vae_decoder_tiny", "gbuffer_decoder"):
         if not bundle.has_graph(g):
             continue
-        feeds = {"image": img} if "encoder" in g else {"latent": lat}
+        if g == "gbuffer_decoder":  # all five buffers of these frames in one call
+            feeds = {"latents": pack_gbuffer_latents({b: scaled for b in GBUFFERS})}
+        else:
+            feeds = {"image": img} if "encoder" in g else {"latent": lat}
         t = _time_calls(lambda g=g, feeds=feeds: bundle.run(g, feeds), repeats)
         try:
             t["gflop"] = count_macs(bundle.graph_file(g), feeds)["gflop"]
@@ -1049,7 +1064,8 @@ def to_markdown(r: dict) -> str:
         L += ["## Head to head (the ratios quoted in the README)", "",
               f"Each block runs its settings on the same clip interleaved, {tg['races'][0]['repeats']} rounds "
               f"(a slow moment of the machine hits every side alike); median seconds, ratio of medians to the "
-              f"block's first setting. VAE {tg['vae']}; stored graphs unless named.", ""]
+              f"block's first setting. VAE {tg['vae']}, G-buffers decoded {tg.get('gbuffer_decoder', 'per-buffer')} "
+              f"unless named; stored graphs unless named.", ""]
         for race in tg["races"]:
             L += [f"**{race['name']}**", "", "| setting | median s | min s | × first | quality |", "|---|---|---|---|---|"]
             for x in race["settings"]:
@@ -1142,9 +1158,13 @@ def to_markdown(r: dict) -> str:
               "", "| graph | median ms | GFLOP | GFLOP/s | % of GEMM peak | forward_unet steps of the same time |",
               "|---|---|---|---|---|---|"]
         for g, t in vg["graphs"].items():
-            L.append(f"| {g} | {t['median_s'] * 1e3:.1f} | {_fmt(t.get('gflop'), 2)} | {_fmt(t.get('gflops'), 1)} | "
+            name = f"{g} (all 5 G-buffers)" if g == "gbuffer_decoder" else g
+            L.append(f"| {name} | {t['median_s'] * 1e3:.1f} | {_fmt(t.get('gflop'), 2)} | {_fmt(t.get('gflops'), 1)} | "
                      f"{_fmt(t.get('pct_peak'), 1)} | {_fmt(t.get('unet_steps'), 1)} |")
         L.append("")
+        if "gbuffer_decoder" in vg["graphs"]:
+            L += ["decompose decodes its five G-buffers with five vae_decoder(_tiny) calls (per-buffer) or one "
+                  "gbuffer_decoder call (joint, the default where the bundle has it and the VAE is not full).", ""]
     L += ["## Memory", "", "| after | peak RSS MB |", "|---|---|"]
     for k, v in r["peak_rss_mb"].items():
         L.append(f"| {k} | {v:.0f} |")

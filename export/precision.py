@@ -205,7 +205,8 @@ def record_graph_inputs(bundle_dir, clips: Sequence, steps: int = 8, sampler: st
     Per clip: decompose all G-buffers (``steps`` steps of ``sampler`` on the bundle's Karras
     schedule), the one-step deterministic model if the bundle has it, and a forward render
     from the clip's own G-buffers under its env map; with a tiny VAE, its decoder on the full
-    encoder's RGB latents, then a decomposition and the G-buffers' encoding through it. At most ``max_frames`` frames (default:
+    encoder's RGB latents, then a decomposition and the G-buffers' encoding through it; with a
+    G-buffer decoder, a decomposition through it. At most ``max_frames`` frames (default:
     the bundle's ``train_frames``) of each clip are used.
     """
     from runtime.formats import GBUFFERS, read_clip
@@ -215,7 +216,10 @@ def record_graph_inputs(bundle_dir, clips: Sequence, steps: int = 8, sampler: st
     # one buffer per denoiser call (buffer_batch=1): one recorded run per buffer and σ, the
     # calibration and held-out sets spread over both; the graphs take any batch at run time
     renderer = Renderer(bundle, vae="full", buffer_batch=1)
-    tiny = Renderer(bundle, vae="tiny", buffer_batch=1) if bundle.has_graph("vae_encoder_tiny") and bundle.has_graph("vae_decoder_tiny") else None
+    has_tiny = bundle.has_graph("vae_encoder_tiny") and bundle.has_graph("vae_decoder_tiny")
+    tiny = Renderer(bundle, vae="tiny", buffer_batch=1, gbuffer_decoder="per-buffer") if has_tiny else None
+    joint = Renderer(bundle, vae="tiny" if has_tiny else "full", buffer_batch=1, gbuffer_decoder="joint") \
+        if bundle.has_graph("gbuffer_decoder") else None
     frames = int(max_frames or renderer.window)
     records: dict[str, list[dict]] = {}
     orig = bundle.run
@@ -247,6 +251,9 @@ def record_graph_inputs(bundle_dir, clips: Sequence, steps: int = 8, sampler: st
             tiny.decompose(bufs["rgb"], GBUFFERS, 1, sampler, seed, det=use_det, alpha=bufs.get("alpha"))
             if gb:
                 tiny.encode_gbuffers(gb)
+        if joint is not None and "rgb" in bufs:  # the G-buffer decoder's inputs: the one-step model's latents
+            use_det = bundle.has_graph("inverse_unet_det")
+            joint.decompose(bufs["rgb"], GBUFFERS, 1, sampler, seed, det=use_det, alpha=bufs.get("alpha"))
         log(f"calibration: {path}: {sum(map(len, records.values()))} graph runs recorded "
             f"({time.perf_counter() - t0:.1f} s)")
     missing = [g for g in bundle.manifest["graphs"] if g not in records]

@@ -193,3 +193,25 @@ def test_trainer_checkpoints_resumes_and_reports(tmp_path):
         assert "gbuffer_decoder" in m["graphs"]
     finally:
         torch.set_num_threads(n)
+
+
+def test_int8_variant_is_calibrated_on_its_own_inputs(joint_bundle, tmp_path):
+    """make_variants records the G-buffer decoder's real inputs (the det. model's latents through
+    a joint decomposition) and writes its int8 variant; the int8 bundle decomposes through it."""
+    import shutil
+
+    from export.precision import make_variants
+    from runtime.formats import write_clip
+    from tests.test_train import make_clip
+
+    _, path = joint_bundle
+    b = tmp_path / "bundle"
+    shutil.copytree(path, b)
+    clip = write_clip(tmp_path / "clip", make_clip(0, frames=2))
+    m = make_variants(b, ["int8"], [clip], calib_steps=2, log=lambda *a: None)
+    v = m["graphs"]["gbuffer_decoder"]["variants"]["int8"]
+    assert v["calibration"]["recorded_runs"] >= 1 and np.isfinite(v["max_abs_err_vs_fp32"])
+    r = Renderer(load_bundle(b, precision="int8"))
+    assert r.bundle.graph_precision("gbuffer_decoder") == "int8"
+    out = r.decompose(_rgb(2, 32, 32), GBUFFERS, det=True)
+    assert all(np.isfinite(out[k]).all() for k in GBUFFERS)
