@@ -649,6 +649,19 @@ def _shapes_from_run(path, feeds: dict, names: list[str]) -> dict:
     return {k: list(np.shape(v)) for k, v in zip(names, outs)}
 
 
+def _matmul_model(n: int):
+    """An ONNX graph of one fp32 ``C = A @ B`` with A, B ``[n, n]`` (ImportError without onnx)."""
+    from onnx import TensorProto, helper
+
+    g = helper.make_graph([helper.make_node("MatMul", ["A", "B"], ["C"])], "gemm",
+                          [helper.make_tensor_value_info("A", TensorProto.FLOAT, [n, n]),
+                           helper.make_tensor_value_info("B", TensorProto.FLOAT, [n, n])],
+                          [helper.make_tensor_value_info("C", TensorProto.FLOAT, [n, n])])
+    model = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    return model
+
+
 def gemm_peak(n: int, threads: int, repeats: int = 5) -> dict:
     """Measured fp32 GEMM throughput of an n×n×n matmul: numpy (its BLAS) and onnxruntime."""
     rng = np.random.default_rng(0)
@@ -658,15 +671,7 @@ def gemm_peak(n: int, threads: int, repeats: int = 5) -> dict:
     t_np = _time_calls(lambda: a @ b, repeats)
     out = {"n": n, "numpy_gflops": flop / t_np["min_s"] / 1e9}
     try:
-        import onnx
-        from onnx import TensorProto, helper
-
-        g = helper.make_graph([helper.make_node("MatMul", ["A", "B"], ["C"])], "gemm",
-                              [helper.make_tensor_value_info("A", TensorProto.FLOAT, [n, n]),
-                               helper.make_tensor_value_info("B", TensorProto.FLOAT, [n, n])],
-                              [helper.make_tensor_value_info("C", TensorProto.FLOAT, [n, n])])
-        model = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
-        model.ir_version = 8
+        model = _matmul_model(n)
         import onnxruntime as ort
 
         so = ort.SessionOptions()
@@ -675,7 +680,6 @@ def gemm_peak(n: int, threads: int, repeats: int = 5) -> dict:
         s = ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
         t = _time_calls(lambda: s.run(None, {"A": a, "B": b}), repeats)
         out["ort_gflops"] = flop / t["min_s"] / 1e9
-        del onnx
     except ImportError:
         out["ort_gflops"] = None
     out["peak_gflops"] = max(v for v in (out["numpy_gflops"], out["ort_gflops"]) if v)
@@ -692,28 +696,21 @@ def _bf16_gemm_peak(a: np.ndarray, b: np.ndarray, threads: int, repeats: int) ->
     has bf16 (AVX512-BF16 / AMX): the peak an OpenVINO bf16 step is held against. None if
     OpenVINO or bf16 is missing."""
     try:
-        import openvino as ov
         import onnx
-        from onnx import TensorProto, helper
+        import openvino as ov
     except ImportError:
         return None
     if "BF16" not in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
         return None
     from runtime.openvino_engine import OpenVINOSession
 
-    n = a.shape[0]
-    g = helper.make_graph([helper.make_node("MatMul", ["A", "B"], ["C"])], "gemm",
-                          [helper.make_tensor_value_info("A", TensorProto.FLOAT, [n, n]),
-                           helper.make_tensor_value_info("B", TensorProto.FLOAT, [n, n])],
-                          [helper.make_tensor_value_info("C", TensorProto.FLOAT, [n, n])])
-    model = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
+    model = _matmul_model(a.shape[0])
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "gemm.onnx"
         onnx.save(model, str(path))
         sess = OpenVINOSession(path, threads, "bf16")
         t = _time_calls(lambda: sess.run(["C"], {"A": a, "B": b}), repeats)
-    return 2.0 * n ** 3 / t["min_s"] / 1e9
+    return 2.0 * a.shape[0] ** 3 / t["min_s"] / 1e9
 
 
 def bench_step(bundle_dir, feeds, precisions, threads, repeats, want_torch, want_ov, log=print) -> dict:

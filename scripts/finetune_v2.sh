@@ -10,7 +10,7 @@
 #   DATA=/work/data CKPT=/work/ckpt_v2 bash scripts/finetune_v2.sh
 set -euo pipefail
 DATA=${DATA:-/work/data}; CKPT=${CKPT:-/work/ckpt_v2}
-DEC_STEPS=${DEC_STEPS:-6000}; DET_STEPS=${DET_STEPS:-8000}; FWD_STEPS=${FWD_STEPS:-14000}; INV_STEPS=${INV_STEPS:-12000}
+DEC_STEPS=${DEC_STEPS:-8000}; DET_STEPS=${DET_STEPS:-9000}; FWD_STEPS=${FWD_STEPS:-17000}; INV_STEPS=${INV_STEPS:-14000}
 LR=${LR:-5e-5}
 
 # 1. data: 400 synth-v2 training clips (the held-out split stays seed 900000)

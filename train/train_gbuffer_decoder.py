@@ -34,8 +34,8 @@ from runtime.formats import GBUFFERS
 
 from . import data as D
 from .train_vae import (
-    CSVLog, _jsonable, build_latents, eval_split, load_state, load_vae, optimizer_step, progress, psnr01, rng_state,
-    run_info, save_state, set_rng_state, set_threads,
+    CSVLog, _jsonable, build_latents, eval_split, load_vae, open_in_latent_space, optimizer_step, progress, psnr01,
+    restore_run_state, rng_state, run_info, save_state, set_threads,
 )
 
 NAME = "gbuffer_decoder"
@@ -203,31 +203,16 @@ def train_gbuffer_decoder(a: GBufferDecoderTrainArgs) -> dict:
 
     torch.manual_seed(a.seed)
     rng = np.random.default_rng(a.seed)
-    step = 0
-    resume = (out / f"{NAME}.json").is_file()
-    state = load_state(out, NAME) if resume else None
-    if resume:
-        dec, cfg, extra = load_checkpoint(out, NAME)
-        if extra.get("latent_id") != vae_id:
-            raise DiffrenError(f"{out / NAME}: trained in VAE latent space {extra.get('latent_id')}, but "
-                               f"{vae_dir / 'vae'} is {vae_id}; use a new --out")
-        step = int(extra.get("step", 0))
-        if state is not None:
-            if step != int(state["step"]):
-                raise DiffrenError(f"{out}: {NAME}.json is at step {step}, {NAME}.state.pt at {state['step']}")
-            dec.load_state_dict(state["model"])
-        D.log(f"resuming {out / NAME} at step {step}")
-    else:
+
+    def new_model():
         cfg = small_config() if a.small else GBufferDecoderConfig()
-        dec = GBufferDecoder(cfg)
-        D.log(f"new G-buffer decoder ({sum(p.numel() for p in dec.parameters()) / 1e6:.3f} M parameters) "
-              f"in the latent space of {vae_dir / 'vae'} ({vae_id}); {len(sampler.rows)} training frames")
+        return GBufferDecoder(cfg), cfg
+
+    dec, cfg, step, state = open_in_latent_space(out, NAME, vae_id, vae_dir, new_model, "G-buffer decoder")
+    D.log(f"{NAME}: {len(sampler.rows)} training frames")
     dec.train()
     opt = torch.optim.Adam(dec.parameters(), lr=a.lr)
-    if state is not None:
-        opt.load_state_dict(state["optimizer"])
-        set_rng_state(rng, state["rng"])
-        torch.set_rng_state(state["torch_rng"])
+    restore_run_state(state, opt, rng)
     logf = CSVLog(out / f"{NAME}.log.csv", ["step", "loss", "lr", "sec_per_step", "time"], step)
     info = run_info(a.command, a.data, a.steps, a.seed, trainer=NAME, args=_jsonable(asdict(a)))
     tiny = None

@@ -32,8 +32,8 @@ from runtime.errors import DiffrenError
 
 from . import data as D
 from .train_vae import (
-    VAE_NAME, CSVLog, _jsonable, build_latents, eval_split, load_state, load_vae, optimizer_step, progress, psnr01, rng_state,
-    run_info, save_state, set_rng_state, set_threads,
+    VAE_NAME, CSVLog, _jsonable, build_latents, eval_split, load_vae, open_in_latent_space, optimizer_step, progress, psnr01,
+    restore_run_state, rng_state, run_info, save_state, set_threads,
 )
 
 TINY_NAME = "vae_tiny"
@@ -149,7 +149,7 @@ def evaluate_tiny(tiny, vae, latent_scale: float, store: D.ClipStore, clip_ids: 
 
 
 def train_tiny_vae(a: TinyVAETrainArgs) -> dict:
-    from .checkpoint import load_checkpoint, save_checkpoint
+    from .checkpoint import save_checkpoint
     from .tiny_vae import TinyVAE, TinyVAEConfig
 
     set_threads(a.threads)
@@ -166,31 +166,15 @@ def train_tiny_vae(a: TinyVAETrainArgs) -> dict:
 
     torch.manual_seed(a.seed)
     rng = np.random.default_rng(a.seed)
-    step = 0
-    resume = (out / f"{TINY_NAME}.json").is_file()
-    state = load_state(out, TINY_NAME) if resume else None
-    if resume:
-        tiny, cfg, extra = load_checkpoint(out, TINY_NAME)
-        if extra.get("latent_id") != vae_id:
-            raise DiffrenError(f"{out / TINY_NAME}: distilled from VAE {extra.get('latent_id')}, but {vae_dir / VAE_NAME} "
-                               f"is {vae_id}; use a new --out")
-        step = int(extra.get("step", 0))
-        if state is not None:
-            if step != int(state["step"]):
-                raise DiffrenError(f"{out}: {TINY_NAME}.json is at step {step}, {TINY_NAME}.state.pt at {state['step']}")
-            tiny.load_state_dict(state["model"])
-        D.log(f"resuming {out / TINY_NAME} at step {step}")
-    else:
+
+    def new_model():
         cfg = small_tiny_config() if a.small else TinyVAEConfig()
-        tiny = TinyVAE(cfg)
-        D.log(f"new tiny VAE ({sum(p.numel() for p in tiny.parameters()) / 1e6:.3f} M parameters) "
-              f"in the latent space of {vae_dir / VAE_NAME} ({vae_id})")
+        return TinyVAE(cfg), cfg
+
+    tiny, cfg, step, state = open_in_latent_space(out, TINY_NAME, vae_id, vae_dir, new_model, "tiny VAE")
     tiny.train()
     opt = torch.optim.Adam(tiny.parameters(), lr=a.lr)
-    if state is not None:
-        opt.load_state_dict(state["optimizer"])
-        set_rng_state(rng, state["rng"])
-        torch.set_rng_state(state["torch_rng"])
+    restore_run_state(state, opt, rng)
     logf = CSVLog(out / f"{TINY_NAME}.log.csv", ["step", "loss", "dec_l1", "enc_mse", "lr", "sec_per_step", "time"], step)
     info = run_info(a.command, a.data, a.steps, a.seed, trainer="vae_tiny", args=_jsonable(asdict(a)))
 

@@ -119,6 +119,39 @@ class CSVLog:
             )
 
 
+def open_in_latent_space(out: Path, name: str, vae_id: str, vae_dir: Path, new_model, describe: str):
+    """A model trained into a VAE's latent space (tiny VAE, G-buffer decoder): resumed from
+    ``out/name`` (checkpoint + optional ``name.state.pt``), refusing one made for another latent
+    space, or ``new_model()`` → (model, config). Returns (model, config, step, state | None)."""
+    from .checkpoint import load_checkpoint
+
+    if not (out / f"{name}.json").is_file():
+        model, cfg = new_model()
+        D.log(f"new {describe} ({sum(p.numel() for p in model.parameters()) / 1e6:.3f} M parameters) "
+              f"in the latent space of {vae_dir / VAE_NAME} ({vae_id})")
+        return model, cfg, 0, None
+    state = load_state(out, name)
+    model, cfg, extra = load_checkpoint(out, name)
+    if extra.get("latent_id") != vae_id:
+        raise DiffrenError(f"{out / name}: made in the latent space of VAE {extra.get('latent_id')}, but "
+                           f"{vae_dir / VAE_NAME} is {vae_id}; use a new --out")
+    step = int(extra.get("step", 0))
+    if state is not None:
+        if step != int(state["step"]):
+            raise DiffrenError(f"{out}: {name}.json is at step {step}, {name}.state.pt at {state['step']}")
+        model.load_state_dict(state["model"])
+    D.log(f"resuming {out / name} at step {step}")
+    return model, cfg, step, state
+
+
+def restore_run_state(state: dict | None, opt, rng: np.random.Generator) -> None:
+    """Optimizer and RNG streams of a resumed run (``state`` from :func:`load_state`; None: fresh)."""
+    if state is not None:
+        opt.load_state_dict(state["optimizer"])
+        set_rng_state(rng, state["rng"])
+        torch.set_rng_state(state["torch_rng"])
+
+
 def optimizer_step(opt, loss, what: str, step: int, params=None, grad_clip: float = 0.0, hint: str = "lower --lr") -> None:
     """One optimiser step on ``loss``: refuse a non-finite loss (naming ``what`` and the step),
     zero the grads, backward, clip the grad norm of ``params`` to ``grad_clip`` (if > 0), step."""
