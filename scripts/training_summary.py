@@ -31,10 +31,22 @@ def main(argv):
     ckpt = Path(argv[1])
     print("| checkpoint | steps | loss (mean of first → last 10 % of logged steps) | s/step (median) | seed | command |")
     print("|---|---|---|---|---|---|")
-    for name in ("vae", "vae_tiny", "inverse", "forward", "inverse_det"):
+    for name in ("vae", "vae_tiny", "gbuffer_decoder", "inverse", "forward", "inverse_det"):
         line = summary(ckpt, name)
         if line:
             print(line)
+    gb = ckpt / "gbuffer_decoder.eval.json"
+    if gb.is_file():
+        e = json.loads(gb.read_text())
+        print()
+        print(f"G-buffer decoder ({gb.name}: {e.get('eval_data')}, {len(e.get('clips', []))} clips), PSNR dB per "
+              "buffer on the full VAE's latents of the true buffers — joint decoder with all five / with the buffer "
+              "alone / the tiny VAE's decoder per buffer:")
+        print()
+        print("| buffer | joint | alone | tiny VAE | frames |")
+        print("|---|---|---|---|---|")
+        for k, v in e.get("psnr", {}).items():
+            print(f"| {k} | {v['joint']:.2f} | {v['alone']:.2f} | {v.get('tiny', float('nan')):.2f} | {v['frames']} |")
     for ev in sorted(ckpt.glob("vae*.eval.json")):
         e = json.loads(ev.read_text())
         rows = e.get("psnr", {})

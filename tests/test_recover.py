@@ -16,15 +16,15 @@ from runtime.errors import DiffrenError  # noqa: E402
 from train.checkpoint import load_checkpoint  # noqa: E402
 from train.recover import recover_checkpoints  # noqa: E402
 
-NAMES = ("vae", "env_encoder", "inverse", "forward", "inverse_det", "vae_tiny")
-FP16W_NAMES = ["inverse", "vae_tiny"]
+NAMES = ("vae", "env_encoder", "inverse", "forward", "inverse_det", "vae_tiny", "gbuffer_decoder")
+FP16W_NAMES = ["inverse", "vae_tiny", "gbuffer_decoder"]
 
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """Tiny checkpoints, their bundle stored fp32 and fp16w, and each recovered once."""
     base = tmp_path_factory.mktemp("recover")
-    ckpt = make_tiny_checkpoints(base / "ckpt", seed=3, with_det=True, with_tiny_vae=True)
+    ckpt = make_tiny_checkpoints(base / "ckpt", seed=3, with_det=True, with_tiny_vae=True, with_gbuffer_decoder=True)
     bundles, reports = {}, {}
     for storage in ("fp32", "fp16w"):
         bundles[storage] = base / f"bundle_{storage}"

@@ -18,15 +18,16 @@ from runtime.pipeline import Renderer
 
 SAMPLE = DEFAULT_BUNDLE.parent / "sample_clip"
 
-#: Floors: measured on the sample clip at export (2026-12-13: det. normals 17.0° full VAE /
-#: 18.3° tiny, albedo si-PSNR 18.3 / 18.1 dB; Euler × 4 render 16.95 / 16.65 dB), minus a margin
-#: of about 1.5 dB / 3° for other CPUs' rounding and small re-exports.
+#: Floors: measured on the sample clip at export (2026-12-16, stage 3: det. normals 11.1° full VAE /
+#: 18.2° tiny per-buffer / 17.5° tiny joint, albedo si-PSNR 18.6 / 17.9 / 17.6 dB; Euler × 4 render
+#: 17.8 / 17.2 dB), minus a margin of about 1.5 dB / 3° for other CPUs' rounding and small re-exports.
 FLOORS = {
-    "det_normal_deg_max": 20.0,
+    "det_normal_deg_max": 14.5,
     "det_tiny_normal_deg_max": 21.5,
-    "det_albedo_si_psnr_min": 16.5,
-    "render_euler4_psnr_min": 15.5,
-    "render_euler4_tiny_psnr_min": 15.2,
+    "det_joint_normal_deg_max": 21.0,
+    "det_albedo_si_psnr_min": 16.3,
+    "render_euler4_psnr_min": 16.3,
+    "render_euler4_tiny_psnr_min": 15.7,
 }
 
 
@@ -41,19 +42,23 @@ def clip():
 
 
 def test_shipped_bundle_loads_with_its_optional_graphs(shipped):
-    for g in ("inverse_unet_det", "vae_encoder_tiny", "vae_decoder_tiny"):
+    for g in ("inverse_unet_det", "vae_encoder_tiny", "vae_decoder_tiny", "gbuffer_decoder"):
         assert shipped.has_graph(g), g
+    assert Renderer(shipped).gbuffer_decoder == "joint"  # the default decomposition decodes in one pass
     assert set(shipped.precisions.values()) <= {"fp32", "fp16w"}
     training = shipped.manifest["training"]
     # the tiny VAE was distilled into the latent space of the full VAE's (frozen) encoder
     assert training["vae_tiny"]["latent_id"] == training["vae"]["latent_id"]
     assert training["vae_tiny"]["latent_scale"] == training["vae"]["latent_scale"] == shipped.latent_scale
+    assert training["gbuffer_decoder"]["latent_id"] == training["vae"]["latent_id"]
 
 
-@pytest.mark.parametrize("vae, key", [("full", "det_normal_deg_max"), ("tiny", "det_tiny_normal_deg_max")])
-def test_det_decompose_quality_floor(shipped, clip, vae, key):
+@pytest.mark.parametrize("vae, decoder, key", [("full", None, "det_normal_deg_max"),
+                                                ("tiny", "per-buffer", "det_tiny_normal_deg_max"),
+                                                ("tiny", "joint", "det_joint_normal_deg_max")])
+def test_det_decompose_quality_floor(shipped, clip, vae, decoder, key):
     b = clip.buffers
-    est = Renderer(shipped, vae=vae).decompose(b["rgb"], GBUFFERS, det=True, alpha=b["alpha"])
+    est = Renderer(shipped, vae=vae, gbuffer_decoder=decoder).decompose(b["rgb"], GBUFFERS, det=True, alpha=b["alpha"])
     sc = gbuffer_scores(est, {k: b[k] for k in GBUFFERS}, b["alpha"])
     assert all(np.all(np.isfinite(v)) for v in est.values())
     assert sc["normal_angular_deg"] <= FLOORS[key], sc
@@ -67,3 +72,28 @@ def test_render_quality_floor(shipped, clip, vae, key):
     img = Renderer(shipped, vae=vae).render(gb, clip.env, clip.cameras, clip.env_to_world, steps=4, seed=0)
     sc = image_scores(img, b["rgb"], b["alpha"])
     assert sc["psnr"] >= FLOORS[key], sc
+
+
+def _reproduce(names, tmp_path):
+    """The shipped graphs are what this code exports from the weights they hold: recover the
+    checkpoints (train/recover.py) and re-export them as the bundle stores them (fp16w),
+    bit for bit in outputs (recover's own check), with torch parity recorded."""
+    pytest.importorskip("torch")
+    from train.recover import recover_checkpoints
+
+    names = [n for n in names if n in load_bundle().manifest["training"]]
+    report = recover_checkpoints(DEFAULT_BUNDLE, tmp_path / "ckpt", names, log=lambda *a: None)
+    assert set(report) == set(names)
+    for name, graphs in report.items():
+        for g, rec in graphs.items():
+            assert rec["rel_err"] <= 1e-6, (name, g, rec)
+            assert rec["torch_rel_err"] <= 1e-3, (name, g, rec)  # fp16 constants of the trace only
+
+
+def test_shipped_small_graphs_reproduce_from_their_weights(tmp_path):
+    _reproduce(["vae_tiny", "env_encoder", "gbuffer_decoder"], tmp_path)
+
+
+@pytest.mark.slow
+def test_every_shipped_graph_reproduces_from_its_weights(tmp_path):
+    _reproduce(list(load_bundle().manifest["training"]), tmp_path)

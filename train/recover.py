@@ -47,12 +47,14 @@ REPRODUCE_REL_TOL = 1e-6
 
 
 def _fingerprint_(model: torch.nn.Module, seed: int) -> dict[str, np.ndarray]:
-    """Fill every parameter / float buffer with distinct random values; return them by name."""
+    """Fill every parameter / persistent float buffer (the state dict) with distinct random
+    values; return them by name. Non-persistent buffers are constants of the config."""
     g = torch.Generator().manual_seed(seed)
     prints = {}
+    saved = set(model.state_dict())
     with torch.no_grad():
         for name, t in list(model.named_parameters()) + list(model.named_buffers()):
-            if not t.is_floating_point():
+            if not t.is_floating_point() or name not in saved:
                 continue
             t.copy_(torch.randn(t.shape, generator=g) * 0.05 + 0.01 * (1 + len(prints) % 7))
             prints[name] = t.detach().numpy().copy()
