@@ -268,7 +268,8 @@ def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threa
 def bench_targets(bundle_dir, case, threads: int, repeats: int, engines=("onnxruntime",), log=print) -> dict:
     """The issue's ratios measured head to head: each pair (or set) of settings runs on the same
     clip *interleaved*, ``repeats`` rounds, so slow moments of the machine hit every side alike;
-    median seconds per setting, ratios of medians, and the quality of each setting.
+    median seconds per setting (the pipeline call only: scoring is not timed), ratios of
+    medians, and the quality of each setting.
 
     * det. one-step vs Euler × 20 (decompose, same VAE, precision and engine), per precision
       (stored, int8) and engine;
@@ -295,27 +296,30 @@ def bench_targets(bundle_dir, case, threads: int, repeats: int, engines=("onnxru
         r.render(gba, case["env"], case["cams"], case["e2w"], steps=1)
         return r
 
+    # each setting: (the work that is timed, its scoring, untimed)
     def dec(r, det=False, steps=20):
-        return lambda: gbuffer_scores(r.decompose(rgb, GBUFFERS, steps, "euler", 0, det=det, alpha=alpha), gb, alpha)
+        return (lambda: r.decompose(rgb, GBUFFERS, steps, "euler", 0, det=det, alpha=alpha),
+                lambda est: gbuffer_scores(est, gb, alpha))
 
     def ren(r, steps=4):
-        return lambda: image_scores(r.render(gba, case["env"], case["cams"], case["e2w"], steps=steps), b["rgb"], alpha)
+        return (lambda: r.render(gba, case["env"], case["cams"], case["e2w"], steps=steps),
+                lambda img: image_scores(img, b["rgb"], alpha))
 
     def relight(r):
         def fn():
             est = r.decompose(rgb, GBUFFERS, det=True, alpha=alpha)
-            img = r.render(est, tg["env"], tg["cameras"], tg["env_to_world"], steps=1)
-            return image_scores(img, tg["rgb"], tg["alpha"])
-        return fn
+            return r.render(est, tg["env"], tg["cameras"], tg["env_to_world"], steps=1)
+        return fn, lambda img: image_scores(img, tg["rgb"], tg["alpha"])
 
     def race(name, settings: dict) -> dict:
         ts = {k: [] for k in settings}
         scores = {}
         for _ in range(max(1, repeats)):
-            for k, fn in settings.items():
+            for k, (work, score) in settings.items():
                 t0 = time.perf_counter()
-                scores[k] = fn()
+                result = work()
                 ts[k].append(time.perf_counter() - t0)
+                scores[k] = score(result)
         med = {k: float(np.median(v)) for k, v in ts.items()}
         first = next(iter(settings))
         log(f"bench: targets {name} done")
@@ -1060,7 +1064,8 @@ def to_markdown(r: dict) -> str:
     if tg and tg.get("races"):
         L += ["## Head to head (the ratios quoted in the README)", "",
               f"Each block runs its settings on the same clip interleaved, {tg['races'][0]['repeats']} rounds "
-              f"(a slow moment of the machine hits every side alike); median seconds, ratio of medians to the "
+              f"(a slow moment of the machine hits every side alike); median seconds of the pipeline call (scoring "
+              f"untimed), ratio of medians to the "
               f"block's first setting. VAE {tg['vae']}, G-buffers decoded {tg.get('gbuffer_decoder', 'per-buffer')} "
               f"unless named; stored graphs unless named.", ""]
         for race in tg["races"]:
