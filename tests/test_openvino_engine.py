@@ -58,8 +58,12 @@ def test_openvino_compiles_once_per_shape(bundle_dir, rgb):
 
 def test_openvino_runs_the_shipped_int8_variants():
     """The shipped bundle's int8 (QDQ) graphs on OpenVINO, on the shipped sample clip: as close
-    to the fp32 result as onnxruntime's int8 run of the same graphs is (measured 40–46 dB for
-    both; the engines' int8 kernels differ), and the fp32 graphs agree across engines."""
+    to the fp32 result as onnxruntime's int8 run of the same graphs is (the engines' int8
+    kernels differ), and the fp32 graphs agree across engines. Measured on the stage-3 bundle
+    (det. decomposition, joint decoding; this test's range-relative PSNR): onnxruntime int8
+    27.7–37.6 dB from fp32 per buffer (depth 27.9, metallic 27.7), OpenVINO int8 27.6–40.5 dB.
+    On the stage-2 bundle (int8 calibrated on v1 clips, per-buffer decoding) both were 40–46 dB;
+    hence the floor of 25 dB."""
     from runtime.cli import SAMPLE_CLIP
     from runtime.formats import read_clip
 
@@ -73,7 +77,7 @@ def test_openvino_runs_the_shipped_int8_variants():
     for k in GBUFFERS:
         assert np.all(np.isfinite(ov_int8[k]))
         ours, theirs = _psnr_db(ov_int8[k], ort_fp32[k]), _psnr_db(ort_int8[k], ort_fp32[k])
-        assert ours >= 35.0 and ours >= theirs - 3.0, (k, ours, theirs)
+        assert ours >= 25.0 and ours >= theirs - 3.0, (k, ours, theirs)
         assert _psnr_db(ov_fp32[k], ort_fp32[k]) >= 80.0, k
 
 
