@@ -37,6 +37,12 @@ BUNDLE_FORMAT = "diffren-bundle/1"
 GRAPH_NAMES = ("vae_encoder", "vae_decoder", "env_encoder", "inverse_unet", "forward_unet")
 #: Channels of the G-buffer decoder's output, per buffer in GBUFFERS order.
 GBUFFER_DECODER_CHANNELS: dict[str, int] = {b: len(BUFFER_CHANNELS[b]) for b in GBUFFERS}
+#: Where each buffer sits in the G-buffer decoder's output channels.
+GBUFFER_DECODER_SLICES: dict[str, slice] = {}
+for _b in GBUFFERS:
+    _o = sum(GBUFFER_DECODER_CHANNELS[x] for x in GBUFFER_DECODER_SLICES)
+    GBUFFER_DECODER_SLICES[_b] = slice(_o, _o + GBUFFER_DECODER_CHANNELS[_b])
+del _b, _o
 #: Optional graphs → the graph whose inputs and outputs they have: the deterministic one-step
 #: inverse model ("det." in the paper's tables), the tiny VAE (train/tiny_vae.py: the same
 #: latent space at a fraction of the cost), and the G-buffer decoder (its own I/O).

@@ -643,7 +643,6 @@ class Renderer:
         masked out. Returns buffer → ``[F, H, W, C]`` (:meth:`_buffer_from_image`)."""
         F = size[0]
         names = [b for b in GBUFFERS if b in lats]
-        offs = np.cumsum([0] + [contract.GBUFFER_DECODER_CHANNELS[b] for b in GBUFFERS])
         out = {b: np.empty(size + (len(BUFFER_CHANNELS[b]),), np.float32) for b in names}
         with self._stage("+".join(names) + ": joint decode"):
             for i in range(0, F, self.batch):
@@ -652,8 +651,7 @@ class Renderer:
                 img = self.bundle.run("gbuffer_decoder", {"latents": packed})["gbuffers"]
                 img = crop_frames(_finite("gbuffer_decoder", np.asarray(img, np.float32).transpose(0, 2, 3, 1)), pads)
                 for b in names:
-                    k = GBUFFERS.index(b)
-                    out[b][i:i + n] = self._buffer_from_image(b, img[..., offs[k]:offs[k + 1]], i, alpha_out)
+                    out[b][i:i + n] = self._buffer_from_image(b, img[..., contract.GBUFFER_DECODER_SLICES[b]], i, alpha_out)
         return out
 
     # ---------------------------------------------------------------- forward rendering

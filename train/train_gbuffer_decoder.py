@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from runtime.contract import GBUFFER_DECODER_CHANNELS
+from runtime.contract import GBUFFER_DECODER_CHANNELS, GBUFFER_DECODER_SLICES
 from runtime.encodings import pack_gbuffer_latents
 from runtime.errors import DiffrenError
 from runtime.formats import GBUFFERS
@@ -156,7 +156,6 @@ def evaluate(dec, images: D.ClipStore, latents: D.ClipStore, clip_ids: list[int]
     sampler = FrameSampler(images, latents, clip_ids)
     rows = frame_rows(images, clip_ids, frames_per_clip)
     vals = {b: {"joint": [], "alone": [], "tiny": []} for b in GBUFFERS}
-    o = np.cumsum([0] + [GBUFFER_DECODER_CHANNELS[b] for b in GBUFFERS])
     for s in range(0, len(rows), batch):
         img, lat = sampler.get(rows[s:s + batch])
         n = len(img)
@@ -166,7 +165,7 @@ def evaluate(dec, images: D.ClipStore, latents: D.ClipStore, clip_ids: list[int]
             one = np.zeros((n, len(GBUFFERS)), np.float32)
             one[:, k] = 1
             alone = dec(torch.from_numpy(pack_gbuffer_latents(lat, one))).clamp(-1, 1).numpy()
-            sl = slice(o[k], o[k + 1])
+            sl = GBUFFER_DECODER_SLICES[b]
             vals[b]["joint"].append(psnr01(ref[:, sl], (full[:, sl] + 1) * 0.5))
             vals[b]["alone"].append(psnr01(ref[:, sl], (alone[:, sl] + 1) * 0.5))
             if tiny is not None:
