@@ -21,6 +21,7 @@ from runtime.formats import GBUFFERS, replace_dir
 from train.checkpoint import checkpoint_paths, load_checkpoint, save_checkpoint
 from train.data import vae_identity
 from train.env_encoder import EnvEncoder, EnvEncoderConfig
+from train.guided_decoder import GuidedDecoderConfig
 from train.tiny_vae import GBufferDecoderConfig, TinyVAEConfig
 from train.unet import SpatioTemporalUNet, UNetConfig
 from train.vae import VAE, VAEConfig
@@ -39,9 +40,10 @@ GRAPH_SOURCES: dict[str, tuple[str, str]] = {
     "vae_encoder_tiny": ("vae_tiny", "vae"),
     "vae_decoder_tiny": ("vae_tiny", "vae"),
     "gbuffer_decoder": ("gbuffer_decoder", "gbuffer_decoder"),
+    "guided_decoder": ("guided_decoder", "guided_decoder"),
 }
 #: Checkpoints a bundle may add to the required four (each makes optional graphs).
-OPTIONAL_CHECKPOINTS = ("inverse_det", "vae_tiny", "gbuffer_decoder")
+OPTIONAL_CHECKPOINTS = ("inverse_det", "vae_tiny", "gbuffer_decoder", "guided_decoder")
 #: Accept ORT − torch up to this fraction of the output's max |value| (fp32 graphs).
 PARITY_REL_TOL = 1e-4
 
@@ -158,6 +160,11 @@ def export_bundle(ckpt_dir, out_dir, opset: int = DEFAULT_OPSET, verify: bool = 
             train_resolution=inv_extra.get("train_resolution", (128, 128)),
             train_frames=inv_extra.get("train_frames", 8),
         )
+        if "guided_decoder" in ckpts:  # the scalar the forward path normalises env maps to (runtime/hints.py)
+            ref = ckpts["guided_decoder"][2].get("exposure_reference")
+            if ref is None or not (math.isfinite(float(ref)) and float(ref) > 0):
+                raise ExportError("guided_decoder: its checkpoint records no exposure_reference (> 0)")
+            manifest["exposure_reference"] = float(ref)
         if verify:
             manifest["export_parity"] = report
         write_manifest(tmp, manifest)
@@ -189,6 +196,7 @@ TINY_VAE = VAEConfig(base_channels=8, channel_mult=(1, 1, 2, 2), n_res_blocks=1)
 TINY_TINY_VAE = TinyVAEConfig(channels=(8, 8, 16), blocks=(1, 1, 1))
 TINY_GBUFFER_DECODER = GBufferDecoderConfig(channels=(8, 8, 8), blocks=(1, 1, 1))
 TINY_ENV = EnvEncoderConfig(channels=(8, 16, 16))
+TINY_GUIDED_DECODER = GuidedDecoderConfig(widths=(4, 4, 8, 8), latent_blocks=1)
 TINY_UNET = dict(channels=(16, 16, 32), head_channels=8, emb_channels=32, fourier_channels=16)
 
 
@@ -211,10 +219,11 @@ def randomize_(model: torch.nn.Module, generator: torch.Generator) -> torch.nn.M
 
 
 def make_tiny_checkpoints(path_dir, seed: int = 0, with_det: bool = False, with_tiny_vae: bool = False,
-                          with_gbuffer_decoder: bool = False) -> Path:
+                          with_gbuffer_decoder: bool = False, with_guided_decoder: bool | str = False) -> Path:
     """Tiny random models (a few channels) saved as vae, env_encoder, inverse, forward
-    (and inverse_det, vae_tiny, gbuffer_decoder) checkpoints in ``path_dir``: enough to build
-    a small bundle fast.
+    (and inverse_det, vae_tiny, gbuffer_decoder, guided_decoder) checkpoints in ``path_dir``:
+    enough to build a small bundle fast. ``with_guided_decoder="init"`` keeps the guided
+    decoder as initialised (zero residual: it returns the classic composite), True randomises it.
 
     The VAE's latent_scale is measured as for a trained one (1/std of posterior means of
     random images), so it is the honest value for these weights.
@@ -245,4 +254,11 @@ def make_tiny_checkpoints(path_dir, seed: int = 0, with_det: bool = False, with_
 
         save_checkpoint(d, "gbuffer_decoder", randomize_(GBufferDecoder(TINY_GBUFFER_DECODER), g), TINY_GBUFFER_DECODER,
                         {**prov, "latent_scale": latent_scale, "latent_id": vae_identity(d, "vae")})
+    if with_guided_decoder:
+        from train.guided_decoder import GuidedDecoder
+
+        dec = GuidedDecoder(TINY_GUIDED_DECODER)
+        if with_guided_decoder != "init":
+            randomize_(dec, g)
+        save_checkpoint(d, "guided_decoder", dec, TINY_GUIDED_DECODER, {**prov, "exposure_reference": 0.5})
     return d

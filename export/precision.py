@@ -17,7 +17,9 @@ know ``variants`` still reads the fp32 ``file``)::
   fp32's; :func:`fp16w_folded` checks that on the optimised graph and the manifest records
   it (``casts_folded``). The only change is the rounding of the weights to fp16.
 * ``int8`` — static QDQ quantisation (``quantize_static``, ``QuantFormat.QDQ``, U8S8:
-  asymmetric uint8 activations, symmetric per-channel int8 weights — the operand types of
+  asymmetric uint8 activations, symmetric per-channel int8 weights of 7 bits
+  (``reduce_range``: without VNNI, x86 kernels sum u8 × s8 pairs in a saturating int16, and
+  |w| ≤ 64 is what keeps every sum in range: runtime/cpu.py) — the operand types of
   the x86 VNNI / AMX integer kernels of onnxruntime's MLAS) of the Conv ops only, *with*
   their outputs quantised, so that onnxruntime fuses every DQ → Conv → Q into one
   QLinearConv (checked: :func:`int8_fused`). Measured on the shipped forward UNet (one
@@ -60,6 +62,10 @@ from runtime.bundle import MANIFEST, load_bundle, sha256_file
 PRECISIONS = ("fp16w", "int8")
 #: Op types quantised by the int8 variant (everything else stays float).
 INT8_OP_TYPES = ("Conv",)
+#: Bits of the int8 variants' weights: 7 (onnxruntime's reduce_range, |w| ≤ 64) so that the
+#: u8 × s8 pair sums of the non-VNNI x86 kernels cannot saturate int16 (runtime/cpu.py): the
+#: same file is exact on every x86 CPU. Measured cost against 8 bits: README, results/BENCH.md.
+INT8_WEIGHT_BITS = 7
 #: Smallest float tensor stored as fp16 in the fp16w variant (scalars stay fp32: no gain).
 FP16W_MIN_ELEMENTS = 16
 _FP16_MAX = 65504.0
@@ -281,10 +287,12 @@ def split_records(recs: list[dict], max_calib: int, max_eval: int = 4, seed: int
 
 
 def quantize_int8(src, dst, calib_feeds: list[dict], per_channel: bool = True, activation: str = "uint8",
-                  op_types: Sequence[str] = INT8_OP_TYPES) -> dict:
+                  op_types: Sequence[str] = INT8_OP_TYPES, weight_bits: int = INT8_WEIGHT_BITS) -> dict:
     """Static QDQ int8 (``activation`` uint8 (U8S8, default) or int8 (S8S8); per-channel int8
-    weights) of ``op_types`` in ``src`` → ``dst``, with activation ranges (MinMax) over
-    ``calib_feeds``. Returns a summary dict."""
+    weights of ``weight_bits`` bits: 7 = onnxruntime's ``reduce_range``, |w| ≤ 64, exact on
+    every x86 CPU; 8 = full range, exact only with VNNI / AMX, runtime/cpu.py) of ``op_types``
+    in ``src`` → ``dst``, with activation ranges (MinMax) over ``calib_feeds``. Returns a
+    summary dict."""
     import onnx
     from onnxruntime.quantization import (
         CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static,
@@ -297,6 +305,8 @@ def quantize_int8(src, dst, calib_feeds: list[dict], per_channel: bool = True, a
         def get_next(self):
             return next(self._it, None)
 
+    if weight_bits not in (7, 8):
+        raise ValueError(f"weight_bits must be 7 or 8, got {weight_bits!r}")
     if activation not in ("uint8", "int8"):
         raise ValueError(f"activation must be uint8 or int8, got {activation!r}")
     act_type = QuantType.QUInt8 if activation == "uint8" else QuantType.QInt8
@@ -316,6 +326,7 @@ def quantize_int8(src, dst, calib_feeds: list[dict], per_channel: bool = True, a
         quantize_static(
             str(inp), str(dst), Reader(feeds),
             quant_format=QuantFormat.QDQ, op_types_to_quantize=list(op_types), per_channel=per_channel,
+            reduce_range=weight_bits == 7,
             activation_type=act_type, weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax,
             # MinMax calibration keeps only per-tensor ReduceMin/ReduceMax scalars per sample, so
             # memory does not grow with the activations (CalibMaxIntermediateOutputs would be of no
@@ -329,7 +340,8 @@ def quantize_int8(src, dst, calib_feeds: list[dict], per_channel: bool = True, a
     for n in q.graph.node:
         ops[n.op_type] = ops.get(n.op_type, 0) + 1
     return {"quantized_op_types": list(op_types), "quant_format": "QDQ", "activation_type": activation,
-            "weight_type": "int8", "per_channel": bool(per_channel), "calibrate_method": "MinMax",
+            "weight_type": "int8", "weight_bits": int(weight_bits), "reduce_range": weight_bits == 7,
+            "per_channel": bool(per_channel), "calibrate_method": "MinMax",
             "calib_samples": len(feeds), "quantize_linear_nodes": ops.get("QuantizeLinear", 0),
             "dequantize_linear_nodes": ops.get("DequantizeLinear", 0)}
 

@@ -285,6 +285,18 @@ class Bundle:
                 f"precision={'/'.join(prec)})")
 
 
+def _check_int8_exact(vpath: Path, name: str, v: dict) -> None:
+    """Refuse an int8 variant whose weights would saturate onnxruntime's int8 kernels here
+    (8-bit weights on an x86 CPU without VNNI / AMX: runtime/cpu.py)."""
+    from .cpu import int8_weights_exact
+
+    bits = int(v.get("weight_bits", 8))
+    if not int8_weights_exact(bits):
+        raise BundleError(f"{vpath}: the int8 variant of '{name}' has {bits}-bit weights, which onnxruntime's "
+                          f"int8 kernels saturate on this CPU (no AVX-512 VNNI / AVX-VNNI / AMX); use "
+                          f"--precision fp16w, or re-export int8 with 7-bit weights (`diffren export --precision int8`)")
+
+
 def _cpu_fingerprint() -> str:
     """8 hex digits of the CPU's feature flags: an optimised graph may hold kernels chosen for
     this instruction set (AVX2 / AVX-512 / AMX), so a cache shared between machines must not mix them."""
@@ -416,6 +428,8 @@ def load_bundle(path: str | os.PathLike | None = None, threads: int | None = Non
         if digest != str(v["sha256"]).lower():
             raise BundleError(f"{vpath}: sha256 {digest[:12]}… does not match the manifest's "
                               f"{str(v['sha256'])[:12]}… ({want} variant of '{name}' changed or corrupt)")
+        if want == "int8":
+            _check_int8_exact(vpath, name, v)
         entries[name] = {**v, "precision": v.get("precision", want), "inputs": g.get("inputs"),
                          "outputs": g.get("outputs")}
     return Bundle(path, manifest, threads=threads, cache_dir=Path(cache_dir) if cache_dir else None,

@@ -2,7 +2,7 @@
 
     diffren decompose CLIP --out DIR [--buffers albedo,normal,depth,roughness,metallic] [--det]
                                      [--no-metal] [--constant metallic=0,roughness=0.5,albedo=0.8/0.7/0.6]
-    diffren render    CLIP --env ENV --out DIR [--quality preview|fast|balanced|best]   (preview: split-sum)
+    diffren render    CLIP --env ENV --out DIR [--quality preview|fast|balanced|best]   (preview: classic)
     diffren relight   CLIP --env ENV --out DIR [--no-metal] [--constant …]
     diffren edit      CLIP --out DIR [--env ENV] [--mask PNG|DIR | --mask-where EXPR] [--albedo R/G/B]
                       [--roughness V] [--metallic V] [--insert OBJ_CLIP [--depth-scale S]] [--decompose]
@@ -178,7 +178,7 @@ def _churn(s: str) -> float:
 def build_parser() -> argparse.ArgumentParser:
     from .edm import SAMPLERS
     from .openvino_engine import ENGINES
-    from .pipeline import GBUFFER_DECODERS, QUALITY_PRESETS, VAE_CHOICES
+    from .pipeline import FRAME_DECODERS, GBUFFER_DECODERS, QUALITY_PRESETS, VAE_CHOICES
 
     common = _Parser(add_help=False)
     g = common.add_argument_group("model and sampling")
@@ -205,6 +205,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="decompose: decode all sampled G-buffers in one pass with the bundle's gbuffer_decoder "
                         "(joint) or one VAE decode per buffer (per-buffer); default joint where the bundle has it "
                         "and --vae is not full")
+    g.add_argument("--frame-decoder", choices=list(FRAME_DECODERS), default=None,
+                   help="render: decode the forward latent with the bundle's guided_decoder, which reads the "
+                        "radiance hints and G-buffers at full resolution (guided), or with the VAE's decoder (vae); "
+                        "default guided where the bundle has it")
     g.add_argument("--engine", choices=list(ENGINES), default="onnxruntime",
                    help="what runs the ONNX graphs: onnxruntime's CPU provider (default), or OpenVINO's CPU plugin "
                         "on the same files (needs `pip install 'diffren[openvino]'`; openvino-bf16 computes in bf16 "
@@ -271,6 +275,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="multiply the inserted object's Z by S first (e.g. to the relative depth of a decomposed scene)")
     ed.add_argument("--decompose", action="store_true",
                     help="estimate all G-buffers from R,G,B even if the clip has them (else only missing ones)")
+    ed.add_argument("--det", action="store_true",
+                    help="decompose with the deterministic one-step model (the default when the bundle has it "
+                         "and no --quality/--steps/--sampler is given)")
     ed.set_defaults(func=cmd_edit)
 
     dm = sub.add_parser("demo", parents=[common], help="decompose + relight the shipped sample clip")
@@ -278,7 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
     dm.set_defaults(func=cmd_demo)
 
     for name, mod in DELEGATED.items():  # listed for --help; dispatched before parsing
-        side = "" if mod.startswith("runtime.") else "; needs the [train] extras"
+        side = "" if mod.startswith("runtime.") or mod == "export.bench" else "; needs the [train] extras"
         sub.add_parser(name, help=f"{name} … ({mod}{side})", add_help=False)
     return p
 
@@ -348,7 +355,8 @@ def _load(args):
     for note in bundle.notes:
         print(f"diffren: note: {note}", file=sys.stderr)
     return Renderer(bundle, window=args.window, overlap=args.overlap, vae=getattr(args, "vae", None),
-                    churn=getattr(args, "churn", 0.0), gbuffer_decoder=getattr(args, "gbuffer_decoder", None))
+                    churn=getattr(args, "churn", 0.0), gbuffer_decoder=getattr(args, "gbuffer_decoder", None),
+                    frame_decoder=getattr(args, "frame_decoder", None))
 
 
 def _check_clip_size(renderer, clip_path: Path) -> None:
@@ -435,6 +443,7 @@ def _provenance(args, sampler: str, steps: int, renderer, **extra) -> dict:
     return {"diffren": {"command": args.command, "version": __version__, "bundle": str(renderer.bundle.path),
                         "sampler": sampler, "steps": steps, "seed": args.seed, "window": renderer.window,
                         "overlap": renderer.overlap, "vae": renderer.vae, "gbuffer_decoder": renderer.gbuffer_decoder,
+                        "frame_decoder": renderer.frame_decoder, "exposure_reference": renderer.exposure_reference,
                         "churn": renderer.churn,
                         "engine": renderer.bundle.engine, "precision": renderer.bundle.precisions, **extra}}
 
@@ -530,16 +539,16 @@ def cmd_render(args) -> int:
     if not any(b in gb for b in GBUFFERS):
         raise ClipError(f"{args.clip}: has none of the G-buffers {','.join(GBUFFERS)}; render needs at least one")
     env = _read_env(args.env)
-    if preset is None:  # zero steps: split-sum image-based lighting of the G-buffers (runtime/classic.py)
-        from .classic import render_splitsum
+    if preset is None:  # zero steps: the classic composite of the radiance hints (runtime/hints.py)
+        from .hints import preview_render
 
-        sampler, steps = "split-sum", 0
+        sampler, steps = "classic", 0
         try:
-            rgb = render_splitsum({b: v for b, v in gb.items() if b != "alpha"}, env, clip.cameras,
-                                  clip.env_to_world, gb.get("alpha"))
+            rgb = preview_render(gb, env, clip.cameras, clip.env_to_world)
         except ClipError as e:
             raise ClipError(f"{args.clip}: {e}") from None
-        meta = {"diffren": {"command": "render", "version": __version__, "renderer": "split-sum", "steps": 0}}
+        meta = {"diffren": {"command": "render", "version": __version__, "steps": 0,
+                            "renderer": "classic: split-sum IBL + screen-space shadows (runtime/hints.py)"}}
     else:
         sampler, steps = preset
         rgb = renderer.render(gb, env, clip.cameras, clip.env_to_world, steps, sampler, args.seed)
@@ -615,10 +624,12 @@ def cmd_edit(args) -> int:
 
     gb = {b: clip.buffers[b] for b in (*GBUFFERS, "alpha") if b in clip.buffers}
     estimate = list(GBUFFERS) if args.decompose else [b for b in GBUFFERS if b not in gb]
+    det = False
     if estimate:
         clip.require("rgb")
+        det = _use_det(args, renderer)
         gb.update(renderer.decompose(clip.buffers["rgb"], estimate, steps, sampler, args.seed,
-                                     alpha=gb.get("alpha")))
+                                     alpha=gb.get("alpha"), det=det))
     before = dict(gb)
     edited, obj_mask = gb, None
     try:
@@ -644,7 +655,7 @@ def cmd_edit(args) -> int:
     if not (np.all(np.isfinite(rgb0)) and np.all(np.isfinite(rgb1))):
         raise DiffrenError(f"{args.clip}: the renderer produced NaN/Inf values")
     meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env or "clip"),
-                       estimated=estimate, changed=list(changed),
+                       estimated=estimate, det=det if estimate else None, changed=list(changed),
                        materials={k: list(v) if isinstance(v, tuple) else v for k, v in materials.items()},
                        mask=str(args.mask) if args.mask is not None else args.mask_where,
                        insert=str(args.insert) if args.insert is not None else None,

@@ -19,6 +19,12 @@ with mask 0 is zeros and not decoded) → gbuffers [N, 9, H, W] (per buffer in G
 its BUFFER_CHANNELS images in [−1, 1]: albedo 3, normal 3, depth 1, roughness 1, metallic 1,
 each as runtime/encodings.py gbuffer_encode would give them, the scalars not repeated).
 
+Optional: guided_decoder (train/guided_decoder.py: the forward renderer's full-resolution
+decoder) latent [N, 4, h, w] (the denoised *scaled* latent), guide [N, GUIDE_CHANNELS, H, W]
+(radiance hints and G-buffers, runtime/hints.py GUIDE_LAYOUT, of the exposure-normalised env
+map) → image [N, 3, H, W] in the tone-mapped display space [0, 1] (runtime/encodings.py
+tonemap), at the normalised exposure.
+
 The UNet graphs are the raw network F_θ; the EDM preconditioning
 D(x; σ) = c_skip·x + c_out·F_θ(c_in·x; c_noise) is applied by the caller in float64
 (runtime/edm.py), never inside a graph. "Scaled latent" = latent × latent_scale (manifest).
@@ -51,6 +57,7 @@ OPTIONAL_GRAPHS: dict[str, str] = {
     "vae_encoder_tiny": "vae_encoder",
     "vae_decoder_tiny": "vae_decoder",
     "gbuffer_decoder": "gbuffer_decoder",
+    "guided_decoder": "guided_decoder",
 }
 
 
@@ -66,6 +73,7 @@ GRAPH_IO: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "inverse_unet": (("x", "c_noise", "cond", "domain"), ("F_x",)),
     "forward_unet": (("x", "c_noise", "cond", "env_feat_*"), ("F_x",)),
     "gbuffer_decoder": (("latents",), ("gbuffers",)),
+    "guided_decoder": (("latent", "guide"), ("image",)),
 }
 
 

@@ -306,7 +306,9 @@ def reencode_gbuffers(renderer, gbuffer_cond: tuple, gbuffers: dict, changed: It
             continue
         arr = _frames(b, gbuffers[b], (F, H, W))
         nf = depth_range(arr, alpha) if b == "depth" else None
-        lat = np.concatenate([renderer.encode_images(pad_frames(gbuffer_encode(b, arr[i:i + renderer.batch], nf), m)[0])
+        lat = np.concatenate([renderer.encode_images(pad_frames(gbuffer_encode(
+                                  b, arr[i:i + renderer.batch], nf,
+                                  alpha[i:i + renderer.batch] if (b == "depth" and alpha is not None) else None), m)[0])
                               for i in range(0, F, renderer.batch)], axis=0)  # [F, 4, h, w]
         cond[0, :, sl] = lat
         cond[0, :, k * (C + 1) + C] = 1.0

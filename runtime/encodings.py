@@ -84,11 +84,19 @@ def depth_range(depth: np.ndarray, alpha: np.ndarray | None = None) -> tuple[flo
     return near, far
 
 
-def gbuffer_encode(name: str, buf: np.ndarray, depth_near_far: tuple[float, float] | None = None) -> np.ndarray:
+def gbuffer_encode(name: str, buf: np.ndarray, depth_near_far: tuple[float, float] | None = None,
+                   alpha: np.ndarray | None = None) -> np.ndarray:
     """A G-buffer ``[..., C]`` (clip convention) → 3-channel image in [−1, 1].
 
     albedo: sRGB-encoded; normal: xyz as is; roughness / metallic: repeated to 3 channels;
     depth: per-clip normalised to [−1, 1] between (near, far), background (Z = 0) at +1.
+
+    Depth at partial coverage (``alpha`` ``[..., 1]`` given, 0 < A < 1): the buffer holds
+    A·Z (DESIGN §3.2) while (near, far) is a range of Z itself (:func:`depth_range`), so
+    A·Z is divided by A before normalising, and the encoded value is the coverage-weighted
+    mix of the surface's and the background's codes, A·t + (1 − A)·(+1) — what a
+    box-filtered render of the encoded image gives. Without ``alpha`` a premultiplied edge
+    would read as nearer than the clip's nearest surface and clip to −1 ("near").
     """
     buf = np.asarray(buf, dtype=np.float32)
     if name == "albedo":
@@ -98,10 +106,18 @@ def gbuffer_encode(name: str, buf: np.ndarray, depth_near_far: tuple[float, floa
     elif name in ("roughness", "metallic"):
         out = np.repeat(2.0 * np.clip(buf, 0.0, 1.0) - 1.0, 3, axis=-1)
     elif name == "depth":
-        near, far = depth_near_far if depth_near_far is not None else depth_range(buf)
+        near, far = depth_near_far if depth_near_far is not None else depth_range(buf, alpha)
         z = buf[..., 0]
-        t = np.where(z > 0, (z - near) / (far - near), 1.0)
-        out = np.repeat((2.0 * np.clip(t, 0.0, 1.0) - 1.0)[..., None], 3, axis=-1)
+        if alpha is None:
+            t = np.where(z > 0, (z - near) / (far - near), 1.0)
+            code = 2.0 * np.clip(t, 0.0, 1.0) - 1.0
+        else:
+            a = np.clip(np.broadcast_to(np.asarray(alpha, np.float32)[..., 0], z.shape), 0.0, 1.0)
+            surface = (z > 0) & (a > 0)
+            zs = np.where(surface, z / np.maximum(a, 1e-6), near)
+            t = np.clip((zs - near) / (far - near), 0.0, 1.0)
+            code = np.where(surface, a * (2.0 * t - 1.0) + (1.0 - a), 1.0)
+        out = np.repeat(code[..., None], 3, axis=-1)
     else:
         raise ValueError(f"unknown G-buffer '{name}'")
     return out.astype(np.float32)

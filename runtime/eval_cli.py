@@ -32,14 +32,36 @@ def main(argv: list[str]) -> int:
                    help="full, tiny-decoder or tiny (runtime/pipeline.py VAE_CHOICES; default: tiny when the bundle has it)")
     p.add_argument("--gbuffer-decoder", default=None, choices=["joint", "per-buffer"],
                    help="G-buffer decoding (runtime/pipeline.py GBUFFER_DECODERS; default: joint when the bundle has it)")
+    p.add_argument("--frame-decoder", default=None, choices=["guided", "vae"],
+                   help="render's frame decoder (runtime/guided.py; default: guided when the bundle has it)")
+    p.add_argument("--forward-ladder", action="store_true",
+                   help="instead of Tables 1-3: the forward renderer's speed/accuracy ladder (runtime/forward_eval.py): "
+                        "classic baselines, preview and every quality tier with each frame decoder, relighting, exposure")
     a = p.parse_args(argv)
+    if a.forward_ladder:
+        from .bundle import load_bundle
+        from .forward_eval import forward_ladder, to_markdown as ladder_md
+        from .guided import GUIDED_GRAPH
+        from .pipeline import Renderer
+
+        bundle = load_bundle(a.bundle, threads=a.threads, engine=a.engine)
+
+        def make(dec):
+            if dec == "guided" and not bundle.has_graph(GUIDED_GRAPH):
+                return None
+            return Renderer(bundle, vae=a.vae, frame_decoder=dec)
+
+        r = forward_ladder(a.split, make, a.out, a.max_clips, a.seed, progress=sys.stderr.isatty())
+        print(ladder_md(r))
+        print(f"wrote {a.out}/forward_ladder.json, forward_ladder.md and grids")
+        return 0
     renderer = None
     if not a.baselines_only:
         from .bundle import load_bundle
         from .pipeline import Renderer
 
         renderer = Renderer(load_bundle(a.bundle, threads=a.threads, engine=a.engine), vae=a.vae,
-                            gbuffer_decoder=a.gbuffer_decoder)
+                            gbuffer_decoder=a.gbuffer_decoder, frame_decoder=a.frame_decoder)
     from .evaluate import evaluate_split, to_markdown
 
     r = evaluate_split(a.split, renderer, a.out, steps=a.steps, sampler=a.sampler, seed=a.seed,

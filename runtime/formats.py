@@ -71,10 +71,25 @@ def read_exr(path: str | os.PathLike) -> dict[str, np.ndarray]:
     return chans
 
 
+def _exr_group(name: str) -> str:
+    """The layer OpenEXR's default reader groups a channel into: the text before the last
+    '.' (``albedo.R`` → ``albedo``), and one root layer for ``R, G, B, A``."""
+    return name.rsplit(".", 1)[0] if "." in name else ("" if name in ("R", "G", "B", "A") else name)
+
+
+def _coherent_half(channels, half: set[str]) -> set[str]:
+    """``half`` restricted to layers whose channels are *all* half: OpenEXR.File(path) with its
+    default grouping refuses to coalesce a layer of mixed pixel types ("cannot coalesce channels
+    into RGBA"), so a layer with any float32 channel is stored float32 throughout."""
+    full = {_exr_group(n) for n in channels if n not in half}
+    return {n for n in half if _exr_group(n) not in full}
+
+
 def write_exr(path: str | os.PathLike, channels: dict[str, np.ndarray], half: set[str] | None = None) -> None:
     """Write ``[H, W]`` arrays as one ZIP-compressed scanline EXR (atomically).
 
-    ``half``: channel names stored as float16 (others as float32).
+    ``half``: channel names stored as float16 (others as float32); a layer (``albedo.*``, or
+    the root ``R, G, B, A``) that mixes both is stored float32 (:func:`_coherent_half`).
     """
     path = Path(path)
     OpenEXR = _exr_module()
@@ -86,6 +101,9 @@ def write_exr(path: str | os.PathLike, channels: dict[str, np.ndarray], half: se
             raise ValueError(f"channel {name}: expected [H, W], got {a.shape}")
         if not np.all(np.isfinite(a)):
             raise ValueError(f"{path}: channel {name} holds NaN/Inf; refusing to write it")
+        data[name] = a
+    half = _coherent_half(data, half)
+    for name, a in data.items():
         data[name] = np.ascontiguousarray(a, dtype=np.float16 if name in half else np.float32)
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")

@@ -1,4 +1,4 @@
-"""``diffren bench`` (export/bench.py) on the tiny bundle with its fp16w / int8 variants."""
+"""``diffren bench`` (export/bench/) on the tiny bundle with its fp16w / int8 variants."""
 from __future__ import annotations
 
 import json
@@ -15,7 +15,6 @@ from test_precision import make_full_clip  # noqa: E402
 
 #: The quick bench on one 2-frame clip must finish within this (measured ~20–30 s with
 #: torch and OpenVINO on a 2-core machine busy with training; 30 s is the target unloaded).
-QUICK_LIMIT_S = 90
 
 
 @pytest.fixture(scope="module")
@@ -36,12 +35,10 @@ def test_quick_bench_writes_table_json_and_plot(bench_inputs, tmp_path):
 
     bundle, split = bench_inputs
     out = tmp_path / "out"
-    t0 = time.perf_counter()
+    # no wall-clock assertion: tests check correctness, not time (machines and their load differ)
     rc = main(["bench", str(split), "--bundle", str(bundle), "--out", str(out), "--quick", "--threads", "1",
                "--label", "test run"])
-    elapsed = time.perf_counter() - t0
     assert rc == 0
-    assert elapsed < QUICK_LIMIT_S, elapsed
     r = json.loads((out / "bench.json").read_text())
     md = (out / "BENCH.md").read_text()
     img = cv2.imread(str(out / "bench.png"))

@@ -99,8 +99,9 @@ def test_render_and_relight(capsys, tmp_path, bundle_dir, clip_dir, env_file):
 
 
 def test_render_preview_is_the_classic_renderer(capsys, tmp_path, clip_dir, env_file):
-    """--quality preview: split-sum on the clip's G-buffers, zero steps, no bundle needed."""
-    from runtime.classic import render_splitsum
+    """--quality preview: the classic composite of the radiance hints (split-sum IBL with
+    screen-space shadows) on the clip's G-buffers, zero steps, no bundle needed."""
+    from runtime.hints import radiance_hints
 
     out = tmp_path / "pv"
     code, _, err = run(capsys, "render", clip_dir, "--env", env_file, "--out", out, "--quality", "preview",
@@ -108,9 +109,10 @@ def test_render_preview_is_the_classic_renderer(capsys, tmp_path, clip_dir, env_
     assert code == 0, err
     c, src = read_clip(out), read_clip(clip_dir)
     gb = {b: v for b, v in src.buffers.items() if b not in ("rgb", "alpha")}
-    ref = render_splitsum(gb, c.env, src.cameras, src.env_to_world, None)
+    cams = np.stack([cam.cam_to_world for cam in src.cameras])
+    ref = radiance_hints(gb, c.env, cams, [cam.fov_y_deg for cam in src.cameras], src.env_to_world, None)["composite"]
     np.testing.assert_allclose(c.buffers["rgb"], ref, rtol=1e-6, atol=1e-6)
-    assert json.loads((out / "clip.json").read_text())["diffren"]["renderer"] == "split-sum"
+    assert json.loads((out / "clip.json").read_text())["diffren"]["renderer"].startswith("classic")
 
 
 def test_same_seed_same_bytes(capsys, tmp_path, bundle_dir, clip_dir, env_file):

@@ -56,18 +56,46 @@ def test_openvino_compiles_once_per_shape(bundle_dir, rgb):
     assert sess.compilations == 2
 
 
+#: Where the fp32 model is nearly exact (metallic on a clip without metals) the relative bound
+#: goes to 0; below it lies int8's own resolution: activations quantised to 256 levels per
+#: tensor, so a deviation of 2 % of the buffer's value range (5 steps of an 8-bit code) is
+#: within quantisation noise. Value ranges: [0, 1], normals [−1, 1], decomposed depth [1, 2].
+INT8_FLOOR = 0.02
+_RANGE = {"normal": 2.0}
+
+
+def _rms(a: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(a, dtype=np.float64))))
+
+
+def _model_error(est: np.ndarray, gt: np.ndarray, k: str, cover: np.ndarray) -> float:
+    """RMS error of the fp32 estimate against the clip's ground truth, on covered pixels;
+    decomposed depth is relative (Z in [1, 2]), so it is first fitted to the truth by a
+    scale and a shift (least squares)."""
+    e, g = est[cover], gt[cover]
+    if k == "depth":
+        A = np.stack([e[:, 0], np.ones(len(e))], -1)
+        coef, *_ = np.linalg.lstsq(A, g[:, 0], rcond=None)
+        e = (A @ coef)[:, None]
+    return _rms(e - g)
+
+
 def test_openvino_runs_the_shipped_int8_variants():
-    """The shipped bundle's int8 (QDQ) graphs on OpenVINO, on the shipped sample clip: as close
-    to the fp32 result as onnxruntime's int8 run of the same graphs is (the engines' int8
-    kernels differ), and the fp32 graphs agree across engines. Measured on the stage-3 bundle
-    (det. decomposition, joint decoding; this test's range-relative PSNR): onnxruntime int8
-    27.7–37.6 dB from fp32 per buffer (depth 27.9, metallic 27.7), OpenVINO int8 27.6–40.5 dB.
-    On the stage-2 bundle (int8 calibrated on v1 clips, per-buffer decoding) both were 40–46 dB;
-    hence the floor of 25 dB."""
+    """The shipped bundle's int8 (QDQ) graphs on OpenVINO and on onnxruntime, on the shipped
+    sample clip (det. decomposition), held to a criterion relative to the model itself: the
+    int8 deviation from the fp32 result must be small against the fp32 model's own error
+    against the ground truth (RMS ≤ 0.5 × it: int8 adds at most √1.25 − 1 ≈ 12 % to the
+    error if the two are uncorrelated), or within int8's resolution (INT8_FLOOR), for each buffer. A quantisation that breaks (int16
+    saturation, a wrong scale, a mis-calibrated layer) makes the deviation as large as the
+    signal and fails; a model that gets better tightens the bound with it. OpenVINO's int8
+    must also stay within 3 dB of onnxruntime's (the engines' int8 kernels differ), and the
+    fp32 graphs agree across engines."""
     from runtime.cli import SAMPLE_CLIP
     from runtime.formats import read_clip
 
-    rgb = read_clip(SAMPLE_CLIP).buffers["rgb"][:2]
+    clip = read_clip(SAMPLE_CLIP)
+    rgb = clip.buffers["rgb"][:2]
+    cover = clip.buffers["alpha"][:2, ..., 0] > 0.5
     b = load_bundle(None, threads=2, engine="openvino", precision="int8")
     assert b.graph_precision("inverse_unet_det") == "int8"
     ov_int8 = Renderer(b).decompose(rgb, GBUFFERS, det=True)
@@ -75,9 +103,13 @@ def test_openvino_runs_the_shipped_int8_variants():
     ort_fp32 = Renderer(load_bundle(None, threads=2)).decompose(rgb, GBUFFERS, det=True)
     ov_fp32 = Renderer(load_bundle(None, threads=2, engine="openvino")).decompose(rgb, GBUFFERS, det=True)
     for k in GBUFFERS:
-        assert np.all(np.isfinite(ov_int8[k]))
+        assert np.all(np.isfinite(ov_int8[k])) and np.all(np.isfinite(ort_int8[k]))
+        model_err = _model_error(ort_fp32[k], clip.buffers[k][:2], k, cover)
+        for name, got in (("openvino", ov_int8[k]), ("onnxruntime", ort_int8[k])):
+            dev = _rms((got - ort_fp32[k])[cover])
+            assert dev <= max(0.5 * model_err, INT8_FLOOR * _RANGE.get(k, 1.0)), (k, name, dev, model_err)
         ours, theirs = _psnr_db(ov_int8[k], ort_fp32[k]), _psnr_db(ort_int8[k], ort_fp32[k])
-        assert ours >= 25.0 and ours >= theirs - 3.0, (k, ours, theirs)
+        assert ours >= theirs - 3.0, (k, ours, theirs)
         assert _psnr_db(ov_fp32[k], ort_fp32[k]) >= 80.0, k
 
 

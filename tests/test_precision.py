@@ -290,3 +290,80 @@ def test_fp16w_storage_bundle(tmp_path_factory, calib_clip):
     ref = Renderer(load_bundle(fp32, threads=1)).decompose(rgb, ["albedo"], steps=2, seed=0)["albedo"]
     got = Renderer(b16).decompose(rgb, ["albedo"], steps=2, seed=0)["albedo"]
     assert np.all(np.isfinite(got)) and np.max(np.abs(got - ref)) < 0.05 and not np.array_equal(got, ref)
+
+
+def _int8_conv_weights(path):
+    """The int8 weight tensors of the QDQ Convs of graph ``path`` (DequantizeLinear of an int8 initializer)."""
+    import onnx
+    from onnx import numpy_helper
+
+    m = onnx.load(str(path))
+    inits = {i.name: i for i in m.graph.initializer}
+    out = []
+    for n in m.graph.node:
+        if n.op_type == "DequantizeLinear" and n.input[0] in inits:
+            w = numpy_helper.to_array(inits[n.input[0]])
+            if w.dtype == np.int8:
+                out.append(w)
+    return out
+
+
+def test_int8_weights_fit_the_non_vnni_kernels(variant_bundle):
+    """Without VNNI/AMX, onnxruntime's x86 int8 kernel sums pairs of u8 × s8 products in a
+    saturating int16 (runtime/cpu.py). 7-bit weights (|w| ≤ 64) keep 2·255·64 = 32,640 below
+    32,767, so the same file computes exactly on every x86 CPU: checked on every Conv weight."""
+    from runtime.cpu import SAFE_WEIGHT_ABS
+
+    for name, g in _graphs(variant_bundle).items():
+        q = g["variants"]["int8"]
+        assert q["weight_bits"] == 7 and q["reduce_range"], name
+        ws = _int8_conv_weights(variant_bundle / q["file"])
+        assert ws, name
+        worst = max(int(np.max(np.abs(w.astype(np.int32)))) for w in ws)
+        assert worst <= SAFE_WEIGHT_ABS, (name, worst)
+        assert 2 * 255 * worst <= 32767
+
+
+def test_int8_fused_kernels_compute_the_qdq_graph(variant_bundle, calib_clip):
+    """The fused QLinearConv kernels of this CPU against the QDQ graph's own definition
+    (optimisations off: QuantizeLinear/DequantizeLinear around float Convs, i.e. the
+    quantisation simulated in float). Integer accumulation is exact, so the two differ only
+    by requantisation rounding (≤ 1 LSB per layer); an int16 saturation would differ by
+    the signal itself. Criterion: the kernel error is a small fraction of the quantisation
+    error the variant has against fp32 anyway."""
+    import onnxruntime as ort
+
+    feeds = _feeds(variant_bundle, calib_clip)
+    b32 = load_bundle(variant_bundle, threads=1)
+    for name, f in feeds.items():
+        path = variant_bundle / _graphs(variant_bundle)[name]["variants"]["int8"]["file"]
+        sims = []
+        for level in (ort.GraphOptimizationLevel.ORT_DISABLE_ALL, ort.GraphOptimizationLevel.ORT_ENABLE_ALL):
+            so = ort.SessionOptions()
+            so.graph_optimization_level = level
+            so.intra_op_num_threads = 1
+            s = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+            ins = {i.name for i in s.get_inputs()}
+            sims.append(s.run(None, {k: v for k, v in f.items() if k in ins}))
+        ref = b32.run(name, f)
+        for k, (sim, fused, r) in enumerate(zip(*sims, ref.values())):
+            quant_err = float(np.sqrt(np.mean((sim - r) ** 2)))
+            kernel_err = float(np.sqrt(np.mean((fused - sim) ** 2)))
+            assert kernel_err <= 0.5 * quant_err + 1e-6 * float(np.max(np.abs(r))), (name, k, kernel_err, quant_err)
+
+
+def test_int8_with_8bit_weights_is_refused_without_vnni(variant_bundle, tmp_path, monkeypatch):
+    """A bundle whose int8 variants have full-range weights (older exports: no weight_bits)
+    loads where the CPU has VNNI and is refused with a clear message where it has not."""
+    b = shutil.copytree(variant_bundle, tmp_path / "b")
+    m = json.loads((b / "manifest.json").read_text())
+    for g in m["graphs"].values():
+        g["variants"]["int8"].pop("weight_bits", None)
+    (b / "manifest.json").write_text(json.dumps(m))
+    monkeypatch.setenv("DIFFREN_CPU_FLAGS", "sse2 avx2 avx512f avx512bw avx512_vnni")
+    load_bundle(b, precision="int8")
+    monkeypatch.setenv("DIFFREN_CPU_FLAGS", "sse2 avx2 avx512f avx512bw avx512cd avx512dq avx512vl")
+    with pytest.raises(BundleError, match=r"8-bit weights.*saturate.*VNNI"):
+        load_bundle(b, precision="int8")
+    load_bundle(b, precision="fp16w")  # the other precisions are unaffected
+    load_bundle(variant_bundle, precision="int8")  # 7-bit weights: fine on the same CPU

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
 import signal
 import tempfile
 from contextlib import contextmanager
@@ -121,7 +122,9 @@ def test_random_clip_json_bytes_are_a_clip_error(work, valid_clip, raw):
         _expect_clip_error_or(lambda: read_clip(c), lambda clip: pytest.fail(f"{raw!r} read as a clip"))
 
 
-_UNCHECKED = (TypeError, ValueError, AttributeError, OverflowError, ExceptionGroup)
+# ExceptionGroup is a builtin from Python 3.11 on; requires-python admits 3.10
+_UNCHECKED = (TypeError, ValueError, AttributeError, OverflowError) + (
+    (ExceptionGroup,) if sys.version_info >= (3, 11) else ())  # noqa: F821
 
 
 @FUZZ

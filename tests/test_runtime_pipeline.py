@@ -184,6 +184,38 @@ def test_given_alpha_is_applied(renderer):
     np.testing.assert_allclose(n[alpha[..., 0] == 0.5], 0.5, atol=1e-5)  # premultiplied by coverage
 
 
+def test_constant_buffers_are_premultiplied_by_fractional_coverage(renderer):
+    """DESIGN §3.2: at 0 < A < 1 every buffer is premultiplied by A, constants included
+    (roughness 0.25 at A = 0.5 reads 0.125; it read 0.25)."""
+    alpha = np.ones((F, H, W, 1), np.float32)
+    alpha[:, :6] = 0.0
+    alpha[:, 10:14] = 0.5
+    alpha[:, 20, :7] = 0.25
+    consts = {"roughness": 0.25, "albedo": (0.8, 0.4, 0.2), "metallic": 1.0}
+    out = renderer.decompose(_rgb(), ["normal"], steps=1, alpha=alpha, constants=consts)
+    for b, v in consts.items():
+        want = np.float32(v) * alpha  # [F, H, W, 1] × [C] → [F, H, W, C]
+        np.testing.assert_array_equal(out[b], want, err_msg=b)
+    assert out["roughness"][0, 11, 0, 0] == np.float32(0.125)
+
+
+def test_every_decoded_buffer_is_premultiplied_by_the_given_coverage(renderer):
+    """Decoded albedo / roughness / metallic (surface values) × A where 0 < A < 1, like normal
+    and depth; where A ∈ {0, 1} the values are the network's, untouched."""
+    rgb = _rgb()
+    full = np.ones((F, H, W, 1), np.float32)
+    alpha = full.copy()
+    alpha[:, :4] = 0.0
+    alpha[:, 10:14] = 0.5
+    a = renderer.decompose(rgb, GBUFFERS, steps=2, seed=1, alpha=full)
+    b = renderer.decompose(rgb, GBUFFERS, steps=2, seed=1, alpha=alpha)
+    part, one = alpha[..., 0] == 0.5, alpha[..., 0] == 1
+    for k in GBUFFERS:
+        np.testing.assert_array_equal(b[k][part], a[k][part] * np.float32(0.5), err_msg=k)
+        np.testing.assert_array_equal(b[k][one], a[k][one], err_msg=k)
+        assert np.all(b[k][alpha[..., 0] == 0] == 0), k
+
+
 # --------------------------------------------------------------------------- render
 
 

@@ -17,6 +17,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from .env_encoder import EnvEncoder, EnvEncoderConfig
+from .guided_decoder import GuidedDecoder, GuidedDecoderConfig
 from .tiny_vae import GBufferDecoder, GBufferDecoderConfig, TinyVAE, TinyVAEConfig
 from .unet import SpatioTemporalUNet, UNetConfig
 from .vae import VAE, VAEConfig
@@ -30,6 +31,7 @@ MODEL_CLASSES: dict[str, tuple[type[nn.Module], type]] = {
     "SpatioTemporalUNet": (SpatioTemporalUNet, UNetConfig),
     "EnvEncoder": (EnvEncoder, EnvEncoderConfig),
     "GBufferDecoder": (GBufferDecoder, GBufferDecoderConfig),
+    "GuidedDecoder": (GuidedDecoder, GuidedDecoderConfig),
 }
 
 

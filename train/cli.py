@@ -10,6 +10,9 @@
     diffren train inverse     --data DIR --out CKPT_DIR --steps N [...]
     diffren train forward     --data DIR --out CKPT_DIR --steps N [...]
     diffren train inverse-det --data DIR --out CKPT_DIR --steps N [--init CKPT_DIR] [...]
+    diffren train guided-cache --data DIR --bundle BUNDLE --cache CACHE [--steps 4 --extra-steps 15]
+    diffren train guided-decoder --cache CACHE --out CKPT_DIR --steps N   (train/train_guided_decoder.py:
+                              the forward renderer's full-resolution decoder on radiance hints)
     diffren train eval-vae    --data EVAL_DIR --out CKPT_DIR
     diffren train recover     --out CKPT_DIR [--bundle BUNDLE] [--only a,b]   (train/recover.py: the
                               checkpoints a bundle was exported from, rebuilt from its graphs)
@@ -129,6 +132,32 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--bundle", default=None, help="model bundle (default: the shipped one)")
     p.add_argument("--only", default=None, help="comma-separated checkpoint names (default: all the manifest records)")
 
+    p = sub.add_parser("guided-cache", help="the forward model's latents + radiance hints of a clip directory, "
+                                            "for the guided decoder (train/train_guided_decoder.py)")
+    p.add_argument("--data", required=True, help="clip directory (clips with R,G,B, G-buffers and env map)")
+    p.add_argument("--bundle", required=True, help="the bundle whose forward model makes the latents")
+    p.add_argument("--cache", required=True, help="output directory (resumable)")
+    p.add_argument("--steps", type=int, default=4, help="Euler steps of every clip's latent")
+    p.add_argument("--extra-steps", type=int, default=15, help="Euler steps of the second latent (0: none)")
+    p.add_argument("--extra-every", type=int, default=3, help="every k-th clip gets the second latent")
+    p.add_argument("--max-clips", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-progress", action="store_true")
+    p = sub.add_parser("guided-decoder", help="train the forward renderer's full-resolution guided decoder")
+    p.add_argument("--cache", required=True, help="guided cache (diffren train guided-cache)")
+    p.add_argument("--out", required=True, help="checkpoint directory")
+    p.add_argument("--steps", type=int, default=4000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--crop", type=int, default=64, help="crop size in pixels (multiple of 8; 0 = full frames)")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--small", action="store_true", help="a tiny decoder (tests)")
+    p.add_argument("--ckpt-every", type=int, default=500)
+    p.add_argument("--eval-cache", default=None, help="guided cache of a held-out split for the report")
+    p.add_argument("--no-progress", action="store_true")
+
     from .real_cli import add_parsers  # real domain: real-clips, pseudo-label, forward-lora
 
     add_parsers(sub, _common)
@@ -160,6 +189,22 @@ def _run(args, command) -> int:
 
         names = [n for n in args.only.split(",") if n] if args.only else None
         print(json.dumps(recover_checkpoints(args.bundle, args.out, names, log=D.log)))
+        return 0
+
+    if args.cmd == "guided-cache":
+        from .train_guided_decoder import build_cache
+
+        print(json.dumps(build_cache(args.data, args.bundle, args.cache, args.steps, args.extra_steps, args.extra_every,
+                                     args.threads, args.seed, args.max_clips, not args.no_progress)))
+        return 0
+    if args.cmd == "guided-decoder":
+        from . import train_guided_decoder as TGD
+
+        g = TGD.GuidedDecoderTrainArgs(cache=args.cache, out=args.out, steps=args.steps, seed=args.seed, batch=args.batch,
+                                       crop=args.crop, lr=args.lr, threads=args.threads, small=args.small,
+                                       ckpt_every=args.ckpt_every, eval_cache=args.eval_cache, command=command,
+                                       progress=not args.no_progress)
+        print(json.dumps(TGD.train_guided_decoder(g)))
         return 0
 
     from .real_cli import REAL_COMMANDS

@@ -102,7 +102,7 @@ def encode_clip(clip: Clip) -> tuple[dict[str, np.ndarray], dict]:
         if g == "depth":
             near, far = depth_range(clip.buffers["depth"], alpha)
             meta["depth_near_far"] = [near, far]
-            out[g] = _chw(gbuffer_encode(g, clip.buffers[g], (near, far)))
+            out[g] = _chw(gbuffer_encode(g, clip.buffers[g], (near, far), alpha))
         else:
             out[g] = _chw(gbuffer_encode(g, clip.buffers[g]))
     if clip.env is not None:

@@ -1,0 +1,5 @@
+"""``python -m export.bench …``: the same as ``diffren bench …``."""
+from .cli import main
+
+if __name__ == "__main__":
+    raise SystemExit(main())

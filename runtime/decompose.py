@@ -1,0 +1,192 @@
+"""The decompose stage (inverse rendering): HDR frames → G-buffers in the clip convention.
+
+Encode once, reuse (DESIGN §5): the RGB latent of a clip is computed once and serves
+every step of every buffer's sampling.
+
+Buffers sampled together: the requested buffers of a decomposition share the RGB
+latent and differ only in their domain embedding and noise, so they are integrated as
+one batch ``[n, F, 4, h, w]`` (``buffer_batch`` buffers per denoiser call, default all
+five): one network call per step instead of n, with the GEMMs n times taller. Every
+sampler here is deterministic and acts on each batch item alone, so a buffer's trajectory
+is the one it has sampled alone up to the graph's float rounding across batch sizes
+(tested: ≤ 1e-5 of the output range).
+
+Constant buffers: ``constants={"metallic": 0.0}`` declares a buffer known (e.g. a scene
+without metals); it is written as that value, premultiplied by the coverage like every
+buffer, and its sampling pass is skipped entirely. When every requested buffer is constant
+the RGB latent is not even computed.
+
+Coverage (DESIGN §3.2): with a coverage ``alpha`` (given, or estimated from the decoded
+normal's length) every returned buffer is premultiplied by A (:func:`apply_coverage`):
+0 where A = 0, normal = A × unit normal, depth = A × Z, and albedo / roughness / metallic
+(decoded or constant, surface values) × A at partially covered pixels.
+
+Depth is *relative* (:data:`runtime.decoders.RELATIVE_DEPTH`, Z ∈ [1, 2] on surfaces, 0
+where the coverage A is 0).
+"""
+from __future__ import annotations
+
+from typing import Callable, Iterable
+
+import numpy as np
+
+from .bundle import Bundle
+from .checks import check_frames, finite
+from .codec import LatentCodec
+from .decoders import RELATIVE_DEPTH, make_gbuffer_decoder
+from .denoiser import Sampling, det_input, stream_seed
+from .edm import get_sampler
+from .errors import DiffrenError
+from .formats import BUFFER_CHANNELS, GBUFFERS
+from .timing import StageTimer
+
+#: Buffers that may be declared constant, with their number of values (DESIGN §3.2 ranges [0, 1]).
+CONSTANT_BUFFERS = {"albedo": 3, "roughness": 1, "metallic": 1}
+#: The one-step model and the sampled one (bundle graph names).
+DET_GRAPH, SAMPLED_GRAPH = "inverse_unet_det", "inverse_unet"
+
+
+def parse_constants(constants) -> dict[str, np.ndarray]:
+    """``{"metallic": 0, "albedo": (0.8, 0.2, 0.1), …}`` → buffer → float32 values of its channels.
+
+    Only material buffers may be constant (a constant normal or depth is geometry, not a
+    scene property); values must lie in [0, 1]; a scalar albedo is grey.
+    """
+    out: dict[str, np.ndarray] = {}
+    for name, value in dict(constants or {}).items():
+        shown = "/".join(map(str, value)) if isinstance(value, (tuple, list)) else str(value)
+        if name not in CONSTANT_BUFFERS:
+            raise DiffrenError(f"buffer '{name}' cannot be declared constant; only {', '.join(CONSTANT_BUFFERS)} can")
+        try:
+            v = np.asarray(value, np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise DiffrenError(f"constant {name}={shown}: not a number") from None
+        n = CONSTANT_BUFFERS[name]
+        if v.size == 1:
+            v = np.repeat(v, n)
+        if v.size != n or not np.all(np.isfinite(v)) or np.any(v < 0) or np.any(v > 1):
+            raise DiffrenError(f"constant {name}={shown}: needs {'1 or 3 values' if n == 3 else 'one value'} in [0, 1]")
+        out[name] = v.astype(np.float32)
+    return out
+
+
+def apply_coverage(name: str, buf: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Impose DESIGN §3.2 on a buffer of surface values, in place: every buffer is
+    premultiplied by the coverage A. 0 where A = 0; normal = A × unit normal; depth = A × Z;
+    albedo, roughness, metallic × A where 0 < A < 1 (at A = 1 they are left as they are)."""
+    if name in ("normal", "depth"):
+        np.multiply(buf, alpha, out=buf)
+    else:  # untouched where A ≥ 1 (and zeroed below where A ≤ 0): hard-edged clips keep their bytes
+        partial = (alpha > 0) & (alpha < 1)
+        np.multiply(buf, alpha, out=buf, where=np.broadcast_to(partial, buf.shape))
+    buf[np.broadcast_to(alpha <= 0, buf.shape)] = 0.0
+    return buf
+
+
+class Decompose:
+    """Estimate G-buffers of HDR frames with the inverse model of ``bundle``.
+
+    Parts: ``codec`` (the RGB latent), ``sampling`` (denoisers, samplers), ``decoder`` (a
+    G-buffer decoder of :mod:`runtime.decoders`; default per :func:`runtime.decoders.make_gbuffer_decoder`).
+    ``buffer_batch``: buffers sampled together in one denoiser batch (1: one at a time, the
+    smallest memory). ``guard(frames, height, width, what)``: refuses an input too large
+    before any work (e.g. :meth:`runtime.pipeline.Renderer.check_size`).
+    """
+
+    def __init__(self, bundle: Bundle, codec: LatentCodec, sampling: Sampling, decoder=None,
+                 buffer_batch: int = len(GBUFFERS), timer: StageTimer | None = None,
+                 guard: Callable[[int, int, int, str], None] | None = None):
+        self.bundle, self.codec, self.sampling = bundle, codec, sampling
+        self.timer = timer if timer is not None else codec.timer
+        self.decoder = decoder if decoder is not None else make_gbuffer_decoder(codec, None, self.timer)
+        self.buffer_batch = max(1, int(buffer_batch))
+        self.guard = guard
+
+    def encode_rgb(self, rgb: np.ndarray) -> tuple[np.ndarray, tuple[int, int, int, int]]:
+        """HDR frames ``[F, H, W, 3]`` → (the scaled RGB latent ``[1, F, 4, h, w]``, padding)."""
+        return self.codec.encode_rgb(check_frames("rgb", rgb, 3))
+
+    def __call__(
+        self,
+        rgb: np.ndarray,
+        buffers: Iterable[str] = GBUFFERS,
+        steps: int = 15,
+        sampler: str = "euler",
+        seed: int = 0,
+        det: bool = False,
+        alpha: np.ndarray | None = None,
+        rgb_latent: tuple[np.ndarray, tuple] | None = None,
+        constants: dict | None = None,
+    ) -> dict[str, np.ndarray]:
+        """:meth:`runtime.pipeline.Renderer.decompose`."""
+        consts = parse_constants(constants)
+        buffers = list(dict.fromkeys(buffers))
+        bad = [b for b in buffers if b not in GBUFFERS]
+        if bad or not (buffers or consts):
+            raise DiffrenError(f"unknown G-buffer '{bad[0] if bad else ''}'; choose from {', '.join(GBUFFERS)}")
+        # fixed order: results do not depend on the order asked
+        sampled = [b for b in GBUFFERS if b in buffers and b not in consts]
+        get_sampler(sampler)  # fail before any work
+        if not det and int(steps) < 1:
+            raise DiffrenError(f"steps must be ≥ 1, got {steps}")
+        shape = np.shape(rgb)
+        if len(shape) == 4 and self.guard is not None:
+            self.guard(shape[0], shape[1], shape[2], "rgb")
+        rgb = check_frames("rgb", rgb, 3)
+        if alpha is not None:
+            alpha = check_frames("alpha", alpha, 1)
+            if alpha.shape[:3] != rgb.shape[:3]:
+                raise DiffrenError(f"alpha: shape {alpha.shape} does not match rgb {rgb.shape}")
+        graph = DET_GRAPH if det else SAMPLED_GRAPH
+        if det and sampled and not self.bundle.has_graph(graph):
+            raise DiffrenError(f"{self.bundle.path}: bundle has no deterministic model (inverse_unet_det)")
+
+        F, H, W = rgb.shape[:3]
+        out: dict[str, np.ndarray] = {}
+        if sampled:
+            cond, pads = rgb_latent if rgb_latent is not None else self.encode_rgb(rgb)  # [1, F, 4, h, w], once
+        estimate_alpha = alpha is None and "normal" in sampled
+        guide = {"rgb": rgb, "alpha": alpha}  # full-resolution inputs, for a guided decoder
+        if estimate_alpha:
+            alpha = np.empty((F, H, W, 1), np.float32)
+        alpha_out = alpha if estimate_alpha else None
+        decoder = self.decoder
+        lats: dict[str, np.ndarray] = {}  # joint decoding: every sampled latent first
+        for g in range(0, len(sampled), self.buffer_batch):
+            group = sampled[g:g + self.buffer_batch]
+            lat = self._sample_group(group, cond, F, graph, steps, sampler, seed, det)
+            for j, b in enumerate(group):
+                if decoder.joint:
+                    lats[b] = lat[j]
+                else:
+                    out.update(decoder.decode({b: lat[j]}, pads, (F, H, W), alpha_out, guide))
+        if lats:
+            out.update(decoder.decode(lats, pads, (F, H, W), alpha_out, guide))
+        for b, v in consts.items():  # known buffers: no pass
+            out[b] = np.broadcast_to(v, (F, H, W, len(BUFFER_CHANNELS[b]))).astype(np.float32)
+        out = {b: out[b] for b in GBUFFERS if b in out}
+        if alpha is not None:
+            for b, v in out.items():
+                apply_coverage(b, v, alpha)
+            out["alpha"] = alpha
+        for b, v in out.items():
+            finite(f"decompose {b}", v)
+        return out
+
+    def _sample_group(self, group: list[str], cond: np.ndarray, frames: int, graph: str, steps: int,
+                      sampler: str, seed: int, det: bool) -> np.ndarray:
+        """The scaled latents ``[n, F, 4, h, w]`` of the buffers ``group``, sampled as one batch
+        (buffer k from its own seed stream) conditioned on the RGB latent ``cond``."""
+        ks = [GBUFFERS.index(b) for b in group]
+        n = len(group)
+        feeds = {"cond": np.repeat(cond, n, axis=0) if n > 1 else cond, "domain": np.asarray(ks, np.int64)}
+        names = "+".join(group)
+        denoise = self.sampling.denoiser(graph, feeds, frames, f"decompose {names}")
+        seeds = [stream_seed(seed, 0, k) for k in ks]
+        with self.timer.stage(f"{names}: sampling"):
+            if det:
+                return self.sampling.one_step(denoise, cond.shape, seeds, det_input(self.bundle))
+            return self.sampling.sample(denoise, cond.shape, steps, sampler, seeds)
+
+
+__all__ = ("CONSTANT_BUFFERS", "RELATIVE_DEPTH", "parse_constants", "apply_coverage", "Decompose")

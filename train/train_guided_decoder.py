@@ -1,0 +1,284 @@
+"""Train the forward renderer's full-resolution guided decoder (train/guided_decoder.py).
+
+Two steps, each resumable:
+
+``diffren train guided-cache --data DIR --bundle BUNDLE --cache CACHE`` runs the *deployed*
+forward path of BUNDLE on every clip of DIR exactly as ``diffren render`` does up to the
+decoder (runtime/render.py :meth:`Render.sample_latent`: env map exposure-normalised, G-buffer
+and env encodings, the forward UNet sampled with Euler × ``steps``, seeded per clip), and
+stores per clip: the denoised latent, the guide (radiance hints + G-buffers of the
+normalised env, runtime/hints.py :func:`guided_inputs`) and the target (the path-traced
+frame at the same normalised exposure, tone-mapped). Every ``extra_every``-th clip also gets
+the latent of ``extra_steps`` steps, so the decoder learns the latents of the slower tiers
+too. The decoder thus trains on the latents it will decode, errors included, not on clean
+VAE latents of the truth.
+
+``diffren train guided-decoder --cache CACHE --out CKPT_DIR`` fits the decoder: random
+frames, random aligned crops (``crop`` pixels, ``crop/8`` latents), L1 in the tone-mapped
+display space (where every PSNR of the project is measured) plus an L1 on image gradients
+(edges, checkers), Adam with warm-up and cosine decay, an EMA of the weights (the
+checkpoint holds the EMA). The report ``guided_decoder.eval.json`` gives the held-out PSNR
+of the decoder, of its starting point (the classic composite), and of the bundle's VAE
+decoder on the same latents.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from runtime.errors import DiffrenError
+
+from .train_vae import (
+    CSVLog, _jsonable, load_state, optimizer_step, progress, restore_run_state, rng_state, run_info, save_state,
+    set_threads,
+)
+
+NAME = "guided_decoder"
+
+
+# --------------------------------------------------------------------------- cache
+
+
+def _clip_dirs(data: Path) -> list[Path]:
+    dirs = sorted(p for p in Path(data).iterdir() if p.is_dir() and (p / "clip.json").is_file()
+                  and not p.name.endswith(".relit"))
+    if not dirs:
+        raise DiffrenError(f"{data}: no clip directories (clip_*/clip.json)")
+    return dirs
+
+
+def build_cache(data, bundle, cache, steps: int = 4, extra_steps: int = 15, extra_every: int = 3,
+                threads: int = 1, seed: int = 0, max_clips: int | None = None, show_progress: bool = True) -> dict:
+    """Latent, guide and target of every clip of ``data`` under ``bundle`` → ``cache/NAME.npz`` (resumable)."""
+    from runtime.bundle import load_bundle
+    from runtime.encodings import tonemap
+    from runtime.formats import GBUFFERS, read_clip
+    from runtime.pipeline import Renderer
+
+    cache = Path(cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    r = Renderer(load_bundle(bundle, threads=threads))
+    dirs = _clip_dirs(Path(data))[:max_clips]
+    done = 0
+    bar = progress(len(dirs), 0, "guided cache") if show_progress else None
+    for k, d in enumerate(dirs):
+        dst = cache / f"{d.name}.npz"
+        if not dst.is_file():
+            clip = read_clip(d)
+            gb = {b: clip.buffers[b] for b in (*GBUFFERS, "alpha") if b in clip.buffers}
+            s = seed * 100003 + k
+            cond = r.encode_gbuffers(gb)
+            lat, prep = r.sample_latent(gb, clip.env, clip.cameras, clip.env_to_world, steps=steps, seed=s, hints=True,
+                                        gbuffer_cond=cond)
+            arrays = {"latent": lat.astype(np.float32), "guide": prep.guide.astype(np.float16),
+                      "target": tonemap(clip.buffers["rgb"] * np.float32(prep.k)).astype(np.float16),
+                      "k": np.float64(prep.k), "steps": np.int64(steps)}
+            if extra_steps and k % max(1, extra_every) == 0:
+                lat2, _ = r.sample_latent(gb, clip.env, clip.cameras, clip.env_to_world, steps=extra_steps, seed=s,
+                                          hints=False, gbuffer_cond=cond)
+                arrays["latent_extra"] = lat2.astype(np.float32)
+            tmp = dst.with_name(f".{dst.stem}.tmp.npz")
+            np.savez(tmp, **arrays)
+            tmp.replace(dst)
+            done += 1
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    info = {"data": str(data), "bundle": str(bundle), "clips": len(dirs), "new": done, "steps": steps,
+            "extra_steps": extra_steps, "extra_every": extra_every, "seed": seed,
+            "exposure_reference": r.exposure_reference}
+    (cache / "cache.json").write_text(json.dumps(info, indent=1))
+    return info
+
+
+class CacheSampler:
+    """Random frames (with aligned crops) from a guided cache: (latent, guide, target) tensors."""
+
+    def __init__(self, files: list[Path]):
+        if not files:
+            raise DiffrenError("guided cache: no clips")
+        self.clips = []
+        for f in files:
+            z = np.load(f)
+            lats = [z["latent"]] + ([z["latent_extra"]] if "latent_extra" in z.files else [])
+            self.clips.append((lats, np.asarray(z["guide"]), np.asarray(z["target"])))
+
+    def sample(self, batch: int, rng: np.random.Generator, crop: int):
+        L, G, T = [], [], []
+        for _ in range(batch):
+            lats, guide, target = self.clips[int(rng.integers(len(self.clips)))]
+            lat = lats[int(rng.integers(len(lats)))]
+            f = int(rng.integers(lat.shape[0]))
+            h, w = lat.shape[-2:]
+            d = guide.shape[1] // h
+            cl = min(crop // d, h, w) if crop else min(h, w)
+            y, x = int(rng.integers(h - cl + 1)), int(rng.integers(w - cl + 1))
+            L.append(lat[f, :, y:y + cl, x:x + cl])
+            G.append(guide[f, d * y:d * (y + cl), d * x:d * (x + cl)].transpose(2, 0, 1))
+            T.append(target[f, d * y:d * (y + cl), d * x:d * (x + cl)].transpose(2, 0, 1))
+        as_t = lambda a: torch.from_numpy(np.ascontiguousarray(np.stack(a), np.float32))  # noqa: E731
+        return as_t(L), as_t(G), as_t(T)
+
+
+# --------------------------------------------------------------------------- training
+
+
+@dataclass
+class GuidedDecoderTrainArgs:
+    cache: str  # guided cache directory (build_cache)
+    out: str  # checkpoint directory (guided_decoder.*)
+    steps: int = 4000
+    seed: int = 0
+    batch: int = 8
+    crop: int = 64
+    lr: float = 1e-3
+    warmup: int = 200
+    grad_weight: float = 0.5
+    ema: float = 0.999
+    threads: int | None = 1
+    holdout: int = 24  # last clips of the cache held out for the report (when no eval_cache)
+    eval_cache: str | None = None  # a guided cache of a held-out split (e.g. the eval seed): the report's clips
+    small: bool = False
+    ckpt_every: int = 500
+    log_every: int = 10
+    command: list[str] | None = None
+    progress: bool = True
+
+
+def _lr_at(step: int, a: GuidedDecoderTrainArgs) -> float:
+    warm = min(1.0, (step + 1) / max(1, a.warmup))
+    t = min(1.0, step / max(1, a.steps))
+    return a.lr * warm * (0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * t)))
+
+
+def _grad_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    dx = lambda t: t[..., :, 1:] - t[..., :, :-1]  # noqa: E731
+    dy = lambda t: t[..., 1:, :] - t[..., :-1, :]  # noqa: E731
+    return (dx(pred) - dx(target)).abs().mean() + (dy(pred) - dy(target)).abs().mean()
+
+
+def loss_fn(pred: torch.Tensor, target: torch.Tensor, grad_weight: float) -> torch.Tensor:
+    """L1 in the tone-mapped display space + ``grad_weight`` × L1 of the image gradients."""
+    return (pred - target).abs().mean() + grad_weight * _grad_l1(pred, target)
+
+
+@torch.no_grad()
+def evaluate(model, files: list[Path], vae_decode=None) -> dict:
+    """Held-out PSNR (dB, tone-mapped) of the decoder, of the classic composite it starts
+    from, and (``vae_decode``: scaled latents → tone-mapped frames) of the VAE decoder."""
+    model.eval()
+    vals = {"guided": [], "guided_extra_steps": [], "composite": [], "vae": []}
+    for f in files:
+        z = np.load(f)
+        lat, guide, target = z["latent"], np.asarray(z["guide"], np.float32), np.asarray(z["target"], np.float32)
+        g = torch.from_numpy(guide.transpose(0, 3, 1, 2).copy())
+        t = target.transpose(0, 3, 1, 2)
+        y = model(torch.from_numpy(lat), g).numpy()
+        mse = lambda a: float(np.mean((a - t) ** 2))  # noqa: E731
+        vals["guided"].append(mse(y))
+        vals["composite"].append(mse(g[:, :3].numpy()))
+        if "latent_extra" in z.files:
+            vals["guided_extra_steps"].append(mse(model(torch.from_numpy(z["latent_extra"]), g).numpy()))
+        if vae_decode is not None:
+            vals["vae"].append(mse(vae_decode(lat)))
+    model.train()
+    return {k: float(np.mean([-10 * np.log10(max(m, 1e-12)) for m in v])) for k, v in vals.items() if v}
+
+
+def train_guided_decoder(a: GuidedDecoderTrainArgs) -> dict:
+    from .checkpoint import load_checkpoint, save_checkpoint
+    from .guided_decoder import GuidedDecoder, GuidedDecoderConfig, small_config
+
+    set_threads(a.threads)
+    if a.crop and a.crop % 8:
+        raise DiffrenError(f"--crop must be a multiple of 8, got {a.crop}")
+    cache = Path(a.cache)
+    files = sorted(cache.glob("clip_*.npz"))
+    if len(files) < 2:
+        raise DiffrenError(f"{cache}: needs at least 2 cached clips (run `diffren train guided-cache`)")
+    if a.eval_cache:
+        train_files, eval_files = files, sorted(Path(a.eval_cache).glob("clip_*.npz"))
+        if not eval_files:
+            raise DiffrenError(f"{a.eval_cache}: no cached clips")
+    else:
+        hold = min(a.holdout, max(1, len(files) // 10))
+        train_files, eval_files = files[:-hold], files[-hold:]
+    info_cache = json.loads((cache / "cache.json").read_text()) if (cache / "cache.json").is_file() else {}
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(a.seed)
+    rng = np.random.default_rng(a.seed)
+    state = load_state(out, NAME)
+    cfg = small_config() if a.small else GuidedDecoderConfig()
+    model = GuidedDecoder(cfg)
+    step = 0
+    if state is not None:
+        old, old_cfg, _ = load_checkpoint(out, NAME)
+        model, cfg = GuidedDecoder(old_cfg), old_cfg
+        model.load_state_dict(state["model"])
+        step = int(state["step"])
+    ema = copy.deepcopy(model).eval()
+    if state is not None and "ema" in state:
+        ema.load_state_dict(state["ema"])
+    for p in ema.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.Adam(model.parameters(), lr=a.lr)
+    restore_run_state(state, opt, rng)
+    sampler = CacheSampler(train_files)
+    logf = CSVLog(out / f"{NAME}.log.csv", ["step", "loss", "lr", "sec_per_step", "time"], step)
+    info = run_info(a.command, str(cache), a.steps, a.seed, trainer=NAME, args=_jsonable(asdict(a)))
+
+    def checkpoint(final: bool = False):
+        extra = {**info, "step": step, "cache": info_cache, "train_clips": len(train_files),
+                 "eval_clips": [f.stem for f in eval_files],
+                 "exposure_reference": info_cache.get("exposure_reference")}
+        if final:
+            extra["eval"] = evaluate(ema, eval_files)
+            (out / f"{NAME}.eval.json").write_text(json.dumps({"step": step, "psnr": extra["eval"],
+                                                               "clips": extra["eval_clips"]}, indent=1))
+        save_state(out, NAME, {"step": step, "model": model.state_dict(), "ema": ema.state_dict(),
+                               "optimizer": opt.state_dict(), "rng": rng_state(rng), "torch_rng": torch.get_rng_state()})
+        save_checkpoint(out, NAME, ema, cfg, extra)
+        return extra
+
+    model.train()
+    t_start, t_last, n_last, times = time.perf_counter(), time.perf_counter(), 0, []
+    bar = progress(a.steps, step, NAME) if a.progress else None
+    while step < a.steps:
+        t0 = time.perf_counter()
+        for g in opt.param_groups:
+            g["lr"] = _lr_at(step, a)
+        lat, guide, target = sampler.sample(a.batch, rng, a.crop)
+        loss = loss_fn(model(lat, guide), target, a.grad_weight)
+        optimizer_step(opt, loss, "guided decoder", step)
+        with torch.no_grad():
+            decay = min(a.ema, (1 + step) / (10 + step))
+            for pe, pm in zip(ema.parameters(), model.parameters()):
+                pe.mul_(decay).add_(pm.detach(), alpha=1 - decay)
+        step += 1
+        dt = time.perf_counter() - t0
+        times.append(dt)
+        n_last += 1
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss.item():.4f}")
+        if step % a.log_every == 0 or step == a.steps:
+            now = time.perf_counter()
+            logf.write({"step": step, "loss": loss.item(), "lr": opt.param_groups[0]["lr"],
+                        "sec_per_step": (now - t_last) / n_last, "time": time.time()})
+            t_last, n_last = now, 0
+        if step % a.ckpt_every == 0 and step < a.steps:
+            checkpoint()
+    if bar is not None:
+        bar.close()
+    extra = checkpoint(final=True)
+    return {"step": step, "sec_per_step": float(np.median(times)) if times else None,
+            "seconds": time.perf_counter() - t_start, "eval": extra.get("eval")}
