@@ -41,9 +41,10 @@ GRAPH_SOURCES: dict[str, tuple[str, str]] = {
     "vae_decoder_tiny": ("vae_tiny", "vae"),
     "gbuffer_decoder": ("gbuffer_decoder", "gbuffer_decoder"),
     "guided_decoder": ("guided_decoder", "guided_decoder"),
+    "guided_gbuffer_decoder": ("guided_gbuffer_decoder", "guided_gbuffer_decoder"),
 }
 #: Checkpoints a bundle may add to the required four (each makes optional graphs).
-OPTIONAL_CHECKPOINTS = ("inverse_det", "vae_tiny", "gbuffer_decoder", "guided_decoder")
+OPTIONAL_CHECKPOINTS = ("inverse_det", "vae_tiny", "gbuffer_decoder", "guided_decoder", "guided_gbuffer_decoder")
 #: Accept ORT − torch up to this fraction of the output's max |value| (fp32 graphs).
 PARITY_REL_TOL = 1e-4
 
@@ -165,6 +166,13 @@ def export_bundle(ckpt_dir, out_dir, opset: int = DEFAULT_OPSET, verify: bool = 
             if ref is None or not (math.isfinite(float(ref)) and float(ref) > 0):
                 raise ExportError("guided_decoder: its checkpoint records no exposure_reference (> 0)")
             manifest["exposure_reference"] = float(ref)
+        if "guided_gbuffer_decoder" in ckpts:  # the input exposure the inverse path normalises to
+            if "gbuffer_decoder" not in ckpts:
+                raise ExportError("guided_gbuffer_decoder refines gbuffer_decoder's output: the bundle needs both")
+            ref = ckpts["guided_gbuffer_decoder"][2].get("rgb_exposure_reference")
+            if ref is None or not (math.isfinite(float(ref)) and float(ref) > 0):
+                raise ExportError("guided_gbuffer_decoder: its checkpoint records no rgb_exposure_reference (> 0)")
+            manifest["rgb_exposure_reference"] = float(ref)
         if verify:
             manifest["export_parity"] = report
         write_manifest(tmp, manifest)
@@ -219,7 +227,8 @@ def randomize_(model: torch.nn.Module, generator: torch.Generator) -> torch.nn.M
 
 
 def make_tiny_checkpoints(path_dir, seed: int = 0, with_det: bool = False, with_tiny_vae: bool = False,
-                          with_gbuffer_decoder: bool = False, with_guided_decoder: bool | str = False) -> Path:
+                          with_gbuffer_decoder: bool = False, with_guided_decoder: bool | str = False,
+                          with_guided_gbuffer_decoder: bool | str = False) -> Path:
     """Tiny random models (a few channels) saved as vae, env_encoder, inverse, forward
     (and inverse_det, vae_tiny, gbuffer_decoder, guided_decoder) checkpoints in ``path_dir``:
     enough to build a small bundle fast. ``with_guided_decoder="init"`` keeps the guided
@@ -261,4 +270,12 @@ def make_tiny_checkpoints(path_dir, seed: int = 0, with_det: bool = False, with_
         if with_guided_decoder != "init":
             randomize_(dec, g)
         save_checkpoint(d, "guided_decoder", dec, TINY_GUIDED_DECODER, {**prov, "exposure_reference": 0.5})
+    if with_guided_gbuffer_decoder:
+        from train.guided_decoder import GuidedDecoder, gbuffer_config
+
+        cfg = gbuffer_config(widths=(4, 4, 8, 8), latent_blocks=1)
+        dec = GuidedDecoder(cfg)
+        if with_guided_gbuffer_decoder != "init":
+            randomize_(dec, g)
+        save_checkpoint(d, "guided_gbuffer_decoder", dec, cfg, {**prov, "rgb_exposure_reference": 0.25})
     return d

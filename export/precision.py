@@ -66,6 +66,16 @@ INT8_OP_TYPES = ("Conv",)
 #: u8 × s8 pair sums of the non-VNNI x86 kernels cannot saturate int16 (runtime/cpu.py): the
 #: same file is exact on every x86 CPU. Measured cost against 8 bits: README, results/BENCH.md.
 INT8_WEIGHT_BITS = 7
+#: Graphs without an int8 variant, and why (recorded in the manifest as ``int8_excluded``; the
+#: runtime then runs them as stored under ``--precision int8``): the guided decoders' input
+#: carries the classic answer they refine (the composite, the joint decoder's codes), which a
+#: quantised input would round to 8 bits before the residual is added. Measured on the stage-4
+#: bundle: OpenVINO's int8 run of guided_gbuffer_decoder put metallic 22.5 dB from fp32, where
+#: every other graph is 27–40 dB.
+INT8_EXCLUDED = {
+    "guided_decoder": "its input carries the classic composite it refines; int8 would round it",
+    "guided_gbuffer_decoder": "its input carries the joint decoder's codes it refines; int8 would round them",
+}
 #: Smallest float tensor stored as fp16 in the fp16w variant (scalars stay fp32: no gain).
 FP16W_MIN_ELEMENTS = 16
 _FP16_MAX = 65504.0
@@ -212,7 +222,7 @@ def record_graph_inputs(bundle_dir, clips: Sequence, steps: int = 8, sampler: st
     schedule), the one-step deterministic model if the bundle has it, and a forward render
     from the clip's own G-buffers under its env map; with a tiny VAE, its decoder on the full
     encoder's RGB latents, then a decomposition and the G-buffers' encoding through it; with a
-    G-buffer decoder, a decomposition through it. At most ``max_frames`` frames (default:
+    G-buffer decoder (and a guided one), a decomposition through it (each). At most ``max_frames`` frames (default:
     the bundle's ``train_frames``) of each clip are used.
     """
     from runtime.formats import GBUFFERS, read_clip
@@ -226,6 +236,8 @@ def record_graph_inputs(bundle_dir, clips: Sequence, steps: int = 8, sampler: st
     tiny = Renderer(bundle, vae="tiny", buffer_batch=1, gbuffer_decoder="per-buffer") if has_tiny else None
     joint = Renderer(bundle, vae="tiny" if has_tiny else "full", buffer_batch=1, gbuffer_decoder="joint") \
         if bundle.has_graph("gbuffer_decoder") else None
+    guided = Renderer(bundle, vae="tiny" if has_tiny else "full", buffer_batch=1, gbuffer_decoder="guided") \
+        if bundle.has_graph("gbuffer_decoder") and bundle.has_graph("guided_gbuffer_decoder") else None
     frames = int(max_frames or renderer.window)
     records: dict[str, list[dict]] = {}
     orig = bundle.run
@@ -260,6 +272,9 @@ def record_graph_inputs(bundle_dir, clips: Sequence, steps: int = 8, sampler: st
         if joint is not None and "rgb" in bufs:  # the G-buffer decoder's inputs: the one-step model's latents
             use_det = bundle.has_graph("inverse_unet_det")
             joint.decompose(bufs["rgb"], GBUFFERS, 1, sampler, seed, det=use_det, alpha=bufs.get("alpha"))
+        if guided is not None and "rgb" in bufs:  # the guided G-buffer decoder's inputs, from the same latents
+            use_det = bundle.has_graph("inverse_unet_det")
+            guided.decompose(bufs["rgb"], GBUFFERS, 1, sampler, seed, det=use_det, alpha=bufs.get("alpha"))
         log(f"calibration: {path}: {sum(map(len, records.values()))} graph runs recorded "
             f"({time.perf_counter() - t0:.1f} s)")
     missing = [g for g in bundle.manifest["graphs"] if g not in records]
@@ -454,6 +469,10 @@ def make_variants(bundle_dir, precisions: Iterable[str] = PRECISIONS, calib_clip
         calib, held, held_out = split_records(records[g], max_calib_samples)
         variants = dict(entry.get("variants") or {})
         for p in precisions:
+            if p == "int8" and g in INT8_EXCLUDED:
+                entry["int8_excluded"] = INT8_EXCLUDED[g]
+                log(f"{g}.int8: not made ({INT8_EXCLUDED[g]})")
+                continue
             dst = bundle_dir / variant_file(entry["file"], p)
             t0 = time.perf_counter()
             rec: dict = {"precision": p}

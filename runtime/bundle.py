@@ -417,7 +417,8 @@ def load_bundle(path: str | os.PathLike | None = None, threads: int | None = Non
         variants = g.get("variants") or {}
         v = variants.get(want) if isinstance(variants, dict) else None
         if v is None:
-            notes.append(f"graph '{name}' has no {want} variant in {mpath}; running it in fp32")
+            if not (want == "int8" and g.get("int8_excluded")):  # kept float by design: no note
+                notes.append(f"graph '{name}' has no {want} variant in {mpath}; running it in fp32")
             continue
         if not isinstance(v, dict) or "file" not in v or "sha256" not in v:
             raise BundleError(f"{mpath}: graph '{name}' variant '{want}' needs 'file' and 'sha256'")

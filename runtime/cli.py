@@ -7,6 +7,10 @@
     diffren edit      CLIP --out DIR [--env ENV] [--mask PNG|DIR | --mask-where EXPR] [--albedo R/G/B]
                       [--roughness V] [--metallic V] [--insert OBJ_CLIP [--depth-scale S]] [--decompose]
                       (runtime/EDITING.md)
+    footage: CLIP of decompose / relight / edit may be a video, a folder or glob of frames, or one image
+             (runtime/footage.py): [--frames START:STOP[:STEP]] [--max-frames N] [--input-transfer srgb|linear]
+             [--exposure EV] [--work-res auto|native|N] [--fit pad|crop] [--upsample jbu|guided|jbf|bilinear]
+    lighting (render / relight / edit; runtime/envcontrols.py): [--rotate AZ[,EL]] [--spin DEG] [--env-exposure EV]
     diffren demo      [--out DIR]
     diffren synth|train|export …      (the training side; needs the [train] extras)
     common: --bundle DIR --steps N --sampler euler|heun --seed S --threads T [--quality Q] [--ort-cache DIR]
@@ -175,6 +179,97 @@ def _churn(s: str) -> float:
     return v
 
 
+def _frame_range(s: str) -> tuple:
+    from .footage import parse_frame_range
+
+    try:
+        return parse_frame_range(s)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _ev(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of stops (EV), got '{s}'") from None
+    if not math.isfinite(v) or abs(v) > 64:
+        raise argparse.ArgumentTypeError(f"expected a number of stops in [-64, 64], got '{s}'")
+    return v
+
+
+def _rotate(s: str) -> tuple[float, float]:
+    from .envcontrols import parse_rotate
+
+    try:
+        return parse_rotate(s)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _degrees(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected degrees per frame, got '{s}'") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number of degrees, got '{s}'")
+    return v
+
+
+def _work_res(s: str):
+    if s in ("auto", "native"):
+        return s
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected auto, native or a short side in pixels, got '{s}'") from None
+    if not 16 <= v <= 2048:
+        raise argparse.ArgumentTypeError(f"expected a short side of 16 to 2048 pixels, got '{s}'")
+    return v
+
+
+def _footage_options() -> argparse.ArgumentParser:
+    """Footage in (runtime/footage.py): videos, image frames, any resolution."""
+    from .footage import DEFAULT_MAX_FRAMES, FITS, UPSAMPLERS
+
+    fp = _Parser(add_help=False)
+    f = fp.add_argument_group("footage (CLIP as a video, a folder or glob of frames, or one image; runtime/footage.py)")
+    f.add_argument("--frames", type=_frame_range, default=None, metavar="START:STOP[:STEP]",
+                   help="source frames to take (STOP may be left out); also applies to a clip directory")
+    f.add_argument("--max-frames", type=_positive_int, default=None, metavar="N",
+                   help=f"take at most the first N selected frames (footage without it: at most {DEFAULT_MAX_FRAMES}, "
+                        f"more is refused)")
+    f.add_argument("--input-transfer", choices=["srgb", "linear"], default=None,
+                   help="how frame values map to linear light (default: srgb for 8/16-bit frames, linear for "
+                        "EXR / float TIFF)")
+    f.add_argument("--exposure", type=_ev, default=0.0, metavar="EV", help="multiply the linear input by 2^EV")
+    f.add_argument("--work-res", type=_work_res, default="auto", metavar="auto|native|N",
+                   help="short side the models run at: auto = the bundle's training size for footage and for clip "
+                        "directories over twice that size; native = as given; N pixels")
+    f.add_argument("--fit", choices=list(FITS), default="pad",
+                   help="make the resized frames a multiple of the models' size by padding (whole frame kept) or "
+                        "by cropping the long side (the output is the cropped region); default pad")
+    f.add_argument("--upsample", choices=list(UPSAMPLERS), default="jbu",
+                   help="bring results back to the input's resolution, guided by the input frame: jbu (joint "
+                        "bilateral upsampling, default), guided (fast guided filter), jbf (bilinear + joint "
+                        "bilateral filter) or bilinear (no guide); measured in results/upsampling.md")
+    return fp
+
+
+def _light_options() -> argparse.ArgumentParser:
+    """Relight controls (runtime/envcontrols.py)."""
+    lp = _Parser(add_help=False)
+    li = lp.add_argument_group("lighting (runtime/envcontrols.py)")
+    li.add_argument("--rotate", type=_rotate, default=None, metavar="AZ[,EL]",
+                    help="rotate the env map by AZ degrees about world up (+Y), then EL about the camera's "
+                         "horizontal axis")
+    li.add_argument("--spin", type=_degrees, default=None, metavar="DEG",
+                    help="turntable: frame f's env map rotated by f*DEG degrees about +Y")
+    li.add_argument("--env-exposure", type=_ev, default=0.0, metavar="EV", help="multiply the env map by 2^EV")
+    return lp
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .edm import SAMPLERS
     from .openvino_engine import ENGINES
@@ -227,13 +322,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="declare buffers constant, e.g. metallic=0,roughness=0.5,albedo=0.8/0.7/0.6")
     k.add_argument("--no-metal", action="store_true", help="the scene has no metals: metallic = 0, not estimated")
 
+    footage, light = _footage_options(), _light_options()
+
     p = _Parser(prog="diffren", description="DiffusionRenderer on onnxruntime CPU: decompose, render, relight.")
     p.add_argument("--version", action="version", version=f"diffren {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
-    d = sub.add_parser("decompose", parents=[common, known], help="video → G-buffers (inverse rendering)")
-    d.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with R,G,B")
+    d = sub.add_parser("decompose", parents=[common, known, footage], help="video → G-buffers (inverse rendering)")
+    d.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with R,G,B, a video, image frames or an image")
     d.add_argument("--out", type=Path, required=True, help="output clip directory")
     d.add_argument("--buffers", type=_buffers, default=list(GBUFFERS),
                    help=f"comma-separated subset of {','.join(GBUFFERS)} (default: all)")
@@ -242,23 +339,26 @@ def build_parser() -> argparse.ArgumentParser:
                         "--quality/--steps/--sampler is given (it measured better than sampling)")
     d.set_defaults(func=cmd_decompose)
 
-    r = sub.add_parser("render", parents=[common], help="G-buffers + env map → video (forward rendering)")
+    r = sub.add_parser("render", parents=[common, light], help="G-buffers + env map → video (forward rendering)")
     r.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with G-buffers and cameras")
-    r.add_argument("--env", type=Path, required=True, help="equirectangular HDR env map (.exr or .hdr)")
+    r.add_argument("--env", type=Path, required=True,
+                   help="equirectangular HDR env map (.exr or .hdr; .png/.jpg accepted with a warning)")
     r.add_argument("--out", type=Path, required=True, help="output clip directory")
     r.set_defaults(func=cmd_render)
 
-    rl = sub.add_parser("relight", parents=[common, known], help="video + new env map → relit video")
-    rl.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with R,G,B")
-    rl.add_argument("--env", type=Path, required=True, help="equirectangular HDR env map (.exr or .hdr)")
+    rl = sub.add_parser("relight", parents=[common, known, footage, light], help="video + new env map → relit video")
+    rl.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with R,G,B, a video, image frames or an image")
+    rl.add_argument("--env", type=Path, required=True,
+                    help="equirectangular HDR env map (.exr or .hdr; .png/.jpg accepted with a warning)")
     rl.add_argument("--out", type=Path, required=True, help="output clip directory")
     rl.add_argument("--det", action="store_true",
                     help="decompose with the deterministic one-step model (the default when the bundle has it "
                          "and no --quality/--steps/--sampler is given)")
     rl.set_defaults(func=cmd_relight)
 
-    ed = sub.add_parser("edit", parents=[common], help="edit materials / insert an object, then re-render")
-    ed.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with G-buffers (or R,G,B to decompose)")
+    ed = sub.add_parser("edit", parents=[common, footage, light], help="edit materials / insert an object, then re-render")
+    ed.add_argument("clip", type=Path, metavar="CLIP",
+                    help="clip directory with G-buffers (or R,G,B to decompose), or footage (decomposed)")
     ed.add_argument("--out", type=Path, required=True, help="output clip directory")
     ed.add_argument("--env", type=Path, default=None, help="env map to render under (default: the clip's own env)")
     mk = ed.add_mutually_exclusive_group()
@@ -361,7 +461,12 @@ def _load(args):
 
 def _check_clip_size(renderer, clip_path: Path) -> None:
     """The memory guard on clip.json's declared size, before any frame is read (a clip.json
-    that cannot be read here is left to read_clip, which names the problem)."""
+    that cannot be read here is left to read_clip, which names the problem). Footage is
+    checked by :func:`_read_clip` at the size the models will see, before its frames are read."""
+    from .footage import is_footage
+
+    if is_footage(clip_path):
+        return
     try:
         meta = json.loads((clip_path / "clip.json").read_text())
         frames, height, width = int(meta["frames"]), int(meta["height"]), int(meta["width"])
@@ -401,23 +506,175 @@ def _c_output_muted():
             os.close(dup)
 
 
-def _read_clip(path: Path, need_env: bool = False):
+def _read_clip(path: Path, need_env: bool = False, args=None, renderer=None, footage: bool = True,
+               resize: bool = False):
+    """A clip directory, or footage (runtime/footage.py) when ``footage`` (else refused: render).
+
+    With ``args``: --frames / --max-frames select frames of a clip directory too; with
+    ``resize`` and a ``renderer`` a clip directory is resized like footage where --work-res
+    asks for it (auto: short side over twice the training size). Footage is read at the
+    models' size, one full-resolution frame at a time; the returned FootageClip carries the
+    plan that brings results back (:func:`_write_result`)."""
+    from .footage import is_footage
+
+    if is_footage(path):
+        if not footage:
+            cmd = getattr(args, "command", "render")
+            raise UsageError(f"diffren {cmd}: {path} is footage (a video or image frames), which has no G-buffers; "
+                             f"{cmd} takes a clip directory with G-buffers: run 'diffren decompose {path} --out GB' "
+                             f"first, or use 'diffren relight'")
+        return _read_footage(path, args, renderer)
     from .formats import read_clip
 
     try:
         with _c_output_muted():
-            return read_clip(path, load_env=need_env)
+            clip = read_clip(path, load_env=need_env)
     except (TypeError, ValueError, AttributeError, OverflowError) as e:
         # read_clip does not yet type-check every clip.json value (tests/test_runtime_fuzz.py's
         # xfail lists them); until it does, such a value is still one clear line here
         raise ClipError(f"{path / 'clip.json'}: malformed value ({type(e).__name__}: {e})") from None
+    if args is None:
+        return clip
+    clip = _select_clip_frames(clip, args)
+    if resize and renderer is not None and "rgb" in clip.buffers:
+        short = _work_short_side(args, renderer, footage=False, height=clip.height, width=clip.width)
+        if short is not None:
+            from .footage import plan_geometry, resize_clip
+
+            geo = plan_geometry(clip.height, clip.width, short, renderer.bundle.pad_multiple,
+                                getattr(args, "fit", "pad"))
+            if geo.resized or geo.fit == "crop":
+                try:
+                    renderer.check_size(clip.frames, geo.work_h, geo.work_w)
+                except DiffrenError as e:
+                    raise DiffrenError(f"{path}: {e}") from None
+                clip = resize_clip(clip, geo, getattr(args, "upsample", "jbu"))
+    return clip
 
 
-def _read_env(path: Path):
-    from .formats import read_env
+def _work_short_side(args, renderer, footage: bool, height: int = 0, width: int = 0):
+    """Short side the models run at (None: as given), from --work-res and the bundle's training size."""
+    wr = getattr(args, "work_res", "auto")
+    if wr == "native":
+        return None
+    if isinstance(wr, int):
+        return wr
+    try:
+        train = int(min(renderer.bundle.manifest.get("train_resolution") or (128, 128)))
+    except (TypeError, ValueError):
+        train = 128
+    if footage:
+        return train
+    return train if min(height, width) > 2 * train else None
 
-    with _c_output_muted():
-        return read_env(path)
+
+def _select_clip_frames(clip, args):
+    """--frames / --max-frames on a clip directory (buffers, cameras, env_to_world)."""
+    import numpy as np
+
+    rng, mx = getattr(args, "frames", None), getattr(args, "max_frames", None)
+    if rng is None and mx is None:
+        clip.meta.pop("frames_selected", None)  # an earlier output's record, not this selection
+        return clip
+    start, stop, step = rng or (0, None, 1)
+    idx = list(range(start, clip.frames if stop is None else min(stop, clip.frames), step))[:mx]
+    if not idx:
+        raise ClipError(f"{clip.path}: --frames selects no frame of the {clip.frames} there")
+    clip.buffers = {b: np.ascontiguousarray(v[idx]) for b, v in clip.buffers.items()}
+    clip.cameras = [clip.cameras[i] for i in idx]
+    if clip.env_to_world is not None:
+        clip.env_to_world = np.asarray(clip.env_to_world)[idx]
+    clip.meta = {**clip.meta, "frames_selected": {"start": start, "stop": stop, "step": step, "max_frames": mx,
+                                                  "count": len(idx)}}
+    return clip
+
+
+def _read_footage(path: Path, args, renderer):
+    from .footage import DEFAULT_MAX_FRAMES, FootageSource, plan_geometry, read_footage_lr
+
+    if renderer is None:
+        raise UsageError(f"{path}: footage needs a model bundle")
+    src = FootageSource(path, frames=getattr(args, "frames", None), max_frames=getattr(args, "max_frames", None),
+                        transfer=getattr(args, "input_transfer", None), exposure=getattr(args, "exposure", 0.0),
+                        mute=_c_output_muted)
+    short = _work_short_side(args, renderer, footage=True)
+    geo = plan_geometry(src.height, src.width, short, renderer.bundle.pad_multiple, getattr(args, "fit", "pad"))
+    frames = len(src.indices) if src.indices is not None else (getattr(args, "max_frames", None) or DEFAULT_MAX_FRAMES)
+    try:
+        renderer.check_size(frames, geo.work_h, geo.work_w)
+    except DiffrenError as e:
+        raise DiffrenError(f"{path}: {e}") from None
+    clip = read_footage_lr(src, geo, getattr(args, "upsample", "jbu"))
+    for note in src.notes:
+        print(f"diffren: note: {path}: {note}", file=sys.stderr)
+    return clip
+
+
+def _read_env(path: Path, args=None):
+    """An env map (.exr / .hdr; an LDR .png/.jpg with a warning), times 2^--env-exposure."""
+    from .envcontrols import read_env_any
+
+    warnings = []
+    with _c_output_muted():  # the warning is printed once the C libraries are done
+        env = read_env_any(path, warn=warnings.append, exposure_ev=getattr(args, "env_exposure", 0.0) or 0.0)
+    for w in warnings:
+        print(f"diffren: warning: {w}", file=sys.stderr)
+    return env
+
+
+def _env_exposed(env, args):
+    """A clip's own env map times 2^--env-exposure."""
+    import numpy as np
+
+    ev = getattr(args, "env_exposure", 0.0) or 0.0
+    return env if not ev or env is None else (env * np.float32(2.0 ** ev)).astype(np.float32)
+
+
+def _env_to_world(args, clip):
+    """The clip's env_to_world with --rotate / --spin composed in world space (runtime/envcontrols.py)."""
+    import numpy as np
+
+    from .envcontrols import compose_env_to_world
+
+    cams = np.stack([np.asarray(c.cam_to_world, np.float64) for c in clip.cameras])
+    return compose_env_to_world(clip.env_to_world, clip.frames, cams, getattr(args, "rotate", None),
+                                getattr(args, "spin", None))
+
+
+def _light_record(args) -> dict:
+    """--rotate / --spin / --env-exposure as given, for clip.json."""
+    rec = {}
+    if getattr(args, "rotate", None) is not None:
+        rec["rotate_deg"] = {"azimuth": args.rotate[0], "elevation": args.rotate[1]}
+    if getattr(args, "spin", None):
+        rec["spin_deg_per_frame"] = args.spin
+    if getattr(args, "env_exposure", 0.0):
+        rec["env_exposure_ev"] = args.env_exposure
+    return {"env_controls": rec} if rec else {}
+
+
+def _write_result(out: Path, in_clip, out_clip, sheet_rows) -> None:
+    """:func:`_write_outputs`, or — for footage and resized clips — the streamed writer that
+    upsamples every result frame to the input's resolution (runtime/footage.py), with the
+    source and resize records in clip.json."""
+    from .footage import FootageClip, write_upsampled
+
+    if not isinstance(in_clip, FootageClip):
+        if "frames_selected" in in_clip.meta:  # --frames / --max-frames on a clip directory
+            out_clip.meta["frames_selected"] = in_clip.meta["frames_selected"]
+        return _write_outputs(out, out_clip, sheet_rows)
+    for k in ("source", "resize", "frames_selected"):
+        if k in in_clip.meta:
+            out_clip.meta[k] = in_clip.meta[k]
+    if in_clip.plan is None:
+        return _write_outputs(out, out_clip, sheet_rows)
+    from .preview import contact_sheet, encode_png
+
+    out_clip.meta["resize"] = {**in_clip.plan.record.get("resize", {}),
+                               "preview": "preview.png shows the frames at the models' resolution"}
+    in_clip.plan.record["resize"] = out_clip.meta["resize"]
+    png = encode_png(contact_sheet(sheet_rows))  # before anything touches the disk
+    write_upsampled(out, out_clip, in_clip.plan, png)
 
 
 def _known(args) -> dict:
@@ -498,7 +755,7 @@ def _open_rgb_clip(args):
     _check_out(args.out, [args.clip])
     renderer = _load(args)
     _check_clip_size(renderer, args.clip)
-    clip = _read_clip(args.clip)
+    clip = _read_clip(args.clip, args=args, renderer=renderer, resize=True)
     clip.require("rgb")
     return sampler, steps, consts, renderer, clip
 
@@ -517,7 +774,7 @@ def cmd_decompose(args) -> int:
                        constants={k: list(v) for k, v in consts.items()})
     out_clip = Clip(gb, clip.cameras, clip.fps, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb)
-    _write_outputs(args.out, out_clip, rows)
+    _write_result(args.out, clip, out_clip, rows)
     how = "det. one-step" if det else f"{sampler} × {steps}"
     print(f"wrote {args.out} ({', '.join(gb)}; {clip.frames} frames, {how})")
     return 0
@@ -534,29 +791,30 @@ def cmd_render(args) -> int:
     renderer = _load(args) if preset is not None else None
     if renderer is not None:
         _check_clip_size(renderer, args.clip)
-    clip = _read_clip(args.clip)
+    clip = _read_clip(args.clip, args=args, footage=False)
     gb = {b: clip.buffers[b] for b in (*GBUFFERS, "alpha") if b in clip.buffers}
     if not any(b in gb for b in GBUFFERS):
         raise ClipError(f"{args.clip}: has none of the G-buffers {','.join(GBUFFERS)}; render needs at least one")
-    env = _read_env(args.env)
+    env = _read_env(args.env, args)
+    e2w = _env_to_world(args, clip)
     if preset is None:  # zero steps: the classic composite of the radiance hints (runtime/hints.py)
         from .hints import preview_render
 
         sampler, steps = "classic", 0
         try:
-            rgb = preview_render(gb, env, clip.cameras, clip.env_to_world)
+            rgb = preview_render(gb, env, clip.cameras, e2w)
         except ClipError as e:
             raise ClipError(f"{args.clip}: {e}") from None
         meta = {"diffren": {"command": "render", "version": __version__, "steps": 0,
                             "renderer": "classic: split-sum IBL + screen-space shadows (runtime/hints.py)"}}
     else:
         sampler, steps = preset
-        rgb = renderer.render(gb, env, clip.cameras, clip.env_to_world, steps, sampler, args.seed)
+        rgb = renderer.render(gb, env, clip.cameras, e2w, steps, sampler, args.seed)
         meta = _provenance(args, sampler, steps, renderer)
-    meta["diffren"].update(env_source=str(args.env), gbuffers=[b for b in GBUFFERS if b in gb])
+    meta["diffren"].update(env_source=str(args.env), gbuffers=[b for b in GBUFFERS if b in gb], **_light_record(args))
     if not np.all(np.isfinite(rgb)):
         raise DiffrenError(f"{args.clip}: the renderer produced NaN/Inf values")
-    out_clip = Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=clip.env_to_world, meta=meta)
+    out_clip = Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=e2w, meta=meta)
     _write_outputs(args.out, out_clip, buffer_rows(gb) + [("rendered", "rgb", rgb)])
     print(f"wrote {args.out} ({clip.frames} frames, {sampler} × {steps})")
     return 0
@@ -567,15 +825,16 @@ def cmd_relight(args) -> int:
     from .preview import buffer_rows
 
     sampler, steps, consts, renderer, clip = _open_rgb_clip(args)
-    env = _read_env(args.env)
+    env = _read_env(args.env, args)
+    e2w = _env_to_world(args, clip)
     det = _use_det(args, renderer)
-    rgb, gb = renderer.relight(clip.buffers["rgb"], env, clip.cameras, clip.env_to_world, steps, sampler,
+    rgb, gb = renderer.relight(clip.buffers["rgb"], env, clip.cameras, e2w, steps, sampler,
                                args.seed, alpha=clip.buffers.get("alpha"), det=det, constants=consts)
     meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env), det=det,
-                       constants={k: list(v) for k, v in consts.items()})
-    out_clip = Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=clip.env_to_world, meta=meta)
+                       constants={k: list(v) for k, v in consts.items()}, **_light_record(args))
+    out_clip = Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=e2w, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb) + [("relit", "rgb", rgb)]
-    _write_outputs(args.out, out_clip, rows)
+    _write_result(args.out, clip, out_clip, rows)
     how = f"decompose det. one-step, render {sampler} × {steps}" if det else f"{sampler} × {steps}"
     print(f"wrote {args.out} ({clip.frames} frames, {how})")
     return 0
@@ -605,15 +864,28 @@ def cmd_edit(args) -> int:
     _check_out(args.out, inputs)
     renderer = _load(args)
     _check_clip_size(renderer, args.clip)
-    clip = _read_clip(args.clip, need_env=args.env is None)
+    from .footage import is_footage
+
+    if args.insert is not None and is_footage(args.clip):
+        raise UsageError(f"diffren edit: --insert needs a clip directory scene (an object in its camera and size); "
+                         f"{args.clip} is footage: decompose it first and insert into that clip")
+    clip = _read_clip(args.clip, need_env=args.env is None, args=args, renderer=renderer)
+    plan = getattr(clip, "plan", None)
     if args.env is not None:
-        env = _read_env(args.env)
+        env = _read_env(args.env, args)
     elif clip.env is None:
-        raise ClipError(f"{args.clip}: the clip has no env map (clip.json 'env'); give --env ENV")
+        what = "footage has no env map" if is_footage(args.clip) else "the clip has no env map (clip.json 'env')"
+        raise ClipError(f"{args.clip}: {what}; give --env ENV")
     else:
-        env = clip.env
+        env = _env_exposed(clip.env, args)
+    e2w = _env_to_world(args, clip)
     F, H, W = clip.frames, clip.height, clip.width
-    mask = E.load_mask(args.mask, F, H, W) if args.mask is not None else None  # checked before any model runs
+    mask = None
+    if args.mask is not None and plan is not None:  # a mask of the input's size, resized like the frames
+        g = plan.geometry
+        mask = np.stack([g.to_work(m) for m in E.load_mask(args.mask, F, g.in_h, g.in_w)])
+    elif args.mask is not None:
+        mask = E.load_mask(args.mask, F, H, W)  # checked before any model runs
     obj = None
     if args.insert is not None:
         obj_clip = _read_clip(args.insert)
@@ -647,10 +919,10 @@ def cmd_edit(args) -> int:
     cond1 = E.reencode_gbuffers(renderer, cond0, edited, changed)
     pads = cond0[1]
     feats = renderer.encode_env(env, H + pads[0] + pads[1], W + pads[2] + pads[3], clip.cameras,
-                                clip.env_to_world, frames=F)
-    rgb0 = renderer.render(before, env, clip.cameras, clip.env_to_world, steps, sampler, args.seed,
+                                e2w, frames=F)
+    rgb0 = renderer.render(before, env, clip.cameras, e2w, steps, sampler, args.seed,
                            gbuffer_cond=cond0, env_features=feats)
-    rgb1 = renderer.render(edited, env, clip.cameras, clip.env_to_world, steps, sampler, args.seed,
+    rgb1 = renderer.render(edited, env, clip.cameras, e2w, steps, sampler, args.seed,
                            gbuffer_cond=cond1, env_features=feats)
     if not (np.all(np.isfinite(rgb0)) and np.all(np.isfinite(rgb1))):
         raise DiffrenError(f"{args.clip}: the renderer produced NaN/Inf values")
@@ -659,11 +931,11 @@ def cmd_edit(args) -> int:
                        materials={k: list(v) if isinstance(v, tuple) else v for k, v in materials.items()},
                        mask=str(args.mask) if args.mask is not None else args.mask_where,
                        insert=str(args.insert) if args.insert is not None else None,
-                       depth_scale=args.depth_scale if args.insert is not None else None)
+                       depth_scale=args.depth_scale if args.insert is not None else None, **_light_record(args))
     if "depth" in estimate:
         meta["diffren"]["depth"] = "relative: Z in [%g, %g] on surfaces" % RELATIVE_DEPTH
     out_clip = Clip({"rgb": rgb1, **{b: v for b, v in edited.items() if v is not None}}, clip.cameras, clip.fps,
-                    env=env, env_to_world=clip.env_to_world, meta=meta)
+                    env=env, env_to_world=e2w, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] if "rgb" in clip.buffers else []
     rows += [("before", "rgb", rgb0)] + buffer_rows({b: before[b] for b in changed if b in before}, "before: ")
     if mask is not None:
@@ -671,7 +943,7 @@ def cmd_edit(args) -> int:
     if obj_mask is not None:
         rows.append(("object mask", "alpha", obj_mask))
     rows += buffer_rows({b: edited[b] for b in changed if b in edited}, "after: ") + [("after", "rgb", rgb1)]
-    _write_outputs(args.out, out_clip, rows)
+    _write_result(args.out, clip, out_clip, rows)
     print(f"wrote {args.out} (changed {', '.join(changed) or 'nothing'}; {F} frames, {sampler} × {steps})")
     return 0
 

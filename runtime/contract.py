@@ -25,6 +25,11 @@ decoder) latent [N, 4, h, w] (the denoised *scaled* latent), guide [N, GUIDE_CHA
 map) → image [N, 3, H, W] in the tone-mapped display space [0, 1] (runtime/encodings.py
 tonemap), at the normalised exposure.
 
+Optional: guided_gbuffer_decoder (train/guided_decoder.py gbuffer_config: the inverse
+renderer's full-resolution decoder) latents [N, 5·(4+1), h, w] (as gbuffer_decoder's),
+guide [N, GBUFFER_GUIDE_CHANNELS, H, W] (runtime/guided.py GBUFFER_GUIDE_LAYOUT: gbuffer_decoder's
+output codes, then the exposure-normalised input frames) → gbuffers [N, 9, H, W] (as gbuffer_decoder's).
+
 The UNet graphs are the raw network F_θ; the EDM preconditioning
 D(x; σ) = c_skip·x + c_out·F_θ(c_in·x; c_noise) is applied by the caller in float64
 (runtime/edm.py), never inside a graph. "Scaled latent" = latent × latent_scale (manifest).
@@ -58,6 +63,7 @@ OPTIONAL_GRAPHS: dict[str, str] = {
     "vae_decoder_tiny": "vae_decoder",
     "gbuffer_decoder": "gbuffer_decoder",
     "guided_decoder": "guided_decoder",
+    "guided_gbuffer_decoder": "guided_gbuffer_decoder",
 }
 
 
@@ -74,6 +80,7 @@ GRAPH_IO: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "forward_unet": (("x", "c_noise", "cond", "env_feat_*"), ("F_x",)),
     "gbuffer_decoder": (("latents",), ("gbuffers",)),
     "guided_decoder": (("latent", "guide"), ("image",)),
+    "guided_gbuffer_decoder": (("latents", "guide"), ("gbuffers",)),
 }
 
 

@@ -41,9 +41,11 @@ RELATIVE_DEPTH = (1.0, 2.0)
 #: in one pass, at about the cost of one tiny decode instead of one decode per buffer; a
 #: buffer's pixels then depend slightly on which other buffers were decoded with it.
 #: "per-buffer" — the VAE's decoder once per buffer (each buffer independent of the others).
-#: Default: joint where the bundle has the graph and the VAE is not "full" (the full VAE is
-#: the quality setting); measured in results/BENCH.md.
-GBUFFER_DECODERS = ("joint", "per-buffer")
+#: "guided" — the joint decoder refined at full resolution by the bundle's optional
+#: ``guided_gbuffer_decoder`` graph, which reads the input frames (runtime/guided.py).
+#: Default: guided, else joint, where the bundle has the graphs and the VAE is not "full"
+#: (the full VAE is the quality setting); measured in results/BENCH.md.
+GBUFFER_DECODERS = ("joint", "per-buffer", "guided")
 
 
 def buffer_from_image(b: str, img: np.ndarray, i: int, alpha_out: np.ndarray | None) -> np.ndarray:
@@ -114,18 +116,29 @@ class JointGBufferDecoder:
 
 def make_gbuffer_decoder(codec: LatentCodec, name: str | None = None, timer: StageTimer | None = None):
     """The G-buffer decoder ``name`` (:data:`GBUFFER_DECODERS`) over ``codec``'s bundle; None:
-    joint where the bundle has the graph and the VAE is not "full", else per-buffer."""
+    guided where the bundle has the guided_gbuffer_decoder graph (and the joint one), else joint
+    where it has the joint graph, each only when the VAE is not "full"; else per-buffer."""
+    from .guided import GUIDED_GBUFFER_GRAPH, GuidedGBufferDecoder
+
     bundle = codec.bundle
     has_joint = bundle.has_graph(JointGBufferDecoder.graph)
+    has_guided = has_joint and bundle.has_graph(GUIDED_GBUFFER_GRAPH)
     if name is None:
-        name = "joint" if has_joint and codec.vae != "full" else "per-buffer"
+        name = ("guided" if has_guided else "joint" if has_joint else "per-buffer") if codec.vae != "full" \
+            else "per-buffer"
     if name not in GBUFFER_DECODERS:
         raise DiffrenError(f"gbuffer_decoder must be one of {', '.join(GBUFFER_DECODERS)}, got '{name}'")
     if name == "joint" and not has_joint:
         raise DiffrenError(f"{bundle.path}: bundle has no gbuffer_decoder graph for --gbuffer-decoder joint "
                            f"(export one from a `diffren train gbuffer-decoder` checkpoint)")
+    if name == "guided" and not has_guided:
+        raise DiffrenError(f"{bundle.path}: bundle has no gbuffer_decoder + {GUIDED_GBUFFER_GRAPH} graphs for "
+                           f"--gbuffer-decoder guided (export one from a `diffren train guided-gbuffer-decoder` checkpoint)")
+    t = timer if timer is not None else codec.timer
+    if name == "guided":
+        return GuidedGBufferDecoder(bundle, codec.batch, t)
     if name == "joint":
-        return JointGBufferDecoder(bundle, codec.batch, timer if timer is not None else codec.timer)
+        return JointGBufferDecoder(bundle, codec.batch, t)
     return PerBufferDecoder(codec, timer)
 
 

@@ -38,6 +38,7 @@ from .denoiser import Sampling, det_input, stream_seed
 from .edm import get_sampler
 from .errors import DiffrenError
 from .formats import BUFFER_CHANNELS, GBUFFERS
+from .hints import frame_exposure_scale
 from .timing import StageTimer
 
 #: Buffers that may be declared constant, with their number of values (DESIGN §3.2 ranges [0, 1]).
@@ -102,9 +103,23 @@ class Decompose:
         self.buffer_batch = max(1, int(buffer_batch))
         self.guard = guard
 
+    @property
+    def exposure_reference(self) -> float | None:
+        """The input exposure the inverse models see (manifest ``rgb_exposure_reference``,
+        runtime/hints.py :func:`frame_exposure_scale`); None: no normalisation (older bundles)."""
+        ref = self.bundle.manifest.get("rgb_exposure_reference")
+        return None if ref is None else float(ref)
+
+    def exposure_factor(self, rgb: np.ndarray) -> float:
+        """k with frame_exposure_scale(k·rgb) = the reference: decompose(c·V) = decompose(V) for any c > 0."""
+        ref = self.exposure_reference
+        return 1.0 if ref is None else ref / frame_exposure_scale(rgb)
+
     def encode_rgb(self, rgb: np.ndarray) -> tuple[np.ndarray, tuple[int, int, int, int]]:
-        """HDR frames ``[F, H, W, 3]`` → (the scaled RGB latent ``[1, F, 4, h, w]``, padding)."""
-        return self.codec.encode_rgb(check_frames("rgb", rgb, 3))
+        """HDR frames ``[F, H, W, 3]`` → (the scaled RGB latent ``[1, F, 4, h, w]`` of the
+        exposure-normalised frames, padding)."""
+        rgb = check_frames("rgb", rgb, 3)
+        return self.codec.encode_rgb(rgb * np.float32(self.exposure_factor(rgb)))
 
     def __call__(
         self,
@@ -141,10 +156,13 @@ class Decompose:
         if det and sampled and not self.bundle.has_graph(graph):
             raise DiffrenError(f"{self.bundle.path}: bundle has no deterministic model (inverse_unet_det)")
 
+        k = self.exposure_factor(rgb)
+        if k != 1.0:  # the networks (and a guided decoder) see the clip at the reference exposure
+            rgb = rgb * np.float32(k)
         F, H, W = rgb.shape[:3]
         out: dict[str, np.ndarray] = {}
         if sampled:
-            cond, pads = rgb_latent if rgb_latent is not None else self.encode_rgb(rgb)  # [1, F, 4, h, w], once
+            cond, pads = rgb_latent if rgb_latent is not None else self.codec.encode_rgb(rgb)  # [1, F, 4, h, w], once
         estimate_alpha = alpha is None and "normal" in sampled
         guide = {"rgb": rgb, "alpha": alpha}  # full-resolution inputs, for a guided decoder
         if estimate_alpha:

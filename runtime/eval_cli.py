@@ -30,8 +30,9 @@ def main(argv: list[str]) -> int:
                    help="what runs the graphs (default onnxruntime; OpenVINO needs the openvino package)")
     p.add_argument("--vae", default=None,
                    help="full, tiny-decoder or tiny (runtime/pipeline.py VAE_CHOICES; default: tiny when the bundle has it)")
-    p.add_argument("--gbuffer-decoder", default=None, choices=["joint", "per-buffer"],
-                   help="G-buffer decoding (runtime/pipeline.py GBUFFER_DECODERS; default: joint when the bundle has it)")
+    p.add_argument("--gbuffer-decoder", default=None, choices=["joint", "per-buffer", "guided"],
+                   help="G-buffer decoding (runtime/decoders.py GBUFFER_DECODERS; default: guided, else joint, when "
+                        "the bundle has it)")
     p.add_argument("--frame-decoder", default=None, choices=["guided", "vae"],
                    help="render's frame decoder (runtime/guided.py; default: guided when the bundle has it)")
     p.add_argument("--forward-ladder", action="store_true",

@@ -29,6 +29,14 @@ from .windows import crop_frames, pad_frames
 
 #: The bundle graph of the guided decoder.
 GUIDED_GRAPH = "guided_decoder"
+#: The inverse renderer's guided G-buffer decoder (issue 12) and its full-resolution input:
+#: the joint G-buffer decoder's output codes (runtime/contract.py GBUFFER_DECODER_SLICES, in
+#: [−1, 1]; the graph's output starts at them: zero-initialised residual) and the
+#: exposure-normalised input frames in two encodings, 2·tonemap − 1 and the env maps' log
+#: encoding 2·clip(sRGB(log1p(x)/log1p(10⁴))) − 1 (runtime/encodings.py).
+GUIDED_GBUFFER_GRAPH = "guided_gbuffer_decoder"
+GBUFFER_GUIDE_LAYOUT: dict[str, int] = {"base": 9, "frame_ldr": 3, "frame_log": 3}
+GBUFFER_GUIDE_CHANNELS = sum(GBUFFER_GUIDE_LAYOUT.values())
 #: Frame decoders of the render stage: "guided" (this module) or "vae" (the VAE's decoder).
 FRAME_DECODERS = ("guided", "vae")
 #: Vertical field of view assumed for hints when cameras come as bare matrices (DESIGN §3.1 default).
@@ -87,6 +95,61 @@ class GuidedFrameDecoder:
         return out
 
 
+def gbuffer_guide(base: np.ndarray, rgb: np.ndarray) -> np.ndarray:
+    """Joint-decoder codes ``[n, H, W, 9]`` + normalised frames ``[n, H, W, 3]`` → ``[n, H, W, 15]``."""
+    from .encodings import srgb_encode, tonemap
+
+    # both encodings saturate long before float16's largest value (a cache may store frames as
+    # float16, where a bright texel × the exposure factor overflows to inf): clamp there
+    x = np.clip(np.asarray(rgb, np.float32), 0.0, 65504.0)
+    log = np.clip(srgb_encode(np.clip(np.log1p(x) / np.log1p(10000.0), 0.0, 1.0)), 0.0, 1.0)
+    return np.concatenate([np.asarray(base, np.float32), 2.0 * tonemap(x) - 1.0, 2.0 * log - 1.0], axis=-1)
+
+
+class GuidedGBufferDecoder:
+    """G-buffers decoded by the bundle's joint ``gbuffer_decoder`` and refined at full resolution by
+    ``guided_gbuffer_decoder``, which reads the input frames (``guide["rgb"]``, exposure-normalised
+    by the decompose stage) beside the latents: edges and texture come from the pixels that have them."""
+
+    name = "guided"
+    joint = True
+
+    def __init__(self, bundle: Bundle, batch: int = 8, timer: StageTimer | None = None):
+        from .decoders import JointGBufferDecoder
+
+        self.bundle, self.batch = bundle, max(1, int(batch))
+        self.timer = timer if timer is not None else StageTimer()
+        self._joint = JointGBufferDecoder(bundle, batch, self.timer)
+
+    def decode(self, lats: dict, pads: tuple, size: tuple[int, int, int], alpha_out=None, guide: dict | None = None):
+        from . import contract
+        from .decoders import _empty, buffer_from_image
+        from .encodings import pack_gbuffer_latents
+        from .formats import GBUFFERS
+
+        if guide is None or guide.get("rgb") is None:
+            raise ValueError("the guided G-buffer decoder needs the input frames (guide['rgb'])")
+        F, H, W = size
+        names = [b for b in GBUFFERS if b in lats]
+        out = {b: _empty(size, b) for b in names}
+        t, b_, l, r = pads
+        with self.timer.stage("+".join(names) + ": guided decode"):
+            for i in range(0, F, self.batch):
+                n = min(self.batch, F - i)
+                packed = pack_gbuffer_latents({b: lats[b][i:i + n] for b in names})
+                base = self.bundle.run(self._joint.graph, {"latents": packed})["gbuffers"]  # [n, 9, Hp, Wp]
+                base = finite(self._joint.graph, np.asarray(base, np.float32)).transpose(0, 2, 3, 1)
+                rgb = np.pad(guide["rgb"][i:i + n], ((0, 0), (t, b_), (l, r), (0, 0)),
+                             mode="reflect" if min(H, W) > 1 else "edge")
+                g = gbuffer_guide(base, rgb).transpose(0, 3, 1, 2)
+                img = self.bundle.run(GUIDED_GBUFFER_GRAPH, {"latents": packed, "guide": np.ascontiguousarray(g)})
+                img = crop_frames(finite(GUIDED_GBUFFER_GRAPH, np.asarray(img["gbuffers"], np.float32))
+                                  .transpose(0, 2, 3, 1), pads)
+                for b in names:
+                    out[b][i:i + n] = buffer_from_image(b, img[..., contract.GBUFFER_DECODER_SLICES[b]], i, alpha_out)
+        return out
+
+
 def make_frame_decoder(bundle: Bundle, codec, choice: str | None, timer: StageTimer):
     """The render stage's frame decoder: ``choice`` in :data:`FRAME_DECODERS`; None: "guided"
     where the bundle has the graph, else "vae"."""
@@ -105,4 +168,5 @@ def make_frame_decoder(bundle: Bundle, codec, choice: str | None, timer: StageTi
     return VAEFrameDecoder(codec, timer)
 
 
-__all__ = ("GUIDED_GRAPH", "make_frame_decoder", "FRAME_DECODERS", "DEFAULT_FOV_Y_DEG", "camera_fovs", "HintGuide", "GuidedFrameDecoder")
+__all__ = ("GUIDED_GRAPH", "GUIDED_GBUFFER_GRAPH", "GBUFFER_GUIDE_LAYOUT", "GBUFFER_GUIDE_CHANNELS", "gbuffer_guide",
+           "GuidedGBufferDecoder", "make_frame_decoder", "FRAME_DECODERS", "DEFAULT_FOV_Y_DEG", "camera_fovs", "HintGuide", "GuidedFrameDecoder")

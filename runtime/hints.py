@@ -74,6 +74,20 @@ def exposure_scale(env: np.ndarray) -> float:
     return s if np.isfinite(s) and s > 0 else 1.0
 
 
+def frame_exposure_scale(rgb: np.ndarray) -> float:
+    """One scalar of a clip's exposure: the median luminance of its lit pixels (luminance > 0),
+    over all frames. Positively homogeneous (frame_exposure_scale(k·V) = k·frame_exposure_scale(V))
+    and robust to a few bright highlights; 1.0 for an all-black clip. The inverse renderer divides
+    its input by it (times the manifest's ``rgb_exposure_reference``): albedo does not depend on the
+    camera's exposure."""
+    lum = np.asarray(rgb, np.float32).reshape(-1, 3) @ _LUMA.astype(np.float32)
+    lum = lum[lum > 0]
+    if lum.size == 0:
+        return 1.0
+    s = float(np.median(lum))
+    return s if np.isfinite(s) and s > 0 else 1.0
+
+
 @dataclass
 class PreparedEnvMap:
     """An env map prepared once for hints (env-local coordinates)."""
@@ -198,28 +212,29 @@ def _visibility(depth: np.ndarray, cover: np.ndarray, n_c: np.ndarray, to_env: n
     occluded = np.zeros(cos.shape, bool)
     Lr = l_cam[fi[m_idx], k_idx]
     # one flat array per quantity (contiguous gathers), compacted as rays hit or leave the frame
-    ray_id = np.arange(m_idx.size)
-    px, py, pz = (np.ascontiguousarray(P[m_idx, i]) for i in range(3))
-    lx, ly, lz = (np.ascontiguousarray(Lr[:, i]) for i in range(3))
-    sxr, syr, base = sx[m_idx], sy[m_idx], fi[m_idx] * (H * W)
+    # the rays' state as two stacked arrays, compacted (one gather each) as rays hit or leave the frame
+    fs = np.stack([P[m_idx, 0], P[m_idx, 1], P[m_idx, 2], Lr[:, 0], Lr[:, 1], Lr[:, 2], sx[m_idx], sy[m_idx]])
+    ints = np.stack([np.arange(m_idx.size), fi[m_idx] * (H * W)]).astype(np.int64)
     flat_depth = depth.reshape(-1)
     for t in (scale * (np.arange(1, STEPS + 1) / STEPS) ** 1.5).astype(np.float32):
-        if ray_id.size == 0:
+        if ints.shape[1] == 0:
             break
+        px, py, pz, lx, ly, lz, sxr, syr = fs
         qz = -(pz + lz * t)
         front = qz > 1e-4
         inv = 1.0 / np.where(front, qz, 1.0)
-        col = np.floor(W * 0.5 + (px + lx * t) * inv * sxr).astype(np.int32)
-        row = np.floor(H * 0.5 - (py + ly * t) * inv * syr).astype(np.int32)
+        col = np.floor(W * 0.5 + (px + lx * t) * inv * sxr).astype(np.int64)
+        row = np.floor(H * 0.5 - (py + ly * t) * inv * syr).astype(np.int64)
         inside = front & (col >= 0) & (col < W) & (row >= 0) & (row < H)
-        zb = flat_depth[base + np.clip(row, 0, H - 1) * W + np.clip(col, 0, W - 1)]
+        zb = flat_depth[ints[1] + np.clip(row, 0, H - 1) * W + np.clip(col, 0, W - 1)]
         hit = inside & (zb > 0) & (qz > zb * 1.001) & (qz < zb + thickness)
-        hid = ray_id[hit]
+        hid = ints[0, hit]
         occluded[m_idx[hid], k_idx[hid]] = True
         keep = inside & ~hit
-        if not keep.all():
-            ray_id, px, py, pz, lx, ly, lz, sxr, syr, base = (
-                a[keep] for a in (ray_id, px, py, pz, lx, ly, lz, sxr, syr, base))
+        # a ray that left the frame stays out (the frustum is convex) and one that hit is already
+        # marked, so dropping them is only worth its gather once enough of the batch is done
+        if np.count_nonzero(keep) < 0.85 * keep.size:
+            fs, ints = fs[:, keep], ints[:, keep]
     num = (w * ~occluded).sum(axis=1)
     vis[fi, yi, xi] = np.where(den > 1e-12, num / np.maximum(den, 1e-12), 1.0)
     return vis
@@ -335,5 +350,5 @@ def preview_render(gbuffers: dict, env: np.ndarray, cameras, env_to_world=None) 
     return h["composite"]
 
 
-__all__ = ("HINTS", "preview_render", "GUIDE_LAYOUT", "GUIDE_CHANNELS", "guided_inputs", "LIGHTS", "STEPS", "PYRAMID_ROUGHNESS", "PreparedEnvMap", "exposure_scale", "prepare_env_map",
+__all__ = ("frame_exposure_scale", "HINTS", "preview_render", "GUIDE_LAYOUT", "GUIDE_CHANNELS", "guided_inputs", "LIGHTS", "STEPS", "PYRAMID_ROUGHNESS", "PreparedEnvMap", "exposure_scale", "prepare_env_map",
            "radiance_hints")

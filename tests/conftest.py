@@ -243,3 +243,23 @@ def bundle_dir(tmp_path_factory):
 @pytest.fixture(scope="session")
 def ort_cache_dir(tmp_path_factory):
     return tmp_path_factory.getbasetemp() / "ort_cache"
+
+
+@pytest.fixture(scope="session")
+def guided_bundles(tmp_path_factory):
+    """Two tiny bundles with both guided decoders (runtime/guided.py): "init" as initialised
+    (zero residual: the forward one returns the classic composite, the G-buffer one the joint
+    decoder's output) and "random" (every weight redrawn). Parity of every graph is checked
+    at export (export/bundle.py PARITY_REL_TOL) for the random one."""
+    export = pytest.importorskip("export")
+    if not hasattr(export, "make_tiny_checkpoints"):
+        pytest.skip("needs the [train] extras")
+    out = {}
+    for kind in ("init", "random"):
+        base = tmp_path_factory.mktemp(f"guided_{kind}")
+        mode = "init" if kind == "init" else True
+        export.make_tiny_checkpoints(base / "ckpt", 3, with_det=True, with_tiny_vae=True, with_gbuffer_decoder=True,
+                                     with_guided_decoder=mode, with_guided_gbuffer_decoder=mode)
+        export.export_bundle(base / "ckpt", base / "bundle", verify=kind == "random", log=lambda *a, **k: None)
+        out[kind] = base / "bundle"
+    return out

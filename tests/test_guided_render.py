@@ -151,20 +151,6 @@ def test_guided_inputs_layout():
 # --------------------------------------------------------------------------- the render stage
 
 
-@pytest.fixture(scope="module")
-def guided_bundles(tmp_path_factory):
-    """Two tiny bundles with a guided decoder: as initialised (zero residual) and randomised."""
-    export = pytest.importorskip("export")
-    if not hasattr(export, "make_tiny_checkpoints"):
-        pytest.skip("needs the [train] extras")
-    out = {}
-    for kind in ("init", "random"):
-        base = tmp_path_factory.mktemp(f"guided_{kind}")
-        export.make_tiny_checkpoints(base / "ckpt", 3, with_det=True, with_tiny_vae=True,
-                                     with_guided_decoder="init" if kind == "init" else True)
-        export.export_bundle(base / "ckpt", base / "bundle", verify=True, log=lambda *a, **k: None)
-        out[kind] = base / "bundle"
-    return out
 
 
 def _render_inputs(F=2, H=32, W=48, seed=4):
@@ -205,12 +191,14 @@ def test_render_is_exposure_equivariant(guided_bundles, k):
     env = _env(seed=6)
     ref = r.render(gb, env, cams, None, steps=2, seed=1)
     got = r.render(gb, env * np.float32(k), cams, None, steps=2, seed=1) / np.float32(k)
-    np.testing.assert_allclose(got, ref, rtol=1e-3, atol=1e-6 * float(ref.max()))
+    # compared where every score is computed, the display space: near the decoder's saturation
+    # (1/(1 − y)) a float32 rounding of y is amplified a thousandfold in linear radiance
+    np.testing.assert_allclose(tonemap(got), tonemap(ref), atol=2e-5)
     # the VAE frame decoder is normalised the same way
     rv = Renderer(load_bundle(guided_bundles["random"], threads=1), frame_decoder="vae")
     a = rv.render(gb, env, cams, None, steps=2, seed=1)
     b = rv.render(gb, env * np.float32(k), cams, None, steps=2, seed=1) / np.float32(k)
-    np.testing.assert_allclose(b, a, rtol=1e-3, atol=1e-6 * float(a.max()))
+    np.testing.assert_allclose(tonemap(b), tonemap(a), atol=2e-5)
 
 
 def test_a_sun_1e5_times_the_sky_renders_finite(guided_bundles):
@@ -224,7 +212,7 @@ def test_a_sun_1e5_times_the_sky_renders_finite(guided_bundles):
     out = r.render(gb, env, cams, None, steps=2, seed=0)
     assert np.all(np.isfinite(out)) and out.min() >= 0.0
     out2 = r.render(gb, env * np.float32(1e4), cams, None, steps=2, seed=0) / np.float32(1e4)
-    np.testing.assert_allclose(out2, out, rtol=1e-3, atol=1e-6 * float(out.max()))
+    np.testing.assert_allclose(tonemap(out2), tonemap(out), atol=2e-5)
 
 
 def test_frame_decoder_choice_and_errors(guided_bundles, bundle_dir):

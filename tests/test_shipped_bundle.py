@@ -18,16 +18,21 @@ from runtime.pipeline import Renderer
 
 SAMPLE = DEFAULT_BUNDLE.parent / "sample_clip"
 
-#: Floors: measured on the sample clip at export (2026-12-16, stage 3: det. normals 11.1° full VAE /
-#: 18.2° tiny per-buffer / 17.5° tiny joint, albedo si-PSNR 18.6 / 17.9 / 17.6 dB; Euler × 4 render
-#: 17.8 / 17.2 dB), minus a margin of about 1.5 dB / 3° for other CPUs' rounding and small re-exports.
+#: Floors: measured on the sample clip at export, minus a margin of about 1.5 dB / 3° for other
+#: CPUs' rounding and small re-exports. Stage 3 (2026-12-16): det. normals 11.1° full VAE, albedo
+#: si-PSNR 17.6–18.6 dB; Euler × 4 render through the VAE 17.2–17.8 dB. Stage 4 (session 5, exposure
+#: normalisation + guided decoders): det. normals 11.0° full VAE / 11.9° tiny per-buffer / 12.0°
+#: tiny joint / 11.7° tiny guided (the default), albedo si-PSNR 18.2–20.6 dB; Euler × 4 render
+#: 31.3 dB through the guided decoder (the default), 17.2 dB through the tiny VAE's decoder.
 FLOORS = {
     "det_normal_deg_max": 14.5,
-    "det_tiny_normal_deg_max": 21.5,
-    "det_joint_normal_deg_max": 21.0,
+    "det_tiny_normal_deg_max": 15.0,
+    "det_joint_normal_deg_max": 15.0,
+    "det_guided_normal_deg_max": 14.7,
     "det_albedo_si_psnr_min": 16.3,
     "render_euler4_psnr_min": 16.3,
     "render_euler4_tiny_psnr_min": 15.7,
+    "render_euler4_guided_psnr_min": 29.5,
 }
 
 
@@ -42,9 +47,12 @@ def clip():
 
 
 def test_shipped_bundle_loads_with_its_optional_graphs(shipped):
-    for g in ("inverse_unet_det", "vae_encoder_tiny", "vae_decoder_tiny", "gbuffer_decoder"):
+    for g in ("inverse_unet_det", "vae_encoder_tiny", "vae_decoder_tiny", "gbuffer_decoder", "guided_decoder",
+              "guided_gbuffer_decoder"):
         assert shipped.has_graph(g), g
-    assert Renderer(shipped).gbuffer_decoder == "joint"  # the default decomposition decodes in one pass
+    r = Renderer(shipped)
+    assert r.gbuffer_decoder == "guided" and r.frame_decoder == "guided"  # stage 4's decoders are the defaults
+    assert r.exposure_reference > 0 and r.decomposer.exposure_reference > 0
     assert set(shipped.precisions.values()) <= {"fp32", "fp16w"}
     training = shipped.manifest["training"]
     # the tiny VAE was distilled into the latent space of the full VAE's (frozen) encoder
@@ -55,7 +63,8 @@ def test_shipped_bundle_loads_with_its_optional_graphs(shipped):
 
 @pytest.mark.parametrize("vae, decoder, key", [("full", None, "det_normal_deg_max"),
                                                 ("tiny", "per-buffer", "det_tiny_normal_deg_max"),
-                                                ("tiny", "joint", "det_joint_normal_deg_max")])
+                                                ("tiny", "joint", "det_joint_normal_deg_max"),
+                                                ("tiny", "guided", "det_guided_normal_deg_max")])
 def test_det_decompose_quality_floor(shipped, clip, vae, decoder, key):
     b = clip.buffers
     est = Renderer(shipped, vae=vae, gbuffer_decoder=decoder).decompose(b["rgb"], GBUFFERS, det=True, alpha=b["alpha"])
@@ -65,11 +74,14 @@ def test_det_decompose_quality_floor(shipped, clip, vae, decoder, key):
     assert sc["albedo_si_psnr"] >= FLOORS["det_albedo_si_psnr_min"], sc
 
 
-@pytest.mark.parametrize("vae, key", [("full", "render_euler4_psnr_min"), ("tiny", "render_euler4_tiny_psnr_min")])
-def test_render_quality_floor(shipped, clip, vae, key):
+@pytest.mark.parametrize("vae, frame_decoder, key", [("full", "vae", "render_euler4_psnr_min"),
+                                                      ("tiny", "vae", "render_euler4_tiny_psnr_min"),
+                                                      ("tiny", "guided", "render_euler4_guided_psnr_min")])
+def test_render_quality_floor(shipped, clip, vae, frame_decoder, key):
     b = clip.buffers
     gb = dict({k: b[k] for k in GBUFFERS}, alpha=b["alpha"])
-    img = Renderer(shipped, vae=vae).render(gb, clip.env, clip.cameras, clip.env_to_world, steps=4, seed=0)
+    img = Renderer(shipped, vae=vae, frame_decoder=frame_decoder).render(gb, clip.env, clip.cameras, clip.env_to_world,
+                                                                         steps=4, seed=0)
     sc = image_scores(img, b["rgb"], b["alpha"])
     assert sc["psnr"] >= FLOORS[key], sc
 
@@ -91,7 +103,7 @@ def _reproduce(names, tmp_path):
 
 
 def test_shipped_small_graphs_reproduce_from_their_weights(tmp_path):
-    _reproduce(["vae_tiny", "env_encoder", "gbuffer_decoder"], tmp_path)
+    _reproduce(["vae_tiny", "env_encoder", "gbuffer_decoder", "guided_decoder", "guided_gbuffer_decoder"], tmp_path)
 
 
 @pytest.mark.slow

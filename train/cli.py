@@ -13,6 +13,8 @@
     diffren train guided-cache --data DIR --bundle BUNDLE --cache CACHE [--steps 4 --extra-steps 15]
     diffren train guided-decoder --cache CACHE --out CKPT_DIR --steps N   (train/train_guided_decoder.py:
                               the forward renderer's full-resolution decoder on radiance hints)
+    diffren train guided-gbuffer-cache --data DIR --bundle BUNDLE --cache CACHE
+    diffren train guided-gbuffer-decoder --cache CACHE --out CKPT_DIR --steps N  (train/train_guided_gbuffer.py)
     diffren train eval-vae    --data EVAL_DIR --out CKPT_DIR
     diffren train recover     --out CKPT_DIR [--bundle BUNDLE] [--only a,b]   (train/recover.py: the
                               checkpoints a bundle was exported from, rebuilt from its graphs)
@@ -158,6 +160,28 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-cache", default=None, help="guided cache of a held-out split for the report")
     p.add_argument("--no-progress", action="store_true")
 
+    p = sub.add_parser("guided-gbuffer-cache", help="det. latents, joint decodes and frames of a clip directory, "
+                                                    "for the guided G-buffer decoder (train/train_guided_gbuffer.py)")
+    p.add_argument("--data", required=True)
+    p.add_argument("--bundle", required=True)
+    p.add_argument("--cache", required=True)
+    p.add_argument("--max-clips", type=int, default=None)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-progress", action="store_true")
+    p = sub.add_parser("guided-gbuffer-decoder", help="train the inverse renderer's full-resolution guided G-buffer decoder")
+    p.add_argument("--cache", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--steps", type=int, default=4000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--crop", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--small", action="store_true")
+    p.add_argument("--ckpt-every", type=int, default=500)
+    p.add_argument("--eval-cache", default=None)
+    p.add_argument("--no-progress", action="store_true")
+
     from .real_cli import add_parsers  # real domain: real-clips, pseudo-label, forward-lora
 
     add_parsers(sub, _common)
@@ -196,6 +220,21 @@ def _run(args, command) -> int:
 
         print(json.dumps(build_cache(args.data, args.bundle, args.cache, args.steps, args.extra_steps, args.extra_every,
                                      args.threads, args.seed, args.max_clips, not args.no_progress)))
+        return 0
+    if args.cmd == "guided-gbuffer-cache":
+        from .train_guided_gbuffer import build_cache as build_gb_cache
+
+        print(json.dumps(build_gb_cache(args.data, args.bundle, args.cache, args.threads, args.max_clips,
+                                        not args.no_progress)))
+        return 0
+    if args.cmd == "guided-gbuffer-decoder":
+        from . import train_guided_gbuffer as TGG
+
+        g = TGG.GuidedGBufferTrainArgs(cache=args.cache, out=args.out, steps=args.steps, seed=args.seed,
+                                       batch=args.batch, crop=args.crop, lr=args.lr, threads=args.threads,
+                                       small=args.small, ckpt_every=args.ckpt_every, eval_cache=args.eval_cache,
+                                       command=command, progress=not args.no_progress)
+        print(json.dumps(TGG.train_guided_gbuffer_decoder(g)))
         return 0
     if args.cmd == "guided-decoder":
         from . import train_guided_decoder as TGD

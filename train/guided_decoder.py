@@ -1,4 +1,5 @@
-"""The full-resolution guided decoder of the forward renderer (issue 11, part 2).
+"""Full-resolution guided decoders: the forward renderer's (issue 11, part 2) and, with another
+configuration (:func:`gbuffer_config`), the inverse renderer's (issue 12, part 1).
 
 It turns the forward UNet's denoised latent ``[N, 4, h, w]`` into the frame ``[N, 3, H, W]``
 while reading, at full resolution, the radiance hints and G-buffers
@@ -13,8 +14,8 @@ split-sum's approximations), as a residual
 
     y = clip(tonemap(composite) + r(latent, guide), 0, 1).
 
-Every level is a plain conv net (no normalisation: frames are decoded independently, any
-batch size gives the same result), SiLU activations, nearest-neighbour upsampling.
+Pre-norm residual blocks (GroupNorm, per frame: any batch size decodes alike) whose last
+convolution starts at zero, SiLU activations, nearest-neighbour upsampling.
 """
 from __future__ import annotations
 
@@ -33,16 +34,31 @@ class GuidedDecoderConfig:
     latent_channels: int = LATENT_CHANNELS
     widths: tuple = (16, 32, 48, 64)  # at H, H/2, H/4, H/8
     latent_blocks: int = 2  # residual blocks at H/8 after the latent joins
+    out_channels: int = 3  # the output is guide[:, :out_channels] + the residual
+    out_min: float = 0.0  # output range (display space [0, 1]; G-buffer codes [−1, 1])
+    out_max: float = 1.0
+
+
+def _norm(c: int) -> nn.GroupNorm:
+    """Per-frame normalisation (no batch statistics: any batch size decodes alike)."""
+    return nn.GroupNorm(min(4, c), c)
 
 
 class _Res(nn.Module):
+    """Pre-norm residual block whose last conv starts at zero: at initialisation every block
+    is the identity, so activations stay at the scale of the input however deep the net
+    (without it they grew ×20 per level and the SiLUs of the decoder path died)."""
+
     def __init__(self, c: int):
         super().__init__()
-        self.a = nn.Conv2d(c, c, 3, padding=1)
-        self.b = nn.Conv2d(c, c, 3, padding=1)
+        self.n1, self.a = _norm(c), nn.Conv2d(c, c, 3, padding=1)
+        self.n2, self.b = _norm(c), nn.Conv2d(c, c, 3, padding=1)
+        nn.init.zeros_(self.b.weight)
+        nn.init.zeros_(self.b.bias)
 
     def forward(self, x):
-        return x + self.b(nn.functional.silu(self.a(nn.functional.silu(x))))
+        act = nn.functional.silu
+        return x + self.b(act(self.n2(self.a(act(self.n1(x))))))
 
 
 class GuidedDecoder(nn.Module):
@@ -57,9 +73,11 @@ class GuidedDecoder(nn.Module):
         self.down = nn.ModuleList([nn.Conv2d(w[i], w[i + 1], 3, stride=2, padding=1) for i in range(3)])
         self.latent_in = nn.Conv2d(c.latent_channels, w[3], 3, padding=1)
         self.mid = nn.Sequential(*[_Res(w[3]) for _ in range(c.latent_blocks)])
+        self.up_norm = nn.ModuleList([_norm(w[i + 1]) for i in range(3)])
         self.up = nn.ModuleList([nn.Conv2d(w[i + 1], w[i], 3, padding=1) for i in range(3)])
+        self.out_norm = _norm(w[0])
         self.dec = nn.ModuleList([_Res(x) for x in w[:3]])
-        self.out = nn.Conv2d(w[0], 3, 3, padding=1)
+        self.out = nn.Conv2d(w[0], c.out_channels, 3, padding=1)
         nn.init.zeros_(self.out.weight)  # the residual starts at 0: the output is the composite
         nn.init.zeros_(self.out.bias)
 
@@ -73,10 +91,24 @@ class GuidedDecoder(nn.Module):
         x = self.mid(x + self.latent_in(latent))
         for i in (2, 1, 0):
             x = nn.functional.interpolate(x, scale_factor=2.0, mode="nearest")
-            x = self.dec[i](act(self.up[i](x)) + skips[i])
-        return (guide[:, :3] + self.out(act(x))).clamp(0.0, 1.0)
+            x = self.dec[i](self.up[i](act(self.up_norm[i](x))) + skips[i])
+        c = self.config
+        return (guide[:, :c.out_channels] + self.out(act(self.out_norm(x)))).clamp(c.out_min, c.out_max)
 
 
 def small_config() -> GuidedDecoderConfig:
     """A few channels (tests)."""
     return GuidedDecoderConfig(widths=(4, 4, 4, 4), latent_blocks=1)
+
+
+def gbuffer_config(**kw) -> GuidedDecoderConfig:
+    """The inverse renderer's guided G-buffer decoder (issue 12): the same network reading the
+    joint G-buffer decoder's output and the input frames at full resolution (runtime/guided.py
+    GBUFFER_GUIDE_LAYOUT) and all five latents + masks, refining the nine G-buffer code channels."""
+    from runtime.contract import FORWARD_COND_CHANNELS, GBUFFER_DECODER_CHANNELS
+    from runtime.guided import GBUFFER_GUIDE_CHANNELS
+
+    base = dict(guide_channels=GBUFFER_GUIDE_CHANNELS, latent_channels=FORWARD_COND_CHANNELS,
+                out_channels=sum(GBUFFER_DECODER_CHANNELS.values()), out_min=-1.0, out_max=1.0)
+    base.update(kw)
+    return GuidedDecoderConfig(**base)

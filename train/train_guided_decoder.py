@@ -66,6 +66,10 @@ def build_cache(data, bundle, cache, steps: int = 4, extra_steps: int = 15, extr
     cache.mkdir(parents=True, exist_ok=True)
     r = Renderer(load_bundle(bundle, threads=threads))
     dirs = _clip_dirs(Path(data))[:max_clips]
+    info = {"data": str(data), "bundle": str(bundle), "clips": len(dirs), "steps": steps,
+            "extra_steps": extra_steps, "extra_every": extra_every, "seed": seed,
+            "exposure_reference": r.exposure_reference}
+    (cache / "cache.json").write_text(json.dumps(info, indent=1))  # first: a trainer may start on a growing cache
     done = 0
     bar = progress(len(dirs), 0, "guided cache") if show_progress else None
     for k, d in enumerate(dirs):
@@ -92,9 +96,7 @@ def build_cache(data, bundle, cache, steps: int = 4, extra_steps: int = 15, extr
             bar.update(1)
     if bar is not None:
         bar.close()
-    info = {"data": str(data), "bundle": str(bundle), "clips": len(dirs), "new": done, "steps": steps,
-            "extra_steps": extra_steps, "extra_every": extra_every, "seed": seed,
-            "exposure_reference": r.exposure_reference}
+    info["new"] = done
     (cache / "cache.json").write_text(json.dumps(info, indent=1))
     return info
 
@@ -211,7 +213,12 @@ def train_guided_decoder(a: GuidedDecoderTrainArgs) -> dict:
     else:
         hold = min(a.holdout, max(1, len(files) // 10))
         train_files, eval_files = files[:-hold], files[-hold:]
-    info_cache = json.loads((cache / "cache.json").read_text()) if (cache / "cache.json").is_file() else {}
+    if not (cache / "cache.json").is_file():
+        raise DiffrenError(f"{cache}: no cache.json (build it with `diffren train guided-cache`)")
+    info_cache = json.loads((cache / "cache.json").read_text())
+    if not info_cache.get("exposure_reference"):
+        raise DiffrenError(f"{cache}: made with a bundle that has no exposure_reference; the guided decoder "
+                           f"learns the normalised exposure (set the bundle manifest's exposure_reference)")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(a.seed)

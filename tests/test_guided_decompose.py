@@ -1,0 +1,55 @@
+"""The inverse renderer's guided G-buffer decoder and exposure normalisation (issue 12):
+runtime/guided.py GuidedGBufferDecoder, runtime/decompose.py."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime.formats import GBUFFERS
+
+
+
+
+def _rgb(F=2, H=32, W=48, seed=0):
+    return (np.random.default_rng(seed).random((F, H, W, 3)) * 2).astype(np.float32)
+
+
+def test_guided_is_the_default_and_starts_at_the_joint_decoder(guided_bundles):
+    """With its residual at zero the guided decoder returns the joint decoder's buffers, so it
+    can only start at the joint decoder's quality."""
+    from runtime.bundle import load_bundle
+    from runtime.pipeline import Renderer
+
+    r = Renderer(load_bundle(guided_bundles["init"], threads=1))
+    assert r.gbuffer_decoder == "guided" and r.decomposer.exposure_reference == 0.25
+    rgb = _rgb()
+    a = r.decompose(rgb, GBUFFERS, det=True)
+    j = Renderer(load_bundle(guided_bundles["init"], threads=1), gbuffer_decoder="joint").decompose(rgb, GBUFFERS, det=True)
+    for b in GBUFFERS:
+        np.testing.assert_allclose(a[b], j[b], atol=1e-6, err_msg=b)
+    assert any("guided decode" in s for s, _ in r.timings)
+
+
+@pytest.mark.parametrize("k", [1 / 64, 1 / 8, 8, 64])
+def test_decompose_is_exposure_invariant(guided_bundles, k):
+    """decompose(k·V) = decompose(V): the input is normalised by a positively homogeneous
+    statistic (runtime/hints.py frame_exposure_scale) before any network."""
+    from runtime.bundle import load_bundle
+    from runtime.pipeline import Renderer
+
+    r = Renderer(load_bundle(guided_bundles["random"], threads=1))
+    rgb = _rgb(seed=3)
+    ref = r.decompose(rgb, GBUFFERS, det=True)
+    got = r.decompose(rgb * np.float32(k), GBUFFERS, det=True)
+    for b in GBUFFERS:
+        np.testing.assert_allclose(got[b], ref[b], atol=1e-4, err_msg=b)
+
+
+def test_guided_gbuffer_decoder_needs_both_graphs(guided_bundles, bundle_dir):
+    from runtime.bundle import load_bundle
+    from runtime.errors import DiffrenError
+    from runtime.pipeline import Renderer
+
+    with pytest.raises(DiffrenError, match="guided_gbuffer_decoder"):
+        Renderer(load_bundle(bundle_dir, threads=1), gbuffer_decoder="guided")
+    assert Renderer(load_bundle(guided_bundles["random"], threads=1), vae="full").gbuffer_decoder == "per-buffer"

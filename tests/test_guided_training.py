@@ -1,0 +1,77 @@
+"""The guided decoders' training side end to end on tiny data: cache the deployed paths'
+latents (train/train_guided_decoder.py, train/train_guided_gbuffer.py), train a few steps,
+export the checkpoints into a bundle that the runtime then uses by default."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from runtime.formats import GBUFFERS  # noqa: E402
+from test_precision import make_full_clip  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def split(tmp_path_factory):
+    d = tmp_path_factory.mktemp("gsplit")
+    for i in range(3):
+        make_full_clip(d / f"clip_{i:05d}", seed=10 + i, frames=2, height=32, width=32)
+    return d
+
+
+def test_cache_train_export_and_run(split, guided_bundles, tmp_path):
+    from export import export_bundle
+    from runtime.bundle import load_bundle
+    from runtime.formats import read_clip
+    from runtime.pipeline import Renderer
+    from train import train_guided_decoder as TGD
+    from train import train_guided_gbuffer as TGG
+
+    bundle = guided_bundles["random"]
+    info = TGD.build_cache(split, bundle, tmp_path / "gc", steps=1, extra_steps=2, extra_every=2, show_progress=False)
+    assert info["exposure_reference"] == 0.5 and info["new"] == 3
+    z = np.load(tmp_path / "gc" / "clip_00000.npz")
+    assert z["latent"].shape == (2, 4, 4, 4) and z["guide"].shape[-1] == 22 and "latent_extra" in z.files
+    again = TGD.build_cache(split, bundle, tmp_path / "gc", steps=1, show_progress=False)
+    assert again["new"] == 0  # resumable: nothing redone
+
+    g_info = TGG.build_cache(split, bundle, tmp_path / "ggc", show_progress=False)
+    assert g_info["rgb_exposure_reference"] == 0.25
+    zg = np.load(tmp_path / "ggc" / "clip_00000.npz")
+    assert zg["latents"].shape == (2, 25, 4, 4) and zg["target"].shape == (2, 32, 32, 9)
+
+    ckpt = tmp_path / "ckpt"
+    r1 = TGD.train_guided_decoder(TGD.GuidedDecoderTrainArgs(cache=str(tmp_path / "gc"), out=str(ckpt), steps=3,
+                                                             small=True, crop=16, batch=2, progress=False))
+    r2 = TGG.train_guided_gbuffer_decoder(TGG.GuidedGBufferTrainArgs(cache=str(tmp_path / "ggc"), out=str(ckpt),
+                                                                     steps=3, small=True, crop=16, batch=2,
+                                                                     progress=False))
+    assert r1["step"] == 3 and r2["step"] == 3 and "composite" in r1["eval"] and "joint" in r2["eval"]
+    # resume: more steps continue from the saved state
+    r3 = TGD.train_guided_decoder(TGD.GuidedDecoderTrainArgs(cache=str(tmp_path / "gc"), out=str(ckpt), steps=4,
+                                                             small=True, crop=16, batch=2, progress=False))
+    assert r3["step"] == 4
+    extra = json.loads((ckpt / "guided_decoder.json").read_text())["extra"]
+    assert extra["exposure_reference"] == 0.5 and extra["step"] == 4
+
+    # a bundle with the new decoders: the tiny checkpoints they were cached with + these two
+    base = tmp_path / "base"
+    import export
+
+    export.make_tiny_checkpoints(base, 3, with_det=True, with_tiny_vae=True, with_gbuffer_decoder=True)
+    for n in ("guided_decoder", "guided_gbuffer_decoder"):
+        for ext in (".json", ".safetensors"):
+            shutil.copy(ckpt / f"{n}{ext}", base / f"{n}{ext}")
+    manifest = export_bundle(base, tmp_path / "bundle", verify=False, log=lambda *a, **k: None)  # parity: guided_bundles
+    assert manifest["exposure_reference"] == 0.5 and manifest["rgb_exposure_reference"] == 0.25
+    r = Renderer(load_bundle(tmp_path / "bundle", threads=1))
+    assert r.frame_decoder == "guided" and r.gbuffer_decoder == "guided"
+    clip = read_clip(split / "clip_00000")
+    gb = {b: clip.buffers[b] for b in (*GBUFFERS, "alpha")}
+    out = r.render(gb, clip.env, clip.cameras, clip.env_to_world, steps=1)
+    est = r.decompose(clip.buffers["rgb"], GBUFFERS, det=True)
+    assert np.all(np.isfinite(out)) and all(np.all(np.isfinite(v)) for v in est.values())

@@ -1,0 +1,282 @@
+"""Train the inverse renderer's guided G-buffer decoder (train/guided_decoder.py gbuffer_config; issue 12).
+
+``diffren train guided-gbuffer-cache --data DIR --bundle BUNDLE --cache CACHE`` runs the
+deployed decompose path of BUNDLE on every clip (runtime/decompose.py: the input frames
+exposure-normalised by manifest ``rgb_exposure_reference``, the RGB latent, the det. one-step
+model for all five buffers) and stores per clip the packed latents, the joint decoder's output
+(the guided decoder's starting point), the normalised frames, the coverage and the ground-truth
+buffer codes (runtime/encodings.py gbuffer_encode, as the G-buffer decoder's targets).
+
+``diffren train guided-gbuffer-decoder --cache CACHE --out CKPT_DIR`` fits the decoder with losses
+where the buffers live (E2E fine-tuning, Garcia et al., WACV 2025): on covered pixels, L1 of the
+albedo's sRGB code, of roughness, metallic and depth codes, and the angular term 1 − cos between
+predicted and true normals; L1 of the normal code everywhere (its length is the estimated
+coverage). Random aligned crops, Adam, cosine decay, EMA. The report gives held-out albedo PSNR,
+normal angular error and roughness / metallic RMSE of the guided decoder and of its start (joint).
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from runtime.contract import GBUFFER_DECODER_CHANNELS, GBUFFER_DECODER_SLICES
+from runtime.errors import DiffrenError
+
+from .train_guided_decoder import _clip_dirs
+from .train_vae import (
+    CSVLog, _jsonable, load_state, optimizer_step, progress, restore_run_state, rng_state, run_info, save_state,
+    set_threads,
+)
+
+NAME = "guided_gbuffer_decoder"
+_S = GBUFFER_DECODER_SLICES
+
+
+def target_codes(clip) -> np.ndarray:
+    """Ground-truth buffer codes ``[F, H, W, 9]`` of a clip (gbuffer_encode; scalars one channel)."""
+    from runtime.encodings import depth_range, gbuffer_encode
+    from runtime.formats import GBUFFERS
+
+    a = clip.buffers["alpha"]
+    parts = []
+    for b in GBUFFERS:
+        nf = depth_range(clip.buffers[b], a) if b == "depth" else None
+        enc = gbuffer_encode(b, clip.buffers[b], nf, a if b == "depth" else None)
+        parts.append(enc[..., :GBUFFER_DECODER_CHANNELS[b]])
+    return np.concatenate(parts, -1)
+
+
+def build_cache(data, bundle, cache, threads: int = 1, max_clips: int | None = None, show_progress: bool = True) -> dict:
+    from runtime.bundle import load_bundle
+    from runtime.encodings import pack_gbuffer_latents
+    from runtime.formats import GBUFFERS, read_clip
+    from runtime.pipeline import Renderer
+    from runtime.windows import crop_frames
+
+    cache = Path(cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    r = Renderer(load_bundle(bundle, threads=threads))
+    if r.decomposer.exposure_reference is None:
+        raise DiffrenError(f"{bundle}: the manifest needs rgb_exposure_reference (the input exposure to train at)")
+    dirs = _clip_dirs(Path(data))[:max_clips]
+    info = {"data": str(data), "bundle": str(bundle), "clips": len(dirs),
+            "rgb_exposure_reference": r.decomposer.exposure_reference}
+    (cache / "cache.json").write_text(json.dumps(info, indent=1))  # first: a trainer may start on a growing cache
+    bar = progress(len(dirs), 0, "guided G-buffer cache") if show_progress else None
+    new = 0
+    for d in dirs:
+        dst = cache / f"{d.name}.npz"
+        if not dst.is_file():
+            clip = read_clip(d, load_env=False)
+            rgb = clip.buffers["rgb"]
+            k = r.decomposer.exposure_factor(rgb)
+            rgb_n = rgb * np.float32(k)
+            F = rgb.shape[0]
+            cond, pads = r.codec.encode_rgb(rgb_n)
+            lat = r.decomposer._sample_group(list(GBUFFERS), cond, F, "inverse_unet_det", 1, "euler", 0, True)
+            packed = pack_gbuffer_latents({b: lat[j] for j, b in enumerate(GBUFFERS)})
+            base = r.bundle.run("gbuffer_decoder", {"latents": packed})["gbuffers"]
+            base = crop_frames(np.asarray(base, np.float32).transpose(0, 2, 3, 1), pads)
+            arrays = {"latents": packed.astype(np.float32), "base": base.astype(np.float16),
+                      "rgb": rgb_n.astype(np.float16), "alpha": clip.buffers["alpha"].astype(np.float16),
+                      "target": target_codes(clip).astype(np.float16), "k": np.float64(k)}
+            tmp = dst.with_name(f".{dst.stem}.tmp.npz")
+            np.savez(tmp, **arrays)
+            tmp.replace(dst)
+            new += 1
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    info["new"] = new
+    (cache / "cache.json").write_text(json.dumps(info, indent=1))
+    return info
+
+
+class CacheSampler:
+    def __init__(self, files: list[Path]):
+        from runtime.guided import gbuffer_guide
+
+        if not files:
+            raise DiffrenError("guided G-buffer cache: no clips")
+        self.clips = []
+        for f in files:
+            z = np.load(f)
+            guide = gbuffer_guide(np.asarray(z["base"], np.float32), np.asarray(z["rgb"], np.float32)).astype(np.float16)
+            self.clips.append((z["latents"], guide, np.asarray(z["target"]), np.asarray(z["alpha"])))
+
+    def sample(self, batch: int, rng: np.random.Generator, crop: int):
+        L, G, T, A = [], [], [], []
+        for _ in range(batch):
+            lat, guide, target, alpha = self.clips[int(rng.integers(len(self.clips)))]
+            f = int(rng.integers(lat.shape[0]))
+            h, w = lat.shape[-2:]
+            d = guide.shape[1] // h
+            cl = min(crop // d, h, w) if crop else min(h, w)
+            y, x = int(rng.integers(h - cl + 1)), int(rng.integers(w - cl + 1))
+            sl = (f, slice(d * y, d * (y + cl)), slice(d * x, d * (x + cl)))
+            L.append(lat[f, :, y:y + cl, x:x + cl])
+            G.append(guide[sl].transpose(2, 0, 1))
+            T.append(target[sl].transpose(2, 0, 1))
+            A.append(alpha[sl].transpose(2, 0, 1))
+        as_t = lambda a: torch.from_numpy(np.ascontiguousarray(np.stack(a), np.float32))  # noqa: E731
+        return as_t(L), as_t(G), as_t(T), as_t(A)
+
+
+def loss_fn(pred: torch.Tensor, target: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+    """Task losses on the nine codes (module docstring); ``alpha [N, 1, H, W]``."""
+    cov = (alpha > 0.5).float()
+    n_cov = cov.sum().clamp_min(1.0)
+
+    def l1(b):
+        return ((pred[:, _S[b]] - target[:, _S[b]]).abs() * cov).sum() / (n_cov * (_S[b].stop - _S[b].start))
+
+    pn, tn = pred[:, _S["normal"]], target[:, _S["normal"]]
+    cos = (pn * tn).sum(1, keepdim=True) / (pn.norm(dim=1, keepdim=True) * tn.norm(dim=1, keepdim=True)).clamp_min(1e-6)
+    angular = ((1.0 - cos) * cov).sum() / n_cov
+    normal_l1 = (pn - tn).abs().mean()
+    return l1("albedo") + l1("roughness") + l1("metallic") + l1("depth") + normal_l1 + angular
+
+
+@torch.no_grad()
+def evaluate(model, files: list[Path]) -> dict:
+    """Held-out metrics of the guided decoder and of its start (the joint decoder's output)."""
+    from runtime.guided import gbuffer_guide
+
+    model.eval()
+    acc = {"guided": [], "joint": []}
+    for f in files:
+        z = np.load(f)
+        base = np.asarray(z["base"], np.float32)
+        guide = gbuffer_guide(base, np.asarray(z["rgb"], np.float32))
+        y = model(torch.from_numpy(z["latents"]), torch.from_numpy(guide.transpose(0, 3, 1, 2).copy())).numpy()
+        t = np.asarray(z["target"], np.float32)
+        cov = np.asarray(z["alpha"], np.float32)[..., 0] > 0.5
+        for name, p in (("guided", y.transpose(0, 2, 3, 1)), ("joint", base)):
+            pa, ta = (p[..., _S["albedo"]][cov] + 1) / 2, (t[..., _S["albedo"]][cov] + 1) / 2
+            pn, tn = p[..., _S["normal"]][cov], t[..., _S["normal"]][cov]
+            c = np.sum(pn * tn, -1) / np.maximum(np.linalg.norm(pn, axis=-1) * np.linalg.norm(tn, axis=-1), 1e-6)
+            acc[name].append({
+                "albedo_psnr": float(-10 * np.log10(max(np.mean((pa - ta) ** 2), 1e-12))),
+                "normal_angular_deg": float(np.degrees(np.arccos(np.clip(c, -1, 1))).mean()),
+                "roughness_rmse": float(np.sqrt(np.mean(((p[..., _S["roughness"]][cov] - t[..., _S["roughness"]][cov]) / 2) ** 2))),
+                "metallic_rmse": float(np.sqrt(np.mean(((p[..., _S["metallic"]][cov] - t[..., _S["metallic"]][cov]) / 2) ** 2))),
+            })
+    model.train()
+    return {k: {m: float(np.mean([r[m] for r in v])) for m in v[0]} for k, v in acc.items()}
+
+
+@dataclass
+class GuidedGBufferTrainArgs:
+    cache: str
+    out: str
+    steps: int = 4000
+    seed: int = 0
+    batch: int = 8
+    crop: int = 64
+    lr: float = 1e-3
+    warmup: int = 200
+    ema: float = 0.999
+    threads: int | None = 1
+    eval_cache: str | None = None
+    holdout: int = 24
+    small: bool = False
+    ckpt_every: int = 500
+    log_every: int = 10
+    command: list[str] | None = None
+    progress: bool = True
+
+
+def train_guided_gbuffer_decoder(a: GuidedGBufferTrainArgs) -> dict:
+    from .checkpoint import load_checkpoint, save_checkpoint
+    from .guided_decoder import GuidedDecoder, gbuffer_config
+
+    set_threads(a.threads)
+    cache = Path(a.cache)
+    files = sorted(cache.glob("clip_*.npz"))
+    if len(files) < 2:
+        raise DiffrenError(f"{cache}: needs at least 2 cached clips (run `diffren train guided-gbuffer-cache`)")
+    if a.eval_cache:
+        train_files, eval_files = files, sorted(Path(a.eval_cache).glob("clip_*.npz"))
+    else:
+        hold = min(a.holdout, max(1, len(files) // 10))
+        train_files, eval_files = files[:-hold], files[-hold:]
+    if not (cache / "cache.json").is_file():
+        raise DiffrenError(f"{cache}: no cache.json (build it with `diffren train guided-gbuffer-cache`)")
+    info_cache = json.loads((cache / "cache.json").read_text())
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(a.seed)
+    rng = np.random.default_rng(a.seed)
+    state = load_state(out, NAME)
+    cfg = gbuffer_config(widths=(4, 4, 4, 4), latent_blocks=1) if a.small else gbuffer_config()
+    step = 0
+    if state is not None:
+        _, cfg, _ = load_checkpoint(out, NAME)
+    model = GuidedDecoder(cfg)
+    if state is not None:
+        model.load_state_dict(state["model"])
+        step = int(state["step"])
+    ema = copy.deepcopy(model).eval()
+    if state is not None and "ema" in state:
+        ema.load_state_dict(state["ema"])
+    for p in ema.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.Adam(model.parameters(), lr=a.lr)
+    restore_run_state(state, opt, rng)
+    sampler = CacheSampler(train_files)
+    logf = CSVLog(out / f"{NAME}.log.csv", ["step", "loss", "lr", "sec_per_step", "time"], step)
+    info = run_info(a.command, str(cache), a.steps, a.seed, trainer=NAME, args=_jsonable(asdict(a)))
+
+    def checkpoint(final=False):
+        extra = {**info, "step": step, "cache": info_cache, "train_clips": len(train_files),
+                 "eval_clips": [f.stem for f in eval_files],
+                 "rgb_exposure_reference": info_cache.get("rgb_exposure_reference")}
+        if final:
+            extra["eval"] = evaluate(ema, eval_files)
+            (out / f"{NAME}.eval.json").write_text(json.dumps({"step": step, **extra["eval"]}, indent=1))
+        save_state(out, NAME, {"step": step, "model": model.state_dict(), "ema": ema.state_dict(),
+                               "optimizer": opt.state_dict(), "rng": rng_state(rng), "torch_rng": torch.get_rng_state()})
+        save_checkpoint(out, NAME, ema, cfg, extra)
+        return extra
+
+    model.train()
+    t_start, t_last, n_last, times = time.perf_counter(), time.perf_counter(), 0, []
+    bar = progress(a.steps, step, NAME) if a.progress else None
+    while step < a.steps:
+        t0 = time.perf_counter()
+        warm = min(1.0, (step + 1) / max(1, a.warmup))
+        lr = a.lr * warm * (0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * min(1.0, step / max(1, a.steps)))))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        lat, guide, target, alpha = sampler.sample(a.batch, rng, a.crop)
+        loss = loss_fn(model(lat, guide), target, alpha)
+        optimizer_step(opt, loss, "guided G-buffer decoder", step)
+        with torch.no_grad():
+            decay = min(a.ema, (1 + step) / (10 + step))
+            for pe, pm in zip(ema.parameters(), model.parameters()):
+                pe.mul_(decay).add_(pm.detach(), alpha=1 - decay)
+        step += 1
+        times.append(time.perf_counter() - t0)
+        n_last += 1
+        if bar is not None:
+            bar.update(1)
+        if step % a.log_every == 0 or step == a.steps:
+            now = time.perf_counter()
+            logf.write({"step": step, "loss": loss.item(), "lr": lr, "sec_per_step": (now - t_last) / n_last,
+                        "time": time.time()})
+            t_last, n_last = now, 0
+        if step % a.ckpt_every == 0 and step < a.steps:
+            checkpoint()
+    if bar is not None:
+        bar.close()
+    extra = checkpoint(final=True)
+    return {"step": step, "sec_per_step": float(np.median(times)) if times else None,
+            "seconds": time.perf_counter() - t_start, "eval": extra.get("eval")}
