@@ -270,6 +270,24 @@ def _light_options() -> argparse.ArgumentParser:
     return lp
 
 
+def _output_options() -> argparse.ArgumentParser:
+    """--preview / --no-exr: the options of every command that writes outputs (runtime/previews.py)."""
+    op = _Parser(add_help=False)
+    o = op.add_argument_group("outputs (runtime/previews.py)")
+    o.add_argument("--preview", choices=["mp4", "png", "none"], default="png",
+                   help="png: the contact sheet preview.png (default); mp4: also one tone-mapped mp4 per buffer / "
+                        "result and preview_side_by_side.mp4 (H.264 where OpenCV has it, else MPEG-4; previews.json "
+                        "names the codec); none: no preview files")
+    o.add_argument("--no-exr", action="store_true",
+                   help="write no frame_*.exr (previews and clip.json only: the output is then not a readable "
+                        "clip directory); needs --preview png or mp4")
+    return op
+
+
+def _preview_opts(args) -> dict:
+    return {"preview": getattr(args, "preview", "png"), "exr": not getattr(args, "no_exr", False)}
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .edm import SAMPLERS
     from .openvino_engine import ENGINES
@@ -322,14 +340,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="declare buffers constant, e.g. metallic=0,roughness=0.5,albedo=0.8/0.7/0.6")
     k.add_argument("--no-metal", action="store_true", help="the scene has no metals: metallic = 0, not estimated")
 
-    footage, light = _footage_options(), _light_options()
+    footage, light, outputs = _footage_options(), _light_options(), _output_options()
 
     p = _Parser(prog="diffren", description="DiffusionRenderer on onnxruntime CPU: decompose, render, relight.")
     p.add_argument("--version", action="version", version=f"diffren {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
-    d = sub.add_parser("decompose", parents=[common, known, footage], help="video → G-buffers (inverse rendering)")
+    d = sub.add_parser("decompose", parents=[common, known, footage, outputs], help="video → G-buffers (inverse rendering)")
     d.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with R,G,B, a video, image frames or an image")
     d.add_argument("--out", type=Path, required=True, help="output clip directory")
     d.add_argument("--buffers", type=_buffers, default=list(GBUFFERS),
@@ -339,14 +357,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "--quality/--steps/--sampler is given (it measured better than sampling)")
     d.set_defaults(func=cmd_decompose)
 
-    r = sub.add_parser("render", parents=[common, light], help="G-buffers + env map → video (forward rendering)")
+    r = sub.add_parser("render", parents=[common, light, outputs], help="G-buffers + env map → video (forward rendering)")
     r.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with G-buffers and cameras")
     r.add_argument("--env", type=Path, required=True,
                    help="equirectangular HDR env map (.exr or .hdr; .png/.jpg accepted with a warning)")
     r.add_argument("--out", type=Path, required=True, help="output clip directory")
     r.set_defaults(func=cmd_render)
 
-    rl = sub.add_parser("relight", parents=[common, known, footage, light], help="video + new env map → relit video")
+    rl = sub.add_parser("relight", parents=[common, known, footage, light, outputs], help="video + new env map → relit video")
     rl.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with R,G,B, a video, image frames or an image")
     rl.add_argument("--env", type=Path, required=True,
                     help="equirectangular HDR env map (.exr or .hdr; .png/.jpg accepted with a warning)")
@@ -356,7 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "and no --quality/--steps/--sampler is given)")
     rl.set_defaults(func=cmd_relight)
 
-    ed = sub.add_parser("edit", parents=[common, footage, light], help="edit materials / insert an object, then re-render")
+    ed = sub.add_parser("edit", parents=[common, footage, light, outputs], help="edit materials / insert an object, then re-render")
     ed.add_argument("clip", type=Path, metavar="CLIP",
                     help="clip directory with G-buffers (or R,G,B to decompose), or footage (decomposed)")
     ed.add_argument("--out", type=Path, required=True, help="output clip directory")
@@ -653,7 +671,7 @@ def _light_record(args) -> dict:
     return {"env_controls": rec} if rec else {}
 
 
-def _write_result(out: Path, in_clip, out_clip, sheet_rows) -> None:
+def _write_result(out: Path, in_clip, out_clip, sheet_rows, preview: str = "png", exr: bool = True) -> None:
     """:func:`_write_outputs`, or — for footage and resized clips — the streamed writer that
     upsamples every result frame to the input's resolution (runtime/footage.py), with the
     source and resize records in clip.json."""
@@ -662,19 +680,23 @@ def _write_result(out: Path, in_clip, out_clip, sheet_rows) -> None:
     if not isinstance(in_clip, FootageClip):
         if "frames_selected" in in_clip.meta:  # --frames / --max-frames on a clip directory
             out_clip.meta["frames_selected"] = in_clip.meta["frames_selected"]
-        return _write_outputs(out, out_clip, sheet_rows)
+        return _write_outputs(out, out_clip, sheet_rows, preview=preview, exr=exr)
     for k in ("source", "resize", "frames_selected"):
         if k in in_clip.meta:
             out_clip.meta[k] = in_clip.meta[k]
     if in_clip.plan is None:
-        return _write_outputs(out, out_clip, sheet_rows)
+        return _write_outputs(out, out_clip, sheet_rows, preview=preview, exr=exr)
     from .preview import contact_sheet, encode_png
 
     out_clip.meta["resize"] = {**in_clip.plan.record.get("resize", {}),
                                "preview": "preview.png shows the frames at the models' resolution"}
     in_clip.plan.record["resize"] = out_clip.meta["resize"]
-    png = encode_png(contact_sheet(sheet_rows))  # before anything touches the disk
-    write_upsampled(out, out_clip, in_clip.plan, png)
+    png = encode_png(contact_sheet(sheet_rows)) if preview != "none" else None  # before anything touches the disk
+    if preview != "mp4" and exr:
+        return write_upsampled(out, out_clip, in_clip.plan, png)
+    _mark_outputs(out_clip.meta, preview, exr, "previews show the frames at the models' resolution")
+    _staged_write(out, lambda target: write_upsampled(target, out_clip, in_clip.plan), png, sheet_rows, preview,
+                  exr, out_clip.fps, note="frames at the models' resolution (the EXR frames are at the input's)")
 
 
 def _known(args) -> dict:
@@ -705,14 +727,34 @@ def _provenance(args, sampler: str, steps: int, renderer, **extra) -> dict:
                         "engine": renderer.bundle.engine, "precision": renderer.bundle.precisions, **extra}}
 
 
-def _write_outputs(out: Path, clip, sheet_rows) -> None:
+def _write_outputs(out: Path, clip, sheet_rows, preview: str = "png", exr: bool = True) -> None:
     """Write the clip and its contact sheet ``preview.png`` atomically: both are assembled in a
     temporary sibling directory, which then replaces ``out``; on failure nothing is left
-    (not even parent directories this call created)."""
-    from .formats import atomic_write_bytes, write_clip
+    (not even parent directories this call created). ``preview`` mp4 adds the videos of
+    runtime/previews.py, none drops preview.png; ``exr`` False drops the frame_*.exr."""
+    from .formats import write_clip
     from .preview import contact_sheet, encode_png
 
-    png = encode_png(contact_sheet(sheet_rows))  # before anything touches the disk
+    png = encode_png(contact_sheet(sheet_rows)) if preview != "none" else None  # before anything touches the disk
+    _mark_outputs(clip.meta, preview, exr)
+    _staged_write(out, lambda target: write_clip(target, clip), png, sheet_rows, preview, exr, clip.fps)
+
+
+def _mark_outputs(meta: dict, preview: str, exr: bool, note: str | None = None) -> None:
+    """Record --preview mp4 / --no-exr in clip.json (nothing for the default png with EXR frames)."""
+    if preview == "mp4":
+        meta.setdefault("diffren", {})["previews"] = "previews.json" + (f" ({note})" if note else "")
+    if not exr:
+        meta.setdefault("diffren", {})["exr_frames"] = ("not written (--no-exr): previews only; this is not a "
+                                                        "readable clip directory")
+
+
+def _staged_write(out: Path, fill, png: bytes | None, sheet_rows, preview: str, exr: bool, fps: float,
+                  note: str | None = None) -> None:
+    """Assemble an output in a temporary sibling (``fill(target)`` writes the clip directory at
+    ``target``), add the previews, then rename it over ``out``; on failure nothing is left."""
+    from .formats import atomic_write_bytes
+
     out = Path(os.path.abspath(out))
     created = []  # parent directories made here, removed again on failure
     p = out.parent
@@ -724,8 +766,17 @@ def _write_outputs(out: Path, clip, sheet_rows) -> None:
         try:
             out.parent.mkdir(parents=True, exist_ok=True)
             tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-            staged = write_clip(tmp / out.name, clip)
-            atomic_write_bytes(staged / "preview.png", png)
+            staged = Path(fill(tmp / out.name))
+            if png is not None:
+                atomic_write_bytes(staged / "preview.png", png)
+            if preview == "mp4":
+                from .previews import write_previews
+
+                write_previews(staged, sheet_rows, fps, note=note)
+            if not exr:
+                from .previews import drop_exr
+
+                drop_exr(staged)
             replace_dir(staged, out)
         except OSError as e:
             raise ClipError(f"{out}: writing the output failed ({e.strerror or e})") from None
@@ -774,7 +825,7 @@ def cmd_decompose(args) -> int:
                        constants={k: list(v) for k, v in consts.items()})
     out_clip = Clip(gb, clip.cameras, clip.fps, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb)
-    _write_result(args.out, clip, out_clip, rows)
+    _write_result(args.out, clip, out_clip, rows, **_preview_opts(args))
     how = "det. one-step" if det else f"{sampler} × {steps}"
     print(f"wrote {args.out} ({', '.join(gb)}; {clip.frames} frames, {how})")
     return 0
@@ -815,7 +866,7 @@ def cmd_render(args) -> int:
     if not np.all(np.isfinite(rgb)):
         raise DiffrenError(f"{args.clip}: the renderer produced NaN/Inf values")
     out_clip = Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=e2w, meta=meta)
-    _write_outputs(args.out, out_clip, buffer_rows(gb) + [("rendered", "rgb", rgb)])
+    _write_outputs(args.out, out_clip, buffer_rows(gb) + [("rendered", "rgb", rgb)], **_preview_opts(args))
     print(f"wrote {args.out} ({clip.frames} frames, {sampler} × {steps})")
     return 0
 
@@ -834,7 +885,7 @@ def cmd_relight(args) -> int:
                        constants={k: list(v) for k, v in consts.items()}, **_light_record(args))
     out_clip = Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=e2w, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb) + [("relit", "rgb", rgb)]
-    _write_result(args.out, clip, out_clip, rows)
+    _write_result(args.out, clip, out_clip, rows, **_preview_opts(args))
     how = f"decompose det. one-step, render {sampler} × {steps}" if det else f"{sampler} × {steps}"
     print(f"wrote {args.out} ({clip.frames} frames, {how})")
     return 0
@@ -943,7 +994,7 @@ def cmd_edit(args) -> int:
     if obj_mask is not None:
         rows.append(("object mask", "alpha", obj_mask))
     rows += buffer_rows({b: edited[b] for b in changed if b in edited}, "after: ") + [("after", "rgb", rgb1)]
-    _write_result(args.out, clip, out_clip, rows)
+    _write_result(args.out, clip, out_clip, rows, **_preview_opts(args))
     print(f"wrote {args.out} (changed {', '.join(changed) or 'nothing'}; {F} frames, {sampler} × {steps})")
     return 0
 
@@ -1066,6 +1117,9 @@ def main(argv: list[str] | None = None) -> int:
         if argv and argv[0] in DELEGATED:
             return _delegate(argv[0], argv[1:])
         args = build_parser().parse_args(argv)
+        if getattr(args, "no_exr", False) and getattr(args, "preview", None) == "none":
+            raise UsageError(f"diffren {args.command}: --no-exr with --preview none would write nothing; "
+                             f"give --preview mp4 or png")
         return int(args.func(args) or 0)
     except UsageError as e:
         _say(e)

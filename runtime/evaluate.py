@@ -70,8 +70,23 @@ def gbuffer_scores(pred: dict, gt: dict, alpha: np.ndarray) -> dict:
     for b in ("roughness", "metallic"):
         if b in pred:
             out[f"{b}_rmse"] = metrics.rmse(_unpremultiply(pred[b], alpha), _unpremultiply(gt[b], alpha), mask)
+        # colour cast (issue 12): mean chroma (max − min of the sRGB channels) of the estimate where
+        # the true albedo is grey or white (its own chroma < 0.04, value > 0.2)
+        gs, ps = srgb_encode(np.clip(ga, 0, 1)), srgb_encode(np.clip(pa, 0, 1))
+        grey = mask & (np.ptp(gs, axis=-1) < 0.04) & (gs.max(axis=-1) > 0.2)
+        out["albedo_grey_chroma"] = float(np.ptp(ps, axis=-1)[grey].mean()) if np.any(grey) else float("nan")
+    for b in ("roughness", "metallic"):
+        if b in pred:
+            out[f"{b}_rmse"] = metrics.rmse(_unpremultiply(pred[b], alpha), _unpremultiply(gt[b], alpha), mask)
     if "normal" in pred:
         out["normal_angular_deg"] = metrics.angular_error_deg(pred["normal"], gt["normal"], mask)
+    if "depth" in pred and np.any(mask):
+        # decomposed depth is relative: fitted to the truth by a scale and a shift (least squares), the
+        # RMSE then divided by the truth's depth range on surfaces (scale/shift-invariant, unitless)
+        pd, gd = _unpremultiply(pred["depth"], alpha)[mask][:, 0], _unpremultiply(gt["depth"], alpha)[mask][:, 0]
+        A = np.stack([pd, np.ones_like(pd)], -1).astype(np.float64)
+        coef, *_ = np.linalg.lstsq(A, gd.astype(np.float64), rcond=None)
+        out["depth_si_rmse"] = float(np.sqrt(np.mean((A @ coef - gd) ** 2)) / max(float(np.ptp(gd)), 1e-6))
     return out
 
 
@@ -99,6 +114,7 @@ def evaluate_split(
     t1: dict[str, list] = {"SSRT": [], "SplitSum": []}
     t2: dict[str, list] = {}
     t3: dict[str, list] = {}
+    t4: dict[str, list] = {}
     grids = []
     timings: dict[str, float] = {}
     if renderer is not None:
@@ -149,6 +165,10 @@ def evaluate_split(
             if "Ours (det.)" in t3:
                 det = timed("Ours decompose (det.)", renderer.decompose, gt_rgb, GBUFFERS, det=True, alpha=alpha)
                 t3["Ours (det.)"].append(gbuffer_scores(det, gb, alpha))
+                # cycle check (issue 12; Ouroboros uses it as a loss): forward(inverse(V), its own env) vs V
+                cyc = timed("Ours cycle", renderer.render, dict(det), clip.env, clip.cameras, clip.env_to_world,
+                            steps=4, sampler="euler", seed=seed)
+                t4.setdefault("Ours (det. → fast)", []).append(image_scores(cyc, gt_rgb, alpha))
             if image_variant:
                 per = [renderer.decompose(gt_rgb[f:f + 1], GBUFFERS, steps, sampler, seed, alpha=alpha[f:f + 1])
                        for f in range(clip.frames)]
@@ -175,6 +195,7 @@ def evaluate_split(
         "table1_forward": {k: _mean_rows(v) for k, v in t1.items() if v},
         "table2_relighting": {k: _mean_rows(v) for k, v in t2.items() if v},
         "table3_inverse": {k: _mean_rows(v) for k, v in t3.items() if v},
+        "table4_cycle": {k: _mean_rows(v) for k, v in t4.items() if v},
         "seconds_total": timings,
     }
     if out_dir is not None:
@@ -206,13 +227,20 @@ def to_markdown(r: dict) -> str:
             lines.append(f"| {k} | {_fmt(v.get('psnr'))} | {_fmt(v.get('ssim'), 3)} |")
     if r["table3_inverse"]:
         lines += ["", "**Table 3 — inverse rendering**", "",
-                  "| method | albedo PSNR ↑ / si-PSNR ↑ | metallic RMSE ↓ | roughness RMSE ↓ | normals angular error ↓ |",
-                  "|---|---|---|---|---|"]
+                  "| method | albedo PSNR ↑ / si-PSNR ↑ | metallic RMSE ↓ | roughness RMSE ↓ | normals angular error ↓ "
+                  "| depth si-RMSE ↓ | grey-albedo chroma ↓ |",
+                  "|---|---|---|---|---|---|---|"]
         for k, v in r["table3_inverse"].items():
             lines.append(
                 f"| {k} | {_fmt(v.get('albedo_psnr'), 1)} / {_fmt(v.get('albedo_si_psnr'), 1)} | "
                 f"{_fmt(v.get('metallic_rmse'), 3)} | {_fmt(v.get('roughness_rmse'), 3)} | "
-                f"{_fmt(v.get('normal_angular_deg'), 2)}° |")
+                f"{_fmt(v.get('normal_angular_deg'), 2)}° | {_fmt(v.get('depth_si_rmse'), 3)} | "
+                f"{_fmt(v.get('albedo_grey_chroma'), 3)} |")
+    if r.get("table4_cycle"):
+        lines += ["", "**Cycle check — forward(inverse(V), its own env map) against V**", "",
+                  "| method | PSNR ↑ | SSIM ↑ |", "|---|---|---|"]
+        for k, v in r["table4_cycle"].items():
+            lines.append(f"| {k} | {_fmt(v.get('psnr'))} | {_fmt(v.get('ssim'), 3)} |")
     return "\n".join(lines) + "\n"
 
 

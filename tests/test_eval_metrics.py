@@ -1,0 +1,43 @@
+"""Metrics of issue 12 in runtime/evaluate.py: grey-albedo colour cast, scale/shift-invariant
+depth, and the cycle check of `diffren eval`."""
+from __future__ import annotations
+
+import numpy as np
+
+from runtime.evaluate import evaluate_split, gbuffer_scores, to_markdown
+from test_precision import make_full_clip
+
+
+def _gt(H=16, W=16):
+    a = np.ones((1, H, W, 1), np.float32)
+    rng = np.random.default_rng(0)
+    n = rng.normal(size=(1, H, W, 3)).astype(np.float32)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    return {"albedo": np.full((1, H, W, 3), 0.6, np.float32), "normal": n,
+            "depth": (2 + rng.random((1, H, W, 1))).astype(np.float32),
+            "roughness": np.full((1, H, W, 1), 0.5, np.float32), "metallic": np.zeros((1, H, W, 1), np.float32)}, a
+
+
+def test_perfect_and_affine_depth_and_colour_cast():
+    gt, a = _gt()
+    sc = gbuffer_scores(gt, gt, a)
+    assert sc["albedo_grey_chroma"] < 1e-6 and sc["depth_si_rmse"] < 1e-6
+    rel = dict(gt, depth=(0.5 * gt["depth"] + 1.0))  # relative depth: any scale and shift is free
+    assert gbuffer_scores(rel, gt, a)["depth_si_rmse"] < 1e-5
+    purple = dict(gt, albedo=gt["albedo"] * np.float32([1.0, 0.7, 1.0]))  # the cast issue 12 reports
+    assert gbuffer_scores(purple, gt, a)["albedo_grey_chroma"] > 0.1
+    colourful = dict(gt, albedo=np.broadcast_to(np.float32([0.8, 0.1, 0.1]), gt["albedo"].shape).copy())
+    assert np.isnan(gbuffer_scores(colourful, colourful, a)["albedo_grey_chroma"])  # no grey pixels: undefined
+
+
+def test_eval_reports_the_cycle_check(tmp_path, bundle_dir):
+    from runtime.bundle import load_bundle
+    from runtime.pipeline import Renderer
+
+    split = tmp_path / "split"
+    make_full_clip(split / "clip_00000", seed=2, frames=2, height=32, width=32)
+    r = evaluate_split(split, Renderer(load_bundle(bundle_dir, threads=1)), tmp_path / "out", steps=1,
+                       image_variant=False, progress=False)
+    cyc = r["table4_cycle"]["Ours (det. → fast)"]
+    assert np.isfinite(cyc["psnr"]) and "depth_si_rmse" in r["table3_inverse"]["Ours (det.)"]
+    assert "Cycle check" in to_markdown(r) and (tmp_path / "out" / "eval.md").is_file()
