@@ -281,7 +281,18 @@ def _output_options() -> argparse.ArgumentParser:
     o.add_argument("--no-exr", action="store_true",
                    help="write no frame_*.exr (previews and clip.json only: the output is then not a readable "
                         "clip directory); needs --preview png or mp4")
+    o.add_argument("--report", action="store_true",
+                   help="also write index.html: a static gallery of the output (previews, contact sheet, the "
+                        "renderer's timings, the settings of clip.json; runtime/gallery.py)")
     return op
+
+
+def _report(args, renderer) -> None:
+    """--report: index.html in the (already written) output directory, written atomically."""
+    if getattr(args, "report", False):
+        from .gallery import write_report
+
+        write_report(args.out, args.command, renderer.timings if renderer is not None else [])
 
 
 def _preview_opts(args) -> dict:
@@ -398,7 +409,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "and no --quality/--steps/--sampler is given)")
     ed.set_defaults(func=cmd_edit)
 
-    dm = sub.add_parser("demo", parents=[common], help="decompose + relight the shipped sample clip")
+    dm = sub.add_parser("demo", parents=[common],
+                        help="decompose + relight the shipped sample clip; writes mp4 previews and a gallery index.html")
     dm.add_argument("--out", type=Path, default=Path("diffren_demo"), help="output directory (default ./diffren_demo)")
     dm.set_defaults(func=cmd_demo)
 
@@ -826,6 +838,7 @@ def cmd_decompose(args) -> int:
     out_clip = Clip(gb, clip.cameras, clip.fps, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb)
     _write_result(args.out, clip, out_clip, rows, **_preview_opts(args))
+    _report(args, renderer)
     how = "det. one-step" if det else f"{sampler} × {steps}"
     print(f"wrote {args.out} ({', '.join(gb)}; {clip.frames} frames, {how})")
     return 0
@@ -867,6 +880,7 @@ def cmd_render(args) -> int:
         raise DiffrenError(f"{args.clip}: the renderer produced NaN/Inf values")
     out_clip = Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=e2w, meta=meta)
     _write_outputs(args.out, out_clip, buffer_rows(gb) + [("rendered", "rgb", rgb)], **_preview_opts(args))
+    _report(args, renderer)
     print(f"wrote {args.out} ({clip.frames} frames, {sampler} × {steps})")
     return 0
 
@@ -886,6 +900,7 @@ def cmd_relight(args) -> int:
     out_clip = Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=e2w, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb) + [("relit", "rgb", rgb)]
     _write_result(args.out, clip, out_clip, rows, **_preview_opts(args))
+    _report(args, renderer)
     how = f"decompose det. one-step, render {sampler} × {steps}" if det else f"{sampler} × {steps}"
     print(f"wrote {args.out} ({clip.frames} frames, {how})")
     return 0
@@ -995,6 +1010,7 @@ def cmd_edit(args) -> int:
         rows.append(("object mask", "alpha", obj_mask))
     rows += buffer_rows({b: edited[b] for b in changed if b in edited}, "after: ") + [("after", "rgb", rgb1)]
     _write_result(args.out, clip, out_clip, rows, **_preview_opts(args))
+    _report(args, renderer)
     print(f"wrote {args.out} (changed {', '.join(changed) or 'nothing'}; {F} frames, {sampler} × {steps})")
     return 0
 
@@ -1059,19 +1075,37 @@ def cmd_demo(args) -> int:
     parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=parent))
     try:
-        write_clip(tmp / "decomposed", Clip(gb, clip.cameras, clip.fps, meta=_provenance(args, sampler, steps, renderer)))
+        from . import gallery
+        from .previews import write_previews
+
+        inp = [("input", "rgb", clip.buffers["rgb"])]
+        meta = _provenance(args, sampler, steps, renderer)
+        meta["diffren"]["previews"] = "previews.json"
+        write_clip(tmp / "decomposed", Clip(gb, clip.cameras, clip.fps, meta=meta))
+        write_previews(tmp / "decomposed", inp + buffer_rows(gb), clip.fps)
+        sections = [gallery.section(tmp, "decomposed", "decomposition", images=["decomposition.png"],
+                                    timings=[(s, t) for s, t, _ in rows_t if not s.startswith("[")])]
         for i, (label, env, rot, rgb) in enumerate(relit):
             slug = "".join(c if c.isalnum() else "_" for c in label).strip("_")
+            meta = _provenance(args, sampler, steps, renderer, env=label)
+            meta["diffren"]["previews"] = "previews.json"
             write_clip(tmp / f"relit_{i}_{slug}", Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=rot,
-                                                       meta=_provenance(args, sampler, steps, renderer, env=label)))
-        write_png(tmp / "decomposition.png", contact_sheet([("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb)))
-        write_png(tmp / "relighting.png", contact_sheet([("input", "rgb", clip.buffers["rgb"])] +
-                                                        [(f"relit: {lab}", "rgb", rgb) for lab, _, _, rgb in relit]))
+                                                       meta=meta))
+            write_previews(tmp / f"relit_{i}_{slug}", inp + [(f"relit: {label}", "rgb", rgb)], clip.fps)
+            sections.append(gallery.section(tmp, f"relit_{i}_{slug}", f"relit: {label}", images=["relighting.png"],
+                                            timings=[(s, t) for s, t, _ in rows_t if s.startswith(f"[{label}] ")]))
+        write_png(tmp / "decomposition.png", contact_sheet(inp + buffer_rows(gb)))
+        write_png(tmp / "relighting.png",
+                  contact_sheet(inp + [(f"relit: {lab}", "rgb", rgb) for lab, _, _, rgb in relit]))
         summary = {"sampler": sampler, "steps": steps, "seed": args.seed, "unet_evals_per_buffer": evals,
                    "decompose": "det. one-step" if det else f"{sampler} × {steps}",
                    "envs": [lab for lab, *_ in relit], "timings_s": {s: round(t, 4) for s, t, _ in rows_t},
-                   "bundle": str(bundle.path), "threads": bundle.threads}
+                   "bundle": str(bundle.path), "threads": bundle.threads,
+                   "clip": f"{clip.frames} frames {clip.width}x{clip.height}", "gallery": gallery.INDEX}
         (tmp / "demo.json").write_text(json.dumps(summary, indent=1))
+        gallery.write_gallery(tmp, "diffren demo", sections,
+                              summary={k: v for k, v in summary.items() if k != "timings_s"},
+                              timings=[(s, t) for s, t, _ in rows_t])
         replace_dir(tmp, out)
     finally:
         if tmp.exists():
@@ -1086,7 +1120,7 @@ def cmd_demo(args) -> int:
         print(f"  {s:<{w}}  {t:7.3f}")
     print(f"  {'total':<{w}}  {sum(t for _, t, _ in rows_t):7.3f}")
     print(f"wrote {out}/: decomposed/, {', '.join(p.name for p in sorted(out.glob('relit_*')))}, "
-          f"decomposition.png, relighting.png")
+          f"decomposition.png, relighting.png, index.html (gallery)")
     return 0
 
 

@@ -4,7 +4,8 @@
 contact sheet, plus one tone-mapped mp4 per contact-sheet row (``preview_rgb.mp4`` for the
 input, ``preview_albedo.mp4``, ``preview_normal.mp4``, …, ``preview_relit.mp4``) and
 ``preview_side_by_side.mp4`` (every row side by side, labelled), at the clip's fps, with
-``previews.json`` naming the codec and files. The display transforms are those of the
+``previews.json`` naming the codec and files, and per mp4 a PNG of its first frame
+(``<name>.poster.png``, the gallery's poster image, runtime/gallery.py). The display transforms are those of the
 contact sheet (:func:`runtime.preview.to_display`). ``none``: no preview files.
 
 Videos are written with OpenCV's ``cv2.VideoWriter``: H.264 (``avc1``) first, checked by
@@ -27,6 +28,7 @@ PREVIEW_MODES = ("mp4", "png", "none")
 #: fourccs tried in order: H.264, then MPEG-4 part 2
 CODECS = (("avc1", "h264"), ("mp4v", "mpeg4"))
 SIDE_BY_SIDE = "preview_side_by_side.mp4"
+SIDE_BY_SIDE_POSTER = "preview_side_by_side.poster.png"
 _LABEL_H = 16
 
 
@@ -147,6 +149,15 @@ def write_video(path: str | os.PathLike, frames: np.ndarray, fps: float, codecs=
     raise OSError(f"{path}: OpenCV could not write an mp4 with any of {', '.join(c for c, _ in codecs)}")
 
 
+def write_poster(path: str | os.PathLike, frame: np.ndarray) -> None:
+    """A video's first frame (RGB uint8 ``[H, W, 3]``, already in memory) → a PNG poster image
+    (the gallery's ``<video poster=...>``), written with ``cv2.imencode`` and an atomic rename."""
+    from .preview import encode_png
+    from .formats import atomic_write_bytes
+
+    atomic_write_bytes(path, encode_png(_even(np.asarray(frame, np.uint8)[None])[0]))
+
+
 def write_previews(staged: str | os.PathLike, rows: Sequence[tuple[str, str, np.ndarray]], fps: float,
                    note: str | None = None) -> dict:
     """Write ``preview_<label>.mp4`` per row, ``preview_side_by_side.mp4`` and ``previews.json``
@@ -165,11 +176,15 @@ def write_previews(staged: str | os.PathLike, rows: Sequence[tuple[str, str, np.
         disp.append((label, v))
         codec = write_video(staged / f"{name}.mp4", v, fps, codecs)
         codecs = tuple(c for c in CODECS if c[0] == codec)  # one codec for every file
-        files.append({"file": f"{name}.mp4", "label": label, "display": kind, "frames": int(v.shape[0]),
+        write_poster(staged / f"{name}.poster.png", v[0])
+        files.append({"file": f"{name}.mp4", "poster": f"{name}.poster.png", "label": label, "display": kind,
+                      "frames": int(v.shape[0]),
                       "width": int(v.shape[2] + v.shape[2] % 2), "height": int(v.shape[1] + v.shape[1] % 2)})
     sbs = _even(side_by_side(disp))
     codec = write_video(staged / SIDE_BY_SIDE, sbs, fps, codecs)
-    files.append({"file": SIDE_BY_SIDE, "label": " | ".join(lab for lab, _ in disp), "display": "side by side",
+    write_poster(staged / SIDE_BY_SIDE_POSTER, sbs[0])
+    files.append({"file": SIDE_BY_SIDE, "poster": SIDE_BY_SIDE_POSTER, "label": " | ".join(lab for lab, _ in disp),
+                  "display": "side by side",
                   "frames": int(sbs.shape[0]), "width": int(sbs.shape[2]), "height": int(sbs.shape[1])})
     rec = {"codec": codec, "codec_name": dict(CODECS)[codec], "fps": fps, "files": files,
            "display": "runtime/preview.py to_display: radiance tone-mapped (sRGB of Reinhard), albedo sRGB, "

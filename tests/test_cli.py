@@ -487,7 +487,7 @@ def test_demo(capsys, tmp_path, monkeypatch, bundle_dir):
     code, stdout, err = run(capsys, "demo", "--out", out, "--bundle", bundle_dir, "--steps", "2")
     assert code == 0, err
     assert {p.name for p in out.iterdir()} == {"decomposed", "relit_0_own_env_rotated_180", "relit_1_studio",
-                                               "decomposition.png", "relighting.png", "demo.json"}
+                                               "decomposition.png", "relighting.png", "demo.json", "index.html"}
     rot = read_clip(out / "relit_0_own_env_rotated_180")
     src = read_clip(sample)
     np.testing.assert_allclose(rot.env_to_world[1], rotation_y(np.pi) @ src.env_to_world[1], atol=1e-12)
