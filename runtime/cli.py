@@ -29,7 +29,6 @@ any model runs.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import importlib
 import json
 import math
@@ -509,31 +508,14 @@ def _check_clip_size(renderer, clip_path: Path) -> None:
             raise DiffrenError(f"{clip_path}: {e}") from None
 
 
-@contextlib.contextmanager
 def _c_output_muted():
-    """Silence file descriptors 1 and 2 while C libraries read user files: on a corrupt file
+    """:func:`runtime.formats.c_output_muted`, while C libraries read user files: on a corrupt file
     the OpenEXR core prints ``(EXR_ERR_BAD_CHUNK_LEADER) …`` to fd 2 and its Python binding
     ``Warning: Exception raised reading pixel data …`` to fd 1, next to the one-line error
-    the reader raises. Python exceptions are unaffected."""
-    saved = []
-    try:
-        for fd, stream in ((1, sys.stdout), (2, sys.stderr)):
-            stream.flush()
-            saved.append((fd, os.dup(fd)))
-    except (OSError, ValueError, AttributeError):  # no real descriptors (embedded): nothing to mute
-        for _, dup in saved:
-            os.close(dup)
-        yield
-        return
-    try:
-        with open(os.devnull, "w") as null:
-            for fd, _ in saved:
-                os.dup2(null.fileno(), fd)
-        yield
-    finally:
-        for fd, dup in saved:
-            os.dup2(dup, fd)
-            os.close(dup)
+    the reader raises."""
+    from .formats import c_output_muted
+
+    return c_output_muted()
 
 
 def _read_clip(path: Path, need_env: bool = False, args=None, renderer=None, footage: bool = True,
@@ -764,47 +746,22 @@ def _mark_outputs(meta: dict, preview: str, exr: bool, note: str | None = None) 
 def _staged_write(out: Path, fill, png: bytes | None, sheet_rows, preview: str, exr: bool, fps: float,
                   note: str | None = None) -> None:
     """Assemble an output in a temporary sibling (``fill(target)`` writes the clip directory at
-    ``target``), add the previews, then rename it over ``out``; on failure nothing is left."""
-    from .formats import atomic_write_bytes
+    ``target``), add the previews, then rename it over ``out``; on failure nothing is left
+    (runtime/formats.py :func:`staged_output`)."""
+    from .formats import atomic_write_bytes, staged_output
 
-    out = Path(os.path.abspath(out))
-    created = []  # parent directories made here, removed again on failure
-    p = out.parent
-    while not p.exists():
-        created.append(p)
-        p = p.parent
-    tmp = None
-    try:
-        try:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-            staged = Path(fill(tmp / out.name))
-            if png is not None:
-                atomic_write_bytes(staged / "preview.png", png)
-            if preview == "mp4":
-                from .previews import write_previews
+    with staged_output(out) as target:
+        staged = Path(fill(target))
+        if png is not None:
+            atomic_write_bytes(staged / "preview.png", png)
+        if preview == "mp4":
+            from .previews import write_previews
 
-                write_previews(staged, sheet_rows, fps, note=note)
-            if not exr:
-                from .previews import drop_exr
+            write_previews(staged, sheet_rows, fps, note=note)
+        if not exr:
+            from .previews import drop_exr
 
-                drop_exr(staged)
-            replace_dir(staged, out)
-        except OSError as e:
-            raise ClipError(f"{out}: writing the output failed ({e.strerror or e})") from None
-    except BaseException:
-        if tmp is not None:
-            shutil.rmtree(tmp, ignore_errors=True)
-            tmp = None
-        for d in created:  # innermost first
-            try:
-                d.rmdir()
-            except OSError:
-                break
-        raise
-    finally:
-        if tmp is not None:
-            shutil.rmtree(tmp, ignore_errors=True)
+            drop_exr(staged)
 
 
 # --------------------------------------------------------------------------- subcommands

@@ -92,8 +92,6 @@ import json
 import math
 import os
 import re
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator
@@ -647,7 +645,6 @@ def guided_upsample(p_lr: np.ndarray, guide_lr: np.ndarray, guide_hr: np.ndarray
     bilinearly upsampled and applied to the full-resolution guide → ``[H, W, C]``."""
     A, b = guided_coefficients(guide_lr, p_lr, radius, eps)
     H, W = guide_hr.shape[:2]
-    C = p_lr.shape[-1]
     I = np.asarray(guide_hr, np.float32)
     q = _resize(b, W, H, _linear())
     for i in range(3):  # one guide channel at a time: memory of 2·C full-resolution planes
@@ -884,7 +881,7 @@ def write_upsampled(out: Path, clip: Clip, plan: Plan, png: bytes | None = None)
     resolution, one frame at a time (module docstring), atomically: frames, clip.json and
     ``preview.png`` (``png``) are assembled in a temporary sibling, then renamed into place;
     on failure nothing is left, not even parent directories made here."""
-    from .formats import CLIP_FORMAT, _HALF_BUFFERS, _frame_name, replace_dir, write_env, write_exr
+    from .formats import CLIP_FORMAT, _HALF_BUFFERS, _frame_name, staged_output, write_env, write_exr
 
     geo = plan.geometry
     F = clip.frames
@@ -892,70 +889,44 @@ def write_upsampled(out: Path, clip: Clip, plan: Plan, png: bytes | None = None)
         raise DiffrenError(f"internal: results of {F}x{clip.width}x{clip.height} do not match the plan "
                            f"({plan.rgb_lr.shape[0]}x{geo.work_w}x{geo.work_h})")
     out = Path(os.path.abspath(out))
-    created = []
-    p = out.parent
-    while not p.exists():
-        created.append(p)
-        p = p.parent
-    tmp = None
-    try:
-        try:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-            staged = tmp / out.name
-            staged.mkdir()
-            n = 0
-            alphas = getattr(plan.source, "alpha", None)
-            for f, hr in enumerate(plan.source.frames()):
-                if f >= F:
-                    raise ClipError(f"{plan.source.label}: yields more frames than were read before")
-                hr = geo.crop_input(hr)
-                g_hr, g_lr = display(hr), display(plan.rgb_lr[f])
-                gb = {b: clip.buffers[b][f] for b in (*GBUFFERS, "alpha") if b in clip.buffers}
-                a_hr = geo.crop_input(alphas[f]) if alphas is not None and "alpha" in gb else None
-                bufs = upsample_gbuffers(gb, g_lr, g_hr, plan.method, alpha_hr=a_hr)
-                if "rgb" in clip.buffers:
-                    bufs["rgb"] = upsample_radiance(clip.buffers["rgb"][f], plan.rgb_lr[f], hr, plan.method, g_lr, g_hr)
-                ch, half = {}, set()
-                for b in clip.buffers:
-                    if not np.all(np.isfinite(bufs[b])):
-                        raise DiffrenError(f"{plan.source.label}: upsampling produced NaN/Inf values ({b}, frame {f})")
-                    for k, c in enumerate(BUFFER_CHANNELS[b]):
-                        ch[c] = bufs[b][..., k]
-                        if b in _HALF_BUFFERS:
-                            half.add(c)
-                write_exr(staged / _frame_name(f), ch, half=half)
-                n += 1
-            if n != F:
-                raise ClipError(f"{plan.source.label}: {n} frames on the second read, {F} on the first")
-            meta = {"format": CLIP_FORMAT, "width": geo.out_w, "height": geo.out_h, "frames": F, "fps": clip.fps,
-                    "cameras": [c.to_json() for c in clip.cameras]}
-            if clip.env is not None:
-                write_env(staged / "env.exr", clip.env)
-                meta["env"] = "env.exr"
-            if clip.env_to_world is not None:
-                meta["env_to_world"] = np.asarray(clip.env_to_world, float).tolist()
-            meta.update(clip.meta)
-            meta.update(plan.record)
-            (staged / "clip.json").write_text(json.dumps(meta, indent=1))
-            if png is not None:
-                (staged / "preview.png").write_bytes(png)
-            replace_dir(staged, out)
-        except OSError as e:
-            raise ClipError(f"{out}: writing the output failed ({e.strerror or e})") from None
-    except BaseException:
-        if tmp is not None:
-            shutil.rmtree(tmp, ignore_errors=True)
-            tmp = None
-        for d in created:
-            try:
-                d.rmdir()
-            except OSError:
-                break
-        raise
-    finally:
-        if tmp is not None:
-            shutil.rmtree(tmp, ignore_errors=True)
+    with staged_output(out) as staged:
+        staged.mkdir()
+        n = 0
+        alphas = getattr(plan.source, "alpha", None)
+        for f, hr in enumerate(plan.source.frames()):
+            if f >= F:
+                raise ClipError(f"{plan.source.label}: yields more frames than were read before")
+            hr = geo.crop_input(hr)
+            g_hr, g_lr = display(hr), display(plan.rgb_lr[f])
+            gb = {b: clip.buffers[b][f] for b in (*GBUFFERS, "alpha") if b in clip.buffers}
+            a_hr = geo.crop_input(alphas[f]) if alphas is not None and "alpha" in gb else None
+            bufs = upsample_gbuffers(gb, g_lr, g_hr, plan.method, alpha_hr=a_hr)
+            if "rgb" in clip.buffers:
+                bufs["rgb"] = upsample_radiance(clip.buffers["rgb"][f], plan.rgb_lr[f], hr, plan.method, g_lr, g_hr)
+            ch, half = {}, set()
+            for b in clip.buffers:
+                if not np.all(np.isfinite(bufs[b])):
+                    raise DiffrenError(f"{plan.source.label}: upsampling produced NaN/Inf values ({b}, frame {f})")
+                for k, c in enumerate(BUFFER_CHANNELS[b]):
+                    ch[c] = bufs[b][..., k]
+                    if b in _HALF_BUFFERS:
+                        half.add(c)
+            write_exr(staged / _frame_name(f), ch, half=half)
+            n += 1
+        if n != F:
+            raise ClipError(f"{plan.source.label}: {n} frames on the second read, {F} on the first")
+        meta = {"format": CLIP_FORMAT, "width": geo.out_w, "height": geo.out_h, "frames": F, "fps": clip.fps,
+                "cameras": [c.to_json() for c in clip.cameras]}
+        if clip.env is not None:
+            write_env(staged / "env.exr", clip.env)
+            meta["env"] = "env.exr"
+        if clip.env_to_world is not None:
+            meta["env_to_world"] = np.asarray(clip.env_to_world, float).tolist()
+        meta.update(clip.meta)
+        meta.update(plan.record)
+        (staged / "clip.json").write_text(json.dumps(meta, indent=1))
+        if png is not None:
+            (staged / "preview.png").write_bytes(png)
     return out
 
 

@@ -10,9 +10,11 @@ name and rename, so a failed write leaves no partial output.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
+import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -380,6 +382,72 @@ def write_clip(path: str | os.PathLike, clip: Clip, env_name: str = "env.exr") -
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return path
+
+
+@contextlib.contextmanager
+def staged_output(out: str | os.PathLike):
+    """Assemble an output directory in a temporary sibling and rename it over ``out`` at the end.
+
+    Yields the (not yet created) staging path ``TMP/<name>``; the body writes the directory
+    there. On success it replaces ``out`` (:func:`replace_dir`); on any failure nothing is left,
+    not even parent directories this call created; an OSError becomes a :class:`ClipError`
+    naming ``out``. The one definition of every command's no-partial-output guarantee.
+    """
+    out = Path(os.path.abspath(out))
+    created = []  # parent directories made here, removed again on failure
+    p = out.parent
+    while not p.exists():
+        created.append(p)
+        p = p.parent
+    tmp = None
+    try:
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+            staged = tmp / out.name
+            yield staged
+            replace_dir(staged, out)
+        except OSError as e:
+            raise ClipError(f"{out}: writing the output failed ({e.strerror or e})") from None
+    except BaseException:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp = None
+        for d in created:  # innermost first
+            try:
+                d.rmdir()
+            except OSError:
+                break
+        raise
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def c_output_muted():
+    """Silence file descriptors 1 and 2 while C libraries work (the OpenEXR core and FFmpeg print
+    their own errors there, next to the one-line error the caller raises). Python exceptions are
+    unaffected; where the process has no real descriptors nothing is muted."""
+    saved = []
+    try:
+        for fd, stream in ((1, sys.stdout), (2, sys.stderr)):
+            stream.flush()
+            saved.append((fd, os.dup(fd)))
+    except (OSError, ValueError, AttributeError):  # no real descriptors (embedded): nothing to mute
+        for _, dup in saved:
+            os.close(dup)
+        yield
+        return
+    try:
+        with open(os.devnull, "w") as null:
+            for fd, _ in saved:
+                os.dup2(null.fileno(), fd)
+        yield
+    finally:
+        for fd, dup in saved:
+            os.dup2(dup, fd)
+            os.close(dup)
 
 
 def replace_dir(staged: Path, path: Path) -> None:

@@ -15,10 +15,8 @@ Odd frame sizes are padded by one black pixel (mp4 needs even width and height).
 """
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import sys
 from pathlib import Path
 from typing import Sequence
 
@@ -32,28 +30,11 @@ SIDE_BY_SIDE_POSTER = "preview_side_by_side.poster.png"
 _LABEL_H = 16
 
 
-@contextlib.contextmanager
 def _muted():
     """Silence fds 1 and 2 while FFmpeg probes encoders (a missing H.264 encoder prints errors)."""
-    saved = []
-    try:
-        for fd, stream in ((1, sys.stdout), (2, sys.stderr)):
-            stream.flush()
-            saved.append((fd, os.dup(fd)))
-    except (OSError, ValueError, AttributeError):
-        for _, dup in saved:
-            os.close(dup)
-        yield
-        return
-    try:
-        with open(os.devnull, "w") as null:
-            for fd, _ in saved:
-                os.dup2(null.fileno(), fd)
-        yield
-    finally:
-        for fd, dup in saved:
-            os.dup2(dup, fd)
-            os.close(dup)
+    from .formats import c_output_muted
+
+    return c_output_muted()
 
 
 def slug(label: str) -> str:
