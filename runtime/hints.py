@@ -34,7 +34,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .classic import _SH_BAND, _lut_lookup, _solid_angles, camera_rays, dfg_lut, ggx_d, sh9_basis
+from .classic import _SH_BAND, _lut_lookup, _solid_angles, camera_rays, dfg_lut, env_light_samples, ggx_d, sh9_basis
 from .encodings import equirect_directions, resample_env, sample_env
 
 #: Hint names and channel counts, in the order the guided decoder reads them.
@@ -121,19 +121,6 @@ def _ggx_level(src: np.ndarray, rough: float, h: int) -> np.ndarray:
     return pre.reshape(h, 2 * h, 3)
 
 
-def _light_samples(src: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """``n`` directions ∝ luminance·dω, stratified with a fixed seed; (dirs, luminance weights)."""
-    Hs, Ws = src.shape[:2]
-    dw = _solid_angles(Hs, Ws)
-    lum = src.astype(np.float64) @ _LUMA
-    p = ((lum + 1e-3 * max(float(lum.mean()), 1e-12)) * dw).ravel()
-    p /= p.sum()
-    u = (np.arange(n) + np.random.Generator(np.random.PCG64(0)).random(n)) / n
-    idx = np.minimum(np.searchsorted(np.cumsum(p), u), p.size - 1)
-    dirs = equirect_directions(Hs, Ws).reshape(-1, 3)[idx]
-    return dirs, (lum.ravel()[idx] * dw.ravel()[idx] / (n * p[idx]))
-
-
 def prepare_env_map(env: np.ndarray) -> PreparedEnvMap:
     """SH irradiance, the GGX pyramid and the shadow-ray light samples of ``env`` (cached by content)."""
     env = np.ascontiguousarray(env, np.float32)
@@ -150,7 +137,8 @@ def prepare_env_map(env: np.ndarray) -> PreparedEnvMap:
     for rough, (h, hs) in zip(PYRAMID_ROUGHNESS, _PYRAMID_RES):
         lvl = sources[hs] if rough == 0.0 else _ggx_level(sources[hs], rough, h)
         levels.append(lvl if lvl.shape[:2] == _STORE else resample_env(lvl, *_STORE))
-    dirs, lum = _light_samples(src32, LIGHTS)
+    dirs, w = env_light_samples(env, LIGHTS, seed=0)  # the SSRT baseline's sampler, one definition
+    lum = w @ _LUMA
     prep = PreparedEnvMap((sh * _SH_BAND[:, None]), np.stack(levels).astype(np.float32), dirs, lum, env)
     _CACHE[key] = prep
     while len(_CACHE) > _CACHE_SIZE:

@@ -23,11 +23,8 @@ decoder on the same latents.
 """
 from __future__ import annotations
 
-import copy
 import json
-import math
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -35,10 +32,8 @@ import torch
 
 from runtime.errors import DiffrenError
 
-from .train_vae import (
-    CSVLog, _jsonable, load_state, optimizer_step, progress, restore_run_state, rng_state, run_info, save_state,
-    set_threads,
-)
+from .guided_common import cache_files, crop_origin, fit, save_npz_atomic
+from .train_vae import progress
 
 NAME = "guided_decoder"
 
@@ -88,9 +83,7 @@ def build_cache(data, bundle, cache, steps: int = 4, extra_steps: int = 15, extr
                 lat2, _ = r.sample_latent(gb, clip.env, clip.cameras, clip.env_to_world, steps=extra_steps, seed=s,
                                           hints=False, gbuffer_cond=cond)
                 arrays["latent_extra"] = lat2.astype(np.float32)
-            tmp = dst.with_name(f".{dst.stem}.tmp.npz")
-            np.savez(tmp, **arrays)
-            tmp.replace(dst)
+            save_npz_atomic(dst, arrays)
             done += 1
         if bar is not None:
             bar.update(1)
@@ -121,8 +114,7 @@ class CacheSampler:
             f = int(rng.integers(lat.shape[0]))
             h, w = lat.shape[-2:]
             d = guide.shape[1] // h
-            cl = min(crop // d, h, w) if crop else min(h, w)
-            y, x = int(rng.integers(h - cl + 1)), int(rng.integers(w - cl + 1))
+            y, x, cl = crop_origin(rng, h, w, d, crop)
             L.append(lat[f, :, y:y + cl, x:x + cl])
             G.append(guide[f, d * y:d * (y + cl), d * x:d * (x + cl)].transpose(2, 0, 1))
             T.append(target[f, d * y:d * (y + cl), d * x:d * (x + cl)].transpose(2, 0, 1))
@@ -153,12 +145,6 @@ class GuidedDecoderTrainArgs:
     log_every: int = 10
     command: list[str] | None = None
     progress: bool = True
-
-
-def _lr_at(step: int, a: GuidedDecoderTrainArgs) -> float:
-    warm = min(1.0, (step + 1) / max(1, a.warmup))
-    t = min(1.0, step / max(1, a.steps))
-    return a.lr * warm * (0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * t)))
 
 
 def _grad_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -196,96 +182,22 @@ def evaluate(model, files: list[Path], vae_decode=None) -> dict:
 
 
 def train_guided_decoder(a: GuidedDecoderTrainArgs) -> dict:
-    from .checkpoint import load_checkpoint, save_checkpoint
-    from .guided_decoder import GuidedDecoder, GuidedDecoderConfig, small_config
+    from .guided_decoder import GuidedDecoderConfig, small_config
 
-    set_threads(a.threads)
     if a.crop and a.crop % 8:
         raise DiffrenError(f"--crop must be a multiple of 8, got {a.crop}")
-    cache = Path(a.cache)
-    files = sorted(cache.glob("clip_*.npz"))
-    if len(files) < 2:
-        raise DiffrenError(f"{cache}: needs at least 2 cached clips (run `diffren train guided-cache`)")
-    if a.eval_cache:
-        train_files, eval_files = files, sorted(Path(a.eval_cache).glob("clip_*.npz"))
-        if not eval_files:
-            raise DiffrenError(f"{a.eval_cache}: no cached clips")
-    else:
-        hold = min(a.holdout, max(1, len(files) // 10))
-        train_files, eval_files = files[:-hold], files[-hold:]
-    if not (cache / "cache.json").is_file():
-        raise DiffrenError(f"{cache}: no cache.json (build it with `diffren train guided-cache`)")
-    info_cache = json.loads((cache / "cache.json").read_text())
+    train_files, eval_files, info_cache = cache_files(a, "guided-cache")
     if not info_cache.get("exposure_reference"):
-        raise DiffrenError(f"{cache}: made with a bundle that has no exposure_reference; the guided decoder "
+        raise DiffrenError(f"{a.cache}: made with a bundle that has no exposure_reference; the guided decoder "
                            f"learns the normalised exposure (set the bundle manifest's exposure_reference)")
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(a.seed)
-    rng = np.random.default_rng(a.seed)
-    state = load_state(out, NAME)
-    cfg = small_config() if a.small else GuidedDecoderConfig()
-    model = GuidedDecoder(cfg)
-    step = 0
-    if state is not None:
-        old, old_cfg, _ = load_checkpoint(out, NAME)
-        model, cfg = GuidedDecoder(old_cfg), old_cfg
-        model.load_state_dict(state["model"])
-        step = int(state["step"])
-    ema = copy.deepcopy(model).eval()
-    if state is not None and "ema" in state:
-        ema.load_state_dict(state["ema"])
-    for p in ema.parameters():
-        p.requires_grad_(False)
-    opt = torch.optim.Adam(model.parameters(), lr=a.lr)
-    restore_run_state(state, opt, rng)
     sampler = CacheSampler(train_files)
-    logf = CSVLog(out / f"{NAME}.log.csv", ["step", "loss", "lr", "sec_per_step", "time"], step)
-    info = run_info(a.command, str(cache), a.steps, a.seed, trainer=NAME, args=_jsonable(asdict(a)))
 
-    def checkpoint(final: bool = False):
-        extra = {**info, "step": step, "cache": info_cache, "train_clips": len(train_files),
-                 "eval_clips": [f.stem for f in eval_files],
-                 "exposure_reference": info_cache.get("exposure_reference")}
-        if final:
-            extra["eval"] = evaluate(ema, eval_files)
-            (out / f"{NAME}.eval.json").write_text(json.dumps({"step": step, "psnr": extra["eval"],
-                                                               "clips": extra["eval_clips"]}, indent=1))
-        save_state(out, NAME, {"step": step, "model": model.state_dict(), "ema": ema.state_dict(),
-                               "optimizer": opt.state_dict(), "rng": rng_state(rng), "torch_rng": torch.get_rng_state()})
-        save_checkpoint(out, NAME, ema, cfg, extra)
-        return extra
-
-    model.train()
-    t_start, t_last, n_last, times = time.perf_counter(), time.perf_counter(), 0, []
-    bar = progress(a.steps, step, NAME) if a.progress else None
-    while step < a.steps:
-        t0 = time.perf_counter()
-        for g in opt.param_groups:
-            g["lr"] = _lr_at(step, a)
+    def batch_loss(model, rng):
         lat, guide, target = sampler.sample(a.batch, rng, a.crop)
-        loss = loss_fn(model(lat, guide), target, a.grad_weight)
-        optimizer_step(opt, loss, "guided decoder", step)
-        with torch.no_grad():
-            decay = min(a.ema, (1 + step) / (10 + step))
-            for pe, pm in zip(ema.parameters(), model.parameters()):
-                pe.mul_(decay).add_(pm.detach(), alpha=1 - decay)
-        step += 1
-        dt = time.perf_counter() - t0
-        times.append(dt)
-        n_last += 1
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss.item():.4f}")
-        if step % a.log_every == 0 or step == a.steps:
-            now = time.perf_counter()
-            logf.write({"step": step, "loss": loss.item(), "lr": opt.param_groups[0]["lr"],
-                        "sec_per_step": (now - t_last) / n_last, "time": time.time()})
-            t_last, n_last = now, 0
-        if step % a.ckpt_every == 0 and step < a.steps:
-            checkpoint()
-    if bar is not None:
-        bar.close()
-    extra = checkpoint(final=True)
-    return {"step": step, "sec_per_step": float(np.median(times)) if times else None,
-            "seconds": time.perf_counter() - t_start, "eval": extra.get("eval")}
+        return loss_fn(model(lat, guide), target, a.grad_weight)
+
+    extra = {"cache": info_cache, "train_clips": len(train_files), "eval_clips": [f.stem for f in eval_files],
+             "exposure_reference": info_cache.get("exposure_reference")}
+    return fit(NAME, a, small_config() if a.small else GuidedDecoderConfig(), batch_loss,
+               lambda ema: evaluate(ema, eval_files), extra,
+               lambda step, ev: {"step": step, "psnr": ev, "clips": extra["eval_clips"]})

@@ -16,11 +16,8 @@ normal angular error and roughness / metallic RMSE of the guided decoder and of 
 """
 from __future__ import annotations
 
-import copy
 import json
-import math
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,10 +27,8 @@ from runtime.contract import GBUFFER_DECODER_CHANNELS, GBUFFER_DECODER_SLICES
 from runtime.errors import DiffrenError
 
 from .train_guided_decoder import _clip_dirs
-from .train_vae import (
-    CSVLog, _jsonable, load_state, optimizer_step, progress, restore_run_state, rng_state, run_info, save_state,
-    set_threads,
-)
+from .guided_common import cache_files, crop_origin, fit, save_npz_atomic
+from .train_vae import progress
 
 NAME = "guided_gbuffer_decoder"
 _S = GBUFFER_DECODER_SLICES
@@ -87,9 +82,7 @@ def build_cache(data, bundle, cache, threads: int = 1, max_clips: int | None = N
             arrays = {"latents": packed.astype(np.float32), "base": base.astype(np.float16),
                       "rgb": rgb_n.astype(np.float16), "alpha": clip.buffers["alpha"].astype(np.float16),
                       "target": target_codes(clip).astype(np.float16), "k": np.float64(k)}
-            tmp = dst.with_name(f".{dst.stem}.tmp.npz")
-            np.savez(tmp, **arrays)
-            tmp.replace(dst)
+            save_npz_atomic(dst, arrays)
             new += 1
         if bar is not None:
             bar.update(1)
@@ -119,8 +112,7 @@ class CacheSampler:
             f = int(rng.integers(lat.shape[0]))
             h, w = lat.shape[-2:]
             d = guide.shape[1] // h
-            cl = min(crop // d, h, w) if crop else min(h, w)
-            y, x = int(rng.integers(h - cl + 1)), int(rng.integers(w - cl + 1))
+            y, x, cl = crop_origin(rng, h, w, d, crop)
             sl = (f, slice(d * y, d * (y + cl)), slice(d * x, d * (x + cl)))
             L.append(lat[f, :, y:y + cl, x:x + cl])
             G.append(guide[sl].transpose(2, 0, 1))
@@ -195,88 +187,17 @@ class GuidedGBufferTrainArgs:
 
 
 def train_guided_gbuffer_decoder(a: GuidedGBufferTrainArgs) -> dict:
-    from .checkpoint import load_checkpoint, save_checkpoint
-    from .guided_decoder import GuidedDecoder, gbuffer_config
+    from .guided_decoder import gbuffer_config
 
-    set_threads(a.threads)
-    cache = Path(a.cache)
-    files = sorted(cache.glob("clip_*.npz"))
-    if len(files) < 2:
-        raise DiffrenError(f"{cache}: needs at least 2 cached clips (run `diffren train guided-gbuffer-cache`)")
-    if a.eval_cache:
-        train_files, eval_files = files, sorted(Path(a.eval_cache).glob("clip_*.npz"))
-    else:
-        hold = min(a.holdout, max(1, len(files) // 10))
-        train_files, eval_files = files[:-hold], files[-hold:]
-    if not (cache / "cache.json").is_file():
-        raise DiffrenError(f"{cache}: no cache.json (build it with `diffren train guided-gbuffer-cache`)")
-    info_cache = json.loads((cache / "cache.json").read_text())
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(a.seed)
-    rng = np.random.default_rng(a.seed)
-    state = load_state(out, NAME)
-    cfg = gbuffer_config(widths=(4, 4, 4, 4), latent_blocks=1) if a.small else gbuffer_config()
-    step = 0
-    if state is not None:
-        _, cfg, _ = load_checkpoint(out, NAME)
-    model = GuidedDecoder(cfg)
-    if state is not None:
-        model.load_state_dict(state["model"])
-        step = int(state["step"])
-    ema = copy.deepcopy(model).eval()
-    if state is not None and "ema" in state:
-        ema.load_state_dict(state["ema"])
-    for p in ema.parameters():
-        p.requires_grad_(False)
-    opt = torch.optim.Adam(model.parameters(), lr=a.lr)
-    restore_run_state(state, opt, rng)
+    train_files, eval_files, info_cache = cache_files(a, "guided-gbuffer-cache")
     sampler = CacheSampler(train_files)
-    logf = CSVLog(out / f"{NAME}.log.csv", ["step", "loss", "lr", "sec_per_step", "time"], step)
-    info = run_info(a.command, str(cache), a.steps, a.seed, trainer=NAME, args=_jsonable(asdict(a)))
 
-    def checkpoint(final=False):
-        extra = {**info, "step": step, "cache": info_cache, "train_clips": len(train_files),
-                 "eval_clips": [f.stem for f in eval_files],
-                 "rgb_exposure_reference": info_cache.get("rgb_exposure_reference")}
-        if final:
-            extra["eval"] = evaluate(ema, eval_files)
-            (out / f"{NAME}.eval.json").write_text(json.dumps({"step": step, **extra["eval"]}, indent=1))
-        save_state(out, NAME, {"step": step, "model": model.state_dict(), "ema": ema.state_dict(),
-                               "optimizer": opt.state_dict(), "rng": rng_state(rng), "torch_rng": torch.get_rng_state()})
-        save_checkpoint(out, NAME, ema, cfg, extra)
-        return extra
-
-    model.train()
-    t_start, t_last, n_last, times = time.perf_counter(), time.perf_counter(), 0, []
-    bar = progress(a.steps, step, NAME) if a.progress else None
-    while step < a.steps:
-        t0 = time.perf_counter()
-        warm = min(1.0, (step + 1) / max(1, a.warmup))
-        lr = a.lr * warm * (0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * min(1.0, step / max(1, a.steps)))))
-        for g in opt.param_groups:
-            g["lr"] = lr
+    def batch_loss(model, rng):
         lat, guide, target, alpha = sampler.sample(a.batch, rng, a.crop)
-        loss = loss_fn(model(lat, guide), target, alpha)
-        optimizer_step(opt, loss, "guided G-buffer decoder", step)
-        with torch.no_grad():
-            decay = min(a.ema, (1 + step) / (10 + step))
-            for pe, pm in zip(ema.parameters(), model.parameters()):
-                pe.mul_(decay).add_(pm.detach(), alpha=1 - decay)
-        step += 1
-        times.append(time.perf_counter() - t0)
-        n_last += 1
-        if bar is not None:
-            bar.update(1)
-        if step % a.log_every == 0 or step == a.steps:
-            now = time.perf_counter()
-            logf.write({"step": step, "loss": loss.item(), "lr": lr, "sec_per_step": (now - t_last) / n_last,
-                        "time": time.time()})
-            t_last, n_last = now, 0
-        if step % a.ckpt_every == 0 and step < a.steps:
-            checkpoint()
-    if bar is not None:
-        bar.close()
-    extra = checkpoint(final=True)
-    return {"step": step, "sec_per_step": float(np.median(times)) if times else None,
-            "seconds": time.perf_counter() - t_start, "eval": extra.get("eval")}
+        return loss_fn(model(lat, guide), target, alpha)
+
+    extra = {"cache": info_cache, "train_clips": len(train_files), "eval_clips": [f.stem for f in eval_files],
+             "rgb_exposure_reference": info_cache.get("rgb_exposure_reference")}
+    cfg = gbuffer_config(widths=(4, 4, 4, 4), latent_blocks=1) if a.small else gbuffer_config()
+    return fit(NAME, a, cfg, batch_loss, lambda ema: evaluate(ema, eval_files), extra,
+               lambda step, ev: {"step": step, **ev})
