@@ -5,7 +5,9 @@ does. The page is self-contained: inline CSS, no scripts, no external URLs; ever
 shows is referenced by a path relative to the page. Per result (a *section*) it shows
 
 * the mp4 previews of runtime/previews.py (``previews.json`` of that result's directory) as
-  ``<video controls muted loop playsinline>`` with the first frame as a PNG ``poster``;
+  ``<video controls muted loop playsinline>`` with the first frame as a PNG ``poster``, and a
+  line naming the codec actually written and its encoder, and whether browsers play it (the
+  ``mp4v`` fallback: no; the posters and contact sheets show either way);
 * the contact-sheet PNG(s) (runtime/preview.py);
 * a timings table: (stage, seconds);
 * the settings: the provenance dict of clip.json's ``"diffren"`` key (bundle, sampler, steps,
@@ -69,10 +71,11 @@ def section(root: str | os.PathLike, subdir: str = ".", title: str | None = None
     ``settings`` is given). ``images``: contact-sheet PNGs, relative to ``root``."""
     root = Path(root)
     d = root / subdir
-    videos = []
+    videos, codec = [], None
     pj = d / "previews.json"
     if pj.is_file():
         rec = json.loads(pj.read_text())
+        codec = _codec_info(rec)
         for f in rec.get("files", []):
             rel = (Path(subdir) / f["file"]).as_posix()
             poster = (Path(subdir) / f["poster"]).as_posix() if f.get("poster") else None
@@ -90,8 +93,37 @@ def section(root: str | os.PathLike, subdir: str = ".", title: str | None = None
     imgs = [Path(i).as_posix() for i in images]
     if not imgs and (d / "preview.png").is_file():
         imgs = [(Path(subdir) / "preview.png").as_posix()]
-    return {"title": title or (subdir if subdir != "." else root.name), "videos": videos, "images": imgs,
+    return {"title": title or (subdir if subdir != "." else root.name), "videos": videos, "codec": codec,
+            "images": imgs,
             "timings": [(str(s), float(t)) for s, t in (timings or [])], "settings": dict(settings), "note": note}
+
+
+def _codec_info(rec: Mapping) -> dict:
+    """previews.json → what the page says about its videos (older records lack encoder / browser_playable)."""
+    from .previews import BROWSER_CODECS
+
+    name = str(rec.get("codec_name") or rec.get("codec") or "unknown")
+    playable = rec.get("browser_playable")
+    return {"id": str(rec.get("codec", "")), "name": name, "encoder": rec.get("encoder"), "fps": rec.get("fps"),
+            "browser_playable": bool(name in BROWSER_CODECS if playable is None else playable)}
+
+
+_CODEC_NAMES = {"h264": "H.264", "vp9": "VP9", "mpeg4": "MPEG-4 part 2"}
+
+
+def _codec_html(c: Mapping) -> str:
+    text = f"codec: {_CODEC_NAMES.get(c['name'], c['name'])} ({c['id']})"
+    if c.get("encoder"):
+        text += f", written by {c['encoder']}"
+    if c.get("fps"):
+        text += f", {float(c['fps']):g} fps"
+    if c["browser_playable"]:
+        text += "; plays in browsers"
+    else:
+        text += ("; browsers do not play this codec (the posters show the first frames): "
+                 "pip install 'diffren[video]' (imageio-ffmpeg's H.264) and rerun, or open the files "
+                 "with a desktop player")
+    return f'<p class="note codec">{_e(text)}</p>'
 
 
 def _timings_html(rows: Sequence[tuple[str, float]]) -> str:
@@ -110,17 +142,28 @@ def _settings_html(settings: Mapping) -> str:
     return f'<table class="settings"><tr><th>setting</th><th>value</th></tr>{body}</table>'
 
 
+def _enlarge(w: int, h: int) -> int:
+    """The integer factor a small video is shown at: at least 256 px wide and 144 px tall (room for
+    the browser's control bar), at most 1024 px wide (and never wider than the page: CSS)."""
+    s = max(1, -(-256 // max(w, 1)), -(-144 // max(h, 1)) if h else 1)
+    return max(1, min(s, 1024 // max(w, 1)))
+
+
 def _section_html(s: Mapping) -> str:
     parts = [f"<section><h2>{_e(s['title'])}</h2>"]
     if s.get("note"):
         parts.append(f'<p class="note">{_e(s["note"])}</p>')
     if s.get("videos"):
-        parts.append('<h3>previews</h3><div class="videos">')
+        parts.append("<h3>previews</h3>")
+        if s.get("codec"):
+            parts.append(_codec_html(s["codec"]))
+        parts.append('<div class="videos">')
         for v in s["videos"]:
             poster = f' poster="{_href(v["poster"])}"' if v.get("poster") else ""
-            w = int(v.get("width") or 0)
-            size = f' width="{w * max(1, 256 // w)}"' if w else ""  # small clips shown enlarged (pixelated)
-            parts.append(f'<figure><video controls muted loop playsinline preload="metadata"{size}{poster} '
+            w, h = int(v.get("width") or 0), int(v.get("height") or 0)
+            size = f' width="{w * _enlarge(w, h)}"' if w else ""  # small clips shown enlarged (pixelated)
+            codec = f' data-codec="{_e(v["codec"])}"' if v.get("codec") else ""
+            parts.append(f'<figure><video controls muted loop playsinline preload="metadata"{size}{poster}{codec} '
                          f'src="{_href(v["src"])}"></video><figcaption>{_e(v["label"])} '
                          f'<span class="note">({_e(v.get("codec", ""))})</span></figcaption></figure>')
         parts.append("</div>")

@@ -8,23 +8,48 @@ input, ``preview_albedo.mp4``, ``preview_normal.mp4``, …, ``preview_relit.mp4`
 (``<name>.poster.png``, the gallery's poster image, runtime/gallery.py). The display transforms are those of the
 contact sheet (:func:`runtime.preview.to_display`). ``none``: no preview files.
 
-Videos are written with OpenCV's ``cv2.VideoWriter``: H.264 (``avc1``) first, checked by
-reading the file back with ``cv2.VideoCapture``; where this OpenCV build cannot write
-H.264, MPEG-4 part 2 (``mp4v``, which ffmpeg / ffprobe read; browsers may not play it).
-Odd frame sizes are padded by one black pixel (mp4 needs even width and height).
+Videos are written in the first of these that works, each checked by reading the file back
+with ``cv2.VideoCapture`` (frame count and size), one codec for every file of an output:
+
+1. ``avc1``: H.264 through ``cv2.VideoWriter``, where the OpenCV build has an H.264 encoder
+   (the opencv-python wheels do not);
+2. ``libx264``: H.264 through the ffmpeg binary of the ``imageio-ffmpeg`` package
+   (``pip install 'diffren[video]'``; raw RGB frames piped in, yuv420p BT.709,
+   ``-movflags +faststart``);
+3. ``vp09``: VP9 in MP4 through ``cv2.VideoWriter`` (the opencv-python wheels ship libvpx),
+   constant quality (CRF 20);
+4. ``mp4v``: MPEG-4 part 2 through ``cv2.VideoWriter``: the fallback; ffmpeg / ffprobe and OpenCV
+   read it, browsers do not play it.
+
+H.264 plays in every browser and VP9-in-MP4 in Chromium, Firefox and Edge. tests/test_gallery.py
+plays both in headless Chromium, and shows that Chromium refuses ``mp4v``. ``previews.json``
+records the codec (``codec``, ``codec_name``), the ``encoder`` and ``browser_playable``.
+Every file is ``.mp4`` whatever the codec. Odd frame sizes are padded by one black pixel
+(yuv420p needs even width and height).
 """
 from __future__ import annotations
 
 import json
 import os
+import subprocess
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
 PREVIEW_MODES = ("mp4", "png", "none")
-#: fourccs tried in order: H.264, then MPEG-4 part 2
-CODECS = (("avc1", "h264"), ("mp4v", "mpeg4"))
+#: (codec id written to previews.json, codec name as ffmpeg / ffprobe report it), tried in order:
+#: H.264 (OpenCV), H.264 (imageio-ffmpeg's libx264), VP9 in MP4 (OpenCV), MPEG-4 part 2 (OpenCV).
+#: ids other than ``libx264`` are OpenCV fourccs.
+CODECS = (("avc1", "h264"), ("libx264", "h264"), ("vp09", "vp9"), ("mp4v", "mpeg4"))
+#: codec names that browsers play in an .mp4 (H.264 everywhere; VP9 in Chromium, Firefox, Edge)
+BROWSER_CODECS = ("h264", "vp9")
+FFMPEG_CODEC = "libx264"
+#: the libx264 settings: visually lossless-ish, small files, browser-safe pixel format and colour tags
+_X264_ARGS = ("-an", "-c:v", "libx264", "-preset", "medium", "-crf", "18",
+              "-vf", "scale=out_color_matrix=bt709:out_range=tv,format=yuv420p,"
+                     "setparams=range=tv:color_primaries=bt709:color_trc=bt709:colorspace=bt709",
+              "-movflags", "+faststart", "-f", "mp4")
 SIDE_BY_SIDE = "preview_side_by_side.mp4"
 SIDE_BY_SIDE_POSTER = "preview_side_by_side.poster.png"
 _LABEL_H = 16
@@ -101,12 +126,67 @@ def read_back(path: str | os.PathLike) -> tuple[int, int, int]:
     return n, w, h
 
 
-def _write_with(path: Path, frames: np.ndarray, fps: float, fourcc: str) -> bool:
+def ffmpeg_exe() -> str | None:
+    """The ffmpeg binary of the ``imageio-ffmpeg`` package (or ``IMAGEIO_FFMPEG_EXE``), None without it."""
+    try:
+        import imageio_ffmpeg
+
+        return imageio_ffmpeg.get_ffmpeg_exe()
+    except Exception:  # not installed, or no binary for this platform
+        return None
+
+
+def encoder_of(codec: str) -> str:
+    """Which library wrote ``codec`` (for previews.json and the gallery)."""
+    if codec == FFMPEG_CODEC:
+        try:
+            import imageio_ffmpeg
+
+            return f"imageio-ffmpeg {imageio_ffmpeg.__version__}, ffmpeg {imageio_ffmpeg.get_ffmpeg_version()}"
+        except Exception:
+            return "imageio-ffmpeg"
+    import cv2
+
+    return f"OpenCV {cv2.__version__} cv2.VideoWriter"
+
+
+def _write_ffmpeg(path: Path, frames: np.ndarray, fps: float) -> bool:
+    """H.264 through imageio-ffmpeg's ffmpeg: raw RGB frames piped to its stdin."""
+    exe = ffmpeg_exe()
+    if exe is None:
+        return False
+    F, H, W, _ = frames.shape
+    cmd = [exe, "-hide_banner", "-loglevel", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24",
+           "-s", f"{W}x{H}", "-r", f"{fps:.6g}", "-i", "pipe:0", *_X264_ARGS, str(path)]
+    try:
+        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    except OSError:
+        return False
+    try:
+        for f in frames:
+            proc.stdin.write(np.ascontiguousarray(f).data)
+        proc.stdin.close()
+        rc = proc.wait(timeout=60 + F * H * W / 2e5)  # generous: libx264 medium runs >>5 Mpx/s
+    except (OSError, ValueError, subprocess.TimeoutExpired):  # it died (broken pipe) or hung
+        proc.kill()
+        proc.wait()
+        return False
+    return rc == 0
+
+
+def _write_opencv(path: Path, frames: np.ndarray, fps: float, fourcc: str) -> bool:
     import cv2
 
     F, H, W, _ = frames.shape
+    # VP9: constant quality (OpenCV's default bitrate starves small, busy clips); builds without
+    # the property open the writer without it
+    crf = getattr(cv2, "VIDEOWRITER_PROP_CRF", None) if fourcc == "vp09" else None
     with _muted():
-        wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), float(fps), (W, H))
+        wr = None
+        if crf is not None:
+            wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), float(fps), (W, H), [crf, 20])
+        if wr is None or not wr.isOpened():
+            wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), float(fps), (W, H))
         try:
             if not wr.isOpened():
                 return False
@@ -114,20 +194,33 @@ def _write_with(path: Path, frames: np.ndarray, fps: float, fourcc: str) -> bool
                 wr.write(np.ascontiguousarray(f[..., ::-1]))  # OpenCV writes BGR
         finally:
             wr.release()
-        n, w, h = read_back(path) if path.is_file() else (0, 0, 0)
-    return n > 0 and (w, h) == (W, H)
+    return True
+
+
+def _write_with(path: Path, frames: np.ndarray, fps: float, codec: str) -> bool:
+    F, H, W, _ = frames.shape
+    if codec == FFMPEG_CODEC:
+        ok = _write_ffmpeg(path, frames, fps)
+    else:
+        ok = _write_opencv(path, frames, fps, codec)
+    if not ok or not path.is_file():
+        return False
+    with _muted():
+        n, w, h = read_back(path)
+    return n == F and (w, h) == (W, H)
 
 
 def write_video(path: str | os.PathLike, frames: np.ndarray, fps: float, codecs=CODECS) -> str:
-    """RGB uint8 ``[F, H, W, 3]`` → an mp4 at ``path``; returns the fourcc that worked (read back)."""
+    """RGB uint8 ``[F, H, W, 3]`` → an mp4 at ``path``; returns the codec id (:data:`CODECS`) of
+    the first writer whose file reads back with every frame at the right size."""
     path = Path(path)
     frames = _even(np.asarray(frames, np.uint8))
-    for fourcc, _ in codecs:
-        if _write_with(path, frames, fps, fourcc):
-            return fourcc
+    for codec, _ in codecs:
+        if _write_with(path, frames, fps, codec):
+            return codec
         if path.exists():
             path.unlink()
-    raise OSError(f"{path}: OpenCV could not write an mp4 with any of {', '.join(c for c, _ in codecs)}")
+    raise OSError(f"{path}: could not write an mp4 with any of {', '.join(c for c, _ in codecs)}")
 
 
 def write_poster(path: str | os.PathLike, frame: np.ndarray) -> None:
@@ -167,7 +260,9 @@ def write_previews(staged: str | os.PathLike, rows: Sequence[tuple[str, str, np.
     files.append({"file": SIDE_BY_SIDE, "poster": SIDE_BY_SIDE_POSTER, "label": " | ".join(lab for lab, _ in disp),
                   "display": "side by side",
                   "frames": int(sbs.shape[0]), "width": int(sbs.shape[2]), "height": int(sbs.shape[1])})
-    rec = {"codec": codec, "codec_name": dict(CODECS)[codec], "fps": fps, "files": files,
+    name = dict(CODECS).get(codec, codec)
+    rec = {"codec": codec, "codec_name": name, "encoder": encoder_of(codec),
+           "browser_playable": name in BROWSER_CODECS, "fps": fps, "files": files,
            "display": "runtime/preview.py to_display: radiance tone-mapped (sRGB of Reinhard), albedo sRGB, "
                       "normal n*0.5+0.5, depth normalised (near bright), scalars grey"}
     if note:

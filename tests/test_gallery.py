@@ -2,7 +2,12 @@
 `--report` on the other commands."""
 from __future__ import annotations
 
+import html
 import json
+import os
+import re
+import shutil
+import subprocess
 from html.parser import HTMLParser
 from pathlib import Path
 from urllib.parse import unquote
@@ -161,3 +166,156 @@ def test_render_report_without_model(capsys, tmp_path):
     page = _check_page(out, len(labels))
     assert "no timings recorded" in page.all_text and "classic" in page.all_text
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+    # the command's own page in headless Chromium: every preview plays (first frame decoded)
+    rec = json.loads((out / "previews.json").read_text())
+    assert rec["browser_playable"] and "plays in browsers" in page.all_text
+    boxes = _probe(out, tmp_path)
+    assert [unquote(b["src"]) for b in boxes] == [f["file"] for f in rec["files"]]
+    for b, f in zip(boxes, rec["files"]):
+        assert "error" not in b and b["readyState"] >= 2 and (b["videoWidth"], b["videoHeight"]) == (
+            f["width"], f["height"]), b
+
+
+# ---- headless Chromium: the page as a browser shows it (.ci/run installs Debian's chromium) ----
+
+_BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable", "chrome")
+_WINDOW = (1200, 2400)
+
+#: appended to a copy of the page: after every video has loaded its first frame (or failed), a
+#: hidden <pre id="probe"> with each video's box, readyState, videoWidth / videoHeight or error code
+_PROBE_JS = """<script>
+addEventListener("load", () => {
+  const vids = [...document.querySelectorAll("video")], out = [];
+  let left = vids.length;
+  const finish = () => {
+    if (--left) return;
+    vids.forEach((v, i) => { const r = v.getBoundingClientRect();
+      Object.assign(out[i], {x: r.left + scrollX, y: r.top + scrollY, w: r.width, h: r.height}); });
+    const p = document.createElement("pre"); p.id = "probe"; p.style.display = "none";
+    p.textContent = JSON.stringify(out); document.body.appendChild(p);
+  };
+  vids.forEach((v, i) => {
+    const rec = out[i] = {src: v.getAttribute("src")};
+    let done = false;
+    const ok = () => { if (done) return; done = true; Object.assign(rec, {readyState: v.readyState,
+      videoWidth: v.videoWidth, videoHeight: v.videoHeight, duration: v.duration}); finish(); };
+    const bad = () => { if (done) return; done = true; rec.error = v.error ? v.error.code : -1; finish(); };
+    v.addEventListener("loadeddata", ok); v.addEventListener("error", bad);
+    if (v.error) bad(); else if (v.readyState >= 2) ok(); else { v.preload = "auto"; v.load(); }
+  });
+  if (!vids.length) { left = 1; finish(); }
+});
+</script>"""
+
+
+def _chromium() -> str:
+    for name in ([os.environ["DIFFREN_CHROMIUM"]] if os.environ.get("DIFFREN_CHROMIUM") else []) + list(_BROWSERS):
+        exe = shutil.which(name)
+        if exe:
+            return exe
+    pytest.fail("headless Chromium is missing: `apt-get install -y chromium` (.ci/run does it), or point "
+                "DIFFREN_CHROMIUM at a Chromium / Chrome binary")
+
+
+def _browse(page: Path, tmp: Path, *args: str) -> str:
+    cmd = [_chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+           "--hide-scrollbars", "--mute-audio", "--no-first-run", "--force-device-scale-factor=1",
+           "--allow-file-access-from-files", f"--user-data-dir={tmp / 'chromium-profile'}",
+           f"--window-size={_WINDOW[0]},{_WINDOW[1]}", "--virtual-time-budget=10000", *args, page.as_uri()]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=90, cwd=tmp, check=False)
+    assert p.returncode == 0, (cmd, p.stderr[-2000:])
+    return p.stdout
+
+
+def _synthetic_rows(F=4, H=24, W=32, seed=0):
+    """Display-ready rows (kind albedo: sRGB of [0, 1]) of coarse colour blocks, a bar moving per frame."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for k, label in enumerate(("input", "albedo", "normal")):
+        blocks = rng.random((H // 8, W // 8, 3)).astype(np.float32)
+        v = np.repeat(np.repeat(blocks, 8, 0), 8, 1)[None].repeat(F, 0).copy()
+        for t in range(F):
+            v[t, :, (8 * t + 4 * k) % W] = 1.0
+        rows.append((label, "albedo", v))
+    return rows
+
+
+def _probe(out: Path, tmp: Path) -> list[dict]:
+    probe = out / "probe.html"
+    probe.write_text((out / "index.html").read_text(encoding="utf-8").replace("</body>", _PROBE_JS + "</body>"),
+                     encoding="utf-8")
+    dom = _browse(probe, tmp, "--autoplay-policy=no-user-gesture-required", "--dump-dom")
+    probe.unlink()
+    m = re.search(r'<pre id="probe"[^>]*>(.*?)</pre>', dom, re.DOTALL)
+    assert m, "the page's videos did not load or fail within the virtual time budget:\n" + dom[-1500:]
+    return json.loads(html.unescape(m.group(1)))
+
+
+def _corr(a: np.ndarray, b: np.ndarray) -> float:
+    a, b = a.astype(np.float64).ravel(), b.astype(np.float64).ravel()
+    a, b = a - a.mean(), b - b.mean()
+    return float(a @ b / max(np.sqrt((a @ a) * (b @ b)), 1e-9))
+
+
+def test_gallery_in_chromium(tmp_path, monkeypatch):
+    """The gallery in headless Chromium: a screenshot shows every video's first frame (its poster)
+    where the video is; every video in a browser codec (the default chain's H.264, and VP9 in MP4)
+    plays (first frame decoded, videoWidth and duration right), and the mp4v fallback is refused
+    by the browser while its poster still shows."""
+    import cv2
+
+    from runtime import previews
+
+    out = tmp_path / "g"
+    recs = {}
+    for sub, codecs, rows in (("playable", previews.CODECS, _synthetic_rows()),
+                              ("vp9", (("vp09", "vp9"),), _synthetic_rows(F=5, seed=2)[1:2]),
+                              ("fallback", (("mp4v", "mpeg4"),), _synthetic_rows(F=3, seed=1)[:1])):
+        (out / sub).mkdir(parents=True)
+        with monkeypatch.context() as m:
+            m.setattr(previews, "CODECS", codecs)
+            recs[sub] = previews.write_previews(out / sub, rows, 8.0)
+    assert recs["playable"]["codec_name"] in previews.BROWSER_CODECS and recs["playable"]["browser_playable"]
+    assert recs["vp9"]["codec"] == "vp09" and recs["vp9"]["browser_playable"]
+    assert recs["fallback"]["codec"] == "mp4v" and recs["fallback"]["browser_playable"] is False
+    sections = [gallery.section(out, sub, sub, timings=[("write", 0.1)] if sub == "playable" else None)
+                for sub in recs]
+    gallery.write_gallery(out, "chromium check", sections)
+    page = _parse(out / "index.html")
+    assert "plays in browsers" in page.all_text and "browsers do not play this codec" in page.all_text
+    files = {f"{sub}/{f['file']}": (sub, f) for sub, rec in recs.items() for f in rec["files"]}
+    assert [unquote(v["src"]) for v in page.videos] == list(files)
+    assert [v["data-codec"] for v in page.videos] == [recs[sub]["codec_name"] for sub, _ in files.values()]
+
+    boxes = _probe(out, tmp_path)
+    assert [unquote(b["src"]) for b in boxes] == list(files)
+    for b in boxes:
+        sub, f = files[unquote(b["src"])]
+        if recs[sub]["browser_playable"]:
+            assert "error" not in b and b["readyState"] >= 2, b  # HAVE_CURRENT_DATA: the first frame decoded
+            assert (b["videoWidth"], b["videoHeight"]) == (f["width"], f["height"]), b
+            assert b["duration"] == pytest.approx(f["frames"] / 8.0, abs=0.2), b
+        else:
+            assert b.get("error") == 4, b  # MEDIA_ERR_SRC_NOT_SUPPORTED: why mp4v is only the fallback
+
+    shot = tmp_path / "shot.png"
+    _browse(out / "index.html", tmp_path, f"--screenshot={shot}")
+    img = cv2.imread(str(shot))
+    assert img is not None and img.shape[:2] == (_WINDOW[1], _WINDOW[0]), getattr(img, "shape", None)
+    img = img[..., ::-1]
+    posters = {src: cv2.imread(str(out / sub / f["poster"]))[..., ::-1] for src, (sub, f) in files.items()}
+    for b in boxes:
+        src = unquote(b["src"])
+        x0, y0 = int(np.ceil(b["x"])), int(np.ceil(b["y"]))
+        x1, y1 = int(np.floor(b["x"] + b["w"])), int(np.floor(b["y"] + b["h"]))
+        assert 0 <= x0 < x1 <= _WINDOW[0] and 0 <= y0 < y1 <= _WINDOW[1], ("outside the screenshot", b)
+        region = img[y0:y1, x0:x1]
+        # the top 60%: the paused video's control bar is drawn over the bottom
+        top = region[: int(0.6 * region.shape[0])]
+        assert top.std() > 20, (src, "blank", top.std())
+        fit = {s: cv2.resize(p, (x1 - x0, y1 - y0), interpolation=cv2.INTER_NEAREST)[: top.shape[0]]
+               for s, p in posters.items()}
+        own = _corr(top, fit[src])
+        assert own > 0.9 and np.abs(top.astype(int) - fit[src]).mean() < 25, (src, own)
+        others = [_corr(top, p) for s, p in fit.items() if s != src]
+        assert own > max(others), (src, own, others)  # its own first frame, not another video's
