@@ -15,6 +15,8 @@
                               the forward renderer's full-resolution decoder on radiance hints)
     diffren train guided-gbuffer-cache --data DIR --bundle BUNDLE --cache CACHE
     diffren train guided-gbuffer-decoder --cache CACHE --out CKPT_DIR --steps N  (train/train_guided_gbuffer.py)
+    diffren train inverse-e2e --cache GGCACHE --bundle BUNDLE --ckpt CKPT_DIR --out DIR --steps N
+                              (train/e2e_inverse.py: the det. model fine-tuned end to end through its decoders)
     diffren train eval-vae    --data EVAL_DIR --out CKPT_DIR
     diffren train recover     --out CKPT_DIR [--bundle BUNDLE] [--only a,b]   (train/recover.py: the
                               checkpoints a bundle was exported from, rebuilt from its graphs)
@@ -118,6 +120,13 @@ def _parser() -> argparse.ArgumentParser:
         p = sub.add_parser(mode, help=help_)
         _common(p, 20000 if mode != "inverse-det" else 2000, 2)
         p.add_argument("--frames", type=int, default=8, help="frames per clip window")
+        p.add_argument("--frames-mix", default=None, metavar="F[:W],...",
+                       help="mix window lengths, e.g. 1,2,4,8 or 1:1,8:3 (weights): each step one length F with "
+                            "round(batch·frames/F) clips (default: always --frames)")
+        p.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                       help="where the models train (cuda: cuda:LOCAL_RANK under torchrun)")
+        p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                       help="bf16: forward passes under torch.autocast(bfloat16); weights stay fp32")
         p.add_argument("--vae", default=None, help="dir with the VAE checkpoint (default: --out)")
         p.add_argument("--latents", default=None, help="latent cache dir (default: CACHE.latents/<vae id>)")
         p.add_argument("--ema", type=float, default=0.999)
@@ -182,6 +191,27 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-cache", default=None)
     p.add_argument("--no-progress", action="store_true")
 
+    p = sub.add_parser("inverse-e2e", help="fine-tune the det. inverse model end to end through the G-buffer "
+                                          "decoders with pixel-space task losses")
+    p.add_argument("--cache", required=True, help="a guided-gbuffer-cache (normalised frames, coverage, target codes)")
+    p.add_argument("--bundle", required=True, help="the bundle whose RGB encoder makes the condition")
+    p.add_argument("--ckpt", required=True, help="checkpoints to start from (inverse_det, gbuffer_decoder, "
+                                                 "guided_gbuffer_decoder)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--eval-cache", default=None)
+    p.add_argument("--steps", type=int, default=4000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--frames-mix", default="8:0.5,4:0.2,2:0.15,1:0.15",
+                   help="window lengths and their probabilities (8 frames per step in all)")
+    p.add_argument("--crop", type=int, default=64, help="decoder crop in pixels (0 = whole frames)")
+    p.add_argument("--lr-unet", type=float, default=2e-5)
+    p.add_argument("--lr-decoder", type=float, default=2e-4)
+    p.add_argument("--base-weight", type=float, default=0.5, help="weight of the joint decoder's task loss")
+    p.add_argument("--max-clips", type=int, default=None)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--ckpt-every", type=int, default=250)
+    p.add_argument("--no-progress", action="store_true")
+
     from .real_cli import add_parsers  # real domain: real-clips, pseudo-label, forward-lora
 
     add_parsers(sub, _common)
@@ -235,6 +265,16 @@ def _run(args, command) -> int:
                                        small=args.small, ckpt_every=args.ckpt_every, eval_cache=args.eval_cache,
                                        command=command, progress=not args.no_progress)
         print(json.dumps(TGG.train_guided_gbuffer_decoder(g)))
+        return 0
+    if args.cmd == "inverse-e2e":
+        from . import e2e_inverse as E2E
+
+        e = E2E.E2EArgs(cache=args.cache, bundle=args.bundle, ckpt=args.ckpt, out=args.out, eval_cache=args.eval_cache,
+                        steps=args.steps, seed=args.seed, frames_mix=args.frames_mix, crop=args.crop,
+                        lr_unet=args.lr_unet, lr_decoder=args.lr_decoder, base_weight=args.base_weight,
+                        max_clips=args.max_clips, threads=args.threads, ckpt_every=args.ckpt_every, command=command,
+                        progress=not args.no_progress)
+        print(json.dumps(E2E.train_inverse_e2e(e)))
         return 0
     if args.cmd == "guided-decoder":
         from . import train_guided_decoder as TGD
@@ -316,7 +356,7 @@ def _run(args, command) -> int:
         frames=args.frames, threads=args.threads, small=args.small, ema=args.ema, warmup=args.warmup,
         grad_clip=args.grad_clip, ckpt_every=args.ckpt_every, log_every=args.log_every, vae=args.vae,
         cache=args.cache, latents=args.latents, workers=args.workers, command=command,
-        progress=not args.no_progress,
+        progress=not args.no_progress, frames_mix=args.frames_mix, device=args.device, precision=args.precision,
     )
     if args.lr is not None:
         a.lr = args.lr
@@ -325,7 +365,9 @@ def _run(args, command) -> int:
     if args.cmd == "inverse-det":
         a.init = args.init
         a.det_input = args.det_input
-    print(json.dumps(TD.train_denoiser(a)))
+    summary = TD.train_denoiser(a)
+    if summary.get("rank", 0) == 0:  # under torchrun: rank 0 reports
+        print(json.dumps(summary))
     return 0
 
 

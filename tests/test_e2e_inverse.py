@@ -1,0 +1,142 @@
+"""End-to-end fine-tuning of the det. inverse path (train/e2e_inverse.py): the torch chain it
+trains is the deployed decompose path (same numbers as the bundle's graphs), its invariant
+losses are invariant, and a short run trains, resumes and exports into a bundle the runtime uses."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+import torch  # noqa: E402
+
+from test_precision import make_full_clip  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def split(tmp_path_factory):
+    d = tmp_path_factory.mktemp("e2esplit")
+    for i in range(3):
+        make_full_clip(d / f"clip_{i:05d}", seed=40 + i, frames=2, height=32, width=32)
+    return d
+
+
+@pytest.fixture(scope="module")
+def ggcache(split, guided_bundles, tmp_path_factory):
+    from train import train_guided_gbuffer as TGG
+
+    c = tmp_path_factory.mktemp("e2e_ggc")
+    TGG.build_cache(split, guided_bundles["random"], c, show_progress=False)
+    return c
+
+
+def test_pack_latents_is_the_runtime_layout():
+    from runtime.encodings import pack_gbuffer_latents
+    from runtime.formats import GBUFFERS
+    from train.e2e_inverse import pack_latents
+
+    lat = np.random.default_rng(0).normal(size=(2, 5, 3, 4, 2, 2)).astype(np.float32)  # [B, K, n, 4, h, w]
+    ours = pack_latents(torch.from_numpy(lat)).numpy()
+    for b in range(2):
+        ref = pack_gbuffer_latents({g: lat[b, k] for k, g in enumerate(GBUFFERS)})
+        np.testing.assert_array_equal(ours[b * 3:(b + 1) * 3], ref)
+
+
+def test_invariant_losses():
+    from runtime.contract import GBUFFER_DECODER_SLICES as S
+    from train.e2e_inverse import si_albedo_loss, ssi_depth_loss
+
+    g = torch.Generator().manual_seed(0)
+    t = torch.rand(2, 9, 8, 8, generator=g) * 2 - 1
+    cov = (torch.rand(2, 1, 8, 8, generator=g) > 0.3).float()
+    p = t.clone()
+    p[:, S["depth"]] = 0.3 * t[:, S["depth"]] - 0.2  # depth up to scale and shift
+    a01 = (t[:, S["albedo"]] + 1) / 2
+    p[:, S["albedo"]] = 2 * a01 * torch.tensor([0.5, 0.8, 0.6]).view(1, 3, 1, 1) - 1  # albedo up to a per-channel scale
+    assert ssi_depth_loss(p, t, cov).item() < 1e-5
+    assert si_albedo_loss(p, t, cov).item() < 1e-5
+    q = p.clone()
+    q[:, S["depth"]] = torch.rand(2, 1, 8, 8, generator=g)
+    q[:, S["albedo"]] = torch.rand(2, 3, 8, 8, generator=g)
+    assert ssi_depth_loss(q, t, cov).item() > 0.01 and si_albedo_loss(q, t, cov).item() > 0.01
+
+
+def test_chain_is_the_deployed_path(ggcache, guided_bundles):
+    """At step 0 the torch chain gives the codes the bundle's graphs give (encoder → det. →
+    joint → guided), so what E2E optimises is what `diffren decompose` runs."""
+    from runtime.bundle import load_bundle
+    from runtime.encodings import pack_gbuffer_latents
+    from runtime.formats import GBUFFERS
+    from runtime.guided import GUIDED_GBUFFER_GRAPH, gbuffer_guide
+    from runtime.pipeline import Renderer
+    from train import e2e_inverse as E
+
+    bundle_dir = guided_bundles["random"]
+    a = E.E2EArgs(cache=str(ggcache), bundle=str(bundle_dir), ckpt=str(bundle_dir.parent / "ckpt"), out="unused")
+    unet, joint, guided, *_ = E._load_models(a, bundle_dir.parent / "no_state_here")
+    clips = E.E2EClips(sorted(ggcache.glob("clip_*.npz"))[:1], str(bundle_dir), show_progress=False)
+    bundle = load_bundle(bundle_dir)
+    chain = E.E2EChain(unet.eval(), joint, guided.eval(), bundle.sigma_det)
+    c = clips.clips[0]
+    with torch.no_grad():
+        base, codes = chain(torch.from_numpy(c["cond"])[None],
+                            torch.from_numpy(np.asarray(c["frames"], np.float32)).permute(0, 3, 1, 2))
+
+    r = Renderer(bundle)
+    z = np.load(sorted(ggcache.glob("clip_*.npz"))[0])
+    rgb = np.clip(np.asarray(z["rgb"], np.float32), 0, 65504)
+    cond, _ = r.codec.encode_rgb(rgb)
+    lat = r.decomposer._sample_group(list(GBUFFERS), cond, rgb.shape[0], "inverse_unet_det", 1, "euler", 0, True)
+    packed = pack_gbuffer_latents({b: lat[j] for j, b in enumerate(GBUFFERS)})
+    ref_base = np.asarray(bundle.run("gbuffer_decoder", {"latents": packed})["gbuffers"], np.float32)
+    guide = gbuffer_guide(ref_base.transpose(0, 2, 3, 1), rgb).transpose(0, 3, 1, 2)
+    ref = np.asarray(bundle.run(GUIDED_GBUFFER_GRAPH, {"latents": packed, "guide": np.ascontiguousarray(guide)})
+                     ["gbuffers"], np.float32)
+    # float32 through a few dozen layers: relative differences of order 1e-6; 1e-4 of the code range (2)
+    assert np.abs(base.numpy() - ref_base).max() <= 2e-4
+    assert np.abs(codes.numpy() - ref).max() <= 2e-4
+
+
+def test_train_resume_export(split, ggcache, guided_bundles, tmp_path):
+    from export import export_bundle
+    from runtime.bundle import load_bundle
+    from runtime.formats import read_clip
+    from runtime.pipeline import Renderer
+    from train import e2e_inverse as E
+
+    bundle_dir = guided_bundles["random"]
+    src = bundle_dir.parent / "ckpt"
+    out = tmp_path / "e2e"
+    args = dict(cache=str(ggcache), bundle=str(bundle_dir), ckpt=str(src), out=str(out), eval_cache=str(ggcache),
+                frames_per_step=2, frames_mix="2:0.5,1:0.5", crop=16, progress=False, ckpt_every=2,
+                lr_unet=1e-3, lr_decoder=1e-3, warmup=1)
+    r = E.train_inverse_e2e(E.E2EArgs(steps=3, **args))
+    assert r["step"] == 3 and set(r["eval"]) == {"start", "end"}
+    assert set(r["eval"]["end"]) == {"guided", "joint"}
+    before = json.loads((out / "inverse_det.json").read_text())["extra"]
+    assert before["e2e"] and before["step"] == 3 and before["trainer"] == "inverse-e2e"
+    r2 = E.train_inverse_e2e(E.E2EArgs(steps=4, **args))  # resumes from the saved state
+    assert r2["step"] == 4
+    log = (out / "inverse_e2e.log.csv").read_text().strip().splitlines()
+    assert [int(x.split(",")[0]) for x in log[1:]][-1] == 4
+    # the fine-tuned weights moved, the frozen joint decoder did not get written
+    from train.checkpoint import load_checkpoint
+
+    u0, _, _ = load_checkpoint(src, "inverse_det")
+    u1, _, _ = load_checkpoint(out, "inverse_det")
+    assert any(not torch.equal(p, q) for p, q in zip(u0.parameters(), u1.parameters()))
+    assert not (out / "gbuffer_decoder.json").exists()
+    # export: the tuned det. model and guided decoder with the rest of the checkpoints
+    ck = tmp_path / "ck"
+    ck.mkdir()
+    for f in src.iterdir():
+        (ck / f.name).write_bytes(f.read_bytes())
+    for name in ("inverse_det", "guided_gbuffer_decoder"):
+        for ext in (".json", ".safetensors"):
+            (ck / f"{name}{ext}").write_bytes((out / f"{name}{ext}").read_bytes())
+    export_bundle(ck, tmp_path / "bundle", verify=True, log=lambda *a, **k: None)
+    rgb = read_clip(split / "clip_00000", load_env=False).buffers["rgb"]
+    res = Renderer(load_bundle(tmp_path / "bundle")).decompose(rgb, det=True)
+    assert all(np.isfinite(np.asarray(res[b])).all() for b in ("albedo", "normal", "roughness"))
