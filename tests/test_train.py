@@ -341,3 +341,60 @@ def test_tiny_vae_distils_into_the_vae_latent_space(ckpt, image_cache, tmp_path)
 
         train_tiny_vae(TinyVAETrainArgs(data=str(image_cache.path), out=str(tmp_path / "t2"), vae=str(ckpt), crop=12,
                                         small=True, progress=False))
+
+
+# --------------------------------------------------------------------------- window mix, bf16, device (issue 11 part 5)
+
+
+def test_frames_mix_absent_is_the_single_length_run(ckpt, image_cache, tmp_path):
+    """No --frames-mix and --frames-mix set to --frames are the same run, step for step."""
+    from safetensors.torch import load_file
+
+    runs = {}
+    for tag, extra in (("default", []), ("mix3", ["--frames-mix", "3"])):
+        out = tmp_path / tag
+        assert train_main(["forward", "--data", str(image_cache.path), "--out", str(out), "--vae", str(ckpt), "--small",
+                           "--frames", "3", "--batch", "2", "--steps", "3", "--log-every", "1", "--no-progress",
+                           *extra]) == 0
+        runs[tag] = ([r["loss"] for r in _log_rows(out / "forward.log.csv")], load_file(str(out / "forward.safetensors")))
+    assert runs["default"][0] == runs["mix3"][0] and len(runs["default"][0]) == 3
+    for k, v in runs["default"][1].items():
+        assert torch.equal(v, runs["mix3"][1][k]), k
+
+
+def test_window_mix_keeps_the_frames_per_step():
+    from runtime.errors import DiffrenError
+    from train.train_denoiser import WindowMix, parse_frames_mix
+
+    assert parse_frames_mix(None, 8) == [(8, 1.0)]
+    assert parse_frames_mix("1:1, 8:3", 8) == [(1, 0.25), (8, 0.75)]
+    for bad in ("0,8", "a", "1:-1", "4:0"):
+        with pytest.raises(DiffrenError, match="--frames-mix"):
+            parse_frames_mix(bad, 8)
+    m = WindowMix("1,2,4,8", batch=2, frames=8, seed=0)
+    draws = [m.at(s) for s in range(400)]
+    assert draws == [WindowMix("1,2,4,8", 2, 8, 0).at(s) for s in range(400)]  # a function of (seed, step)
+    assert {f for f, _ in draws} == {1, 2, 4, 8} and all(f * b == 16 for f, b in draws)
+    assert abs(np.mean([f == 1 for f, _ in draws]) - 0.25) < 0.08
+    assert WindowMix("3", 5, 3, 0).at(7) == (3, 5) and WindowMix(None, 5, 3, 0).at(7) == (3, 5)
+    assert WindowMix("3", 2, 8, 0).at(0) == (3, 5)  # round(16 / 3)
+
+
+def test_frames_mix_bf16_run_and_device_check(ckpt, image_cache, tmp_path, capsys):
+    """Mixed windows (1, 2 and 4 frames of the 4-frame clips) under bf16 autocast: finite
+    losses, fp32 checkpoints that record both; --device cuda without CUDA is one clear error."""
+    from safetensors.torch import load_file
+
+    out = tmp_path / "mix"
+    base = ["--data", str(image_cache.path), "--out", str(out), "--vae", str(ckpt), "--small", "--batch", "2",
+            "--frames", "4", "--log-every", "1", "--no-progress"]
+    assert train_main(["inverse", *base, "--steps", "4", "--frames-mix", "1,2:2,4", "--precision", "bf16"]) == 0
+    rows = _log_rows(out / "inverse.log.csv")
+    assert len(rows) == 4 and all(math.isfinite(float(r["loss"])) for r in rows)
+    ex = json.loads((out / "inverse.json").read_text())["extra"]
+    assert ex["precision"] == "bf16" and ex["frames_mix"] == [[1, 0.25], [2, 0.5], [4, 0.25]]
+    assert all(v.dtype == torch.float32 for v in load_file(str(out / "inverse.safetensors")).values())
+    if not torch.cuda.is_available():
+        capsys.readouterr()
+        assert train_main(["inverse", *base, "--steps", "5", "--device", "cuda"]) == 1
+        assert "--device cuda: torch.cuda is unavailable" in capsys.readouterr().err
