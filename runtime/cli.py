@@ -275,7 +275,7 @@ def _output_options() -> argparse.ArgumentParser:
     o = op.add_argument_group("outputs (runtime/previews.py)")
     o.add_argument("--preview", choices=["mp4", "png", "none"], default="png",
                    help="png: the contact sheet preview.png (default); mp4: also one tone-mapped mp4 per buffer / "
-                        "result and preview_side_by_side.mp4 (H.264 where OpenCV has it, else MPEG-4; previews.json "
+                        "result and preview_side_by_side.mp4 (H.264, else VP9, else MPEG-4; previews.json "
                         "names the codec); none: no preview files")
     o.add_argument("--no-exr", action="store_true",
                    help="write no frame_*.exr (previews and clip.json only: the output is then not a readable "
