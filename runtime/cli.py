@@ -308,7 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--bundle", type=Path, default=None, help="model bundle directory (default: the shipped one)")
     g.add_argument("--quality", choices=list(QUALITY_PRESETS), default=None,
                    help="speed/accuracy preset: " + ", ".join(
-                       f"{k} = {'classic renderer' if v is None else f'{v[0]} × {v[1]} steps'}"
+                       f"{k} = {'classic renderer' if v is None else f'{v.sampler} × {v.steps} steps, hints of {v.hints.lights} lights × {v.hints.steps} march steps'}"
                        for k, v in QUALITY_PRESETS.items()))
     g.add_argument("--steps", type=_positive_int, default=None, help="sampling steps (overrides --quality)")
     g.add_argument("--sampler", choices=sorted(SAMPLERS), default=None, help="ODE sampler (overrides --quality)")
@@ -435,8 +435,16 @@ def _sampling(args, default_quality: str = "balanced") -> tuple[str, int] | None
                                  "--steps or --sampler")
             return None
         raise UsageError(f"diffren {args.command}: --quality preview (classic renderer) applies to render only")
-    sampler, steps = preset
-    return args.sampler or sampler, args.steps or steps
+    return args.sampler or preset.sampler, args.steps or preset.steps
+
+
+def _hint_quality(args, default_quality: str = "balanced"):
+    """The guided decoder's visibility-hint quality of the --quality tier (runtime/pipeline.py
+    Tier.hints; --steps / --sampler do not change it); None for the classic renderer."""
+    from .pipeline import quality_preset
+
+    preset = quality_preset(args.quality or default_quality)
+    return None if preset is None else preset.hints
 
 
 def _use_det(args, renderer) -> bool:
@@ -830,8 +838,9 @@ def cmd_render(args) -> int:
                             "renderer": "classic: split-sum IBL + screen-space shadows (runtime/hints.py)"}}
     else:
         sampler, steps = preset
-        rgb = renderer.render(gb, env, clip.cameras, e2w, steps, sampler, args.seed)
-        meta = _provenance(args, sampler, steps, renderer)
+        hq = _hint_quality(args)
+        rgb = renderer.render(gb, env, clip.cameras, e2w, steps, sampler, args.seed, hint_quality=hq)
+        meta = _provenance(args, sampler, steps, renderer, hint_quality=[hq.lights, hq.steps])
     meta["diffren"].update(env_source=str(args.env), gbuffers=[b for b in GBUFFERS if b in gb], **_light_record(args))
     if not np.all(np.isfinite(rgb)):
         raise DiffrenError(f"{args.clip}: the renderer produced NaN/Inf values")
@@ -850,9 +859,11 @@ def cmd_relight(args) -> int:
     env = _read_env(args.env, args)
     e2w = _env_to_world(args, clip)
     det = _use_det(args, renderer)
+    hq = _hint_quality(args)
     rgb, gb = renderer.relight(clip.buffers["rgb"], env, clip.cameras, e2w, steps, sampler,
-                               args.seed, alpha=clip.buffers.get("alpha"), det=det, constants=consts)
+                               args.seed, alpha=clip.buffers.get("alpha"), det=det, constants=consts, hint_quality=hq)
     meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env), det=det,
+                       hint_quality=[hq.lights, hq.steps],
                        constants={k: list(v) for k, v in consts.items()}, **_light_record(args))
     out_clip = Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=e2w, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb) + [("relit", "rgb", rgb)]
@@ -943,10 +954,11 @@ def cmd_edit(args) -> int:
     pads = cond0[1]
     feats = renderer.encode_env(env, H + pads[0] + pads[1], W + pads[2] + pads[3], clip.cameras,
                                 e2w, frames=F)
+    hq = _hint_quality(args)
     rgb0 = renderer.render(before, env, clip.cameras, e2w, steps, sampler, args.seed,
-                           gbuffer_cond=cond0, env_features=feats)
+                           gbuffer_cond=cond0, env_features=feats, hint_quality=hq)
     rgb1 = renderer.render(edited, env, clip.cameras, e2w, steps, sampler, args.seed,
-                           gbuffer_cond=cond1, env_features=feats)
+                           gbuffer_cond=cond1, env_features=feats, hint_quality=hq)
     if not (np.all(np.isfinite(rgb0)) and np.all(np.isfinite(rgb1))):
         raise DiffrenError(f"{args.clip}: the renderer produced NaN/Inf values")
     meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env or "clip"),
@@ -1024,7 +1036,8 @@ def cmd_demo(args) -> int:
     relit = []
     for label, env, rot in envs:
         renderer.reset_timings()
-        rgb = renderer.render(gb, env, clip.cameras, rot, steps, sampler, args.seed, gbuffer_cond=gb_cond)
+        rgb = renderer.render(gb, env, clip.cameras, rot, steps, sampler, args.seed, gbuffer_cond=gb_cond,
+                              hint_quality=_hint_quality(args, default_quality="fast"))
         relit.append((label, env, rot, rgb))
         rows_t += [(f"[{label}] {s.removeprefix('render: ')}", t, "") for s, t in renderer.timings]
 

@@ -180,6 +180,16 @@ def evaluate_split(
                 relit = timed("Ours relight", renderer.render, dict(est), tgt.env, tgt.cameras, tgt.env_to_world,
                               steps=steps, sampler=sampler, seed=seed)
                 t2["Ours"].append(image_scores(relit, tgt.buffers["rgb"], tgt.buffers["alpha"]))
+                if "Ours (det.)" in t3:  # the default decomposition, relit by us and by the classic renderers
+                    ta = tgt.buffers["alpha"]
+                    for name, fn in (("Ours (det. buffers)", lambda: renderer.render(
+                                         dict(det), tgt.env, tgt.cameras, tgt.env_to_world, steps=4, sampler="euler",
+                                         seed=seed)),
+                                     ("SplitSum (det. buffers)", lambda: render_splitsum(
+                                         {b: det[b] for b in GBUFFERS}, tgt.env, tgt.cameras, tgt.env_to_world, alpha)),
+                                     ("SSRT (det. buffers)", lambda: render_ssrt(
+                                         {b: det[b] for b in GBUFFERS}, tgt.env, tgt.cameras, tgt.env_to_world, alpha))):
+                        t2.setdefault(name, []).append(image_scores(fn(), tgt.buffers["rgb"], ta))
         if len(grids) < 4:
             grids.append((path.name, gt_rgb, row, gb))
 

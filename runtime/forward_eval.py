@@ -76,8 +76,9 @@ def forward_ladder(split, make_renderer, out_dir=None, max_clips: int | None = N
             outs[name] = out
         for dec, r in renderers.items():
             for tier in tiers:
-                sampler, steps = QUALITY_PRESETS[tier]
-                out, dt = _timed(r.render, gba, clip.env, clip.cameras, clip.env_to_world, steps, sampler, seed)
+                t = QUALITY_PRESETS[tier]
+                out, dt = _timed(r.render, gba, clip.env, clip.cameras, clip.env_to_world, t.steps, t.sampler, seed,
+                                 hint_quality=t.hints)
                 add(f"{tier} ({dec})", kind, image_scores(out, gt, alpha), dt)
                 outs[f"{tier} ({dec})"] = out
         twin = path.with_name(path.name + ".relit")

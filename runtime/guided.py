@@ -53,7 +53,8 @@ def camera_fovs(cameras, F: int) -> np.ndarray:
 
 class HintGuide:
     """The guided decoder's input ``guide["guide"]`` ``[F, H, W, GUIDE_CHANNELS]`` from the stage's
-    G-buffers and its (normalised) env map ``guide["env"]``; stage "render: radiance hints"."""
+    G-buffers and its (normalised) env map ``guide["env"]``, at ``guide["hint_quality"]``
+    (runtime/hints.py HintQuality; absent: the default); stage "render: radiance hints"."""
 
     def __init__(self, timer: StageTimer):
         self.timer = timer
@@ -61,7 +62,7 @@ class HintGuide:
     def compute(self, guide: dict, cams: np.ndarray, rots: np.ndarray, fovs: np.ndarray) -> np.ndarray:
         gb = {k: v for k, v in guide["gbuffers"].items() if v is not None}
         with self.timer.stage("render: radiance hints"):
-            hints = radiance_hints(gb, guide["env"], cams, fovs, rots, gb.get("alpha"))
+            hints = radiance_hints(gb, guide["env"], cams, fovs, rots, gb.get("alpha"), guide.get("hint_quality"))
             return guided_inputs(hints, gb, gb.get("alpha"))
 
 

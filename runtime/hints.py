@@ -45,9 +45,29 @@ PYRAMID_ROUGHNESS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 _PYRAMID_RES = ((64, 64), (32, 32), (16, 32), (16, 16), (16, 16), (16, 16))
 #: Resolution every level is stored at (one gather for all pixels and levels).
 _STORE = (64, 128)
-#: Shadow-ray light samples and march steps of the visibility hint.
+#: Shadow-ray light samples and march steps of the visibility hint (the guided decoder was
+#: trained on hints of these; :class:`HintQuality` raises both for the costlier tiers).
 LIGHTS = 12
 STEPS = 12
+
+
+@dataclass(frozen=True)
+class HintQuality:
+    """How finely the visibility hint is estimated: ``lights`` importance-sampled shadow-ray
+    directions per pixel, each marched in ``steps`` steps through the depth buffer. More of
+    either is a less noisy, less biased estimate of the same quantity (the quality tiers of
+    runtime/pipeline.py QUALITY_PRESETS trade it for time; the README's forward ladder measures it)."""
+
+    lights: int = LIGHTS
+    steps: int = STEPS
+
+    def __post_init__(self):
+        if int(self.lights) < 1 or int(self.steps) < 1:
+            raise ValueError(f"hint quality needs ≥ 1 light and ≥ 1 march step, got {self.lights}, {self.steps}")
+
+
+#: The hints the guided decoder was trained on.
+DEFAULT_HINT_QUALITY = HintQuality()
 _LUMA = np.array([0.2126, 0.7152, 0.0722])
 #: The guided decoder's full-resolution input (contract: graph ``guided_decoder`` input
 #: ``guide``), channels in this order. HDR hints are tone-mapped (encodings.tonemap, the
@@ -121,10 +141,11 @@ def _ggx_level(src: np.ndarray, rough: float, h: int) -> np.ndarray:
     return pre.reshape(h, 2 * h, 3)
 
 
-def prepare_env_map(env: np.ndarray) -> PreparedEnvMap:
-    """SH irradiance, the GGX pyramid and the shadow-ray light samples of ``env`` (cached by content)."""
+def prepare_env_map(env: np.ndarray, lights: int = LIGHTS) -> PreparedEnvMap:
+    """SH irradiance, the GGX pyramid and ``lights`` shadow-ray light samples of ``env`` (cached
+    by content and light count)."""
     env = np.ascontiguousarray(env, np.float32)
-    key = hashlib.sha1(env.tobytes()).digest() + np.asarray(env.shape, np.int64).tobytes()
+    key = hashlib.sha1(env.tobytes()).digest() + np.asarray(env.shape + (int(lights),), np.int64).tobytes()
     hit = _CACHE.get(key)
     if hit is not None:
         _CACHE.move_to_end(key)
@@ -137,7 +158,7 @@ def prepare_env_map(env: np.ndarray) -> PreparedEnvMap:
     for rough, (h, hs) in zip(PYRAMID_ROUGHNESS, _PYRAMID_RES):
         lvl = sources[hs] if rough == 0.0 else _ggx_level(sources[hs], rough, h)
         levels.append(lvl if lvl.shape[:2] == _STORE else resample_env(lvl, *_STORE))
-    dirs, w = env_light_samples(env, LIGHTS, seed=0)  # the SSRT baseline's sampler, one definition
+    dirs, w = env_light_samples(env, int(lights), seed=0)  # the SSRT baseline's sampler, one definition
     lum = w @ _LUMA
     prep = PreparedEnvMap((sh * _SH_BAND[:, None]), np.stack(levels).astype(np.float32), dirs, lum, env)
     _CACHE[key] = prep
@@ -169,7 +190,7 @@ def _pyramid_lookup(pyr: np.ndarray, dirs: np.ndarray, rough: np.ndarray) -> np.
 
 
 def _visibility(depth: np.ndarray, cover: np.ndarray, n_c: np.ndarray, to_env: np.ndarray, fov: np.ndarray,
-                prep: PreparedEnvMap) -> np.ndarray:
+                prep: PreparedEnvMap, steps: int = STEPS) -> np.ndarray:
     """Light-weighted unoccluded fraction of the light samples, ``[F, H, W]`` (1 off-surface).
 
     Shadow rays from every covered pixel of every frame toward each light sample above its
@@ -204,7 +225,7 @@ def _visibility(depth: np.ndarray, cover: np.ndarray, n_c: np.ndarray, to_env: n
     fs = np.stack([P[m_idx, 0], P[m_idx, 1], P[m_idx, 2], Lr[:, 0], Lr[:, 1], Lr[:, 2], sx[m_idx], sy[m_idx]])
     ints = np.stack([np.arange(m_idx.size), fi[m_idx] * (H * W)]).astype(np.int64)
     flat_depth = depth.reshape(-1)
-    for t in (scale * (np.arange(1, STEPS + 1) / STEPS) ** 1.5).astype(np.float32):
+    for t in (scale * (np.arange(1, steps + 1) / steps) ** 1.5).astype(np.float32):
         if ints.shape[1] == 0:
             break
         px, py, pz, lx, ly, lz, sxr, syr = fs
@@ -229,14 +250,16 @@ def _visibility(depth: np.ndarray, cover: np.ndarray, n_c: np.ndarray, to_env: n
 
 
 def radiance_hints(gbuffers: dict, env: np.ndarray, cam_to_world: np.ndarray, fov_y_deg, env_to_world=None,
-                   alpha: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                   alpha: np.ndarray | None = None, quality: HintQuality | None = None) -> dict[str, np.ndarray]:
     """The radiance hints of a clip's G-buffers (each ``[F, H, W, C]``, DESIGN §3.2) → name → ``[F, H, W, C]``.
 
     ``cam_to_world`` ``[F, 4, 4]``; ``fov_y_deg`` one value or ``[F]``; ``env_to_world``
     ``[F, 3, 3]`` / one 3×3 / None. Missing roughness → 0.5, metallic → 0, depth → no
     shadows (visibility 1), albedo → 0.8 grey (the hints still show the light's shape);
-    normal is required. Coverage from ``alpha`` or the normal's length.
+    normal is required. Coverage from ``alpha`` or the normal's length. ``quality``: the
+    visibility hint's sampling (:class:`HintQuality`; None: :data:`DEFAULT_HINT_QUALITY`).
     """
+    q = quality if quality is not None else DEFAULT_HINT_QUALITY
     if gbuffers.get("normal") is None:
         from .errors import ClipError
 
@@ -272,7 +295,7 @@ def radiance_hints(gbuffers: dict, env: np.ndarray, cam_to_world: np.ndarray, fo
     nov = np.clip(np.abs(nov), 1e-4, 1.0)
     r_c = 2.0 * nov[..., None] * n_c - v_c
 
-    prep = prepare_env_map(env)
+    prep = prepare_env_map(env, q.lights)
     to_env_px = lambda d: np.einsum("fhwj,fij->fhwi", d, to_env)  # noqa: E731  camera → env-local
     irradiance = np.maximum(sh9_basis(to_env_px(n_c)) @ prep.sh_irradiance.astype(np.float32), 0.0)
     kd = (1.0 - metal)[..., None] * base
@@ -283,7 +306,7 @@ def radiance_hints(gbuffers: dict, env: np.ndarray, cam_to_world: np.ndarray, fo
     background = sample_env(prep.env, to_env_px(rays))
     if gbuffers.get("depth") is not None:
         depth = (np.asarray(gbuffers["depth"], np.float32) * inv_a)[..., 0]
-        visibility = _visibility(depth, (a[..., 0] > 0.5) & (depth > 0), n_c, to_env, fov, prep)[..., None]
+        visibility = _visibility(depth, (a[..., 0] > 0.5) & (depth > 0), n_c, to_env, fov, prep, q.steps)[..., None]
     else:
         visibility = np.ones((F, H, W, 1), np.float32)
     composite = np.maximum(a * (diffuse * visibility + specular) + (1.0 - a) * background, 0.0)
@@ -338,5 +361,5 @@ def preview_render(gbuffers: dict, env: np.ndarray, cameras, env_to_world=None) 
     return h["composite"]
 
 
-__all__ = ("frame_exposure_scale", "HINTS", "preview_render", "GUIDE_LAYOUT", "GUIDE_CHANNELS", "guided_inputs", "LIGHTS", "STEPS", "PYRAMID_ROUGHNESS", "PreparedEnvMap", "exposure_scale", "prepare_env_map",
+__all__ = ("HintQuality", "DEFAULT_HINT_QUALITY", "frame_exposure_scale", "HINTS", "preview_render", "GUIDE_LAYOUT", "GUIDE_CHANNELS", "guided_inputs", "LIGHTS", "STEPS", "PYRAMID_ROUGHNESS", "PreparedEnvMap", "exposure_scale", "prepare_env_map",
            "radiance_hints")

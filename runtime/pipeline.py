@@ -35,7 +35,7 @@ relative depth in :mod:`runtime.decompose`). This module keeps the configuration
 from __future__ import annotations
 
 import os
-from typing import Iterable, Sequence
+from typing import Iterable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -48,17 +48,30 @@ from .denoiser import Sampling, check_churn, det_input, stream_seed
 from .errors import DiffrenError
 from .formats import BUFFER_CHANNELS, GBUFFERS, Camera  # noqa: F401
 from .guided import FRAME_DECODERS, make_frame_decoder  # noqa: F401
+from .hints import DEFAULT_HINT_QUALITY, HintQuality
 from .render import EnvEncoder, Render, camera_matrices as _camera_matrices, env_rotations as _env_rotations  # noqa: F401
 from .timing import StageTimer
 from .windows import crop_frames, pad_amounts, pad_frames, temporal_windows, window_weights  # noqa: F401
 
-#: Quality presets → (sampler, steps); ``None`` = the classic renderer (zero steps).
-#: Euler 15 is the official code's default (σ ∈ [0.02, 80], 15 Euler steps).
-QUALITY_PRESETS: dict[str, tuple[str, int] | None] = {
+class Tier(NamedTuple):
+    """A speed/accuracy tier: the denoisers' ``sampler`` × ``steps`` and the guided decoder's
+    visibility hint (runtime/hints.py HintQuality)."""
+
+    sampler: str
+    steps: int
+    hints: HintQuality = DEFAULT_HINT_QUALITY
+
+
+#: Quality presets → :class:`Tier`; ``None`` = the classic renderer (zero steps). Euler 15 is
+#: the official code's default (σ ∈ [0.02, 80], 15 Euler steps). On the held-out split the
+#: forward render's PSNR does not rise with denoiser steps (the guided decoder reads the
+#: full-resolution hints; results/forward_ladder.md), but it does with the visibility hint's
+#: light samples and march steps, so the costlier tiers buy finer hints.
+QUALITY_PRESETS: dict[str, Tier | None] = {
     "preview": None,
-    "fast": ("euler", 4),
-    "balanced": ("euler", 15),
-    "best": ("heun", 20),
+    "fast": Tier("euler", 4),
+    "balanced": Tier("euler", 15, HintQuality(lights=24, steps=24)),
+    "best": Tier("heun", 20, HintQuality(lights=48, steps=48)),
 }
 DEFAULT_QUALITY = "balanced"
 #: Frames per denoiser window when the manifest has no ``train_frames`` (DESIGN §4: clips of 8).
@@ -67,7 +80,7 @@ DEFAULT_WINDOW = 8
 MAX_FRAME_PIXELS = 2048 * 2048
 
 
-def quality_preset(name: str) -> tuple[str, int] | None:
+def quality_preset(name: str) -> Tier | None:
     try:
         return QUALITY_PRESETS[name]
     except KeyError:
@@ -353,6 +366,7 @@ class Renderer:
         seed: int = 0,
         gbuffer_cond: tuple | None = None,
         env_features: list[np.ndarray] | None = None,
+        hint_quality=None,
     ) -> np.ndarray:
         """Forward-render G-buffers (any subset) under the HDR env map → radiance ``[F, H, W, 3]``.
 
@@ -361,10 +375,11 @@ class Renderer:
         Reuse across calls: ``gbuffer_cond`` = :meth:`encode_gbuffers` of these G-buffers
         (e.g. one scene under several env maps), ``env_features`` = :meth:`encode_env` of
         this env at the padded size (e.g. several material edits under one light); each
-        replaces that encoding (``gbuffers`` / ``env`` are then not re-encoded).
+        replaces that encoding (``gbuffers`` / ``env`` are then not re-encoded). ``hint_quality``:
+        the guided decoder's visibility hint (runtime/hints.py HintQuality; a :class:`Tier`'s ``hints``).
         """
         return self.forward(gbuffers, env, cameras, env_to_world, steps, sampler, seed,
-                            gbuffer_cond=gbuffer_cond, env_features=env_features)
+                            gbuffer_cond=gbuffer_cond, env_features=env_features, hint_quality=hint_quality)
 
     def relight(
         self,
@@ -378,13 +393,14 @@ class Renderer:
         alpha: np.ndarray | None = None,
         det: bool = False,
         constants: dict | None = None,
+        hint_quality=None,
     ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Decompose ``rgb`` into all G-buffers (``constants`` skip their pass), then render them under ``env``.
 
         Returns (relit radiance ``[F, H, W, 3]``, the G-buffers used).
         """
         gb = self.decompose(rgb, GBUFFERS, steps, sampler, seed, det=det, alpha=alpha, constants=constants)
-        return self.render(gb, env, cameras, env_to_world, steps, sampler, seed), gb
+        return self.render(gb, env, cameras, env_to_world, steps, sampler, seed, hint_quality=hint_quality), gb
 
 
 def _manifest_int(bundle: Bundle, key: str, default: int) -> int:
@@ -421,7 +437,7 @@ def _default_memory_budget() -> int:
 
 
 __all__: Sequence[str] = (
-    "QUALITY_PRESETS", "DEFAULT_QUALITY", "RELATIVE_DEPTH", "Renderer", "quality_preset", "stream_seed",
+    "QUALITY_PRESETS", "Tier", "DEFAULT_QUALITY", "RELATIVE_DEPTH", "Renderer", "quality_preset", "stream_seed",
     "pad_frames", "crop_frames", "pad_amounts", "temporal_windows", "window_weights", "parse_constants",
     "MAX_FRAME_PIXELS", "CONSTANT_BUFFERS",
 )

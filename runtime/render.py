@@ -194,10 +194,11 @@ class Render:
     def sample_latent(self, gbuffers: dict[str, np.ndarray], env: np.ndarray, cameras=None, env_to_world=None,
                       steps: int = 15, sampler: str = "euler", seed: int = 0, gbuffer_cond: tuple | None = None,
                       env_features: list[np.ndarray] | None = None,
-                      hints: bool | None = None) -> tuple[np.ndarray, RenderInputs]:
+                      hints: bool | None = None, hint_quality=None) -> tuple[np.ndarray, RenderInputs]:
         """The forward model's denoised scaled latent ``[F, 4, h, w]`` and what decoding it needs
         (:class:`RenderInputs`: padding, size, exposure factor k, and the guide, which holds the
-        guided decoder's full-resolution input when the frame decoder reads one, or ``hints`` is True)."""
+        guided decoder's full-resolution input when the frame decoder reads one, or ``hints`` is True,
+        computed at ``hint_quality``: runtime/hints.py HintQuality, None for the default)."""
         get_sampler(sampler)
         env = check_env(env)
         cond, pads, (F, H, W) = gbuffer_cond if gbuffer_cond is not None else self.encode_gbuffers(gbuffers)
@@ -205,7 +206,8 @@ class Render:
         k = self.exposure_factor(env)
         feats = env_features if env_features is not None else self.encode_env(env, Hp, Wp, cameras, env_to_world,
                                                                               frames=F)
-        guide = {"gbuffers": gbuffers, "env": env * np.float32(k), "cameras": cameras, "env_to_world": env_to_world}
+        guide = {"gbuffers": gbuffers, "env": env * np.float32(k), "cameras": cameras, "env_to_world": env_to_world,
+                 "hint_quality": hint_quality}
         if hints if hints is not None else getattr(self.decoder, "needs_hints", False):
             guide["guide"] = self.hints.compute(guide, camera_matrices(cameras, F), env_rotations(env_to_world, F),
                                                 camera_fovs(cameras, F))
@@ -231,11 +233,12 @@ class Render:
         seed: int = 0,
         gbuffer_cond: tuple | None = None,
         env_features: list[np.ndarray] | None = None,
+        hint_quality=None,
     ) -> np.ndarray:
         """:meth:`runtime.pipeline.Renderer.render`: :meth:`sample_latent`, then the frame decoder,
         then the exposure factor divided back out."""
         lat, prep = self.sample_latent(gbuffers, env, cameras, env_to_world, steps, sampler, seed, gbuffer_cond,
-                                       env_features)
+                                       env_features, hint_quality=hint_quality)
         rgb = self.decoder.decode(lat, prep.pads, prep.size, prep.guide_all)
         if prep.k != 1.0:
             rgb = rgb * np.float32(1.0 / prep.k)

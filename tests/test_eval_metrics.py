@@ -36,8 +36,12 @@ def test_eval_reports_the_cycle_check(tmp_path, bundle_dir):
 
     split = tmp_path / "split"
     make_full_clip(split / "clip_00000", seed=2, frames=2, height=32, width=32)
+    make_full_clip(split / "clip_00000.relit", seed=3, frames=2, height=32, width=32)  # a relit twin
     r = evaluate_split(split, Renderer(load_bundle(bundle_dir, threads=1)), tmp_path / "out", steps=1,
                        image_variant=False, progress=False)
+    # Table 2: the default (det.) decomposition relit by us and by the classic renderers, same buffers
+    assert {"Ours", "Ours (det. buffers)", "SplitSum (det. buffers)", "SSRT (det. buffers)"} <= set(r["table2_relighting"])
+    assert all(np.isfinite(v["psnr"]) for v in r["table2_relighting"].values())
     cyc = r["table4_cycle"]["Ours (det. → fast)"]
     assert np.isfinite(cyc["psnr"]) and "depth_si_rmse" in r["table3_inverse"]["Ours (det.)"]
     assert "Cycle check" in to_markdown(r) and (tmp_path / "out" / "eval.md").is_file()

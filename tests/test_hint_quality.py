@@ -1,0 +1,76 @@
+"""The visibility hint's quality (runtime/hints.py HintQuality) and the tiers that choose it
+(runtime/pipeline.py QUALITY_PRESETS): the default is the hint the guided decoder was trained
+on, finer settings converge to the finely sampled answer, and the tiers' hints reach the render."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime.formats import GBUFFERS, read_clip
+from runtime.hints import DEFAULT_HINT_QUALITY, LIGHTS, STEPS, HintQuality, radiance_hints
+from runtime.render import camera_matrices, env_rotations
+
+SAMPLE = __import__("runtime.cli", fromlist=["SAMPLE_CLIP"]).SAMPLE_CLIP
+
+
+@pytest.fixture(scope="module")
+def scene():
+    from runtime.guided import camera_fovs
+
+    c = read_clip(SAMPLE)
+    F = 2  # two frames of the sample clip (rays are per pixel: enough to see the estimator converge)
+    gb = {b: c.buffers[b][:F] for b in GBUFFERS}
+    return gb, c.env, camera_matrices(c.cameras[:F], F), camera_fovs(c.cameras[:F], F), \
+        env_rotations(c.env_to_world, F) if c.env_to_world is None or np.ndim(c.env_to_world) == 2 \
+        else env_rotations(c.env_to_world[:F], F), c.buffers["alpha"][:F]
+
+
+def _vis(scene, q):
+    gb, env, cams, fovs, rots, a = scene
+    return radiance_hints(gb, env, cams, fovs, rots, a, q)["visibility"][..., 0]
+
+
+def test_default_is_the_trained_hint(scene):
+    assert DEFAULT_HINT_QUALITY == HintQuality(LIGHTS, STEPS)
+    np.testing.assert_array_equal(_vis(scene, None), _vis(scene, HintQuality(LIGHTS, STEPS)))
+
+
+def test_finer_hints_converge(scene):
+    """More light samples and march steps estimate the same integral better: the error against
+    a finely sampled reference falls at each doubling of both."""
+    a = scene[-1][..., 0] > 0.5
+    ref = _vis(scene, HintQuality(192, 96))
+    errs = [float(np.sqrt(np.mean((_vis(scene, HintQuality(n, n)) - ref)[a] ** 2))) for n in (6, 12, 24, 48)]
+    assert all(e1 < e0 for e0, e1 in zip(errs, errs[1:])), errs
+    assert errs[-1] < 0.5 * errs[0], errs
+
+
+def test_invalid_quality_refused():
+    with pytest.raises(ValueError):
+        HintQuality(0, 12)
+    with pytest.raises(ValueError):
+        HintQuality(12, 0)
+
+
+def test_tiers_order_their_hints():
+    from runtime.pipeline import QUALITY_PRESETS
+
+    tiers = [QUALITY_PRESETS[k] for k in ("fast", "balanced", "best")]
+    assert tiers[0].hints == DEFAULT_HINT_QUALITY
+    cost = [t.hints.lights * t.hints.steps for t in tiers]
+    assert cost == sorted(cost) and len(set(cost)) == 3
+
+
+def test_render_uses_the_hint_quality(guided_bundles):
+    """The quality given to render reaches the guided decoder's input (and nothing else changes)."""
+    from runtime.bundle import load_bundle
+    from runtime.pipeline import Renderer
+
+    r = Renderer(load_bundle(guided_bundles["random"]))
+    c = read_clip(SAMPLE)
+    gb = {b: c.buffers[b][:2, ::4, ::4] for b in (*GBUFFERS, "alpha")}
+    cams = c.cameras[:2]
+    outs = [r.render(gb, c.env, cams, None, 1, "euler", 0, hint_quality=q)
+            for q in (None, DEFAULT_HINT_QUALITY, HintQuality(48, 48))]
+    np.testing.assert_array_equal(outs[0], outs[1])
+    assert np.abs(outs[2] - outs[0]).max() > 0
