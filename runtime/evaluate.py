@@ -174,6 +174,11 @@ def evaluate_split(
                        for f in range(clip.frames)]
                 est_img = {b: np.concatenate([p[b] for p in per]) for b in GBUFFERS}
                 t3["Ours (image)"].append(gbuffer_scores(est_img, gb, alpha))
+                if "Ours (det.)" in t3:  # the default (det.) model, one frame at a time
+                    per = [renderer.decompose(gt_rgb[f:f + 1], GBUFFERS, det=True, alpha=alpha[f:f + 1])
+                           for f in range(clip.frames)]
+                    t3.setdefault("Ours (det., image)", []).append(
+                        gbuffer_scores({b: np.concatenate([p[b] for p in per]) for b in GBUFFERS}, gb, alpha))
             relit_dir = path.with_name(path.name + ".relit")
             if relit_dir.is_dir():
                 tgt = read_clip(relit_dir)

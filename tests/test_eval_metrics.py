@@ -38,7 +38,8 @@ def test_eval_reports_the_cycle_check(tmp_path, bundle_dir):
     make_full_clip(split / "clip_00000", seed=2, frames=2, height=32, width=32)
     make_full_clip(split / "clip_00000.relit", seed=3, frames=2, height=32, width=32)  # a relit twin
     r = evaluate_split(split, Renderer(load_bundle(bundle_dir, threads=1)), tmp_path / "out", steps=1,
-                       image_variant=False, progress=False)
+                       image_variant=True, progress=False)
+    assert {"Ours (image)", "Ours (det., image)"} <= set(r["table3_inverse"])  # the per-frame variants
     # Table 2: the default (det.) decomposition relit by us and by the classic renderers, same buffers
     assert {"Ours", "Ours (det. buffers)", "SplitSum (det. buffers)", "SSRT (det. buffers)"} <= set(r["table2_relighting"])
     assert all(np.isfinite(v["psnr"]) for v in r["table2_relighting"].values())
