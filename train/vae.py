@@ -42,6 +42,19 @@ class VAEConfig:
             raise ValueError(f"latent_channels must be {LATENT_CHANNELS} (runtime/contract.py)")
 
 
+@dataclass(frozen=True)
+class StudyVAEConfig(VAEConfig):
+    """A VAEConfig *outside* the contract, for latent-space studies only
+    (scripts/latent_space_study.py): any downsampling 2^(len(channel_mult) − 1) and any
+    number of latent channels. It cannot reach a bundle: checkpoints are loaded through
+    train/checkpoint.py's registry, which rebuilds a plain VAEConfig (so the contract check
+    above refuses such a checkpoint), and nothing in train/ or export/ constructs this class."""
+
+    def __post_init__(self):
+        if len(self.channel_mult) < 1 or self.latent_channels < 1:
+            raise ValueError("StudyVAEConfig needs at least one level and one latent channel")
+
+
 class _Mid(nn.Module):
     """ResBlock → (self-attention) → ResBlock at the lowest resolution."""
 
