@@ -56,8 +56,8 @@ def test_tiers_order_their_hints():
     from runtime.pipeline import QUALITY_PRESETS
 
     tiers = [QUALITY_PRESETS[k] for k in ("fast", "balanced", "best")]
-    assert tiers[0].hints == DEFAULT_HINT_QUALITY
     cost = [t.hints.lights * t.hints.steps for t in tiers]
+    assert cost[0] >= DEFAULT_HINT_QUALITY.lights * DEFAULT_HINT_QUALITY.steps
     assert cost == sorted(cost) and len(set(cost)) == 3
 
 
