@@ -110,6 +110,9 @@ def evaluate_split(
     None (then only the classic baselines of Table 1 are computed)."""
     from tqdm import tqdm
 
+    from .pipeline import QUALITY_PRESETS
+
+    fast = QUALITY_PRESETS["fast"]  # the tier of the cycle check and of relighting the det. buffers
     clips = list_clips(split)[: max_clips or None]
     t1: dict[str, list] = {"SSRT": [], "SplitSum": []}
     t2: dict[str, list] = {}
@@ -167,7 +170,7 @@ def evaluate_split(
                 t3["Ours (det.)"].append(gbuffer_scores(det, gb, alpha))
                 # cycle check (issue 12; Ouroboros uses it as a loss): forward(inverse(V), its own env) vs V
                 cyc = timed("Ours cycle", renderer.render, dict(det), clip.env, clip.cameras, clip.env_to_world,
-                            steps=4, sampler="euler", seed=seed)
+                            steps=fast.steps, sampler=fast.sampler, seed=seed, hint_quality=fast.hints)
                 t4.setdefault("Ours (det. → fast)", []).append(image_scores(cyc, gt_rgb, alpha))
             if image_variant:
                 per = [renderer.decompose(gt_rgb[f:f + 1], GBUFFERS, steps, sampler, seed, alpha=alpha[f:f + 1])
@@ -188,8 +191,8 @@ def evaluate_split(
                 if "Ours (det.)" in t3:  # the default decomposition, relit by us and by the classic renderers
                     ta = tgt.buffers["alpha"]
                     for name, fn in (("Ours (det. buffers)", lambda: renderer.render(
-                                         dict(det), tgt.env, tgt.cameras, tgt.env_to_world, steps=4, sampler="euler",
-                                         seed=seed)),
+                                         dict(det), tgt.env, tgt.cameras, tgt.env_to_world, steps=fast.steps,
+                                         sampler=fast.sampler, seed=seed, hint_quality=fast.hints)),
                                      ("SplitSum (det. buffers)", lambda: render_splitsum(
                                          {b: det[b] for b in GBUFFERS}, tgt.env, tgt.cameras, tgt.env_to_world, alpha)),
                                      ("SSRT (det. buffers)", lambda: render_ssrt(

@@ -207,6 +207,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lr-unet", type=float, default=2e-5)
     p.add_argument("--lr-decoder", type=float, default=2e-4)
     p.add_argument("--base-weight", type=float, default=0.5, help="weight of the joint decoder's task loss")
+    p.add_argument("--scalar-l2", type=float, default=0.0, help="weight of an MSE term on roughness and metallic")
+    p.add_argument("--warmup", type=int, default=100)
     p.add_argument("--max-clips", type=int, default=None)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--ckpt-every", type=int, default=250)
@@ -272,6 +274,7 @@ def _run(args, command) -> int:
         e = E2E.E2EArgs(cache=args.cache, bundle=args.bundle, ckpt=args.ckpt, out=args.out, eval_cache=args.eval_cache,
                         steps=args.steps, seed=args.seed, frames_mix=args.frames_mix, crop=args.crop,
                         lr_unet=args.lr_unet, lr_decoder=args.lr_decoder, base_weight=args.base_weight,
+                        scalar_l2=args.scalar_l2, warmup=args.warmup,
                         max_clips=args.max_clips, threads=args.threads, ckpt_every=args.ckpt_every, command=command,
                         progress=not args.no_progress)
         print(json.dumps(E2E.train_inverse_e2e(e)))

@@ -75,6 +75,7 @@ class E2EArgs:
     base_weight: float = 0.5
     si_weight: float = 0.5
     ssi_weight: float = 0.5
+    scalar_l2: float = 0.0  # weight of an MSE term on roughness and metallic (their metric is an RMSE)
     threads: int | None = 1
     max_clips: int | None = None
     eval_clips: int = 16
@@ -215,10 +216,18 @@ def ssi_depth_loss(pred: torch.Tensor, target: torch.Tensor, cov: torch.Tensor) 
     return ((s * (p - mp) + mt - t).abs() * cov).sum() / cov.sum().clamp_min(1.0)
 
 
-def task_loss(codes, target, alpha, si_weight: float, ssi_weight: float) -> torch.Tensor:
+def scalar_mse(pred: torch.Tensor, target: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
+    """Mean squared error of the roughness and metallic codes on covered pixels: L1 alone pulls an
+    ambiguous scalar to its median (0 or 1 for metallic), which an RMSE punishes."""
+    d = [(pred[:, _S[b]] - target[:, _S[b]]) ** 2 * cov for b in ("roughness", "metallic")]
+    return sum(x.sum() for x in d) / (2 * cov.sum()).clamp_min(1.0)
+
+
+def task_loss(codes, target, alpha, si_weight: float, ssi_weight: float, scalar_l2: float = 0.0) -> torch.Tensor:
     cov = (alpha > 0.5).float()
-    return (code_loss(codes, target, alpha) + si_weight * si_albedo_loss(codes, target, cov)
+    loss = (code_loss(codes, target, alpha) + si_weight * si_albedo_loss(codes, target, cov)
             + ssi_weight * ssi_depth_loss(codes, target, cov))
+    return loss + scalar_l2 * scalar_mse(codes, target, cov) if scalar_l2 else loss
 
 
 @torch.no_grad()
@@ -348,8 +357,8 @@ def train_inverse_e2e(a: E2EArgs) -> dict:
         n = int(rng.choice(windows, p=probs))
         b = train.sample(rng, n, a.frames_per_step // n, a.crop)
         base, codes = chain(b["cond"], b["frames"], b["crops"])
-        loss = (task_loss(codes, b["target"], b["alpha"], a.si_weight, a.ssi_weight)
-                + a.base_weight * task_loss(base, b["target"], b["alpha"], a.si_weight, a.ssi_weight))
+        loss = (task_loss(codes, b["target"], b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2)
+                + a.base_weight * task_loss(base, b["target"], b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2))
         optimizer_step(opt, loss, "inverse e2e", step, params, a.grad_clip)
         with torch.no_grad():
             decay = min(a.ema, (1 + step) / (10 + step))
