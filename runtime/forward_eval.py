@@ -47,6 +47,7 @@ def forward_ladder(split, make_renderer, out_dir=None, max_clips: int | None = N
     from .pipeline import QUALITY_PRESETS
 
     clips = list_clips(split)[: max_clips or None]
+    fast = QUALITY_PRESETS["fast"]  # the tier of the relighting and exposure rows
     renderers = {d: make_renderer(d) for d in ("guided", "vae")}
     renderers = {d: r for d, r in renderers.items() if r is not None}
     rows: dict[str, dict[str, list]] = {}
@@ -90,14 +91,16 @@ def forward_ladder(split, make_renderer, out_dir=None, max_clips: int | None = N
             relit.setdefault("preview", []).append(image_scores(
                 preview_render(gba, t.env, t.cameras, t.env_to_world), t.buffers["rgb"], ta))
             for dec, r in renderers.items():
-                out = r.render(gba, t.env, t.cameras, t.env_to_world, 4, "euler", seed)
+                out = r.render(gba, t.env, t.cameras, t.env_to_world, fast.steps, fast.sampler, seed,
+                               hint_quality=fast.hints)
                 relit.setdefault(f"fast ({dec})", []).append(image_scores(out, t.buffers["rgb"], ta))
         if ci < 2 and renderers:
             dec = "guided" if "guided" in renderers else "vae"
             r = renderers[dec]
             base = image_scores(outs[f"fast ({dec})"], gt, alpha)["psnr"]
             for k in EXPOSURES:
-                out = r.render(gba, clip.env * np.float32(k), clip.cameras, clip.env_to_world, 4, "euler", seed)
+                out = r.render(gba, clip.env * np.float32(k), clip.cameras, clip.env_to_world, fast.steps,
+                               fast.sampler, seed, hint_quality=fast.hints)
                 exposure.append({"clip": path.name, "k": k, "decoder": dec, "psnr_k": image_scores(out / np.float32(k), gt, alpha)["psnr"],
                                  "psnr_1": base})
         if len(grids) < 4:
