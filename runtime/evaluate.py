@@ -67,14 +67,17 @@ def gbuffer_scores(pred: dict, gt: dict, alpha: np.ndarray) -> dict:
         # albedo compared in sRGB display space, like images
         out["albedo_psnr"] = metrics.psnr(srgb_encode(pa), srgb_encode(ga), mask)
         out["albedo_si_psnr"] = metrics.si_psnr(srgb_encode(pa), srgb_encode(ga), mask)
-    for b in ("roughness", "metallic"):
-        if b in pred:
-            out[f"{b}_rmse"] = metrics.rmse(_unpremultiply(pred[b], alpha), _unpremultiply(gt[b], alpha), mask)
         # colour cast (issue 12): mean chroma (max − min of the sRGB channels) of the estimate where
         # the true albedo is grey or white (its own chroma < 0.04, value > 0.2)
         gs, ps = srgb_encode(np.clip(ga, 0, 1)), srgb_encode(np.clip(pa, 0, 1))
         grey = mask & (np.ptp(gs, axis=-1) < 0.04) & (gs.max(axis=-1) > 0.2)
         out["albedo_grey_chroma"] = float(np.ptp(ps, axis=-1)[grey].mean()) if np.any(grey) else float("nan")
+        # temporal flicker (issue 12): mean |frame-to-frame change| of the sRGB albedo over pixels
+        # covered in both frames, of the estimate and of the truth (the truth's is ~0 on a static camera)
+        if len(mask) > 1 and np.any(mask[1:] & mask[:-1]):
+            both = mask[1:] & mask[:-1]
+            out["albedo_flicker"] = float(np.abs(np.diff(ps, axis=0))[both].mean())
+            out["albedo_flicker_gt"] = float(np.abs(np.diff(gs, axis=0))[both].mean())
     for b in ("roughness", "metallic"):
         if b in pred:
             out[f"{b}_rmse"] = metrics.rmse(_unpremultiply(pred[b], alpha), _unpremultiply(gt[b], alpha), mask)
@@ -246,14 +249,15 @@ def to_markdown(r: dict) -> str:
     if r["table3_inverse"]:
         lines += ["", "**Table 3 — inverse rendering**", "",
                   "| method | albedo PSNR ↑ / si-PSNR ↑ | metallic RMSE ↓ | roughness RMSE ↓ | normals angular error ↓ "
-                  "| depth si-RMSE ↓ | grey-albedo chroma ↓ |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| depth si-RMSE ↓ | grey-albedo chroma ↓ | albedo flicker (estimate / truth) |",
+                  "|---|---|---|---|---|---|---|---|"]
         for k, v in r["table3_inverse"].items():
             lines.append(
                 f"| {k} | {_fmt(v.get('albedo_psnr'), 1)} / {_fmt(v.get('albedo_si_psnr'), 1)} | "
                 f"{_fmt(v.get('metallic_rmse'), 3)} | {_fmt(v.get('roughness_rmse'), 3)} | "
                 f"{_fmt(v.get('normal_angular_deg'), 2)}° | {_fmt(v.get('depth_si_rmse'), 3)} | "
-                f"{_fmt(v.get('albedo_grey_chroma'), 3)} |")
+                f"{_fmt(v.get('albedo_grey_chroma'), 3)} | "
+                f"{_fmt(v.get('albedo_flicker'), 4)} / {_fmt(v.get('albedo_flicker_gt'), 4)} |")
     if r.get("table4_cycle"):
         lines += ["", "**Cycle check — forward(inverse(V), its own env map) against V**", "",
                   "| method | PSNR ↑ | SSIM ↑ |", "|---|---|---|"]

@@ -18,6 +18,19 @@ def _gt(H=16, W=16):
             "roughness": np.full((1, H, W, 1), 0.5, np.float32), "metallic": np.zeros((1, H, W, 1), np.float32)}, a
 
 
+def test_albedo_flicker_and_partial_buffers():
+    gt, a = _gt()
+    gt2 = {k: np.concatenate([v, v]) for k, v in gt.items()}  # a static scene: the truth does not change
+    a2 = np.concatenate([a, a])
+    sc = gbuffer_scores(gt2, gt2, a2)
+    assert sc["albedo_flicker"] == sc["albedo_flicker_gt"] == 0.0
+    noisy = dict(gt2, albedo=gt2["albedo"] * np.float32([[[[1.0]]], [[[0.8]]]]))  # the estimate changes
+    sc = gbuffer_scores(noisy, gt2, a2)
+    assert sc["albedo_flicker"] > 0.05 and sc["albedo_flicker_gt"] == 0.0
+    only = gbuffer_scores({"roughness": gt2["roughness"]}, gt2, a2)  # no albedo: no albedo metrics, no error
+    assert set(only) == {"roughness_rmse"}
+
+
 def test_perfect_and_affine_depth_and_colour_cast():
     gt, a = _gt()
     sc = gbuffer_scores(gt, gt, a)
