@@ -41,6 +41,7 @@ from runtime.contract import GBUFFER_DECODER_SLICES
 from runtime.errors import DiffrenError
 from runtime.formats import GBUFFERS
 
+from .ema import EMA
 from .guided_common import cosine_lr
 from .train_guided_gbuffer import loss_fn as code_loss
 from .train_vae import (
@@ -322,6 +323,7 @@ def train_inverse_e2e(a: E2EArgs) -> dict:
     chain = E2EChain(unet, joint, guided, sigma_det).train()
     chain.joint.eval()
     ema_chain = E2EChain(ema_unet, joint, ema_guided, sigma_det)
+    emas = [(EMA(unet, a.ema, ema_model=ema_unet), unet), (EMA(guided, a.ema, ema_model=ema_guided), guided)]
     params = list(unet.parameters()) + list(guided.parameters())
     info = run_info(a.command, a.cache, a.steps, a.seed, trainer="inverse-e2e", args=_jsonable(asdict(a)),
                     init=str(Path(a.ckpt).resolve()), train_clips=len(files), encoder_graph=train.encoder,
@@ -360,11 +362,8 @@ def train_inverse_e2e(a: E2EArgs) -> dict:
         loss = (task_loss(codes, b["target"], b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2)
                 + a.base_weight * task_loss(base, b["target"], b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2))
         optimizer_step(opt, loss, "inverse e2e", step, params, a.grad_clip)
-        with torch.no_grad():
-            decay = min(a.ema, (1 + step) / (10 + step))
-            for ema_m, m in ((ema_unet, unet), (ema_guided, guided)):
-                for pe, pm in zip(ema_m.parameters(), m.parameters()):
-                    pe.mul_(decay).add_(pm.detach(), alpha=1 - decay)
+        for ema, m in emas:
+            ema.update(m, step)
         step += 1
         times.append(time.perf_counter() - t0)
         n_last += 1

@@ -3,7 +3,6 @@ the cache files and their split, atomic cache writes, aligned random crops, the 
 schedule, and the training loop itself (EMA of the weights, resumable state, CSV log, checkpoints)."""
 from __future__ import annotations
 
-import copy
 import json
 import math
 import time
@@ -16,6 +15,7 @@ import torch
 
 from runtime.errors import DiffrenError
 
+from .ema import EMA
 from .train_vae import (
     CSVLog, _jsonable, load_state, optimizer_step, progress, restore_run_state, rng_state, run_info, save_state,
     set_threads,
@@ -84,11 +84,9 @@ def fit(name: str, a, config, batch_loss: Callable, evaluate: Callable, extra: d
     if state is not None:
         model.load_state_dict(state["model"])
         step = int(state["step"])
-    ema = copy.deepcopy(model).eval()
+    ema = EMA(model, a.ema)
     if state is not None and "ema" in state:
-        ema.load_state_dict(state["ema"])
-    for p in ema.parameters():
-        p.requires_grad_(False)
+        ema.model.load_state_dict(state["ema"])
     opt = torch.optim.Adam(model.parameters(), lr=a.lr)
     restore_run_state(state, opt, rng)
     logf = CSVLog(out / f"{name}.log.csv", ["step", "loss", "lr", "sec_per_step", "time"], step)
@@ -97,11 +95,11 @@ def fit(name: str, a, config, batch_loss: Callable, evaluate: Callable, extra: d
     def checkpoint(final: bool = False) -> dict:
         rec = {**info, "step": step, **extra}
         if final:
-            rec["eval"] = evaluate(ema)
+            rec["eval"] = evaluate(ema.model)
             (out / f"{name}.eval.json").write_text(json.dumps(eval_report(step, rec["eval"]), indent=1))
-        save_state(out, name, {"step": step, "model": model.state_dict(), "ema": ema.state_dict(),
+        save_state(out, name, {"step": step, "model": model.state_dict(), "ema": ema.model.state_dict(),
                                "optimizer": opt.state_dict(), "rng": rng_state(rng), "torch_rng": torch.get_rng_state()})
-        save_checkpoint(out, name, ema, config, rec)
+        save_checkpoint(out, name, ema.model, config, rec)
         return rec
 
     model.train()
@@ -114,10 +112,7 @@ def fit(name: str, a, config, batch_loss: Callable, evaluate: Callable, extra: d
             g["lr"] = lr
         loss = batch_loss(model, rng)
         optimizer_step(opt, loss, name.replace("_", " "), step)
-        with torch.no_grad():
-            decay = min(a.ema, (1 + step) / (10 + step))
-            for pe, pm in zip(ema.parameters(), model.parameters()):
-                pe.mul_(decay).add_(pm.detach(), alpha=1 - decay)
+        ema.update(model, step)
         step += 1
         times.append(time.perf_counter() - t0)
         n_last += 1

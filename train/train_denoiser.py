@@ -53,6 +53,7 @@ from runtime.formats import GBUFFERS
 
 from . import data as D
 from . import distributed as DI
+from .ema import EMA  # noqa: F401  (train/train_lora.py imports it from here too)
 from .train_vae import (CSVLog, build_latents, load_state, optimizer_step, progress, rng_state, run_info, save_state,
                         set_rng_state, set_threads)
 
@@ -110,28 +111,6 @@ def small_env_config(n_levels: int):
     from .env_encoder import EnvEncoderConfig
 
     return EnvEncoderConfig(channels=tuple([8, 16, 16][:n_levels]))
-
-
-# --------------------------------------------------------------------------- EMA
-
-
-class EMA:
-    """Exponential moving average of a module's parameters and buffers."""
-
-    def __init__(self, model: torch.nn.Module, decay: float, ema_model: torch.nn.Module | None = None):
-        self.decay = float(decay)
-        self.model = ema_model if ema_model is not None else copy.deepcopy(model)
-        self.model.eval()
-        for p in self.model.parameters():
-            p.requires_grad_(False)
-
-    @torch.no_grad()
-    def update(self, model: torch.nn.Module, step: int) -> None:
-        d = min(self.decay, (1.0 + step) / (10.0 + step))
-        for pe, p in zip(self.model.parameters(), model.parameters()):
-            pe.lerp_(p.detach(), 1.0 - d)
-        for be, b in zip(self.model.buffers(), model.buffers()):
-            be.copy_(b)
 
 
 # --------------------------------------------------------------------------- data
