@@ -47,6 +47,29 @@ def save_npz_atomic(dst: Path, arrays: dict) -> None:
     tmp.replace(dst)
 
 
+def fill_cache(cache: Path, dirs: list[Path], info: dict, arrays_of: Callable[[int, Path], dict], desc: str,
+               show_progress: bool = True) -> dict:
+    """The resumable cache loop of both guided caches: ``cache.json`` (``info``) first, since a
+    trainer may start on a growing cache; then ``NAME.npz`` = ``arrays_of(k, dir)`` for the k-th
+    clip directory not cached yet, written atomically; ``info`` with the count of new clips."""
+    cache.mkdir(parents=True, exist_ok=True)
+    (cache / "cache.json").write_text(json.dumps(info, indent=1))
+    bar = progress(len(dirs), 0, desc) if show_progress else None
+    new = 0
+    for k, d in enumerate(dirs):
+        dst = cache / f"{d.name}.npz"
+        if not dst.is_file():
+            save_npz_atomic(dst, arrays_of(k, d))
+            new += 1
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    info = {**info, "new": new}
+    (cache / "cache.json").write_text(json.dumps(info, indent=1))
+    return info
+
+
 def crop_origin(rng: np.random.Generator, h: int, w: int, d: int, crop: int) -> tuple[int, int, int]:
     """A random crop aligned to the latent grid: (y, x, size) in latent cells of a ``h × w``
     latent whose images are ``d`` times larger; ``crop`` pixels (0: the whole frame)."""

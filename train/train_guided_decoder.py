@@ -23,7 +23,6 @@ decoder on the same latents.
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,8 +31,7 @@ import torch
 
 from runtime.errors import DiffrenError
 
-from .guided_common import cache_files, crop_origin, fit, save_npz_atomic
-from .train_vae import progress
+from .guided_common import cache_files, crop_origin, fill_cache, fit
 
 NAME = "guided_decoder"
 
@@ -41,57 +39,38 @@ NAME = "guided_decoder"
 # --------------------------------------------------------------------------- cache
 
 
-def _clip_dirs(data: Path) -> list[Path]:
-    dirs = sorted(p for p in Path(data).iterdir() if p.is_dir() and (p / "clip.json").is_file()
-                  and not p.name.endswith(".relit"))
-    if not dirs:
-        raise DiffrenError(f"{data}: no clip directories (clip_*/clip.json)")
-    return dirs
-
-
 def build_cache(data, bundle, cache, steps: int = 4, extra_steps: int = 15, extra_every: int = 3,
                 threads: int = 1, seed: int = 0, max_clips: int | None = None, show_progress: bool = True) -> dict:
     """Latent, guide and target of every clip of ``data`` under ``bundle`` → ``cache/NAME.npz`` (resumable)."""
     from runtime.bundle import load_bundle
     from runtime.encodings import tonemap
+    from runtime.evaluate import list_clips
     from runtime.formats import GBUFFERS, read_clip
     from runtime.pipeline import Renderer
 
-    cache = Path(cache)
-    cache.mkdir(parents=True, exist_ok=True)
     r = Renderer(load_bundle(bundle, threads=threads))
-    dirs = _clip_dirs(Path(data))[:max_clips]
+    dirs = list_clips(data)[:max_clips]
     info = {"data": str(data), "bundle": str(bundle), "clips": len(dirs), "steps": steps,
             "extra_steps": extra_steps, "extra_every": extra_every, "seed": seed,
             "exposure_reference": r.exposure_reference}
-    (cache / "cache.json").write_text(json.dumps(info, indent=1))  # first: a trainer may start on a growing cache
-    done = 0
-    bar = progress(len(dirs), 0, "guided cache") if show_progress else None
-    for k, d in enumerate(dirs):
-        dst = cache / f"{d.name}.npz"
-        if not dst.is_file():
-            clip = read_clip(d)
-            gb = {b: clip.buffers[b] for b in (*GBUFFERS, "alpha") if b in clip.buffers}
-            s = seed * 100003 + k
-            cond = r.encode_gbuffers(gb)
-            lat, prep = r.sample_latent(gb, clip.env, clip.cameras, clip.env_to_world, steps=steps, seed=s, hints=True,
-                                        gbuffer_cond=cond)
-            arrays = {"latent": lat.astype(np.float32), "guide": prep.guide.astype(np.float16),
-                      "target": tonemap(clip.buffers["rgb"] * np.float32(prep.k)).astype(np.float16),
-                      "k": np.float64(prep.k), "steps": np.int64(steps)}
-            if extra_steps and k % max(1, extra_every) == 0:
-                lat2, _ = r.sample_latent(gb, clip.env, clip.cameras, clip.env_to_world, steps=extra_steps, seed=s,
-                                          hints=False, gbuffer_cond=cond)
-                arrays["latent_extra"] = lat2.astype(np.float32)
-            save_npz_atomic(dst, arrays)
-            done += 1
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
-    info["new"] = done
-    (cache / "cache.json").write_text(json.dumps(info, indent=1))
-    return info
+
+    def arrays_of(k: int, d: Path) -> dict:
+        clip = read_clip(d)
+        gb = {b: clip.buffers[b] for b in (*GBUFFERS, "alpha") if b in clip.buffers}
+        s = seed * 100003 + k
+        cond = r.encode_gbuffers(gb)
+        lat, prep = r.sample_latent(gb, clip.env, clip.cameras, clip.env_to_world, steps=steps, seed=s, hints=True,
+                                    gbuffer_cond=cond)
+        arrays = {"latent": lat.astype(np.float32), "guide": prep.guide.astype(np.float16),
+                  "target": tonemap(clip.buffers["rgb"] * np.float32(prep.k)).astype(np.float16),
+                  "k": np.float64(prep.k), "steps": np.int64(steps)}
+        if extra_steps and k % max(1, extra_every) == 0:
+            lat2, _ = r.sample_latent(gb, clip.env, clip.cameras, clip.env_to_world, steps=extra_steps, seed=s,
+                                      hints=False, gbuffer_cond=cond)
+            arrays["latent_extra"] = lat2.astype(np.float32)
+        return arrays
+
+    return fill_cache(Path(cache), dirs, info, arrays_of, "guided cache", show_progress)
 
 
 class CacheSampler:

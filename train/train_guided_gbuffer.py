@@ -16,7 +16,6 @@ normal angular error and roughness / metallic RMSE of the guided decoder and of 
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,9 +25,7 @@ import torch
 from runtime.contract import GBUFFER_DECODER_CHANNELS, GBUFFER_DECODER_SLICES
 from runtime.errors import DiffrenError
 
-from .train_guided_decoder import _clip_dirs
-from .guided_common import cache_files, crop_origin, fit, save_npz_atomic
-from .train_vae import progress
+from .guided_common import cache_files, crop_origin, fill_cache, fit
 
 NAME = "guided_gbuffer_decoder"
 _S = GBUFFER_DECODER_SLICES
@@ -51,46 +48,34 @@ def target_codes(clip) -> np.ndarray:
 def build_cache(data, bundle, cache, threads: int = 1, max_clips: int | None = None, show_progress: bool = True) -> dict:
     from runtime.bundle import load_bundle
     from runtime.encodings import pack_gbuffer_latents
+    from runtime.evaluate import list_clips
     from runtime.formats import GBUFFERS, read_clip
     from runtime.pipeline import Renderer
     from runtime.windows import crop_frames
 
-    cache = Path(cache)
-    cache.mkdir(parents=True, exist_ok=True)
     r = Renderer(load_bundle(bundle, threads=threads))
     if r.decomposer.exposure_reference is None:
         raise DiffrenError(f"{bundle}: the manifest needs rgb_exposure_reference (the input exposure to train at)")
-    dirs = _clip_dirs(Path(data))[:max_clips]
+    dirs = list_clips(data)[:max_clips]
     info = {"data": str(data), "bundle": str(bundle), "clips": len(dirs),
             "rgb_exposure_reference": r.decomposer.exposure_reference}
-    (cache / "cache.json").write_text(json.dumps(info, indent=1))  # first: a trainer may start on a growing cache
-    bar = progress(len(dirs), 0, "guided G-buffer cache") if show_progress else None
-    new = 0
-    for d in dirs:
-        dst = cache / f"{d.name}.npz"
-        if not dst.is_file():
-            clip = read_clip(d, load_env=False)
-            rgb = clip.buffers["rgb"]
-            k = r.decomposer.exposure_factor(rgb)
-            rgb_n = rgb * np.float32(k)
-            F = rgb.shape[0]
-            cond, pads = r.codec.encode_rgb(rgb_n)
-            lat = r.decomposer._sample_group(list(GBUFFERS), cond, F, "inverse_unet_det", 1, "euler", 0, True)
-            packed = pack_gbuffer_latents({b: lat[j] for j, b in enumerate(GBUFFERS)})
-            base = r.bundle.run("gbuffer_decoder", {"latents": packed})["gbuffers"]
-            base = crop_frames(np.asarray(base, np.float32).transpose(0, 2, 3, 1), pads)
-            arrays = {"latents": packed.astype(np.float32), "base": base.astype(np.float16),
-                      "rgb": rgb_n.astype(np.float16), "alpha": clip.buffers["alpha"].astype(np.float16),
-                      "target": target_codes(clip).astype(np.float16), "k": np.float64(k)}
-            save_npz_atomic(dst, arrays)
-            new += 1
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
-    info["new"] = new
-    (cache / "cache.json").write_text(json.dumps(info, indent=1))
-    return info
+
+    def arrays_of(_k: int, d: Path) -> dict:
+        clip = read_clip(d, load_env=False)
+        rgb = clip.buffers["rgb"]
+        k = r.decomposer.exposure_factor(rgb)
+        rgb_n = rgb * np.float32(k)
+        F = rgb.shape[0]
+        cond, pads = r.codec.encode_rgb(rgb_n)
+        lat = r.decomposer._sample_group(list(GBUFFERS), cond, F, "inverse_unet_det", 1, "euler", 0, True)
+        packed = pack_gbuffer_latents({b: lat[j] for j, b in enumerate(GBUFFERS)})
+        base = r.bundle.run("gbuffer_decoder", {"latents": packed})["gbuffers"]
+        base = crop_frames(np.asarray(base, np.float32).transpose(0, 2, 3, 1), pads)
+        return {"latents": packed.astype(np.float32), "base": base.astype(np.float16),
+                "rgb": rgb_n.astype(np.float16), "alpha": clip.buffers["alpha"].astype(np.float16),
+                "target": target_codes(clip).astype(np.float16), "k": np.float64(k)}
+
+    return fill_cache(Path(cache), dirs, info, arrays_of, "guided G-buffer cache", show_progress)
 
 
 class CacheSampler:
