@@ -42,7 +42,7 @@ from runtime.errors import DiffrenError
 from runtime.formats import GBUFFERS
 
 from .ema import EMA
-from .guided_common import cosine_lr
+from .guided_common import cosine_lr, crop_origin
 from .train_guided_gbuffer import loss_fn as code_loss
 from .train_vae import (
     CSVLog, _jsonable, load_state, optimizer_step, progress, rng_state, run_info, save_state, set_rng_state,
@@ -144,8 +144,7 @@ class E2EClips:
             n = min(window, F)
             f0 = int(rng.integers(F - n + 1))
             d = c["frames"].shape[1] // h
-            cl = min(crop // d, h, w) if crop else min(h, w)
-            y, x = int(rng.integers(h - cl + 1)), int(rng.integers(w - cl + 1))
+            y, x, cl = crop_origin(rng, h, w, d, crop)
             sl = (slice(f0, f0 + n), slice(d * y, d * (y + cl)), slice(d * x, d * (x + cl)))
             conds.append(c["cond"][f0:f0 + n])
             frames.append(c["frames"][sl])
@@ -236,7 +235,9 @@ def evaluate(chain: E2EChain, clips: E2EClips) -> dict:
     """Held-out metrics of whole clips (all frames in one window, whole frames decoded): the
     guided and joint outputs' albedo PSNR / si-PSNR (display values), normal angular error,
     roughness / metallic RMSE, on covered pixels."""
-    from runtime.metrics import psnr, si_psnr
+    from runtime.metrics import si_psnr
+
+    from .train_guided_gbuffer import code_metrics, mean_reports
 
     chain.eval()
     acc: dict[str, list] = {"guided": [], "joint": []}
@@ -248,19 +249,13 @@ def evaluate(chain: E2EChain, clips: E2EClips) -> dict:
         cov = np.asarray(c["alpha"], np.float32)[..., 0] > 0.5
         for name, out in (("guided", guided), ("joint", base)):
             p = out.permute(0, 2, 3, 1).numpy()
-            pa, ta = (p[..., _S["albedo"]] + 1) / 2, (t[..., _S["albedo"]] + 1) / 2
-            pn, tn = p[..., _S["normal"]][cov], t[..., _S["normal"]][cov]
-            cs = np.sum(pn * tn, -1) / np.maximum(np.linalg.norm(pn, axis=-1) * np.linalg.norm(tn, axis=-1), 1e-6)
-            acc[name].append({
-                "albedo_psnr": float(psnr(np.clip(pa, 0, 1)[cov], ta[cov])),
-                "albedo_si_psnr": float(si_psnr(np.clip(pa, 0, 1), ta, cov)),
-                "normal_angular_deg": float(np.degrees(np.arccos(np.clip(cs, -1, 1))).mean()),
-                "roughness_rmse": float(np.sqrt(np.mean(((p[..., _S["roughness"]][cov] - t[..., _S["roughness"]][cov]) / 2) ** 2))),
-                "metallic_rmse": float(np.sqrt(np.mean(((p[..., _S["metallic"]][cov] - t[..., _S["metallic"]][cov]) / 2) ** 2))),
-            })
+            p[..., _S["albedo"]] = np.clip(p[..., _S["albedo"]], -1.0, 1.0)  # albedo as displayed
+            row = code_metrics(p, t, cov)
+            row["albedo_si_psnr"] = float(si_psnr((p[..., _S["albedo"]] + 1) / 2, (t[..., _S["albedo"]] + 1) / 2, cov))
+            acc[name].append(row)
     chain.train()
     chain.joint.eval()
-    return {k: {m: float(np.mean([r[m] for r in v])) for m in v[0]} for k, v in acc.items()}
+    return mean_reports(acc)
 
 
 def _load_models(a: E2EArgs, out: Path):

@@ -137,16 +137,27 @@ def evaluate(model, files: list[Path]) -> dict:
         t = np.asarray(z["target"], np.float32)
         cov = np.asarray(z["alpha"], np.float32)[..., 0] > 0.5
         for name, p in (("guided", y.transpose(0, 2, 3, 1)), ("joint", base)):
-            pa, ta = (p[..., _S["albedo"]][cov] + 1) / 2, (t[..., _S["albedo"]][cov] + 1) / 2
-            pn, tn = p[..., _S["normal"]][cov], t[..., _S["normal"]][cov]
-            c = np.sum(pn * tn, -1) / np.maximum(np.linalg.norm(pn, axis=-1) * np.linalg.norm(tn, axis=-1), 1e-6)
-            acc[name].append({
-                "albedo_psnr": float(-10 * np.log10(max(np.mean((pa - ta) ** 2), 1e-12))),
-                "normal_angular_deg": float(np.degrees(np.arccos(np.clip(c, -1, 1))).mean()),
-                "roughness_rmse": float(np.sqrt(np.mean(((p[..., _S["roughness"]][cov] - t[..., _S["roughness"]][cov]) / 2) ** 2))),
-                "metallic_rmse": float(np.sqrt(np.mean(((p[..., _S["metallic"]][cov] - t[..., _S["metallic"]][cov]) / 2) ** 2))),
-            })
+            acc[name].append(code_metrics(p, t, cov))
     model.train()
+    return mean_reports(acc)
+
+
+def code_metrics(p: np.ndarray, t: np.ndarray, cov: np.ndarray) -> dict:
+    """Codes ``[n, H, W, 9]`` against the true codes on covered pixels ``cov [n, H, W]``: albedo
+    PSNR (sRGB in [0, 1]), normal angular error (degrees), roughness / metallic RMSE."""
+    pa, ta = (p[..., _S["albedo"]][cov] + 1) / 2, (t[..., _S["albedo"]][cov] + 1) / 2
+    pn, tn = p[..., _S["normal"]][cov], t[..., _S["normal"]][cov]
+    c = np.sum(pn * tn, -1) / np.maximum(np.linalg.norm(pn, axis=-1) * np.linalg.norm(tn, axis=-1), 1e-6)
+    return {
+        "albedo_psnr": float(-10 * np.log10(max(np.mean((pa - ta) ** 2), 1e-12))),
+        "normal_angular_deg": float(np.degrees(np.arccos(np.clip(c, -1, 1))).mean()),
+        "roughness_rmse": float(np.sqrt(np.mean(((p[..., _S["roughness"]][cov] - t[..., _S["roughness"]][cov]) / 2) ** 2))),
+        "metallic_rmse": float(np.sqrt(np.mean(((p[..., _S["metallic"]][cov] - t[..., _S["metallic"]][cov]) / 2) ** 2))),
+    }
+
+
+def mean_reports(acc: dict[str, list[dict]]) -> dict:
+    """``{decoder: [per-clip metrics]}`` → ``{decoder: {metric: mean over clips}}``."""
     return {k: {m: float(np.mean([r[m] for r in v])) for m in v[0]} for k, v in acc.items()}
 
 
