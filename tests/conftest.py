@@ -263,3 +263,18 @@ def guided_bundles(tmp_path_factory):
         export.export_bundle(base / "ckpt", base / "bundle", verify=kind == "random", log=lambda *a, **k: None)
         out[kind] = base / "bundle"
     return out
+
+
+@pytest.fixture
+def demo_assets(tmp_path, monkeypatch):
+    """A tiny sample clip and one env map in place of the shipped ones, for `diffren demo`."""
+    from runtime import cli
+    from runtime.formats import write_env
+
+    sample = make_clip(tmp_path / "assets" / "sample_clip", gbuffers=False)
+    envs = tmp_path / "assets" / "envs"
+    envs.mkdir()
+    write_env(envs / "studio.exr", (np.random.default_rng(3).random((8, 16, 3)) * 6).astype(np.float32))
+    monkeypatch.setattr(cli, "SAMPLE_CLIP", sample)
+    monkeypatch.setattr(cli, "DEMO_ENVS", envs)
+    return sample, envs

@@ -476,13 +476,8 @@ def test_help_exits_zero(capsys):
 # --------------------------------------------------------------------------- demo
 
 
-def test_demo(capsys, tmp_path, monkeypatch, bundle_dir):
-    sample = make_clip(tmp_path / "assets" / "sample_clip", gbuffers=False)
-    envs = tmp_path / "assets" / "envs"
-    envs.mkdir()
-    write_env(envs / "studio.exr", (np.random.default_rng(3).random((8, 16, 3)) * 6).astype(np.float32))
-    monkeypatch.setattr(cli, "SAMPLE_CLIP", sample)
-    monkeypatch.setattr(cli, "DEMO_ENVS", envs)
+def test_demo(capsys, tmp_path, demo_assets, bundle_dir):
+    sample, _ = demo_assets
     out = tmp_path / "demo"
     code, stdout, err = run(capsys, "demo", "--out", out, "--bundle", bundle_dir, "--steps", "2")
     assert code == 0, err

@@ -97,13 +97,7 @@ def test_builder_escapes_and_references(tmp_path):
     assert [i["src"] for i in p.images] == ["r/sheet.png"] and not p.videos
 
 
-def test_demo_gallery(capsys, tmp_path, monkeypatch, bundle_dir):
-    sample = make_clip(tmp_path / "assets" / "sample_clip", gbuffers=False)
-    envs = tmp_path / "assets" / "envs"
-    envs.mkdir()
-    write_env(envs / "studio.exr", (np.random.default_rng(3).random((8, 16, 3)) * 6).astype(np.float32))
-    monkeypatch.setattr(cli, "SAMPLE_CLIP", sample)
-    monkeypatch.setattr(cli, "DEMO_ENVS", envs)
+def test_demo_gallery(capsys, tmp_path, demo_assets, bundle_dir):
     out = tmp_path / "demo"
     code = cli.main(["demo", "--out", str(out), "--bundle", str(bundle_dir), "--steps", "1"])
     cap = capsys.readouterr()
