@@ -66,6 +66,15 @@ class HintQuality:
             raise ValueError(f"hint quality needs ≥ 1 light and ≥ 1 march step, got {self.lights}, {self.steps}")
 
 
+def parse_hint_quality(text: str) -> HintQuality:
+    """``"LIGHTSxSTEPS"`` (e.g. ``"48x24"``) → :class:`HintQuality`."""
+    try:
+        lights, steps = (int(x) for x in str(text).lower().split("x"))
+        return HintQuality(lights, steps)
+    except ValueError:
+        raise ValueError(f"hint quality '{text}': expected LIGHTSxSTEPS with both ≥ 1, e.g. 48x24") from None
+
+
 #: The hints the guided decoder was trained on.
 DEFAULT_HINT_QUALITY = HintQuality()
 _LUMA = np.array([0.2126, 0.7152, 0.0722])

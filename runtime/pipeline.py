@@ -216,10 +216,11 @@ class Renderer:
         return self.forward.exposure_reference
 
     def sample_latent(self, gbuffers, env, cameras=None, env_to_world=None, steps: int = 15, sampler: str = "euler",
-                      seed: int = 0, gbuffer_cond=None, env_features=None, hints: bool | None = None):
+                      seed: int = 0, gbuffer_cond=None, env_features=None, hints: bool | None = None,
+                      hint_quality=None):
         """The forward model's denoised latent and its decoding inputs (:meth:`runtime.render.Render.sample_latent`)."""
         return self.forward.sample_latent(gbuffers, env, cameras, env_to_world, steps, sampler, seed, gbuffer_cond,
-                                          env_features, hints)
+                                          env_features, hints, hint_quality)
 
     @property
     def gbuffer_decoder(self) -> str:

@@ -54,7 +54,7 @@ def clip_name(k: int) -> str:
     return f"clip_{k:05d}"
 
 
-def _parse_shard(text: str) -> tuple[int, int]:
+def parse_shard(text: str) -> tuple[int, int]:
     try:
         k, n = (int(x) for x in text.split("/"))
     except ValueError:
@@ -155,7 +155,7 @@ def write_index(out: Path) -> dict:
 
 def run(args) -> int:
     _check(args)
-    shard_k, shard_n = _parse_shard(args.shard)
+    shard_k, shard_n = parse_shard(args.shard)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise DiffrenError(f"--out {out}: exists and is not a directory")

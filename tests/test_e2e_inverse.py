@@ -12,6 +12,8 @@ pytest.importorskip("torch")
 
 import torch  # noqa: E402
 
+from runtime.errors import DiffrenError  # noqa: E402
+
 from test_precision import make_full_clip  # noqa: E402
 
 
@@ -137,6 +139,24 @@ def test_train_resume_export(split, ggcache, guided_bundles, tmp_path):
         for ext in (".json", ".safetensors"):
             (ck / f"{name}{ext}").write_bytes((out / f"{name}{ext}").read_bytes())
     export_bundle(ck, tmp_path / "bundle", verify=True, log=lambda *a, **k: None)
+    # anchored buffers: their targets are the anchor chain's outputs, the others stay the truth;
+    # a chain anchored to itself has no roughness/metallic error, against the truth it has
+    chain = E.E2EChain(u0, load_checkpoint(src, "gbuffer_decoder")[0], load_checkpoint(src, "guided_gbuffer_decoder")[0],
+                       load_bundle(bundle_dir).sigma_det).eval()
+    b = E.E2EClips(sorted(ggcache.glob("clip_*.npz"))[:1], str(bundle_dir), show_progress=False).sample(
+        np.random.default_rng(0), 2, 1, 16)
+    with torch.no_grad():
+        _, codes = chain(b["cond"], b["frames"], b["crops"])
+    t = E.anchored_target(b["target"], codes, ("roughness", "metallic"))
+    S = E._S
+    assert torch.equal(t[:, S["metallic"]], codes[:, S["metallic"]]) and torch.equal(t[:, S["normal"]],
+                                                                                       b["target"][:, S["normal"]])
+    cov = (b["alpha"] > 0.5).float()
+    assert float(E.scalar_mse(codes, t, cov)) == 0.0 and float(E.scalar_mse(codes, b["target"], cov)) > 0.0
+    with pytest.raises(DiffrenError):
+        E.parse_anchor_buffers("roughness,gloss")
+    r3 = E.train_inverse_e2e(E.E2EArgs(steps=2, anchor=str(src), **{**args, "out": str(tmp_path / "e2e_anchor")}))
+    assert r3["step"] == 2 and json.loads((tmp_path / "e2e_anchor" / "inverse_det.json").read_text())["extra"]["anchor"]
     rgb = read_clip(split / "clip_00000", load_env=False).buffers["rgb"]
     res = Renderer(load_bundle(tmp_path / "bundle")).decompose(rgb, det=True)
     assert all(np.isfinite(np.asarray(res[b])).all() for b in ("albedo", "normal", "roughness"))

@@ -39,6 +39,22 @@ def test_cache_train_export_and_run(split, guided_bundles, tmp_path):
     again = TGD.build_cache(split, bundle, tmp_path / "gc", steps=1, show_progress=False)
     assert again["new"] == 0  # resumable: nothing redone
 
+    # two shards fill one cache with what one process makes; hint qualities cycle over the clips
+    from runtime.hints import HintQuality
+
+    qs = [HintQuality(2, 3), HintQuality(4, 5)]
+    kw = dict(steps=1, extra_steps=0, show_progress=False, hint_qualities=qs)
+    a = TGD.build_cache(split, bundle, tmp_path / "gq", shard=(1, 2), **kw)
+    assert a["new"] == 1 and sorted(p.name for p in (tmp_path / "gq").glob("clip_*.npz")) == ["clip_00001.npz"]
+    b = TGD.build_cache(split, bundle, tmp_path / "gq", shard=(0, 2), **kw)
+    assert b["new"] == 2 and b["hint_qualities"] == ["2x3", "4x5"]
+    one = TGD.build_cache(split, bundle, tmp_path / "gq1", **kw)
+    for k in range(3):
+        za, zb = np.load(tmp_path / "gq" / f"clip_{k:05d}.npz"), np.load(tmp_path / "gq1" / f"clip_{k:05d}.npz")
+        assert (int(za["hint_lights"]), int(za["hint_steps"])) == (qs[k % 2].lights, qs[k % 2].steps)
+        assert np.array_equal(za["guide"], zb["guide"]) and np.array_equal(za["latent"], zb["latent"])
+    assert one["new"] == 3
+
     g_info = TGG.build_cache(split, bundle, tmp_path / "ggc", show_progress=False)
     assert g_info["rgb_exposure_reference"] == 0.25
     zg = np.load(tmp_path / "ggc" / "clip_00000.npz")

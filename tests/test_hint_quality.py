@@ -46,10 +46,16 @@ def test_finer_hints_converge(scene):
 
 
 def test_invalid_quality_refused():
+    from runtime.hints import parse_hint_quality
+
     with pytest.raises(ValueError):
         HintQuality(0, 12)
     with pytest.raises(ValueError):
         HintQuality(12, 0)
+    assert parse_hint_quality("48x24") == HintQuality(48, 24) and parse_hint_quality("12X6") == HintQuality(12, 6)
+    for bad in ("48", "0x12", "ax3", "4x4x4"):
+        with pytest.raises(ValueError):
+            parse_hint_quality(bad)
 
 
 def test_tiers_order_their_hints():

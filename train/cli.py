@@ -151,6 +151,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=4, help="Euler steps of every clip's latent")
     p.add_argument("--extra-steps", type=int, default=15, help="Euler steps of the second latent (0: none)")
     p.add_argument("--extra-every", type=int, default=3, help="every k-th clip gets the second latent")
+    p.add_argument("--hint-qualities", default=None,
+                   help="visibility-hint qualities LIGHTSxSTEPS,… cycled over the clips (default: the runtime's)")
+    p.add_argument("--shard", default="0/1", help="fill only clips k with k %% n == i (i/n; processes share a cache)")
     p.add_argument("--max-clips", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
@@ -174,6 +177,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True)
     p.add_argument("--bundle", required=True)
     p.add_argument("--cache", required=True)
+    p.add_argument("--shard", default="0/1", help="fill only clips k with k %% n == i (i/n; processes share a cache)")
     p.add_argument("--max-clips", type=int, default=None)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-progress", action="store_true")
@@ -208,6 +212,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lr-decoder", type=float, default=2e-4)
     p.add_argument("--base-weight", type=float, default=0.5, help="weight of the joint decoder's task loss")
     p.add_argument("--scalar-l2", type=float, default=0.0, help="weight of an MSE term on roughness and metallic")
+    p.add_argument("--anchor", default=None, help="checkpoint dir whose frozen chain gives the targets of "
+                                                  "--anchor-buffers (distillation in place of the truth)")
+    p.add_argument("--anchor-buffers", default="roughness,metallic")
     p.add_argument("--warmup", type=int, default=100)
     p.add_argument("--max-clips", type=int, default=None)
     p.add_argument("--threads", type=int, default=1)
@@ -248,16 +255,26 @@ def _run(args, command) -> int:
         return 0
 
     if args.cmd == "guided-cache":
+        from runtime.hints import parse_hint_quality
+        from synth.cli import parse_shard
+
         from .train_guided_decoder import build_cache
 
+        try:
+            qualities = [parse_hint_quality(q) for q in args.hint_qualities.split(",")] if args.hint_qualities else None
+        except ValueError as e:
+            raise DiffrenError(f"--hint-qualities: {e}") from None
         print(json.dumps(build_cache(args.data, args.bundle, args.cache, args.steps, args.extra_steps, args.extra_every,
-                                     args.threads, args.seed, args.max_clips, not args.no_progress)))
+                                     args.threads, args.seed, args.max_clips, not args.no_progress, qualities,
+                                     parse_shard(args.shard))))
         return 0
     if args.cmd == "guided-gbuffer-cache":
+        from synth.cli import parse_shard
+
         from .train_guided_gbuffer import build_cache as build_gb_cache
 
         print(json.dumps(build_gb_cache(args.data, args.bundle, args.cache, args.threads, args.max_clips,
-                                        not args.no_progress)))
+                                        not args.no_progress, parse_shard(args.shard))))
         return 0
     if args.cmd == "guided-gbuffer-decoder":
         from . import train_guided_gbuffer as TGG
@@ -274,7 +291,8 @@ def _run(args, command) -> int:
         e = E2E.E2EArgs(cache=args.cache, bundle=args.bundle, ckpt=args.ckpt, out=args.out, eval_cache=args.eval_cache,
                         steps=args.steps, seed=args.seed, frames_mix=args.frames_mix, crop=args.crop,
                         lr_unet=args.lr_unet, lr_decoder=args.lr_decoder, base_weight=args.base_weight,
-                        scalar_l2=args.scalar_l2, warmup=args.warmup,
+                        scalar_l2=args.scalar_l2, anchor=args.anchor, anchor_buffers=args.anchor_buffers,
+                        warmup=args.warmup,
                         max_clips=args.max_clips, threads=args.threads, ckpt_every=args.ckpt_every, command=command,
                         progress=not args.no_progress)
         print(json.dumps(E2E.train_inverse_e2e(e)))

@@ -17,6 +17,13 @@ albedo term (per-channel least-squares scale, as si-PSNR) and a scale/shift-inva
 output too (so that the joint and per-buffer decoding paths do not drift from the latents they
 were trained on).
 
+Anchored buffers (``anchor`` = a checkpoint directory, ``anchor_buffers``): for those buffers the
+target is not the truth but the output of the chain built from the anchor's checkpoints (frozen),
+computed on the same batch: a distillation term that keeps them where the anchor had them while
+the other buffers are tuned. Measured reason (TRAINING.md stage 5): with the truth as target, the
+held-out roughness and metallic RMSE rose (0.200 → 0.226, 0.214 → 0.248) while normals improved;
+roughness and metallic are per-object constants that 800 clips let the shared UNet memorise.
+
 Windows of 1–8 frames are mixed (``frames_mix``) at a constant 8 frames per step, so the
 per-frame variant is trained as well as the video model. EMA of both trained models; resumable.
 
@@ -77,6 +84,8 @@ class E2EArgs:
     si_weight: float = 0.5
     ssi_weight: float = 0.5
     scalar_l2: float = 0.0  # weight of an MSE term on roughness and metallic (their metric is an RMSE)
+    anchor: str | None = None  # checkpoint dir whose chain gives the targets of anchor_buffers (module docstring)
+    anchor_buffers: str = "roughness,metallic"
     threads: int | None = 1
     max_clips: int | None = None
     eval_clips: int = 16
@@ -223,6 +232,22 @@ def scalar_mse(pred: torch.Tensor, target: torch.Tensor, cov: torch.Tensor) -> t
     return sum(x.sum() for x in d) / (2 * cov.sum()).clamp_min(1.0)
 
 
+def anchored_target(target: torch.Tensor, anchor_codes: torch.Tensor, buffers: tuple[str, ...]) -> torch.Tensor:
+    """``target`` with the code channels of ``buffers`` replaced by the anchor chain's output."""
+    t = target.clone()
+    for b in buffers:
+        t[:, _S[b]] = anchor_codes[:, _S[b]]
+    return t
+
+
+def parse_anchor_buffers(spec: str) -> tuple[str, ...]:
+    names = tuple(b.strip() for b in spec.split(",") if b.strip())
+    bad = [b for b in names if b not in _S]
+    if bad or not names:
+        raise DiffrenError(f"--anchor-buffers '{spec}': choose from {', '.join(_S)}")
+    return names
+
+
 def task_loss(codes, target, alpha, si_weight: float, ssi_weight: float, scalar_l2: float = 0.0) -> torch.Tensor:
     cov = (alpha > 0.5).float()
     loss = (code_loss(codes, target, alpha) + si_weight * si_albedo_loss(codes, target, cov)
@@ -317,11 +342,24 @@ def train_inverse_e2e(a: E2EArgs) -> dict:
     held = E2EClips(eval_files, a.bundle, a.threads or 1, a.progress) if eval_files else None
     chain = E2EChain(unet, joint, guided, sigma_det).train()
     chain.joint.eval()
+    anchor_chain, anchor_buffers = None, ()
+    if a.anchor:
+        from .checkpoint import load_checkpoint
+
+        anchor_buffers = parse_anchor_buffers(a.anchor_buffers)
+        for name in (UNET_NAME, GUIDED_NAME):
+            if not (Path(a.anchor) / f"{name}.json").is_file():
+                raise DiffrenError(f"--anchor {a.anchor}: no {name}.json")
+        anchor_chain = E2EChain(load_checkpoint(Path(a.anchor), UNET_NAME)[0], joint,
+                                load_checkpoint(Path(a.anchor), GUIDED_NAME)[0], sigma_det).eval()
+        for p in anchor_chain.parameters():
+            p.requires_grad_(False)
     ema_chain = E2EChain(ema_unet, joint, ema_guided, sigma_det)
     emas = [(EMA(unet, a.ema, ema_model=ema_unet), unet), (EMA(guided, a.ema, ema_model=ema_guided), guided)]
     params = list(unet.parameters()) + list(guided.parameters())
     info = run_info(a.command, a.cache, a.steps, a.seed, trainer="inverse-e2e", args=_jsonable(asdict(a)),
-                    init=str(Path(a.ckpt).resolve()), train_clips=len(files), encoder_graph=train.encoder,
+                    init=str(Path(a.ckpt).resolve()), anchor=str(Path(a.anchor).resolve()) if a.anchor else None,
+                    train_clips=len(files), encoder_graph=train.encoder,
                     sigma_det=sigma_det, **{k: unet_extra[k] for k in ("vae_id", "latent_scale", "det_input")
                                              if k in unet_extra})
     start_eval = None
@@ -354,8 +392,14 @@ def train_inverse_e2e(a: E2EArgs) -> dict:
         n = int(rng.choice(windows, p=probs))
         b = train.sample(rng, n, a.frames_per_step // n, a.crop)
         base, codes = chain(b["cond"], b["frames"], b["crops"])
-        loss = (task_loss(codes, b["target"], b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2)
-                + a.base_weight * task_loss(base, b["target"], b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2))
+        t_guided = t_base = b["target"]
+        if anchor_chain is not None:
+            with torch.no_grad():
+                a_base, a_codes = anchor_chain(b["cond"], b["frames"], b["crops"])
+            t_guided = anchored_target(b["target"], a_codes, anchor_buffers)
+            t_base = anchored_target(b["target"], a_base, anchor_buffers)
+        loss = (task_loss(codes, t_guided, b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2)
+                + a.base_weight * task_loss(base, t_base, b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2))
         optimizer_step(opt, loss, "inverse e2e", step, params, a.grad_clip)
         for ema, m in emas:
             ema.update(m, step)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -47,16 +48,26 @@ def save_npz_atomic(dst: Path, arrays: dict) -> None:
     tmp.replace(dst)
 
 
+def _write_json_atomic(dst: Path, obj: dict) -> None:
+    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    tmp.replace(dst)
+
+
 def fill_cache(cache: Path, dirs: list[Path], info: dict, arrays_of: Callable[[int, Path], dict], desc: str,
-               show_progress: bool = True) -> dict:
+               show_progress: bool = True, shard: tuple[int, int] = (0, 1)) -> dict:
     """The resumable cache loop of both guided caches: ``cache.json`` (``info``) first, since a
     trainer may start on a growing cache; then ``NAME.npz`` = ``arrays_of(k, dir)`` for the k-th
-    clip directory not cached yet, written atomically; ``info`` with the count of new clips."""
+    clip directory not cached yet, written atomically; ``info`` with the count of new clips.
+    ``shard`` = (i, n): only the clips k with k % n == i (n processes fill one cache together;
+    what a clip gets depends on k, not on the sharding)."""
     cache.mkdir(parents=True, exist_ok=True)
-    (cache / "cache.json").write_text(json.dumps(info, indent=1))
-    bar = progress(len(dirs), 0, desc) if show_progress else None
+    _write_json_atomic(cache / "cache.json", info)
+    i, n = shard
+    todo = [(k, d) for k, d in enumerate(dirs) if k % n == i]
+    bar = progress(len(todo), 0, desc) if show_progress else None
     new = 0
-    for k, d in enumerate(dirs):
+    for k, d in todo:
         dst = cache / f"{d.name}.npz"
         if not dst.is_file():
             save_npz_atomic(dst, arrays_of(k, d))
@@ -66,7 +77,7 @@ def fill_cache(cache: Path, dirs: list[Path], info: dict, arrays_of: Callable[[i
     if bar is not None:
         bar.close()
     info = {**info, "new": new}
-    (cache / "cache.json").write_text(json.dumps(info, indent=1))
+    _write_json_atomic(cache / "cache.json", info)
     return info
 
 

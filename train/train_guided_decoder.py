@@ -11,7 +11,10 @@ normalised env, runtime/hints.py :func:`guided_inputs`) and the target (the path
 frame at the same normalised exposure, tone-mapped). Every ``extra_every``-th clip also gets
 the latent of ``extra_steps`` steps, so the decoder learns the latents of the slower tiers
 too. The decoder thus trains on the latents it will decode, errors included, not on clean
-VAE latents of the truth.
+VAE latents of the truth. ``hint_qualities`` (e.g. ``12x24,48x24``): clip k's hints are computed
+at the (k mod n)-th (runtime/hints.py HintQuality; recorded per clip), so the decoder learns the
+hints of every quality tier; default: the runtime's DEFAULT_HINT_QUALITY. ``shard`` (i, n): this
+process fills clips k ≡ i (mod n) only.
 
 ``diffren train guided-decoder --cache CACHE --out CKPT_DIR`` fits the decoder: random
 frames, random aligned crops (``crop`` pixels, ``crop/8`` latents), L1 in the tone-mapped
@@ -40,12 +43,14 @@ NAME = "guided_decoder"
 
 
 def build_cache(data, bundle, cache, steps: int = 4, extra_steps: int = 15, extra_every: int = 3,
-                threads: int = 1, seed: int = 0, max_clips: int | None = None, show_progress: bool = True) -> dict:
+                threads: int = 1, seed: int = 0, max_clips: int | None = None, show_progress: bool = True,
+                hint_qualities: list | None = None, shard: tuple[int, int] = (0, 1)) -> dict:
     """Latent, guide and target of every clip of ``data`` under ``bundle`` → ``cache/NAME.npz`` (resumable)."""
     from runtime.bundle import load_bundle
     from runtime.encodings import tonemap
     from runtime.evaluate import list_clips
     from runtime.formats import GBUFFERS, read_clip
+    from runtime.hints import DEFAULT_HINT_QUALITY
     from runtime.pipeline import Renderer
 
     r = Renderer(load_bundle(bundle, threads=threads))
@@ -53,24 +58,29 @@ def build_cache(data, bundle, cache, steps: int = 4, extra_steps: int = 15, extr
     info = {"data": str(data), "bundle": str(bundle), "clips": len(dirs), "steps": steps,
             "extra_steps": extra_steps, "extra_every": extra_every, "seed": seed,
             "exposure_reference": r.exposure_reference}
+    qualities = list(hint_qualities or [DEFAULT_HINT_QUALITY])
+    if hint_qualities:
+        info["hint_qualities"] = [f"{q.lights}x{q.steps}" for q in qualities]
 
     def arrays_of(k: int, d: Path) -> dict:
         clip = read_clip(d)
         gb = {b: clip.buffers[b] for b in (*GBUFFERS, "alpha") if b in clip.buffers}
         s = seed * 100003 + k
+        q = qualities[k % len(qualities)]
         cond = r.encode_gbuffers(gb)
         lat, prep = r.sample_latent(gb, clip.env, clip.cameras, clip.env_to_world, steps=steps, seed=s, hints=True,
-                                    gbuffer_cond=cond)
+                                    gbuffer_cond=cond, hint_quality=q)
         arrays = {"latent": lat.astype(np.float32), "guide": prep.guide.astype(np.float16),
                   "target": tonemap(clip.buffers["rgb"] * np.float32(prep.k)).astype(np.float16),
-                  "k": np.float64(prep.k), "steps": np.int64(steps)}
+                  "k": np.float64(prep.k), "steps": np.int64(steps),
+                  "hint_lights": np.int64(q.lights), "hint_steps": np.int64(q.steps)}
         if extra_steps and k % max(1, extra_every) == 0:
             lat2, _ = r.sample_latent(gb, clip.env, clip.cameras, clip.env_to_world, steps=extra_steps, seed=s,
                                       hints=False, gbuffer_cond=cond)
             arrays["latent_extra"] = lat2.astype(np.float32)
         return arrays
 
-    return fill_cache(Path(cache), dirs, info, arrays_of, "guided cache", show_progress)
+    return fill_cache(Path(cache), dirs, info, arrays_of, "guided cache", show_progress, shard)
 
 
 class CacheSampler:

@@ -45,7 +45,8 @@ def target_codes(clip) -> np.ndarray:
     return np.concatenate(parts, -1)
 
 
-def build_cache(data, bundle, cache, threads: int = 1, max_clips: int | None = None, show_progress: bool = True) -> dict:
+def build_cache(data, bundle, cache, threads: int = 1, max_clips: int | None = None, show_progress: bool = True,
+                shard: tuple[int, int] = (0, 1)) -> dict:
     from runtime.bundle import load_bundle
     from runtime.encodings import pack_gbuffer_latents
     from runtime.evaluate import list_clips
@@ -75,7 +76,7 @@ def build_cache(data, bundle, cache, threads: int = 1, max_clips: int | None = N
                 "rgb": rgb_n.astype(np.float16), "alpha": clip.buffers["alpha"].astype(np.float16),
                 "target": target_codes(clip).astype(np.float16), "k": np.float64(k)}
 
-    return fill_cache(Path(cache), dirs, info, arrays_of, "guided G-buffer cache", show_progress)
+    return fill_cache(Path(cache), dirs, info, arrays_of, "guided G-buffer cache", show_progress, shard)
 
 
 class CacheSampler:
