@@ -73,6 +73,17 @@ def test_cache_train_export_and_run(split, guided_bundles, tmp_path):
     assert r3["step"] == 4
     extra = json.loads((ckpt / "guided_decoder.json").read_text())["extra"]
     assert extra["exposure_reference"] == 0.5 and extra["step"] == 4
+    # fine-tune: --init starts from a checkpoint's weights (the start's report equals it)
+    import torch
+
+    from train.checkpoint import load_checkpoint
+
+    r4 = TGD.train_guided_decoder(TGD.GuidedDecoderTrainArgs(cache=str(tmp_path / "gc"), out=str(tmp_path / "ft"), steps=1,
+                                                             init=str(ckpt), lr=0.0, warmup=1, crop=16, batch=2,
+                                                             ema=0.0, progress=False))
+    assert r4["step"] == 1 and r4["eval"] == r3["eval"]
+    m0, m1 = load_checkpoint(ckpt, "guided_decoder")[0], load_checkpoint(tmp_path / "ft", "guided_decoder")[0]
+    assert all(torch.equal(p, q) for p, q in zip(m0.parameters(), m1.parameters()))
 
     # a bundle with the new decoders: the tiny checkpoints they were cached with + these two
     base = tmp_path / "base"

@@ -168,6 +168,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--small", action="store_true", help="a tiny decoder (tests)")
+    p.add_argument("--init", default=None, help="checkpoint directory to fine-tune from")
     p.add_argument("--ckpt-every", type=int, default=500)
     p.add_argument("--eval-cache", default=None, help="guided cache of a held-out split for the report")
     p.add_argument("--no-progress", action="store_true")
@@ -191,6 +192,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--small", action="store_true")
+    p.add_argument("--init", default=None, help="checkpoint directory to fine-tune from")
     p.add_argument("--ckpt-every", type=int, default=500)
     p.add_argument("--eval-cache", default=None)
     p.add_argument("--no-progress", action="store_true")
@@ -281,7 +283,7 @@ def _run(args, command) -> int:
 
         g = TGG.GuidedGBufferTrainArgs(cache=args.cache, out=args.out, steps=args.steps, seed=args.seed,
                                        batch=args.batch, crop=args.crop, lr=args.lr, threads=args.threads,
-                                       small=args.small, ckpt_every=args.ckpt_every, eval_cache=args.eval_cache,
+                                       small=args.small, init=args.init, ckpt_every=args.ckpt_every, eval_cache=args.eval_cache,
                                        command=command, progress=not args.no_progress)
         print(json.dumps(TGG.train_guided_gbuffer_decoder(g)))
         return 0
@@ -301,7 +303,7 @@ def _run(args, command) -> int:
         from . import train_guided_decoder as TGD
 
         g = TGD.GuidedDecoderTrainArgs(cache=args.cache, out=args.out, steps=args.steps, seed=args.seed, batch=args.batch,
-                                       crop=args.crop, lr=args.lr, threads=args.threads, small=args.small,
+                                       crop=args.crop, lr=args.lr, threads=args.threads, small=args.small, init=args.init,
                                        ckpt_every=args.ckpt_every, eval_cache=args.eval_cache, command=command,
                                        progress=not args.no_progress)
         print(json.dumps(TGD.train_guided_decoder(g)))

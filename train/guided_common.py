@@ -97,7 +97,8 @@ def cosine_lr(step: int, a) -> float:
 
 def fit(name: str, a, config, batch_loss: Callable, evaluate: Callable, extra: dict,
         eval_report: Callable[[int, dict], dict]) -> dict:
-    """Train ``GuidedDecoder(config)`` (or resume it from ``a.out``) for ``a.steps`` steps.
+    """Train ``GuidedDecoder(config)`` (or resume it from ``a.out``; or, with ``a.init``, fine-tune
+    the checkpoint ``a.init/NAME``) for ``a.steps`` steps.
 
     ``batch_loss(model, rng)`` → the loss of one batch; ``evaluate(ema)`` → the held-out report
     (at the end); ``extra``: recorded in every checkpoint; ``eval_report(step, report)`` → the
@@ -114,7 +115,13 @@ def fit(name: str, a, config, batch_loss: Callable, evaluate: Callable, extra: d
     step = 0
     if state is not None:
         _, config, _ = load_checkpoint(out, name)
-    model = GuidedDecoder(config)
+    init = getattr(a, "init", None)
+    if state is None and init:  # fine-tune: weights and configuration of a checkpoint
+        if not (Path(init) / f"{name}.json").is_file():
+            raise DiffrenError(f"--init {init}: no {name}.json")
+        model, config, _ = load_checkpoint(Path(init), name)
+    else:
+        model = GuidedDecoder(config)
     if state is not None:
         model.load_state_dict(state["model"])
         step = int(state["step"])

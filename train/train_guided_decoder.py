@@ -130,6 +130,7 @@ class GuidedDecoderTrainArgs:
     holdout: int = 24  # last clips of the cache held out for the report (when no eval_cache)
     eval_cache: str | None = None  # a guided cache of a held-out split (e.g. the eval seed): the report's clips
     small: bool = False
+    init: str | None = None  # checkpoint directory to fine-tune from (its weights and configuration)
     ckpt_every: int = 500
     log_every: int = 10
     command: list[str] | None = None

@@ -177,6 +177,7 @@ class GuidedGBufferTrainArgs:
     eval_cache: str | None = None
     holdout: int = 24
     small: bool = False
+    init: str | None = None  # checkpoint directory to fine-tune from (its weights and configuration)
     ckpt_every: int = 500
     log_every: int = 10
     command: list[str] | None = None
