@@ -4,7 +4,7 @@ Euler × STEPS, once per (lights, march steps), and prints per-clip and mean ton
 the median time per clip. The quality tiers of runtime/pipeline.py QUALITY_PRESETS were chosen
 from its output (results/hint_quality.md).
 
-    python scripts/hint_quality_grid.py /work/data/eval [--steps 2] [--max-clips N] [--configs 12x12,12x24,...]
+    python scripts/hint_quality_grid.py /work/data/eval [--bundle DIR] [--steps 2] [--max-clips N] [--configs 12x12,12x24,...]
 """
 from __future__ import annotations
 
@@ -17,20 +17,21 @@ from runtime.bundle import load_bundle
 from runtime.cpu import isa_summary
 from runtime.evaluate import image_scores, list_clips
 from runtime.formats import GBUFFERS, read_clip
-from runtime.hints import HintQuality
+from runtime.hints import parse_hint_quality
 from runtime.pipeline import Renderer
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("split")
+    ap.add_argument("--bundle", default=None, help="bundle directory (default: the shipped one)")
     ap.add_argument("--steps", type=int, default=2)
     ap.add_argument("--max-clips", type=int, default=None)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--configs", default="12x12,12x24,24x24,24x48,48x48,96x48")
     a = ap.parse_args()
-    cfgs = [tuple(int(v) for v in c.split("x")) for c in a.configs.split(",")]
-    r = Renderer(load_bundle(threads=a.threads), frame_decoder="guided")
+    cfgs = [parse_hint_quality(c) for c in a.configs.split(",")]
+    r = Renderer(load_bundle(a.bundle, threads=a.threads), frame_decoder="guided")
     res: dict = {c: [] for c in cfgs}
     secs: dict = {c: [] for c in cfgs}
     for p in list_clips(a.split)[: a.max_clips or None]:
@@ -39,14 +40,14 @@ def main() -> None:
         for cfg in cfgs:
             t0 = time.perf_counter()
             out = r.render(gba, c.env, c.cameras, c.env_to_world, a.steps, "euler", 0,
-                           hint_quality=HintQuality(*cfg))
+                           hint_quality=cfg)
             secs[cfg].append(time.perf_counter() - t0)
             res[cfg].append(image_scores(out, c.buffers["rgb"], c.buffers["alpha"])["psnr"])
-        print(p.name, {f"{n}x{m}": round(v[-1], 2) for (n, m), v in res.items()}, flush=True)
+        print(p.name, {f"{q.lights}x{q.steps}": round(v[-1], 2) for q, v in res.items()}, flush=True)
     print(f"CPU {isa_summary()}; Euler x {a.steps}; {len(next(iter(res.values())))} clips")
     print("| lights x march steps | PSNR dB | s / clip (median) |\n|---|---|---|")
-    for (n, m), v in res.items():
-        print(f"| {n} x {m} | {np.mean(v):.3f} | {np.median(secs[(n, m)]):.2f} |")
+    for q, v in res.items():
+        print(f"| {q.lights} x {q.steps} | {np.mean(v):.3f} | {np.median(secs[q]):.2f} |")
 
 
 if __name__ == "__main__":
