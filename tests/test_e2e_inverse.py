@@ -155,7 +155,8 @@ def test_train_resume_export(split, ggcache, guided_bundles, tmp_path):
     assert float(E.scalar_mse(codes, t, cov)) == 0.0 and float(E.scalar_mse(codes, b["target"], cov)) > 0.0
     with pytest.raises(DiffrenError):
         E.parse_anchor_buffers("roughness,gloss")
-    r3 = E.train_inverse_e2e(E.E2EArgs(steps=2, anchor=str(src), **{**args, "out": str(tmp_path / "e2e_anchor")}))
+    r3 = E.train_inverse_e2e(E.E2EArgs(steps=2, anchor=str(src), anchor_latent=1.0,
+                                       **{**args, "out": str(tmp_path / "e2e_anchor")}))
     assert r3["step"] == 2 and json.loads((tmp_path / "e2e_anchor" / "inverse_det.json").read_text())["extra"]["anchor"]
     rgb = read_clip(split / "clip_00000", load_env=False).buffers["rgb"]
     res = Renderer(load_bundle(tmp_path / "bundle")).decompose(rgb, det=True)

@@ -217,6 +217,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--anchor", default=None, help="checkpoint dir whose frozen chain gives the targets of "
                                                   "--anchor-buffers (distillation in place of the truth)")
     p.add_argument("--anchor-buffers", default="roughness,metallic")
+    p.add_argument("--anchor-latent", type=float, default=0.0,
+                   help="weight of an MSE between the anchored buffers' det. latents and the anchor's")
     p.add_argument("--warmup", type=int, default=100)
     p.add_argument("--max-clips", type=int, default=None)
     p.add_argument("--threads", type=int, default=1)
@@ -294,6 +296,7 @@ def _run(args, command) -> int:
                         steps=args.steps, seed=args.seed, frames_mix=args.frames_mix, crop=args.crop,
                         lr_unet=args.lr_unet, lr_decoder=args.lr_decoder, base_weight=args.base_weight,
                         scalar_l2=args.scalar_l2, anchor=args.anchor, anchor_buffers=args.anchor_buffers,
+                        anchor_latent=args.anchor_latent,
                         warmup=args.warmup,
                         max_clips=args.max_clips, threads=args.threads, ckpt_every=args.ckpt_every, command=command,
                         progress=not args.no_progress)

@@ -20,7 +20,8 @@ were trained on).
 Anchored buffers (``anchor`` = a checkpoint directory, ``anchor_buffers``): for those buffers the
 target is not the truth but the output of the chain built from the anchor's checkpoints (frozen),
 computed on the same batch: a distillation term that keeps them where the anchor had them while
-the other buffers are tuned. Measured reason (TRAINING.md stage 5): with the truth as target, the
+the other buffers are tuned (``anchor_latent`` > 0 adds an MSE between those buffers' det. latents
+and the anchor's, so that every decoding path keeps them too). Measured reason (TRAINING.md stage 5): with the truth as target, the
 held-out roughness and metallic RMSE rose (0.200 → 0.226, 0.214 → 0.248) while normals improved;
 roughness and metallic are per-object constants that 800 clips let the shared UNet memorise.
 
@@ -86,6 +87,7 @@ class E2EArgs:
     scalar_l2: float = 0.0  # weight of an MSE term on roughness and metallic (their metric is an RMSE)
     anchor: str | None = None  # checkpoint dir whose chain gives the targets of anchor_buffers (module docstring)
     anchor_buffers: str = "roughness,metallic"
+    anchor_latent: float = 0.0  # weight of an MSE between the anchored buffers' det. latents and the anchor's
     threads: int | None = 1
     max_clips: int | None = None
     eval_clips: int = 16
@@ -199,13 +201,15 @@ class E2EChain(torch.nn.Module):
         base = self.joint(packed)
         return base, self.guided(packed, torch.cat([base, frames], 1))
 
-    def forward(self, cond, frames, crops=None):
-        packed = pack_latents(self.latents(cond))
+    def forward(self, cond, frames, crops=None, return_latents: bool = False):
+        lat = self.latents(cond)
+        packed = pack_latents(lat)
         if crops is not None:
             n = cond.shape[1]
             packed = torch.stack([packed[i * n:(i + 1) * n, :, y:y + cl, x:x + cl]
                                   for i, (y, x, cl) in enumerate(crops)]).flatten(0, 1)
-        return self.decode(packed, frames)
+        base, codes = self.decode(packed, frames)
+        return (base, codes, lat) if return_latents else (base, codes)
 
 
 def si_albedo_loss(pred: torch.Tensor, target: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
@@ -391,15 +395,20 @@ def train_inverse_e2e(a: E2EArgs) -> dict:
             g["lr"] = g["base"] * scale
         n = int(rng.choice(windows, p=probs))
         b = train.sample(rng, n, a.frames_per_step // n, a.crop)
-        base, codes = chain(b["cond"], b["frames"], b["crops"])
+        base, codes, lat = chain(b["cond"], b["frames"], b["crops"], return_latents=True)
         t_guided = t_base = b["target"]
+        latent_term = 0.0
         if anchor_chain is not None:
             with torch.no_grad():
-                a_base, a_codes = anchor_chain(b["cond"], b["frames"], b["crops"])
+                a_base, a_codes, a_lat = anchor_chain(b["cond"], b["frames"], b["crops"], return_latents=True)
             t_guided = anchored_target(b["target"], a_codes, anchor_buffers)
             t_base = anchored_target(b["target"], a_base, anchor_buffers)
+            if a.anchor_latent:
+                idx = [GBUFFERS.index(x) for x in anchor_buffers]
+                latent_term = a.anchor_latent * ((lat[:, idx] - a_lat[:, idx]) ** 2).mean()
         loss = (task_loss(codes, t_guided, b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2)
-                + a.base_weight * task_loss(base, t_base, b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2))
+                + a.base_weight * task_loss(base, t_base, b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2)
+                + latent_term)
         optimizer_step(opt, loss, "inverse e2e", step, params, a.grad_clip)
         for ema, m in emas:
             ema.update(m, step)
