@@ -93,6 +93,22 @@ def gbuffer_scores(pred: dict, gt: dict, alpha: np.ndarray) -> dict:
     return out
 
 
+#: Table 3's reference predictor that does not look at the image: grey albedo (0.5 in sRGB), normals
+#: facing the camera, roughness 0.5, no metal, constant depth. A buffer's score means something only
+#: where it beats this one's.
+CONSTANT_PREDICTOR = "Constant (no image)"
+
+
+def constant_gbuffers(shape: tuple[int, int, int]) -> dict[str, np.ndarray]:
+    """The G-buffers of :data:`CONSTANT_PREDICTOR` for ``F × H × W`` frames (premultiplied by A = 1)."""
+    from .encodings import srgb_decode
+
+    F, H, W = shape
+    full = lambda v, c: np.broadcast_to(np.asarray(v, np.float32), (F, H, W, c)).copy()  # noqa: E731
+    return {"albedo": full(srgb_decode(np.float32(0.5)), 3), "normal": full((0.0, 0.0, 1.0), 3),
+            "depth": full(1.0, 1), "roughness": full(0.5, 1), "metallic": full(0.0, 1)}
+
+
 def _mean_rows(rows: list[dict]) -> dict:
     keys = sorted({k for r in rows for k in r})
     return {k: float(np.nanmean([r[k] for r in rows if k in r])) for k in keys}
@@ -132,6 +148,7 @@ def evaluate_split(
             t3["Ours (image)"] = []
         if renderer.bundle.has_graph("inverse_unet_det"):
             t3["Ours (det.)"] = []
+        t3[CONSTANT_PREDICTOR] = []
         t2 = {"Ours": []}
 
     def timed(name, fn, *a, **k):
@@ -165,6 +182,7 @@ def evaluate_split(
                                           None if clip.env_to_world is None else clip.env_to_world[f:f + 1],
                                           steps=steps, sampler=sampler, seed=seed) for f in range(clip.frames)]
                 t1["Ours (image)"].append(image_scores(np.concatenate(frames), gt_rgb, alpha))
+            t3[CONSTANT_PREDICTOR].append(gbuffer_scores(constant_gbuffers(gt_rgb.shape[:3]), gb, alpha))
             est = timed("Ours decompose", renderer.decompose, gt_rgb, GBUFFERS, steps, sampler, seed, alpha=alpha)
             t3["Ours"].append(gbuffer_scores(est, gb, alpha))
             row["est"] = est

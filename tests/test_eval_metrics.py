@@ -3,6 +3,7 @@ depth, and the cycle check of `diffren eval`."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from runtime.evaluate import evaluate_split, gbuffer_scores, to_markdown
 from test_precision import make_full_clip
@@ -43,6 +44,19 @@ def test_perfect_and_affine_depth_and_colour_cast():
     assert np.isnan(gbuffer_scores(colourful, colourful, a)["albedo_grey_chroma"])  # no grey pixels: undefined
 
 
+def test_constant_predictor_scores():
+    from runtime.evaluate import constant_gbuffers
+
+    c = constant_gbuffers((2, 4, 4))
+    a = np.ones((2, 4, 4, 1), np.float32)
+    gt = dict(c, metallic=np.ones_like(c["metallic"]), roughness=np.full_like(c["roughness"], 0.25),
+              normal=np.broadcast_to(np.float32([0.0, 1.0, 0.0]), c["normal"].shape).copy())
+    sc = gbuffer_scores(c, gt, a)
+    assert sc["metallic_rmse"] == pytest.approx(1.0) and sc["roughness_rmse"] == pytest.approx(0.25)
+    assert sc["normal_angular_deg"] == pytest.approx(90.0, abs=1e-3)
+    assert gbuffer_scores(c, c, a)["albedo_psnr"] > 60  # grey 0.5 (sRGB) against itself
+
+
 def test_eval_reports_the_cycle_check(tmp_path, bundle_dir):
     from runtime.bundle import load_bundle
     from runtime.pipeline import Renderer
@@ -53,6 +67,9 @@ def test_eval_reports_the_cycle_check(tmp_path, bundle_dir):
     r = evaluate_split(split, Renderer(load_bundle(bundle_dir, threads=1)), tmp_path / "out", steps=1,
                        image_variant=True, progress=False)
     assert {"Ours (image)", "Ours (det., image)"} <= set(r["table3_inverse"])  # the per-frame variants
+    from runtime.evaluate import CONSTANT_PREDICTOR
+
+    assert CONSTANT_PREDICTOR in r["table3_inverse"]  # the reference that ignores the image
     # Table 2: the default (det.) decomposition relit by us and by the classic renderers, same buffers
     assert {"Ours", "Ours (det. buffers)", "SplitSum (det. buffers)", "SSRT (det. buffers)"} <= set(r["table2_relighting"])
     assert all(np.isfinite(v["psnr"]) for v in r["table2_relighting"].values())
