@@ -62,18 +62,20 @@ class Tier(NamedTuple):
     hints: HintQuality = DEFAULT_HINT_QUALITY
 
 
-#: Quality presets → :class:`Tier`; ``None`` = the classic renderer (zero steps). Euler 15 is
-#: the official code's default (σ ∈ [0.02, 80], 15 Euler steps). On the held-out split the
-#: forward render's PSNR does not rise with denoiser steps (the guided decoder reads the
-#: full-resolution hints; results/forward_ladder.md), but it does with the visibility hint's
-#: light samples and march steps, so the costlier tiers buy finer hints (measured on 16 held-out
-#: clips, Euler × 2, tone-mapped PSNR: 12 lights × 12 march steps, the training default, 29.12 dB;
-#: 12 × 24 29.40; 24 × 24 29.42; 48 × 48 29.48; 96 × 48 29.53).
+#: Quality presets → :class:`Tier`; ``None`` = the classic renderer (zero steps). Measured on the
+#: 16 held-out v2 clips (README, session 7; results/stage6), tone-mapped PSNR of the forward render
+#: from ground-truth buffers: denoiser steps do not buy accuracy here (the guided decoder reads the
+#: full-resolution hints) — 12 × 24 hints: 29.55 dB at Euler × 2, 29.50 at × 4; 48 × 24: 29.67 at
+#: Euler × 4, 29.63 at × 15; 96 × 48: 29.74 at Euler × 4, 29.66 at Heun × 20 — and the sampled inverse
+#: renderer is better at Euler × 4 than at × 15 or Heun × 20 on every buffer (6 clips), while the
+#: visibility hint's light samples × march steps do buy accuracy. So every tier samples Euler × 4
+#: and the costlier tiers buy finer hints. (Euler × 15 is the official code's default; `--steps` /
+#: `--sampler` still override a tier's sampling, not its hints.)
 QUALITY_PRESETS: dict[str, Tier | None] = {
     "preview": None,
     "fast": Tier("euler", 4, HintQuality(lights=12, steps=24)),
-    "balanced": Tier("euler", 15, HintQuality(lights=48, steps=24)),
-    "best": Tier("heun", 20, HintQuality(lights=96, steps=48)),
+    "balanced": Tier("euler", 4, HintQuality(lights=48, steps=24)),
+    "best": Tier("euler", 4, HintQuality(lights=96, steps=48)),
 }
 DEFAULT_QUALITY = "balanced"
 #: Frames per denoiser window when the manifest has no ``train_frames`` (DESIGN §4: clips of 8).
