@@ -21,9 +21,10 @@ Anchored buffers (``anchor`` = a checkpoint directory, ``anchor_buffers``): for 
 target is not the truth but the output of the chain built from the anchor's checkpoints (frozen),
 computed on the same batch: a distillation term that keeps them where the anchor had them while
 the other buffers are tuned (``anchor_latent`` > 0 adds an MSE between those buffers' det. latents
-and the anchor's, so that every decoding path keeps them too). Measured reason (TRAINING.md stage 5): with the truth as target, the
-held-out roughness and metallic RMSE rose (0.200 → 0.226, 0.214 → 0.248) while normals improved;
-roughness and metallic are per-object constants that 800 clips let the shared UNet memorise.
+and the anchor's, so that every decoding path keeps them too). Measured reason (TRAINING.md stage
+5): with the truth as target, the held-out roughness and metallic RMSE rose (0.200 → 0.226, 0.214 →
+0.248) while normals improved; roughness and metallic are per-object constants that 800 clips let
+the shared UNet memorise.
 
 Windows of 1–8 frames are mixed (``frames_mix``) at a constant 8 frames per step, so the
 per-frame variant is trained as well as the video model. EMA of both trained models; resumable.

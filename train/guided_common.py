@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -15,6 +14,7 @@ import numpy as np
 import torch
 
 from runtime.errors import DiffrenError
+from runtime.formats import atomic_write_bytes
 
 from .ema import EMA
 from .train_vae import (
@@ -48,12 +48,6 @@ def save_npz_atomic(dst: Path, arrays: dict) -> None:
     tmp.replace(dst)
 
 
-def _write_json_atomic(dst: Path, obj: dict) -> None:
-    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    tmp.replace(dst)
-
-
 def fill_cache(cache: Path, dirs: list[Path], info: dict, arrays_of: Callable[[int, Path], dict], desc: str,
                show_progress: bool = True, shard: tuple[int, int] = (0, 1)) -> dict:
     """The resumable cache loop of both guided caches: ``cache.json`` (``info``) first, since a
@@ -62,7 +56,7 @@ def fill_cache(cache: Path, dirs: list[Path], info: dict, arrays_of: Callable[[i
     ``shard`` = (i, n): only the clips k with k % n == i (n processes fill one cache together;
     what a clip gets depends on k, not on the sharding)."""
     cache.mkdir(parents=True, exist_ok=True)
-    _write_json_atomic(cache / "cache.json", info)
+    atomic_write_bytes(cache / "cache.json", json.dumps(info, indent=1).encode())
     i, n = shard
     todo = [(k, d) for k, d in enumerate(dirs) if k % n == i]
     bar = progress(len(todo), 0, desc) if show_progress else None
@@ -77,7 +71,7 @@ def fill_cache(cache: Path, dirs: list[Path], info: dict, arrays_of: Callable[[i
     if bar is not None:
         bar.close()
     info = {**info, "new": new}
-    _write_json_atomic(cache / "cache.json", info)
+    atomic_write_bytes(cache / "cache.json", json.dumps(info, indent=1).encode())
     return info
 
 
