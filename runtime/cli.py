@@ -349,6 +349,10 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--constant", type=_constants, action="append", default=[], metavar="NAME=V,…",
                    help="declare buffers constant, e.g. metallic=0,roughness=0.5,albedo=0.8/0.7/0.6")
     k.add_argument("--no-metal", action="store_true", help="the scene has no metals: metallic = 0, not estimated")
+    k.add_argument("--static-scene", choices=["auto", "on", "off"], default="auto",
+                   help="one value per still pixel over the clip (runtime/temporal.py): auto = where the clip's "
+                        "cameras are known and identical (never for footage); on = the scene is static (e.g. a "
+                        "tripod video); off = per-frame estimates")
 
     footage, light, outputs = _footage_options(), _light_options(), _output_options()
 
@@ -701,6 +705,21 @@ def _write_result(out: Path, in_clip, out_clip, sheet_rows, preview: str = "png"
                   exr, out_clip.fps, note="frames at the models' resolution (the EXR frames are at the input's)")
 
 
+def _static_scene(args) -> str:
+    """--static-scene, with auto off for footage (its identity cameras are unknown, not static)."""
+    from .footage import is_footage
+
+    mode = getattr(args, "static_scene", "auto")
+    return "off" if mode == "auto" and is_footage(args.clip) else mode
+
+
+def _static_record(renderer) -> dict:
+    """clip.json provenance of the static-scene stage: the fraction of pixels it held still."""
+    frac = renderer.decomposer.static_fraction
+    return {} if frac is None else {"static_scene": {"still_pixels": round(float(frac), 4),
+                                                     "how": "temporal median (runtime/temporal.py)"}}
+
+
 def _known(args) -> dict:
     """Constant buffers from --constant (repeatable) and --no-metal."""
     consts: dict = {}
@@ -796,10 +815,11 @@ def cmd_decompose(args) -> int:
     sampler, steps, consts, renderer, clip = _open_rgb_clip(args)
     det = _use_det(args, renderer)
     gb = renderer.decompose(clip.buffers["rgb"], args.buffers, steps, sampler, args.seed, det=det,
-                            alpha=clip.buffers.get("alpha"), constants=consts)
+                            alpha=clip.buffers.get("alpha"), constants=consts, static_scene=_static_scene(args),
+                            cameras=clip.cameras)
     meta = _provenance(args, sampler, steps, renderer, buffers=args.buffers, det=det,
                        depth="relative: Z in [%g, %g] on surfaces" % RELATIVE_DEPTH,
-                       constants={k: list(v) for k, v in consts.items()})
+                       constants={k: list(v) for k, v in consts.items()}, **_static_record(renderer))
     out_clip = Clip(gb, clip.cameras, clip.fps, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb)
     _write_result(args.out, clip, out_clip, rows, **_preview_opts(args))
@@ -831,7 +851,7 @@ def cmd_render(args) -> int:
 
         sampler, steps = "classic", 0
         try:
-            rgb = preview_render(gb, env, clip.cameras, e2w)
+            rgb = preview_render(gb, env, clip.cameras, e2w, threads=args.threads or (os.cpu_count() or 1))
         except ClipError as e:
             raise ClipError(f"{args.clip}: {e}") from None
         meta = {"diffren": {"command": "render", "version": __version__, "steps": 0,
@@ -861,9 +881,10 @@ def cmd_relight(args) -> int:
     det = _use_det(args, renderer)
     hq = _hint_quality(args)
     rgb, gb = renderer.relight(clip.buffers["rgb"], env, clip.cameras, e2w, steps, sampler,
-                               args.seed, alpha=clip.buffers.get("alpha"), det=det, constants=consts, hint_quality=hq)
+                               args.seed, alpha=clip.buffers.get("alpha"), det=det, constants=consts, hint_quality=hq,
+                               static_scene=_static_scene(args))
     meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env), det=det,
-                       hint_quality=[hq.lights, hq.steps],
+                       hint_quality=[hq.lights, hq.steps], **_static_record(renderer),
                        constants={k: list(v) for k, v in consts.items()}, **_light_record(args))
     out_clip = Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=e2w, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb) + [("relit", "rgb", rgb)]
@@ -935,7 +956,8 @@ def cmd_edit(args) -> int:
         clip.require("rgb")
         det = _use_det(args, renderer)
         gb.update(renderer.decompose(clip.buffers["rgb"], estimate, steps, sampler, args.seed,
-                                     alpha=gb.get("alpha"), det=det))
+                                     alpha=gb.get("alpha"), det=det, static_scene=_static_scene(args),
+                                     cameras=clip.cameras))
     before = dict(gb)
     edited, obj_mask = gb, None
     try:
@@ -1027,7 +1049,7 @@ def cmd_demo(args) -> int:
     # held-out split (README, Table 3), and costs one UNet call per buffer
     det = bundle.has_graph("inverse_unet_det")
     gb = renderer.decompose(clip.buffers["rgb"], GB, steps, sampler, args.seed, det=det,
-                            alpha=clip.buffers.get("alpha"))
+                            alpha=clip.buffers.get("alpha"), cameras=clip.cameras)
     rows_t += [(s, t, "") for s, t in renderer.timings]
     evals = bundle.stats["inverse_unet_det" if det else "inverse_unet"].runs // len(GB)
     renderer.reset_timings()

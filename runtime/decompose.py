@@ -39,6 +39,7 @@ from .edm import get_sampler
 from .errors import DiffrenError
 from .formats import BUFFER_CHANNELS, GBUFFERS
 from .hints import frame_exposure_scale
+from .temporal import STATIC_SCENE_MODES, StaticScene, cameras_static
 from .timing import StageTimer
 
 #: Buffers that may be declared constant, with their number of values (DESIGN §3.2 ranges [0, 1]).
@@ -102,6 +103,10 @@ class Decompose:
         self.decoder = decoder if decoder is not None else make_gbuffer_decoder(codec, None, self.timer)
         self.buffer_batch = max(1, int(buffer_batch))
         self.guard = guard
+        #: the static-scene post-stage (runtime/temporal.py) and the fraction of pixels it held
+        #: still in the last call (None: it did not run)
+        self.static = StaticScene()
+        self.static_fraction: float | None = None
 
     @property
     def exposure_reference(self) -> float | None:
@@ -132,9 +137,14 @@ class Decompose:
         alpha: np.ndarray | None = None,
         rgb_latent: tuple[np.ndarray, tuple] | None = None,
         constants: dict | None = None,
+        static_scene: str = "auto",
+        cameras=None,
     ) -> dict[str, np.ndarray]:
         """:meth:`runtime.pipeline.Renderer.decompose`."""
         consts = parse_constants(constants)
+        if static_scene not in STATIC_SCENE_MODES:
+            raise DiffrenError(f"static_scene must be one of {', '.join(STATIC_SCENE_MODES)}, got '{static_scene}'")
+        self.static_fraction = None
         buffers = list(dict.fromkeys(buffers))
         bad = [b for b in buffers if b not in GBUFFERS]
         if bad or not (buffers or consts):
@@ -180,6 +190,10 @@ class Decompose:
                     out.update(decoder.decode({b: lat[j]}, pads, (F, H, W), alpha_out, guide))
         if lats:
             out.update(decoder.decode(lats, pads, (F, H, W), alpha_out, guide))
+        if out and F > 1 and (static_scene == "on" or (static_scene == "auto" and cameras_static(cameras)
+                                                         and "normal" in out and "depth" in out)):
+            with self.timer.stage("static scene"):  # runtime/temporal.py: one value per still pixel
+                out, self.static_fraction = self.static(out, alpha)
         for b, v in consts.items():  # known buffers: no pass
             out[b] = np.broadcast_to(v, (F, H, W, len(BUFFER_CHANNELS[b]))).astype(np.float32)
         out = {b: out[b] for b in GBUFFERS if b in out}

@@ -255,8 +255,10 @@ def env_encodings(
     width: int,
     cam_to_world: np.ndarray,
     env_to_world: np.ndarray | None = None,
+    parts: tuple[str, ...] = ENV_ENCODINGS,
 ) -> dict[str, np.ndarray]:
-    """The three env encodings of one frame, each ``[height, width, 3]`` in [−1, 1].
+    """The three env encodings of one frame (or those of them named in ``parts``), each
+    ``[height, width, 3]`` in [−1, 1].
 
     The panorama is world-aligned (rotated by env_to_world) and squeezed to the frame's
     resolution; ``dir`` holds each texel's world direction expressed in the frame's
@@ -265,17 +267,18 @@ def env_encodings(
     ldr = sRGB(clip(reinhard(E), 0, 1)); log = clip(sRGB(log1p(E)/log1p(10000)), 0, 1)
     (nv-tlabs/cosmos1-diffusion-renderer, ``rendering_utils.py``).
     """
-    E = resample_env(env, height, width, env_to_world)
-    if not np.all(np.isfinite(E)):
-        raise ClipError("env map holds NaN/Inf after resampling")
-    E = np.maximum(E, 0.0)
-    ldr = srgb_encode(np.clip(reinhard(E), 0.0, 1.0))
-    log = np.clip(srgb_encode(np.log1p(E) / np.log1p(10000.0)), 0.0, 1.0)
-    R_cam = np.asarray(cam_to_world, dtype=np.float64)[:3, :3]
-    d_world = equirect_directions(height, width)
-    d_cam = d_world @ R_cam  # row-vector form of R_camᵀ d_world
-    return {
-        "ldr": (2.0 * ldr - 1.0).astype(np.float32),
-        "log": (2.0 * log - 1.0).astype(np.float32),
-        "dir": np.clip(d_cam, -1.0, 1.0).astype(np.float32),
-    }
+    out = {}
+    if "ldr" in parts or "log" in parts:
+        E = resample_env(env, height, width, env_to_world)
+        if not np.all(np.isfinite(E)):
+            raise ClipError("env map holds NaN/Inf after resampling")
+        E = np.maximum(E, 0.0)
+        if "ldr" in parts:
+            out["ldr"] = (2.0 * srgb_encode(np.clip(reinhard(E), 0.0, 1.0)) - 1.0).astype(np.float32)
+        if "log" in parts:
+            out["log"] = (2.0 * np.clip(srgb_encode(np.log1p(E) / np.log1p(10000.0)), 0.0, 1.0) - 1.0).astype(np.float32)
+    if "dir" in parts:
+        R_cam = np.asarray(cam_to_world, dtype=np.float64)[:3, :3]
+        d_cam = equirect_directions(height, width) @ R_cam  # row-vector form of R_camᵀ d_world
+        out["dir"] = np.clip(d_cam, -1.0, 1.0).astype(np.float32)
+    return {k: out[k] for k in ENV_ENCODINGS if k in out}

@@ -183,11 +183,13 @@ def evaluate_split(
                                           steps=steps, sampler=sampler, seed=seed) for f in range(clip.frames)]
                 t1["Ours (image)"].append(image_scores(np.concatenate(frames), gt_rgb, alpha))
             t3[CONSTANT_PREDICTOR].append(gbuffer_scores(constant_gbuffers(gt_rgb.shape[:3]), gb, alpha))
-            est = timed("Ours decompose", renderer.decompose, gt_rgb, GBUFFERS, steps, sampler, seed, alpha=alpha)
+            est = timed("Ours decompose", renderer.decompose, gt_rgb, GBUFFERS, steps, sampler, seed, alpha=alpha,
+                        cameras=clip.cameras)  # as `diffren decompose CLIP` (static scene: auto)
             t3["Ours"].append(gbuffer_scores(est, gb, alpha))
             row["est"] = est
             if "Ours (det.)" in t3:
-                det = timed("Ours decompose (det.)", renderer.decompose, gt_rgb, GBUFFERS, det=True, alpha=alpha)
+                det = timed("Ours decompose (det.)", renderer.decompose, gt_rgb, GBUFFERS, det=True, alpha=alpha,
+                            cameras=clip.cameras)
                 t3["Ours (det.)"].append(gbuffer_scores(det, gb, alpha))
                 # cycle check (issue 12; Ouroboros uses it as a loss): forward(inverse(V), its own env) vs V
                 cyc = timed("Ours cycle", renderer.render, dict(det), clip.env, clip.cameras, clip.env_to_world,

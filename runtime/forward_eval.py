@@ -50,6 +50,8 @@ def forward_ladder(split, make_renderer, out_dir=None, max_clips: int | None = N
     fast = QUALITY_PRESETS["fast"]  # the tier of the relighting and exposure rows
     renderers = {d: make_renderer(d) for d in ("guided", "vae")}
     renderers = {d: r for d, r in renderers.items() if r is not None}
+    # the classic preview marches its shadows on as many threads as the networks run on
+    threads = next((r.bundle.threads for r in renderers.values()), 1)
     rows: dict[str, dict[str, list]] = {}
     secs: dict[str, list] = {}
     relit: dict[str, list] = {}
@@ -71,7 +73,7 @@ def forward_ladder(split, make_renderer, out_dir=None, max_clips: int | None = N
         outs = {}
         for name, fn in (("SplitSum", lambda: render_splitsum(gb, clip.env, clip.cameras, clip.env_to_world, alpha)),
                          ("SSRT", lambda: render_ssrt(gb, clip.env, clip.cameras, clip.env_to_world, alpha)),
-                         ("preview", lambda: preview_render(gba, clip.env, clip.cameras, clip.env_to_world))):
+                         ("preview", lambda: preview_render(gba, clip.env, clip.cameras, clip.env_to_world, threads=threads))):
             out, dt = _timed(fn)
             add(name, kind, image_scores(out, gt, alpha), dt)
             outs[name] = out
@@ -89,7 +91,7 @@ def forward_ladder(split, make_renderer, out_dir=None, max_clips: int | None = N
             relit.setdefault("SSRT", []).append(image_scores(
                 render_ssrt(gb, t.env, t.cameras, t.env_to_world, alpha), t.buffers["rgb"], ta))
             relit.setdefault("preview", []).append(image_scores(
-                preview_render(gba, t.env, t.cameras, t.env_to_world), t.buffers["rgb"], ta))
+                preview_render(gba, t.env, t.cameras, t.env_to_world, threads=threads), t.buffers["rgb"], ta))
             for dec, r in renderers.items():
                 out = r.render(gba, t.env, t.cameras, t.env_to_world, fast.steps, fast.sampler, seed,
                                hint_quality=fast.hints)
@@ -112,7 +114,7 @@ def forward_ladder(split, make_renderer, out_dir=None, max_clips: int | None = N
 
     result = {
         "split": str(split), "clips": len(clips), "protocol": PROTOCOL, "seed": seed,
-        "machine": {"cpu": isa_summary(), "python": platform.python_version()},
+        "machine": {"cpu": isa_summary(), "python": platform.python_version(), "threads": threads},
         "ladder": {name: {kind: {**mean(v), "clips": len(v)} for kind, v in by_kind.items()}
                    for name, by_kind in rows.items()},
         "seconds_per_clip": {name: float(np.median(v)) for name, v in secs.items()},
@@ -132,7 +134,7 @@ def forward_ladder(split, make_renderer, out_dir=None, max_clips: int | None = N
 def to_markdown(r: dict) -> str:
     kinds = sorted({k for v in r["ladder"].values() for k in v if k != "all"})
     lines = [f"Split `{r['split']}`, {r['clips']} clips (from ground-truth G-buffers), seed {r['seed']}; "
-             f"CPU {r['machine']['cpu']}. Protocol: {r['protocol']}.", "",
+             f"CPU {r['machine']['cpu']}, {r['machine'].get('threads', '?')} thread(s). Protocol: {r['protocol']}.", "",
              "| method | " + " | ".join(f"{k} PSNR ↑" for k in kinds) + " | all PSNR ↑ | all SSIM ↑ | s / clip |",
              "|---|" + "---|" * (len(kinds) + 3)]
     for name, v in r["ladder"].items():

@@ -54,15 +54,17 @@ def camera_fovs(cameras, F: int) -> np.ndarray:
 class HintGuide:
     """The guided decoder's input ``guide["guide"]`` ``[F, H, W, GUIDE_CHANNELS]`` from the stage's
     G-buffers and its (normalised) env map ``guide["env"]``, at ``guide["hint_quality"]``
-    (runtime/hints.py HintQuality; absent: the default); stage "render: radiance hints"."""
+    (runtime/hints.py HintQuality; absent: the default); stage "render: radiance hints".
+    ``threads``: CPU threads of the shadow march (the bundle's; the hints do not depend on it)."""
 
-    def __init__(self, timer: StageTimer):
-        self.timer = timer
+    def __init__(self, timer: StageTimer, threads: int = 1):
+        self.timer, self.threads = timer, max(1, int(threads))
 
     def compute(self, guide: dict, cams: np.ndarray, rots: np.ndarray, fovs: np.ndarray) -> np.ndarray:
         gb = {k: v for k, v in guide["gbuffers"].items() if v is not None}
         with self.timer.stage("render: radiance hints"):
-            hints = radiance_hints(gb, guide["env"], cams, fovs, rots, gb.get("alpha"), guide.get("hint_quality"))
+            hints = radiance_hints(gb, guide["env"], cams, fovs, rots, gb.get("alpha"), guide.get("hint_quality"),
+                                   threads=self.threads)
             return guided_inputs(hints, gb, gb.get("alpha"))
 
 

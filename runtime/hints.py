@@ -49,6 +49,8 @@ _STORE = (64, 128)
 #: trained on hints of these; :class:`HintQuality` raises both for the costlier tiers).
 LIGHTS = 12
 STEPS = 12
+#: Fewest shadow rays worth a thread of their own in the march (below it, thread start-up costs more).
+_RAYS_PER_THREAD = 65536
 
 
 @dataclass(frozen=True)
@@ -198,15 +200,49 @@ def _pyramid_lookup(pyr: np.ndarray, dirs: np.ndarray, rough: np.ndarray) -> np.
     return bilinear(lo) * (1 - t) + bilinear(lo + 1) * t
 
 
+def _march(state: tuple, steps_t: np.ndarray, flat_depth: np.ndarray, H: int, W: int, thickness: np.float32,
+           occluded: np.ndarray) -> None:
+    """March one batch of shadow rays through the depth buffers; sets ``occluded[rid]`` on a hit.
+
+    ``state`` = (``[6, N]`` rows E, G, A, B, C, D; base; rid), per ray: the view-space depth along the ray
+    −z(t) = E + G·t and the projective numerators of its pixel column / row, col = W/2 + (A + B·t)/(E + G·t),
+    row = H/2 − (C + D·t)/(E + G·t) (the pinhole projection with the frame's pixel scales folded
+    in, so a step costs one division); ``base`` the offset of the ray's frame in ``flat_depth``;
+    ``rid`` the flat (pixel, light) index into ``occluded``. Rays leave the batch as they hit or
+    leave the frame."""
+    fs, base, rid = state
+    half_w, half_h, one = np.float32(W * 0.5), np.float32(H * 0.5), np.float32(1.0)
+    for t in steps_t:
+        if rid.size == 0:
+            break
+        E, G, A, B, C, D = fs
+        qz = E + G * t
+        front = qz > 1e-4
+        inv = one / np.where(front, qz, one)
+        col = np.floor(half_w + (A + B * t) * inv).astype(np.int32).view(np.uint32)  # < 0 wraps past W
+        row = np.floor(half_h - (C + D * t) * inv).astype(np.int32).view(np.uint32)
+        inside = front & (col < W) & (row < H)
+        zb = flat_depth[base + np.minimum(row, H - 1).astype(np.int32) * W + np.minimum(col, W - 1).astype(np.int32)]
+        hit = inside & (zb > 0) & (qz > zb * np.float32(1.001)) & (qz < zb + thickness)
+        occluded[rid[hit]] = True
+        keep = inside & ~hit
+        # a ray that left the frame stays out (the frustum is convex) and one that hit is already
+        # marked, so dropping them is only worth its gather once enough of the batch is done
+        if np.count_nonzero(keep) < 0.85 * keep.size:
+            idx = np.flatnonzero(keep)
+            fs, base, rid = np.take(fs, idx, axis=1), base[idx], rid[idx]
+
+
 def _visibility(depth: np.ndarray, cover: np.ndarray, n_c: np.ndarray, to_env: np.ndarray, fov: np.ndarray,
-                prep: PreparedEnvMap, steps: int = STEPS) -> np.ndarray:
+                prep: PreparedEnvMap, steps: int = STEPS, threads: int = 1) -> np.ndarray:
     """Light-weighted unoccluded fraction of the light samples, ``[F, H, W]`` (1 off-surface).
 
     Shadow rays from every covered pixel of every frame toward each light sample above its
     horizon, marched in view space through that frame's depth buffer; a step is a hit where
     the ray point lies behind the buffer by less than a thickness of half the clip's depth
-    extent. All rays of the clip are one flat float32 batch; a ray leaves it when it hits
-    or leaves the frame.
+    extent. All rays of the clip are one flat float32 batch (:func:`_march`), split into
+    ``threads`` contiguous parts marched in parallel (numpy releases the GIL in its loops;
+    every ray is independent, so the result does not depend on ``threads``).
     """
     F, H, W = depth.shape
     vis = np.ones((F, H, W), np.float32)
@@ -227,39 +263,32 @@ def _visibility(depth: np.ndarray, cover: np.ndarray, n_c: np.ndarray, to_env: n
     w = cos * prep.light_lum[None, :].astype(np.float32)
     den = w.sum(axis=1)
     m_idx, k_idx = np.nonzero(cos > 0)  # the rays worth marching
-    occluded = np.zeros(cos.shape, bool)
-    Lr = l_cam[fi[m_idx], k_idx]
-    # one flat array per quantity (contiguous gathers), compacted as rays hit or leave the frame
-    # the rays' state as two stacked arrays, compacted (one gather each) as rays hit or leave the frame
-    fs = np.stack([P[m_idx, 0], P[m_idx, 1], P[m_idx, 2], Lr[:, 0], Lr[:, 1], Lr[:, 2], sx[m_idx], sy[m_idx]])
-    ints = np.stack([np.arange(m_idx.size), fi[m_idx] * (H * W)]).astype(np.int64)
+    occluded = np.zeros(cos.size, bool)
+    Lr, Pm = l_cam[fi[m_idx], k_idx], P[m_idx]
+    sxr, syr = sx[m_idx].astype(np.float32), sy[m_idx].astype(np.float32)
+    state = (np.stack([-Pm[:, 2], -Lr[:, 2], Pm[:, 0] * sxr, Lr[:, 0] * sxr, Pm[:, 1] * syr, Lr[:, 1] * syr]),
+             (fi[m_idx] * (H * W)).astype(np.int32), m_idx * cos.shape[1] + k_idx)
+    steps_t = (scale * (np.arange(1, steps + 1) / steps) ** 1.5).astype(np.float32)
     flat_depth = depth.reshape(-1)
-    for t in (scale * (np.arange(1, steps + 1) / steps) ** 1.5).astype(np.float32):
-        if ints.shape[1] == 0:
-            break
-        px, py, pz, lx, ly, lz, sxr, syr = fs
-        qz = -(pz + lz * t)
-        front = qz > 1e-4
-        inv = 1.0 / np.where(front, qz, 1.0)
-        col = np.floor(W * 0.5 + (px + lx * t) * inv * sxr).astype(np.int64)
-        row = np.floor(H * 0.5 - (py + ly * t) * inv * syr).astype(np.int64)
-        inside = front & (col >= 0) & (col < W) & (row >= 0) & (row < H)
-        zb = flat_depth[ints[1] + np.clip(row, 0, H - 1) * W + np.clip(col, 0, W - 1)]
-        hit = inside & (zb > 0) & (qz > zb * 1.001) & (qz < zb + thickness)
-        hid = ints[0, hit]
-        occluded[m_idx[hid], k_idx[hid]] = True
-        keep = inside & ~hit
-        # a ray that left the frame stays out (the frustum is convex) and one that hit is already
-        # marked, so dropping them is only worth its gather once enough of the batch is done
-        if np.count_nonzero(keep) < 0.85 * keep.size:
-            fs, ints = fs[:, keep], ints[:, keep]
-    num = (w * ~occluded).sum(axis=1)
+    parts = max(1, min(int(threads), m_idx.size // _RAYS_PER_THREAD + 1))
+    cuts = np.linspace(0, m_idx.size, parts + 1).astype(np.int64)
+    batches = [(state[0][:, cuts[i]:cuts[i + 1]], state[1][cuts[i]:cuts[i + 1]], state[2][cuts[i]:cuts[i + 1]])
+               for i in range(parts)]
+    if parts == 1:
+        _march(batches[0], steps_t, flat_depth, H, W, thickness, occluded)
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(parts) as pool:  # disjoint rids: no two parts write one element
+            list(pool.map(lambda b: _march(b, steps_t, flat_depth, H, W, thickness, occluded), batches))
+    num = (w * ~occluded.reshape(cos.shape)).sum(axis=1)
     vis[fi, yi, xi] = np.where(den > 1e-12, num / np.maximum(den, 1e-12), 1.0)
     return vis
 
 
 def radiance_hints(gbuffers: dict, env: np.ndarray, cam_to_world: np.ndarray, fov_y_deg, env_to_world=None,
-                   alpha: np.ndarray | None = None, quality: HintQuality | None = None) -> dict[str, np.ndarray]:
+                   alpha: np.ndarray | None = None, quality: HintQuality | None = None,
+                   threads: int = 1) -> dict[str, np.ndarray]:
     """The radiance hints of a clip's G-buffers (each ``[F, H, W, C]``, DESIGN §3.2) → name → ``[F, H, W, C]``.
 
     ``cam_to_world`` ``[F, 4, 4]``; ``fov_y_deg`` one value or ``[F]``; ``env_to_world``
@@ -267,6 +296,7 @@ def radiance_hints(gbuffers: dict, env: np.ndarray, cam_to_world: np.ndarray, fo
     shadows (visibility 1), albedo → 0.8 grey (the hints still show the light's shape);
     normal is required. Coverage from ``alpha`` or the normal's length. ``quality``: the
     visibility hint's sampling (:class:`HintQuality`; None: :data:`DEFAULT_HINT_QUALITY`).
+    ``threads``: CPU threads of the visibility march (the hints do not depend on it).
     """
     q = quality if quality is not None else DEFAULT_HINT_QUALITY
     if gbuffers.get("normal") is None:
@@ -305,7 +335,8 @@ def radiance_hints(gbuffers: dict, env: np.ndarray, cam_to_world: np.ndarray, fo
     r_c = 2.0 * nov[..., None] * n_c - v_c
 
     prep = prepare_env_map(env, q.lights)
-    to_env_px = lambda d: np.einsum("fhwj,fij->fhwi", d, to_env)  # noqa: E731  camera → env-local
+    def to_env_px(d):  # camera → env-local, per frame: d @ to_envᵀ (one batched matmul)
+        return np.matmul(d.reshape(F, H * W, 3), to_env.transpose(0, 2, 1)).reshape(F, H, W, 3)
     irradiance = np.maximum(sh9_basis(to_env_px(n_c)) @ prep.sh_irradiance.astype(np.float32), 0.0)
     kd = (1.0 - metal)[..., None] * base
     diffuse = kd * irradiance / np.pi
@@ -315,7 +346,8 @@ def radiance_hints(gbuffers: dict, env: np.ndarray, cam_to_world: np.ndarray, fo
     background = sample_env(prep.env, to_env_px(rays))
     if gbuffers.get("depth") is not None:
         depth = (np.asarray(gbuffers["depth"], np.float32) * inv_a)[..., 0]
-        visibility = _visibility(depth, (a[..., 0] > 0.5) & (depth > 0), n_c, to_env, fov, prep, q.steps)[..., None]
+        visibility = _visibility(depth, (a[..., 0] > 0.5) & (depth > 0), n_c, to_env, fov, prep, q.steps,
+                                 threads)[..., None]
     else:
         visibility = np.ones((F, H, W, 1), np.float32)
     composite = np.maximum(a * (diffuse * visibility + specular) + (1.0 - a) * background, 0.0)
@@ -353,9 +385,10 @@ def guided_inputs(hints: dict[str, np.ndarray], gbuffers: dict, alpha: np.ndarra
     return np.concatenate(parts, axis=-1)
 
 
-def preview_render(gbuffers: dict, env: np.ndarray, cameras, env_to_world=None) -> np.ndarray:
+def preview_render(gbuffers: dict, env: np.ndarray, cameras, env_to_world=None, threads: int = 1) -> np.ndarray:
     """``--quality preview``: the classic composite (split-sum IBL with screen-space shadows where
-    the clip has depth) of a clip's G-buffers, ``[F, H, W, 3]``; ``cameras``: :class:`Camera` list."""
+    the clip has depth) of a clip's G-buffers, ``[F, H, W, 3]``; ``cameras``: :class:`Camera` list;
+    ``threads``: CPU threads of the shadow march."""
     from .guided import camera_fovs
     from .render import camera_matrices, env_rotations
 
@@ -366,7 +399,7 @@ def preview_render(gbuffers: dict, env: np.ndarray, cameras, env_to_world=None) 
         raise ClipError("the classic renderer needs G-buffer(s) normal")
     F = np.shape(gb["normal"])[0]
     h = radiance_hints(gb, env, camera_matrices(cameras, F), camera_fovs(cameras, F), env_rotations(env_to_world, F),
-                       gb.get("alpha"))
+                       gb.get("alpha"), threads=threads)
     return h["composite"]
 
 

@@ -68,12 +68,14 @@ class Tier(NamedTuple):
 #: full-resolution hints) — 12 × 24 hints: 29.55 dB at Euler × 2, 29.50 at × 4; 48 × 24: 29.67 at
 #: Euler × 4, 29.63 at × 15; 96 × 48: 29.74 at Euler × 4, 29.66 at Heun × 20 — and the sampled inverse
 #: renderer is better at Euler × 4 than at × 15 or Heun × 20 on every buffer (6 clips), while the
-#: visibility hint's light samples × march steps do buy accuracy. So every tier samples Euler × 4
-#: and the costlier tiers buy finer hints. (Euler × 15 is the official code's default; `--steps` /
-#: `--sampler` still override a tier's sampling, not its hints.)
+#: visibility hint's light samples × march steps do buy accuracy. So the tiers sample Euler × 4 and
+#: the costlier ones buy finer hints; `fast` samples Euler × 2, which measured better than × 4 on
+#: both sides (forward 12 × 24: 29.55 vs 29.50 dB; sampled inverse, 6 clips: normals 24.0° vs 24.6°,
+#: roughness 0.180 vs 0.199) for half the denoiser time. (Euler × 15 is the official code's default;
+#: `--steps` / `--sampler` still override a tier's sampling, not its hints.)
 QUALITY_PRESETS: dict[str, Tier | None] = {
     "preview": None,
-    "fast": Tier("euler", 4, HintQuality(lights=12, steps=24)),
+    "fast": Tier("euler", 2, HintQuality(lights=12, steps=24)),
     "balanced": Tier("euler", 4, HintQuality(lights=48, steps=24)),
     "best": Tier("euler", 4, HintQuality(lights=96, steps=48)),
 }
@@ -315,6 +317,8 @@ class Renderer:
         alpha: np.ndarray | None = None,
         rgb_latent: tuple[np.ndarray, tuple] | None = None,
         constants: dict | None = None,
+        static_scene: str = "auto",
+        cameras=None,
     ) -> dict[str, np.ndarray]:
         """Estimate G-buffers of HDR frames ``rgb [F, H, W, 3]``; only ``buffers`` are computed.
 
@@ -328,8 +332,13 @@ class Renderer:
         returned as that value without a sampling pass, whether or not it is in ``buffers``.
         With a coverage (given or estimated) every buffer, decoded or constant, is
         premultiplied by it (DESIGN §3.2; :func:`runtime.decompose.apply_coverage`).
+        ``static_scene`` (runtime/temporal.py): "auto" — where ``cameras`` (the clip's, list of
+        :class:`Camera`) are known and identical and normal and depth are decoded, every pixel that
+        holds still gets one value over the clip (its temporal median); "on" — the scene is declared
+        static (e.g. tripod footage); "off" — per-frame values always.
         """
         return self.decomposer(rgb, buffers, steps, sampler, seed, det=det, alpha=alpha, rgb_latent=rgb_latent,
+                               static_scene=static_scene, cameras=cameras,
                                constants=constants)
 
     def _decode_joint(self, lats: dict[str, np.ndarray], pads: tuple, size: tuple[int, int, int],
@@ -399,12 +408,15 @@ class Renderer:
         det: bool = False,
         constants: dict | None = None,
         hint_quality=None,
+        static_scene: str = "auto",
     ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """Decompose ``rgb`` into all G-buffers (``constants`` skip their pass), then render them under ``env``.
+        """Decompose ``rgb`` into all G-buffers (``constants`` skip their pass; ``static_scene`` as in
+        :meth:`decompose`, with ``cameras``), then render them under ``env``.
 
         Returns (relit radiance ``[F, H, W, 3]``, the G-buffers used).
         """
-        gb = self.decompose(rgb, GBUFFERS, steps, sampler, seed, det=det, alpha=alpha, constants=constants)
+        gb = self.decompose(rgb, GBUFFERS, steps, sampler, seed, det=det, alpha=alpha, constants=constants,
+                            static_scene=static_scene, cameras=cameras)
         return self.render(gb, env, cameras, env_to_world, steps, sampler, seed, hint_quality=hint_quality), gb
 
 

@@ -18,6 +18,7 @@ full-resolution hints they computed), so such inputs are computed once.
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -30,7 +31,7 @@ from .codec import LatentCodec
 from .decoders import VAEFrameDecoder
 from .denoiser import Sampling, stream_seed
 from .edm import get_sampler
-from .encodings import ENV_ENCODINGS, env_encodings
+from .encodings import env_encodings
 from .errors import DiffrenError
 from .formats import BUFFER_CHANNELS, GBUFFERS, Camera
 from .guided import HintGuide, camera_fovs
@@ -39,6 +40,9 @@ from .timing import StageTimer
 
 #: The forward model (bundle graph name).
 FORWARD_GRAPH = "forward_unet"
+#: One worker computes a render's radiance hints (numpy) while the calling thread runs the
+#: encoders and the denoiser (onnxruntime): the two are independent until the frame decoder.
+_HINT_POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="diffren-hints")
 
 
 def camera_matrices(cameras, F: int) -> np.ndarray:
@@ -89,23 +93,40 @@ class EnvEncoder:
         F = frames if frames is not None else (len(cameras) if cameras is not None else 1)
         cams = camera_matrices(cameras, F)
         rots = env_rotations(env_to_world, F)
-        keys, first = [], {}
-        for f in range(F):
-            key = np.round(np.concatenate([cams[f, :3, :3].ravel(), rots[f].ravel()]), 9).tobytes()
-            keys.append(first.setdefault(key, len(first)))
-        uniq = [keys.index(u) for u in range(len(first))]  # frame index of each distinct view
-        with self.timer.stage("render: env encodings + encode env"):  # streamed: 3 images per distinct view
-            lat = self.codec.encode_stream(
-                np.stack([enc[n] for n in ENV_ENCODINGS])
-                for enc in (env_encodings(env, height, width, cams[f], rots[f]) for f in uniq))  # [U·3, 4, h, w]
+        # ldr / log depend on the env rotation alone and dir on the camera rotation alone, so each is
+        # made and encoded once per distinct rotation it depends on (a fixed camera under a turning
+        # env map shares one dir image; a moving camera under a fixed env, one ldr and one log)
+        light_of = _distinct([rots[f] for f in range(F)])
+        view_of = _distinct([cams[f, :3, :3] for f in range(F)])
+        lights = [light_of.index(u) for u in range(max(light_of) + 1)]  # a frame of each distinct light
+        views = [view_of.index(u) for u in range(max(view_of) + 1)]
+
+        def images():
+            for f in lights:
+                enc = env_encodings(env, height, width, cams[f], rots[f], parts=("ldr", "log"))
+                yield np.stack([enc["ldr"], enc["log"]])
+            for f in views:
+                yield env_encodings(env, height, width, cams[f], rots[f], parts=("dir",))["dir"][None]
+
+        with self.timer.stage("render: env encodings + encode env"):  # streamed: 2 images per light, 1 per view
+            lat = self.codec.encode_stream(images())  # [2·L + V, 4, h, w]
         h, w = lat.shape[-2:]
-        lat = lat.reshape(len(uniq), contract.ENV_CHANNELS, h, w)[np.asarray(keys)]  # [F, 12, h, w]: ldr‖log‖dir
+        L = len(lights)
+        ldr_log = lat[:2 * L].reshape(L, 2 * contract.LATENT_CHANNELS, h, w)
+        dirs = lat[2 * L:]
+        lat = np.concatenate([ldr_log[np.asarray(light_of)], dirs[np.asarray(view_of)]], axis=1)  # [F, 12, h, w]
         names = contract.env_feat_names(self.bundle.env_levels)
         window = self.sampling.window
         with self.timer.stage("render: env encoder"):  # a per-frame network (train/env_encoder.py): window-sized runs
             parts = [self.bundle.run(self.graph, {"env": lat[None, s:s + window]}) for s in range(0, F, window)]
             feats = {n: np.concatenate([np.asarray(p[n], np.float32) for p in parts], axis=1) for n in names}
         return [finite(self.graph, feats[n]) for n in names]
+
+
+def _distinct(mats: list) -> list[int]:
+    """The index of each matrix's first equal (to 1e-9) among ``mats``, numbered in order of appearance."""
+    first: dict[bytes, int] = {}
+    return [first.setdefault(np.round(np.asarray(m, np.float64), 9).tobytes(), len(first)) for m in mats]
 
 
 def check_env(env: np.ndarray) -> np.ndarray:
@@ -146,7 +167,7 @@ class Render:
         self.decoder = decoder if decoder is not None else VAEFrameDecoder(codec, self.timer)
         self.conditions = list(conditions)
         self.guard = guard
-        self.hints = HintGuide(self.timer)
+        self.hints = HintGuide(self.timer, getattr(bundle, "threads", 1))
 
     def encode_gbuffers(self, gbuffers: dict[str, np.ndarray]) -> tuple[np.ndarray, tuple, tuple[int, int, int]]:
         """:meth:`runtime.pipeline.Renderer.encode_gbuffers`: checks, then the codec's encoding."""
@@ -201,24 +222,34 @@ class Render:
         computed at ``hint_quality``: runtime/hints.py HintQuality, None for the default)."""
         get_sampler(sampler)
         env = check_env(env)
-        cond, pads, (F, H, W) = gbuffer_cond if gbuffer_cond is not None else self.encode_gbuffers(gbuffers)
-        Hp, Wp = H + pads[0] + pads[1], W + pads[2] + pads[3]
         k = self.exposure_factor(env)
-        feats = env_features if env_features is not None else self.encode_env(env, Hp, Wp, cameras, env_to_world,
-                                                                              frames=F)
         guide = {"gbuffers": gbuffers, "env": env * np.float32(k), "cameras": cameras, "env_to_world": env_to_world,
                  "hint_quality": hint_quality}
+        pending = None
         if hints if hints is not None else getattr(self.decoder, "needs_hints", False):
-            guide["guide"] = self.hints.compute(guide, camera_matrices(cameras, F), env_rotations(env_to_world, F),
-                                                camera_fovs(cameras, F))
-        feeds = {"cond": cond}
-        feeds.update(zip(contract.env_feat_names(self.bundle.env_levels), feats))
-        for c in self.conditions:
-            feeds.update(c.feeds(guide, pads, (F, H, W)))
-        denoise = self.sampling.denoiser(FORWARD_GRAPH, feeds, F, "render")
-        shape = (1, F, contract.LATENT_CHANNELS) + cond.shape[-2:]
-        with self.timer.stage("render: sampling"):
-            lat = self.sampling.sample(denoise, shape, steps, sampler, stream_seed(seed, 1))
+            F = next(np.shape(v)[0] for v in gbuffers.values() if v is not None) if gbuffers else gbuffer_cond[2][0]
+            job = lambda: self.hints.compute(guide, camera_matrices(cameras, F), env_rotations(env_to_world, F),  # noqa: E731
+                                             camera_fovs(cameras, F))
+            if self.conditions:  # a condition reads the hints: they come first
+                guide["guide"] = job()
+            else:  # only the frame decoder reads them: numpy computes them while onnxruntime encodes and samples
+                pending = _HINT_POOL.submit(job)
+        try:
+            cond, pads, (F, H, W) = gbuffer_cond if gbuffer_cond is not None else self.encode_gbuffers(gbuffers)
+            Hp, Wp = H + pads[0] + pads[1], W + pads[2] + pads[3]
+            feats = env_features if env_features is not None else self.encode_env(env, Hp, Wp, cameras, env_to_world,
+                                                                                  frames=F)
+            feeds = {"cond": cond}
+            feeds.update(zip(contract.env_feat_names(self.bundle.env_levels), feats))
+            for c in self.conditions:
+                feeds.update(c.feeds(guide, pads, (F, H, W)))
+            denoise = self.sampling.denoiser(FORWARD_GRAPH, feeds, F, "render")
+            shape = (1, F, contract.LATENT_CHANNELS) + cond.shape[-2:]
+            with self.timer.stage("render: sampling"):
+                lat = self.sampling.sample(denoise, shape, steps, sampler, stream_seed(seed, 1))
+        finally:
+            if pending is not None:
+                guide["guide"] = pending.result()  # re-raises what the hints raised; never left running
         prep = RenderInputs(pads, (F, H, W), k, guide.get("guide"), guide)
         return lat[0], prep
 

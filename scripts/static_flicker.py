@@ -27,7 +27,7 @@ def main(split: str) -> None:
         cams = np.stack([cam.cam_to_world for cam in c.cameras])
         if not np.allclose(cams, cams[0]):
             continue
-        est = r.decompose(c.buffers["rgb"], GBUFFERS, det=True, alpha=c.buffers["alpha"])
+        est = r.decompose(c.buffers["rgb"], GBUFFERS, det=True, alpha=c.buffers["alpha"], cameras=c.cameras)
         sc = gbuffer_scores(est, {b: c.buffers[b] for b in GBUFFERS}, c.buffers["alpha"])
         rows.append((p.name, sc["albedo_flicker"], sc["albedo_flicker_gt"]))
         print(f"{p.name}: estimate {rows[-1][1]:.4f}, truth {rows[-1][2]:.4f}", flush=True)

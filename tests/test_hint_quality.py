@@ -80,3 +80,16 @@ def test_render_uses_the_hint_quality(guided_bundles):
             for q in (None, DEFAULT_HINT_QUALITY, HintQuality(48, 48))]
     np.testing.assert_array_equal(outs[0], outs[1])
     assert np.abs(outs[2] - outs[0]).max() > 0
+
+
+def test_march_does_not_depend_on_threads(scene, monkeypatch):
+    """The shadow march split over threads marks the same rays: every ray is independent."""
+    import runtime.hints as H
+
+    gb, env, cams, fovs, rots, a = scene
+    q = HintQuality(12, 24)
+    one = radiance_hints(gb, env, cams, fovs, rots, a, q, threads=1)["visibility"]
+    monkeypatch.setattr(H, "_RAYS_PER_THREAD", 1000)  # the sample's two frames then split into three parts
+    three = radiance_hints(gb, env, cams, fovs, rots, a, q, threads=3)["visibility"]
+    np.testing.assert_array_equal(one, three)
+    assert (one < 1).any()  # the sample clip has shadows: the test compares something
