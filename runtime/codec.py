@@ -152,15 +152,32 @@ class LatentCodec:
         m = self.bundle.pad_multiple
         pads = self.pads(H, W)
 
-        def chunks():  # buffer-major, ``batch`` frames at a time
+        # a frame equal to the one before it (a constant buffer, e.g. no metal; a fixed camera) is not
+        # encoded again: source[j] is the encoded image that frame j of the buffer-major order takes
+        source: list[int] = []
+
+        def chunks():  # buffer-major, ``batch`` frames at a time, repeats left out
+            n = 0
             for b in present:
                 nf = depth_range(arrays[b], alpha) if b == "depth" else None
+                prev = None
                 for i in range(0, F, self.batch):
-                    yield pad_frames(gbuffer_encode(b, arrays[b][i:i + self.batch], nf,
-                                                 alpha[i:i + self.batch] if b == "depth" and alpha is not None else None), m)[0]
+                    img = pad_frames(gbuffer_encode(b, arrays[b][i:i + self.batch], nf,
+                                                    alpha[i:i + self.batch] if b == "depth" and alpha is not None else None), m)[0]
+                    keep = []
+                    for j in range(len(img)):
+                        if prev is not None and np.array_equal(img[j], prev):
+                            source.append(n - 1)
+                        else:
+                            keep.append(j)
+                            source.append(n)
+                            n += 1
+                        prev = img[j]
+                    if keep:
+                        yield img[keep]
 
         with self.timer.stage(stage):
-            lat = self.encode_stream(chunks())  # [len(present)·F, 4, h, w]
+            lat = self.encode_stream(chunks())[np.asarray(source)]  # [len(present)·F, 4, h, w]
         cond = pack_gbuffer_latents({b: lat[i * F:(i + 1) * F] for i, b in enumerate(present)})[None]
         return cond, pads, (F, H, W)
 

@@ -16,29 +16,22 @@ from .errors import ClipError
 # --------------------------------------------------------------------------- colour
 
 
-def _colour():
-    """colour-science, imported once; its import-time notice that matplotlib is missing
-    (a ColourUsageWarning on stderr) is silenced: the runtime uses no plotting."""
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        import colour
-    return colour
-
-
 def srgb_encode(x: np.ndarray) -> np.ndarray:
-    """Linear → sRGB transfer (IEC 61966-2-1, via colour-science); input clipped to ≥ 0."""
-    colour = _colour()
+    """Linear → sRGB transfer (IEC 61966-2-1); input clipped to ≥ 0.
 
-    return np.asarray(colour.cctf_encoding(np.maximum(x, 0.0), function="sRGB"), dtype=np.float32)
+    The piecewise curve in float32 numpy: colour-science's ``cctf_encoding(…, "sRGB")`` is the
+    reference it is tested against (tests/test_srgb.py, ≤ 3e-7) and costs 7× more (float64)."""
+    x = np.maximum(np.asarray(x, np.float32), np.float32(0.0))
+    return np.where(x <= np.float32(0.0031308), np.float32(12.92) * x,
+                    np.float32(1.055) * np.power(x, np.float32(1.0 / 2.4)) - np.float32(0.055)).astype(np.float32)
 
 
 def srgb_decode(y: np.ndarray) -> np.ndarray:
-    """sRGB → linear transfer (IEC 61966-2-1, via colour-science); input clipped to [0, 1]."""
-    colour = _colour()
-
-    return np.asarray(colour.cctf_decoding(np.clip(y, 0.0, 1.0), function="sRGB"), dtype=np.float32)
+    """sRGB → linear transfer (IEC 61966-2-1); input clipped to [0, 1] (float32 numpy; colour-science's
+    ``cctf_decoding(…, "sRGB")`` is the tested reference)."""
+    y = np.clip(np.asarray(y, np.float32), np.float32(0.0), np.float32(1.0))
+    return np.where(y <= np.float32(0.04045), y / np.float32(12.92),
+                    np.power((y + np.float32(0.055)) / np.float32(1.055), np.float32(2.4))).astype(np.float32)
 
 
 # --------------------------------------------------------------------------- radiance

@@ -244,9 +244,41 @@ def test_env_encodings_once_per_distinct_view(renderer):
     renderer.encode_env(env, 32, 32, None, None, frames=4)  # static camera, static light
     assert b.stats[renderer.vae_encoder_graph].shapes[-1]["image"][0] == 3  # one view × (ldr, log, dir)
     rots = np.stack([rotation_y(0.4 * f) for f in range(4)])
-    feats = renderer.encode_env(env, 32, 32, None, rots, frames=4)  # rotating light: 4 views
-    assert sum(s["image"][0] for s in b.stats[renderer.vae_encoder_graph].shapes[-2:]) == 12
+    before = len(b.stats[renderer.vae_encoder_graph].shapes)
+    feats = renderer.encode_env(env, 32, 32, None, rots, frames=4)  # rotating light, fixed camera
+    # ldr and log follow the light (4 of each), dir the camera (one): 9 images, not 4 × 3
+    assert sum(s["image"][0] for s in b.stats[renderer.vae_encoder_graph].shapes[before:]) == 9
     assert len(feats) == b.env_levels and feats[0].shape[:2] == (1, 4)
+    cams = np.stack([np.eye(4)] * 4)
+    cams[:, :3, :3] = rots  # a turning camera under a fixed light: 2 + 4 images
+    before = len(b.stats[renderer.vae_encoder_graph].shapes)
+    moving = renderer.encode_env(env, 32, 32, cams, None, frames=4)
+    assert sum(s["image"][0] for s in b.stats[renderer.vae_encoder_graph].shapes[before:]) == 6
+    # shared encodings change nothing: each frame alone gives the same features
+    for f in range(4):
+        alone = renderer.encode_env(env, 32, 32, cams[f:f + 1], None, frames=1)
+        for lvl, got in zip(alone, moving):
+            np.testing.assert_allclose(got[:, f:f + 1], lvl, atol=1e-5)
+        alone = renderer.encode_env(env, 32, 32, None, rots[f], frames=1)
+        for lvl, got in zip(alone, feats):
+            np.testing.assert_allclose(got[:, f:f + 1], lvl, atol=1e-5)
+
+
+def test_repeated_gbuffer_frames_encoded_once(renderer):
+    """A frame equal to the one before it (a constant buffer; a fixed camera) is not encoded again,
+    and the condition is the one of encoding every frame alone."""
+    b = renderer.bundle
+    rng = np.random.default_rng(7)
+    n = rng.normal(size=(4, H, W, 3)).astype(np.float32)
+    gb = {"normal": n / np.linalg.norm(n, axis=-1, keepdims=True),
+          "metallic": np.zeros((4, H, W, 1), np.float32),  # no metal: one image for 4 frames
+          "roughness": np.repeat(rng.random((1, H, W, 1)).astype(np.float32), 4, axis=0)}
+    before = len(b.stats[renderer.vae_encoder_graph].shapes)
+    cond, _, _ = renderer.encode_gbuffers(gb)
+    assert sum(s["image"][0] for s in b.stats[renderer.vae_encoder_graph].shapes[before:]) == 4 + 1 + 1
+    for f in range(4):
+        alone, _, _ = renderer.encode_gbuffers({k: v[f:f + 1] for k, v in gb.items()})
+        np.testing.assert_allclose(cond[:, f:f + 1], alone, atol=1e-5)
 
 
 def test_missing_gbuffers_fed_as_zero_latent_and_mask(renderer):
