@@ -2,8 +2,9 @@
 
     diffren decompose CLIP --out DIR [--buffers albedo,normal,depth,roughness,metallic] [--det]
                                      [--no-metal] [--constant metallic=0,roughness=0.5,albedo=0.8/0.7/0.6]
+                                     [--static-scene auto|on|off]   (runtime/temporal.py)
     diffren render    CLIP --env ENV --out DIR [--quality preview|fast|balanced|best]   (preview: classic)
-    diffren relight   CLIP --env ENV --out DIR [--no-metal] [--constant …]
+    diffren relight   CLIP --env ENV --out DIR [--no-metal] [--constant …] [--static-scene …]
     diffren edit      CLIP --out DIR [--env ENV] [--mask PNG|DIR | --mask-where EXPR] [--albedo R/G/B]
                       [--roughness V] [--metallic V] [--insert OBJ_CLIP [--depth-scale S]] [--decompose]
                       (runtime/EDITING.md)
