@@ -97,7 +97,8 @@ def quality_preset(name: str) -> Tier | None:
 
 
 class Renderer:
-    """Inverse and forward rendering with one bundle. Stateless between calls except ``timings``.
+    """Inverse and forward rendering with one bundle. Stateless between calls except ``timings`` (and
+    ``decomposer.static_fraction``, what the last decomposition's static-scene stage held still).
 
     ``batch``: images per VAE run (memory stays flat as clips grow).
     ``window`` / ``overlap``: frames per denoiser window and frames shared by consecutive

@@ -18,7 +18,7 @@ full-resolution hints they computed), so such inputs are computed once.
 """
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -247,9 +247,12 @@ class Render:
             shape = (1, F, contract.LATENT_CHANNELS) + cond.shape[-2:]
             with self.timer.stage("render: sampling"):
                 lat = self.sampling.sample(denoise, shape, steps, sampler, stream_seed(seed, 1))
-        finally:
-            if pending is not None:
-                guide["guide"] = pending.result()  # re-raises what the hints raised; never left running
+        except BaseException:
+            if pending is not None:  # the inputs' own error wins: the hints are waited for, their outcome dropped
+                wait([pending])
+            raise
+        if pending is not None:
+            guide["guide"] = pending.result()  # re-raises what the hints raised
         prep = RenderInputs(pads, (F, H, W), k, guide.get("guide"), guide)
         return lat[0], prep
 

@@ -225,3 +225,23 @@ def test_frame_decoder_choice_and_errors(guided_bundles, bundle_dir):
         Renderer(load_bundle(bundle_dir, threads=1), frame_decoder="guided")
     with pytest.raises(DiffrenError, match="frame decoder must be one of"):
         Renderer(load_bundle(guided_bundles["init"], threads=1), frame_decoder="bilinear")
+
+
+def test_hints_beside_the_encoders_keep_the_inputs_own_errors(guided_bundles):
+    """The hints run on a worker thread while the G-buffers are encoded: a bad input still gets
+    the encoder side's clear error (not a worker's), and the next render is unaffected."""
+    from runtime.bundle import load_bundle
+    from runtime.errors import DiffrenError
+    from runtime.pipeline import Renderer
+
+    r = Renderer(load_bundle(guided_bundles["random"], threads=1))
+    gb, cams = _render_inputs()
+    env = _env(seed=7)
+    ref = r.render(gb, env, cams, None, steps=1, seed=0)
+    bad = dict(gb, albedo=np.full_like(gb["albedo"], np.nan))
+    with pytest.raises(DiffrenError, match="albedo"):
+        r.render(bad, env, cams, None, steps=1, seed=0)
+    flat = dict(gb, normal=gb["normal"][..., :2])  # two channels: the hints' numpy fails on it too
+    with pytest.raises(DiffrenError, match="normal"):
+        r.render(flat, env, cams, None, steps=1, seed=0)
+    np.testing.assert_array_equal(r.render(gb, env, cams, None, steps=1, seed=0), ref)
