@@ -2,9 +2,9 @@
 
     diffren decompose CLIP --out DIR [--buffers albedo,normal,depth,roughness,metallic] [--det]
                                      [--no-metal] [--constant metallic=0,roughness=0.5,albedo=0.8/0.7/0.6]
-                                     [--static-scene auto|on|off]   (runtime/temporal.py)
+                                     [--static-scene auto|on|off] [--level-floor auto|off]
     diffren render    CLIP --env ENV --out DIR [--quality preview|fast|balanced|best]   (preview: classic)
-    diffren relight   CLIP --env ENV --out DIR [--no-metal] [--constant …] [--static-scene …]
+    diffren relight   CLIP --env ENV --out DIR [--no-metal] [--constant …] [--static-scene …] [--level-floor …]
     diffren edit      CLIP --out DIR [--env ENV] [--mask PNG|DIR | --mask-where EXPR] [--albedo R/G/B]
                       [--roughness V] [--metallic V] [--insert OBJ_CLIP [--depth-scale S]] [--decompose]
                       (runtime/EDITING.md)
@@ -354,6 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="one value per still pixel over the clip (runtime/temporal.py): auto = where the clip's "
                         "cameras are known and identical (never for footage); on = the scene is static (e.g. a "
                         "tripod video); off = per-frame estimates")
+    k.add_argument("--level-floor", choices=["auto", "off"], default="auto",
+                   help="turn the estimated floor to face world up (runtime/ground.py): auto = where the clip's "
+                        "cameras are known (never for footage); off = as estimated")
 
     footage, light, outputs = _footage_options(), _light_options(), _output_options()
 
@@ -714,11 +717,26 @@ def _static_scene(args) -> str:
     return "off" if mode == "auto" and is_footage(args.clip) else mode
 
 
+def _level_floor(args) -> str:
+    """--level-floor, with auto off for footage (its identity cameras are unknown, not level)."""
+    from .footage import is_footage
+
+    mode = getattr(args, "level_floor", "auto")
+    return "off" if is_footage(args.clip) else mode
+
+
 def _static_record(renderer) -> dict:
-    """clip.json provenance of the static-scene stage: the fraction of pixels it held still."""
+    """clip.json provenance of the post-stages: the fraction of pixels the static-scene stage held
+    still, the frames whose floor the level-floor stage turned (and by how much)."""
+    rec = {}
     frac = renderer.decomposer.static_fraction
-    return {} if frac is None else {"static_scene": {"still_pixels": round(float(frac), 4),
-                                                     "how": "temporal median (runtime/temporal.py)"}}
+    if frac is not None:
+        rec["static_scene"] = {"still_pixels": round(float(frac), 4), "how": "temporal median (runtime/temporal.py)"}
+    turns = renderer.decomposer.floor_turns
+    if turns is not None:
+        rec["level_floor"] = {"turn_deg": [None if t is None else round(t, 2) for t in turns],
+                              "how": "floor turned to face world up +Y (runtime/ground.py)"}
+    return rec
 
 
 def _known(args) -> dict:
@@ -817,7 +835,7 @@ def cmd_decompose(args) -> int:
     det = _use_det(args, renderer)
     gb = renderer.decompose(clip.buffers["rgb"], args.buffers, steps, sampler, args.seed, det=det,
                             alpha=clip.buffers.get("alpha"), constants=consts, static_scene=_static_scene(args),
-                            cameras=clip.cameras)
+                            cameras=clip.cameras, level_floor=_level_floor(args))
     meta = _provenance(args, sampler, steps, renderer, buffers=args.buffers, det=det,
                        depth="relative: Z in [%g, %g] on surfaces" % RELATIVE_DEPTH,
                        constants={k: list(v) for k, v in consts.items()}, **_static_record(renderer))
@@ -883,7 +901,7 @@ def cmd_relight(args) -> int:
     hq = _hint_quality(args)
     rgb, gb = renderer.relight(clip.buffers["rgb"], env, clip.cameras, e2w, steps, sampler,
                                args.seed, alpha=clip.buffers.get("alpha"), det=det, constants=consts, hint_quality=hq,
-                               static_scene=_static_scene(args))
+                               static_scene=_static_scene(args), level_floor=_level_floor(args))
     meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env), det=det,
                        hint_quality=[hq.lights, hq.steps], **_static_record(renderer),
                        constants={k: list(v) for k, v in consts.items()}, **_light_record(args))
@@ -958,7 +976,7 @@ def cmd_edit(args) -> int:
         det = _use_det(args, renderer)
         gb.update(renderer.decompose(clip.buffers["rgb"], estimate, steps, sampler, args.seed,
                                      alpha=gb.get("alpha"), det=det, static_scene=_static_scene(args),
-                                     cameras=clip.cameras))
+                                     cameras=clip.cameras, level_floor=_level_floor(args)))
     before = dict(gb)
     edited, obj_mask = gb, None
     try:

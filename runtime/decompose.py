@@ -39,6 +39,7 @@ from .edm import get_sampler
 from .errors import DiffrenError
 from .formats import BUFFER_CHANNELS, GBUFFERS
 from .hints import frame_exposure_scale
+from .ground import LEVEL_FLOOR_MODES, LevelFloor, camera_rotations
 from .temporal import STATIC_SCENE_MODES, StaticScene, cameras_static
 from .timing import StageTimer
 
@@ -107,6 +108,10 @@ class Decompose:
         #: still in the last call (None: it did not run)
         self.static = StaticScene()
         self.static_fraction: float | None = None
+        #: the level-floor post-stage (runtime/ground.py) and its per-frame turns in the last call
+        #: (degrees, None for a frame left alone; None: it did not run)
+        self.level = LevelFloor()
+        self.floor_turns: list | None = None
 
     @property
     def exposure_reference(self) -> float | None:
@@ -139,12 +144,15 @@ class Decompose:
         constants: dict | None = None,
         static_scene: str = "auto",
         cameras=None,
+        level_floor: str = "auto",
     ) -> dict[str, np.ndarray]:
         """:meth:`runtime.pipeline.Renderer.decompose`."""
         consts = parse_constants(constants)
         if static_scene not in STATIC_SCENE_MODES:
             raise DiffrenError(f"static_scene must be one of {', '.join(STATIC_SCENE_MODES)}, got '{static_scene}'")
-        self.static_fraction = None
+        if level_floor not in LEVEL_FLOOR_MODES:
+            raise DiffrenError(f"level_floor must be one of {', '.join(LEVEL_FLOOR_MODES)}, got '{level_floor}'")
+        self.static_fraction, self.floor_turns = None, None
         buffers = list(dict.fromkeys(buffers))
         bad = [b for b in buffers if b not in GBUFFERS]
         if bad or not (buffers or consts):
@@ -190,6 +198,11 @@ class Decompose:
                     out.update(decoder.decode({b: lat[j]}, pads, (F, H, W), alpha_out, guide))
         if lats:
             out.update(decoder.decode(lats, pads, (F, H, W), alpha_out, guide))
+        rotations = camera_rotations(cameras, F) if level_floor == "auto" else None
+        if rotations is not None and "normal" in out:
+            with self.timer.stage("level floor"):  # runtime/ground.py: the floor turned to face world up
+                cover = (alpha[..., 0] > 0.5) if alpha is not None else np.linalg.norm(out["normal"], axis=-1) > 0.5
+                out["normal"], self.floor_turns = self.level(out["normal"], cover, rotations)
         if out and F > 1 and (static_scene == "on" or (static_scene == "auto" and cameras_static(cameras)
                                                          and "normal" in out and "depth" in out)):
             with self.timer.stage("static scene"):  # runtime/temporal.py: one value per still pixel

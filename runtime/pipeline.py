@@ -98,7 +98,8 @@ def quality_preset(name: str) -> Tier | None:
 
 class Renderer:
     """Inverse and forward rendering with one bundle. Stateless between calls except ``timings`` (and
-    ``decomposer.static_fraction``, what the last decomposition's static-scene stage held still).
+    ``decomposer.static_fraction`` / ``decomposer.floor_turns``, what the last decomposition's
+    static-scene and level-floor stages did).
 
     ``batch``: images per VAE run (memory stays flat as clips grow).
     ``window`` / ``overlap``: frames per denoiser window and frames shared by consecutive
@@ -320,6 +321,7 @@ class Renderer:
         constants: dict | None = None,
         static_scene: str = "auto",
         cameras=None,
+        level_floor: str = "auto",
     ) -> dict[str, np.ndarray]:
         """Estimate G-buffers of HDR frames ``rgb [F, H, W, 3]``; only ``buffers`` are computed.
 
@@ -336,10 +338,12 @@ class Renderer:
         ``static_scene`` (runtime/temporal.py): "auto" — where ``cameras`` (the clip's, list of
         :class:`Camera`) are known and identical and normal and depth are decoded, every pixel that
         holds still gets one value over the clip (its temporal median); "on" — the scene is declared
-        static (e.g. tripod footage); "off" — per-frame values always.
+        static (e.g. tripod footage); "off" — per-frame values always. ``level_floor``
+        (runtime/ground.py): "auto" — where ``cameras`` are given, each frame's estimated floor is
+        turned to face world up (DESIGN §3.3: +Y) when it is within 25° of it; "off" — never.
         """
         return self.decomposer(rgb, buffers, steps, sampler, seed, det=det, alpha=alpha, rgb_latent=rgb_latent,
-                               static_scene=static_scene, cameras=cameras,
+                               static_scene=static_scene, cameras=cameras, level_floor=level_floor,
                                constants=constants)
 
     def _decode_joint(self, lats: dict[str, np.ndarray], pads: tuple, size: tuple[int, int, int],
@@ -410,14 +414,15 @@ class Renderer:
         constants: dict | None = None,
         hint_quality=None,
         static_scene: str = "auto",
+        level_floor: str = "auto",
     ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """Decompose ``rgb`` into all G-buffers (``constants`` skip their pass; ``static_scene`` as in
-        :meth:`decompose`, with ``cameras``), then render them under ``env``.
+        """Decompose ``rgb`` into all G-buffers (``constants`` skip their pass; ``static_scene`` and
+        ``level_floor`` as in :meth:`decompose`, with ``cameras``), then render them under ``env``.
 
         Returns (relit radiance ``[F, H, W, 3]``, the G-buffers used).
         """
         gb = self.decompose(rgb, GBUFFERS, steps, sampler, seed, det=det, alpha=alpha, constants=constants,
-                            static_scene=static_scene, cameras=cameras)
+                            static_scene=static_scene, cameras=cameras, level_floor=level_floor)
         return self.render(gb, env, cameras, env_to_world, steps, sampler, seed, hint_quality=hint_quality), gb
 
 

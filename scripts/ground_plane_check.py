@@ -1,4 +1,5 @@
-"""Measured, not shipped: the ground plane's orientation from the decomposition's relative depth.
+"""Measured, not shipped: the ground plane's orientation from the decomposition's relative depth
+(the stage that shipped, runtime/ground.py LevelFloor, takes it from the clip's cameras instead).
 
 The ground plane's orientation from the relative depth: a decompose post-stage (issue 12).
 
@@ -55,11 +56,10 @@ from runtime.cpu import isa_summary
 from runtime.decoders import RELATIVE_DEPTH
 from runtime.evaluate import list_clips
 from runtime.formats import read_clip
+from runtime.ground import MIN_FLOOR_PIXELS, floor_mask, rotation_between
 from runtime.pipeline import Renderer
 
 
-#: Fewest floor pixels a frame needs for a plane fit.
-MIN_FLOOR_PIXELS = 200
 
 
 def image_plane_coords(height: int, width: int, fov_y_deg: float) -> tuple[np.ndarray, np.ndarray]:
@@ -166,37 +166,6 @@ def fit_ground_plane(depth: np.ndarray, floor: np.ndarray, fov_y_deg) -> PlaneFi
     beta = min((grid[i], costs[i]), (c, fc), (d, fd), key=lambda t: t[1])[0]
     _, normals, unexplained = evaluate(float(beta))
     return PlaneFit(float(beta), normals, unexplained)
-
-
-def floor_mask(normal: np.ndarray, cover: np.ndarray, within_deg: float = 12.0, min_up: float = 0.3) -> tuple:
-    """The floor of each frame from unit estimated normals ``[F, H, W, 3]``: covered pixels within
-    ``within_deg`` of the frame's dominant upward orientation (the most common normal, to 0.05, among
-    those with camera-space y > ``min_up``). → (mask ``[F, H, W]``, mean floor normal per frame or None)."""
-    F = normal.shape[0]
-    mask = np.zeros(normal.shape[:3], bool)
-    means: list = []
-    for f in range(F):
-        up = cover[f] & (normal[f][..., 1] > min_up)
-        if np.count_nonzero(up) < MIN_FLOOR_PIXELS:
-            means.append(None)
-            continue
-        q = np.round(normal[f][up] / 0.05).astype(np.int32)
-        vals, cnt = np.unique(q, axis=0, return_counts=True)
-        dom = _unit(vals[cnt.argmax()] * 0.05)
-        mask[f] = cover[f] & (_angle_deg(normal[f], dom) < within_deg)
-        means.append(_unit(normal[f][mask[f]].mean(axis=0)) if mask[f].any() else None)
-    return mask, means
-
-
-def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The smallest rotation taking unit vector ``a`` to unit vector ``b`` (3×3; Rodrigues)."""
-    a, b = _unit(np.asarray(a, np.float64)), _unit(np.asarray(b, np.float64))
-    v, c = np.cross(a, b), float(np.dot(a, b))
-    if c < -1.0 + 1e-9:  # opposite: any half turn about an axis ⟂ a
-        axis = _unit(np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0]))
-        return 2.0 * np.outer(axis, axis) - np.eye(3)
-    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + K + K @ K / (1.0 + c)
 
 
 @dataclass

@@ -1,0 +1,119 @@
+"""A level floor: the ground plane of decomposed normals turned to face world up (a decompose post-stage, issue 12).
+
+Measured on the shipped det. model (README, session 7; results/normal_errors.md): 41 % of the
+normal error lies on the ground plane, and it is a *bias* — the estimate keeps a near-constant
+floor orientation (camera-space z 0.45–0.66) whatever the camera's pitch. Where the clip's
+cameras are known, the pitch is not something to infer: DESIGN §3.3 fixes world space as +Y up,
+so a level floor's camera-space normal is the camera's rotation applied to up, Rᵀ·(0, 1, 0).
+
+:class:`LevelFloor` finds each frame's floor in the estimate (:func:`floor_mask`: covered pixels
+near the frame's dominant upward orientation), and where that orientation is within
+``max_turn_deg`` of world up — the network saw a floor, only tilted — turns the floor pixels by the
+one rotation that takes their mean to world up (each pixel's own detail and length, which carries
+the estimated coverage, are kept). A frame whose dominant upward surface is farther from level
+than that (a ramp, a wall-dominated view, no floor) is left alone, and objects are never turned
+(measured: turning the whole frame made the objects worse).
+
+When it applies (runtime/cli.py ``--level-floor auto|off``): ``auto`` — the clip's cameras are known
+(clip directories; footage's identity cameras are *unknown*, so never for footage) and normals are
+decoded; ``off`` — never. The depth-based alternative, which needs no cameras, was measured and
+dropped (scripts/ground_plane_check.py: the estimated depth is not accurate enough).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: ``--level-floor`` choices.
+LEVEL_FLOOR_MODES = ("auto", "off")
+#: World up (DESIGN §3.3: world space is +Y up).
+WORLD_UP = np.array([0.0, 1.0, 0.0])
+#: Fewest floor pixels a frame needs before its floor is turned.
+MIN_FLOOR_PIXELS = 200
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.degrees(np.arccos(np.clip(np.sum(_unit(a) * _unit(b), axis=-1), -1.0, 1.0)))
+
+
+def floor_mask(normal: np.ndarray, cover: np.ndarray, within_deg: float = 12.0, min_up: float = 0.3) -> tuple:
+    """The floor of each frame from estimated normals ``[F, H, W, 3]``: covered pixels within
+    ``within_deg`` of the frame's dominant upward orientation (the most common unit normal, to 0.05,
+    among those with camera-space y > ``min_up``). → (mask ``[F, H, W]``, the mean floor normal of
+    each frame, or None where fewer than :data:`MIN_FLOOR_PIXELS` qualify)."""
+    n = _unit(np.asarray(normal, np.float64))
+    cover = np.asarray(cover, bool)
+    mask = np.zeros(n.shape[:3], bool)
+    means: list = []
+    for f in range(n.shape[0]):
+        up = cover[f] & (n[f][..., 1] > min_up)
+        if np.count_nonzero(up) < MIN_FLOOR_PIXELS:
+            means.append(None)
+            continue
+        q = np.round(n[f][up] / 0.05).astype(np.int32)
+        vals, cnt = np.unique(q, axis=0, return_counts=True)
+        dom = _unit(vals[cnt.argmax()] * 0.05)
+        mask[f] = cover[f] & (_angle_deg(n[f], dom) < within_deg)
+        means.append(_unit(n[f][mask[f]].mean(axis=0)) if np.count_nonzero(mask[f]) >= MIN_FLOOR_PIXELS else None)
+    return mask, means
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking the direction of ``a`` to that of ``b`` (3×3; Rodrigues)."""
+    a, b = _unit(np.asarray(a, np.float64)), _unit(np.asarray(b, np.float64))
+    v, c = np.cross(a, b), float(np.dot(a, b))
+    if c < -1.0 + 1e-9:  # opposite: a half turn about any axis ⟂ a
+        axis = _unit(np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0]))
+        return 2.0 * np.outer(axis, axis) - np.eye(3)
+    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + K + K @ K / (1.0 + c)
+
+
+def camera_rotations(cameras, frames: int) -> np.ndarray | None:
+    """``[F, 3, 3]`` camera-to-world rotations of ``cameras`` (list of runtime.formats.Camera or
+    ``[F, 4, 4]``), or None where they are not given for every frame."""
+    if cameras is None:
+        return None
+    m = (np.asarray(cameras, np.float64).reshape(-1, 4, 4) if isinstance(cameras, np.ndarray)
+         else np.stack([np.asarray(c.cam_to_world, np.float64) for c in cameras]))
+    return m[:, :3, :3] if len(m) == frames else None
+
+
+@dataclass
+class LevelFloor:
+    """Turn each frame's estimated floor to face world up (module docstring). ``max_turn_deg``: the
+    largest correction made (chosen on the tuning split, README session 8); ``within_deg`` /
+    ``min_up``: the floor mask (:func:`floor_mask`)."""
+
+    max_turn_deg: float = 25.0
+    within_deg: float = 12.0
+    min_up: float = 0.3
+
+    def __call__(self, normal: np.ndarray, cover: np.ndarray, rotations: np.ndarray) -> tuple[np.ndarray, list]:
+        """``normal [F, H, W, 3]`` (unpremultiplied), ``cover [F, H, W]`` bool, ``rotations [F, 3, 3]``
+        camera-to-world → (the normals with every trusted frame's floor turned, per frame the turn in
+        degrees or None where the frame was left alone)."""
+        normal = np.asarray(normal, np.float32)
+        mask, means = floor_mask(normal, cover, self.within_deg, self.min_up)
+        out = normal.copy()
+        turns: list = []
+        for f in range(normal.shape[0]):
+            up = np.asarray(rotations[f], np.float64).T @ WORLD_UP  # world up in this frame's camera space
+            turn = None if means[f] is None else float(_angle_deg(means[f], up))
+            if turn is None or turn > self.max_turn_deg:
+                turns.append(None)
+                continue
+            R = rotation_between(means[f], up)
+            sel = mask[f]
+            out[f][sel] = (normal[f][sel].astype(np.float64) @ R.T).astype(np.float32)
+            turns.append(turn)
+        return out, turns
+
+
+__all__ = ("LEVEL_FLOOR_MODES", "LevelFloor", "MIN_FLOOR_PIXELS", "WORLD_UP", "camera_rotations", "floor_mask",
+           "rotation_between")

@@ -1,0 +1,77 @@
+"""What the level-floor stage (runtime/ground.py) does to the default decomposition's normals.
+
+For every clip of a split: the det. decomposition with the clip's coverage and cameras, with
+``level_floor="off"`` and ``"auto"`` (the static-scene stage off in both, so that only this stage
+differs), scored against the truth: mean angular error over covered pixels (Table 3's metric) and
+over the true floor (scripts/normal_error_regions.py's region), and the frames it turned.
+
+    python scripts/level_floor_check.py SPLIT [SPLIT …] [--bundle DIR] [--max-turn 25] [--out results/stage7/level_floor.md]
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from normal_error_regions import regions
+from runtime import metrics
+from runtime.bundle import load_bundle
+from runtime.cpu import isa_summary
+from runtime.evaluate import list_clips
+from runtime.formats import read_clip
+from runtime.ground import LevelFloor
+from runtime.pipeline import Renderer
+
+
+def check(r: Renderer, split) -> list[dict]:
+    rows = []
+    for d in list_clips(split):
+        c = read_clip(d, load_env=False)
+        a = c.buffers["alpha"]
+        cov = a[..., 0] > 0.5
+        gt = c.buffers["normal"] / np.maximum(np.linalg.norm(c.buffers["normal"], axis=-1, keepdims=True), 1e-8)
+        _, floor, _ = regions(gt, cov)
+        row = {"clip": d.name, "kind": str((c.meta.get("synth") or {}).get("kind", "?"))}
+        for mode in ("off", "auto"):
+            n = r.decompose(c.buffers["rgb"], ("normal",), det=True, alpha=a, cameras=c.cameras, static_scene="off",
+                            level_floor=mode)["normal"]
+            row[f"{mode}_all"] = metrics.angular_error_deg(n, gt, cov)
+            row[f"{mode}_floor"] = metrics.angular_error_deg(n, gt, floor) if floor.any() else float("nan")
+        turns = [t for t in (r.decomposer.floor_turns or []) if t is not None]
+        row["turned"], row["frames"] = len(turns), c.frames
+        row["mean_turn"] = float(np.mean(turns)) if turns else 0.0
+        rows.append(row)
+    return rows
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("splits", nargs="+")
+    p.add_argument("--bundle", default=None)
+    p.add_argument("--max-turn", type=float, default=LevelFloor.max_turn_deg)
+    p.add_argument("--out", default=None)
+    a = p.parse_args()
+    r = Renderer(load_bundle(a.bundle))
+    r.decomposer.level = LevelFloor(max_turn_deg=a.max_turn)
+    lines = [f"Det. decomposition with the clip's coverage and cameras, static-scene stage off; LevelFloor(max_turn_deg="
+             f"{a.max_turn:g}); CPU {isa_summary()}. Mean angular error of the normals (°).", ""]
+    for split in a.splits:
+        rows = check(r, split)
+        lines += [f"Split `{split}`, {len(rows)} clips:", "",
+                  "| clip | kind | as estimated: all | floor | levelled: all | floor | frames turned | mean turn |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for x in rows:
+            lines.append(f"| {x['clip']} | {x['kind']} | {x['off_all']:.2f} | {x['off_floor']:.2f} | {x['auto_all']:.2f} | "
+                         f"{x['auto_floor']:.2f} | {x['turned']}/{x['frames']} | {x['mean_turn']:.1f}° |")
+        m = {k: float(np.nanmean([x[k] for x in rows])) for k in ("off_all", "off_floor", "auto_all", "auto_floor")}
+        lines += [f"| **mean** | | **{m['off_all']:.2f}** | **{m['off_floor']:.2f}** | **{m['auto_all']:.2f}** | "
+                  f"**{m['auto_floor']:.2f}** | | |", ""]
+    text = "\n".join(lines)
+    print(text)
+    if a.out:
+        Path(a.out).write_text(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,142 @@
+"""The level-floor stage (runtime/ground.py): a tilted floor estimate is turned to face world up in
+each camera, objects and untrusted frames are left alone, and it runs only where cameras are known."""
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from runtime import cli
+from runtime.bundle import load_bundle
+from runtime.errors import DiffrenError
+from runtime.formats import GBUFFERS, Camera
+from runtime.ground import LevelFloor, WORLD_UP, camera_rotations, floor_mask, rotation_between
+from runtime.pipeline import Renderer
+from conftest import make_clip
+
+F, H, W = 3, 48, 40
+
+
+def _pitched(p_deg: float) -> np.ndarray:
+    """cam_to_world rotation of a camera pitched down by ``p_deg`` (world +Y up, DESIGN §3.3)."""
+    p = np.radians(p_deg)
+    return np.array([[1.0, 0.0, 0.0], [0.0, np.cos(p), np.sin(p)], [0.0, -np.sin(p), np.cos(p)]])
+
+
+def _scene(pitches, bias_deg, rng):
+    """True floor normals of cameras pitched by ``pitches`` and an estimate turned by ``bias_deg``
+    about the camera's x axis with noise, plus a box side facing the camera in the middle."""
+    Rs = np.stack([_pitched(p) for p in pitches])
+    truth = np.stack([np.broadcast_to(R.T @ WORLD_UP, (H, W, 3)) for R in Rs])
+    t = np.radians(bias_deg)
+    Rx = np.array([[1, 0, 0], [0, np.cos(t), -np.sin(t)], [0, np.sin(t), np.cos(t)]])
+    est = truth @ Rx.T + rng.normal(scale=0.03, size=truth.shape)
+    box = np.zeros(truth.shape[:3], bool)
+    box[:, 16:32, 12:28] = True
+    est[box] = [0.0, 0.0, 1.0]
+    truth = truth.copy()
+    truth[box] = [0.0, 0.0, 1.0]
+    est = est / np.linalg.norm(est, axis=-1, keepdims=True)
+    return truth, est.astype(np.float32), box, Rs
+
+
+def _err(a, b, m):
+    return float(np.degrees(np.arccos(np.clip((a * b).sum(-1), -1, 1)))[m].mean())
+
+
+def test_world_up_in_a_pitched_camera():
+    R = _pitched(30.0)
+    np.testing.assert_allclose(R.T @ WORLD_UP, [0.0, np.cos(np.radians(30)), np.sin(np.radians(30))], atol=1e-12)
+    assert np.allclose(R @ R.T, np.eye(3))
+
+
+def test_a_tilted_floor_is_levelled_and_the_objects_kept():
+    rng = np.random.default_rng(0)
+    truth, est, box, Rs = _scene([10.0, 30.0, 50.0], 12.0, rng)
+    cover = np.ones(box.shape, bool)
+    out, turns = LevelFloor()(est, cover, Rs)
+    floor = ~box
+    assert _err(est, truth, floor) > 10.0
+    assert _err(out, truth, floor) < 3.0  # what is left is the estimate's own noise
+    np.testing.assert_array_equal(out[box], est[box])
+    assert all(t is not None and abs(t - 12.0) < 2.0 for t in turns)
+    np.testing.assert_allclose(np.linalg.norm(out, axis=-1), np.linalg.norm(est, axis=-1), rtol=1e-5)  # lengths kept
+
+
+def test_frames_it_cannot_trust_are_left_alone():
+    rng = np.random.default_rng(1)
+    truth, est, box, Rs = _scene([30.0], 40.0, rng)  # farther from level than max_turn_deg
+    out, turns = LevelFloor(max_turn_deg=25.0)(est, np.ones(box.shape, bool), Rs)
+    np.testing.assert_array_equal(out, est)
+    assert turns == [None]
+    facing = np.broadcast_to(np.float32([0.0, 0.0, 1.0]), est.shape).copy()  # no upward surface at all
+    out, turns = LevelFloor()(facing, np.ones(box.shape, bool), Rs)
+    np.testing.assert_array_equal(out, facing)
+    assert turns == [None]
+
+
+def test_rotation_between():
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        a, b = rng.normal(size=3), rng.normal(size=3)
+        R = rotation_between(a, b)
+        np.testing.assert_allclose(R @ (a / np.linalg.norm(a)), b / np.linalg.norm(b), atol=1e-9)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+    z = np.array([0.0, 0.0, 1.0])
+    np.testing.assert_allclose(rotation_between(z, -z) @ z, -z, atol=1e-9)
+    np.testing.assert_allclose(rotation_between(z, z), np.eye(3), atol=1e-12)
+
+
+def test_floor_mask_finds_the_dominant_upward_orientation():
+    rng = np.random.default_rng(3)
+    truth, est, box, _ = _scene([30.0], 0.0, rng)
+    mask, means = floor_mask(est, np.ones(box.shape, bool))
+    assert not (mask & box).any() and (mask == ~box).mean() > 0.99
+    assert np.degrees(np.arccos(np.dot(means[0], truth[0, 0, 0]))) < 1.0
+
+
+def test_camera_rotations():
+    c = np.eye(4)
+    c[:3, :3] = _pitched(20.0)
+    np.testing.assert_allclose(camera_rotations([Camera(40.0, c)] * 2, 2), np.stack([_pitched(20.0)] * 2))
+    assert camera_rotations(None, 2) is None and camera_rotations([Camera(40.0, c)], 2) is None
+
+
+@pytest.fixture(scope="module")
+def renderer(bundle_dir, ort_cache_dir):
+    return Renderer(load_bundle(bundle_dir, threads=1, cache_dir=ort_cache_dir))
+
+
+def test_decompose_levels_the_floor_only_with_cameras(renderer):
+    rgb = (np.random.default_rng(4).random((F, 32, 24, 3)) * 4).astype(np.float32)
+    cams = [Camera(40.0, np.eye(4))] * F
+    base = renderer.decompose(rgb, GBUFFERS, det=True, static_scene="off")
+    assert renderer.decomposer.floor_turns is None  # no cameras: auto does nothing
+    off = renderer.decompose(rgb, GBUFFERS, det=True, static_scene="off", cameras=cams, level_floor="off")
+    assert renderer.decomposer.floor_turns is None
+    on = renderer.decompose(rgb, GBUFFERS, det=True, static_scene="off", cameras=cams)
+    assert len(renderer.decomposer.floor_turns) == F
+    for b in GBUFFERS:
+        np.testing.assert_array_equal(base[b], off[b])
+        if b != "normal":  # only the normals may change
+            np.testing.assert_array_equal(on[b], off[b])
+    with pytest.raises(DiffrenError, match="level_floor"):
+        renderer.decompose(rgb, GBUFFERS, det=True, level_floor="on")
+
+
+def test_cli_never_levels_footage(tmp_path, bundle_dir):
+    import cv2
+
+    png = tmp_path / "frame.png"
+    cv2.imwrite(str(png), np.full((32, 32, 3), 128, np.uint8))
+    assert cli._level_floor(argparse.Namespace(clip=png, level_floor="auto")) == "off"
+    clip = make_clip(tmp_path / "clip", frames=2, alpha=True)
+    assert cli._level_floor(argparse.Namespace(clip=clip, level_floor="auto")) == "auto"
+    assert cli._level_floor(argparse.Namespace(clip=clip, level_floor="off")) == "off"
+    out = tmp_path / "d"
+    assert cli.main(["decompose", str(clip), "--out", str(out), "--bundle", str(bundle_dir), "--det"]) == 0
+    rec = json.loads((out / "clip.json").read_text())["diffren"]["level_floor"]
+    assert len(rec["turn_deg"]) == 2
