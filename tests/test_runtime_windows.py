@@ -155,19 +155,18 @@ def _memprobe(bundle_dir, frames, h, w, window=0, steps=1, vae=None):
 @pytest.mark.parametrize("vae", ["full", "tiny"])
 def test_peak_memory_flat_in_frames(bundle_dir, vae):
     """relight (decompose all buffers + render, 2 Euler steps) of 8 vs 64 frames at 128×128, each
-    in a fresh process: with the full VAE, peak RSS of 64 frames ≤ 1.2 × that of 8 (measured
-    387 vs 456 MB; one 64-frame window instead: 576–658 MB). What still grows is the clip
-    itself, which the API holds: input RGB, the five G-buffers + coverage, the relit output
-    (16 floats a pixel). The tiny VAE's smaller working set lowers the 8-frame peak, so the
-    same growth is a larger ratio (measured 1.25 on the tiny test bundle); the growth bound
-    below holds for both."""
+    in a fresh process. What may grow with the frames is the clip itself, which the API holds: input
+    RGB, the five G-buffers + coverage, the relit output (16 floats a pixel, 58.7 MB more for 56 more
+    frames); the per-window working set must not. So the bound is on the growth, against those bytes
+    (analysis), not on a ratio of peaks, which depends on the machine's baseline (full VAE: 387 → 456
+    MB on session 7's machine, 1.18×; 272 → 331 MB on session 8's, 1.22×, the same +59 MB). One
+    64-frame window instead of overlapping windows of 8 reached 576–658 MB there (+189 MB or more):
+    the bound of 1.5 × the clip's bytes (88 MB) fails it."""
     p8 = _memprobe(bundle_dir, 8, 128, 128, steps=2, vae=vae)
     p64 = _memprobe(bundle_dir, 64, 128, 128, steps=2, vae=vae)
     print("peak RSS MB 8 / 64 frames:", p8["peak_rss"] / 2**20, p64["peak_rss"] / 2**20,
           "python/numpy peak MB:", p8["py_peak"] / 2**20, p64["py_peak"] / 2**20)
     assert p8["vae"] == p64["vae"] == vae
-    if vae == "full":
-        assert p64["peak_rss"] <= 1.2 * p8["peak_rss"]
     clip_bytes = (64 - 8) * 128 * 128 * 16 * 4
     assert p64["peak_rss"] - p8["peak_rss"] <= 1.5 * clip_bytes  # growth: the clip's own arrays, little else
     assert p64["unet_runs"] == 15 * 2 * 6 and p8["unet_runs"] == 2 * 6  # 15 windows of 8 (overlap 4)
