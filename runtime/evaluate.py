@@ -196,12 +196,16 @@ def evaluate_split(
                             steps=fast.steps, sampler=fast.sampler, seed=seed, hint_quality=fast.hints)
                 t4.setdefault("Ours (det. → fast)", []).append(image_scores(cyc, gt_rgb, alpha))
             if image_variant:
-                per = [renderer.decompose(gt_rgb[f:f + 1], GBUFFERS, steps, sampler, seed, alpha=alpha[f:f + 1])
+                # each frame with its own camera, as a one-frame clip would get it (level floor: yes;
+                # static scene: no, one frame)
+                per = [renderer.decompose(gt_rgb[f:f + 1], GBUFFERS, steps, sampler, seed, alpha=alpha[f:f + 1],
+                                          cameras=clip.cameras[f:f + 1])
                        for f in range(clip.frames)]
                 est_img = {b: np.concatenate([p[b] for p in per]) for b in GBUFFERS}
                 t3["Ours (image)"].append(gbuffer_scores(est_img, gb, alpha))
                 if "Ours (det.)" in t3:  # the default (det.) model, one frame at a time
-                    per = [renderer.decompose(gt_rgb[f:f + 1], GBUFFERS, det=True, alpha=alpha[f:f + 1])
+                    per = [renderer.decompose(gt_rgb[f:f + 1], GBUFFERS, det=True, alpha=alpha[f:f + 1],
+                                              cameras=clip.cameras[f:f + 1])
                            for f in range(clip.frames)]
                     t3.setdefault("Ours (det., image)", []).append(
                         gbuffer_scores({b: np.concatenate([p[b] for p in per]) for b in GBUFFERS}, gb, alpha))

@@ -55,9 +55,9 @@ def floor_mask(normal: np.ndarray, cover: np.ndarray, within_deg: float = 12.0, 
         if np.count_nonzero(up) < MIN_FLOOR_PIXELS:
             means.append(None)
             continue
-        q = np.round(n[f][up] / 0.05).astype(np.int32)
-        vals, cnt = np.unique(q, axis=0, return_counts=True)
-        dom = _unit(vals[cnt.argmax()] * 0.05)
+        q = np.round(n[f][up] / 0.05).astype(np.int64) + 20  # each component in 0..40
+        mode = int(np.bincount((q[:, 0] * 41 + q[:, 1]) * 41 + q[:, 2]).argmax())  # the most common cell
+        dom = _unit((np.array([mode // (41 * 41), (mode // 41) % 41, mode % 41]) - 20) * 0.05)
         mask[f] = cover[f] & (_angle_deg(n[f], dom) < within_deg)
         means.append(_unit(n[f][mask[f]].mean(axis=0)) if np.count_nonzero(mask[f]) >= MIN_FLOOR_PIXELS else None)
     return mask, means
