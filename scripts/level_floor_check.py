@@ -6,6 +6,7 @@ differs), scored against the truth: mean angular error over covered pixels (Tabl
 over the true floor (scripts/normal_error_regions.py's region), and the frames it turned.
 
     python scripts/level_floor_check.py SPLIT [SPLIT …] [--bundle DIR] [--max-turn 25] [--out results/stage7/level_floor.md]
+        [--picture results/stage7/level_floor.png]   # the clip with the largest gain: input, truth, estimate, levelled
 """
 from __future__ import annotations
 
@@ -24,7 +25,8 @@ from runtime.ground import LevelFloor
 from runtime.pipeline import Renderer
 
 
-def check(r: Renderer, split) -> list[dict]:
+def check(r: Renderer, split, keep: dict | None = None) -> list[dict]:
+    """Per-clip scores; ``keep`` (if given) receives the sheet rows of the clip with the largest gain."""
     rows = []
     for d in list_clips(split):
         c = read_clip(d, load_env=False)
@@ -33,11 +35,18 @@ def check(r: Renderer, split) -> list[dict]:
         gt = c.buffers["normal"] / np.maximum(np.linalg.norm(c.buffers["normal"], axis=-1, keepdims=True), 1e-8)
         _, floor, _ = regions(gt, cov)
         row = {"clip": d.name, "kind": str((c.meta.get("synth") or {}).get("kind", "?"))}
+        est = {}
         for mode in ("off", "auto"):
-            n = r.decompose(c.buffers["rgb"], ("normal",), det=True, alpha=a, cameras=c.cameras, static_scene="off",
-                            level_floor=mode)["normal"]
+            n = est[mode] = r.decompose(c.buffers["rgb"], ("normal",), det=True, alpha=a, cameras=c.cameras,
+                                        static_scene="off", level_floor=mode)["normal"]
             row[f"{mode}_all"] = metrics.angular_error_deg(n, gt, cov)
             row[f"{mode}_floor"] = metrics.angular_error_deg(n, gt, floor) if floor.any() else float("nan")
+        gain = row["off_all"] - row["auto_all"]
+        if keep is not None and gain > keep.get("gain", -np.inf):
+            keep.update(gain=gain, rows=[(f"{d.name}: input", "rgb", c.buffers["rgb"]),
+                                         ("normal: truth", "normal", c.buffers["normal"]),
+                                         (f"as estimated ({row['off_all']:.1f} deg)", "normal", est["off"]),
+                                         (f"levelled ({row['auto_all']:.1f} deg)", "normal", est["auto"])])
         turns = [t for t in (r.decomposer.floor_turns or []) if t is not None]
         row["turned"], row["frames"] = len(turns), c.frames
         row["mean_turn"] = float(np.mean(turns)) if turns else 0.0
@@ -51,13 +60,15 @@ def main() -> None:
     p.add_argument("--bundle", default=None)
     p.add_argument("--max-turn", type=float, default=LevelFloor.max_turn_deg)
     p.add_argument("--out", default=None)
+    p.add_argument("--picture", default=None)
     a = p.parse_args()
+    best: dict = {}
     r = Renderer(load_bundle(a.bundle))
     r.decomposer.level = LevelFloor(max_turn_deg=a.max_turn)
     lines = [f"Det. decomposition with the clip's coverage and cameras, static-scene stage off; LevelFloor(max_turn_deg="
              f"{a.max_turn:g}); CPU {isa_summary()}. Mean angular error of the normals (°).", ""]
     for split in a.splits:
-        rows = check(r, split)
+        rows = check(r, split, best if split == a.splits[-1] else None)
         lines += [f"Split `{split}`, {len(rows)} clips:", "",
                   "| clip | kind | as estimated: all | floor | levelled: all | floor | frames turned | mean turn |",
                   "|---|---|---|---|---|---|---|---|"]
@@ -71,6 +82,10 @@ def main() -> None:
     print(text)
     if a.out:
         Path(a.out).write_text(text)
+    if a.picture and best:
+        from runtime.preview import contact_sheet, write_png
+
+        write_png(a.picture, contact_sheet(best["rows"]))
 
 
 if __name__ == "__main__":
