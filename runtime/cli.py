@@ -709,23 +709,24 @@ def _write_result(out: Path, in_clip, out_clip, sheet_rows, preview: str = "png"
                   exr, out_clip.fps, note="frames at the models' resolution (the EXR frames are at the input's)")
 
 
-def _static_scene(args) -> str:
-    """--static-scene, with auto off for footage (its identity cameras are unknown, not static)."""
+def _camera_stage(args, name: str) -> str:
+    """The mode of a post-stage that reads the clip's cameras (``--static-scene`` / ``--level-floor``):
+    auto is off for footage, whose identity cameras are unknown, not static or level."""
     from .footage import is_footage
 
-    mode = getattr(args, "static_scene", "auto")
+    mode = getattr(args, name, "auto")
     return "off" if mode == "auto" and is_footage(args.clip) else mode
 
 
+def _static_scene(args) -> str:
+    return _camera_stage(args, "static_scene")
+
+
 def _level_floor(args) -> str:
-    """--level-floor, with auto off for footage (its identity cameras are unknown, not level)."""
-    from .footage import is_footage
-
-    mode = getattr(args, "level_floor", "auto")
-    return "off" if is_footage(args.clip) else mode
+    return _camera_stage(args, "level_floor")
 
 
-def _static_record(renderer) -> dict:
+def _post_stage_record(renderer) -> dict:
     """clip.json provenance of the post-stages: the fraction of pixels the static-scene stage held
     still, the frames whose floor the level-floor stage turned (and by how much)."""
     rec = {}
@@ -838,7 +839,7 @@ def cmd_decompose(args) -> int:
                             cameras=clip.cameras, level_floor=_level_floor(args))
     meta = _provenance(args, sampler, steps, renderer, buffers=args.buffers, det=det,
                        depth="relative: Z in [%g, %g] on surfaces" % RELATIVE_DEPTH,
-                       constants={k: list(v) for k, v in consts.items()}, **_static_record(renderer))
+                       constants={k: list(v) for k, v in consts.items()}, **_post_stage_record(renderer))
     out_clip = Clip(gb, clip.cameras, clip.fps, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb)
     _write_result(args.out, clip, out_clip, rows, **_preview_opts(args))
@@ -903,7 +904,7 @@ def cmd_relight(args) -> int:
                                args.seed, alpha=clip.buffers.get("alpha"), det=det, constants=consts, hint_quality=hq,
                                static_scene=_static_scene(args), level_floor=_level_floor(args))
     meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env), det=det,
-                       hint_quality=[hq.lights, hq.steps], **_static_record(renderer),
+                       hint_quality=[hq.lights, hq.steps], **_post_stage_record(renderer),
                        constants={k: list(v) for k, v in consts.items()}, **_light_record(args))
     out_clip = Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=e2w, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb) + [("relit", "rgb", rgb)]

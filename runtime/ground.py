@@ -77,11 +77,12 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def camera_rotations(cameras, frames: int) -> np.ndarray | None:
     """``[F, 3, 3]`` camera-to-world rotations of ``cameras`` (list of runtime.formats.Camera or
     ``[F, 4, 4]``), or None where they are not given for every frame."""
+    from .render import camera_matrices
+
     if cameras is None:
         return None
-    m = (np.asarray(cameras, np.float64).reshape(-1, 4, 4) if isinstance(cameras, np.ndarray)
-         else np.stack([np.asarray(c.cam_to_world, np.float64) for c in cameras]))
-    return m[:, :3, :3] if len(m) == frames else None
+    n = np.asarray(cameras).reshape(-1, 4, 4).shape[0] if isinstance(cameras, np.ndarray) else len(cameras)
+    return camera_matrices(cameras, frames)[:, :3, :3] if n == frames else None
 
 
 @dataclass

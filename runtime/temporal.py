@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .ground import _unit
+
 #: ``--static-scene`` choices.
 STATIC_SCENE_MODES = ("auto", "on", "off")
 
@@ -33,21 +35,16 @@ STATIC_SCENE_MODES = ("auto", "on", "off")
 def cameras_static(cameras, atol: float = 1e-6) -> bool:
     """True when ``cameras`` (list of runtime.formats.Camera, or ``[F, 4, 4]``) are known, more than
     one, and identical (pose and field of view)."""
+    from .guided import camera_fovs
+    from .render import camera_matrices
+
     if cameras is None:
         return False
-    if isinstance(cameras, np.ndarray):
-        m = np.asarray(cameras, np.float64).reshape(-1, 4, 4)
-        return len(m) > 1 and bool(np.allclose(m, m[0], atol=atol))
-    cams = list(cameras)
-    if len(cams) < 2:
+    n = np.asarray(cameras).reshape(-1, 4, 4).shape[0] if isinstance(cameras, np.ndarray) else len(cameras)
+    if n < 2:
         return False
-    m = np.stack([np.asarray(c.cam_to_world, np.float64) for c in cams])
-    fov = np.asarray([float(c.fov_y_deg) for c in cams])
+    m, fov = camera_matrices(cameras, n), camera_fovs(cameras, n)
     return bool(np.allclose(m, m[0], atol=atol) and np.allclose(fov, fov[0], atol=atol))
-
-
-def _unit(x: np.ndarray) -> np.ndarray:
-    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
 
 
 @dataclass

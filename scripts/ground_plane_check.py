@@ -56,7 +56,7 @@ from runtime.cpu import isa_summary
 from runtime.decoders import RELATIVE_DEPTH
 from runtime.evaluate import list_clips
 from runtime.formats import read_clip
-from runtime.ground import MIN_FLOOR_PIXELS, floor_mask, rotation_between
+from runtime.ground import MIN_FLOOR_PIXELS, _angle_deg, _unit, floor_mask, rotation_between
 from runtime.pipeline import Renderer
 
 
@@ -69,14 +69,6 @@ def image_plane_coords(height: int, width: int, fov_y_deg: float) -> tuple[np.nd
     y = (1.0 - (np.arange(height) + 0.5) / height * 2.0) * t
     u, v = np.broadcast_arrays(x[None, :], y[:, None])
     return u, v
-
-
-def _unit(x: np.ndarray) -> np.ndarray:
-    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
-
-
-def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.degrees(np.arccos(np.clip(np.sum(_unit(a) * _unit(b), axis=-1), -1.0, 1.0)))
 
 
 @dataclass
