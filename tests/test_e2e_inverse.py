@@ -65,6 +65,34 @@ def test_invariant_losses():
     assert ssi_depth_loss(q, t, cov).item() > 0.01 and si_albedo_loss(q, t, cov).item() > 0.01
 
 
+def test_normal_angle_loss():
+    """The angle term is the angle between the normals (against arccos of the normalised dot
+    product, away from where arccos is ill-conditioned), its gradient is finite where the normals
+    agree or oppose, and the options add what they say to the guided decoder's loss."""
+    from runtime.contract import GBUFFER_DECODER_SLICES as S
+    from train.train_guided_gbuffer import loss_fn, normal_angle, scalar_mse
+
+    g = torch.Generator().manual_seed(1)
+    a, b = torch.randn(2, 3, 6, 6, generator=g), torch.randn(2, 3, 6, 6, generator=g)
+    ref = torch.arccos(torch.nn.functional.cosine_similarity(a, b, dim=1).clamp(-1, 1)).unsqueeze(1)
+    torch.testing.assert_close(normal_angle(a, b), ref, atol=1e-5, rtol=1e-5)
+    for other, expected in ((a.clone(), 0.0), (-2.0 * a, np.pi)):  # equal, opposite
+        x = a.clone().requires_grad_(True)
+        theta = normal_angle(x, other)
+        theta.sum().backward()
+        assert torch.isfinite(x.grad).all()
+        assert float((theta - expected).abs().max()) < 1e-3
+    t = torch.rand(2, 9, 8, 8, generator=g) * 2 - 1
+    p = t + 0.1 * torch.randn(2, 9, 8, 8, generator=g)
+    alpha = torch.ones(2, 1, 8, 8)
+    cov = (alpha > 0.5).float()
+    base = loss_fn(p, t, alpha)
+    pn, tn = p[:, S["normal"]], t[:, S["normal"]]
+    cos = torch.nn.functional.cosine_similarity(pn, tn, dim=1).mean()
+    torch.testing.assert_close(loss_fn(p, t, alpha, angle=True) - base, normal_angle(pn, tn).mean() - (1 - cos))
+    torch.testing.assert_close(loss_fn(p, t, alpha, scalar_l2=2.0) - base, 2.0 * scalar_mse(p, t, cov))
+
+
 def test_chain_is_the_deployed_path(ggcache, guided_bundles):
     """At step 0 the torch chain gives the codes the bundle's graphs give (encoder → det. →
     joint → guided), so what E2E optimises is what `diffren decompose` runs."""

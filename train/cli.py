@@ -193,6 +193,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--small", action="store_true")
     p.add_argument("--init", default=None, help="checkpoint directory to fine-tune from")
+    p.add_argument("--widths", default=None, help="decoder widths at H,H/2,H/4,H/8, e.g. 24,48,64,96 "
+                                                  "(default: gbuffer_config's; ignored with --init)")
+    p.add_argument("--latent-blocks", type=int, default=None, help="residual blocks after the latent joins")
+    p.add_argument("--angle", action="store_true", help="normals' angular loss: the angle itself, not 1 − cos")
+    p.add_argument("--scalar-l2", type=float, default=0.0, help="weight of an MSE on roughness and metallic")
     p.add_argument("--ckpt-every", type=int, default=500)
     p.add_argument("--eval-cache", default=None)
     p.add_argument("--no-progress", action="store_true")
@@ -214,6 +219,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lr-decoder", type=float, default=2e-4)
     p.add_argument("--base-weight", type=float, default=0.5, help="weight of the joint decoder's task loss")
     p.add_argument("--scalar-l2", type=float, default=0.0, help="weight of an MSE term on roughness and metallic")
+    p.add_argument("--angle", action="store_true", help="normals' angular loss: the angle itself, not 1 − cos")
     p.add_argument("--anchor", default=None, help="checkpoint dir whose frozen chain gives the targets of "
                                                   "--anchor-buffers (distillation in place of the truth)")
     p.add_argument("--anchor-buffers", default="roughness,metallic")
@@ -286,6 +292,8 @@ def _run(args, command) -> int:
         g = TGG.GuidedGBufferTrainArgs(cache=args.cache, out=args.out, steps=args.steps, seed=args.seed,
                                        batch=args.batch, crop=args.crop, lr=args.lr, threads=args.threads,
                                        small=args.small, init=args.init, ckpt_every=args.ckpt_every, eval_cache=args.eval_cache,
+                                       widths=tuple(int(w) for w in args.widths.split(",")) if args.widths else None,
+                                       latent_blocks=args.latent_blocks, angle=args.angle, scalar_l2=args.scalar_l2,
                                        command=command, progress=not args.no_progress)
         print(json.dumps(TGG.train_guided_gbuffer_decoder(g)))
         return 0
@@ -295,7 +303,7 @@ def _run(args, command) -> int:
         e = E2E.E2EArgs(cache=args.cache, bundle=args.bundle, ckpt=args.ckpt, out=args.out, eval_cache=args.eval_cache,
                         steps=args.steps, seed=args.seed, frames_mix=args.frames_mix, crop=args.crop,
                         lr_unet=args.lr_unet, lr_decoder=args.lr_decoder, base_weight=args.base_weight,
-                        scalar_l2=args.scalar_l2, anchor=args.anchor, anchor_buffers=args.anchor_buffers,
+                        scalar_l2=args.scalar_l2, angle=args.angle, anchor=args.anchor, anchor_buffers=args.anchor_buffers,
                         anchor_latent=args.anchor_latent,
                         warmup=args.warmup,
                         max_clips=args.max_clips, threads=args.threads, ckpt_every=args.ckpt_every, command=command,

@@ -52,7 +52,7 @@ from runtime.formats import GBUFFERS
 
 from .ema import EMA
 from .guided_common import cosine_lr, crop_origin
-from .train_guided_gbuffer import loss_fn as code_loss
+from .train_guided_gbuffer import loss_fn as code_loss, scalar_mse
 from .train_vae import (
     CSVLog, _jsonable, load_state, optimizer_step, progress, rng_state, run_info, save_state, set_rng_state,
     set_threads,
@@ -86,6 +86,7 @@ class E2EArgs:
     si_weight: float = 0.5
     ssi_weight: float = 0.5
     scalar_l2: float = 0.0  # weight of an MSE term on roughness and metallic (their metric is an RMSE)
+    angle: bool = False  # normals' angular term: the angle itself (train_guided_gbuffer.normal_angle), not 1 − cos
     anchor: str | None = None  # checkpoint dir whose chain gives the targets of anchor_buffers (module docstring)
     anchor_buffers: str = "roughness,metallic"
     anchor_latent: float = 0.0  # weight of an MSE between the anchored buffers' det. latents and the anchor's
@@ -230,13 +231,6 @@ def ssi_depth_loss(pred: torch.Tensor, target: torch.Tensor, cov: torch.Tensor) 
     return ((s * (p - mp) + mt - t).abs() * cov).sum() / cov.sum().clamp_min(1.0)
 
 
-def scalar_mse(pred: torch.Tensor, target: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
-    """Mean squared error of the roughness and metallic codes on covered pixels: L1 alone pulls an
-    ambiguous scalar to its median (0 or 1 for metallic), which an RMSE punishes."""
-    d = [(pred[:, _S[b]] - target[:, _S[b]]) ** 2 * cov for b in ("roughness", "metallic")]
-    return sum(x.sum() for x in d) / (2 * cov.sum()).clamp_min(1.0)
-
-
 def anchored_target(target: torch.Tensor, anchor_codes: torch.Tensor, buffers: tuple[str, ...]) -> torch.Tensor:
     """``target`` with the code channels of ``buffers`` replaced by the anchor chain's output."""
     t = target.clone()
@@ -253,9 +247,10 @@ def parse_anchor_buffers(spec: str) -> tuple[str, ...]:
     return names
 
 
-def task_loss(codes, target, alpha, si_weight: float, ssi_weight: float, scalar_l2: float = 0.0) -> torch.Tensor:
+def task_loss(codes, target, alpha, si_weight: float, ssi_weight: float, scalar_l2: float = 0.0,
+              angle: bool = False) -> torch.Tensor:
     cov = (alpha > 0.5).float()
-    loss = (code_loss(codes, target, alpha) + si_weight * si_albedo_loss(codes, target, cov)
+    loss = (code_loss(codes, target, alpha, angle) + si_weight * si_albedo_loss(codes, target, cov)
             + ssi_weight * ssi_depth_loss(codes, target, cov))
     return loss + scalar_l2 * scalar_mse(codes, target, cov) if scalar_l2 else loss
 
@@ -407,8 +402,8 @@ def train_inverse_e2e(a: E2EArgs) -> dict:
             if a.anchor_latent:
                 idx = [GBUFFERS.index(x) for x in anchor_buffers]
                 latent_term = a.anchor_latent * ((lat[:, idx] - a_lat[:, idx]) ** 2).mean()
-        loss = (task_loss(codes, t_guided, b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2)
-                + a.base_weight * task_loss(base, t_base, b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2)
+        loss = (task_loss(codes, t_guided, b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2, a.angle)
+                + a.base_weight * task_loss(base, t_base, b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2, a.angle)
                 + latent_term)
         optimizer_step(opt, loss, "inverse e2e", step, params, a.grad_clip)
         for ema, m in emas:

@@ -108,8 +108,27 @@ class CacheSampler:
         return as_t(L), as_t(G), as_t(T), as_t(A)
 
 
-def loss_fn(pred: torch.Tensor, target: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
-    """Task losses on the nine codes (module docstring); ``alpha [N, 1, H, W]``."""
+def normal_angle(pn: torch.Tensor, tn: torch.Tensor) -> torch.Tensor:
+    """Angle (radians) between the normal codes ``[N, 3, H, W]``, as atan2(|a × b|, a · b): its
+    gradient stays finite at 0 and π (acos's does not), and unlike 1 − cos it does not vanish as
+    the error shrinks (d(1 − cos θ)/dθ = sin θ: 0.28 at 16°, where the angle's is 1)."""
+    cross = torch.linalg.cross(pn, tn, dim=1)
+    sin = (cross.square().sum(1, keepdim=True) + 1e-12).sqrt()
+    return torch.atan2(sin, (pn * tn).sum(1, keepdim=True))
+
+
+def scalar_mse(pred: torch.Tensor, target: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
+    """Mean squared error of the roughness and metallic codes on covered pixels: L1 alone pulls an
+    ambiguous scalar to its median (0 or 1 for metallic), which an RMSE punishes."""
+    d = [(pred[:, _S[b]] - target[:, _S[b]]) ** 2 * cov for b in ("roughness", "metallic")]
+    return sum(x.sum() for x in d) / (2 * cov.sum()).clamp_min(1.0)
+
+
+def loss_fn(pred: torch.Tensor, target: torch.Tensor, alpha: torch.Tensor, angle: bool = False,
+            scalar_l2: float = 0.0) -> torch.Tensor:
+    """Task losses on the nine codes (module docstring); ``alpha [N, 1, H, W]``. ``angle``: the
+    normals' angular term is the angle itself (:func:`normal_angle`) instead of 1 − cos;
+    ``scalar_l2``: weight of an MSE on roughness and metallic beside their L1 (:func:`scalar_mse`)."""
     cov = (alpha > 0.5).float()
     n_cov = cov.sum().clamp_min(1.0)
 
@@ -117,10 +136,14 @@ def loss_fn(pred: torch.Tensor, target: torch.Tensor, alpha: torch.Tensor) -> to
         return ((pred[:, _S[b]] - target[:, _S[b]]).abs() * cov).sum() / (n_cov * (_S[b].stop - _S[b].start))
 
     pn, tn = pred[:, _S["normal"]], target[:, _S["normal"]]
-    cos = (pn * tn).sum(1, keepdim=True) / (pn.norm(dim=1, keepdim=True) * tn.norm(dim=1, keepdim=True)).clamp_min(1e-6)
-    angular = ((1.0 - cos) * cov).sum() / n_cov
+    if angle:
+        angular = (normal_angle(pn, tn) * cov).sum() / n_cov
+    else:
+        cos = (pn * tn).sum(1, keepdim=True) / (pn.norm(dim=1, keepdim=True) * tn.norm(dim=1, keepdim=True)).clamp_min(1e-6)
+        angular = ((1.0 - cos) * cov).sum() / n_cov
     normal_l1 = (pn - tn).abs().mean()
-    return l1("albedo") + l1("roughness") + l1("metallic") + l1("depth") + normal_l1 + angular
+    loss = l1("albedo") + l1("roughness") + l1("metallic") + l1("depth") + normal_l1 + angular
+    return loss + scalar_l2 * scalar_mse(pred, target, cov) if scalar_l2 else loss
 
 
 @torch.no_grad()
@@ -178,6 +201,10 @@ class GuidedGBufferTrainArgs:
     holdout: int = 24
     small: bool = False
     init: str | None = None  # checkpoint directory to fine-tune from (its weights and configuration)
+    widths: tuple | None = None  # the decoder's widths at H, H/2, H/4, H/8 (None: gbuffer_config's)
+    latent_blocks: int | None = None
+    angle: bool = False  # normals' angular term: the angle (normal_angle) instead of 1 − cos
+    scalar_l2: float = 0.0  # weight of an MSE on roughness and metallic
     ckpt_every: int = 500
     log_every: int = 10
     command: list[str] | None = None
@@ -192,10 +219,12 @@ def train_guided_gbuffer_decoder(a: GuidedGBufferTrainArgs) -> dict:
 
     def batch_loss(model, rng):
         lat, guide, target, alpha = sampler.sample(a.batch, rng, a.crop)
-        return loss_fn(model(lat, guide), target, alpha)
+        return loss_fn(model(lat, guide), target, alpha, a.angle, a.scalar_l2)
 
     extra = {"cache": info_cache, "train_clips": len(train_files), "eval_clips": [f.stem for f in eval_files],
              "rgb_exposure_reference": info_cache.get("rgb_exposure_reference")}
-    cfg = gbuffer_config(widths=(4, 4, 4, 4), latent_blocks=1) if a.small else gbuffer_config()
+    size = {k: v for k, v in (("widths", tuple(a.widths) if a.widths else None), ("latent_blocks", a.latent_blocks))
+            if v is not None}
+    cfg = gbuffer_config(widths=(4, 4, 4, 4), latent_blocks=1) if a.small else gbuffer_config(**size)
     return fit(NAME, a, cfg, batch_loss, lambda ema: evaluate(ema, eval_files), extra,
                lambda step, ev: {"step": step, **ev})
