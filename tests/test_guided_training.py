@@ -102,3 +102,24 @@ def test_cache_train_export_and_run(split, guided_bundles, tmp_path):
     out = r.render(gb, clip.env, clip.cameras, clip.env_to_world, steps=1)
     est = r.decompose(clip.buffers["rgb"], GBUFFERS, det=True)
     assert np.all(np.isfinite(out)) and all(np.all(np.isfinite(v)) for v in est.values())
+
+
+def test_grow_latent_blocks_is_the_identity():
+    """Blocks appended at H/8 start as the identity: the grown decoder gives the same output, and
+    the new blocks get gradients (they are not dead)."""
+    import torch
+
+    from train.guided_decoder import GuidedDecoder, gbuffer_config, grow_latent_blocks
+
+    torch.manual_seed(0)
+    m = GuidedDecoder(gbuffer_config(widths=(4, 4, 8, 8), latent_blocks=1))
+    for p in m.parameters():  # a trained-looking decoder: no zero weights anywhere
+        torch.nn.init.normal_(p, std=0.2)
+    g = grow_latent_blocks(m, 3)
+    assert len(g.mid) == 3 and g.config.latent_blocks == 3
+    lat, guide = torch.randn(2, 25, 2, 2), torch.rand(2, 15, 16, 16) * 2 - 1
+    torch.testing.assert_close(g(lat, guide), m(lat, guide), rtol=0, atol=0)
+    g(lat, guide).sum().backward()
+    assert g.mid[2].b.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError):
+        grow_latent_blocks(g, 2)

@@ -195,7 +195,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--init", default=None, help="checkpoint directory to fine-tune from")
     p.add_argument("--widths", default=None, help="decoder widths at H,H/2,H/4,H/8, e.g. 24,48,64,96 "
                                                   "(default: gbuffer_config's; ignored with --init)")
-    p.add_argument("--latent-blocks", type=int, default=None, help="residual blocks after the latent joins")
+    p.add_argument("--latent-blocks", type=int, default=None, help="residual blocks after the latent joins (with "
+                                                                    "--init: grown to this many, identity at the start)")
     p.add_argument("--angle", action="store_true", help="normals' angular loss: the angle itself, not 1 − cos")
     p.add_argument("--scalar-l2", type=float, default=0.0, help="weight of an MSE on roughness and metallic")
     p.add_argument("--ckpt-every", type=int, default=500)

@@ -114,6 +114,12 @@ def fit(name: str, a, config, batch_loss: Callable, evaluate: Callable, extra: d
         if not (Path(init) / f"{name}.json").is_file():
             raise DiffrenError(f"--init {init}: no {name}.json")
         model, config, _ = load_checkpoint(Path(init), name)
+        grow = getattr(a, "latent_blocks", None)
+        if grow and grow != config.latent_blocks:  # more blocks at H/8, identity at the start
+            from .guided_decoder import grow_latent_blocks
+
+            model = grow_latent_blocks(model, grow)
+            config = model.config
     else:
         model = GuidedDecoder(config)
     if state is not None:

@@ -96,6 +96,26 @@ class GuidedDecoder(nn.Module):
         return (guide[:, :c.out_channels] + self.out(act(self.out_norm(x)))).clamp(c.out_min, c.out_max)
 
 
+def grow_latent_blocks(model: GuidedDecoder, blocks: int) -> GuidedDecoder:
+    """``model`` with ``blocks`` residual blocks after the latent joins (≥ its own): the new ones
+    are appended as built, their last convolution zero, so they are the identity and the grown
+    decoder computes exactly what ``model`` did; training then uses the capacity at H/8, where
+    the latent's global view and the full-resolution features meet."""
+    c = model.config
+    if blocks < c.latent_blocks:
+        raise ValueError(f"latent blocks can grow only: {c.latent_blocks} → {blocks}")
+    if blocks == c.latent_blocks:
+        return model
+    from dataclasses import replace
+
+    grown = GuidedDecoder(replace(c, latent_blocks=blocks))
+    missing, unexpected = grown.load_state_dict(model.state_dict(), strict=False)
+    new = {f"mid.{i}." for i in range(c.latent_blocks, blocks)}
+    if unexpected or any(not any(k.startswith(n) for n in new) for k in missing):
+        raise ValueError(f"grow_latent_blocks: weights do not line up (missing {missing}, unexpected {unexpected})")
+    return grown
+
+
 def small_config() -> GuidedDecoderConfig:
     """A few channels (tests)."""
     return GuidedDecoderConfig(widths=(4, 4, 4, 4), latent_blocks=1)
