@@ -22,7 +22,7 @@ import numpy as np
 
 from . import metrics
 from .classic import render_splitsum, render_ssrt
-from .encodings import tonemap
+from .encodings import srgb_encode, tonemap
 from .errors import DiffrenError
 from .formats import GBUFFERS, atomic_write_bytes, read_clip
 
@@ -62,8 +62,6 @@ def gbuffer_scores(pred: dict, gt: dict, alpha: np.ndarray) -> dict:
     out = {}
     if "albedo" in pred:
         pa, ga = _unpremultiply(pred["albedo"], alpha), _unpremultiply(gt["albedo"], alpha)
-        from .encodings import srgb_encode
-
         # albedo compared in sRGB display space, like images
         out["albedo_psnr"] = metrics.psnr(srgb_encode(pa), srgb_encode(ga), mask)
         out["albedo_si_psnr"] = metrics.si_psnr(srgb_encode(pa), srgb_encode(ga), mask)
@@ -191,6 +189,7 @@ def evaluate_split(
                 det = timed("Ours decompose (det.)", renderer.decompose, gt_rgb, GBUFFERS, det=True, alpha=alpha,
                             cameras=clip.cameras)
                 t3["Ours (det.)"].append(gbuffer_scores(det, gb, alpha))
+                row["det"] = det  # the default decomposition: what the grids show
                 # cycle check (issue 12; Ouroboros uses it as a loss): forward(inverse(V), its own env) vs V
                 cyc = timed("Ours cycle", renderer.render, dict(det), clip.env, clip.cameras, clip.env_to_world,
                             steps=fast.steps, sampler=fast.sampler, seed=seed, hint_quality=fast.hints)
@@ -291,7 +290,8 @@ def to_markdown(r: dict) -> str:
 
 
 def _write_grids(out_dir: Path, grids) -> None:
-    """PNG grids to look at: per clip rows input / ours / split-sum / SSRT (first 4 frames)."""
+    """PNG grids to look at: per clip rows input / ours / split-sum / SSRT (first 4 frames), then the
+    truth and the default (det.) decomposition of each buffer (albedo sRGB-encoded, as displayed)."""
     import cv2
 
     def tile(img_hdr):
@@ -309,12 +309,15 @@ def _write_grids(out_dir: Path, grids) -> None:
             strip = np.ascontiguousarray(strip[..., ::-1])
             cv2.putText(strip, label, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
             strips.append(strip)
-        if "est" in row:
-            est = row["est"]
+        key = "det" if "det" in row else "est"  # the default (det.) decomposition where there is one
+        if key in row:
+            est, tag = row[key], "est (det.)" if key == "det" else "est"
+
+            def vis(b, x):  # albedo as displayed (sRGB), normals mapped to [0, 1]
+                return srgb_encode(np.clip(x, 0, 1)) if b == "albedo" else x * 0.5 + 0.5 if b == "normal" else x
+
             for b in ("albedo", "normal", "roughness", "metallic"):
-                vis_gt = gb[b] if b != "normal" else gb[b] * 0.5 + 0.5
-                vis = est[b] if b != "normal" else est[b] * 0.5 + 0.5
-                for label, v in ((f"{b} GT", vis_gt), (f"{b} est", vis)):
+                for label, v in ((f"{b} GT", vis(b, gb[b])), (f"{b} {tag}", vis(b, est[b]))):
                     v = np.repeat(v, 3, -1) if v.shape[-1] == 1 else v
                     strip = np.concatenate([(np.clip(v[f], 0, 1) * 255).astype(np.uint8) for f in range(n)], axis=1)
                     strip = np.ascontiguousarray(strip[..., ::-1])

@@ -76,3 +76,7 @@ def test_eval_reports_the_cycle_check(tmp_path, bundle_dir):
     cyc = r["table4_cycle"]["Ours (det. → fast)"]
     assert np.isfinite(cyc["psnr"]) and "depth_si_rmse" in r["table3_inverse"]["Ours (det.)"]
     assert "Cycle check" in to_markdown(r) and (tmp_path / "out" / "eval.md").is_file()
+    import cv2
+
+    grid = cv2.imread(str(tmp_path / "out" / "grid_clip_00000.png"))
+    assert grid.shape == (32 * (4 + 2 * 4), 32 * 2, 3)  # truth, ours, split-sum, SSRT; truth + det. of 4 buffers
