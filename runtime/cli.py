@@ -728,7 +728,8 @@ def _level_floor(args) -> str:
 
 def _post_stage_record(renderer) -> dict:
     """clip.json provenance of the post-stages: the fraction of pixels the static-scene stage held
-    still, the frames whose floor the level-floor stage turned (and by how much)."""
+    still, the frames whose floor the level-floor stage turned (and by how much) and whose floor depth
+    it made a plane (the fit's correlation)."""
     rec = {}
     frac = renderer.decomposer.static_fraction
     if frac is not None:
@@ -737,6 +738,10 @@ def _post_stage_record(renderer) -> dict:
     if turns is not None:
         rec["level_floor"] = {"turn_deg": [None if t is None else round(t, 2) for t in turns],
                               "how": "floor turned to face world up +Y (runtime/ground.py)"}
+        fits = renderer.decomposer.floor_plane_fits
+        if fits is not None:
+            rec["level_floor"]["plane_depth_corr"] = [None if c is None else round(c, 3) for c in fits]
+            rec["level_floor"]["how"] += "; its depth the plane of that normal, fitted per frame"
     return rec
 
 

@@ -39,7 +39,7 @@ from .edm import get_sampler
 from .errors import DiffrenError
 from .formats import BUFFER_CHANNELS, GBUFFERS
 from .hints import frame_exposure_scale
-from .ground import LEVEL_FLOOR_MODES, LevelFloor, camera_rotations
+from .ground import LEVEL_FLOOR_MODES, FloorPlaneDepth, LevelFloor, camera_rotations
 from .temporal import STATIC_SCENE_MODES, StaticScene, cameras_static
 from .timing import StageTimer
 
@@ -112,6 +112,10 @@ class Decompose:
         #: (degrees, None for a frame left alone; None: it did not run)
         self.level = LevelFloor()
         self.floor_turns: list | None = None
+        #: its second step, the levelled floor's depth made a plane (runtime/ground.py FloorPlaneDepth),
+        #: and per frame the fit's correlation in the last call (None: frame left alone)
+        self.plane = FloorPlaneDepth()
+        self.floor_plane_fits: list | None = None
 
     @property
     def exposure_reference(self) -> float | None:
@@ -152,7 +156,7 @@ class Decompose:
             raise DiffrenError(f"static_scene must be one of {', '.join(STATIC_SCENE_MODES)}, got '{static_scene}'")
         if level_floor not in LEVEL_FLOOR_MODES:
             raise DiffrenError(f"level_floor must be one of {', '.join(LEVEL_FLOOR_MODES)}, got '{level_floor}'")
-        self.static_fraction, self.floor_turns = None, None
+        self.static_fraction, self.floor_turns, self.floor_plane_fits = None, None, None
         buffers = list(dict.fromkeys(buffers))
         bad = [b for b in buffers if b not in GBUFFERS]
         if bad or not (buffers or consts):
@@ -202,7 +206,12 @@ class Decompose:
         if rotations is not None and "normal" in out:
             with self.timer.stage("level floor"):  # runtime/ground.py: the floor turned to face world up
                 cover = (alpha[..., 0] > 0.5) if alpha is not None else np.linalg.norm(out["normal"], axis=-1) > 0.5
-                out["normal"], self.floor_turns = self.level(out["normal"], cover, rotations)
+                out["normal"], self.floor_turns, floor = self.level.level(out["normal"], cover, rotations)
+                if "depth" in out and floor.any():  # the known camera also fixes the floor's depth profile
+                    from .guided import camera_fovs
+
+                    out["depth"], self.floor_plane_fits = self.plane(out["depth"], floor, rotations,
+                                                                     camera_fovs(cameras, F))
         if out and F > 1 and (static_scene == "on" or (static_scene == "auto" and cameras_static(cameras)
                                                          and "normal" in out and "depth" in out)):
             with self.timer.stage("static scene"):  # runtime/temporal.py: one value per still pixel

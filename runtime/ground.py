@@ -12,7 +12,9 @@ near the frame's dominant upward orientation), and where that orientation is wit
 one rotation that takes their mean to world up (each pixel's own detail and length, which carries
 the estimated coverage, are kept). A frame whose dominant upward surface is farther from level
 than that (a ramp, a wall-dominated view, no floor) is left alone, and objects are never turned
-(measured: turning the whole frame made the objects worse).
+(measured: turning the whole frame made the objects worse). Where depth is decoded too,
+:class:`FloorPlaneDepth` then gives the levelled floor the depth profile of the plane its normal
+defines (held-out depth si-RMSE 0.061 → 0.048 on 16 clips; README, session 9).
 
 When it applies (runtime/cli.py ``--level-floor auto|off``): ``auto`` — the clip's cameras are known
 (clip directories; footage's identity cameras are *unknown*, so never for footage) and normals are
@@ -99,6 +101,11 @@ class LevelFloor:
         """``normal [F, H, W, 3]`` (unpremultiplied), ``cover [F, H, W]`` bool, ``rotations [F, 3, 3]``
         camera-to-world → (the normals with every trusted frame's floor turned, per frame the turn in
         degrees or None where the frame was left alone)."""
+        out, turns, _ = self.level(normal, cover, rotations)
+        return out, turns
+
+    def level(self, normal: np.ndarray, cover: np.ndarray, rotations: np.ndarray) -> tuple[np.ndarray, list, np.ndarray]:
+        """:meth:`__call__` and the floor mask ``[F, H, W]`` of the frames it turned (False elsewhere)."""
         normal = np.asarray(normal, np.float32)
         mask, means = floor_mask(normal, cover, self.within_deg, self.min_up)
         out = normal.copy()
@@ -108,13 +115,68 @@ class LevelFloor:
             turn = None if means[f] is None else float(_angle_deg(means[f], up))
             if turn is None or turn > self.max_turn_deg:
                 turns.append(None)
+                mask[f] = False
                 continue
             R = rotation_between(means[f], up)
             sel = mask[f]
             out[f][sel] = (normal[f][sel].astype(np.float64) @ R.T).astype(np.float32)
             turns.append(turn)
-        return out, turns
+        return out, turns, mask
 
 
-__all__ = ("LEVEL_FLOOR_MODES", "LevelFloor", "MIN_FLOOR_PIXELS", "WORLD_UP", "camera_rotations", "floor_mask",
+@dataclass
+class FloorPlaneDepth:
+    """The levelled floor's depth made the plane its normal defines (the level-floor stage's second
+    step; issue 12). With the camera known, a level floor seen through pixel ray d (unit, camera
+    space) lies at view depth Z = c / (n · d̃), d̃ = d / (−d_z) the ray at unit depth, n the floor's
+    camera-space normal Rᵀ·up and c < 0 the (unknown) camera height. Decomposed depth is relative —
+    an affine image a·Z + b of the truth at best — so per frame the floor pixels' estimate is fitted
+    as A·g + b with g = 1/(n · d̃) (least squares, then again without the worst ``trim`` of the
+    residuals), and replaced by the fit. A frame is left alone where the fit does not explain the
+    estimate (correlation below ``min_corr``: the estimate does not see a receding floor there) or
+    where its slope has the wrong sign (depth that falls with distance). Objects keep their depth."""
+
+    trim: float = 0.2
+    min_corr: float = 0.85  # chosen on the tuning split (README, session 9)
+
+    def __call__(self, depth: np.ndarray, mask: np.ndarray, rotations: np.ndarray, fovs) -> tuple[np.ndarray, list]:
+        """``depth [F, H, W, 1]`` (unpremultiplied relative Z), ``mask [F, H, W]`` the levelled floor
+        (:meth:`LevelFloor.level`), ``rotations [F, 3, 3]`` camera-to-world, ``fovs`` vertical field
+        of view per frame (degrees) → (the depth with each fitted frame's floor replaced, per frame
+        the fit's correlation or None where the frame was left alone)."""
+        from .classic import camera_rays
+
+        depth = np.asarray(depth, np.float32)
+        out = depth.copy()
+        F, H, W = depth.shape[:3]
+        fits: list = []
+        for f in range(F):
+            up = np.asarray(rotations[f], np.float64).T @ WORLD_UP
+            d = camera_rays(H, W, float(fovs[f]))
+            nd = d @ up  # < 0: the ray heads down into a floor below the camera
+            z = depth[f, ..., 0].astype(np.float64)
+            sel = np.asarray(mask[f], bool) & (nd < -1e-3) & (z > 0)
+            if np.count_nonzero(sel) < MIN_FLOOR_PIXELS:
+                fits.append(None)
+                continue
+            g = (-d[..., 2] / nd)[sel]  # 1 / (n · d̃)
+            y = z[sel]
+            keep = np.ones(g.shape, bool)
+            for _ in range(2):
+                A = np.stack([g[keep], np.ones(np.count_nonzero(keep))], -1)
+                coef = np.linalg.lstsq(A, y[keep], rcond=None)[0]
+                r = np.abs(g * coef[0] + coef[1] - y)
+                keep = r <= np.quantile(r, 1.0 - self.trim)
+            fit = g * coef[0] + coef[1]
+            corr = float(np.corrcoef(fit, y)[0, 1]) if np.ptp(fit) > 0 and np.ptp(y) > 0 else 0.0
+            # c < 0 and g < 0 below the horizon: a receding floor has A = a·c with a > 0, i.e. A < 0
+            if coef[0] >= 0 or not corr >= self.min_corr:
+                fits.append(None)
+                continue
+            out[f, ..., 0][sel] = np.clip(fit, y.min(), y.max()).astype(np.float32)
+            fits.append(corr)
+        return out, fits
+
+
+__all__ = ("FloorPlaneDepth", "LEVEL_FLOOR_MODES", "LevelFloor", "MIN_FLOOR_PIXELS", "WORLD_UP", "camera_rotations", "floor_mask",
            "rotation_between")

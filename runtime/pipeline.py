@@ -98,8 +98,8 @@ def quality_preset(name: str) -> Tier | None:
 
 class Renderer:
     """Inverse and forward rendering with one bundle. Stateless between calls except ``timings`` (and
-    ``decomposer.static_fraction`` / ``decomposer.floor_turns``, what the last decomposition's
-    static-scene and level-floor stages did).
+    ``decomposer.static_fraction`` / ``decomposer.floor_turns`` / ``decomposer.floor_plane_fits``, what
+    the last decomposition's static-scene and level-floor stages did).
 
     ``batch``: images per VAE run (memory stays flat as clips grow).
     ``window`` / ``overlap``: frames per denoiser window and frames shared by consecutive

@@ -12,7 +12,7 @@ from runtime import cli
 from runtime.bundle import load_bundle
 from runtime.errors import DiffrenError
 from runtime.formats import GBUFFERS, Camera
-from runtime.ground import LevelFloor, WORLD_UP, camera_rotations, floor_mask, rotation_between
+from runtime.ground import FloorPlaneDepth, LevelFloor, WORLD_UP, camera_rotations, floor_mask, rotation_between
 from runtime.pipeline import Renderer
 from conftest import make_clip
 
@@ -98,6 +98,43 @@ def test_floor_mask_finds_the_dominant_upward_orientation():
     assert np.degrees(np.arccos(np.dot(means[0], truth[0, 0, 0]))) < 1.0
 
 
+def _floor_depth(R: np.ndarray, fov: float, height: float = 1.5) -> np.ndarray:
+    """View depth ``[H, W]`` of the level floor y = 0 seen from a camera ``height`` above it (0 where
+    the ray misses it)."""
+    from runtime.classic import camera_rays
+
+    d = camera_rays(H, W, fov)
+    nd = d @ (R.T @ WORLD_UP)
+    t = np.where(nd < -1e-6, height / np.maximum(-nd, 1e-9), 0.0)  # ray distance to the floor
+    return t * -d[..., 2]
+
+
+def test_floor_plane_depth_recovers_the_plane_and_keeps_the_rest():
+    """An estimate that is an affine image of the true floor depth plus noise, with a box in front:
+    the fit puts the floor back on the plane (up to the same affine map), the box is untouched, and
+    a frame whose 'floor' gets nearer with distance is left alone."""
+    rng = np.random.default_rng(3)
+    Rs = np.stack([_pitched(p) for p in (25.0, 35.0, 30.0)])
+    fov = 45.0
+    z_true = np.stack([_floor_depth(R, fov) for R in Rs])
+    floor = z_true > 0
+    a, b = 0.2, 0.9  # the estimate's own (unknown) scale and shift
+    est = np.where(floor, a * z_true + b + rng.normal(scale=0.03, size=z_true.shape), 0.0)
+    box = np.zeros(floor.shape, bool)
+    box[:, 30:40, 14:26] = True
+    est[box] = 1.2
+    est[2][floor[2]] = 3.0 - est[2][floor[2]]  # frame 2: depth that falls with distance
+    mask = floor & ~box
+    out, fits = FloorPlaneDepth()(est[..., None].astype(np.float32), mask, Rs, [fov] * 3)
+    assert fits[0] is not None and fits[1] is not None and fits[2] is None
+    for f in (0, 1):
+        m = mask[f]
+        ref = a * z_true[f][m] + b
+        assert np.abs(out[f, ..., 0][m] - ref).mean() < 0.3 * np.abs(est[f][m] - ref).mean()
+    np.testing.assert_array_equal(out[box], est[box][:, None].astype(np.float32))
+    np.testing.assert_array_equal(out[2], est[2][..., None].astype(np.float32))
+
+
 def test_camera_rotations():
     c = np.eye(4)
     c[:3, :3] = _pitched(20.0)
@@ -121,7 +158,7 @@ def test_decompose_levels_the_floor_only_with_cameras(renderer):
     assert len(renderer.decomposer.floor_turns) == F
     for b in GBUFFERS:
         np.testing.assert_array_equal(base[b], off[b])
-        if b != "normal":  # only the normals may change
+        if b not in ("normal", "depth"):  # only the floor's normals and depth may change
             np.testing.assert_array_equal(on[b], off[b])
     with pytest.raises(DiffrenError, match="level_floor"):
         renderer.decompose(rgb, GBUFFERS, det=True, level_floor="on")
