@@ -355,8 +355,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "cameras are known and identical (never for footage); on = the scene is static (e.g. a "
                         "tripod video); off = per-frame estimates")
     k.add_argument("--level-floor", choices=["auto", "off"], default="auto",
-                   help="turn the estimated floor to face world up (runtime/ground.py): auto = where the clip's "
-                        "cameras are known (never for footage); off = as estimated")
+                   help="turn the estimated floor to face world up and make its depth that plane's "
+                        "(runtime/ground.py): auto = where the clip's cameras are known (never for footage); "
+                        "off = as estimated")
 
     footage, light, outputs = _footage_options(), _light_options(), _output_options()
 

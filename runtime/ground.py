@@ -14,7 +14,7 @@ the estimated coverage, are kept). A frame whose dominant upward surface is fart
 than that (a ramp, a wall-dominated view, no floor) is left alone, and objects are never turned
 (measured: turning the whole frame made the objects worse). Where depth is decoded too,
 :class:`FloorPlaneDepth` then gives the levelled floor the depth profile of the plane its normal
-defines (held-out depth si-RMSE 0.061 → 0.048 on 16 clips; README, session 9).
+defines (held-out depth si-RMSE 0.060 → 0.050 on 16 clips, results/stage8/floor_plane.md).
 
 When it applies (runtime/cli.py ``--level-floor auto|off``): ``auto`` — the clip's cameras are known
 (clip directories; footage's identity cameras are *unknown*, so never for footage) and normals are
