@@ -30,17 +30,18 @@ METRICS = (("albedo_psnr", "albedo PSNR", "{:.2f} dB"), ("albedo_si_psnr", "si-P
            ("metallic_rmse", "metallic", "{:.3f}"))
 
 
-def chain_of(ckpt: Path, joint_ckpt: Path, sigma_det: float) -> E2EChain:
+def chain_of(ckpt: Path, joint_ckpt: Path | None, sigma_det: float) -> E2EChain:
+    """The chain of ``ckpt``; its joint decoder from ``joint_ckpt`` where given (E2E leaves it frozen)."""
     unet = load_checkpoint(ckpt, "inverse_det")[0]
     guided = load_checkpoint(ckpt, "guided_gbuffer_decoder")[0]
-    joint = load_checkpoint(joint_ckpt if not (ckpt / "gbuffer_decoder.json").is_file() else ckpt, "gbuffer_decoder")[0]
+    joint = load_checkpoint(joint_ckpt or ckpt, "gbuffer_decoder")[0]
     return E2EChain(unet, joint, guided, sigma_det).eval()
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ckpt", action="append", required=True, help="checkpoint dir (inverse_det, guided_gbuffer_decoder)")
-    ap.add_argument("--joint-ckpt", default=None, help="where gbuffer_decoder is, if not in --ckpt")
+    ap.add_argument("--joint-ckpt", default=None, help="where gbuffer_decoder is (default: each --ckpt)")
     ap.add_argument("--train-cache", required=True)
     ap.add_argument("--train-clips", default="0:400:25", help="START:STOP:STEP of the training cache's clip files")
     ap.add_argument("--cache", action="append", default=[],
@@ -64,7 +65,7 @@ def main() -> None:
              "|---|---|---|" + "---|" * len(METRICS)]
     raw = {}
     for ck in a.ckpt:
-        chain = chain_of(Path(ck), Path(a.joint_ckpt or ck), sigma_det)
+        chain = chain_of(Path(ck), Path(a.joint_ckpt) if a.joint_ckpt else None, sigma_det)
         for name, c in clips.items():
             r = evaluate(chain, c)["guided"]
             raw[f"{ck} | {name}"] = r

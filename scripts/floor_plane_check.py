@@ -1,10 +1,10 @@
 """What the level floor's plane-depth step (runtime/ground.py FloorPlaneDepth) does to the default
 decomposition's depth.
 
-For every clip of a split: the det. decomposition (normals and depth, the level floor and the
-static-scene stage off), the floor levelled (LevelFloor.level), then its depth fitted to the plane
-by FloorPlaneDepth at each ``--min-corr``; depth scored as Table 3 does (runtime/evaluate.py
-gbuffer_scores: scale/shift-invariant RMSE over covered pixels, divided by the true depth range).
+For every clip of a split: the det. decomposition (normals and depth, the static-scene stage off)
+with the level floor's plane step off and at each ``--min-corr``; depth scored as Table 3 does
+(runtime/evaluate.py gbuffer_scores: scale/shift-invariant RMSE over covered pixels, divided by the
+true depth range).
 
     python scripts/floor_plane_check.py SPLIT [SPLIT …] [--bundle DIR] [--min-corr 0.5,0.7,0.85]
         [--out results/stage8/floor_plane.md]
@@ -20,30 +20,24 @@ from runtime.bundle import load_bundle
 from runtime.cpu import isa_summary
 from runtime.evaluate import gbuffer_scores, list_clips
 from runtime.formats import read_clip
-from runtime.ground import FloorPlaneDepth, LevelFloor, camera_rotations
-from runtime.guided import camera_fovs
+from runtime.ground import FloorPlaneDepth
 from runtime.pipeline import Renderer
 
 
 def check(r: Renderer, split, min_corrs: list[float]) -> dict[str, list[float]]:
-    """Per clip depth si-RMSE: "off" (no plane step) and one entry per ``min_corr``."""
-    level = LevelFloor()
-    res: dict[str, list[float]] = {"off": [], **{f"min_corr {c:g}": [] for c in min_corrs}}
+    """Per clip depth si-RMSE: "off" (the level floor without its plane step: a threshold no
+    correlation reaches) and one entry per ``min_corr``, each the decomposition as `diffren
+    decompose` runs it with that FloorPlaneDepth in the stage."""
+    variants = {"off": np.inf, **{f"min_corr {c:g}": c for c in min_corrs}}
+    res: dict[str, list[float]] = {k: [] for k in variants}
     for d in list_clips(split):
         c = read_clip(d, load_env=False)
         a = c.buffers["alpha"]
-        F = a.shape[0]
-        est = r.decompose(c.buffers["rgb"], ("normal", "depth"), det=True, alpha=a, cameras=c.cameras,
-                          level_floor="off", static_scene="off")
-        n = est["normal"] / np.maximum(np.linalg.norm(est["normal"], axis=-1, keepdims=True), 1e-8)
-        R = camera_rotations(c.cameras, F)
-        _, _, floor = level.level(n, a[..., 0] > 0.5, R)
-        z = np.where(a > 0, est["depth"] / np.maximum(a, 1e-6), 0.0)  # unpremultiplied
-        gt = {"depth": c.buffers["depth"]}
-        res["off"].append(gbuffer_scores({"depth": z * a}, gt, a)["depth_si_rmse"])
-        for mc in min_corrs:
-            z2, _ = FloorPlaneDepth(min_corr=mc)(z, floor, R, camera_fovs(c.cameras, F))
-            res[f"min_corr {mc:g}"].append(gbuffer_scores({"depth": z2 * a}, gt, a)["depth_si_rmse"])
+        for name, mc in variants.items():
+            r.decomposer.plane = FloorPlaneDepth(min_corr=mc)
+            est = r.decompose(c.buffers["rgb"], ("normal", "depth"), det=True, alpha=a, cameras=c.cameras,
+                              level_floor="auto", static_scene="off")
+            res[name].append(gbuffer_scores({"depth": est["depth"]}, {"depth": c.buffers["depth"]}, a)["depth_si_rmse"])
     return res
 
 

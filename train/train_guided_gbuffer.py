@@ -223,8 +223,11 @@ def train_guided_gbuffer_decoder(a: GuidedGBufferTrainArgs) -> dict:
 
     extra = {"cache": info_cache, "train_clips": len(train_files), "eval_clips": [f.stem for f in eval_files],
              "rgb_exposure_reference": info_cache.get("rgb_exposure_reference")}
-    size = {k: v for k, v in (("widths", tuple(a.widths) if a.widths else None), ("latent_blocks", a.latent_blocks))
-            if v is not None}
+    size = {}
+    if a.widths:
+        size["widths"] = tuple(a.widths)
+    if a.latent_blocks is not None:
+        size["latent_blocks"] = a.latent_blocks
     cfg = gbuffer_config(widths=(4, 4, 4, 4), latent_blocks=1) if a.small else gbuffer_config(**size)
     return fit(NAME, a, cfg, batch_loss, lambda ema: evaluate(ema, eval_files), extra,
                lambda step, ev: {"step": step, **ev})
