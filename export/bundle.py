@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from runtime.contract import FORWARD_COND_CHANNELS, LATENT_CHANNELS
+from runtime.contract import DET_PIXEL_CHANNELS, FORWARD_COND_CHANNELS, LATENT_CHANNELS
 from runtime.formats import GBUFFERS, replace_dir
 from train.checkpoint import checkpoint_paths, load_checkpoint, save_checkpoint
 from train.data import vae_identity
@@ -67,8 +67,15 @@ def _check_models(models: dict[str, tuple], vae_space: str | None = None) -> Non
                           f"got {fwd.cond_channels}, {fwd.n_domains}, {fwd.env_channels}")
     if tuple(env.channels) != tuple(fwd.env_channels):
         raise ExportError(f"env_encoder channels {env.channels} ≠ forward UNet env_channels {fwd.env_channels}")
-    if "inverse_det" in models and models["inverse_det"][1] != inv:
-        warnings.warn("inverse_det has a different config from inverse; exporting it as is")
+    if "inverse_det" in models:
+        import dataclasses
+
+        det = models["inverse_det"][1]
+        if det.pixel_channels not in (0, DET_PIXEL_CHANNELS):
+            raise ExportError(f"inverse_det reads {det.pixel_channels} pixel channels; the runtime makes "
+                              f"{DET_PIXEL_CHANNELS} (runtime/guided.py det_pixel_cond)")
+        if dataclasses.replace(det, pixel_channels=0, pixel_width=inv.pixel_width) != inv:
+            warnings.warn("inverse_det has a different config from inverse; exporting it as is")
     for name, cmd in (("vae_tiny", "vae-tiny"), ("gbuffer_decoder", "gbuffer-decoder")):
         if name not in models:
             continue
@@ -161,6 +168,8 @@ def export_bundle(ckpt_dir, out_dir, opset: int = DEFAULT_OPSET, verify: bool = 
             train_resolution=inv_extra.get("train_resolution", (128, 128)),
             train_frames=inv_extra.get("train_frames", 8),
         )
+        if "inverse_det" in ckpts and ckpts["inverse_det"][1].pixel_channels:  # runtime/guided.py det_pixel_cond
+            manifest["det_pixel_channels"] = int(ckpts["inverse_det"][1].pixel_channels)
         if "guided_decoder" in ckpts:  # the scalar the forward path normalises env maps to (runtime/hints.py)
             ref = ckpts["guided_decoder"][2].get("exposure_reference")
             if ref is None or not (math.isfinite(float(ref)) and float(ref) > 0):

@@ -148,7 +148,8 @@ def example_inputs(graph: str, models: dict, B: int = 2, F: int = 3, h: int | No
     x = randn(B, F, LATENT_CHANNELS, h, w)
     if graph == "inverse_unet":
         domain = torch.randint(0, len(GBUFFERS), (B,), generator=g, dtype=torch.int64)
-        return x, c_noise, randn(B, F, LATENT_CHANNELS, h, w), domain
+        cfg = models["unet"].config  # a det. model with a pixel condition reads it after the RGB latent
+        return x, c_noise, randn(B, F, cfg.cond_channels + cfg.pixel_channels, h, w), domain
     if graph == "forward_unet":
         env_ch = models["unet"].config.env_channels
         feats = tuple(randn(B, F, c, _level_size(h, lvl), _level_size(w, lvl)) for lvl, c in enumerate(env_ch))

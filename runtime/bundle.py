@@ -151,6 +151,16 @@ class Bundle:
         return float(self.manifest.get("sigma_det", SIGMA_DET))
 
     @property
+    def det_pixel_channels(self) -> int:
+        """Channels of the full-resolution pixel condition the det. inverse UNet reads after the RGB
+        latent (manifest ``det_pixel_channels``; runtime/guided.py det_pixel_cond); 0: none (older bundles)."""
+        n = int(self.manifest.get("det_pixel_channels", 0))
+        if n not in (0, contract.DET_PIXEL_CHANNELS):
+            raise BundleError(f"{self.path}: its det. model reads {n} pixel channels; this runtime makes "
+                              f"{contract.DET_PIXEL_CHANNELS} (runtime/guided.py det_pixel_cond)")
+        return n
+
+    @property
     def env_levels(self) -> int:
         """Number of UNet resolution levels (= env-encoder feature levels)."""
         return int(self.manifest["env_levels"])

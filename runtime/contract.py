@@ -9,6 +9,8 @@ env_encoder   env    [B, F, 12, h, w] (scaled latents of ldr‖log‖dir)
                                                                → env_feat_0 [B, F, C0, h, w], env_feat_1 [B, F, C1, h/2, w/2], …
 inverse_unet  x [B, F, 4, h, w] (= c_in·x_σ), c_noise [B], cond [B, F, 4, h, w] (scaled RGB latent),
               domain [B] int64 (index into GBUFFERS)            → F_x [B, F, 4, h, w]
+              (inverse_unet_det, manifest det_pixel_channels > 0: cond [B, F, 4 + DET_PIXEL_CHANNELS, h, w],
+              the RGB latent then the exposure-normalised frames space-to-depth, runtime/guided.py det_pixel_cond)
 forward_unet  x [B, F, 4, h, w] (= c_in·x_σ), c_noise [B], cond [B, F, 5·(4+1), h, w]
               (per G-buffer in GBUFFERS order: its 4 scaled latent channels then its mask),
               env_feat_0 … env_feat_{L−1}                        → F_x [B, F, 4, h, w]
@@ -42,6 +44,10 @@ LATENT_CHANNELS = 4
 VAE_DOWNSAMPLE = 8
 #: Per G-buffer condition of the forward model: latent channels + 1 mask channel.
 FORWARD_COND_CHANNELS = len(GBUFFERS) * (LATENT_CHANNELS + 1)
+#: The det. inverse UNet's optional full-resolution pixel condition after the RGB latent in its
+#: ``cond`` (manifest ``det_pixel_channels``): the frames' two 3-channel encodings space-to-depth
+#: onto the latent grid (runtime/guided.py det_pixel_cond).
+DET_PIXEL_CHANNELS = 2 * 3 * VAE_DOWNSAMPLE ** 2
 ENV_CHANNELS = 3 * LATENT_CHANNELS  # ldr ‖ log ‖ dir latents
 BUNDLE_FORMAT = "diffren-bundle/1"
 

@@ -32,6 +32,7 @@ import numpy as np
 
 from .bundle import Bundle
 from .checks import check_frames, finite
+from .contract import LATENT_CHANNELS
 from .codec import LatentCodec
 from .decoders import RELATIVE_DEPTH, make_gbuffer_decoder
 from .denoiser import Sampling, det_input, stream_seed
@@ -135,6 +136,18 @@ class Decompose:
         rgb = check_frames("rgb", rgb, 3)
         return self.codec.encode_rgb(rgb * np.float32(self.exposure_factor(rgb)))
 
+    def condition(self, cond: np.ndarray, rgb: np.ndarray, det: bool) -> np.ndarray:
+        """The denoiser's ``cond`` from the RGB latent ``cond`` ``[1, F, 4, h, w]`` of the
+        exposure-normalised frames ``rgb``: for the det. model of a bundle with a pixel condition
+        (manifest ``det_pixel_channels``) the frames themselves follow, space-to-depth
+        (runtime/guided.py det_pixel_cond); otherwise the latent alone."""
+        if not (det and self.bundle.det_pixel_channels):
+            return cond
+        from .guided import det_pixel_cond
+
+        with self.timer.stage("pixel condition"):
+            return np.concatenate([cond, det_pixel_cond(rgb, self.bundle.pad_multiple)], axis=2)
+
     def __call__(
         self,
         rgb: np.ndarray,
@@ -185,6 +198,7 @@ class Decompose:
         out: dict[str, np.ndarray] = {}
         if sampled:
             cond, pads = rgb_latent if rgb_latent is not None else self.codec.encode_rgb(rgb)  # [1, F, 4, h, w], once
+            cond = self.condition(cond, rgb, det)
         estimate_alpha = alpha is None and "normal" in sampled
         guide = {"rgb": rgb, "alpha": alpha}  # full-resolution inputs, for a guided decoder
         if estimate_alpha:
@@ -230,17 +244,19 @@ class Decompose:
     def _sample_group(self, group: list[str], cond: np.ndarray, frames: int, graph: str, steps: int,
                       sampler: str, seed: int, det: bool) -> np.ndarray:
         """The scaled latents ``[n, F, 4, h, w]`` of the buffers ``group``, sampled as one batch
-        (buffer k from its own seed stream) conditioned on the RGB latent ``cond``."""
+        (buffer k from its own seed stream) conditioned on ``cond`` (the RGB latent, for the det. model
+        with a pixel condition the frames after it: the latents take its first LATENT_CHANNELS' shape)."""
         ks = [GBUFFERS.index(b) for b in group]
         n = len(group)
         feeds = {"cond": np.repeat(cond, n, axis=0) if n > 1 else cond, "domain": np.asarray(ks, np.int64)}
         names = "+".join(group)
         denoise = self.sampling.denoiser(graph, feeds, frames, f"decompose {names}")
         seeds = [stream_seed(seed, 0, k) for k in ks]
+        shape = cond.shape[:2] + (LATENT_CHANNELS,) + cond.shape[3:]
         with self.timer.stage(f"{names}: sampling"):
             if det:
-                return self.sampling.one_step(denoise, cond.shape, seeds, det_input(self.bundle))
-            return self.sampling.sample(denoise, cond.shape, steps, sampler, seeds)
+                return self.sampling.one_step(denoise, shape, seeds, det_input(self.bundle))
+            return self.sampling.sample(denoise, shape, steps, sampler, seeds)
 
 
 __all__ = ("CONSTANT_BUFFERS", "RELATIVE_DEPTH", "parse_constants", "apply_coverage", "Decompose")

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import contract
 from .bundle import Bundle
 from .checks import finite
 from .encodings import rgb_decode
@@ -107,6 +108,35 @@ def gbuffer_guide(base: np.ndarray, rgb: np.ndarray) -> np.ndarray:
     x = np.clip(np.asarray(rgb, np.float32), 0.0, 65504.0)
     log = np.clip(srgb_encode(np.clip(np.log1p(x) / np.log1p(10000.0), 0.0, 1.0)), 0.0, 1.0)
     return np.concatenate([np.asarray(base, np.float32), 2.0 * tonemap(x) - 1.0, 2.0 * log - 1.0], axis=-1)
+
+
+def frame_encodings(rgb: np.ndarray) -> np.ndarray:
+    """The frame channels of :func:`gbuffer_guide` alone: normalised frames ``[n, H, W, 3]`` →
+    ``[n, H, W, 6]`` (2·tonemap − 1, then the log encoding)."""
+    return gbuffer_guide(np.zeros(np.shape(rgb)[:-1] + (0,), np.float32), rgb)
+
+
+#: The det. inverse UNet's full-resolution pixel condition (train/unet.py UNetConfig.pixel_channels;
+#: manifest ``det_pixel_channels``): the frame encodings of :func:`frame_encodings`, padded as the
+#: RGB latent's frames are and moved space-to-depth onto the latent grid (channel c·r² + i·r + j
+#: holds encoding channel c at pixel (r·y + i, r·x + j): torch's pixel_unshuffle order).
+DET_PIXEL_CHANNELS = contract.DET_PIXEL_CHANNELS
+
+
+def space_to_depth(x: np.ndarray, r: int) -> np.ndarray:
+    """``[n, H, W, C]`` (H, W multiples of r) → ``[n, C·r², H/r, W/r]`` in pixel_unshuffle order."""
+    n, H, W, C = x.shape
+    if H % r or W % r:
+        raise ValueError(f"space_to_depth: {H}×{W} is not a multiple of {r}")
+    y = np.asarray(x, np.float32).reshape(n, H // r, r, W // r, r, C)
+    return np.ascontiguousarray(y.transpose(0, 5, 2, 4, 1, 3)).reshape(n, C * r * r, H // r, W // r)
+
+
+def det_pixel_cond(rgb: np.ndarray, multiple: int) -> np.ndarray:
+    """Exposure-normalised HDR frames ``[F, H, W, 3]`` → the pixel condition ``[1, F, 384, h, w]``
+    (:data:`DET_PIXEL_CHANNELS`) beside the RGB latent of the same frames (padded to ``multiple``)."""
+    enc, _ = pad_frames(frame_encodings(rgb), multiple)
+    return space_to_depth(enc, contract.VAE_DOWNSAMPLE)[None]
 
 
 class GuidedGBufferDecoder:

@@ -91,6 +91,8 @@ def test_normal_angle_loss():
     cos = torch.nn.functional.cosine_similarity(pn, tn, dim=1).mean()
     torch.testing.assert_close(loss_fn(p, t, alpha, angle=True) - base, normal_angle(pn, tn).mean() - (1 - cos))
     torch.testing.assert_close(loss_fn(p, t, alpha, scalar_l2=2.0) - base, 2.0 * scalar_mse(p, t, cov))
+    l1 = sum((p[:, S[k]] - t[:, S[k]]).abs().mean() for k in ("roughness", "metallic"))
+    torch.testing.assert_close(base - loss_fn(p, t, alpha, scalar_l1=0.0), l1)  # the scalars' L1 alone removed
 
 
 def test_chain_is_the_deployed_path(ggcache, guided_bundles):
@@ -189,3 +191,114 @@ def test_train_resume_export(split, ggcache, guided_bundles, tmp_path):
     rgb = read_clip(split / "clip_00000", load_env=False).buffers["rgb"]
     res = Renderer(load_bundle(tmp_path / "bundle")).decompose(rgb, det=True)
     assert all(np.isfinite(np.asarray(res[b])).all() for b in ("albedo", "normal", "roughness"))
+
+
+def test_pixel_stem_starts_as_the_model_and_learns():
+    """grow_pixel_stem: the grown det. UNet gives the old output for any pixel condition (its stem's
+    last conv is zero), the stem gets gradients, and space_to_depth is torch's pixel_unshuffle."""
+    from runtime.contract import DET_PIXEL_CHANNELS, VAE_DOWNSAMPLE
+    from runtime.guided import det_pixel_cond, frame_encodings, space_to_depth
+    from runtime.windows import pad_frames
+    from train.unet import SpatioTemporalUNet, UNetConfig, grow_pixel_stem
+
+    torch.manual_seed(0)
+    u = SpatioTemporalUNet(UNetConfig.inverse(channels=(16, 16, 32), head_channels=8, emb_channels=32,
+                                             fourier_channels=16)).eval()
+    for p in u.parameters():  # a trained-looking model: no zero weights
+        torch.nn.init.normal_(p, std=0.1)
+    g = grow_pixel_stem(u, DET_PIXEL_CHANNELS, 8).eval()
+    x, c = torch.randn(2, 3, 4, 4, 6), torch.randn(2, 3, 4, 4, 6)
+    pix = torch.randn(2, 3, DET_PIXEL_CHANNELS, 4, 6)
+    cn, dom = torch.tensor([-0.5, 0.3]), torch.tensor([0, 4])
+    torch.testing.assert_close(g(x, cn, torch.cat([c, pix], 2), domain=dom), u(x, cn, c, domain=dom), rtol=0, atol=0)
+    g(x, cn, torch.cat([c, pix], 2), domain=dom).square().sum().backward()
+    assert g.pixel_stem[2].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError):
+        g(x, cn, c, domain=dom)  # the pixel channels are required
+    with pytest.raises(ValueError):
+        grow_pixel_stem(g, DET_PIXEL_CHANNELS)
+    im = np.random.default_rng(0).random((2, 16, 24, 6), dtype=np.float32)
+    ref = torch.nn.functional.pixel_unshuffle(torch.from_numpy(im).permute(0, 3, 1, 2), VAE_DOWNSAMPLE).numpy()
+    assert np.array_equal(space_to_depth(im, VAE_DOWNSAMPLE), ref)
+    rgb = np.random.default_rng(1).random((2, 20, 24, 3), dtype=np.float32) * 4
+    cond = det_pixel_cond(rgb, 16)  # padded as the RGB latent's frames: 20 → 32 rows
+    assert cond.shape == (1, 2, DET_PIXEL_CHANNELS, 4, 4)
+    padded, pads = pad_frames(frame_encodings(rgb), 16)
+    assert pads == (6, 6, 4, 4) and np.array_equal(cond[0], space_to_depth(padded, VAE_DOWNSAMPLE))
+    # latent cell (1, 1) holds pixels 8…15 of the padded frame: frame rows 2…9, columns 4…11
+    assert np.array_equal(cond[0, :, :, 1, 1].reshape(2, 6, 8, 8).transpose(0, 2, 3, 1),
+                          frame_encodings(rgb)[:, 2:10, 4:12])
+
+
+def test_pixel_cond_trains_exports_and_is_the_deployed_path(split, ggcache, guided_bundles, tmp_path):
+    """--pixel-cond: E2E grows the det. UNet's stem and trains it; the exported bundle records it
+    (manifest det_pixel_channels), passes parity, and its decompose path (Decompose.condition)
+    gives the torch chain's codes: the runtime's pixel layout is the one trained."""
+    from export import export_bundle
+    from runtime.bundle import load_bundle
+    from runtime.contract import DET_PIXEL_CHANNELS
+    from runtime.encodings import pack_gbuffer_latents
+    from runtime.formats import GBUFFERS
+    from runtime.guided import GUIDED_GBUFFER_GRAPH, gbuffer_guide
+    from runtime.pipeline import Renderer
+    from train import e2e_inverse as E
+    from train.checkpoint import load_checkpoint
+
+    bundle_dir = guided_bundles["random"]
+    src = bundle_dir.parent / "ckpt"
+    out = tmp_path / "e2e_px"
+    args = dict(cache=str(ggcache), bundle=str(bundle_dir), ckpt=str(src), out=str(out), eval_cache=str(ggcache),
+                frames_per_step=2, frames_mix="2:0.5,1:0.5", crop=16, progress=False, ckpt_every=2,
+                lr_unet=1e-3, lr_decoder=1e-3, lr_pixel=1e-2, warmup=1, pixel_cond=True, pixel_width=8)
+    r = E.train_inverse_e2e(E.E2EArgs(steps=3, **args))
+    assert r["step"] == 3
+    # the start is the model grown from: its report equals the run without the stem
+    start = json.loads((out / "inverse_e2e.start_eval.json").read_text())
+    plain = E.train_inverse_e2e(E.E2EArgs(steps=1, **{**args, "pixel_cond": False, "out": str(tmp_path / "plain"),
+                                                      "lr_unet": 0.0, "lr_decoder": 0.0}))
+    assert plain["eval"]["start"] == start
+    assert E.train_inverse_e2e(E.E2EArgs(steps=4, **args))["step"] == 4  # resumes, stem and all
+    u = load_checkpoint(out, "inverse_det")[0].eval()
+    assert u.config.pixel_channels == DET_PIXEL_CHANNELS and u.pixel_stem[2].weight.abs().sum() > 0
+
+    ck = tmp_path / "ck"
+    ck.mkdir()
+    for f in src.iterdir():
+        (ck / f.name).write_bytes(f.read_bytes())
+    for name in ("inverse_det", "guided_gbuffer_decoder"):
+        for ext in (".json", ".safetensors"):
+            (ck / f"{name}{ext}").write_bytes((out / f"{name}{ext}").read_bytes())
+    with pytest.raises(DiffrenError, match="pixel-cond"):  # a grown model is not silently fed the latent alone
+        E._load_models(E.E2EArgs(**{**args, "pixel_cond": False, "ckpt": str(ck)}), tmp_path / "nothing")
+    manifest = export_bundle(ck, tmp_path / "bundle", verify=True, log=lambda *a, **k: None)  # parity per graph
+    assert manifest["det_pixel_channels"] == DET_PIXEL_CHANNELS
+    bundle = load_bundle(tmp_path / "bundle")
+    assert bundle.det_pixel_channels == DET_PIXEL_CHANNELS and load_bundle(bundle_dir).det_pixel_channels == 0
+    from train.recover import recover_checkpoints  # the stem comes back out of the shipped graph, exactly
+
+    recover_checkpoints(tmp_path / "bundle", tmp_path / "rec", names=["inverse_det"], log=lambda *a, **k: None)
+    ur = load_checkpoint(tmp_path / "rec", "inverse_det")[0]
+    assert all(torch.equal(p, q) for p, q in zip(ur.state_dict().values(), u.state_dict().values()))
+
+    clips = E.E2EClips(sorted(ggcache.glob("clip_*.npz"))[:1], str(bundle_dir), show_progress=False, pixel=True)
+    chain = E.E2EChain(u, load_checkpoint(ck, "gbuffer_decoder")[0].eval(),
+                       load_checkpoint(ck, "guided_gbuffer_decoder")[0].eval(), bundle.sigma_det)
+    c = clips.clips[0]
+    with torch.no_grad():
+        base, codes = chain(torch.from_numpy(clips.cond(c, 0, c["cond"].shape[0]))[None],
+                            torch.from_numpy(np.asarray(c["frames"], np.float32)).permute(0, 3, 1, 2))
+    rd = Renderer(bundle)
+    z = np.load(sorted(ggcache.glob("clip_*.npz"))[0])
+    rgb = np.clip(np.asarray(z["rgb"], np.float32), 0, 65504)
+    cond = rd.decomposer.condition(rd.codec.encode_rgb(rgb)[0], rgb, det=True)
+    assert cond.shape[2] == 4 + DET_PIXEL_CHANNELS and rd.decomposer.condition(cond[:, :, :4], rgb, False).shape[2] == 4
+    lat = rd.decomposer._sample_group(list(GBUFFERS), cond, rgb.shape[0], "inverse_unet_det", 1, "euler", 0, True)
+    packed = pack_gbuffer_latents({b: lat[j] for j, b in enumerate(GBUFFERS)})
+    ref_base = np.asarray(bundle.run("gbuffer_decoder", {"latents": packed})["gbuffers"], np.float32)
+    guide = gbuffer_guide(ref_base.transpose(0, 2, 3, 1), rgb).transpose(0, 3, 1, 2)
+    ref = np.asarray(bundle.run(GUIDED_GBUFFER_GRAPH, {"latents": packed, "guide": np.ascontiguousarray(guide)})
+                     ["gbuffers"], np.float32)
+    # as test_chain_is_the_deployed_path: float32 noise, 1e-4 of the code range
+    assert np.abs(base.numpy() - ref_base).max() <= 2e-4 and np.abs(codes.numpy() - ref).max() <= 2e-4
+    res = rd.decompose(rgb, det=True)
+    assert all(np.isfinite(np.asarray(res[b])).all() for b in GBUFFERS)

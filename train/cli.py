@@ -220,12 +220,18 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lr-decoder", type=float, default=2e-4)
     p.add_argument("--base-weight", type=float, default=0.5, help="weight of the joint decoder's task loss")
     p.add_argument("--scalar-l2", type=float, default=0.0, help="weight of an MSE term on roughness and metallic")
+    p.add_argument("--scalar-l1", type=float, default=1.0,
+                   help="weight of their L1 term (0: the MSE alone, whose minimiser is the mean an RMSE rewards)")
     p.add_argument("--angle", action="store_true", help="normals' angular loss: the angle itself, not 1 − cos")
     p.add_argument("--anchor", default=None, help="checkpoint dir whose frozen chain gives the targets of "
                                                   "--anchor-buffers (distillation in place of the truth)")
     p.add_argument("--anchor-buffers", default="roughness,metallic")
     p.add_argument("--anchor-latent", type=float, default=0.0,
                    help="weight of an MSE between the anchored buffers' det. latents and the anchor's")
+    p.add_argument("--pixel-cond", action="store_true",
+                   help="the det. UNet also reads the full-resolution frames (a zero-initialised patch stem)")
+    p.add_argument("--pixel-width", type=int, default=64, help="width of that patch stem")
+    p.add_argument("--lr-pixel", type=float, default=3e-4, help="learning rate of the patch stem")
     p.add_argument("--warmup", type=int, default=100)
     p.add_argument("--max-clips", type=int, default=None)
     p.add_argument("--threads", type=int, default=1)
@@ -304,8 +310,9 @@ def _run(args, command) -> int:
         e = E2E.E2EArgs(cache=args.cache, bundle=args.bundle, ckpt=args.ckpt, out=args.out, eval_cache=args.eval_cache,
                         steps=args.steps, seed=args.seed, frames_mix=args.frames_mix, crop=args.crop,
                         lr_unet=args.lr_unet, lr_decoder=args.lr_decoder, base_weight=args.base_weight,
-                        scalar_l2=args.scalar_l2, angle=args.angle, anchor=args.anchor, anchor_buffers=args.anchor_buffers,
-                        anchor_latent=args.anchor_latent,
+                        scalar_l2=args.scalar_l2, scalar_l1=args.scalar_l1, angle=args.angle, anchor=args.anchor, anchor_buffers=args.anchor_buffers,
+                        anchor_latent=args.anchor_latent, pixel_cond=args.pixel_cond, pixel_width=args.pixel_width,
+                        lr_pixel=args.lr_pixel,
                         warmup=args.warmup,
                         max_clips=args.max_clips, threads=args.threads, ckpt_every=args.ckpt_every, command=command,
                         progress=not args.no_progress)

@@ -46,9 +46,10 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
-from runtime.contract import GBUFFER_DECODER_SLICES
+from runtime.contract import GBUFFER_DECODER_SLICES, LATENT_CHANNELS
 from runtime.errors import DiffrenError
 from runtime.formats import GBUFFERS
+from runtime.guided import frame_encodings
 
 from .ema import EMA
 from .guided_common import cosine_lr, crop_origin
@@ -86,10 +87,14 @@ class E2EArgs:
     si_weight: float = 0.5
     ssi_weight: float = 0.5
     scalar_l2: float = 0.0  # weight of an MSE term on roughness and metallic (their metric is an RMSE)
+    scalar_l1: float = 1.0  # weight of their L1 term (0: the MSE alone)
     angle: bool = False  # normals' angular term: the angle itself (train_guided_gbuffer.normal_angle), not 1 − cos
     anchor: str | None = None  # checkpoint dir whose chain gives the targets of anchor_buffers (module docstring)
     anchor_buffers: str = "roughness,metallic"
     anchor_latent: float = 0.0  # weight of an MSE between the anchored buffers' det. latents and the anchor's
+    pixel_cond: bool = False  # the det. UNet also reads the full-resolution frames (train/unet.py grow_pixel_stem)
+    pixel_width: int = 64  # its patch stem's width
+    lr_pixel: float = 3e-4  # learning rate of the (new, zero-initialised) patch stem
     threads: int | None = 1
     max_clips: int | None = None
     eval_clips: int = 16
@@ -112,25 +117,18 @@ def parse_mix(spec: str, frames_per_step: int) -> tuple[np.ndarray, np.ndarray]:
     return n, p / p.sum()
 
 
-def frame_encodings(rgb: np.ndarray) -> np.ndarray:
-    """The guided decoder's frame channels ``[F, H, W, 6]`` of normalised frames (runtime/guided.py
-    gbuffer_guide after its nine base channels: one definition, called with an empty base)."""
-    from runtime.guided import gbuffer_guide
-
-    empty = np.zeros(rgb.shape[:-1] + (0,), np.float32)
-    return gbuffer_guide(empty, rgb)
-
-
 class E2EClips:
     """The cache's clips in memory: the deployed RGB condition ``[F, 4, h, w]`` (the bundle's
     encoder, computed once here), the frame encodings, target codes and coverage."""
 
-    def __init__(self, files: list[Path], bundle: str, threads: int = 1, show_progress: bool = True):
+    def __init__(self, files: list[Path], bundle: str, threads: int = 1, show_progress: bool = True,
+                 pixel: bool = False):
         from runtime.bundle import load_bundle
         from runtime.codec import LatentCodec
 
         if not files:
             raise DiffrenError("inverse-e2e: no cached clips")
+        self.pixel = bool(pixel)
         codec = LatentCodec(load_bundle(bundle, threads=threads))
         self.clips = []
         bar = progress(len(files), 0, "inverse-e2e: encode clips") if show_progress else None
@@ -148,6 +146,15 @@ class E2EClips:
             bar.close()
         self.encoder = codec.encoder_graph
 
+    def cond(self, c: dict, f0: int, n: int) -> np.ndarray:
+        """The det. UNet's condition of frames f0…f0+n of clip ``c``: the RGB latent ``[n, 4, h, w]``,
+        and with ``pixel`` the frames space-to-depth after it (runtime/guided.py det_pixel_cond)."""
+        from runtime.contract import VAE_DOWNSAMPLE
+        from runtime.guided import space_to_depth
+
+        lat = c["cond"][f0:f0 + n]
+        return np.concatenate([lat, space_to_depth(c["frames"][f0:f0 + n], VAE_DOWNSAMPLE)], 1) if self.pixel else lat
+
     def sample(self, rng: np.random.Generator, window: int, clips: int, crop: int) -> dict:
         """``clips`` windows of ``window`` frames, one decoder crop (aligned to the latent grid) per window."""
         conds, frames, targets, alphas, crops = [], [], [], [], []
@@ -159,7 +166,7 @@ class E2EClips:
             d = c["frames"].shape[1] // h
             y, x, cl = crop_origin(rng, h, w, d, crop)
             sl = (slice(f0, f0 + n), slice(d * y, d * (y + cl)), slice(d * x, d * (x + cl)))
-            conds.append(c["cond"][f0:f0 + n])
+            conds.append(self.cond(c, f0, n))
             frames.append(c["frames"][sl])
             targets.append(c["target"][sl])
             alphas.append(c["alpha"][sl])
@@ -191,13 +198,14 @@ class E2EChain(torch.nn.Module):
         self.denoiser, self.joint, self.guided, self.sigma_det = EDMDenoiser(unet), joint, guided, float(sigma_det)
 
     def latents(self, cond: torch.Tensor) -> torch.Tensor:
-        """``cond [B, n, 4, h, w]`` → the five buffers' latents ``[B, 5, n, 4, h, w]`` (x = 0 at σ_det)."""
-        B = cond.shape[0]
+        """``cond [B, n, 4(+pixel), h, w]`` → the five buffers' latents ``[B, 5, n, 4, h, w]`` (x = 0 at σ_det)."""
+        B, n, _, h, w = cond.shape
         K = len(GBUFFERS)
         c = cond.repeat_interleave(K, 0)
         dom = torch.arange(K).repeat(B)
-        lat = self.denoiser(torch.zeros_like(c), self.sigma_det, c, domain=dom)
-        return lat.reshape(B, K, *cond.shape[1:])
+        x = torch.zeros(B * K, n, LATENT_CHANNELS, h, w, dtype=cond.dtype)
+        lat = self.denoiser(x, self.sigma_det, c, domain=dom)
+        return lat.reshape(B, K, n, LATENT_CHANNELS, h, w)
 
     def decode(self, packed: torch.Tensor, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         base = self.joint(packed)
@@ -248,9 +256,9 @@ def parse_anchor_buffers(spec: str) -> tuple[str, ...]:
 
 
 def task_loss(codes, target, alpha, si_weight: float, ssi_weight: float, scalar_l2: float = 0.0,
-              angle: bool = False) -> torch.Tensor:
+              angle: bool = False, scalar_l1: float = 1.0) -> torch.Tensor:
     cov = (alpha > 0.5).float()
-    loss = (code_loss(codes, target, alpha, angle) + si_weight * si_albedo_loss(codes, target, cov)
+    loss = (code_loss(codes, target, alpha, angle, scalar_l1=scalar_l1) + si_weight * si_albedo_loss(codes, target, cov)
             + ssi_weight * ssi_depth_loss(codes, target, cov))
     return loss + scalar_l2 * scalar_mse(codes, target, cov) if scalar_l2 else loss
 
@@ -267,7 +275,7 @@ def evaluate(chain: E2EChain, clips: E2EClips) -> dict:
     chain.eval()
     acc: dict[str, list] = {"guided": [], "joint": []}
     for c in clips.clips:
-        cond = torch.from_numpy(c["cond"])[None]
+        cond = torch.from_numpy(clips.cond(c, 0, c["cond"].shape[0]))[None]
         frames = torch.from_numpy(np.asarray(c["frames"], np.float32)).permute(0, 3, 1, 2)
         base, guided = chain(cond, frames)
         t = np.asarray(c["target"], np.float32)
@@ -297,6 +305,14 @@ def _load_models(a: E2EArgs, out: Path):
     ema_unet, _, unet_extra = load_checkpoint(src, UNET_NAME)
     ema_guided, _, guided_extra = load_checkpoint(src, GUIDED_NAME)
     joint, _, _ = load_checkpoint(Path(a.ckpt), JOINT_NAME)
+    if a.pixel_cond and not ema_unet.config.pixel_channels:  # grown here; a resumed run has it already
+        from runtime.guided import DET_PIXEL_CHANNELS
+
+        from .unet import grow_pixel_stem
+
+        ema_unet = grow_pixel_stem(ema_unet, DET_PIXEL_CHANNELS, a.pixel_width)
+    if ema_unet.config.pixel_channels and not a.pixel_cond:
+        raise DiffrenError(f"{src / UNET_NAME}: reads the pixel condition; pass --pixel-cond")
     unet, guided = copy.deepcopy(ema_unet), copy.deepcopy(ema_guided)
     step = 0
     if state is not None:
@@ -332,14 +348,19 @@ def train_inverse_e2e(a: E2EArgs) -> dict:
     guided_keep = {k: v for k, v in extras[GUIDED_NAME].items() if k in ("rgb_exposure_reference", "cache")}
     torch.manual_seed(a.seed)
     rng = np.random.default_rng(a.seed)
-    opt = torch.optim.Adam([{"params": list(unet.parameters()), "lr": a.lr_unet, "base": a.lr_unet},
-                            {"params": list(guided.parameters()), "lr": a.lr_decoder, "base": a.lr_decoder}])
+    stem = [p for n, p in unet.named_parameters() if n.startswith("pixel_stem.")]
+    body = [p for n, p in unet.named_parameters() if not n.startswith("pixel_stem.")]
+    groups = [{"params": body, "lr": a.lr_unet, "base": a.lr_unet},
+              {"params": list(guided.parameters()), "lr": a.lr_decoder, "base": a.lr_decoder}]
+    if stem:
+        groups.append({"params": stem, "lr": a.lr_pixel, "base": a.lr_pixel})
+    opt = torch.optim.Adam(groups)
     if state is not None:
         opt.load_state_dict(state["optimizer"])
         set_rng_state(rng, state["rng"])
         torch.set_rng_state(state["torch_rng"])
-    train = E2EClips(files, a.bundle, a.threads or 1, a.progress)
-    held = E2EClips(eval_files, a.bundle, a.threads or 1, a.progress) if eval_files else None
+    train = E2EClips(files, a.bundle, a.threads or 1, a.progress, pixel=a.pixel_cond)
+    held = E2EClips(eval_files, a.bundle, a.threads or 1, a.progress, pixel=a.pixel_cond) if eval_files else None
     chain = E2EChain(unet, joint, guided, sigma_det).train()
     chain.joint.eval()
     anchor_chain, anchor_buffers = None, ()
@@ -350,7 +371,12 @@ def train_inverse_e2e(a: E2EArgs) -> dict:
         for name in (UNET_NAME, GUIDED_NAME):
             if not (Path(a.anchor) / f"{name}.json").is_file():
                 raise DiffrenError(f"--anchor {a.anchor}: no {name}.json")
-        anchor_chain = E2EChain(load_checkpoint(Path(a.anchor), UNET_NAME)[0], joint,
+        anchor_unet = load_checkpoint(Path(a.anchor), UNET_NAME)[0]
+        if a.pixel_cond and not anchor_unet.config.pixel_channels:  # a zero stem: the anchor's own output
+            from .unet import grow_pixel_stem
+
+            anchor_unet = grow_pixel_stem(anchor_unet, unet.config.pixel_channels, unet.config.pixel_width)
+        anchor_chain = E2EChain(anchor_unet, joint,
                                 load_checkpoint(Path(a.anchor), GUIDED_NAME)[0], sigma_det).eval()
         for p in anchor_chain.parameters():
             p.requires_grad_(False)
@@ -402,8 +428,9 @@ def train_inverse_e2e(a: E2EArgs) -> dict:
             if a.anchor_latent:
                 idx = [GBUFFERS.index(x) for x in anchor_buffers]
                 latent_term = a.anchor_latent * ((lat[:, idx] - a_lat[:, idx]) ** 2).mean()
-        loss = (task_loss(codes, t_guided, b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2, a.angle)
-                + a.base_weight * task_loss(base, t_base, b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2, a.angle)
+        loss = (task_loss(codes, t_guided, b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2, a.angle, a.scalar_l1)
+                + a.base_weight * task_loss(base, t_base, b["alpha"], a.si_weight, a.ssi_weight, a.scalar_l2, a.angle,
+                                            a.scalar_l1)
                 + latent_term)
         optimizer_step(opt, loss, "inverse e2e", step, params, a.grad_clip)
         for ema, m in emas:

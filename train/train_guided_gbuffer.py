@@ -68,6 +68,7 @@ def build_cache(data, bundle, cache, threads: int = 1, max_clips: int | None = N
         rgb_n = rgb * np.float32(k)
         F = rgb.shape[0]
         cond, pads = r.codec.encode_rgb(rgb_n)
+        cond = r.decomposer.condition(cond, rgb_n, det=True)
         lat = r.decomposer._sample_group(list(GBUFFERS), cond, F, "inverse_unet_det", 1, "euler", 0, True)
         packed = pack_gbuffer_latents({b: lat[j] for j, b in enumerate(GBUFFERS)})
         base = r.bundle.run("gbuffer_decoder", {"latents": packed})["gbuffers"]
@@ -125,10 +126,12 @@ def scalar_mse(pred: torch.Tensor, target: torch.Tensor, cov: torch.Tensor) -> t
 
 
 def loss_fn(pred: torch.Tensor, target: torch.Tensor, alpha: torch.Tensor, angle: bool = False,
-            scalar_l2: float = 0.0) -> torch.Tensor:
+            scalar_l2: float = 0.0, scalar_l1: float = 1.0) -> torch.Tensor:
     """Task losses on the nine codes (module docstring); ``alpha [N, 1, H, W]``. ``angle``: the
     normals' angular term is the angle itself (:func:`normal_angle`) instead of 1 − cos;
-    ``scalar_l2``: weight of an MSE on roughness and metallic beside their L1 (:func:`scalar_mse`)."""
+    ``scalar_l2``: weight of an MSE on roughness and metallic beside their L1 (:func:`scalar_mse`);
+    ``scalar_l1``: the weight of that L1 (0: the MSE alone, whose minimiser is the conditional mean
+    an RMSE rewards, where L1's is the median: 0 or 1 for an ambiguous metal)."""
     cov = (alpha > 0.5).float()
     n_cov = cov.sum().clamp_min(1.0)
 
@@ -142,7 +145,7 @@ def loss_fn(pred: torch.Tensor, target: torch.Tensor, alpha: torch.Tensor, angle
         cos = (pn * tn).sum(1, keepdim=True) / (pn.norm(dim=1, keepdim=True) * tn.norm(dim=1, keepdim=True)).clamp_min(1e-6)
         angular = ((1.0 - cos) * cov).sum() / n_cov
     normal_l1 = (pn - tn).abs().mean()
-    loss = l1("albedo") + l1("roughness") + l1("metallic") + l1("depth") + normal_l1 + angular
+    loss = l1("albedo") + scalar_l1 * (l1("roughness") + l1("metallic")) + l1("depth") + normal_l1 + angular
     return loss + scalar_l2 * scalar_mse(pred, target, cov) if scalar_l2 else loss
 
 

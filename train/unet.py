@@ -46,6 +46,13 @@ class UNetConfig:
     n_domains: int = 0  # learned domain embeddings (inverse: len(GBUFFERS) = 5; forward: 0)
     env_channels: tuple[int, ...] | None = None  # env-feature channels per level (forward) or None
     dropout: float = 0.0  # dropout inside ResBlocks
+    # full-resolution pixel condition (the det. inverse model, issue 12): cond carries, after its
+    # cond_channels latent channels, pixel_channels more: the input frames' encodings space-to-depth
+    # at the latent grid (runtime/encodings.py det_pixel_cond). A patch stem (1×1 conv to
+    # pixel_width, SiLU, 3×3 conv, zero-initialised) adds them to conv_in's output, so a model grown
+    # from one without them (grow_pixel_stem) starts exactly where it was.
+    pixel_channels: int = 0
+    pixel_width: int = 64
 
     def __post_init__(self):
         L = len(self.channels)
@@ -155,6 +162,12 @@ class SpatioTemporalUNet(nn.Module):
         self.domain_emb = nn.Embedding(cfg.n_domains, E) if cfg.n_domains > 0 else None
         # ---- encoder
         self.conv_in = nn.Conv2d(cfg.in_channels + cfg.cond_channels, chs[0], 3, padding=1)
+        self.pixel_stem = None
+        if cfg.pixel_channels:
+            self.pixel_stem = nn.Sequential(nn.Conv2d(cfg.pixel_channels, cfg.pixel_width, 1), nn.SiLU(),
+                                            nn.Conv2d(cfg.pixel_width, chs[0], 3, padding=1))
+            nn.init.zeros_(self.pixel_stem[2].weight)
+            nn.init.zeros_(self.pixel_stem[2].bias)
         self.down_blocks = nn.ModuleList()
         skip_chs = [chs[0]]
         c = chs[0]
@@ -188,9 +201,9 @@ class SpatioTemporalUNet(nn.Module):
         cfg = self.config
         if x.dim() != 5 or x.shape[2] != cfg.in_channels:
             raise ValueError(f"x must be [B, F, {cfg.in_channels}, h, w], got {tuple(x.shape)}")
-        if cond.shape[:2] != x.shape[:2] or cond.shape[3:] != x.shape[3:] or cond.shape[2] != cfg.cond_channels:
-            raise ValueError(f"cond must be [B, F, {cfg.cond_channels}, h, w] = {tuple(x.shape[:2])}+…, "
-                             f"got {tuple(cond.shape)}")
+        C = cfg.cond_channels + cfg.pixel_channels
+        if cond.shape[:2] != x.shape[:2] or cond.shape[3:] != x.shape[3:] or cond.shape[2] != C:
+            raise ValueError(f"cond must be [B, F, {C}, h, w] = {tuple(x.shape[:2])}+…, got {tuple(cond.shape)}")
         if c_noise.shape != (x.shape[0],):
             raise ValueError(f"c_noise must be [B] = [{x.shape[0]}], got {tuple(c_noise.shape)}")
         if (cfg.n_domains > 0) != (domain is not None):
@@ -224,8 +237,13 @@ class SpatioTemporalUNet(nn.Module):
         if env_feats is not None:
             env_tokens = [e.reshape(N, e.shape[2], -1).transpose(1, 2) for e in env_feats]
         # ---- encoder
+        Cc = self.config.cond_channels
+        pix = cond[:, :, Cc:] if self.pixel_stem is not None else None
+        cond = cond[:, :, :Cc] if pix is not None else cond
         hx = torch.cat([x, cond], dim=2).reshape(N, -1, h, w)  # [B, F, C_x+C_c, h, w] → [N, C_x+C_c, h, w]
         hx = self.conv_in(hx)  # [N, C0, h, w]
+        if pix is not None:  # the full-resolution frames, patch-embedded at the latent grid
+            hx = hx + self.pixel_stem(pix.reshape(N, self.config.pixel_channels, h, w))
         skips = [hx]
         for blk in self.down_blocks:
             hx = blk(hx) if isinstance(blk, Downsample) else blk(hx, emb, B, env_tokens)
@@ -241,3 +259,18 @@ class SpatioTemporalUNet(nn.Module):
                 hx = blk(torch.cat([hx, skips.pop()], dim=1), emb, B, env_tokens)
         out = self.conv_out(F.silu(self.norm_out(hx)))  # [N, C_out, h, w]
         return out.reshape(B, Fr, self.config.out_channels, h, w)  # → [B, F, C_out, h, w]
+
+
+def grow_pixel_stem(unet: SpatioTemporalUNet, pixel_channels: int, pixel_width: int = 64) -> SpatioTemporalUNet:
+    """``unet`` (no pixel condition) → the same network with a zero-initialised pixel stem
+    (UNetConfig.pixel_channels): its output equals ``unet``'s for any pixel condition."""
+    import dataclasses
+
+    if unet.config.pixel_channels:
+        raise ValueError(f"the UNet already reads {unet.config.pixel_channels} pixel channels")
+    cfg = dataclasses.replace(unet.config, pixel_channels=int(pixel_channels), pixel_width=int(pixel_width))
+    grown = SpatioTemporalUNet(cfg)
+    missing, unexpected = grown.load_state_dict(unet.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("pixel_stem.") for k in missing):
+        raise ValueError(f"grow_pixel_stem: state mismatch {missing} {unexpected}")
+    return grown
