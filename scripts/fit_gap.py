@@ -67,6 +67,7 @@ def main() -> None:
     for ck in a.ckpt:
         chain = chain_of(Path(ck), Path(a.joint_ckpt) if a.joint_ckpt else None, sigma_det)
         for name, c in clips.items():
+            c.pixel = bool(chain.denoiser.net.config.pixel_channels)  # a det. UNet with a patch stem reads the frames
             r = evaluate(chain, c)["guided"]
             raw[f"{ck} | {name}"] = r
             lines.append(f"| {ck} | {name} | {len(sets[name])} | " + " | ".join(f.format(r[k]) for k, _, f in METRICS) + " |")
