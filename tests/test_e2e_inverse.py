@@ -95,14 +95,40 @@ def test_normal_angle_loss():
     torch.testing.assert_close(base - loss_fn(p, t, alpha, scalar_l1=0.0), l1)  # the scalars' L1 alone removed
 
 
-def test_chain_is_the_deployed_path(ggcache, guided_bundles):
-    """At step 0 the torch chain gives the codes the bundle's graphs give (encoder → det. →
-    joint → guided), so what E2E optimises is what `diffren decompose` runs."""
-    from runtime.bundle import load_bundle
+def _deployed_codes(bundle, npz) -> tuple[np.ndarray, np.ndarray]:
+    """(joint codes, guided codes) ``[F, 9, H, W]`` of a cached clip as the runtime computes them:
+    its encoder, Decompose.condition, the det. graph, the joint then the guided decoder."""
     from runtime.encodings import pack_gbuffer_latents
     from runtime.formats import GBUFFERS
     from runtime.guided import GUIDED_GBUFFER_GRAPH, gbuffer_guide
     from runtime.pipeline import Renderer
+
+    r = Renderer(bundle)
+    rgb = np.clip(np.asarray(np.load(npz)["rgb"], np.float32), 0, 65504)
+    cond = r.decomposer.condition(r.codec.encode_rgb(rgb)[0], rgb, det=True)
+    lat = r.decomposer._sample_group(list(GBUFFERS), cond, rgb.shape[0], "inverse_unet_det", 1, "euler", 0, True)
+    packed = pack_gbuffer_latents({b: lat[j] for j, b in enumerate(GBUFFERS)})
+    base = np.asarray(bundle.run("gbuffer_decoder", {"latents": packed})["gbuffers"], np.float32)
+    guide = gbuffer_guide(base.transpose(0, 2, 3, 1), rgb).transpose(0, 3, 1, 2)
+    return base, np.asarray(bundle.run(GUIDED_GBUFFER_GRAPH, {"latents": packed, "guide": np.ascontiguousarray(guide)})
+                            ["gbuffers"], np.float32)
+
+
+def _checkpoints_with_tuned(src, tuned, dst):
+    """``dst``: the checkpoints of ``src`` with inverse_det and guided_gbuffer_decoder from ``tuned``."""
+    dst.mkdir()
+    for f in src.iterdir():
+        (dst / f.name).write_bytes(f.read_bytes())
+    for name in ("inverse_det", "guided_gbuffer_decoder"):
+        for ext in (".json", ".safetensors"):
+            (dst / f"{name}{ext}").write_bytes((tuned / f"{name}{ext}").read_bytes())
+    return dst
+
+
+def test_chain_is_the_deployed_path(ggcache, guided_bundles):
+    """At step 0 the torch chain gives the codes the bundle's graphs give (encoder → det. →
+    joint → guided), so what E2E optimises is what `diffren decompose` runs."""
+    from runtime.bundle import load_bundle
     from train import e2e_inverse as E
 
     bundle_dir = guided_bundles["random"]
@@ -116,16 +142,7 @@ def test_chain_is_the_deployed_path(ggcache, guided_bundles):
         base, codes = chain(torch.from_numpy(c["cond"])[None],
                             torch.from_numpy(np.asarray(c["frames"], np.float32)).permute(0, 3, 1, 2))
 
-    r = Renderer(bundle)
-    z = np.load(sorted(ggcache.glob("clip_*.npz"))[0])
-    rgb = np.clip(np.asarray(z["rgb"], np.float32), 0, 65504)
-    cond, _ = r.codec.encode_rgb(rgb)
-    lat = r.decomposer._sample_group(list(GBUFFERS), cond, rgb.shape[0], "inverse_unet_det", 1, "euler", 0, True)
-    packed = pack_gbuffer_latents({b: lat[j] for j, b in enumerate(GBUFFERS)})
-    ref_base = np.asarray(bundle.run("gbuffer_decoder", {"latents": packed})["gbuffers"], np.float32)
-    guide = gbuffer_guide(ref_base.transpose(0, 2, 3, 1), rgb).transpose(0, 3, 1, 2)
-    ref = np.asarray(bundle.run(GUIDED_GBUFFER_GRAPH, {"latents": packed, "guide": np.ascontiguousarray(guide)})
-                     ["gbuffers"], np.float32)
+    ref_base, ref = _deployed_codes(bundle, sorted(ggcache.glob("clip_*.npz"))[0])
     # float32 through a few dozen layers: relative differences of order 1e-6; 1e-4 of the code range (2)
     assert np.abs(base.numpy() - ref_base).max() <= 2e-4
     assert np.abs(codes.numpy() - ref).max() <= 2e-4
@@ -161,13 +178,7 @@ def test_train_resume_export(split, ggcache, guided_bundles, tmp_path):
     assert any(not torch.equal(p, q) for p, q in zip(u0.parameters(), u1.parameters()))
     assert not (out / "gbuffer_decoder.json").exists()
     # export: the tuned det. model and guided decoder with the rest of the checkpoints
-    ck = tmp_path / "ck"
-    ck.mkdir()
-    for f in src.iterdir():
-        (ck / f.name).write_bytes(f.read_bytes())
-    for name in ("inverse_det", "guided_gbuffer_decoder"):
-        for ext in (".json", ".safetensors"):
-            (ck / f"{name}{ext}").write_bytes((out / f"{name}{ext}").read_bytes())
+    ck = _checkpoints_with_tuned(src, out, tmp_path / "ck")
     export_bundle(ck, tmp_path / "bundle", verify=True, log=lambda *a, **k: None)
     # anchored buffers: their targets are the anchor chain's outputs, the others stay the truth;
     # a chain anchored to itself has no roughness/metallic error, against the truth it has
@@ -237,9 +248,7 @@ def test_pixel_cond_trains_exports_and_is_the_deployed_path(split, ggcache, guid
     from export import export_bundle
     from runtime.bundle import load_bundle
     from runtime.contract import DET_PIXEL_CHANNELS
-    from runtime.encodings import pack_gbuffer_latents
     from runtime.formats import GBUFFERS
-    from runtime.guided import GUIDED_GBUFFER_GRAPH, gbuffer_guide
     from runtime.pipeline import Renderer
     from train import e2e_inverse as E
     from train.checkpoint import load_checkpoint
@@ -261,13 +270,7 @@ def test_pixel_cond_trains_exports_and_is_the_deployed_path(split, ggcache, guid
     u = load_checkpoint(out, "inverse_det")[0].eval()
     assert u.config.pixel_channels == DET_PIXEL_CHANNELS and u.pixel_stem[2].weight.abs().sum() > 0
 
-    ck = tmp_path / "ck"
-    ck.mkdir()
-    for f in src.iterdir():
-        (ck / f.name).write_bytes(f.read_bytes())
-    for name in ("inverse_det", "guided_gbuffer_decoder"):
-        for ext in (".json", ".safetensors"):
-            (ck / f"{name}{ext}").write_bytes((out / f"{name}{ext}").read_bytes())
+    ck = _checkpoints_with_tuned(src, out, tmp_path / "ck")
     with pytest.raises(DiffrenError, match="pixel-cond"):  # a grown model is not silently fed the latent alone
         E._load_models(E.E2EArgs(**{**args, "pixel_cond": False, "ckpt": str(ck)}), tmp_path / "nothing")
     manifest = export_bundle(ck, tmp_path / "bundle", verify=True, log=lambda *a, **k: None)  # parity per graph
@@ -288,16 +291,10 @@ def test_pixel_cond_trains_exports_and_is_the_deployed_path(split, ggcache, guid
         base, codes = chain(torch.from_numpy(clips.cond(c, 0, c["cond"].shape[0]))[None],
                             torch.from_numpy(np.asarray(c["frames"], np.float32)).permute(0, 3, 1, 2))
     rd = Renderer(bundle)
-    z = np.load(sorted(ggcache.glob("clip_*.npz"))[0])
-    rgb = np.clip(np.asarray(z["rgb"], np.float32), 0, 65504)
+    rgb = np.clip(np.asarray(np.load(sorted(ggcache.glob("clip_*.npz"))[0])["rgb"], np.float32), 0, 65504)
     cond = rd.decomposer.condition(rd.codec.encode_rgb(rgb)[0], rgb, det=True)
     assert cond.shape[2] == 4 + DET_PIXEL_CHANNELS and rd.decomposer.condition(cond[:, :, :4], rgb, False).shape[2] == 4
-    lat = rd.decomposer._sample_group(list(GBUFFERS), cond, rgb.shape[0], "inverse_unet_det", 1, "euler", 0, True)
-    packed = pack_gbuffer_latents({b: lat[j] for j, b in enumerate(GBUFFERS)})
-    ref_base = np.asarray(bundle.run("gbuffer_decoder", {"latents": packed})["gbuffers"], np.float32)
-    guide = gbuffer_guide(ref_base.transpose(0, 2, 3, 1), rgb).transpose(0, 3, 1, 2)
-    ref = np.asarray(bundle.run(GUIDED_GBUFFER_GRAPH, {"latents": packed, "guide": np.ascontiguousarray(guide)})
-                     ["gbuffers"], np.float32)
+    ref_base, ref = _deployed_codes(bundle, sorted(ggcache.glob("clip_*.npz"))[0])
     # as test_chain_is_the_deployed_path: float32 noise, 1e-4 of the code range
     assert np.abs(base.numpy() - ref_base).max() <= 2e-4 and np.abs(codes.numpy() - ref).max() <= 2e-4
     res = rd.decompose(rgb, det=True)
