@@ -310,9 +310,9 @@ def _run(args, command) -> int:
         e = E2E.E2EArgs(cache=args.cache, bundle=args.bundle, ckpt=args.ckpt, out=args.out, eval_cache=args.eval_cache,
                         steps=args.steps, seed=args.seed, frames_mix=args.frames_mix, crop=args.crop,
                         lr_unet=args.lr_unet, lr_decoder=args.lr_decoder, base_weight=args.base_weight,
-                        scalar_l2=args.scalar_l2, scalar_l1=args.scalar_l1, angle=args.angle, anchor=args.anchor, anchor_buffers=args.anchor_buffers,
-                        anchor_latent=args.anchor_latent, pixel_cond=args.pixel_cond, pixel_width=args.pixel_width,
-                        lr_pixel=args.lr_pixel,
+                        scalar_l2=args.scalar_l2, scalar_l1=args.scalar_l1, angle=args.angle, anchor=args.anchor,
+                        anchor_buffers=args.anchor_buffers, anchor_latent=args.anchor_latent,
+                        pixel_cond=args.pixel_cond, pixel_width=args.pixel_width, lr_pixel=args.lr_pixel,
                         warmup=args.warmup,
                         max_clips=args.max_clips, threads=args.threads, ckpt_every=args.ckpt_every, command=command,
                         progress=not args.no_progress)

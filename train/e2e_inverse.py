@@ -26,6 +26,13 @@ and the anchor's, so that every decoding path keeps them too). Measured reason (
 0.248) while normals improved; roughness and metallic are per-object constants that 800 clips let
 the shared UNet memorise.
 
+Pixel condition (``pixel_cond``, session 10): the det. UNet is grown by a zero-initialised patch stem
+(train/unet.py grow_pixel_stem) that reads the frames themselves, space-to-depth at the latent grid
+(runtime/guided.py det_pixel_cond, the same encodings the guided decoder reads), so that the model
+starts exactly where it was and its first layer sees pixels the 8×, 4-channel latent drops; the stem
+has its own learning rate (``lr_pixel``). Measured (runtime/assets/bundle/TRAINING.md stage 8): it
+fits the training clips better and the held-out ones no better, with 985 clips.
+
 Windows of 1–8 frames are mixed (``frames_mix``) at a constant 8 frames per step, so the
 per-frame variant is trained as well as the video model. EMA of both trained models; resumable.
 

@@ -4,6 +4,7 @@ Both denoisers are this network:
 
 * inverse: x = c_in·x_σ (noisy G-buffer latent) ‖ cond = scaled RGB-video latent; a learned
   domain embedding (one per G-buffer, index into GBUFFERS) is added to the time embedding;
+  the det. model may also read the frames at full resolution (``pixel_channels``, a patch stem);
 * forward: x = c_in·x_σ (noisy RGB latent) ‖ cond = 5 × (4 G-buffer latent channels + mask);
   cross-attention at every level (encoder, middle, decoder) to the env encoder's feature
   map of that level, tokens = that level's h_l·w_l positions of the same frame.
