@@ -299,3 +299,7 @@ def test_pixel_cond_trains_exports_and_is_the_deployed_path(split, ggcache, guid
     assert np.abs(base.numpy() - ref_base).max() <= 2e-4 and np.abs(codes.numpy() - ref).max() <= 2e-4
     res = rd.decompose(rgb, det=True)
     assert all(np.isfinite(np.asarray(res[b])).all() for b in GBUFFERS)
+    for k in (1 / 64, 64):  # the pixel condition is made of the normalised frames: exposure-invariant too
+        got = rd.decompose(rgb * np.float32(k), det=True)
+        for b in GBUFFERS:  # as tests/test_guided_decompose.py test_decompose_is_exposure_invariant
+            np.testing.assert_allclose(got[b], res[b], atol=1e-4, err_msg=f"{b} at k = {k}")
