@@ -116,13 +116,6 @@ def frame_encodings(rgb: np.ndarray) -> np.ndarray:
     return gbuffer_guide(np.zeros(np.shape(rgb)[:-1] + (0,), np.float32), rgb)
 
 
-#: The det. inverse UNet's full-resolution pixel condition (train/unet.py UNetConfig.pixel_channels;
-#: manifest ``det_pixel_channels``): the frame encodings of :func:`frame_encodings`, padded as the
-#: RGB latent's frames are and moved space-to-depth onto the latent grid (channel c·r² + i·r + j
-#: holds encoding channel c at pixel (r·y + i, r·x + j): torch's pixel_unshuffle order).
-DET_PIXEL_CHANNELS = contract.DET_PIXEL_CHANNELS
-
-
 def space_to_depth(x: np.ndarray, r: int) -> np.ndarray:
     """``[n, H, W, C]`` (H, W multiples of r) → ``[n, C·r², H/r, W/r]`` in pixel_unshuffle order."""
     n, H, W, C = x.shape
@@ -133,8 +126,11 @@ def space_to_depth(x: np.ndarray, r: int) -> np.ndarray:
 
 
 def det_pixel_cond(rgb: np.ndarray, multiple: int) -> np.ndarray:
-    """Exposure-normalised HDR frames ``[F, H, W, 3]`` → the pixel condition ``[1, F, 384, h, w]``
-    (:data:`DET_PIXEL_CHANNELS`) beside the RGB latent of the same frames (padded to ``multiple``)."""
+    """Exposure-normalised HDR frames ``[F, H, W, 3]`` → the det. inverse UNet's pixel condition
+    ``[1, F, contract.DET_PIXEL_CHANNELS, h, w]`` beside the RGB latent of the same frames: the
+    encodings of :func:`frame_encodings`, padded to ``multiple`` as the latent's frames are, moved
+    space-to-depth onto the latent grid (channel c·r² + i·r + j holds encoding channel c at pixel
+    (r·y + i, r·x + j): torch's pixel_unshuffle order)."""
     enc, _ = pad_frames(frame_encodings(rgb), multiple)
     return space_to_depth(enc, contract.VAE_DOWNSAMPLE)[None]
 

@@ -313,7 +313,7 @@ def _load_models(a: E2EArgs, out: Path):
     ema_guided, _, guided_extra = load_checkpoint(src, GUIDED_NAME)
     joint, _, _ = load_checkpoint(Path(a.ckpt), JOINT_NAME)
     if a.pixel_cond and not ema_unet.config.pixel_channels:  # grown here; a resumed run has it already
-        from runtime.guided import DET_PIXEL_CHANNELS
+        from runtime.contract import DET_PIXEL_CHANNELS
 
         from .unet import grow_pixel_stem
 

@@ -49,7 +49,7 @@ class UNetConfig:
     dropout: float = 0.0  # dropout inside ResBlocks
     # full-resolution pixel condition (the det. inverse model, issue 12): cond carries, after its
     # cond_channels latent channels, pixel_channels more: the input frames' encodings space-to-depth
-    # at the latent grid (runtime/encodings.py det_pixel_cond). A patch stem (1×1 conv to
+    # at the latent grid (runtime/guided.py det_pixel_cond). A patch stem (1×1 conv to
     # pixel_width, SiLU, 3×3 conv, zero-initialised) adds them to conv_in's output, so a model grown
     # from one without them (grow_pixel_stem) starts exactly where it was.
     pixel_channels: int = 0
@@ -238,9 +238,10 @@ class SpatioTemporalUNet(nn.Module):
         if env_feats is not None:
             env_tokens = [e.reshape(N, e.shape[2], -1).transpose(1, 2) for e in env_feats]
         # ---- encoder
-        Cc = self.config.cond_channels
-        pix = cond[:, :, Cc:] if self.pixel_stem is not None else None
-        cond = cond[:, :, :Cc] if pix is not None else cond
+        pix = None
+        if self.pixel_stem is not None:  # cond = RGB latent ‖ pixel condition
+            Cc = self.config.cond_channels
+            cond, pix = cond[:, :, :Cc], cond[:, :, Cc:]
         hx = torch.cat([x, cond], dim=2).reshape(N, -1, h, w)  # [B, F, C_x+C_c, h, w] → [N, C_x+C_c, h, w]
         hx = self.conv_in(hx)  # [N, C0, h, w]
         if pix is not None:  # the full-resolution frames, patch-embedded at the latent grid
