@@ -140,7 +140,7 @@ def test_chain_is_the_deployed_path(ggcache, guided_bundles):
     c = clips.clips[0]
     with torch.no_grad():
         base, codes = chain(torch.from_numpy(c["cond"])[None],
-                            torch.from_numpy(np.asarray(c["frames"], np.float32)).permute(0, 3, 1, 2))
+                            torch.from_numpy(clips.frames(c)).permute(0, 3, 1, 2))
 
     ref_base, ref = _deployed_codes(bundle, sorted(ggcache.glob("clip_*.npz"))[0])
     # float32 through a few dozen layers: relative differences of order 1e-6; 1e-4 of the code range (2)
@@ -289,7 +289,7 @@ def test_pixel_cond_trains_exports_and_is_the_deployed_path(split, ggcache, guid
     c = clips.clips[0]
     with torch.no_grad():
         base, codes = chain(torch.from_numpy(clips.cond(c, 0, c["cond"].shape[0]))[None],
-                            torch.from_numpy(np.asarray(c["frames"], np.float32)).permute(0, 3, 1, 2))
+                            torch.from_numpy(clips.frames(c)).permute(0, 3, 1, 2))
     rd = Renderer(bundle)
     rgb = np.clip(np.asarray(np.load(sorted(ggcache.glob("clip_*.npz"))[0])["rgb"], np.float32), 0, 65504)
     cond = rd.decomposer.condition(rd.codec.encode_rgb(rgb)[0], rgb, det=True)
@@ -303,3 +303,60 @@ def test_pixel_cond_trains_exports_and_is_the_deployed_path(split, ggcache, guid
         got = rd.decompose(rgb * np.float32(k), det=True)
         for b in GBUFFERS:  # as tests/test_guided_decompose.py test_decompose_is_exposure_invariant
             np.testing.assert_allclose(got[b], res[b], atol=1e-4, err_msg=f"{b} at k = {k}")
+
+
+def _depth_normal_x_correlation(target: np.ndarray, alpha: np.ndarray) -> float:
+    """Correlation of ∂depth/∂column with the normal's x over interior covered pixels: positive in
+    OpenGL camera space (x right), where a surface receding to the right faces right."""
+    from train.e2e_inverse import _S
+
+    d, nx = target[..., _S["depth"].start], target[..., _S["normal"].start]
+    a = alpha[..., 0] > 0.99
+    m = a[..., 2:] & a[..., :-2] & a[..., 1:-1]
+    return float(np.corrcoef((d[..., 2:] - d[..., :-2])[m], nx[..., 1:-1][m])[0, 1])
+
+
+def test_augmentation_is_another_valid_clip(ggcache, guided_bundles):
+    """A mirrored window is the clip of a mirrored scene: its condition is the encoder's latent of the
+    mirrored frames, its buffers are mirrored with the normal's x negated (the depth/normal relation
+    of camera space holds again; left as it was it would flip sign), mirroring twice is the identity;
+    a reversed window is the frames in reverse order. Without ``augment`` nothing changes."""
+    from runtime.codec import LatentCodec
+    from runtime.bundle import load_bundle
+    from runtime.contract import VAE_DOWNSAMPLE
+    from runtime.guided import frame_encodings, space_to_depth
+    from train import e2e_inverse as E
+
+    bundle_dir = guided_bundles["random"]
+    files = sorted(ggcache.glob("clip_*.npz"))[:1]
+    z = np.load(files[0])
+    t, a = np.asarray(z["target"], np.float32), np.asarray(z["alpha"], np.float32)
+    assert _depth_normal_x_correlation(t, a) > 0.2
+    m = E.mirror_target(t)
+    assert _depth_normal_x_correlation(m, a[:, :, ::-1]) > 0.2
+    unfixed = np.array(t[:, :, ::-1])
+    assert _depth_normal_x_correlation(unfixed, a[:, :, ::-1]) < -0.2
+    assert np.array_equal(E.mirror_target(m), t)
+
+    clips = E.E2EClips(files, str(bundle_dir), show_progress=False, pixel=True, augment=True)
+    rgb = np.clip(np.asarray(z["rgb"], np.float32), 0.0, 65504.0)
+    cond_m = LatentCodec(load_bundle(bundle_dir)).encode_rgb(np.ascontiguousarray(rgb[:, :, ::-1]))[0][0]
+    rng, seen = np.random.default_rng(0), set()
+    F = rgb.shape[0]
+    while len(seen) < 4:
+        b = clips.sample(rng, F, 1, 0)
+        mirror, reverse = b["augment"][0]
+        seen.add((mirror, reverse))
+        order = slice(None, None, -1) if reverse else slice(None)
+        lat = (cond_m if mirror else clips.clips[0]["cond"])[order]
+        enc = frame_encodings(rgb[:, :, ::-1] if mirror else rgb)[order]
+        want_t = (E.mirror_target(t) if mirror else t)[order]
+        got = b["cond"][0].numpy()
+        np.testing.assert_allclose(got[:, :4], lat, atol=1e-6)
+        np.testing.assert_allclose(got[:, 4:], space_to_depth(enc, VAE_DOWNSAMPLE), atol=1e-6)
+        np.testing.assert_allclose(b["frames"].permute(0, 2, 3, 1).numpy(), enc, atol=1e-6)
+        np.testing.assert_allclose(b["target"].permute(0, 2, 3, 1).numpy(), want_t, atol=1e-6)
+        assert _depth_normal_x_correlation(b["target"].permute(0, 2, 3, 1).numpy(),
+                                           b["alpha"].permute(0, 2, 3, 1).numpy()) > 0.2
+    plain = E.E2EClips(files, str(bundle_dir), show_progress=False)
+    assert all(plain.sample(rng, F, 1, 0)["augment"] == [(False, False)] for _ in range(8))

@@ -232,6 +232,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="the det. UNet also reads the full-resolution frames (a zero-initialised patch stem)")
     p.add_argument("--pixel-width", type=int, default=64, help="width of that patch stem")
     p.add_argument("--lr-pixel", type=float, default=3e-4, help="learning rate of the patch stem")
+    p.add_argument("--augment", action="store_true",
+                   help="mirror (the normal's x negated) and time-reverse training windows, each with p = 1/2")
     p.add_argument("--warmup", type=int, default=100)
     p.add_argument("--max-clips", type=int, default=None)
     p.add_argument("--threads", type=int, default=1)
@@ -313,7 +315,7 @@ def _run(args, command) -> int:
                         scalar_l2=args.scalar_l2, scalar_l1=args.scalar_l1, angle=args.angle, anchor=args.anchor,
                         anchor_buffers=args.anchor_buffers, anchor_latent=args.anchor_latent,
                         pixel_cond=args.pixel_cond, pixel_width=args.pixel_width, lr_pixel=args.lr_pixel,
-                        warmup=args.warmup,
+                        augment=args.augment, warmup=args.warmup,
                         max_clips=args.max_clips, threads=args.threads, ckpt_every=args.ckpt_every, command=command,
                         progress=not args.no_progress)
         print(json.dumps(E2E.train_inverse_e2e(e)))

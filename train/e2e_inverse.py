@@ -102,6 +102,7 @@ class E2EArgs:
     pixel_cond: bool = False  # the det. UNet also reads the full-resolution frames (train/unet.py grow_pixel_stem)
     pixel_width: int = 64  # its patch stem's width
     lr_pixel: float = 3e-4  # learning rate of the (new, zero-initialised) patch stem
+    augment: bool = False  # mirror (normal x negated) and time-reverse windows, each with p = ½ (E2EClips)
     threads: int | None = 1
     max_clips: int | None = None
     eval_clips: int = 16
@@ -126,16 +127,23 @@ def parse_mix(spec: str, frames_per_step: int) -> tuple[np.ndarray, np.ndarray]:
 
 class E2EClips:
     """The cache's clips in memory: the deployed RGB condition ``[F, 4, h, w]`` (the bundle's
-    encoder, computed once here), the frame encodings, target codes and coverage."""
+    encoder, computed once here; with ``augment`` also that of the mirrored frames), the frames as
+    cached (float16, normalised HDR: their encodings are made per window, which keeps 2,000 clips
+    within ~7 GB), target codes and coverage.
+
+    Augmentation (``augment``, :meth:`sample`): each window is mirrored left-right with p = ½ (every
+    buffer mirrored, the normal's camera-space x negated: OpenGL axes, x right, DESIGN §3.2) and its
+    frames reversed in time with p = ½. Both give another clip the same renderer could have made: a
+    mirrored scene under a mirrored env map, a camera path run backwards."""
 
     def __init__(self, files: list[Path], bundle: str, threads: int = 1, show_progress: bool = True,
-                 pixel: bool = False):
+                 pixel: bool = False, augment: bool = False):
         from runtime.bundle import load_bundle
         from runtime.codec import LatentCodec
 
         if not files:
             raise DiffrenError("inverse-e2e: no cached clips")
-        self.pixel = bool(pixel)
+        self.pixel, self.augment = bool(pixel), bool(augment)
         codec = LatentCodec(load_bundle(bundle, threads=threads))
         self.clips = []
         bar = progress(len(files), 0, "inverse-e2e: encode clips") if show_progress else None
@@ -145,45 +153,75 @@ class E2EClips:
             cond, pads = codec.encode_rgb(rgb)
             if any(pads):
                 raise DiffrenError(f"{f}: frames of {rgb.shape[1:3]} need padding; inverse-e2e takes multiples of 8")
-            self.clips.append({"cond": cond[0].astype(np.float32), "frames": frame_encodings(rgb).astype(np.float32),
-                               "target": np.asarray(z["target"]), "alpha": np.asarray(z["alpha"]), "name": f.stem})
+            c = {"cond": cond[0].astype(np.float32), "rgb": rgb.astype(np.float16),
+                 "target": np.asarray(z["target"]), "alpha": np.asarray(z["alpha"]), "name": f.stem}
+            if self.augment:
+                c["cond_mirror"] = codec.encode_rgb(np.ascontiguousarray(rgb[:, :, ::-1]))[0][0].astype(np.float32)
+            self.clips.append(c)
             if bar is not None:
                 bar.update(1)
         if bar is not None:
             bar.close()
         self.encoder = codec.encoder_graph
 
-    def cond(self, c: dict, f0: int, n: int) -> np.ndarray:
+    @staticmethod
+    def frames(c: dict, f0: int = 0, n: int | None = None, mirror: bool = False) -> np.ndarray:
+        """The guided decoder's frame encodings ``[n, H, W, 6]`` (float32) of frames f0…f0+n."""
+        rgb = np.asarray(c["rgb"][f0:None if n is None else f0 + n], np.float32)
+        return frame_encodings(rgb[:, :, ::-1] if mirror else rgb).astype(np.float32)
+
+    def cond(self, c: dict, f0: int, n: int, mirror: bool = False) -> np.ndarray:
         """The det. UNet's condition of frames f0…f0+n of clip ``c``: the RGB latent ``[n, 4, h, w]``,
         and with ``pixel`` the frames space-to-depth after it (runtime/guided.py det_pixel_cond)."""
         from runtime.contract import VAE_DOWNSAMPLE
         from runtime.guided import space_to_depth
 
-        lat = c["cond"][f0:f0 + n]
-        return np.concatenate([lat, space_to_depth(c["frames"][f0:f0 + n], VAE_DOWNSAMPLE)], 1) if self.pixel else lat
+        lat = c["cond_mirror" if mirror else "cond"][f0:f0 + n]
+        if not self.pixel:
+            return lat
+        return np.concatenate([lat, space_to_depth(self.frames(c, f0, n, mirror), VAE_DOWNSAMPLE)], 1)
 
     def sample(self, rng: np.random.Generator, window: int, clips: int, crop: int) -> dict:
-        """``clips`` windows of ``window`` frames, one decoder crop (aligned to the latent grid) per window."""
-        conds, frames, targets, alphas, crops = [], [], [], [], []
+        """``clips`` windows of ``window`` frames, one decoder crop (aligned to the latent grid) per window
+        (with ``augment``, each mirrored and/or reversed: class docstring)."""
+        conds, frames, targets, alphas, crops, augs = [], [], [], [], [], []
         for _ in range(clips):
             c = self.clips[int(rng.integers(len(self.clips)))]
             F, _, h, w = c["cond"].shape
             n = min(window, F)
             f0 = int(rng.integers(F - n + 1))
-            d = c["frames"].shape[1] // h
+            mirror, reverse = (bool(rng.random() < 0.5), bool(rng.random() < 0.5)) if self.augment else (False, False)
+            d = c["rgb"].shape[1] // h
             y, x, cl = crop_origin(rng, h, w, d, crop)
             sl = (slice(f0, f0 + n), slice(d * y, d * (y + cl)), slice(d * x, d * (x + cl)))
-            conds.append(self.cond(c, f0, n))
-            frames.append(c["frames"][sl])
-            targets.append(c["target"][sl])
-            alphas.append(c["alpha"][sl])
+            cond, enc = self.cond(c, f0, n, mirror), self.frames(c, f0, n, mirror)
+            target = np.asarray(c["target"][f0:f0 + n], np.float32)
+            alpha = np.asarray(c["alpha"][f0:f0 + n])
+            if mirror:
+                target, alpha = mirror_target(target), alpha[:, :, ::-1]
+            if reverse:
+                cond, enc, target, alpha = cond[::-1], enc[::-1], target[::-1], alpha[::-1]
+            conds.append(cond)
+            frames.append(enc[:, sl[1], sl[2]])
+            targets.append(target[:, sl[1], sl[2]])
+            alphas.append(alpha[:, sl[1], sl[2]])
             crops.append((y, x, cl))
+            augs.append((mirror, reverse))
         t = lambda a, perm: torch.from_numpy(np.ascontiguousarray(np.stack(a).astype(np.float32))).permute(*perm)  # noqa: E731
         return {"cond": t(conds, (0, 1, 2, 3, 4)),                      # [B, n, 4, h, w]
                 "frames": t(frames, (0, 1, 4, 2, 3)).flatten(0, 1),     # [B·n, 6, H', W']
                 "target": t(targets, (0, 1, 4, 2, 3)).flatten(0, 1),    # [B·n, 9, H', W']
                 "alpha": t(alphas, (0, 1, 4, 2, 3)).flatten(0, 1),      # [B·n, 1, H', W']
-                "crops": crops}
+                "crops": crops, "augment": augs}                          # (mirrored, reversed) per window
+
+
+def mirror_target(target: np.ndarray) -> np.ndarray:
+    """Target codes ``[..., H, W, 9]`` of a left-right mirrored image: every buffer mirrored, the
+    camera-space normal's x (OpenGL: x right) negated. Depth, albedo and the scalars are unchanged
+    by a mirror."""
+    t = np.array(target[..., ::-1, :], np.float32)
+    t[..., _S["normal"].start] *= -1.0
+    return t
 
 
 def pack_latents(lat: torch.Tensor) -> torch.Tensor:
@@ -283,7 +321,7 @@ def evaluate(chain: E2EChain, clips: E2EClips) -> dict:
     acc: dict[str, list] = {"guided": [], "joint": []}
     for c in clips.clips:
         cond = torch.from_numpy(clips.cond(c, 0, c["cond"].shape[0]))[None]
-        frames = torch.from_numpy(np.asarray(c["frames"], np.float32)).permute(0, 3, 1, 2)
+        frames = torch.from_numpy(clips.frames(c)).permute(0, 3, 1, 2)
         base, guided = chain(cond, frames)
         t = np.asarray(c["target"], np.float32)
         cov = np.asarray(c["alpha"], np.float32)[..., 0] > 0.5
@@ -366,7 +404,7 @@ def train_inverse_e2e(a: E2EArgs) -> dict:
         opt.load_state_dict(state["optimizer"])
         set_rng_state(rng, state["rng"])
         torch.set_rng_state(state["torch_rng"])
-    train = E2EClips(files, a.bundle, a.threads or 1, a.progress, pixel=a.pixel_cond)
+    train = E2EClips(files, a.bundle, a.threads or 1, a.progress, pixel=a.pixel_cond, augment=a.augment)
     held = E2EClips(eval_files, a.bundle, a.threads or 1, a.progress, pixel=a.pixel_cond) if eval_files else None
     chain = E2EChain(unet, joint, guided, sigma_det).train()
     chain.joint.eval()
