@@ -37,6 +37,7 @@ from .codec import LatentCodec
 from .decoders import RELATIVE_DEPTH, make_gbuffer_decoder
 from .denoiser import Sampling, det_input, stream_seed
 from .edm import get_sampler
+from .ensemble import ENSEMBLES, mean_coverage, mean_estimates, mirror_buffer, mirror_frames
 from .errors import DiffrenError
 from .formats import BUFFER_CHANNELS, GBUFFERS
 from .hints import frame_exposure_scale
@@ -162,9 +163,12 @@ class Decompose:
         static_scene: str = "auto",
         cameras=None,
         level_floor: str = "auto",
+        ensemble: str = "none",
     ) -> dict[str, np.ndarray]:
         """:meth:`runtime.pipeline.Renderer.decompose`."""
         consts = parse_constants(constants)
+        if ensemble not in ENSEMBLES:
+            raise DiffrenError(f"ensemble must be one of {', '.join(ENSEMBLES)}, got '{ensemble}'")
         if static_scene not in STATIC_SCENE_MODES:
             raise DiffrenError(f"static_scene must be one of {', '.join(STATIC_SCENE_MODES)}, got '{static_scene}'")
         if level_floor not in LEVEL_FLOOR_MODES:
@@ -195,27 +199,17 @@ class Decompose:
         if k != 1.0:  # the networks (and a guided decoder) see the clip at the reference exposure
             rgb = rgb * np.float32(k)
         F, H, W = rgb.shape[:3]
-        out: dict[str, np.ndarray] = {}
-        if sampled:
-            cond, pads = rgb_latent if rgb_latent is not None else self.codec.encode_rgb(rgb)  # [1, F, 4, h, w], once
-            cond = self.condition(cond, rgb, det)
-        estimate_alpha = alpha is None and "normal" in sampled
-        guide = {"rgb": rgb, "alpha": alpha}  # full-resolution inputs, for a guided decoder
-        if estimate_alpha:
-            alpha = np.empty((F, H, W, 1), np.float32)
-        alpha_out = alpha if estimate_alpha else None
-        decoder = self.decoder
-        lats: dict[str, np.ndarray] = {}  # joint decoding: every sampled latent first
-        for g in range(0, len(sampled), self.buffer_batch):
-            group = sampled[g:g + self.buffer_batch]
-            lat = self._sample_group(group, cond, F, graph, steps, sampler, seed, det)
-            for j, b in enumerate(group):
-                if decoder.joint:
-                    lats[b] = lat[j]
-                else:
-                    out.update(decoder.decode({b: lat[j]}, pads, (F, H, W), alpha_out, guide))
-        if lats:
-            out.update(decoder.decode(lats, pads, (F, H, W), alpha_out, guide))
+        run = dict(sampled=sampled, steps=steps, sampler=sampler, seed=seed, det=det)
+        out, alpha_est = self._estimate(rgb, alpha, rgb_latent, **run)
+        if ensemble == "mirror" and out:  # runtime/ensemble.py: the mirrored clip's estimate, mirrored back
+            out_m, alpha_m = self._estimate(mirror_frames(rgb), None if alpha is None else mirror_frames(alpha),
+                                            None, **run)
+            with self.timer.stage("mirror ensemble"):
+                out = mean_estimates(out, {b: mirror_buffer(b, v) for b, v in out_m.items()})
+                if alpha_est is not None:
+                    alpha_est = mean_coverage(alpha_est, mirror_frames(alpha_m))
+        if alpha_est is not None:
+            alpha = alpha_est
         rotations = camera_rotations(cameras, F) if level_floor == "auto" else None
         if rotations is not None and "normal" in out:
             with self.timer.stage("level floor"):  # runtime/ground.py: the floor turned to face world up
@@ -240,6 +234,33 @@ class Decompose:
         for b, v in out.items():
             finite(f"decompose {b}", v)
         return out
+
+    def _estimate(self, rgb: np.ndarray, alpha: np.ndarray | None, rgb_latent, sampled: list[str], steps: int,
+                  sampler: str, seed: int, det: bool) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+        """One pass of the networks over exposure-normalised frames ``rgb``: the ``sampled`` buffers
+        decoded (the clip convention, before coverage) and, where no ``alpha`` is given and the normal
+        is sampled, the coverage estimated from it (else None)."""
+        F, H, W = rgb.shape[:3]
+        out: dict[str, np.ndarray] = {}
+        if not sampled:
+            return out, None
+        cond, pads = rgb_latent if rgb_latent is not None else self.codec.encode_rgb(rgb)  # [1, F, 4, h, w], once
+        cond = self.condition(cond, rgb, det)
+        alpha_out = np.empty((F, H, W, 1), np.float32) if alpha is None and "normal" in sampled else None
+        guide = {"rgb": rgb, "alpha": alpha}  # full-resolution inputs, for a guided decoder
+        decoder, graph = self.decoder, DET_GRAPH if det else SAMPLED_GRAPH
+        lats: dict[str, np.ndarray] = {}  # joint decoding: every sampled latent first
+        for g in range(0, len(sampled), self.buffer_batch):
+            group = sampled[g:g + self.buffer_batch]
+            lat = self._sample_group(group, cond, F, graph, steps, sampler, seed, det)
+            for j, b in enumerate(group):
+                if decoder.joint:
+                    lats[b] = lat[j]
+                else:
+                    out.update(decoder.decode({b: lat[j]}, pads, (F, H, W), alpha_out, guide))
+        if lats:
+            out.update(decoder.decode(lats, pads, (F, H, W), alpha_out, guide))
+        return out, alpha_out
 
     def _sample_group(self, group: list[str], cond: np.ndarray, frames: int, graph: str, steps: int,
                       sampler: str, seed: int, det: bool) -> np.ndarray:

@@ -216,11 +216,13 @@ class E2EClips:
 
 
 def mirror_target(target: np.ndarray) -> np.ndarray:
-    """Target codes ``[..., H, W, 9]`` of a left-right mirrored image: every buffer mirrored, the
-    camera-space normal's x (OpenGL: x right) negated. Depth, albedo and the scalars are unchanged
-    by a mirror."""
+    """Target codes ``[..., H, W, 9]`` of a left-right mirrored image (runtime/ensemble.py's convention:
+    every buffer mirrored, the camera-space normal's x negated; the normal code is xyz as is). Depth,
+    albedo and the scalars are unchanged by a mirror."""
+    from runtime.ensemble import MIRROR_NORMAL_AXIS
+
     t = np.array(target[..., ::-1, :], np.float32)
-    t[..., _S["normal"].start] *= -1.0
+    t[..., _S["normal"].start + MIRROR_NORMAL_AXIS] *= -1.0
     return t
 
 
