@@ -190,6 +190,10 @@ def evaluate_split(
                             cameras=clip.cameras)
                 t3["Ours (det.)"].append(gbuffer_scores(det, gb, alpha))
                 row["det"] = det  # the default decomposition: what the grids show
+                # the test-time mirror ensemble (runtime/ensemble.py): twice the networks, for accuracy
+                det_m = timed("Ours decompose (det., mirror)", renderer.decompose, gt_rgb, GBUFFERS, det=True,
+                              alpha=alpha, cameras=clip.cameras, ensemble="mirror")
+                t3.setdefault("Ours (det., mirror ensemble)", []).append(gbuffer_scores(det_m, gb, alpha))
                 # cycle check (issue 12; Ouroboros uses it as a loss): forward(inverse(V), its own env) vs V
                 cyc = timed("Ours cycle", renderer.render, dict(det), clip.env, clip.cameras, clip.env_to_world,
                             steps=fast.steps, sampler=fast.sampler, seed=seed, hint_quality=fast.hints)

@@ -67,6 +67,7 @@ def test_eval_reports_the_cycle_check(tmp_path, bundle_dir):
     r = evaluate_split(split, Renderer(load_bundle(bundle_dir, threads=1)), tmp_path / "out", steps=1,
                        image_variant=True, progress=False)
     assert {"Ours (image)", "Ours (det., image)"} <= set(r["table3_inverse"])  # the per-frame variants
+    assert "Ours (det., mirror ensemble)" in r["table3_inverse"]  # and the test-time mirror ensemble
     from runtime.evaluate import CONSTANT_PREDICTOR
 
     assert CONSTANT_PREDICTOR in r["table3_inverse"]  # the reference that ignores the image
