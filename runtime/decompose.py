@@ -21,6 +21,10 @@ normal's length) every returned buffer is premultiplied by A (:func:`apply_cover
 0 where A = 0, normal = A × unit normal, depth = A × Z, and albedo / roughness / metallic
 (decoded or constant, surface values) × A at partially covered pixels.
 
+Test-time mirror ensemble (``ensemble="mirror"``, runtime/ensemble.py): the networks' pass
+(:meth:`Decompose._estimate`) runs again on the mirrored frames, that estimate is mirrored back and
+averaged with the direct one, before the post-stages (level floor, static scene) and the coverage.
+
 Depth is *relative* (:data:`runtime.decoders.RELATIVE_DEPTH`, Z ∈ [1, 2] on surfaces, 0
 where the coverage A is 0).
 """
