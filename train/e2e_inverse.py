@@ -170,16 +170,18 @@ class E2EClips:
         rgb = np.asarray(c["rgb"][f0:None if n is None else f0 + n], np.float32)
         return frame_encodings(rgb[:, :, ::-1] if mirror else rgb).astype(np.float32)
 
-    def cond(self, c: dict, f0: int, n: int, mirror: bool = False) -> np.ndarray:
+    def cond(self, c: dict, f0: int, n: int, mirror: bool = False, enc: np.ndarray | None = None) -> np.ndarray:
         """The det. UNet's condition of frames f0…f0+n of clip ``c``: the RGB latent ``[n, 4, h, w]``,
-        and with ``pixel`` the frames space-to-depth after it (runtime/guided.py det_pixel_cond)."""
+        and with ``pixel`` the frames space-to-depth after it (runtime/guided.py det_pixel_cond);
+        ``enc``: those frames' :meth:`frames`, where the caller has them already."""
         from runtime.contract import VAE_DOWNSAMPLE
         from runtime.guided import space_to_depth
 
         lat = c["cond_mirror" if mirror else "cond"][f0:f0 + n]
         if not self.pixel:
             return lat
-        return np.concatenate([lat, space_to_depth(self.frames(c, f0, n, mirror), VAE_DOWNSAMPLE)], 1)
+        enc = self.frames(c, f0, n, mirror) if enc is None else enc
+        return np.concatenate([lat, space_to_depth(enc, VAE_DOWNSAMPLE)], 1)
 
     def sample(self, rng: np.random.Generator, window: int, clips: int, crop: int) -> dict:
         """``clips`` windows of ``window`` frames, one decoder crop (aligned to the latent grid) per window
@@ -194,7 +196,8 @@ class E2EClips:
             d = c["rgb"].shape[1] // h
             y, x, cl = crop_origin(rng, h, w, d, crop)
             sl = (slice(f0, f0 + n), slice(d * y, d * (y + cl)), slice(d * x, d * (x + cl)))
-            cond, enc = self.cond(c, f0, n, mirror), self.frames(c, f0, n, mirror)
+            enc = self.frames(c, f0, n, mirror)  # once: the decoder's frames and the pixel condition
+            cond = self.cond(c, f0, n, mirror, enc)
             target = np.asarray(c["target"][f0:f0 + n], np.float32)
             alpha = np.asarray(c["alpha"][f0:f0 + n])
             if mirror:
