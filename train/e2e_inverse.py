@@ -54,6 +54,7 @@ import numpy as np
 import torch
 
 from runtime.contract import GBUFFER_DECODER_SLICES, LATENT_CHANNELS
+from runtime.ensemble import mirror_frames, mirror_normals
 from runtime.errors import DiffrenError
 from runtime.formats import GBUFFERS
 from runtime.guided import frame_encodings
@@ -156,7 +157,7 @@ class E2EClips:
             c = {"cond": cond[0].astype(np.float32), "rgb": rgb.astype(np.float16),
                  "target": np.asarray(z["target"]), "alpha": np.asarray(z["alpha"]), "name": f.stem}
             if self.augment:
-                c["cond_mirror"] = codec.encode_rgb(np.ascontiguousarray(rgb[:, :, ::-1]))[0][0].astype(np.float32)
+                c["cond_mirror"] = codec.encode_rgb(mirror_frames(rgb))[0][0].astype(np.float32)
             self.clips.append(c)
             if bar is not None:
                 bar.update(1)
@@ -168,7 +169,7 @@ class E2EClips:
     def frames(c: dict, f0: int = 0, n: int | None = None, mirror: bool = False) -> np.ndarray:
         """The guided decoder's frame encodings ``[n, H, W, 6]`` (float32) of frames f0…f0+n."""
         rgb = np.asarray(c["rgb"][f0:None if n is None else f0 + n], np.float32)
-        return frame_encodings(rgb[:, :, ::-1] if mirror else rgb).astype(np.float32)
+        return frame_encodings(mirror_frames(rgb) if mirror else rgb).astype(np.float32)
 
     def cond(self, c: dict, f0: int, n: int, mirror: bool = False, enc: np.ndarray | None = None) -> np.ndarray:
         """The det. UNet's condition of frames f0…f0+n of clip ``c``: the RGB latent ``[n, 4, h, w]``,
@@ -201,7 +202,7 @@ class E2EClips:
             target = np.asarray(c["target"][f0:f0 + n], np.float32)
             alpha = np.asarray(c["alpha"][f0:f0 + n])
             if mirror:
-                target, alpha = mirror_target(target), alpha[:, :, ::-1]
+                target, alpha = mirror_target(target), mirror_frames(alpha)
             if reverse:
                 cond, enc, target, alpha = cond[::-1], enc[::-1], target[::-1], alpha[::-1]
             conds.append(cond)
@@ -222,10 +223,8 @@ def mirror_target(target: np.ndarray) -> np.ndarray:
     """Target codes ``[..., H, W, 9]`` of a left-right mirrored image (runtime/ensemble.py's convention:
     every buffer mirrored, the camera-space normal's x negated; the normal code is xyz as is). Depth,
     albedo and the scalars are unchanged by a mirror."""
-    from runtime.ensemble import MIRROR_NORMAL_AXIS
-
-    t = np.array(target[..., ::-1, :], np.float32)
-    t[..., _S["normal"].start + MIRROR_NORMAL_AXIS] *= -1.0
+    t = np.array(mirror_frames(target), np.float32)
+    t[..., _S["normal"]] = mirror_normals(target[..., _S["normal"]])
     return t
 
 
