@@ -320,7 +320,7 @@ def test_augmentation_is_another_valid_clip(ggcache, guided_bundles):
     """A mirrored window is the clip of a mirrored scene: its condition is the encoder's latent of the
     mirrored frames, its buffers are mirrored with the normal's x negated (the depth/normal relation
     of camera space holds again; left as it was it would flip sign), mirroring twice is the identity;
-    a reversed window is the frames in reverse order. Without ``augment`` nothing changes."""
+    both kinds of window are drawn. Without ``augment`` nothing changes."""
     from runtime.codec import LatentCodec
     from runtime.bundle import load_bundle
     from runtime.contract import VAE_DOWNSAMPLE
@@ -343,14 +343,13 @@ def test_augmentation_is_another_valid_clip(ggcache, guided_bundles):
     cond_m = LatentCodec(load_bundle(bundle_dir)).encode_rgb(np.ascontiguousarray(rgb[:, :, ::-1]))[0][0]
     rng, seen = np.random.default_rng(0), set()
     F = rgb.shape[0]
-    while len(seen) < 4:
+    while len(seen) < 2:
         b = clips.sample(rng, F, 1, 0)
-        mirror, reverse = b["augment"][0]
-        seen.add((mirror, reverse))
-        order = slice(None, None, -1) if reverse else slice(None)
-        lat = (cond_m if mirror else clips.clips[0]["cond"])[order]
-        enc = frame_encodings(rgb[:, :, ::-1] if mirror else rgb)[order]
-        want_t = (E.mirror_target(t) if mirror else t)[order]
+        mirror = b["augment"][0]
+        seen.add(mirror)
+        lat = cond_m if mirror else clips.clips[0]["cond"]
+        enc = frame_encodings(rgb[:, :, ::-1] if mirror else rgb)
+        want_t = E.mirror_target(t) if mirror else t
         got = b["cond"][0].numpy()
         np.testing.assert_allclose(got[:, :4], lat, atol=1e-6)
         np.testing.assert_allclose(got[:, 4:], space_to_depth(enc, VAE_DOWNSAMPLE), atol=1e-6)
@@ -359,4 +358,33 @@ def test_augmentation_is_another_valid_clip(ggcache, guided_bundles):
         assert _depth_normal_x_correlation(b["target"].permute(0, 2, 3, 1).numpy(),
                                            b["alpha"].permute(0, 2, 3, 1).numpy()) > 0.2
     plain = E.E2EClips(files, str(bundle_dir), show_progress=False)
-    assert all(plain.sample(rng, F, 1, 0)["augment"] == [(False, False)] for _ in range(8))
+    assert all(plain.sample(rng, F, 1, 0)["augment"] == [False] for _ in range(8))
+
+
+def test_chain_is_frame_order_equivariant(ggcache, guided_bundles):
+    """Permuting a window's frames permutes the chain's output and nothing else (no frame-position
+    encoding; every layer but temporal attention is per frame): why training does not reverse windows
+    (E2EClips). A check that can fail: the UNet must see the window, so one frame's output changes
+    when the others change."""
+    from runtime.bundle import load_bundle
+    from train import e2e_inverse as E
+
+    bundle_dir = guided_bundles["random"]
+    a = E.E2EArgs(cache=str(ggcache), bundle=str(bundle_dir), ckpt=str(bundle_dir.parent / "ckpt"), out="unused")
+    unet, joint, guided, *_ = E._load_models(a, bundle_dir.parent / "no_state_here")
+    clips = E.E2EClips(sorted(ggcache.glob("clip_*.npz"))[:2], str(bundle_dir), show_progress=False)
+    chain = E.E2EChain(unet.eval(), joint, guided.eval(), load_bundle(bundle_dir).sigma_det)
+    c, other = clips.clips
+    cond = torch.from_numpy(c["cond"])[None]
+    frames = torch.from_numpy(clips.frames(c)).permute(0, 3, 1, 2)
+    perm = torch.randperm(cond.shape[1], generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        _, codes, lat = chain(cond, frames, return_latents=True)
+        _, codes_p, lat_p = chain(cond[:, perm], frames[perm], return_latents=True)
+        mixed = cond.clone()
+        mixed[:, 1:] = torch.from_numpy(other["cond"])[None, 1:]
+        lat_mixed = chain.latents(mixed)
+    scale = lat.abs().max()
+    assert (lat_p - lat[:, :, perm]).abs().max() <= 1e-5 * scale
+    assert (codes_p - codes[perm]).abs().max() <= 1e-4
+    assert (lat_mixed[:, :, 0] - lat[:, :, 0]).abs().max() > 1e-3 * scale  # frame 0 sees its window

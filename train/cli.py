@@ -233,7 +233,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--pixel-width", type=int, default=64, help="width of that patch stem")
     p.add_argument("--lr-pixel", type=float, default=3e-4, help="learning rate of the patch stem")
     p.add_argument("--augment", action="store_true",
-                   help="mirror (the normal's x negated) and time-reverse training windows, each with p = 1/2")
+                   help="mirror training windows left-right (the normal's x negated) with p = 1/2")
     p.add_argument("--warmup", type=int, default=100)
     p.add_argument("--max-clips", type=int, default=None)
     p.add_argument("--threads", type=int, default=1)

@@ -103,7 +103,7 @@ class E2EArgs:
     pixel_cond: bool = False  # the det. UNet also reads the full-resolution frames (train/unet.py grow_pixel_stem)
     pixel_width: int = 64  # its patch stem's width
     lr_pixel: float = 3e-4  # learning rate of the (new, zero-initialised) patch stem
-    augment: bool = False  # mirror (normal x negated) and time-reverse windows, each with p = ½ (E2EClips)
+    augment: bool = False  # mirror windows (normal x negated) with p = ½ (E2EClips)
     threads: int | None = 1
     max_clips: int | None = None
     eval_clips: int = 16
@@ -133,9 +133,12 @@ class E2EClips:
     within ~7 GB), target codes and coverage.
 
     Augmentation (``augment``, :meth:`sample`): each window is mirrored left-right with p = ½ (every
-    buffer mirrored, the normal's camera-space x negated: OpenGL axes, x right, DESIGN §3.2) and its
-    frames reversed in time with p = ½. Both give another clip the same renderer could have made: a
-    mirrored scene under a mirrored env map, a camera path run backwards."""
+    buffer mirrored, the normal's camera-space x negated: OpenGL axes, x right, DESIGN §3.2): another
+    clip the same renderer could have made, a mirrored scene under a mirrored env map. Windows are not
+    reversed in time: the chain has no frame-position encoding (train/unet.py TemporalAttention; every
+    other layer is per frame), so a reversed window gives the reversed output and the same loss
+    (tests/test_e2e_inverse.py test_chain_is_frame_order_equivariant). Session 11's run E drew a
+    reversal too, which changed nothing but its random stream."""
 
     def __init__(self, files: list[Path], bundle: str, threads: int = 1, show_progress: bool = True,
                  pixel: bool = False, augment: bool = False):
@@ -186,14 +189,14 @@ class E2EClips:
 
     def sample(self, rng: np.random.Generator, window: int, clips: int, crop: int) -> dict:
         """``clips`` windows of ``window`` frames, one decoder crop (aligned to the latent grid) per window
-        (with ``augment``, each mirrored and/or reversed: class docstring)."""
+        (with ``augment``, each mirrored with p = ½: class docstring)."""
         conds, frames, targets, alphas, crops, augs = [], [], [], [], [], []
         for _ in range(clips):
             c = self.clips[int(rng.integers(len(self.clips)))]
             F, _, h, w = c["cond"].shape
             n = min(window, F)
             f0 = int(rng.integers(F - n + 1))
-            mirror, reverse = (bool(rng.random() < 0.5), bool(rng.random() < 0.5)) if self.augment else (False, False)
+            mirror = bool(rng.random() < 0.5) if self.augment else False
             d = c["rgb"].shape[1] // h
             y, x, cl = crop_origin(rng, h, w, d, crop)
             sl = (slice(f0, f0 + n), slice(d * y, d * (y + cl)), slice(d * x, d * (x + cl)))
@@ -203,20 +206,18 @@ class E2EClips:
             alpha = np.asarray(c["alpha"][f0:f0 + n])
             if mirror:
                 target, alpha = mirror_target(target), mirror_frames(alpha)
-            if reverse:
-                cond, enc, target, alpha = cond[::-1], enc[::-1], target[::-1], alpha[::-1]
             conds.append(cond)
             frames.append(enc[:, sl[1], sl[2]])
             targets.append(target[:, sl[1], sl[2]])
             alphas.append(alpha[:, sl[1], sl[2]])
             crops.append((y, x, cl))
-            augs.append((mirror, reverse))
+            augs.append(mirror)
         t = lambda a, perm: torch.from_numpy(np.ascontiguousarray(np.stack(a).astype(np.float32))).permute(*perm)  # noqa: E731
         return {"cond": t(conds, (0, 1, 2, 3, 4)),                      # [B, n, 4, h, w]
                 "frames": t(frames, (0, 1, 4, 2, 3)).flatten(0, 1),     # [B·n, 6, H', W']
                 "target": t(targets, (0, 1, 4, 2, 3)).flatten(0, 1),    # [B·n, 9, H', W']
                 "alpha": t(alphas, (0, 1, 4, 2, 3)).flatten(0, 1),      # [B·n, 1, H', W']
-                "crops": crops, "augment": augs}                          # (mirrored, reversed) per window
+                "crops": crops, "augment": augs}                          # mirrored, per window
 
 
 def mirror_target(target: np.ndarray) -> np.ndarray:
