@@ -3,6 +3,7 @@
     diffren decompose CLIP --out DIR [--buffers albedo,normal,depth,roughness,metallic] [--det]
                                      [--no-metal] [--constant metallic=0,roughness=0.5,albedo=0.8/0.7/0.6]
                                      [--static-scene auto|on|off] [--level-floor auto|off] [--ensemble none|mirror]
+                                     [--refine edges|none]
     diffren render    CLIP --env ENV --out DIR [--quality preview|fast|balanced|best]   (preview: classic)
     diffren relight   CLIP --env ENV --out DIR [--no-metal] [--constant …] [--static-scene …] [--level-floor …]
     diffren edit      CLIP --out DIR [--env ENV] [--mask PNG|DIR | --mask-where EXPR] [--albedo R/G/B]
@@ -42,6 +43,7 @@ from pathlib import Path
 
 from . import __version__
 from .ensemble import ENSEMBLES
+from .refine import REFINES
 from .errors import ClipError, DiffrenError
 from .formats import GBUFFERS, replace_dir
 
@@ -362,6 +364,10 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--ensemble", choices=list(ENSEMBLES), default="none",
                    help="mirror = also decompose the clip mirrored left-right and average the two estimates "
                         "(runtime/ensemble.py; twice the networks' time, measured in README)")
+    k.add_argument("--refine", choices=list(REFINES), default="edges",
+                   help="edges = refine albedo, normals, roughness and metallic on the frames with an edge-aware "
+                        "filter so outlines follow the frames' edges (runtime/refine.py, measured in README); "
+                        "none = the networks' buffers as decoded")
 
     footage, light, outputs = _footage_options(), _light_options(), _output_options()
 
@@ -421,6 +427,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "and no --quality/--steps/--sampler is given)")
     ed.add_argument("--ensemble", choices=list(ENSEMBLES), default="none",
                     help="where buffers are estimated: mirror = also decompose the clip mirrored and average")
+    ed.add_argument("--refine", choices=list(REFINES), default="edges",
+                    help="where buffers are estimated: edges = outlines refined on the frames (runtime/refine.py)")
     ed.set_defaults(func=cmd_edit)
 
     dm = sub.add_parser("demo", parents=[common],
@@ -848,8 +856,10 @@ def cmd_decompose(args) -> int:
     det = _use_det(args, renderer)
     gb = renderer.decompose(clip.buffers["rgb"], args.buffers, steps, sampler, args.seed, det=det,
                             alpha=clip.buffers.get("alpha"), constants=consts, static_scene=_static_scene(args),
-                            cameras=clip.cameras, level_floor=_level_floor(args), ensemble=args.ensemble)
+                            cameras=clip.cameras, level_floor=_level_floor(args), ensemble=args.ensemble,
+                            refine=args.refine)
     meta = _provenance(args, sampler, steps, renderer, buffers=args.buffers, det=det, ensemble=args.ensemble,
+                       refine=args.refine,
                        depth="relative: Z in [%g, %g] on surfaces" % RELATIVE_DEPTH,
                        constants={k: list(v) for k, v in consts.items()}, **_post_stage_record(renderer))
     out_clip = Clip(gb, clip.cameras, clip.fps, meta=meta)
@@ -915,8 +925,9 @@ def cmd_relight(args) -> int:
     rgb, gb = renderer.relight(clip.buffers["rgb"], env, clip.cameras, e2w, steps, sampler,
                                args.seed, alpha=clip.buffers.get("alpha"), det=det, constants=consts, hint_quality=hq,
                                static_scene=_static_scene(args), level_floor=_level_floor(args),
-                               ensemble=args.ensemble)
+                               ensemble=args.ensemble, refine=args.refine)
     meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env), det=det, ensemble=args.ensemble,
+                       refine=args.refine,
                        hint_quality=[hq.lights, hq.steps], **_post_stage_record(renderer),
                        constants={k: list(v) for k, v in consts.items()}, **_light_record(args))
     out_clip = Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=e2w, meta=meta)
@@ -990,7 +1001,8 @@ def cmd_edit(args) -> int:
         det = _use_det(args, renderer)
         gb.update(renderer.decompose(clip.buffers["rgb"], estimate, steps, sampler, args.seed,
                                      alpha=gb.get("alpha"), det=det, static_scene=_static_scene(args),
-                                     cameras=clip.cameras, level_floor=_level_floor(args), ensemble=args.ensemble))
+                                     cameras=clip.cameras, level_floor=_level_floor(args), ensemble=args.ensemble,
+                                     refine=args.refine))
     before = dict(gb)
     edited, obj_mask = gb, None
     try:

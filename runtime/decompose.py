@@ -25,6 +25,11 @@ Test-time mirror ensemble (``ensemble="mirror"``, runtime/ensemble.py): the netw
 (:meth:`Decompose._estimate`) runs again on the mirrored frames, that estimate is mirrored back and
 averaged with the direct one, before the post-stages (level floor, static scene) and the coverage.
 
+Edge refinement (``refine="edges"``, the default; runtime/refine.py): the estimate's albedo, normal,
+roughness and metallic are refined on the exposure-normalised frames by a confidence-weighted joint
+bilateral filter, so outlines follow the frames' edges; after the networks' pass (and the ensemble),
+before the post-stages. ``refine="none"``: the networks' estimate as decoded.
+
 Depth is *relative* (:data:`runtime.decoders.RELATIVE_DEPTH`, Z ∈ [1, 2] on surfaces, 0
 where the coverage A is 0).
 """
@@ -45,6 +50,7 @@ from .ensemble import ENSEMBLES, mean_coverage, mean_estimates, mirror_buffer, m
 from .errors import DiffrenError
 from .formats import BUFFER_CHANNELS, GBUFFERS
 from .hints import frame_exposure_scale
+from .refine import REFINES, EdgeRefine
 from .ground import LEVEL_FLOOR_MODES, FloorPlaneDepth, LevelFloor, camera_rotations
 from .temporal import STATIC_SCENE_MODES, StaticScene, cameras_static
 from .timing import StageTimer
@@ -121,6 +127,8 @@ class Decompose:
         #: its second step, the levelled floor's depth made a plane (runtime/ground.py FloorPlaneDepth),
         #: and per frame the fit's correlation in the last call (None: frame left alone)
         self.plane = FloorPlaneDepth()
+        #: the edge refinement (runtime/refine.py)
+        self.edges = EdgeRefine()
         self.floor_plane_fits: list | None = None
 
     @property
@@ -168,11 +176,14 @@ class Decompose:
         cameras=None,
         level_floor: str = "auto",
         ensemble: str = "none",
+        refine: str = "edges",
     ) -> dict[str, np.ndarray]:
         """:meth:`runtime.pipeline.Renderer.decompose`."""
         consts = parse_constants(constants)
         if ensemble not in ENSEMBLES:
             raise DiffrenError(f"ensemble must be one of {', '.join(ENSEMBLES)}, got '{ensemble}'")
+        if refine not in REFINES:
+            raise DiffrenError(f"refine must be one of {', '.join(REFINES)}, got '{refine}'")
         if static_scene not in STATIC_SCENE_MODES:
             raise DiffrenError(f"static_scene must be one of {', '.join(STATIC_SCENE_MODES)}, got '{static_scene}'")
         if level_floor not in LEVEL_FLOOR_MODES:
@@ -214,6 +225,9 @@ class Decompose:
                     alpha_est = mean_coverage(alpha_est, mirror_frames(alpha_m))
         if alpha_est is not None:
             alpha = alpha_est
+        if refine == "edges" and out:  # runtime/refine.py: outlines from the frames
+            with self.timer.stage("edge refinement"):
+                out = self.edges(out, rgb, alpha, threads=self.bundle.threads)
         rotations = camera_rotations(cameras, F) if level_floor == "auto" else None
         if rotations is not None and "normal" in out:
             with self.timer.stage("level floor"):  # runtime/ground.py: the floor turned to face world up

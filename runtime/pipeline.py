@@ -323,6 +323,7 @@ class Renderer:
         cameras=None,
         level_floor: str = "auto",
         ensemble: str = "none",
+        refine: str = "edges",
     ) -> dict[str, np.ndarray]:
         """Estimate G-buffers of HDR frames ``rgb [F, H, W, 3]``; only ``buffers`` are computed.
 
@@ -343,11 +344,13 @@ class Renderer:
         (runtime/ground.py): "auto" — where ``cameras`` are given, each frame's estimated floor is
         turned to face world up (DESIGN §3.3: +Y) when it is within 25° of it; "off" — never.
         ``ensemble`` (runtime/ensemble.py): "none" — one pass; "mirror" — the clip is also decomposed
-        mirrored left-right and the two estimates averaged (twice the networks' time).
+        mirrored left-right and the two estimates averaged (twice the networks' time). ``refine``
+        (runtime/refine.py): "edges" — albedo, normal, roughness and metallic refined on the frames by an
+        edge-aware filter, so that outlines follow the frames' edges; "none" — as decoded.
         """
         return self.decomposer(rgb, buffers, steps, sampler, seed, det=det, alpha=alpha, rgb_latent=rgb_latent,
                                static_scene=static_scene, cameras=cameras, level_floor=level_floor,
-                               constants=constants, ensemble=ensemble)
+                               constants=constants, ensemble=ensemble, refine=refine)
 
     def _decode_joint(self, lats: dict[str, np.ndarray], pads: tuple, size: tuple[int, int, int],
                       alpha_out: np.ndarray | None) -> dict[str, np.ndarray]:
@@ -419,15 +422,17 @@ class Renderer:
         static_scene: str = "auto",
         level_floor: str = "auto",
         ensemble: str = "none",
+        refine: str = "edges",
     ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Decompose ``rgb`` into all G-buffers (``constants`` skip their pass; ``static_scene``,
-        ``level_floor`` and ``ensemble`` as in :meth:`decompose`, with ``cameras``), then render them
+        ``level_floor``, ``ensemble`` and ``refine`` as in :meth:`decompose`, with ``cameras``), then render them
         under ``env``.
 
         Returns (relit radiance ``[F, H, W, 3]``, the G-buffers used).
         """
         gb = self.decompose(rgb, GBUFFERS, steps, sampler, seed, det=det, alpha=alpha, constants=constants,
-                            static_scene=static_scene, cameras=cameras, level_floor=level_floor, ensemble=ensemble)
+                            static_scene=static_scene, cameras=cameras, level_floor=level_floor, ensemble=ensemble,
+                            refine=refine)
         return self.render(gb, env, cameras, env_to_world, steps, sampler, seed, hint_quality=hint_quality), gb
 
 

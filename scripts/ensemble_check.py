@@ -1,12 +1,13 @@
-"""The mirror ensemble's trade, measured: det. decomposition alone against the test-time mirror
-ensemble (runtime/ensemble.py), quality per buffer and wall time per clip, on a held-out split.
+"""The det. decomposition's test-time options, measured: the mirror ensemble (runtime/ensemble.py)
+and the edge refinement (runtime/refine.py), quality per buffer and wall time per clip, on a split.
 
     python scripts/ensemble_check.py /work/data/eval [--bundle DIR] [--max-clips 8] [--threads 2] \
-        [--out results/stage10/ensemble.md]
+        [--variants none/none,none/edges,mirror/edges] [--out results/stage10/ensemble.md]
 
-Quality: `diffren eval`'s Table 3 protocol (runtime/evaluate.py gbuffer_scores, surface pixels, the
-true coverage given, cameras known). Time: median over clips of each decomposition's wall time, the
-two run one after the other on the same clip, after one warm-up clip; the CPU is named in the table.
+A variant is ENSEMBLE/REFINE (decompose's ``ensemble`` and ``refine``). Quality: `diffren eval`'s
+Table 3 protocol (runtime/evaluate.py gbuffer_scores, surface pixels, the true coverage given, cameras
+known). Time: median over clips of each decomposition's wall time, the variants run one after the
+other on the same clip, after one warm-up clip; the CPU is named in the table.
 """
 from __future__ import annotations
 
@@ -34,12 +35,18 @@ def main() -> None:
     ap.add_argument("--bundle", default=None)
     ap.add_argument("--max-clips", type=int, default=8)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--variants", default="none/none,none/edges,mirror/edges",
+                    help="ENSEMBLE/REFINE pairs, comma-separated")
     ap.add_argument("--out", default="results/stage10/ensemble.md")
     a = ap.parse_args()
+    variants = {}
+    for v in a.variants.split(","):
+        ens, _, ref = v.strip().partition("/")
+        variants[v.strip()] = {"ensemble": ens, "refine": ref or "edges"}
     bundle = load_bundle(a.bundle, threads=a.threads) if a.bundle else load_bundle(threads=a.threads)
     r = Renderer(bundle)
     clips = list_clips(a.split)[:a.max_clips]
-    scores = {m: [] for m in ("none", "mirror")}
+    scores = {m: [] for m in variants}
     times = {m: [] for m in scores}
     for i, path in enumerate(clips):
         c = read_clip(path)
@@ -49,14 +56,14 @@ def main() -> None:
         for m in scores:
             t = time.perf_counter()
             est = r.decompose(c.buffers["rgb"], GBUFFERS, det=True, alpha=c.buffers["alpha"], cameras=c.cameras,
-                              ensemble=m)
+                              **variants[m])
             times[m].append(time.perf_counter() - t)
             scores[m].append(gbuffer_scores(est, gt, c.buffers["alpha"]))
     mean = {m: {k: float(np.nanmean([s[k] for s in v])) for k in v[0]} for m, v in scores.items()}
-    lines = ["# Det. decomposition: one pass against the mirror ensemble (scripts/ensemble_check.py)", "",
+    lines = ["# Det. decomposition: test-time ensemble / edge refinement (scripts/ensemble_check.py)", "",
              f"Split `{a.split}`, {len(clips)} clips, bundle `{bundle.path}`; CPU {isa_summary()}, "
              f"{a.threads} threads. Table 3 protocol; s / clip = median wall time.", "",
-             "| ensemble | " + " | ".join(c[1] for c in COLS) + " | s / clip |",
+             "| ensemble / refine | " + " | ".join(c[1] for c in COLS) + " | s / clip |",
              "|---|" + "---|" * (len(COLS) + 1)]
     for m in scores:
         lines.append(f"| {m} | " + " | ".join(f.format(mean[m][k]) for k, _, f in COLS)

@@ -45,6 +45,32 @@ def test_decompose_is_exposure_invariant(guided_bundles, k):
         np.testing.assert_allclose(got[b], ref[b], atol=1e-4, err_msg=b)
 
 
+def test_edge_refinement_is_the_default_stage_on_the_normalised_frames(guided_bundles):
+    """decompose(refine="edges") (the default) is runtime/refine.py's filter applied to the networks'
+    buffers, guided by the exposure-normalised frames, before the coverage; "none" leaves them as
+    decoded; an unknown mode is refused."""
+    from runtime.bundle import load_bundle
+    from runtime.errors import DiffrenError
+    from runtime.pipeline import Renderer
+    from runtime.refine import REFINE_BUFFERS, EdgeRefine
+
+    r = Renderer(load_bundle(guided_bundles["random"], threads=1))
+    rgb = _rgb(seed=4)
+    alpha = np.ones(rgb.shape[:3] + (1,), np.float32)
+    kw = dict(det=True, alpha=alpha, static_scene="off", level_floor="off")
+    raw = r.decompose(rgb, GBUFFERS, refine="none", **kw)
+    got = r.decompose(rgb, GBUFFERS, **kw)
+    k = r.decomposer.exposure_factor(rgb)
+    want = EdgeRefine()({b: raw[b] for b in GBUFFERS}, rgb * np.float32(k), alpha)
+    for b in GBUFFERS:
+        np.testing.assert_allclose(got[b], want[b], atol=1e-5, err_msg=b)
+    assert all(np.abs(got[b] - raw[b]).max() > 1e-4 for b in REFINE_BUFFERS)
+    np.testing.assert_array_equal(got["depth"], raw["depth"])
+    assert any("edge refinement" in s for s, _ in r.timings)
+    with pytest.raises(DiffrenError, match="refine"):
+        r.decompose(rgb, GBUFFERS, det=True, refine="sharpen")
+
+
 def test_guided_gbuffer_decoder_needs_both_graphs(guided_bundles, bundle_dir):
     from runtime.bundle import load_bundle
     from runtime.errors import DiffrenError

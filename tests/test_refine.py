@@ -1,0 +1,123 @@
+"""The edge refinement (runtime/refine.py): a confidence-weighted joint bilateral filter on the frames."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime.errors import DiffrenError
+from runtime.refine import REFINE_BUFFERS, EdgeRefine
+
+
+def _step_scene(F=2, H=32, W=48, edge=20):
+    """Frames with a sharp vertical edge at column ``edge`` (dark left, bright right, display values
+    ~0.2 / ~0.7) and the true buffers: two constants, one each side."""
+    rgb = np.empty((F, H, W, 3), np.float32)
+    rgb[:, :, :edge] = 0.25  # tonemap x/(1+x) → 0.2, then sRGB
+    rgb[:, :, edge:] = 2.3
+    albedo = np.empty((F, H, W, 3), np.float32)
+    albedo[:, :, :edge] = (0.1, 0.5, 0.2)
+    albedo[:, :, edge:] = (0.8, 0.3, 0.6)
+    normal = np.zeros((F, H, W, 3), np.float32)
+    normal[:, :, :edge] = (0.0, 1.0, 0.0)
+    normal[:, :, edge:] = (0.6, 0.0, 0.8)
+    return rgb, {"albedo": albedo, "normal": normal}
+
+
+def _blur_columns(x, r):
+    """A box blur of width 2r+1 along the columns (edge-replicated): a blurred outline."""
+    p = np.pad(x, ((0, 0), (0, 0), (r, r), (0, 0)), mode="edge")
+    return np.mean([p[:, :, k:k + x.shape[2]] for k in range(2 * r + 1)], axis=0).astype(np.float32)
+
+
+def _unit(n):
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def test_blurred_outline_is_snapped_to_the_frames_edge():
+    """An estimate blurred across the frames' edge by ±3 px is brought back: the largest error (at the
+    outline, half the step) falls by more than 5× (the transition moves to the frames' edge, where no
+    pixel is half-way) and the mean error by more than 2×. The same estimate over frames without that
+    edge is not sharpened: the edge comes from the frames, not from the filter."""
+    rgb, truth = _step_scene()
+    est = {"albedo": _blur_columns(truth["albedo"], 3), "normal": _unit(_blur_columns(truth["normal"], 3))}
+    out = EdgeRefine()(est, rgb)
+    flat = EdgeRefine()(est, np.full_like(rgb, 0.25))
+    for b in est:
+        before = np.abs(est[b] - truth[b]).max(-1)
+        after = np.abs(out[b] - truth[b]).max(-1)
+        assert after.max() < 0.2 * before.max(), b
+        assert after.mean() < 0.5 * before.mean(), b
+        assert np.abs(flat[b] - truth[b]).max(-1).max() > 0.5 * before.max(), b
+    np.testing.assert_allclose(np.linalg.norm(out["normal"], axis=-1), 1.0, atol=1e-5)
+
+
+def test_constants_and_unrefined_buffers_are_kept():
+    """A normalised average keeps a constant buffer exactly; depth (not refined) is returned as given."""
+    rgb, _ = _step_scene()
+    rng = np.random.default_rng(0)
+    rgb = rgb * rng.uniform(0.5, 2.0, rgb.shape).astype(np.float32)  # a textured guide
+    F, H, W = rgb.shape[:3]
+    bufs = {"roughness": np.full((F, H, W, 1), 0.37, np.float32),
+            "albedo": np.broadcast_to(np.float32([0.2, 0.4, 0.6]), (F, H, W, 3)).copy(),
+            "depth": rng.uniform(1, 2, (F, H, W, 1)).astype(np.float32)}
+    out = EdgeRefine()(bufs, rgb)
+    np.testing.assert_allclose(out["roughness"], 0.37, atol=1e-6)
+    np.testing.assert_allclose(out["albedo"], bufs["albedo"], atol=1e-6)
+    assert out["depth"] is bufs["depth"]
+    assert "depth" not in REFINE_BUFFERS
+
+
+def test_uncovered_pixels_give_nothing():
+    """Pixels outside the coverage (no surface: their decoded values mean nothing) do not leak into the
+    covered ones, whatever they hold."""
+    rgb, truth = _step_scene()
+    alpha = np.ones(rgb.shape[:3] + (1,), np.float32)
+    alpha[:, :, 20:] = 0.0  # right half: background
+    rgb[:, :, 20:] = 0.25  # and it looks like the surface, so only the coverage separates them
+    a = {"roughness": np.where(alpha > 0.5, 0.3, 0.9).astype(np.float32)}
+    b = {"roughness": np.where(alpha > 0.5, 0.3, -50.0).astype(np.float32)}
+    ra, rb = EdgeRefine()(a, rgb, alpha), EdgeRefine()(b, rgb, alpha)
+    cov = alpha[..., 0] > 0.5
+    np.testing.assert_allclose(ra["roughness"][cov], 0.3, atol=1e-3)
+    np.testing.assert_allclose(rb["roughness"][cov], 0.3, atol=1e-3)
+
+
+def test_separable_pass_is_the_weighted_sum_it_claims():
+    """One pass against the sum written out: Σ_k exp(−|ΔI|²/2σr² − k²/2σs²) · stack(q)."""
+    r = EdgeRefine(radius=3, sigma_space=2.0, sigma_range=0.1)
+    rng = np.random.default_rng(1)
+    guide = rng.uniform(0, 1, (1, 5, 9, 3)).astype(np.float32)
+    stack = rng.uniform(0, 1, (1, 5, 9, 2)).astype(np.float32)
+    got = r._pass(stack, guide, axis=2)
+    want = np.zeros_like(stack, dtype=np.float64)
+    for y in range(5):
+        for x in range(9):
+            for k in range(-3, 4):
+                q = min(max(x + k, 0), 8)  # edge replication
+                d2 = float(((guide[0, y, q] - guide[0, y, x]) ** 2).sum())
+                want[0, y, x] += np.exp(-d2 / (2 * 0.1 ** 2) - k * k / (2 * 2.0 ** 2)) * stack[0, y, q]
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+
+
+def test_threads_give_the_same_result():
+    rgb, truth = _step_scene(F=3)
+    est = {"albedo": _blur_columns(truth["albedo"], 2)}
+    one, two = EdgeRefine()(est, rgb, threads=1), EdgeRefine()(est, rgb, threads=2)
+    np.testing.assert_array_equal(one["albedo"], two["albedo"])
+
+
+def test_exposure_of_the_guide_matters_only_through_its_display_encoding():
+    """The guide is the display encoding of the frames it is given (decompose passes them exposure-
+    normalised, so decompose(k·V) refines as decompose(V)); a mismatched shape is refused."""
+    rgb, truth = _step_scene()
+    r = EdgeRefine()
+    np.testing.assert_allclose(r.guide(rgb * 1e6), 1.0, atol=1e-5)  # saturated, not overflowing
+    assert np.all(np.isfinite(r.guide(np.full_like(rgb, 65504.0))))
+    with pytest.raises(DiffrenError, match="does not match"):
+        r({"albedo": truth["albedo"][:, :16]}, rgb)
+
+
+@pytest.mark.parametrize("bad", [dict(radius=0), dict(sigma_space=0.0), dict(sigma_range=-1.0), dict(conf_scale=0.0)])
+def test_invalid_parameters_are_refused(bad):
+    with pytest.raises(DiffrenError):
+        EdgeRefine(**bad)
