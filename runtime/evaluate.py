@@ -190,6 +190,10 @@ def evaluate_split(
                             cameras=clip.cameras)
                 t3["Ours (det.)"].append(gbuffer_scores(det, gb, alpha))
                 row["det"] = det  # the default decomposition: what the grids show
+                # the networks' buffers as decoded, without the edge refinement (runtime/refine.py)
+                det_raw = timed("Ours decompose (det., no refinement)", renderer.decompose, gt_rgb, GBUFFERS,
+                                det=True, alpha=alpha, cameras=clip.cameras, refine="none")
+                t3.setdefault("Ours (det., no edge refinement)", []).append(gbuffer_scores(det_raw, gb, alpha))
                 # the test-time mirror ensemble (runtime/ensemble.py): twice the networks, for accuracy
                 det_m = timed("Ours decompose (det., mirror)", renderer.decompose, gt_rgb, GBUFFERS, det=True,
                               alpha=alpha, cameras=clip.cameras, ensemble="mirror")

@@ -18,7 +18,8 @@ confidence: low where the estimate changes fast (exp(−(|∇x| / conf_scale)²)
 transitions, so that those pixels take the values of the confident pixels on their side of the
 frame's edge, times the coverage (pixels with no surface give nothing). The filter is applied
 separably (a horizontal pass, then a vertical pass on its sums: the usual separable approximation of
-the bilateral kernel, Pham & van Vliet 2005), so its cost is 2·(2r+1) offsets, not (2r+1)².
+the bilateral kernel, Pham & van Vliet 2005), reading every ``step``-th offset of the window, so its
+cost is 2·(2r/step + 1) offsets, not (2r+1)².
 
 It runs on the exposure-normalised frames (the networks' input), so the result keeps decompose's
 exposure invariance. Normals are renormalised after filtering. Depth is not refined (its discontinuities
@@ -46,13 +47,16 @@ REFINE_BUFFERS = ("albedo", "normal", "roughness", "metallic")
 @dataclass(frozen=True)
 class EdgeRefine:
     radius: int = 12  # pixels each side, per axis
+    step: int = 2  # every step-th offset of the window is read (2: half the cost, measured 0.02–0.05° of normals)
     sigma_space: float = 8.0  # pixels
     sigma_range: float = 0.03  # guide (display encoding in [0, 1]) difference
     conf_scale: float = 0.1  # gradient of the estimate (per pixel) at which confidence is 1/e
 
     def __post_init__(self):
-        if int(self.radius) < 1 or self.sigma_space <= 0 or self.sigma_range <= 0 or self.conf_scale <= 0:
-            raise DiffrenError(f"edge refinement: radius ≥ 1 and positive sigmas required, got {self}")
+        if (int(self.radius) < 1 or not 1 <= int(self.step) <= int(self.radius) or self.sigma_space <= 0
+                or self.sigma_range <= 0 or self.conf_scale <= 0):
+            raise DiffrenError(f"edge refinement: radius ≥ 1, 1 ≤ step ≤ radius and positive sigmas required, "
+                               f"got {self}")
 
     def guide(self, rgb: np.ndarray) -> np.ndarray:
         """The guide of HDR frames ``[F, H, W, 3]`` (exposure-normalised): their display encoding."""
@@ -73,13 +77,13 @@ class EdgeRefine:
 
     def _pass(self, stack: np.ndarray, guide: np.ndarray, axis: int) -> np.ndarray:
         """One axis of the separable filter: ``stack [F, H, W, C]`` of weighted sums → the same."""
-        r = int(self.radius)
+        r, k = int(self.radius), int(self.step)
         pad = [(0, 0)] * 4
         pad[axis] = (r, r)
-        gv = sliding_window_view(np.pad(guide, pad, mode="edge"), 2 * r + 1, axis=axis)  # [F, H, W, 3, K]
-        sv = sliding_window_view(np.pad(stack, pad, mode="edge"), 2 * r + 1, axis=axis)  # [F, H, W, C, K]
+        gv = sliding_window_view(np.pad(guide, pad, mode="edge"), 2 * r + 1, axis=axis)[..., ::k]  # [F, H, W, 3, K]
+        sv = sliding_window_view(np.pad(stack, pad, mode="edge"), 2 * r + 1, axis=axis)[..., ::k]  # [F, H, W, C, K]
         d = gv - guide[..., None]
-        o = np.arange(-r, r + 1, dtype=np.float32)
+        o = np.arange(-r, r + 1, k, dtype=np.float32)
         logw = (np.einsum("fhwck,fhwck->fhwk", d, d) * np.float32(-0.5 / self.sigma_range ** 2)
                 - o * o * np.float32(0.5 / self.sigma_space ** 2))
         return np.einsum("fhwk,fhwck->fhwc", np.exp(logw), sv)
@@ -104,18 +108,21 @@ class EdgeRefine:
         stack = np.concatenate(parts, -1)
         out = np.empty_like(stack)
 
-        def frame(f: int) -> None:  # frame by frame: the window views stay small
-            out[f] = self._pass(self._pass(stack[f:f + 1], guide[f:f + 1], 2), guide[f:f + 1], 1)[0]
+        def frames(f: int, n: int) -> None:  # a few frames at a time: the window's temporaries stay small
+            for g in range(f, min(f + n, F), 2):
+                sl = slice(g, min(g + 2, f + n, F))
+                out[sl] = self._pass(self._pass(stack[sl], guide[sl], 2), guide[sl], 1)
 
         F = stack.shape[0]
-        if threads > 1 and F > 1:
+        workers = max(1, min(int(threads), F))
+        if workers > 1:
             from concurrent.futures import ThreadPoolExecutor
 
-            with ThreadPoolExecutor(min(int(threads), F)) as ex:
-                list(ex.map(frame, range(F)))
+            n = -(-F // workers)
+            with ThreadPoolExecutor(workers) as ex:
+                list(ex.map(lambda f: frames(f, n), range(0, F, n)))
         else:
-            for f in range(F):
-                frame(f)
+            frames(0, F)
         res, i = dict(buffers), 0
         for b, n in zip(names, sizes):
             y = out[..., i:i + n] / np.maximum(out[..., i + n:i + n + 1], np.float32(1e-12))

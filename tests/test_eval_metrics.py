@@ -68,6 +68,8 @@ def test_eval_reports_the_cycle_check(tmp_path, bundle_dir):
                        image_variant=True, progress=False)
     assert {"Ours (image)", "Ours (det., image)"} <= set(r["table3_inverse"])  # the per-frame variants
     assert "Ours (det., mirror ensemble)" in r["table3_inverse"]  # and the test-time mirror ensemble
+    raw, det = r["table3_inverse"]["Ours (det., no edge refinement)"], r["table3_inverse"]["Ours (det.)"]
+    assert raw["normal_angular_deg"] != det["normal_angular_deg"]  # the default refines; that row does not
     from runtime.evaluate import CONSTANT_PREDICTOR
 
     assert CONSTANT_PREDICTOR in r["table3_inverse"]  # the reference that ignores the image

@@ -84,7 +84,7 @@ def test_uncovered_pixels_give_nothing():
 
 def test_separable_pass_is_the_weighted_sum_it_claims():
     """One pass against the sum written out: Σ_k exp(−|ΔI|²/2σr² − k²/2σs²) · stack(q)."""
-    r = EdgeRefine(radius=3, sigma_space=2.0, sigma_range=0.1)
+    r = EdgeRefine(radius=3, step=1, sigma_space=2.0, sigma_range=0.1)
     rng = np.random.default_rng(1)
     guide = rng.uniform(0, 1, (1, 5, 9, 3)).astype(np.float32)
     stack = rng.uniform(0, 1, (1, 5, 9, 2)).astype(np.float32)
@@ -97,13 +97,24 @@ def test_separable_pass_is_the_weighted_sum_it_claims():
                 d2 = float(((guide[0, y, q] - guide[0, y, x]) ** 2).sum())
                 want[0, y, x] += np.exp(-d2 / (2 * 0.1 ** 2) - k * k / (2 * 2.0 ** 2)) * stack[0, y, q]
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    # step 2: the offsets −3, −1, 1, 3 only
+    want2 = np.zeros_like(want)
+    for y in range(5):
+        for x in range(9):
+            for k in (-3, -1, 1, 3):
+                q = min(max(x + k, 0), 8)
+                d2 = float(((guide[0, y, q] - guide[0, y, x]) ** 2).sum())
+                want2[0, y, x] += np.exp(-d2 / (2 * 0.1 ** 2) - k * k / (2 * 2.0 ** 2)) * stack[0, y, q]
+    got2 = EdgeRefine(radius=3, step=2, sigma_space=2.0, sigma_range=0.1)._pass(stack, guide, axis=2)
+    np.testing.assert_allclose(got2, want2, rtol=1e-5, atol=1e-6)
 
 
 def test_threads_give_the_same_result():
-    rgb, truth = _step_scene(F=3)
+    rgb, truth = _step_scene(F=5)
     est = {"albedo": _blur_columns(truth["albedo"], 2)}
-    one, two = EdgeRefine()(est, rgb, threads=1), EdgeRefine()(est, rgb, threads=2)
-    np.testing.assert_array_equal(one["albedo"], two["albedo"])
+    one = EdgeRefine()(est, rgb, threads=1)
+    for t in (2, 3, 8):
+        np.testing.assert_array_equal(one["albedo"], EdgeRefine()(est, rgb, threads=t)["albedo"])
 
 
 def test_exposure_of_the_guide_matters_only_through_its_display_encoding():
@@ -117,7 +128,7 @@ def test_exposure_of_the_guide_matters_only_through_its_display_encoding():
         r({"albedo": truth["albedo"][:, :16]}, rgb)
 
 
-@pytest.mark.parametrize("bad", [dict(radius=0), dict(sigma_space=0.0), dict(sigma_range=-1.0), dict(conf_scale=0.0)])
+@pytest.mark.parametrize("bad", [dict(radius=0), dict(step=0), dict(radius=2, step=3), dict(sigma_space=0.0), dict(sigma_range=-1.0), dict(conf_scale=0.0)])
 def test_invalid_parameters_are_refused(bad):
     with pytest.raises(DiffrenError):
         EdgeRefine(**bad)
