@@ -26,7 +26,8 @@ exposure invariance. Normals are renormalised after filtering. Depth is not refi
 are where the estimate must not be averaged across, and measured it got worse).
 
 The parameters were chosen on the tuning split (seed 700000) and confirmed on the held-out split
-(README "Session 12").
+(README "Session 12"); the guide's pre-blur by looking at the sample clip's normals (it changes the
+metrics by < 0.05°).
 """
 from __future__ import annotations
 
@@ -51,16 +52,25 @@ class EdgeRefine:
     sigma_space: float = 8.0  # pixels
     sigma_range: float = 0.03  # guide (display encoding in [0, 1]) difference
     conf_scale: float = 0.1  # gradient of the estimate (per pixel) at which confidence is 1/e
+    guide_sigma: float = 0.7  # pixels: the guide's pre-blur (0: none), against speckle from the frames' noise
 
     def __post_init__(self):
         if (int(self.radius) < 1 or not 1 <= int(self.step) <= int(self.radius) or self.sigma_space <= 0
-                or self.sigma_range <= 0 or self.conf_scale <= 0):
+                or self.sigma_range <= 0 or self.conf_scale <= 0 or self.guide_sigma < 0):
             raise DiffrenError(f"edge refinement: radius ≥ 1, 1 ≤ step ≤ radius and positive sigmas required, "
                                f"got {self}")
 
     def guide(self, rgb: np.ndarray) -> np.ndarray:
-        """The guide of HDR frames ``[F, H, W, 3]`` (exposure-normalised): their display encoding."""
-        return np.clip(tonemap(np.asarray(rgb, np.float32)), 0.0, 1.0).astype(np.float32)
+        """The guide of HDR frames ``[F, H, W, 3]`` (exposure-normalised): their display encoding, blurred
+        by a Gaussian of ``guide_sigma`` px (less than a pixel: the frames' noise would otherwise pick
+        each pixel's neighbours at random, a speckle the metrics hardly see and the pictures do)."""
+        g = np.clip(tonemap(np.asarray(rgb, np.float32)), 0.0, 1.0).astype(np.float32)
+        if self.guide_sigma > 0:
+            import cv2
+
+            g = np.stack([cv2.GaussianBlur(f, (0, 0), float(self.guide_sigma), borderType=cv2.BORDER_REPLICATE)
+                          for f in g]).astype(np.float32)
+        return g
 
     def confidence(self, x: np.ndarray, coverage: np.ndarray | None = None) -> np.ndarray:
         """``[F, H, W]``: exp(−(|∇x| / conf_scale)²) (central differences over the channels) plus a floor

@@ -12,7 +12,11 @@ also splits the error into a **bias** (the angle between the mean estimated norm
 one: a wrong plane orientation, i.e. camera pitch) and a **spread** (the mean angle of the
 estimates to their own mean: noise and shading leaking into the normals).
 
-    python scripts/normal_error_regions.py /work/data/eval [--bundle DIR] [--clips 8] [--out results/normal_errors.md]
+    python scripts/normal_error_regions.py /work/data/eval [--bundle DIR] [--clips 8] [--refine edges|none] \
+        [--out results/normal_errors.md]
+
+``--refine``: decompose's edge refinement (runtime/refine.py; the default ``edges``), to see which
+region it changes. The clip's cameras are not given (as for footage: no level-floor stage).
 """
 from __future__ import annotations
 
@@ -68,6 +72,7 @@ def main() -> None:
     ap.add_argument("split")
     ap.add_argument("--bundle", default=None)
     ap.add_argument("--clips", type=int, default=8)
+    ap.add_argument("--refine", choices=("edges", "none"), default="edges")
     ap.add_argument("--out", default="results/normal_errors.md")
     a = ap.parse_args()
     r = Renderer(load_bundle(a.bundle, threads=2))
@@ -75,7 +80,7 @@ def main() -> None:
     bias, spread, rows = [], [], []
     for p in list_clips(a.split)[:a.clips]:
         c = read_clip(p, load_env=False)
-        est = _unit(np.asarray(r.decompose(c.buffers["rgb"], ("normal",), det=True)["normal"], np.float64))
+        est = _unit(np.asarray(r.decompose(c.buffers["rgb"], ("normal",), det=True, refine=a.refine)["normal"], np.float64))
         gt = _unit(np.asarray(c.buffers["normal"], np.float64))
         cov = c.buffers["alpha"][..., 0] > 0.5
         ang = _angle(est, gt)
@@ -103,7 +108,7 @@ def main() -> None:
         "# Where the normal error lies",
         "",
         f"`python scripts/normal_error_regions.py {a.split} --clips {a.clips}` (bundle: "
-        f"{a.bundle or 'shipped'}; the default det. decomposition). CPU: {isa_summary()}.",
+        f"{a.bundle or 'shipped'}; the det. decomposition, refine {a.refine}). CPU: {isa_summary()}.",
         f"Regions from the ground-truth normals: edge = within {EDGE_PX} px of a > {EDGE_DEG:.0f}° discontinuity; "
         f"floor = the frame's dominant orientation (within {FLOOR_DEG:.0f}°); interior = the rest.",
         "",

@@ -33,22 +33,28 @@ def _unit(n):
     return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
 
+def _transition_width(x, truth, step):
+    """Pixels per row whose error exceeds 10 % of the step: the width of the blurred outline."""
+    return int((np.abs(x - truth).max(-1) > 0.1 * step).sum(-1).max())
+
+
 def test_blurred_outline_is_snapped_to_the_frames_edge():
-    """An estimate blurred across the frames' edge by ±3 px is brought back: the largest error (at the
-    outline, half the step) falls by more than 5× (the transition moves to the frames' edge, where no
-    pixel is half-way) and the mean error by more than 2×. The same estimate over frames without that
-    edge is not sharpened: the edge comes from the frames, not from the filter."""
+    """An estimate blurred across the frames' edge by ±3 px (a transition 6 px wide) is brought back to
+    the frames' edge: at most 2 px wide (the two pixels the guide's sub-pixel pre-blur mixes; 0 without
+    it), and the mean error falls. The same estimate over frames without that edge is not sharpened:
+    the edge comes from the frames, not from the filter."""
     rgb, truth = _step_scene()
     est = {"albedo": _blur_columns(truth["albedo"], 3), "normal": _unit(_blur_columns(truth["normal"], 3))}
-    out = EdgeRefine()(est, rgb)
     flat = EdgeRefine()(est, np.full_like(rgb, 0.25))
-    for b in est:
-        before = np.abs(est[b] - truth[b]).max(-1)
-        after = np.abs(out[b] - truth[b]).max(-1)
-        assert after.max() < 0.2 * before.max(), b
-        assert after.mean() < 0.5 * before.mean(), b
-        assert np.abs(flat[b] - truth[b]).max(-1).max() > 0.5 * before.max(), b
-    np.testing.assert_allclose(np.linalg.norm(out["normal"], axis=-1), 1.0, atol=1e-5)
+    for r, width in ((EdgeRefine(), 2), (EdgeRefine(guide_sigma=0.0), 0)):
+        out = r(est, rgb)
+        for b in est:
+            step = float(np.abs(truth[b][0, 0, 0] - truth[b][0, 0, -1]).max())
+            assert _transition_width(est[b], truth[b], step) >= 6, b
+            assert _transition_width(out[b], truth[b], step) <= width, (b, r)
+            assert np.abs(out[b] - truth[b]).mean() < 0.75 * np.abs(est[b] - truth[b]).mean(), b
+            assert _transition_width(flat[b], truth[b], step) >= 4, b
+        np.testing.assert_allclose(np.linalg.norm(out["normal"], axis=-1), 1.0, atol=1e-5)
 
 
 def test_constants_and_unrefined_buffers_are_kept():
@@ -128,7 +134,8 @@ def test_exposure_of_the_guide_matters_only_through_its_display_encoding():
         r({"albedo": truth["albedo"][:, :16]}, rgb)
 
 
-@pytest.mark.parametrize("bad", [dict(radius=0), dict(step=0), dict(radius=2, step=3), dict(sigma_space=0.0), dict(sigma_range=-1.0), dict(conf_scale=0.0)])
+@pytest.mark.parametrize("bad", [dict(radius=0), dict(step=0), dict(radius=2, step=3), dict(guide_sigma=-1.0),
+                                 dict(sigma_space=0.0), dict(sigma_range=-1.0), dict(conf_scale=0.0)])
 def test_invalid_parameters_are_refused(bad):
     with pytest.raises(DiffrenError):
         EdgeRefine(**bad)
