@@ -12,10 +12,12 @@
 #   4. both scored on the tuning and held-out splits (scripts/fit_gap.py, torch chain), the chosen one
 #      (WINNER=F|G) exported and evaluated as deployed.
 # Every step resumes where it stopped.
-#   DATA=/work/data CKPT=/work/ckpt_s9 WORK=/work CLIPS=2000 WINNER=F STEPS=4000 bash scripts/stage10.sh
+# Session 12 stopped step 1 at 687 clips (clip_00000 … clip_00688 but 00685 and 00687: the two shards'
+# clips in flight when they were stopped) and ran step 3 with STEPS=3600:
+#   DATA=/work/data CKPT=/work/ckpt_s9 WORK=/work CLIPS=2000 WINNER=F STEPS=3600 bash scripts/stage10.sh
 set -euo pipefail
 DATA=${DATA:-/work/data}; CKPT=${CKPT:-/work/ckpt_s9}; WORK=${WORK:-/work}; WINNER=${WINNER:-F}
-CLIPS=${CLIPS:-2000}; STEPS=${STEPS:-4000}
+CLIPS=${CLIPS:-2000}; STEPS=${STEPS:-3600}
 [ -e "$CKPT/inverse_det.json" ] || diffren train recover --out "$CKPT"
 # 1.
 for s in 0 1; do
