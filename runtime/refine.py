@@ -43,6 +43,8 @@ from .errors import DiffrenError
 REFINES = ("edges", "none")
 #: The buffers refined (depth is not: module docstring).
 REFINE_BUFFERS = ("albedo", "normal", "roughness", "metallic")
+#: Frames filtered together (the window's temporaries are ~0.2 MB a frame and channel at 128²).
+CHUNK = 2
 
 
 @dataclass(frozen=True)
@@ -101,45 +103,50 @@ class EdgeRefine:
     def __call__(self, buffers: dict[str, np.ndarray], rgb: np.ndarray,
                  coverage: np.ndarray | None = None, threads: int = 1) -> dict[str, np.ndarray]:
         """``buffers`` (the clip convention, before coverage) with :data:`REFINE_BUFFERS` among them
-        refined on frames ``rgb`` ``[F, H, W, 3]``; the others returned as they are. ``threads``:
-        frames filtered in parallel (numpy releases the GIL in its loops)."""
+        refined on frames ``rgb`` ``[F, H, W, 3]``; the others returned as they are. Frames are
+        filtered :data:`CHUNK` at a time (every step is within a frame), so the working set does not
+        grow with the clip; ``threads``: chunks filtered in parallel (numpy releases the GIL)."""
         names = [b for b in REFINE_BUFFERS if b in buffers]
         if not names:
             return dict(buffers)
-        guide = self.guide(rgb)
-        parts, sizes = [], []
-        for b in names:
-            x = np.asarray(buffers[b], np.float32)
-            if x.shape[:3] != guide.shape[:3]:
-                raise DiffrenError(f"edge refinement: {b} {x.shape} does not match the frames {guide.shape}")
-            c = self.confidence(x, coverage)[..., None]
-            parts += [x * c, c]
-            sizes.append(x.shape[-1])
-        stack = np.concatenate(parts, -1)
-        out = np.empty_like(stack)
+        rgb = np.asarray(rgb, np.float32)
+        F = rgb.shape[0]
+        xs = {b: np.asarray(buffers[b], np.float32) for b in names}
+        for b, x in xs.items():
+            if x.shape[:3] != rgb.shape[:3]:
+                raise DiffrenError(f"edge refinement: {b} {x.shape} does not match the frames {rgb.shape}")
+        res = dict(buffers)
+        out = {b: np.empty_like(x) for b, x in xs.items()}
+        res.update(out)
 
-        def frames(f: int, n: int) -> None:  # a few frames at a time: the window's temporaries stay small
-            for g in range(f, min(f + n, F), 2):
-                sl = slice(g, min(g + 2, f + n, F))
-                out[sl] = self._pass(self._pass(stack[sl], guide[sl], 2), guide[sl], 1)
+        def chunk(f0: int) -> None:
+            sl = slice(f0, min(f0 + CHUNK, F))
+            guide = self.guide(rgb[sl])
+            cov = None if coverage is None else coverage[sl]
+            parts = []
+            for b in names:
+                c = self.confidence(xs[b][sl], cov)[..., None]
+                parts += [xs[b][sl] * c, c]
+            s = self._pass(self._pass(np.concatenate(parts, -1), guide, 2), guide, 1)
+            i = 0
+            for b in names:
+                n = xs[b].shape[-1]
+                y = s[..., i:i + n] / np.maximum(s[..., i + n:i + n + 1], np.float32(1e-12))
+                i += n + 1
+                if b == "normal":
+                    y = y / np.maximum(np.linalg.norm(y, axis=-1, keepdims=True), np.float32(1e-6))
+                out[b][sl] = y
 
-        F = stack.shape[0]
-        workers = max(1, min(int(threads), F))
+        starts = range(0, F, CHUNK)
+        workers = max(1, min(int(threads), len(starts)))
         if workers > 1:
             from concurrent.futures import ThreadPoolExecutor
 
-            n = -(-F // workers)
             with ThreadPoolExecutor(workers) as ex:
-                list(ex.map(lambda f: frames(f, n), range(0, F, n)))
+                list(ex.map(chunk, starts))
         else:
-            frames(0, F)
-        res, i = dict(buffers), 0
-        for b, n in zip(names, sizes):
-            y = out[..., i:i + n] / np.maximum(out[..., i + n:i + n + 1], np.float32(1e-12))
-            i += n + 1
-            if b == "normal":
-                y = y / np.maximum(np.linalg.norm(y, axis=-1, keepdims=True), np.float32(1e-6))
-            res[b] = y.astype(np.float32)
+            for f0 in starts:
+                chunk(f0)
         return res
 
 

@@ -62,7 +62,8 @@ def test_inverse_sampling_torch_vs_runtime(models):
     nets, scale, renderer = models
     rgb = (np.random.default_rng(0).random((F, H, W, 3)) * 3).astype(np.float32)
     k = GBUFFERS.index("albedo")
-    ours = renderer.decompose(rgb, ["albedo"], steps=STEPS, sampler="euler", seed=SEED)["albedo"]
+    # the networks' path (the edge refinement after it has tests of its own: tests/test_refine.py)
+    ours = renderer.decompose(rgb, ["albedo"], steps=STEPS, sampler="euler", seed=SEED, refine="none")["albedo"]
 
     cond = _torch_encode(nets["vae"], rgb_encode(rgb), scale)[None]  # [1, F, 4, h, w]
     b = renderer.bundle

@@ -44,10 +44,10 @@ def _env(seed=1):
 
 def test_denoiser_and_sampling_by_hand_match_decompose(bundle):
     """Codec → Denoiser on inverse_unet → Sampling.sample → per-buffer VAE decode, written out
-    by hand, is the Renderer's decomposition of one buffer, byte for byte."""
+    by hand, is the Renderer's decomposition of one buffer as decoded (``refine="none"``), byte for byte."""
     r = Renderer(bundle, gbuffer_decoder="per-buffer")
     rgb = _rgb()
-    want = r.decompose(rgb, ["albedo"], steps=3, sampler="euler", seed=5)
+    want = r.decompose(rgb, ["albedo"], steps=3, sampler="euler", seed=5, refine="none")
 
     codec = LatentCodec(bundle, r.vae, batch=8)
     cond, pads = codec.encode_rgb(rgb)  # [1, F, 4, h, w]

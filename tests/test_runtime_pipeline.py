@@ -104,11 +104,13 @@ def test_rgb_latent_encoded_once_across_steps_and_buffers(renderer):
 
 def test_buffer_result_independent_of_other_buffers(renderer):
     """A buffer's result is the one it gets alone: exactly with ``buffer_batch=1``, up to the
-    graph's float rounding across batch sizes when the buffers are sampled as one batch."""
+    graph's float rounding across batch sizes when the buffers are sampled as one batch. As decoded
+    (``refine="none"``): the edge refinement weighs pixels by the coverage, which is estimated only
+    when the normal is asked for."""
     rgb = _rgb()
-    alone = renderer.decompose(rgb, ["roughness"], steps=3, seed=5)["roughness"]
-    full = renderer.decompose(rgb, GBUFFERS, steps=3, seed=5)
-    one_by_one = Renderer(renderer.bundle, buffer_batch=1).decompose(rgb, GBUFFERS, steps=3, seed=5)
+    alone = renderer.decompose(rgb, ["roughness"], steps=3, seed=5, refine="none")["roughness"]
+    full = renderer.decompose(rgb, GBUFFERS, steps=3, seed=5, refine="none")
+    one_by_one = Renderer(renderer.bundle, buffer_batch=1).decompose(rgb, GBUFFERS, steps=3, seed=5, refine="none")
     # coverage differs (estimated from the normal only in the second run): compare where covered
     covered = full["alpha"][..., 0] > 0
     np.testing.assert_array_equal(alone[covered], one_by_one["roughness"][covered])
@@ -201,14 +203,15 @@ def test_constant_buffers_are_premultiplied_by_fractional_coverage(renderer):
 
 def test_every_decoded_buffer_is_premultiplied_by_the_given_coverage(renderer):
     """Decoded albedo / roughness / metallic (surface values) × A where 0 < A < 1, like normal
-    and depth; where A ∈ {0, 1} the values are the network's, untouched."""
+    and depth; where A ∈ {0, 1} the values are the network's, untouched (as decoded: the edge
+    refinement, which weighs pixels by the coverage, is off here)."""
     rgb = _rgb()
     full = np.ones((F, H, W, 1), np.float32)
     alpha = full.copy()
     alpha[:, :4] = 0.0
     alpha[:, 10:14] = 0.5
-    a = renderer.decompose(rgb, GBUFFERS, steps=2, seed=1, alpha=full)
-    b = renderer.decompose(rgb, GBUFFERS, steps=2, seed=1, alpha=alpha)
+    a = renderer.decompose(rgb, GBUFFERS, steps=2, seed=1, alpha=full, refine="none")
+    b = renderer.decompose(rgb, GBUFFERS, steps=2, seed=1, alpha=alpha, refine="none")
     part, one = alpha[..., 0] == 0.5, alpha[..., 0] == 1
     for k in GBUFFERS:
         np.testing.assert_array_equal(b[k][part], a[k][part] * np.float32(0.5), err_msg=k)
