@@ -127,9 +127,9 @@ class Decompose:
         #: its second step, the levelled floor's depth made a plane (runtime/ground.py FloorPlaneDepth),
         #: and per frame the fit's correlation in the last call (None: frame left alone)
         self.plane = FloorPlaneDepth()
+        self.floor_plane_fits: list | None = None
         #: the edge refinement (runtime/refine.py)
         self.edges = EdgeRefine()
-        self.floor_plane_fits: list | None = None
 
     @property
     def exposure_reference(self) -> float | None:

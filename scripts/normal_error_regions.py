@@ -32,6 +32,7 @@ from runtime.cpu import isa_summary
 from runtime.evaluate import list_clips
 from runtime.formats import read_clip
 from runtime.pipeline import Renderer
+from runtime.refine import REFINES
 
 EDGE_DEG, EDGE_PX, FLOOR_DEG = 20.0, 2, 2.0
 
@@ -72,7 +73,7 @@ def main() -> None:
     ap.add_argument("split")
     ap.add_argument("--bundle", default=None)
     ap.add_argument("--clips", type=int, default=8)
-    ap.add_argument("--refine", choices=("edges", "none"), default="edges")
+    ap.add_argument("--refine", choices=REFINES, default="edges")
     ap.add_argument("--out", default="results/normal_errors.md")
     a = ap.parse_args()
     r = Renderer(load_bundle(a.bundle, threads=2))
