@@ -42,9 +42,11 @@ GRAPH_SOURCES: dict[str, tuple[str, str]] = {
     "gbuffer_decoder": ("gbuffer_decoder", "gbuffer_decoder"),
     "guided_decoder": ("guided_decoder", "guided_decoder"),
     "guided_gbuffer_decoder": ("guided_gbuffer_decoder", "guided_gbuffer_decoder"),
+    "material_head": ("material_head", "material_head"),
 }
 #: Checkpoints a bundle may add to the required four (each makes optional graphs).
-OPTIONAL_CHECKPOINTS = ("inverse_det", "vae_tiny", "gbuffer_decoder", "guided_decoder", "guided_gbuffer_decoder")
+OPTIONAL_CHECKPOINTS = ("inverse_det", "vae_tiny", "gbuffer_decoder", "guided_decoder", "guided_gbuffer_decoder",
+                        "material_head")
 #: Accept ORT − torch up to this fraction of the output's max |value| (fp32 graphs).
 PARITY_REL_TOL = 1e-4
 
@@ -237,11 +239,12 @@ def randomize_(model: torch.nn.Module, generator: torch.Generator) -> torch.nn.M
 
 def make_tiny_checkpoints(path_dir, seed: int = 0, with_det: bool = False, with_tiny_vae: bool = False,
                           with_gbuffer_decoder: bool = False, with_guided_decoder: bool | str = False,
-                          with_guided_gbuffer_decoder: bool | str = False) -> Path:
+                          with_guided_gbuffer_decoder: bool | str = False, with_material_head: bool | str = False) -> Path:
     """Tiny random models (a few channels) saved as vae, env_encoder, inverse, forward
     (and inverse_det, vae_tiny, gbuffer_decoder, guided_decoder) checkpoints in ``path_dir``:
     enough to build a small bundle fast. ``with_guided_decoder="init"`` keeps the guided
-    decoder as initialised (zero residual: it returns the classic composite), True randomises it.
+    decoder as initialised (zero residual: it returns the classic composite), True randomises it;
+    ``with_material_head`` likewise (its untrained head returns the estimate, runtime/materials.py).
 
     The VAE's latent_scale is measured as for a trained one (1/std of posterior means of
     random images), so it is the honest value for these weights.
@@ -287,4 +290,11 @@ def make_tiny_checkpoints(path_dir, seed: int = 0, with_det: bool = False, with_
         if with_guided_gbuffer_decoder != "init":
             randomize_(dec, g)
         save_checkpoint(d, "guided_gbuffer_decoder", dec, cfg, {**prov, "rgb_exposure_reference": 0.25})
+    if with_material_head:
+        from train.material_head import MaterialHead, small_config
+
+        head = MaterialHead(small_config())
+        if with_material_head != "init":
+            randomize_(head, g)
+        save_checkpoint(d, "material_head", head, small_config(), prov)
     return d

@@ -137,6 +137,11 @@ def example_inputs(graph: str, models: dict, B: int = 2, F: int = 3, h: int | No
         lat = randn(B * F, FORWARD_COND_CHANNELS, h, w)
         lat[:, LATENT_CHANNELS::LATENT_CHANNELS + 1] = 1.0
         return lat, torch.rand((B * F, GBUFFER_GUIDE_CHANNELS, VAE_DOWNSAMPLE * h, VAE_DOWNSAMPLE * w), generator=g) * 2 - 1
+    if graph == "material_head":
+        from runtime.materials import MATERIAL_HEAD_CHANNELS, MULTIPLE
+
+        return (torch.rand((F + 1, MATERIAL_HEAD_CHANNELS, MULTIPLE * max(1, h // 2), MULTIPLE * max(1, w // 2)),
+                           generator=g) * 2 - 1,)
     if graph == "gbuffer_decoder":
         lat = randn(B * F, FORWARD_COND_CHANNELS, h, w)
         lat[:, LATENT_CHANNELS::LATENT_CHANNELS + 1] = (torch.rand(B * F, len(GBUFFERS), 1, 1, generator=g) < 0.7).float()
@@ -191,6 +196,8 @@ def dynamic_axes(graph: str, n_levels: int) -> dict[str, dict[int, str]]:
     if graph == "guided_gbuffer_decoder":
         return {"latents": {0: "N", 2: "h", 3: "w"}, "guide": {0: "N", 2: "H", 3: "W"},
                 "gbuffers": {0: "N", 2: "H", 3: "W"}}
+    if graph == "material_head":
+        return {"x": {0: "F", 2: "H", 3: "W"}, "materials": {0: "F", 2: "H", 3: "W"}}
     feats = {n: {0: "B", 1: "F", 3: "h" if k == 0 else f"h_{k}", 4: "w" if k == 0 else f"w_{k}"}
              for k, n in enumerate(env_feat_names(n_levels))}
     if graph == "env_encoder":
@@ -217,6 +224,10 @@ def graph_module(graph: str, models: dict) -> nn.Module:
         return models["guided_decoder"]  # forward(latent, guide) → image: the graph as it is
     if graph == "guided_gbuffer_decoder":
         return models["guided_gbuffer_decoder"]  # forward(latents, guide) → gbuffers
+    if graph == "material_head":
+        from train.material_head import MaterialHeadGraph
+
+        return MaterialHeadGraph(models["material_head"])  # one clip: x [F, C, H, W] → materials
     if graph == "env_encoder":
         return EnvEncoderGraph(models["env_encoder"])
     if graph == "inverse_unet":

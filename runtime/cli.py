@@ -3,7 +3,7 @@
     diffren decompose CLIP --out DIR [--buffers albedo,normal,depth,roughness,metallic] [--det]
                                      [--no-metal] [--constant metallic=0,roughness=0.5,albedo=0.8/0.7/0.6]
                                      [--static-scene auto|on|off] [--level-floor auto|off] [--ensemble none|mirror]
-                                     [--refine edges|none]
+                                     [--refine edges|none] [--materials auto|head|none]
     diffren render    CLIP --env ENV --out DIR [--quality preview|fast|balanced|best]   (preview: classic)
     diffren relight   CLIP --env ENV --out DIR [--no-metal] [--constant …] [--static-scene …] [--level-floor …]
     diffren edit      CLIP --out DIR [--env ENV] [--mask PNG|DIR | --mask-where EXPR] [--albedo R/G/B]
@@ -43,6 +43,7 @@ from pathlib import Path
 
 from . import __version__
 from .ensemble import ENSEMBLES
+from .materials import MATERIAL_MODES
 from .refine import REFINES
 from .errors import ClipError, DiffrenError
 from .formats import GBUFFERS, replace_dir
@@ -368,6 +369,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="edges = refine albedo, normals, roughness and metallic on the frames with an edge-aware "
                         "filter so outlines follow the frames' edges (runtime/refine.py, measured in README); "
                         "none = the networks' buffers as decoded")
+    k.add_argument("--materials", choices=list(MATERIAL_MODES), default="auto",
+                   help="auto = with the det. model, re-estimate roughness and metallic with the bundle's material "
+                        "head from the frames and the whole estimate (runtime/materials.py, measured in README), "
+                        "where the bundle has one and every buffer is decoded; head = require it; none = as decoded")
 
     footage, light, outputs = _footage_options(), _light_options(), _output_options()
 
@@ -429,6 +434,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="where buffers are estimated: mirror = also decompose the clip mirrored and average")
     ed.add_argument("--refine", choices=list(REFINES), default="edges",
                     help="where buffers are estimated: edges = outlines refined on the frames (runtime/refine.py)")
+    ed.add_argument("--materials", choices=list(MATERIAL_MODES), default="auto",
+                    help="where buffers are estimated: auto = roughness and metallic from the material head "
+                         "(runtime/materials.py) where the bundle has one")
     ed.set_defaults(func=cmd_edit)
 
     dm = sub.add_parser("demo", parents=[common],
@@ -746,6 +754,8 @@ def _post_stage_record(renderer) -> dict:
     still, the frames whose floor the level-floor stage turned (and by how much) and whose floor depth
     it made a plane (the fit's correlation)."""
     rec = {}
+    if renderer.decomposer.head_ran:
+        rec["materials"] = "roughness and metallic from the material head (runtime/materials.py)"
     frac = renderer.decomposer.static_fraction
     if frac is not None:
         rec["static_scene"] = {"still_pixels": round(float(frac), 4), "how": "temporal median (runtime/temporal.py)"}
@@ -857,7 +867,7 @@ def cmd_decompose(args) -> int:
     gb = renderer.decompose(clip.buffers["rgb"], args.buffers, steps, sampler, args.seed, det=det,
                             alpha=clip.buffers.get("alpha"), constants=consts, static_scene=_static_scene(args),
                             cameras=clip.cameras, level_floor=_level_floor(args), ensemble=args.ensemble,
-                            refine=args.refine)
+                            refine=args.refine, materials=args.materials)
     meta = _provenance(args, sampler, steps, renderer, buffers=args.buffers, det=det, ensemble=args.ensemble,
                        refine=args.refine,
                        depth="relative: Z in [%g, %g] on surfaces" % RELATIVE_DEPTH,
@@ -925,7 +935,7 @@ def cmd_relight(args) -> int:
     rgb, gb = renderer.relight(clip.buffers["rgb"], env, clip.cameras, e2w, steps, sampler,
                                args.seed, alpha=clip.buffers.get("alpha"), det=det, constants=consts, hint_quality=hq,
                                static_scene=_static_scene(args), level_floor=_level_floor(args),
-                               ensemble=args.ensemble, refine=args.refine)
+                               ensemble=args.ensemble, refine=args.refine, materials=args.materials)
     meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env), det=det, ensemble=args.ensemble,
                        refine=args.refine,
                        hint_quality=[hq.lights, hq.steps], **_post_stage_record(renderer),
@@ -1002,7 +1012,7 @@ def cmd_edit(args) -> int:
         gb.update(renderer.decompose(clip.buffers["rgb"], estimate, steps, sampler, args.seed,
                                      alpha=gb.get("alpha"), det=det, static_scene=_static_scene(args),
                                      cameras=clip.cameras, level_floor=_level_floor(args), ensemble=args.ensemble,
-                                     refine=args.refine))
+                                     refine=args.refine, materials=args.materials))
     before = dict(gb)
     edited, obj_mask = gb, None
     try:

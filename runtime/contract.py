@@ -32,6 +32,11 @@ renderer's full-resolution decoder) latents [N, 5·(4+1), h, w] (as gbuffer_deco
 guide [N, GBUFFER_GUIDE_CHANNELS, H, W] (runtime/guided.py GBUFFER_GUIDE_LAYOUT: gbuffer_decoder's
 output codes, then the exposure-normalised input frames) → gbuffers [N, 9, H, W] (as gbuffer_decoder's).
 
+Optional: material_head (train/material_head.py; runtime/materials.py) x [F, MATERIAL_HEAD_CHANNELS, H, W]
+(one clip: the exposure-normalised frames' encodings, the coverage and the networks' estimate,
+runtime/materials.py head_inputs; H, W multiples of runtime/materials.py MULTIPLE) → materials
+[F, 2, H, W] (roughness, metallic in [0, 1]).
+
 The UNet graphs are the raw network F_θ; the EDM preconditioning
 D(x; σ) = c_skip·x + c_out·F_θ(c_in·x; c_noise) is applied by the caller in float64
 (runtime/edm.py), never inside a graph. "Scaled latent" = latent × latent_scale (manifest).
@@ -70,6 +75,7 @@ OPTIONAL_GRAPHS: dict[str, str] = {
     "gbuffer_decoder": "gbuffer_decoder",
     "guided_decoder": "guided_decoder",
     "guided_gbuffer_decoder": "guided_gbuffer_decoder",
+    "material_head": "material_head",
 }
 
 
@@ -87,6 +93,7 @@ GRAPH_IO: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "gbuffer_decoder": (("latents",), ("gbuffers",)),
     "guided_decoder": (("latent", "guide"), ("image",)),
     "guided_gbuffer_decoder": (("latents", "guide"), ("gbuffers",)),
+    "material_head": (("x",), ("materials",)),
 }
 
 

@@ -25,6 +25,11 @@ Test-time mirror ensemble (``ensemble="mirror"``, runtime/ensemble.py): the netw
 (:meth:`Decompose._estimate`) runs again on the mirrored frames, that estimate is mirrored back and
 averaged with the direct one, before the post-stages (level floor, static scene) and the coverage.
 
+Material head (``materials="auto"``, the default; runtime/materials.py): with the det. model (the head
+was trained on its estimates), where the bundle has the ``material_head`` graph and every buffer is decoded, roughness and metallic are re-estimated by it from
+the frames and the whole estimate (each buffer's pass sees no other buffer); after the networks' pass
+(and the ensemble), before the edge refinement. ``materials="none"``: the networks' pass as decoded.
+
 Edge refinement (``refine="edges"``, the default; runtime/refine.py): the estimate's albedo, normal,
 roughness and metallic are refined on the exposure-normalised frames by a confidence-weighted joint
 bilateral filter, so outlines follow the frames' edges; after the networks' pass (and the ensemble),
@@ -50,6 +55,7 @@ from .ensemble import ENSEMBLES, mean_coverage, mean_estimates, mirror_buffer, m
 from .errors import DiffrenError
 from .formats import BUFFER_CHANNELS, GBUFFERS
 from .hints import frame_exposure_scale
+from .materials import HEAD_READS, MATERIAL_MODES, MaterialHead
 from .refine import REFINES, EdgeRefine
 from .ground import LEVEL_FLOOR_MODES, FloorPlaneDepth, LevelFloor, camera_rotations
 from .temporal import STATIC_SCENE_MODES, StaticScene, cameras_static
@@ -128,6 +134,9 @@ class Decompose:
         #: and per frame the fit's correlation in the last call (None: frame left alone)
         self.plane = FloorPlaneDepth()
         self.floor_plane_fits: list | None = None
+        #: the material head (runtime/materials.py) and whether it ran in the last call
+        self.head = MaterialHead(bundle)
+        self.head_ran: bool | None = None
         #: the edge refinement (runtime/refine.py)
         self.edges = EdgeRefine()
 
@@ -177,6 +186,7 @@ class Decompose:
         level_floor: str = "auto",
         ensemble: str = "none",
         refine: str = "edges",
+        materials: str = "auto",
     ) -> dict[str, np.ndarray]:
         """:meth:`runtime.pipeline.Renderer.decompose`."""
         consts = parse_constants(constants)
@@ -184,11 +194,15 @@ class Decompose:
             raise DiffrenError(f"ensemble must be one of {', '.join(ENSEMBLES)}, got '{ensemble}'")
         if refine not in REFINES:
             raise DiffrenError(f"refine must be one of {', '.join(REFINES)}, got '{refine}'")
+        if materials not in MATERIAL_MODES:
+            raise DiffrenError(f"materials must be one of {', '.join(MATERIAL_MODES)}, got '{materials}'")
+        if materials == "head" and not self.head.available:
+            raise DiffrenError(f"{self.bundle.path}: bundle has no material head (material_head); use materials none")
         if static_scene not in STATIC_SCENE_MODES:
             raise DiffrenError(f"static_scene must be one of {', '.join(STATIC_SCENE_MODES)}, got '{static_scene}'")
         if level_floor not in LEVEL_FLOOR_MODES:
             raise DiffrenError(f"level_floor must be one of {', '.join(LEVEL_FLOOR_MODES)}, got '{level_floor}'")
-        self.static_fraction, self.floor_turns, self.floor_plane_fits = None, None, None
+        self.static_fraction, self.floor_turns, self.floor_plane_fits, self.head_ran = None, None, None, False
         buffers = list(dict.fromkeys(buffers))
         bad = [b for b in buffers if b not in GBUFFERS]
         if bad or not (buffers or consts):
@@ -225,6 +239,15 @@ class Decompose:
                     alpha_est = mean_coverage(alpha_est, mirror_frames(alpha_m))
         if alpha_est is not None:
             alpha = alpha_est
+        reads = all(b in out for b, _ in HEAD_READS)
+        if materials == "head" and not reads:
+            raise DiffrenError("materials head: the material head reads every buffer of the estimate; decompose "
+                               f"all of {', '.join(b for b, _ in HEAD_READS)} (none declared constant)")
+        # runtime/materials.py; trained on the det. model's estimates, so "auto" uses it with that model only
+        if materials == "head" or (materials == "auto" and det and reads and self.head.available):
+            with self.timer.stage("material head"):
+                out = self.head(out, rgb, alpha)
+            self.head_ran = True
         if refine == "edges" and out:  # runtime/refine.py: outlines from the frames
             with self.timer.stage("edge refinement"):
                 out = self.edges(out, rgb, alpha, threads=self.bundle.threads)

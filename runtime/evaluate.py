@@ -194,6 +194,10 @@ def evaluate_split(
                 det_raw = timed("Ours decompose (det., no refinement)", renderer.decompose, gt_rgb, GBUFFERS,
                                 det=True, alpha=alpha, cameras=clip.cameras, refine="none")
                 t3.setdefault("Ours (det., no edge refinement)", []).append(gbuffer_scores(det_raw, gb, alpha))
+                if renderer.decomposer.head.available:  # roughness, metallic as decoded (runtime/materials.py)
+                    det_nm = timed("Ours decompose (det., no material head)", renderer.decompose, gt_rgb, GBUFFERS,
+                                   det=True, alpha=alpha, cameras=clip.cameras, materials="none")
+                    t3.setdefault("Ours (det., no material head)", []).append(gbuffer_scores(det_nm, gb, alpha))
                 # the test-time mirror ensemble (runtime/ensemble.py): twice the networks, for accuracy
                 det_m = timed("Ours decompose (det., mirror)", renderer.decompose, gt_rgb, GBUFFERS, det=True,
                               alpha=alpha, cameras=clip.cameras, ensemble="mirror")

@@ -49,6 +49,8 @@ _STORE = (64, 128)
 #: trained on hints of these; :class:`HintQuality` raises both for the costlier tiers).
 LIGHTS = 12
 STEPS = 12
+#: Screen distance (pixels, Chebyshev) a shadow ray travels from its origin before a step can hit (_march).
+START_PX = 1.5
 #: Fewest shadow rays worth a thread of their own in the march (below it, thread start-up costs more).
 _RAYS_PER_THREAD = 65536
 
@@ -204,26 +206,34 @@ def _march(state: tuple, steps_t: np.ndarray, flat_depth: np.ndarray, H: int, W:
            occluded: np.ndarray) -> None:
     """March one batch of shadow rays through the depth buffers; sets ``occluded[rid]`` on a hit.
 
-    ``state`` = (``[6, N]`` rows E, G, A, B, C, D; base; rid), per ray: the view-space depth along the ray
-    −z(t) = E + G·t and the projective numerators of its pixel column / row, col = W/2 + (A + B·t)/(E + G·t),
-    row = H/2 − (C + D·t)/(E + G·t) (the pinhole projection with the frame's pixel scales folded
-    in, so a step costs one division); ``base`` the offset of the ray's frame in ``flat_depth``;
-    ``rid`` the flat (pixel, light) index into ``occluded``. Rays leave the batch as they hit or
-    leave the frame."""
+    ``state`` = (``[8, N]`` rows E, G, A, B, C, D, c0, r0; base; rid), per ray: the view-space depth along
+    the ray −z(t) = E + G·t and the projective numerators of its pixel column / row,
+    col = W/2 + (A + B·t)/(E + G·t), row = H/2 − (C + D·t)/(E + G·t) (the pinhole projection with the
+    frame's pixel scales folded in, so a step costs one division), and (c0, r0) = (A/E, C/E), its
+    origin's offsets from the frame's centre in pixels; ``base`` the offset of the ray's frame in
+    ``flat_depth``; ``rid`` the flat (pixel, light) index into ``occluded``. A step counts as a hit
+    only once the ray has left its origin's pixel neighbourhood, ≥ :data:`START_PX` pixels away
+    (the contact-shadow start offset of screen-space tracers): within it the depth the ray is
+    tested against is the origin's own surface, sampled on the pixel grid, and a grazing or
+    noisy surface then shadows itself (measured on the shipped sample clip's estimated buffers at
+    the ``fast`` tier's 24 steps: isolated pixels of visibility < 0.3 of their 5×5 median, 1,567
+    before, README "Session 13"). Rays leave the batch as they hit or leave the frame."""
     fs, base, rid = state
-    half_w, half_h, one = np.float32(W * 0.5), np.float32(H * 0.5), np.float32(1.0)
+    half_w, half_h, one, start = np.float32(W * 0.5), np.float32(H * 0.5), np.float32(1.0), np.float32(START_PX)
     for t in steps_t:
         if rid.size == 0:
             break
-        E, G, A, B, C, D = fs
+        E, G, A, B, C, D, c0, r0 = fs
         qz = E + G * t
         front = qz > 1e-4
         inv = one / np.where(front, qz, one)
-        col = np.floor(half_w + (A + B * t) * inv).astype(np.int32).view(np.uint32)  # < 0 wraps past W
-        row = np.floor(half_h - (C + D * t) * inv).astype(np.int32).view(np.uint32)
+        cx, cy = (A + B * t) * inv, (C + D * t) * inv  # offsets from the frame's centre, pixels
+        col = np.floor(half_w + cx).astype(np.int32).view(np.uint32)  # < 0 wraps past W
+        row = np.floor(half_h - cy).astype(np.int32).view(np.uint32)
         inside = front & (col < W) & (row < H)
+        away = np.maximum(np.abs(cx - c0), np.abs(cy - r0)) >= start
         zb = flat_depth[base + np.minimum(row, H - 1).astype(np.int32) * W + np.minimum(col, W - 1).astype(np.int32)]
-        hit = inside & (zb > 0) & (qz > zb * np.float32(1.001)) & (qz < zb + thickness)
+        hit = inside & away & (zb > 0) & (qz > zb * np.float32(1.001)) & (qz < zb + thickness)
         occluded[rid[hit]] = True
         keep = inside & ~hit
         # a ray that left the frame stays out (the frustum is convex) and one that hit is already
@@ -266,7 +276,9 @@ def _visibility(depth: np.ndarray, cover: np.ndarray, n_c: np.ndarray, to_env: n
     occluded = np.zeros(cos.size, bool)
     Lr, Pm = l_cam[fi[m_idx], k_idx], P[m_idx]
     sxr, syr = sx[m_idx].astype(np.float32), sy[m_idx].astype(np.float32)
-    state = (np.stack([-Pm[:, 2], -Lr[:, 2], Pm[:, 0] * sxr, Lr[:, 0] * sxr, Pm[:, 1] * syr, Lr[:, 1] * syr]),
+    E0 = -Pm[:, 2]
+    state = (np.stack([E0, -Lr[:, 2], Pm[:, 0] * sxr, Lr[:, 0] * sxr, Pm[:, 1] * syr, Lr[:, 1] * syr,
+                       Pm[:, 0] * sxr / E0, Pm[:, 1] * syr / E0]),
              (fi[m_idx] * (H * W)).astype(np.int32), m_idx * cos.shape[1] + k_idx)
     steps_t = (scale * (np.arange(1, steps + 1) / steps) ** 1.5).astype(np.float32)
     flat_depth = depth.reshape(-1)

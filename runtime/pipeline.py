@@ -324,6 +324,7 @@ class Renderer:
         level_floor: str = "auto",
         ensemble: str = "none",
         refine: str = "edges",
+        materials: str = "auto",
     ) -> dict[str, np.ndarray]:
         """Estimate G-buffers of HDR frames ``rgb [F, H, W, 3]``; only ``buffers`` are computed.
 
@@ -346,11 +347,14 @@ class Renderer:
         ``ensemble`` (runtime/ensemble.py): "none" — one pass; "mirror" — the clip is also decomposed
         mirrored left-right and the two estimates averaged (twice the networks' time). ``refine``
         (runtime/refine.py): "edges" — albedo, normal, roughness and metallic refined on the frames by an
-        edge-aware filter, so that outlines follow the frames' edges; "none" — as decoded.
+        edge-aware filter, so that outlines follow the frames' edges; "none" — as decoded. ``materials``
+        (runtime/materials.py): "auto" — with ``det``, where the bundle has a material head and every buffer is decoded,
+        roughness and metallic re-estimated by it from the frames and the whole estimate (before the
+        refinement); "head" — the same, required; "none" — as decoded.
         """
         return self.decomposer(rgb, buffers, steps, sampler, seed, det=det, alpha=alpha, rgb_latent=rgb_latent,
                                static_scene=static_scene, cameras=cameras, level_floor=level_floor,
-                               constants=constants, ensemble=ensemble, refine=refine)
+                               constants=constants, ensemble=ensemble, refine=refine, materials=materials)
 
     def _decode_joint(self, lats: dict[str, np.ndarray], pads: tuple, size: tuple[int, int, int],
                       alpha_out: np.ndarray | None) -> dict[str, np.ndarray]:
@@ -423,16 +427,17 @@ class Renderer:
         level_floor: str = "auto",
         ensemble: str = "none",
         refine: str = "edges",
+        materials: str = "auto",
     ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Decompose ``rgb`` into all G-buffers (``constants`` skip their pass; ``static_scene``,
-        ``level_floor``, ``ensemble`` and ``refine`` as in :meth:`decompose`, with ``cameras``), then render them
+        ``level_floor``, ``ensemble``, ``refine`` and ``materials`` as in :meth:`decompose`, with ``cameras``), then render them
         under ``env``.
 
         Returns (relit radiance ``[F, H, W, 3]``, the G-buffers used).
         """
         gb = self.decompose(rgb, GBUFFERS, steps, sampler, seed, det=det, alpha=alpha, constants=constants,
                             static_scene=static_scene, cameras=cameras, level_floor=level_floor, ensemble=ensemble,
-                            refine=refine)
+                            refine=refine, materials=materials)
         return self.render(gb, env, cameras, env_to_world, steps, sampler, seed, hint_quality=hint_quality), gb
 
 

@@ -245,3 +245,28 @@ def test_hints_beside_the_encoders_keep_the_inputs_own_errors(guided_bundles):
     with pytest.raises(DiffrenError, match="normal"):
         r.render(flat, env, cams, None, steps=1, seed=0)
     np.testing.assert_array_equal(r.render(gb, env, cams, None, steps=1, seed=0), ref)
+
+
+def test_a_noisy_convex_surface_does_not_shadow_itself():
+    """Shadow acne (runtime/hints.py START_PX): a convex body cannot occlude light arriving above its own
+    horizon, so a lone sphere's visibility is 1 but where screen-space tracing is blind (rays that pass
+    behind its unseen back near the silhouette). With depth noise of 0.3 % (an estimated depth buffer is
+    never exact) a ray tested against its own pixel neighbourhood found the noisy surface in front of it:
+    10–14 % of the sphere's pixels came out below 0.9 at every quality before the start offset."""
+    from runtime.classic import camera_rays
+
+    H = W = 64
+    d = camera_rays(H, W, 40.0)
+    c, R = np.array([0.0, 0.0, -3.0]), 0.8
+    b = d @ c
+    disc = b * b - (c @ c - R * R)
+    on = disc > 0
+    P = d * (b - np.sqrt(np.maximum(disc, 0)))[..., None]
+    z = (-P[..., 2] * on) * (1 + 0.003 * np.random.default_rng(1).standard_normal((H, W)))
+    gb = {"normal": ((P - c) / R * on[..., None])[None].astype(np.float32),
+          "depth": (z * on)[None, ..., None].astype(np.float32),
+          "albedo": np.full((1, H, W, 3), 0.5, np.float32), "alpha": on[None, ..., None].astype(np.float32)}
+    env = (np.random.default_rng(0).random((16, 32, 3)) + 0.5).astype(np.float32)  # light from everywhere
+    for q in (Hm.HintQuality(12, 12), Hm.HintQuality(12, 24), Hm.HintQuality(24, 48)):
+        vis = Hm.radiance_hints(gb, env, np.eye(4)[None], 40.0, None, gb["alpha"], quality=q)["visibility"][0, ..., 0]
+        assert np.mean(vis[on] < 0.9) < 0.01, (q, np.mean(vis[on] < 0.9))

@@ -18,6 +18,7 @@ from torch import nn
 
 from .env_encoder import EnvEncoder, EnvEncoderConfig
 from .guided_decoder import GuidedDecoder, GuidedDecoderConfig
+from .material_head import MaterialHead, MaterialHeadConfig
 from .tiny_vae import GBufferDecoder, GBufferDecoderConfig, TinyVAE, TinyVAEConfig
 from .unet import SpatioTemporalUNet, UNetConfig
 from .vae import VAE, VAEConfig
@@ -32,6 +33,7 @@ MODEL_CLASSES: dict[str, tuple[type[nn.Module], type]] = {
     "EnvEncoder": (EnvEncoder, EnvEncoderConfig),
     "GBufferDecoder": (GBufferDecoder, GBufferDecoderConfig),
     "GuidedDecoder": (GuidedDecoder, GuidedDecoderConfig),
+    "MaterialHead": (MaterialHead, MaterialHeadConfig),
 }
 
 

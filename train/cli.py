@@ -15,6 +15,8 @@
                               the forward renderer's full-resolution decoder on radiance hints)
     diffren train guided-gbuffer-cache --data DIR --bundle BUNDLE --cache CACHE
     diffren train guided-gbuffer-decoder --cache CACHE --out CKPT_DIR --steps N  (train/train_guided_gbuffer.py)
+    diffren train material-cache --data DIR --bundle BUNDLE --cache CACHE
+    diffren train material-head --cache CACHE --out CKPT_DIR --steps N  (train/train_material_head.py)
     diffren train inverse-e2e --cache GGCACHE --bundle BUNDLE --ckpt CKPT_DIR --out DIR --steps N
                               (train/e2e_inverse.py: the det. model fine-tuned end to end through its decoders)
     diffren train eval-vae    --data EVAL_DIR --out CKPT_DIR
@@ -203,6 +205,33 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-cache", default=None)
     p.add_argument("--no-progress", action="store_true")
 
+    p = sub.add_parser("material-cache", help="the det. networks' estimate, frames and true materials of a clip "
+                                              "directory, for the material head (train/train_material_head.py)")
+    p.add_argument("--data", required=True)
+    p.add_argument("--bundle", required=True)
+    p.add_argument("--cache", required=True)
+    p.add_argument("--shard", default="0/1", help="fill only clips k with k %% n == i (i/n; processes share a cache)")
+    p.add_argument("--max-clips", type=int, default=None)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-progress", action="store_true")
+    p = sub.add_parser("material-head", help="train the inverse renderer's material head (roughness, metallic)")
+    p.add_argument("--cache", required=True, help="a material cache, or several separated by commas")
+    p.add_argument("--out", required=True)
+    p.add_argument("--eval-cache", default=None, help="material cache of a held-out split for the report")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch", type=int, default=2, help="clips per step")
+    p.add_argument("--frames", type=int, default=8, help="frames per clip per step (a random window)")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--small", action="store_true", help="a tiny head (tests)")
+    p.add_argument("--no-temporal", action="store_true",
+                   help="no per-level pooling over frames (the context at the deepest level only)")
+    p.add_argument("--no-albedo", action="store_true", help="roughness and metallic only (the albedo as estimated)")
+    p.add_argument("--ckpt-every", type=int, default=250)
+    p.add_argument("--max-clips", type=int, default=None)
+    p.add_argument("--no-progress", action="store_true")
+
     p = sub.add_parser("inverse-e2e", help="fine-tune the det. inverse model end to end through the G-buffer "
                                           "decoders with pixel-space task losses")
     p.add_argument("--cache", required=True, help="a guided-gbuffer-cache (normalised frames, coverage, target codes)")
@@ -305,6 +334,24 @@ def _run(args, command) -> int:
                                        latent_blocks=args.latent_blocks, angle=args.angle, scalar_l2=args.scalar_l2,
                                        command=command, progress=not args.no_progress)
         print(json.dumps(TGG.train_guided_gbuffer_decoder(g)))
+        return 0
+    if args.cmd == "material-cache":
+        from synth.cli import parse_shard
+
+        from .train_material_head import build_cache as build_material_cache
+
+        print(json.dumps(build_material_cache(args.data, args.bundle, args.cache, args.threads, args.max_clips,
+                                              not args.no_progress, parse_shard(args.shard))))
+        return 0
+    if args.cmd == "material-head":
+        from . import train_material_head as TMH
+
+        m = TMH.MaterialHeadTrainArgs(cache=args.cache, out=args.out, eval_cache=args.eval_cache, steps=args.steps,
+                                      seed=args.seed, batch=args.batch, frames=args.frames, lr=args.lr,
+                                      threads=args.threads, small=args.small, temporal=not args.no_temporal, albedo=not args.no_albedo,
+                                      ckpt_every=args.ckpt_every,
+                                      max_clips=args.max_clips, command=command, progress=not args.no_progress)
+        print(json.dumps(TMH.train_material_head(m)))
         return 0
     if args.cmd == "inverse-e2e":
         from . import e2e_inverse as E2E

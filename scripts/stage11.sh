@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# Stage 11 (session 13): the material head (runtime/materials.py, train/material_head.py) on the shipped
+# stage-9 networks. The head learns to correct the networks' estimate on clips they were not trained on, so its
+# training clips are fresh ones: seed 4000 (session 12's, 687 clips) and seed 5000 (rendered in this session,
+# as many as time allowed; the count is in TRAINING.md). Stage 9 trained on seed 2000.
+#   1. the clips (two seeds) and the held-out (seed 900000) / tuning (seed 700000) splits, as in stage 10;
+#   2. their material caches, made with the shipped bundle (the det. pass as deployed, no refinement);
+#   3. the head (3,000 steps, batch 2 clips x 8 frames, one core), scored on the tuning split;
+#   4. exported with the recovered stage-9 checkpoints, the bundle evaluated as deployed.
+# Every step resumes where it stopped.
+#   DATA=/work/data WORK=/work CLIPS4=2000 bash scripts/stage11.sh
+set -euo pipefail
+DATA=${DATA:-/work/data}; WORK=${WORK:-/work}; CKPT=${CKPT:-/work/ckpt_s9}; CLIPS3=${CLIPS3:-687}
+CLIPS4=${CLIPS4:-2000}; STEPS=${STEPS:-3000}
+[ -e "$CKPT/inverse_det.json" ] || diffren train recover --out "$CKPT"
+# 1.
+diffren synth --out "$DATA/train3" --clips "$CLIPS3" --seed 4000 --kind mixed --res 128 --frames 8 --spp 32 \
+  --threads 1 --no-progress
+diffren synth --out "$DATA/train4" --clips "$CLIPS4" --seed 5000 --kind mixed --res 128 --frames 8 --spp 32 \
+  --threads 1 --no-progress
+[ -e "$DATA/eval/clip_00015.relit" ] || diffren synth --out "$DATA/eval" --clips 16 --seed 900000 --kind mixed \
+  --res 128 --frames 8 --spp 64 --threads 1 --relit
+[ -e "$DATA/tune/clip_00023" ] || diffren synth --out "$DATA/tune" --clips 24 --seed 700000 --kind mixed --spp 32
+# 2.
+for split in train3 train4 tune eval; do
+  diffren train material-cache --data "$DATA/$split" --bundle runtime/assets/bundle --cache "$WORK/mcache_$split" \
+    --no-progress
+done
+# 3.
+diffren train material-head --cache "$WORK/mcache_train3,$WORK/mcache_train4" --eval-cache "$WORK/mcache_tune" \
+  --out "$WORK/mh" --steps "$STEPS" --threads 1 --no-progress
+# 4.
+rm -rf "$WORK/ckpt_s11" && cp -r "$CKPT" "$WORK/ckpt_s11"
+cp "$WORK/mh"/material_head.{json,safetensors} "$WORK/ckpt_s11/"
+diffren export --ckpt "$WORK/ckpt_s11" --out "$WORK/bundle_s11" --storage fp16w --precision int8 \
+  --calib "$DATA/train2/clip_00000" "$DATA/train2/clip_00001" "$DATA/train2/clip_00002" "$DATA/train2/clip_00003"
+diffren eval "$DATA/eval" --out "$WORK/eval_s11" --max-clips 8 --bundle "$WORK/bundle_s11"
