@@ -1,18 +1,18 @@
 #!/usr/bin/env bash
 # Stage 11 (session 13): the material head (runtime/materials.py, train/material_head.py) on the shipped
-# stage-9 networks. The head learns to correct the networks' estimate on clips they were not trained on, so its
-# training clips are fresh ones: seed 4000 (session 12's, 687 clips) and seed 5000 (rendered in this session,
-# as many as time allowed; the count is in TRAINING.md). Stage 9 trained on seed 2000.
+# stage-9 networks — measured, not shipped. The head learns to correct the networks' estimate on clips they were
+# not trained on, so its training clips are fresh ones: seed 4000 (session 12's, 687 clips) and seed 5000
+# (rendered in this session: 207 were cached; the count is in TRAINING.md). Stage 9 trained on seed 2000.
 #   1. the clips (two seeds) and the held-out (seed 900000) / tuning (seed 700000) splits, as in stage 10;
 #   2. their material caches, made with the shipped bundle (the det. pass as deployed, no refinement);
-#   3. the head (3,000 steps, batch 2 clips x 8 frames, one core), scored on the tuning split;
-#   4. exported with the recovered stage-9 checkpoints, the bundle evaluated as deployed.
+#   3. head C (3,000 steps, batch 2 clips x 8 frames, one core, per-level pooling over frames, albedo too,
+#      per-clip RMSE loss), scored against the estimate on the held-out, tuning and training splits
+#      (results/stage12/material_head.md). It did not beat the estimate; no bundle was exported.
 # Every step resumes where it stopped.
-#   DATA=/work/data WORK=/work CLIPS4=2000 bash scripts/stage11.sh
+#   DATA=/work/data WORK=/work bash scripts/stage11.sh
 set -euo pipefail
-DATA=${DATA:-/work/data}; WORK=${WORK:-/work}; CKPT=${CKPT:-/work/ckpt_s9}; CLIPS3=${CLIPS3:-687}
-CLIPS4=${CLIPS4:-2000}; STEPS=${STEPS:-3000}
-[ -e "$CKPT/inverse_det.json" ] || diffren train recover --out "$CKPT"
+DATA=${DATA:-/work/data}; WORK=${WORK:-/work}; CLIPS3=${CLIPS3:-687}
+CLIPS4=${CLIPS4:-207}; STEPS=${STEPS:-3000}
 # 1.
 diffren synth --out "$DATA/train3" --clips "$CLIPS3" --seed 4000 --kind mixed --res 128 --frames 8 --spp 32 \
   --threads 1 --no-progress
@@ -28,10 +28,7 @@ for split in train3 train4 tune eval; do
 done
 # 3.
 diffren train material-head --cache "$WORK/mcache_train3,$WORK/mcache_train4" --eval-cache "$WORK/mcache_tune" \
-  --out "$WORK/mh" --steps "$STEPS" --threads 1 --no-progress
-# 4.
-rm -rf "$WORK/ckpt_s11" && cp -r "$CKPT" "$WORK/ckpt_s11"
-cp "$WORK/mh"/material_head.{json,safetensors} "$WORK/ckpt_s11/"
-diffren export --ckpt "$WORK/ckpt_s11" --out "$WORK/bundle_s11" --storage fp16w --precision int8 \
-  --calib "$DATA/train2/clip_00000" "$DATA/train2/clip_00001" "$DATA/train2/clip_00002" "$DATA/train2/clip_00003"
-diffren eval "$DATA/eval" --out "$WORK/eval_s11" --max-clips 8 --bundle "$WORK/bundle_s11"
+  --out "$WORK/mh_C" --steps "$STEPS" --threads 1 --no-progress
+python scripts/material_head_check.py --ckpt C="$WORK/mh_C" --cache held-out="$WORK/mcache_eval" \
+  --cache tuning="$WORK/mcache_tune" --cache "training (every 23rd)=$WORK/mcache_train3::23" \
+  --out results/stage12/material_head.md

@@ -175,15 +175,19 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-cache", default=None, help="guided cache of a held-out split for the report")
     p.add_argument("--no-progress", action="store_true")
 
-    p = sub.add_parser("guided-gbuffer-cache", help="det. latents, joint decodes and frames of a clip directory, "
-                                                    "for the guided G-buffer decoder (train/train_guided_gbuffer.py)")
-    p.add_argument("--data", required=True)
-    p.add_argument("--bundle", required=True)
-    p.add_argument("--cache", required=True)
-    p.add_argument("--shard", default="0/1", help="fill only clips k with k %% n == i (i/n; processes share a cache)")
-    p.add_argument("--max-clips", type=int, default=None)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--no-progress", action="store_true")
+    def cache_parser(cmd: str, help_: str) -> None:
+        """A cache made by running a bundle over a clip directory (guided-gbuffer-cache, material-cache)."""
+        p = sub.add_parser(cmd, help=help_)
+        p.add_argument("--data", required=True)
+        p.add_argument("--bundle", required=True)
+        p.add_argument("--cache", required=True)
+        p.add_argument("--shard", default="0/1", help="fill only clips k with k %% n == i (i/n; processes share a cache)")
+        p.add_argument("--max-clips", type=int, default=None)
+        p.add_argument("--threads", type=int, default=1)
+        p.add_argument("--no-progress", action="store_true")
+
+    cache_parser("guided-gbuffer-cache", "det. latents, joint decodes and frames of a clip directory, "
+                                         "for the guided G-buffer decoder (train/train_guided_gbuffer.py)")
     p = sub.add_parser("guided-gbuffer-decoder", help="train the inverse renderer's full-resolution guided G-buffer decoder")
     p.add_argument("--cache", required=True)
     p.add_argument("--out", required=True)
@@ -205,15 +209,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-cache", default=None)
     p.add_argument("--no-progress", action="store_true")
 
-    p = sub.add_parser("material-cache", help="the det. networks' estimate, frames and true materials of a clip "
-                                              "directory, for the material head (train/train_material_head.py)")
-    p.add_argument("--data", required=True)
-    p.add_argument("--bundle", required=True)
-    p.add_argument("--cache", required=True)
-    p.add_argument("--shard", default="0/1", help="fill only clips k with k %% n == i (i/n; processes share a cache)")
-    p.add_argument("--max-clips", type=int, default=None)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--no-progress", action="store_true")
+    cache_parser("material-cache", "the det. networks' estimate, frames and true materials of a clip directory, "
+                                   "for the material head (train/train_material_head.py)")
     p = sub.add_parser("material-head", help="train the inverse renderer's material head (roughness, metallic)")
     p.add_argument("--cache", required=True, help="a material cache, or several separated by commas")
     p.add_argument("--out", required=True)
@@ -316,13 +313,15 @@ def _run(args, command) -> int:
                                      args.threads, args.seed, args.max_clips, not args.no_progress, qualities,
                                      parse_shard(args.shard))))
         return 0
-    if args.cmd == "guided-gbuffer-cache":
+    if args.cmd in ("guided-gbuffer-cache", "material-cache"):  # the same arguments, one builder each
         from synth.cli import parse_shard
 
-        from .train_guided_gbuffer import build_cache as build_gb_cache
-
-        print(json.dumps(build_gb_cache(args.data, args.bundle, args.cache, args.threads, args.max_clips,
-                                        not args.no_progress, parse_shard(args.shard))))
+        if args.cmd == "guided-gbuffer-cache":
+            from .train_guided_gbuffer import build_cache as build
+        else:
+            from .train_material_head import build_cache as build
+        print(json.dumps(build(args.data, args.bundle, args.cache, args.threads, args.max_clips, not args.no_progress,
+                               parse_shard(args.shard))))
         return 0
     if args.cmd == "guided-gbuffer-decoder":
         from . import train_guided_gbuffer as TGG
@@ -334,14 +333,6 @@ def _run(args, command) -> int:
                                        latent_blocks=args.latent_blocks, angle=args.angle, scalar_l2=args.scalar_l2,
                                        command=command, progress=not args.no_progress)
         print(json.dumps(TGG.train_guided_gbuffer_decoder(g)))
-        return 0
-    if args.cmd == "material-cache":
-        from synth.cli import parse_shard
-
-        from .train_material_head import build_cache as build_material_cache
-
-        print(json.dumps(build_material_cache(args.data, args.bundle, args.cache, args.threads, args.max_clips,
-                                              not args.no_progress, parse_shard(args.shard))))
         return 0
     if args.cmd == "material-head":
         from . import train_material_head as TMH

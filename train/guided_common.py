@@ -90,9 +90,10 @@ def cosine_lr(step: int, a) -> float:
 
 
 def fit(name: str, a, config, batch_loss: Callable, evaluate: Callable, extra: dict,
-        eval_report: Callable[[int, dict], dict]) -> dict:
+        eval_report: Callable[[int, dict], dict], make_model: Callable | None = None) -> dict:
     """Train ``GuidedDecoder(config)`` (or resume it from ``a.out``; or, with ``a.init``, fine-tune
-    the checkpoint ``a.init/NAME``) for ``a.steps`` steps.
+    the checkpoint ``a.init/NAME``) for ``a.steps`` steps. ``make_model(config)`` builds a fresh model
+    (default ``GuidedDecoder``; the material head's trainer passes its own class).
 
     ``batch_loss(model, rng)`` → the loss of one batch; ``evaluate(ema)`` → the held-out report
     (at the end); ``extra``: recorded in every checkpoint; ``eval_report(step, report)`` → the
@@ -121,7 +122,7 @@ def fit(name: str, a, config, batch_loss: Callable, evaluate: Callable, extra: d
             model = grow_latent_blocks(model, grow)
             config = model.config
     else:
-        model = GuidedDecoder(config)
+        model = (make_model or GuidedDecoder)(config)
     if state is not None:
         model.load_state_dict(state["model"])
         step = int(state["step"])

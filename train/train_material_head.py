@@ -1,4 +1,4 @@
-"""Train the inverse renderer's material head (train/material_head.py; issue 12: roughness and metallic).
+"""Train the inverse renderer's material head (train/material_head.py; issue 12: albedo, roughness and metallic).
 
 ``diffren train material-cache --data DIR --bundle BUNDLE --cache CACHE`` runs the deployed det.
 networks' pass of BUNDLE on every clip (runtime/decompose.py ``Decompose._estimate``: the frames
@@ -16,9 +16,8 @@ Adam, cosine decay, EMA; mirrored clips with p = 1/2 (the normal's x negated).
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +26,7 @@ import torch
 from runtime.errors import DiffrenError
 from runtime.materials import HEAD_BUFFERS, HEAD_OUTPUTS, head_inputs, input_channel
 
-from .guided_common import cache_files, cosine_lr, fill_cache
+from .guided_common import cache_files, fill_cache, fit
 
 NAME = "material_head"
 
@@ -184,89 +183,33 @@ class MaterialHeadTrainArgs:
 
 
 def train_material_head(a: MaterialHeadTrainArgs) -> dict:
-    from .checkpoint import load_checkpoint, save_checkpoint
-    from .ema import EMA
+    """Fit the head on ``a.cache`` (one material cache, or several separated by commas) with the guided
+    decoders' loop (train/guided_common.py fit: EMA, resumable state, CSV log, checkpoints); the report is
+    :func:`evaluate` on ``a.eval_cache`` (or the cache's last clips)."""
     from .material_head import MaterialHead, MaterialHeadConfig, small_config
-    from .train_vae import (
-        CSVLog, _jsonable, load_state, optimizer_step, progress, restore_run_state, rng_state, run_info, save_state,
-        set_threads,
-    )
 
-    set_threads(a.threads)
     caches = [c for c in str(a.cache).split(",") if c]  # several caches (e.g. clips of several seeds) train together
     train_files, eval_files, info = cache_files(dataclasses.replace(a, cache=caches[0]), "material-cache")
-    for extra in caches[1:]:
-        more, _, more_info = cache_files(dataclasses.replace(a, cache=extra, eval_cache=a.eval_cache or extra),
+    for extra_cache in caches[1:]:
+        more, _, more_info = cache_files(dataclasses.replace(a, cache=extra_cache, eval_cache=a.eval_cache or extra_cache),
                                          "material-cache")
         if more_info.get("bundle") != info.get("bundle"):
-            raise DiffrenError(f"{extra}: made with bundle {more_info.get('bundle')}, {caches[0]} with {info.get('bundle')}")
+            raise DiffrenError(f"{extra_cache}: made with bundle {more_info.get('bundle')}, {caches[0]} with "
+                               f"{info.get('bundle')}")
         train_files += more
     train_files = train_files[:a.max_clips]
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(a.seed)
-    rng = np.random.default_rng(a.seed)
-    state = load_state(out, NAME)
-    if state is not None:
-        model, config, _ = load_checkpoint(out, NAME)
-        model.load_state_dict(state["model"])
-        step = int(state["step"])
-    else:
-        config = small_config() if a.small else MaterialHeadConfig(temporal=a.temporal,
-                                                                     out_channels=5 if a.albedo else 2)
-        model, step = MaterialHead(config), 0
-    ema = EMA(model, a.ema)
-    if state is not None:
-        ema.model.load_state_dict(state["ema"])
-    opt = torch.optim.Adam(model.parameters(), lr=a.lr)
-    restore_run_state(state, opt, rng)
     t_load = time.perf_counter()
     sampler = ClipSampler(train_files)
     held = [load_clip(f) for f in eval_files]
     print(f"material head: {len(train_files)} training clips, {len(held)} held out "
           f"(loaded in {time.perf_counter() - t_load:.0f} s)", flush=True)
-    logf = CSVLog(out / f"{NAME}.log.csv", ["step", "loss", "lr", "sec_per_step", "time"], step)
-    run = run_info(a.command, str(a.cache), a.steps, a.seed, trainer=NAME, args=_jsonable(asdict(a)),
-                   cache_info=info, train_clips=len(train_files), eval_clips=len(eval_files))
+    config = small_config() if a.small else MaterialHeadConfig(temporal=a.temporal, out_channels=5 if a.albedo else 2)
 
-    def checkpoint(final: bool = False) -> dict:
-        rec = {**run, "step": step, "rgb_exposure_reference": info.get("rgb_exposure_reference")}
-        if final:
-            rec["eval"] = evaluate(ema.model, held)
-            (out / f"{NAME}.eval.json").write_text(json.dumps({"step": step, **rec["eval"]}, indent=1))
-        save_state(out, NAME, {"step": step, "model": model.state_dict(), "ema": ema.model.state_dict(),
-                               "optimizer": opt.state_dict(), "rng": rng_state(rng), "torch_rng": torch.get_rng_state()})
-        save_checkpoint(out, NAME, ema.model, config, rec)
-        return rec
-
-    model.train()
-    t_start, t_last, n_last, times = time.perf_counter(), time.perf_counter(), 0, []
-    bar = progress(a.steps, step, "material head") if a.progress else None
-    while step < a.steps:
-        t0 = time.perf_counter()
-        lr = cosine_lr(step, a)
-        for g in opt.param_groups:
-            g["lr"] = lr
+    def batch_loss(model, rng):
         x, t, m = sampler.sample(a.batch, a.frames, rng)
-        loss = clip_rmse_loss(model(x), t, m)
-        optimizer_step(opt, loss, "material head", step)
-        ema.update(model, step)
-        model.train()
-        step += 1
-        times.append(time.perf_counter() - t0)
-        n_last += 1
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss.item():.4f}")
-        if step % a.log_every == 0 or step == a.steps:
-            now = time.perf_counter()
-            logf.write({"step": step, "loss": loss.item(), "lr": lr, "sec_per_step": (now - t_last) / n_last,
-                        "time": time.time()})
-            t_last, n_last = now, 0
-        if step % a.ckpt_every == 0 and step < a.steps:
-            checkpoint()
-    if bar is not None:
-        bar.close()
-    rec = checkpoint(final=True)
-    return {"step": step, "sec_per_step": float(np.median(times)) if times else None,
-            "seconds": time.perf_counter() - t_start, "eval": rec.get("eval")}
+        return clip_rmse_loss(model(x), t, m)
+
+    extra = {"cache_info": info, "train_clips": len(train_files), "eval_clips": len(held),
+             "rgb_exposure_reference": info.get("rgb_exposure_reference")}
+    return fit(NAME, a, config, batch_loss, lambda ema: evaluate(ema, held), extra,
+               lambda step, report: {"step": step, **report}, make_model=MaterialHead)

@@ -72,11 +72,18 @@ def bench_buffer_batch(bundle_dir, rgb: np.ndarray, threads: int, repeats: int, 
     for graph in ("inverse_unet", "inverse_unet_det"):
         if not bundle.has_graph(graph):
             continue
+        cond = rec["cond"]  # the RGB latent, as the sampled model reads it
+        if graph == "inverse_unet_det" and bundle.det_pixel_channels:  # + the frames (runtime/guided.py)
+            from runtime.pipeline import Renderer
+
+            dec = Renderer(bundle).decomposer
+            rgb_n = np.asarray(rgb, np.float32) * np.float32(dec.exposure_factor(rgb))
+            cond = dec.condition(cond, rgb_n, det=True)
         feeds = {}
         for B in (1, n):
             feeds[B] = {"x": rng.standard_normal((B,) + rec["x"].shape[1:]).astype(np.float32),
                         "c_noise": np.full((B,), rec["c_noise"][0], np.float32),
-                        "cond": np.repeat(rec["cond"], B, axis=0), "domain": np.arange(B, dtype=np.int64)}
+                        "cond": np.repeat(cond, B, axis=0), "domain": np.arange(B, dtype=np.int64)}
             bundle.run(graph, feeds[B])  # warm-up
         # interleaved: n calls of B = 1, then one call of B = n, ``repeats`` times (one machine state for both)
         ts: dict[int, list] = {1: [], n: []}
