@@ -265,6 +265,33 @@ def guided_bundles(tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="session")
+def head_bundle(tmp_path_factory):
+    """A tiny bundle as the shipped one is built, every weight redrawn: the det. model with the frames' pixel
+    condition (a grown stem, manifest det_pixel_channels), the guided G-buffer decoder (whose checkpoint sets
+    the input exposure decompose normalises to), and a material head (runtime/materials.py). Used by
+    tests/test_materials.py and the bench's det. feed test; its graphs' parity is checked where each is used."""
+    export = pytest.importorskip("export")
+    if not hasattr(export, "make_tiny_checkpoints"):
+        pytest.skip("needs the [train] extras")
+    import torch
+
+    from export.bundle import randomize_
+    from runtime.contract import DET_PIXEL_CHANNELS
+    from train.checkpoint import load_checkpoint, save_checkpoint
+    from train.unet import grow_pixel_stem
+
+    base = tmp_path_factory.mktemp("head")
+    export.make_tiny_checkpoints(base / "ckpt", 5, with_det=True, with_tiny_vae=True, with_gbuffer_decoder=True,
+                                 with_guided_gbuffer_decoder=True, with_material_head=True)
+    det, _, extra = load_checkpoint(base / "ckpt", "inverse_det")
+    grown = grow_pixel_stem(det, DET_PIXEL_CHANNELS, 8)
+    save_checkpoint(base / "ckpt", "inverse_det", randomize_(grown, torch.Generator().manual_seed(5)), grown.config,
+                    extra)
+    export.export_bundle(base / "ckpt", base / "bundle", verify=False, log=lambda *a, **k: None)
+    return base / "bundle"
+
+
 @pytest.fixture
 def demo_assets(tmp_path, monkeypatch):
     """A tiny sample clip and one env map in place of the shipped ones, for `diffren demo`."""

@@ -108,25 +108,16 @@ def test_bench_bad_arguments(bench_inputs, tmp_path, capsys):
     assert main(["bench", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 1
 
 
-def test_buffer_batch_feeds_the_det_models_pixel_condition(tmp_path, bundle_dir):
+def test_buffer_batch_feeds_the_det_models_pixel_condition(head_bundle):
     """The shipped det. model reads the frames beside the RGB latent (manifest det_pixel_channels): the
     bench's per-graph timing must feed it that condition, as decompose does (it fed the latent alone and
     `diffren bench` failed on the shipped bundle)."""
-    import export
     from export.bench import bench_buffer_batch
-    from runtime.contract import DET_PIXEL_CHANNELS
-    from train.checkpoint import load_checkpoint, save_checkpoint
-    from train.unet import grow_pixel_stem
+    from runtime.bundle import load_bundle
 
-    ckpt = tmp_path / "ckpt"
-    export.make_tiny_checkpoints(ckpt, 7, with_det=True, with_tiny_vae=True, with_gbuffer_decoder=True,
-                                 with_guided_gbuffer_decoder=True)
-    det, _, extra = load_checkpoint(ckpt, "inverse_det")
-    grown = grow_pixel_stem(det, DET_PIXEL_CHANNELS, 8)
-    save_checkpoint(ckpt, "inverse_det", grown, grown.config, extra)
-    export.export_bundle(ckpt, tmp_path / "bundle", verify=False, log=lambda *a, **k: None)
+    assert load_bundle(head_bundle).det_pixel_channels  # the case this test is about
     rgb = (np.random.default_rng(0).random((2, 40, 24, 3)) * 2).astype(np.float32)
-    out = bench_buffer_batch(tmp_path / "bundle", rgb, threads=1, repeats=1)
+    out = bench_buffer_batch(head_bundle, rgb, threads=1, repeats=1)
     graphs = {r["graph"] for r in out["rows"]}
     assert graphs == {"inverse_unet", "inverse_unet_det"}
     assert all(r["median_s"] > 0 for r in out["rows"])

@@ -108,18 +108,6 @@ def test_batch_of_clips_is_clips_alone():
         np.testing.assert_allclose(both[k].numpy(), alone[k].numpy(), atol=1e-5)
 
 
-@pytest.fixture(scope="module")
-def head_bundle(tmp_path_factory):
-    """A tiny bundle with a material head, every weight redrawn (its graph's parity: below), and the guided
-    G-buffer decoder, whose checkpoint sets the input exposure decompose normalises to."""
-    export = pytest.importorskip("export")
-    base = tmp_path_factory.mktemp("head")
-    export.make_tiny_checkpoints(base / "ckpt", 5, with_det=True, with_tiny_vae=True, with_gbuffer_decoder=True,
-                                 with_guided_gbuffer_decoder=True, with_material_head=True)
-    export.export_bundle(base / "ckpt", base / "bundle", verify=False, log=lambda *a, **k: None)
-    return base / "bundle"
-
-
 def _renderer(bundle):
     from runtime.bundle import load_bundle
     from runtime.pipeline import Renderer
