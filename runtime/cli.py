@@ -370,9 +370,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "filter so outlines follow the frames' edges (runtime/refine.py, measured in README); "
                         "none = the networks' buffers as decoded")
     k.add_argument("--materials", choices=list(MATERIAL_MODES), default="auto",
-                   help="auto = with the det. model, re-estimate roughness and metallic with the bundle's material "
-                        "head from the frames and the whole estimate (runtime/materials.py, measured in README), "
-                        "where the bundle has one and every buffer is decoded; head = require it; none = as decoded")
+                   help="auto = with the det. model, re-estimate albedo, roughness and metallic with the bundle's "
+                        "material head from the frames and the whole estimate (runtime/materials.py, measured in "
+                        "README; the shipped bundle has none), where the bundle has one and every buffer is decoded; "
+                        "head = require it; none = as decoded")
 
     footage, light, outputs = _footage_options(), _light_options(), _output_options()
 
@@ -435,7 +436,7 @@ def build_parser() -> argparse.ArgumentParser:
     ed.add_argument("--refine", choices=list(REFINES), default="edges",
                     help="where buffers are estimated: edges = outlines refined on the frames (runtime/refine.py)")
     ed.add_argument("--materials", choices=list(MATERIAL_MODES), default="auto",
-                    help="where buffers are estimated: auto = roughness and metallic from the material head "
+                    help="where buffers are estimated: auto = albedo, roughness and metallic from the material head "
                          "(runtime/materials.py) where the bundle has one")
     ed.set_defaults(func=cmd_edit)
 
@@ -755,7 +756,7 @@ def _post_stage_record(renderer) -> dict:
     it made a plane (the fit's correlation)."""
     rec = {}
     if renderer.decomposer.head_ran:
-        rec["materials"] = "roughness and metallic from the material head (runtime/materials.py)"
+        rec["materials"] = "albedo, roughness and metallic from the material head (runtime/materials.py)"
     frac = renderer.decomposer.static_fraction
     if frac is not None:
         rec["static_scene"] = {"still_pixels": round(float(frac), 4), "how": "temporal median (runtime/temporal.py)"}

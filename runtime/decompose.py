@@ -26,9 +26,10 @@ Test-time mirror ensemble (``ensemble="mirror"``, runtime/ensemble.py): the netw
 averaged with the direct one, before the post-stages (level floor, static scene) and the coverage.
 
 Material head (``materials="auto"``, the default; runtime/materials.py): with the det. model (the head
-was trained on its estimates), where the bundle has the ``material_head`` graph and every buffer is decoded, roughness and metallic are re-estimated by it from
-the frames and the whole estimate (each buffer's pass sees no other buffer); after the networks' pass
-(and the ensemble), before the edge refinement. ``materials="none"``: the networks' pass as decoded.
+was trained on its estimates), where the bundle has the ``material_head`` graph and every buffer is
+decoded, albedo, roughness and metallic are re-estimated by it from the frames and the whole estimate
+(each buffer's pass sees no other buffer); after the networks' pass (and the ensemble), before the edge
+refinement. ``materials="none"``: the networks' pass as decoded. The shipped bundle has no head.
 
 Edge refinement (``refine="edges"``, the default; runtime/refine.py): the estimate's albedo, normal,
 roughness and metallic are refined on the exposure-normalised frames by a confidence-weighted joint
@@ -210,6 +211,9 @@ class Decompose:
         # fixed order: results do not depend on the order asked
         sampled = [b for b in GBUFFERS if b in buffers and b not in consts]
         get_sampler(sampler)  # fail before any work
+        if materials == "head" and not all(b in sampled for b, _ in HEAD_READS):
+            raise DiffrenError("materials head: the material head reads every buffer of the estimate; decompose "
+                               f"all of {', '.join(b for b, _ in HEAD_READS)} (none declared constant)")
         if not det and int(steps) < 1:
             raise DiffrenError(f"steps must be ≥ 1, got {steps}")
         shape = np.shape(rgb)
@@ -240,9 +244,6 @@ class Decompose:
         if alpha_est is not None:
             alpha = alpha_est
         reads = all(b in out for b, _ in HEAD_READS)
-        if materials == "head" and not reads:
-            raise DiffrenError("materials head: the material head reads every buffer of the estimate; decompose "
-                               f"all of {', '.join(b for b, _ in HEAD_READS)} (none declared constant)")
         # runtime/materials.py; trained on the det. model's estimates, so "auto" uses it with that model only
         if materials == "head" or (materials == "auto" and det and reads and self.head.available):
             with self.timer.stage("material head"):

@@ -3,14 +3,14 @@
 Why a stage of its own: the inverse model estimates each buffer in its own pass (the paper's
 domain embedding per buffer), so no buffer sees another. Measured on the stage-9 model, roughness
 and metallic came out no better than constants (Table 3: 0.198 / 0.347 RMSE against 0.195 / 0.278
-for the split's mean values), and what goes wrong is whole objects, not their outlines: a dark
-green diffuse cylinder is read as a smooth metal although the albedo pass, in the same run, gives
-it a dark albedo that no metal in the training data has (metals there have base colours ≥ 0.45).
-The head reads what the networks' pass produced (albedo, normal, roughness, metallic, depth), the
+for roughness 0.5 and no metal), and what goes wrong is whole objects, not their outlines: a dark
+green diffuse cylinder is read as a smooth metal while the albedo pass, in the same run, gives it a
+dark green albedo; a stage that sees every buffer at once can weigh one against the other. The head
+reads what the networks' pass produced (albedo, normal, roughness, metallic, depth), the
 exposure-normalised frames and the coverage, at a quarter of the frame's resolution (materials are
-piecewise constant; the edge refinement that follows restores the outlines), pools its deepest
-features over the frames and over the whole clip (the clip's light and its motion are context for
-every pixel), and returns
+piecewise constant; the edge refinement that follows restores the outlines), pools its features over
+the clip's frames at every level (their mean and spread per cell: how a surface point's appearance
+changes as the light or camera moves) and, at its deepest, over the whole clip, and returns
 
     albedo' (sRGB), roughness', metallic' = clip(estimate + residual, 0, 1)
 
@@ -22,6 +22,10 @@ residual has the 2 channels roughness, metallic); the runtime pads and crops.
 
 The input channels are defined once, here (:func:`head_inputs`), and train/train_material_head.py
 imports them.
+
+Measured (README "Session 13"): trained on 894 clips the stage-9 networks had not seen, the head did not
+beat the estimate it corrects on any split (it does fit 8 clips trained on alone), so the shipped bundle
+has no ``material_head`` graph and ``materials="auto"`` runs without it.
 """
 from __future__ import annotations
 

@@ -349,7 +349,7 @@ class Renderer:
         (runtime/refine.py): "edges" — albedo, normal, roughness and metallic refined on the frames by an
         edge-aware filter, so that outlines follow the frames' edges; "none" — as decoded. ``materials``
         (runtime/materials.py): "auto" — with ``det``, where the bundle has a material head and every buffer is decoded,
-        roughness and metallic re-estimated by it from the frames and the whole estimate (before the
+        albedo, roughness and metallic re-estimated by it from the frames and the whole estimate (before the
         refinement); "head" — the same, required; "none" — as decoded.
         """
         return self.decomposer(rgb, buffers, steps, sampler, seed, det=det, alpha=alpha, rgb_latent=rgb_latent,
