@@ -75,7 +75,7 @@ INT8_WEIGHT_BITS = 7
 INT8_EXCLUDED = {
     "guided_decoder": "its input carries the classic composite it refines; int8 would round it",
     "guided_gbuffer_decoder": "its input carries the joint decoder's codes it refines; int8 would round them",
-    "material_head": "its input carries the estimate whose logits it corrects; int8 would round them",
+    "material_head": "its input carries the estimate it adds its residual to; int8 would round it",
 }
 #: Smallest float tensor stored as fp16 in the fp16w variant (scalars stay fp32: no gain).
 FP16W_MIN_ELEMENTS = 16

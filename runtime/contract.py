@@ -35,7 +35,8 @@ output codes, then the exposure-normalised input frames) → gbuffers [N, 9, H, 
 Optional: material_head (train/material_head.py; runtime/materials.py) x [F, MATERIAL_HEAD_CHANNELS, H, W]
 (one clip: the exposure-normalised frames' encodings, the coverage and the networks' estimate,
 runtime/materials.py head_inputs; H, W multiples of runtime/materials.py MULTIPLE) → materials
-[F, 2, H, W] (roughness, metallic in [0, 1]).
+[F, 5, H, W] (albedo as its sRGB code, roughness, metallic, in [0, 1]; a head without the albedo
+residual: [F, 2, H, W], roughness and metallic; runtime/materials.py head_outputs).
 
 The UNet graphs are the raw network F_θ; the EDM preconditioning
 D(x; σ) = c_skip·x + c_out·F_θ(c_in·x; c_noise) is applied by the caller in float64

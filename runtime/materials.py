@@ -33,6 +33,7 @@ import numpy as np
 
 from .encodings import srgb_decode, srgb_encode
 from .errors import DiffrenError
+from .guided import GBUFFER_GUIDE_LAYOUT
 
 #: decompose(..., materials=…): "auto" (the head where the bundle has it and every buffer is decoded),
 #: "head" (required) or "none" (the networks' pass as decoded).
@@ -44,8 +45,10 @@ MATERIALS_ONLY = (("roughness", 1), ("metallic", 1))
 HEAD_BUFFERS = tuple(b for b, _ in HEAD_OUTPUTS)
 #: The estimate's buffers it reads (with their channel counts) besides the frames and the coverage.
 HEAD_READS = (("albedo", 3), ("normal", 3), ("roughness", 1), ("metallic", 1), ("depth", 1))
-#: Input channels: frame encodings (6: runtime/guided.py frame_encodings), coverage, the estimate.
-MATERIAL_HEAD_CHANNELS = 6 + 1 + sum(c for _, c in HEAD_READS)
+#: Input channels: the frame encodings (runtime/guided.py frame_encodings: its GBUFFER_GUIDE_LAYOUT frame
+#: channels), the coverage, then the estimate from channel ESTIMATE_START on.
+ESTIMATE_START = GBUFFER_GUIDE_LAYOUT["frame_ldr"] + GBUFFER_GUIDE_LAYOUT["frame_log"] + 1
+MATERIAL_HEAD_CHANNELS = ESTIMATE_START + sum(c for _, c in HEAD_READS)
 #: The head works at 1/POOL of the frame's resolution, over LEVELS levels (three halvings): the graph's
 #: input H and W are multiples of MULTIPLE.
 POOL, LEVELS = 4, 4
@@ -55,7 +58,7 @@ GRAPH = "material_head"
 
 def input_channel(buffer: str) -> int:
     """The first channel of the estimate's ``buffer`` in :func:`head_inputs`' output."""
-    start = 7  # after the frame encodings (6) and the coverage
+    start = ESTIMATE_START
     for b, c in HEAD_READS:
         if b == buffer:
             return start
@@ -137,5 +140,6 @@ class MaterialHead:
         return out
 
 
-__all__ = ("MATERIAL_MODES", "HEAD_OUTPUTS", "MATERIALS_ONLY", "HEAD_BUFFERS", "head_outputs", "HEAD_READS", "MATERIAL_HEAD_CHANNELS", "POOL", "LEVELS", "MULTIPLE", "GRAPH",
-           "input_channel", "head_inputs", "pad_to", "MaterialHead")
+__all__ = ("MATERIAL_MODES", "HEAD_OUTPUTS", "MATERIALS_ONLY", "HEAD_BUFFERS", "HEAD_READS", "MATERIAL_HEAD_CHANNELS",
+           "ESTIMATE_START", "POOL", "LEVELS", "MULTIPLE", "GRAPH", "head_outputs", "input_channel", "head_inputs",
+           "pad_to", "MaterialHead")
