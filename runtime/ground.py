@@ -9,8 +9,12 @@ so a level floor's camera-space normal is the camera's rotation applied to up, R
 :class:`LevelFloor` finds each frame's floor in the estimate (:func:`floor_mask`: covered pixels
 near the frame's dominant upward orientation), and where that orientation is within
 ``max_turn_deg`` of world up — the network saw a floor, only tilted — turns the floor pixels by the
-one rotation that takes their mean to world up (each pixel's own detail and length, which carries
-the estimated coverage, are kept). A frame whose dominant upward surface is farther from level
+one rotation that takes their mean to world up, and then (``flatten``, the default) gives every
+floor pixel that up direction: a level floor is one plane, so what the estimate holds beyond its
+mean orientation there is the network's noise and the shading it leaked, not detail (measured,
+README session 14: tuning normals 12.77° → 11.62°, the floor's own error 4.25° → 2.35°, the objects'
+32.86° → 33.26°, from the up-facing object pixels the floor mask takes in). Each pixel's length,
+which carries the estimated coverage, is kept. A frame whose dominant upward surface is farther from level
 than that (a ramp, a wall-dominated view, no floor) is left alone, and objects are never turned
 (measured: turning the whole frame made the objects worse). Where depth is decoded too,
 :class:`FloorPlaneDepth` then gives the levelled floor the depth profile of the plane its normal
@@ -91,11 +95,13 @@ def camera_rotations(cameras, frames: int) -> np.ndarray | None:
 class LevelFloor:
     """Turn each frame's estimated floor to face world up (module docstring). ``max_turn_deg``: the
     largest correction made (chosen on the tuning split, README session 8); ``within_deg`` /
-    ``min_up``: the floor mask (:func:`floor_mask`)."""
+    ``min_up``: the floor mask (:func:`floor_mask`); ``flatten``: the turned floor pixels take world
+    up exactly (lengths kept) rather than keeping their turned per-pixel directions."""
 
     max_turn_deg: float = 25.0
     within_deg: float = 12.0
     min_up: float = 0.3
+    flatten: bool = True
 
     def __call__(self, normal: np.ndarray, cover: np.ndarray, rotations: np.ndarray) -> tuple[np.ndarray, list]:
         """``normal [F, H, W, 3]`` (unpremultiplied), ``cover [F, H, W]`` bool, ``rotations [F, 3, 3]``
@@ -119,7 +125,11 @@ class LevelFloor:
                 continue
             R = rotation_between(means[f], up)
             sel = mask[f]
-            out[f][sel] = (normal[f][sel].astype(np.float64) @ R.T).astype(np.float32)
+            if self.flatten:  # one plane: up, at each pixel's own length (its coverage)
+                out[f][sel] = (np.linalg.norm(normal[f][sel].astype(np.float64), axis=-1, keepdims=True)
+                               * up).astype(np.float32)
+            else:
+                out[f][sel] = (normal[f][sel].astype(np.float64) @ R.T).astype(np.float32)
             turns.append(turn)
         return out, turns, mask
 

@@ -65,6 +65,26 @@ def test_a_tilted_floor_is_levelled_and_the_objects_kept():
     np.testing.assert_allclose(np.linalg.norm(out, axis=-1), np.linalg.norm(est, axis=-1), rtol=1e-5)  # lengths kept
 
 
+def test_the_levelled_floor_is_one_plane_and_keeps_its_coverage():
+    """flatten (the default): every turned floor pixel points exactly along world up in its camera,
+    at its own length (the estimated coverage it carries); flatten=False keeps the turned noise."""
+    rng = np.random.default_rng(4)
+    truth, est, box, Rs = _scene([10.0, 30.0, 50.0], 12.0, rng)
+    length = rng.uniform(0.6, 1.0, size=est.shape[:3] + (1,)).astype(np.float32)
+    est = est * length
+    cover = np.ones(box.shape, bool)
+    out, turns = LevelFloor()(est, cover, Rs)
+    kept, _ = LevelFloor(flatten=False)(est, cover, Rs)
+    floor = ~box
+    for f, R in enumerate(Rs):
+        up = R.T @ WORLD_UP
+        np.testing.assert_allclose(out[f][floor[f]], length[f][floor[f]] * up, atol=1e-6)
+    unit = lambda n: n / np.linalg.norm(n, axis=-1, keepdims=True)  # noqa: E731
+    assert _err(unit(out), truth, floor) < 1e-2 < 1.0 < _err(unit(kept), truth, floor)  # the noise goes only when flattened
+    np.testing.assert_array_equal(out[box], est[box])
+    np.testing.assert_allclose(np.linalg.norm(out, axis=-1), np.linalg.norm(est, axis=-1), rtol=1e-5)
+
+
 def test_frames_it_cannot_trust_are_left_alone():
     rng = np.random.default_rng(1)
     truth, est, box, Rs = _scene([30.0], 40.0, rng)  # farther from level than max_turn_deg
