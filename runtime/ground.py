@@ -94,11 +94,13 @@ def camera_rotations(cameras, frames: int) -> np.ndarray | None:
 @dataclass
 class LevelFloor:
     """Turn each frame's estimated floor to face world up (module docstring). ``max_turn_deg``: the
-    largest correction made (chosen on the tuning split, README session 8); ``within_deg`` /
+    largest correction made (chosen on the tuning split: 25° in session 8; 30° since session 14, when
+    flattening made the turn worth more: tuning 11.51° → 11.35°, no tuning frame needs 30–50°, the
+    held-out split has no frame between 25° and 30°); ``within_deg`` /
     ``min_up``: the floor mask (:func:`floor_mask`); ``flatten``: the turned floor pixels take world
     up exactly (lengths kept) rather than keeping their turned per-pixel directions."""
 
-    max_turn_deg: float = 25.0
+    max_turn_deg: float = 30.0
     within_deg: float = 12.0
     min_up: float = 0.3
     flatten: bool = True
