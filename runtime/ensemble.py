@@ -4,7 +4,7 @@
 averaged with the direct one (twice the networks' cost). A mirrored clip is a clip the same renderer
 could have made (a mirrored scene under a mirrored env map), so both estimates answer the same
 question; their errors are partly independent, and the mean of two estimates has a lower expected
-squared error than their average one (Jensen). Measured in README "Session 11".
+squared error than their average one (Jensen). Measured in results/HISTORY.md "Session 11".
 
 The mirror convention lives here, once: every buffer is mirrored along its width, and the normal,
 in OpenGL camera space (x right, DESIGN §3.2), has its x negated. Training's augmentation

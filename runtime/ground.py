@@ -1,6 +1,6 @@
 """A level floor: the ground plane of decomposed normals turned to face world up (a decompose post-stage, issue 12).
 
-Measured on the shipped det. model (README, session 7; results/normal_errors.md): 41 % of the
+Measured on the shipped det. model (results/HISTORY.md, session 7; results/normal_errors.md): 41 % of the
 normal error lies on the ground plane, and it is a *bias* — the estimate keeps a near-constant
 floor orientation (camera-space z 0.45–0.66) whatever the camera's pitch. Where the clip's
 cameras are known, the pitch is not something to infer: DESIGN §3.3 fixes world space as +Y up,
@@ -12,11 +12,12 @@ near the frame's dominant upward orientation), and where that orientation is wit
 one rotation that takes their mean to world up, and then (``flatten``, the default) gives every
 floor pixel that up direction: a level floor is one plane, so what the estimate holds beyond its
 mean orientation there is the network's noise and the shading it leaked, not detail (measured,
-README session 14: tuning normals 12.77° → 11.62°, the floor's own error 4.25° → 2.35°, the objects'
-32.86° → 33.26°, from the up-facing object pixels the floor mask takes in). Each pixel's length,
+results/HISTORY.md session 14, results/stage13/level_floor_*.md, against turning alone: tuning
+normals 12.50° → 11.35°, the true floor's 3.23° → 1.39°; held-out 11.04° → 9.78°). Each pixel's length,
 which carries the estimated coverage, is kept. A frame whose dominant upward surface is farther from level
 than that (a ramp, a wall-dominated view, no floor) is left alone, and objects are never turned
-(measured: turning the whole frame made the objects worse). Where depth is decoded too,
+(measured: turning the whole frame made the objects worse; what the floor mask takes in of them, faces
+within its 12° of the floor's orientation such as a box's top, is flattened with the floor). Where depth is decoded too,
 :class:`FloorPlaneDepth` then gives the levelled floor the depth profile of the plane its normal
 defines (held-out depth si-RMSE 0.060 → 0.050 on 16 clips, results/stage8/floor_plane.md).
 
@@ -149,7 +150,7 @@ class FloorPlaneDepth:
     where its slope has the wrong sign (depth that falls with distance). Objects keep their depth."""
 
     trim: float = 0.2
-    min_corr: float = 0.85  # chosen on the tuning split (README, session 9)
+    min_corr: float = 0.85  # chosen on the tuning split (results/HISTORY.md, session 9)
 
     def __call__(self, depth: np.ndarray, mask: np.ndarray, rotations: np.ndarray, fovs) -> tuple[np.ndarray, list]:
         """``depth [F, H, W, 1]`` (unpremultiplied relative Z), ``mask [F, H, W]`` the levelled floor

@@ -217,7 +217,7 @@ def _march(state: tuple, steps_t: np.ndarray, flat_depth: np.ndarray, H: int, W:
     tested against is the origin's own surface, sampled on the pixel grid, and a grazing or
     noisy surface then shadows itself (measured on the shipped sample clip's estimated buffers at
     the ``fast`` tier's 24 steps: isolated pixels of visibility < 0.3 of their 5×5 median, 1,567
-    before, README "Session 13"). Rays leave the batch as they hit or leave the frame."""
+    before, results/HISTORY.md "Session 13"). Rays leave the batch as they hit or leave the frame."""
     fs, base, rid = state
     half_w, half_h, one, start = np.float32(W * 0.5), np.float32(H * 0.5), np.float32(1.0), np.float32(START_PX)
     for t in steps_t:

@@ -63,7 +63,7 @@ class Tier(NamedTuple):
 
 
 #: Quality presets → :class:`Tier`; ``None`` = the classic renderer (zero steps). Measured on the
-#: 16 held-out v2 clips (README, session 7; results/stage6), tone-mapped PSNR of the forward render
+#: 16 held-out v2 clips (results/HISTORY.md, session 7; results/stage6), tone-mapped PSNR of the forward render
 #: from ground-truth buffers: denoiser steps do not buy accuracy here (the guided decoder reads the
 #: full-resolution hints) — 12 × 24 hints: 29.55 dB at Euler × 2, 29.50 at × 4; 48 × 24: 29.67 at
 #: Euler × 4, 29.63 at × 15; 96 × 48: 29.74 at Euler × 4, 29.66 at Heun × 20 — and the sampled inverse

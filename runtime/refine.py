@@ -2,7 +2,7 @@
 
 The det. model's buffers come from 8×-downsampled latents: the guided G-buffer decoder restores
 texture, but object outlines stay blurred over a few pixels, and that band carries most of the
-error. Measured on the stage-9 model (README "Session 12"): on 16 held-out clips, pixels within
+error. Measured on the stage-9 model (results/HISTORY.md "Session 12"): on 16 held-out clips, pixels within
 4 px of a true silhouette or crease are 31 % of the surface and carry 60 % of the normals' summed
 angular error (22° mean there, 4° further away). The frames have those edges sharp.
 
@@ -26,7 +26,7 @@ exposure invariance. Normals are renormalised after filtering. Depth is not refi
 are where the estimate must not be averaged across, and measured it got worse).
 
 The parameters were chosen on the tuning split (seed 700000) and confirmed on the held-out split
-(README "Session 12"); the guide's pre-blur by looking at the sample clip's normals (it changes the
+(results/HISTORY.md "Session 12"); the guide's pre-blur by looking at the sample clip's normals (it changes the
 metrics by < 0.05°).
 """
 from __future__ import annotations

@@ -4,7 +4,7 @@ Model only what a scene requires: seen by a camera that does not move, a scene w
 materials do not move has the *same* G-buffers in every frame — only the light changes (the
 objects split: fixed camera, rotating env map). The video model's estimate still moves with the
 light (shading leaks into albedo and normals): on the held-out split's static-camera clips its
-albedo flickers at 3.3× the truth's (README, session 7). :class:`StaticScene` gives each pixel
+albedo flickers at 3.3× the truth's (results/HISTORY.md, session 7). :class:`StaticScene` gives each pixel
 that holds still one value, the temporal **median** of the estimate (robust to the frames where a
 highlight or a shadow fooled the network; normals: the median vector, renormalised, at each
 frame's own length, which carries the estimated coverage).

@@ -3,7 +3,7 @@
 
 The ground plane's orientation from the relative depth: a decompose post-stage (issue 12).
 
-Measured on the shipped det. model (README, session 7; results/normal_errors.md): 41 % of the
+Measured on the shipped det. model (results/HISTORY.md, session 7; results/normal_errors.md): 41 % of the
 normal error lies on the ground plane, and it is a *bias* — the estimate keeps a near-constant
 floor orientation whatever the camera's pitch. Yet the same decomposition's depth carries the
 pitch: a plane seen by a pinhole camera has an inverse depth that is *affine in the image*,

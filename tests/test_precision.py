@@ -269,11 +269,9 @@ def test_fp16w_storage_bundle(tmp_path_factory, calib_clip):
     from export.cli import main
 
     base = tmp_path_factory.getbasetemp()
-    tiny_bundle(base)
+    fp32 = tiny_bundle(base)  # export_bundle(ckpt, verify=False): what `diffren export --no-verify` writes
     ckpt = base / "tiny_ckpt_0"
-    fp32 = tmp_path_factory.mktemp("st32") / "bundle"
     half = tmp_path_factory.mktemp("st16") / "bundle"
-    assert main(["--ckpt", str(ckpt), "--out", str(fp32), "--no-verify"]) == 0
     assert main(["--ckpt", str(ckpt), "--out", str(half), "--no-verify", "--storage", "fp16w", "--precision", "int8",
                  "--calib", str(calib_clip)]) == 0
     g32, g16 = _graphs(fp32), _graphs(half)
