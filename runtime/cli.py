@@ -44,6 +44,7 @@ from pathlib import Path
 from . import __version__
 from .ensemble import ENSEMBLES
 from .materials import MATERIAL_MODES
+from .albedo_gain import ALBEDO_GAIN_MODES
 from .refine import REFINES
 from .errors import ClipError, DiffrenError
 from .formats import GBUFFERS, replace_dir
@@ -374,6 +375,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "material head from the frames and the whole estimate (runtime/materials.py, measured in "
                         "README; the shipped bundle has none), where the bundle has one and every buffer is decoded; "
                         "head = require it; none = as decoded")
+
+    k.add_argument("--albedo-gain", choices=list(ALBEDO_GAIN_MODES), default=None,
+                   help="env = fit the albedo's per-channel gain against the frames under the clip's own env map "
+                        "(clip.json \"env\"; runtime/albedo_gain.py, measured in README): the albedo then follows the "
+                        "frames' exposure, as it must for a known light; auto = env where the clip has its own env "
+                        "map (relight's default); none = exposure-invariant as estimated (decompose's default)")
 
     footage, light, outputs = _footage_options(), _light_options(), _output_options()
 
@@ -760,6 +767,11 @@ def _post_stage_record(renderer) -> dict:
     frac = renderer.decomposer.static_fraction
     if frac is not None:
         rec["static_scene"] = {"still_pixels": round(float(frac), 4), "how": "temporal median (runtime/temporal.py)"}
+    gains = getattr(renderer, "albedo_gains", None)
+    if gains is not None:
+        rec["albedo_gain"] = {"gains_rgb": [None if g is None else round(float(g), 4) for g in gains],
+                              "how": "per-channel gain fitted against the frames under the clip's own env map "
+                                     "(runtime/albedo_gain.py)"}
     turns = renderer.decomposer.floor_turns
     if turns is not None:
         rec["level_floor"] = {"turn_deg": [None if t is None else round(t, 2) for t in turns],
@@ -769,6 +781,20 @@ def _post_stage_record(renderer) -> dict:
             rec["level_floor"]["plane_depth_corr"] = [None if c is None else round(c, 3) for c in fits]
             rec["level_floor"]["how"] += "; its depth the plane of that normal, fitted per frame"
     return rec
+
+
+def _albedo_gain(args, clip, own: bool = False) -> dict:
+    """The ``--albedo-gain`` keywords of decompose (``own``: of relight, whose ``env`` is the new light): the
+    clip's own env map is what the gain is fitted against; refused, with the reason, where there is none."""
+    mode = getattr(args, "albedo_gain", None) or ("auto" if own else "none")
+    if mode == "auto":
+        mode = "env" if clip.env is not None else "none"
+    if mode == "env" and clip.env is None:
+        raise UsageError(f"diffren {args.command}: --albedo-gain env needs the clip's own env map "
+                         f"(clip.json \"env\"); {args.clip} has none")
+    if own:
+        return {"albedo_gain": mode, "own_env": clip.env, "own_env_to_world": clip.env_to_world}
+    return {"albedo_gain": mode, "env": clip.env, "env_to_world": clip.env_to_world}
 
 
 def _known(args) -> dict:
@@ -853,7 +879,8 @@ def _open_rgb_clip(args):
     _check_out(args.out, [args.clip])
     renderer = _load(args)
     _check_clip_size(renderer, args.clip)
-    clip = _read_clip(args.clip, args=args, renderer=renderer, resize=True)
+    gain = getattr(args, "albedo_gain", None) or ("auto" if args.command == "relight" else "none")
+    clip = _read_clip(args.clip, need_env=gain != "none", args=args, renderer=renderer, resize=True)
     clip.require("rgb")
     return sampler, steps, consts, renderer, clip
 
@@ -868,7 +895,7 @@ def cmd_decompose(args) -> int:
     gb = renderer.decompose(clip.buffers["rgb"], args.buffers, steps, sampler, args.seed, det=det,
                             alpha=clip.buffers.get("alpha"), constants=consts, static_scene=_static_scene(args),
                             cameras=clip.cameras, level_floor=_level_floor(args), ensemble=args.ensemble,
-                            refine=args.refine, materials=args.materials)
+                            refine=args.refine, materials=args.materials, **_albedo_gain(args, clip))
     meta = _provenance(args, sampler, steps, renderer, buffers=args.buffers, det=det, ensemble=args.ensemble,
                        refine=args.refine,
                        depth="relative: Z in [%g, %g] on surfaces" % RELATIVE_DEPTH,
@@ -936,7 +963,8 @@ def cmd_relight(args) -> int:
     rgb, gb = renderer.relight(clip.buffers["rgb"], env, clip.cameras, e2w, steps, sampler,
                                args.seed, alpha=clip.buffers.get("alpha"), det=det, constants=consts, hint_quality=hq,
                                static_scene=_static_scene(args), level_floor=_level_floor(args),
-                               ensemble=args.ensemble, refine=args.refine, materials=args.materials)
+                               ensemble=args.ensemble, refine=args.refine, materials=args.materials,
+                               **_albedo_gain(args, clip, own=True))
     meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env), det=det, ensemble=args.ensemble,
                        refine=args.refine,
                        hint_quality=[hq.lights, hq.steps], **_post_stage_record(renderer),
@@ -1109,12 +1137,20 @@ def cmd_demo(args) -> int:
     rows_t += [(s, t, "") for s, t in renderer.timings]
     evals = bundle.stats["inverse_unet_det" if det else "inverse_unet"].runs // len(GB)
     renderer.reset_timings()
-    gb_cond = renderer.encode_gbuffers(gb)  # once, for every env map
+    # relit as `diffren relight` does by default: the albedo's gain from the clip's own light
+    # (runtime/albedo_gain.py); the decomposition shown is decompose's default, exposure-invariant
+    from .albedo_gain import AlbedoGain
+
+    t0 = time.perf_counter()
+    gb_relit, gains = AlbedoGain()(gb, clip.buffers["rgb"], clip.env, clip.cameras, clip.env_to_world,
+                                   threads=bundle.threads)
+    rows_t.append(("albedo gain from the clip's own light (relighting)", time.perf_counter() - t0, ""))
+    gb_cond = renderer.encode_gbuffers(gb_relit)  # once, for every env map
     rows_t += [(s, t, "") for s, t in renderer.timings]
     relit = []
     for label, env, rot in envs:
         renderer.reset_timings()
-        rgb = renderer.render(gb, env, clip.cameras, rot, steps, sampler, args.seed, gbuffer_cond=gb_cond,
+        rgb = renderer.render(gb_relit, env, clip.cameras, rot, steps, sampler, args.seed, gbuffer_cond=gb_cond,
                               hint_quality=_hint_quality(args, default_quality="fast"))
         relit.append((label, env, rot, rgb))
         rows_t += [(f"[{label}] {s.removeprefix('render: ')}", t, "") for s, t in renderer.timings]
@@ -1148,6 +1184,7 @@ def cmd_demo(args) -> int:
         summary = {"sampler": sampler, "steps": steps, "seed": args.seed, "unet_evals_per_buffer": evals,
                    "decompose": "det. one-step" if det else f"{sampler} × {steps}",
                    "envs": [lab for lab, *_ in relit], "timings_s": {s: round(t, 4) for s, t, _ in rows_t},
+                   "relit_albedo_gains_rgb": [None if g is None else round(float(g), 4) for g in gains],
                    "bundle": str(bundle.path), "threads": bundle.threads,
                    "clip": f"{clip.frames} frames {clip.width}x{clip.height}", "gallery": gallery.INDEX}
         (tmp / "demo.json").write_text(json.dumps(summary, indent=1))

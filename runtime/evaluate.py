@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from . import metrics
+from .albedo_gain import AlbedoGain
 from .classic import render_splitsum, render_ssrt
 from .encodings import srgb_encode, tonemap
 from .errors import DiffrenError
@@ -95,6 +96,9 @@ def gbuffer_scores(pred: dict, gt: dict, alpha: np.ndarray) -> dict:
 #: facing the camera, roughness 0.5, no metal, constant depth. A buffer's score means something only
 #: where it beats this one's.
 CONSTANT_PREDICTOR = "Constant (no image)"
+#: Table 3's row of the default decomposition with the albedo gain from the clip's own env map
+#: (runtime/albedo_gain.py; not the default: it makes the albedo follow the frames' exposure)
+GAIN_ROW = "Ours (det., albedo gain from the clip's env)"
 
 
 def constant_gbuffers(shape: tuple[int, int, int]) -> dict[str, np.ndarray]:
@@ -202,10 +206,20 @@ def evaluate_split(
                 det_m = timed("Ours decompose (det., mirror)", renderer.decompose, gt_rgb, GBUFFERS, det=True,
                               alpha=alpha, cameras=clip.cameras, ensemble="mirror")
                 t3.setdefault("Ours (det., mirror ensemble)", []).append(gbuffer_scores(det_m, gb, alpha))
+                # the albedo's gain from the clip's own light (runtime/albedo_gain.py, `--albedo-gain env`): the
+                # last stage, so applied to the default decomposition
+                det_g = timed("Ours albedo gain (det.)", lambda: AlbedoGain()(
+                    det, gt_rgb, clip.env, clip.cameras, clip.env_to_world, threads=renderer.bundle.threads)[0])
+                t3.setdefault(GAIN_ROW, []).append(gbuffer_scores(det_g, gb, alpha))
                 # cycle check (issue 12; Ouroboros uses it as a loss): forward(inverse(V), its own env) vs V
                 cyc = timed("Ours cycle", renderer.render, dict(det), clip.env, clip.cameras, clip.env_to_world,
                             steps=fast.steps, sampler=fast.sampler, seed=seed, hint_quality=fast.hints)
                 t4.setdefault("Ours (det. → fast)", []).append(image_scores(cyc, gt_rgb, alpha))
+                cyc_g = timed("Ours cycle (albedo gain)", renderer.render, dict(det_g), clip.env, clip.cameras,
+                              clip.env_to_world, steps=fast.steps, sampler=fast.sampler, seed=seed,
+                              hint_quality=fast.hints)
+                t4.setdefault("Ours (det., albedo gain from the clip's env → fast)", []).append(
+                    image_scores(cyc_g, gt_rgb, alpha))
             if image_variant:
                 # each frame with its own camera, as a one-frame clip would get it (level floor: yes;
                 # static scene: no, one frame)
@@ -231,6 +245,10 @@ def evaluate_split(
                     for name, fn in (("Ours (det. buffers)", lambda: renderer.render(
                                          dict(det), tgt.env, tgt.cameras, tgt.env_to_world, steps=fast.steps,
                                          sampler=fast.sampler, seed=seed, hint_quality=fast.hints)),
+                                     ("Ours (det. buffers, albedo gain from the source clip's env)",
+                                      lambda: renderer.render(dict(det_g), tgt.env, tgt.cameras, tgt.env_to_world,
+                                                              steps=fast.steps, sampler=fast.sampler, seed=seed,
+                                                              hint_quality=fast.hints)),
                                      ("SplitSum (det. buffers)", lambda: render_splitsum(
                                          {b: det[b] for b in GBUFFERS}, tgt.env, tgt.cameras, tgt.env_to_world, alpha)),
                                      ("SSRT (det. buffers)", lambda: render_ssrt(

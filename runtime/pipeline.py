@@ -146,6 +146,8 @@ class Renderer:
         self.forward = Render(bundle, self.codec, self.sampling, EnvEncoder(bundle, self.codec, self.sampling, self._timer),
                               decoder=make_frame_decoder(bundle, self.codec, frame_decoder, self._timer),
                               timer=self._timer, guard=self.check_size)
+        #: per channel the albedo gain the last ``decompose(albedo_gain="env")`` applied (None: not run / not fitted)
+        self.albedo_gains: list | None = None
 
     # ---------------------------------------------------------------- settings (held by the parts)
 
@@ -325,6 +327,9 @@ class Renderer:
         ensemble: str = "none",
         refine: str = "edges",
         materials: str = "auto",
+        albedo_gain: str = "none",
+        env: np.ndarray | None = None,
+        env_to_world=None,
     ) -> dict[str, np.ndarray]:
         """Estimate G-buffers of HDR frames ``rgb [F, H, W, 3]``; only ``buffers`` are computed.
 
@@ -343,18 +348,36 @@ class Renderer:
         holds still gets one value over the clip (its temporal median); "on" — the scene is declared
         static (e.g. tripod footage); "off" — per-frame values always. ``level_floor``
         (runtime/ground.py): "auto" — where ``cameras`` are given, each frame's estimated floor is
-        turned to face world up (DESIGN §3.3: +Y) when it is within 25° of it; "off" — never.
+        made one level plane (DESIGN §3.3: +Y up) when it is within 30° of it; "off" — never.
         ``ensemble`` (runtime/ensemble.py): "none" — one pass; "mirror" — the clip is also decomposed
         mirrored left-right and the two estimates averaged (twice the networks' time). ``refine``
         (runtime/refine.py): "edges" — albedo, normal, roughness and metallic refined on the frames by an
         edge-aware filter, so that outlines follow the frames' edges; "none" — as decoded. ``materials``
         (runtime/materials.py): "auto" — with ``det``, where the bundle has a material head and every buffer is decoded,
         albedo, roughness and metallic re-estimated by it from the frames and the whole estimate (before the
-        refinement); "head" — the same, required; "none" — as decoded.
+        refinement); "head" — the same, required; "none" — as decoded. ``albedo_gain``
+        (runtime/albedo_gain.py): "env" — the albedo's per-channel gain fitted against the frames under
+        the clip's own env map ``env`` (with ``env_to_world``, ``cameras``), the last stage; needs albedo
+        and normal among the buffers; the gains are in :attr:`albedo_gains`; "auto" — "env" where ``env`` is
+        given, else "none"; "none" — exposure-invariant as estimated.
         """
-        return self.decomposer(rgb, buffers, steps, sampler, seed, det=det, alpha=alpha, rgb_latent=rgb_latent,
-                               static_scene=static_scene, cameras=cameras, level_floor=level_floor,
-                               constants=constants, ensemble=ensemble, refine=refine, materials=materials)
+        from .albedo_gain import ALBEDO_GAIN_MODES, AlbedoGain
+
+        if albedo_gain not in ALBEDO_GAIN_MODES:
+            raise DiffrenError(f"albedo_gain must be one of {', '.join(ALBEDO_GAIN_MODES)}, got '{albedo_gain}'")
+        if albedo_gain == "env" and env is None:
+            raise DiffrenError("--albedo-gain env needs the clip's own env map (clip.json \"env\")")
+        if albedo_gain == "auto":
+            albedo_gain = "env" if env is not None else "none"
+        out = self.decomposer(rgb, buffers, steps, sampler, seed, det=det, alpha=alpha, rgb_latent=rgb_latent,
+                              static_scene=static_scene, cameras=cameras, level_floor=level_floor,
+                              constants=constants, ensemble=ensemble, refine=refine, materials=materials)
+        self.albedo_gains = None
+        if albedo_gain == "env":
+            with self._timer.stage("albedo gain"):
+                out, self.albedo_gains = AlbedoGain()(out, rgb, np.asarray(env, np.float32), cameras, env_to_world,
+                                                      threads=self.bundle.threads)
+        return out
 
     def _decode_joint(self, lats: dict[str, np.ndarray], pads: tuple, size: tuple[int, int, int],
                       alpha_out: np.ndarray | None) -> dict[str, np.ndarray]:
@@ -428,16 +451,21 @@ class Renderer:
         ensemble: str = "none",
         refine: str = "edges",
         materials: str = "auto",
+        albedo_gain: str = "none",
+        own_env: np.ndarray | None = None,
+        own_env_to_world=None,
     ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Decompose ``rgb`` into all G-buffers (``constants`` skip their pass; ``static_scene``,
-        ``level_floor``, ``ensemble``, ``refine`` and ``materials`` as in :meth:`decompose`, with ``cameras``), then render them
-        under ``env``.
+        ``level_floor``, ``ensemble``, ``refine``, ``materials`` and ``albedo_gain`` as in :meth:`decompose`, with
+        ``cameras``; ``own_env`` / ``own_env_to_world``: the clip's own light, which ``albedo_gain="env"`` reads),
+        then render them under ``env``.
 
         Returns (relit radiance ``[F, H, W, 3]``, the G-buffers used).
         """
         gb = self.decompose(rgb, GBUFFERS, steps, sampler, seed, det=det, alpha=alpha, constants=constants,
                             static_scene=static_scene, cameras=cameras, level_floor=level_floor, ensemble=ensemble,
-                            refine=refine, materials=materials)
+                            refine=refine, materials=materials, albedo_gain=albedo_gain, env=own_env,
+                            env_to_world=own_env_to_world)
         return self.render(gb, env, cameras, env_to_world, steps, sampler, seed, hint_quality=hint_quality), gb
 
 
