@@ -767,7 +767,7 @@ def _post_stage_record(renderer) -> dict:
     frac = renderer.decomposer.static_fraction
     if frac is not None:
         rec["static_scene"] = {"still_pixels": round(float(frac), 4), "how": "temporal median (runtime/temporal.py)"}
-    gains = getattr(renderer, "albedo_gains", None)
+    gains = renderer.albedo_gains
     if gains is not None:
         rec["albedo_gain"] = {"gains_rgb": [None if g is None else round(float(g), 4) for g in gains],
                               "how": "per-channel gain fitted against the frames under the clip's own env map "
@@ -783,12 +783,16 @@ def _post_stage_record(renderer) -> dict:
     return rec
 
 
+def _albedo_gain_mode(args) -> str:
+    """``--albedo-gain`` as given, else the command's default: auto for relight, none for decompose."""
+    return getattr(args, "albedo_gain", None) or ("auto" if args.command == "relight" else "none")
+
+
 def _albedo_gain(args, clip, own: bool = False) -> dict:
     """The ``--albedo-gain`` keywords of decompose (``own``: of relight, whose ``env`` is the new light): the
-    clip's own env map is what the gain is fitted against; refused, with the reason, where there is none."""
-    mode = getattr(args, "albedo_gain", None) or ("auto" if own else "none")
-    if mode == "auto":
-        mode = "env" if clip.env is not None else "none"
+    clip's own env map is what the gain is fitted against (``auto`` is resolved by Renderer.decompose);
+    ``env`` is refused, with the clip's path, where there is none."""
+    mode = _albedo_gain_mode(args)
     if mode == "env" and clip.env is None:
         raise UsageError(f"diffren {args.command}: --albedo-gain env needs the clip's own env map "
                          f"(clip.json \"env\"); {args.clip} has none")
@@ -879,8 +883,8 @@ def _open_rgb_clip(args):
     _check_out(args.out, [args.clip])
     renderer = _load(args)
     _check_clip_size(renderer, args.clip)
-    gain = getattr(args, "albedo_gain", None) or ("auto" if args.command == "relight" else "none")
-    clip = _read_clip(args.clip, need_env=gain != "none", args=args, renderer=renderer, resize=True)
+    clip = _read_clip(args.clip, need_env=_albedo_gain_mode(args) != "none", args=args, renderer=renderer,
+                      resize=True)
     clip.require("rgb")
     return sampler, steps, consts, renderer, clip
 
@@ -1139,11 +1143,9 @@ def cmd_demo(args) -> int:
     renderer.reset_timings()
     # relit as `diffren relight` does by default: the albedo's gain from the clip's own light
     # (runtime/albedo_gain.py); the decomposition shown is decompose's default, exposure-invariant
-    from .albedo_gain import AlbedoGain
-
     t0 = time.perf_counter()
-    gb_relit, gains = AlbedoGain()(gb, clip.buffers["rgb"], clip.env, clip.cameras, clip.env_to_world,
-                                   threads=bundle.threads)
+    gb_relit, gains = renderer.gain(gb, clip.buffers["rgb"], clip.env, clip.cameras, clip.env_to_world,
+                                    threads=bundle.threads)
     rows_t.append(("albedo gain from the clip's own light (relighting)", time.perf_counter() - t0, ""))
     gb_cond = renderer.encode_gbuffers(gb_relit)  # once, for every env map
     rows_t += [(s, t, "") for s, t in renderer.timings]

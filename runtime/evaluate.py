@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 
 from . import metrics
-from .albedo_gain import AlbedoGain
 from .classic import render_splitsum, render_ssrt
 from .encodings import srgb_encode, tonemap
 from .errors import DiffrenError
@@ -208,7 +207,7 @@ def evaluate_split(
                 t3.setdefault("Ours (det., mirror ensemble)", []).append(gbuffer_scores(det_m, gb, alpha))
                 # the albedo's gain from the clip's own light (runtime/albedo_gain.py, `--albedo-gain env`): the
                 # last stage, so applied to the default decomposition
-                det_g = timed("Ours albedo gain (det.)", lambda: AlbedoGain()(
+                det_g = timed("Ours albedo gain (det.)", lambda: renderer.gain(
                     det, gt_rgb, clip.env, clip.cameras, clip.env_to_world, threads=renderer.bundle.threads)[0])
                 t3.setdefault(GAIN_ROW, []).append(gbuffer_scores(det_g, gb, alpha))
                 # cycle check (issue 12; Ouroboros uses it as a loss): forward(inverse(V), its own env) vs V

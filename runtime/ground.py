@@ -126,13 +126,12 @@ class LevelFloor:
                 turns.append(None)
                 mask[f] = False
                 continue
-            R = rotation_between(means[f], up)
             sel = mask[f]
             if self.flatten:  # one plane: up, at each pixel's own length (its coverage)
                 out[f][sel] = (np.linalg.norm(normal[f][sel].astype(np.float64), axis=-1, keepdims=True)
                                * up).astype(np.float32)
-            else:
-                out[f][sel] = (normal[f][sel].astype(np.float64) @ R.T).astype(np.float32)
+            else:  # the one rotation taking the floor's mean to up
+                out[f][sel] = (normal[f][sel].astype(np.float64) @ rotation_between(means[f], up).T).astype(np.float32)
             turns.append(turn)
         return out, turns, mask
 

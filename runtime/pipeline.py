@@ -45,6 +45,7 @@ from .codec import DEFAULT_VAE, VAE_CHOICES, LatentCodec, choose_vae  # noqa: F4
 from .decoders import GBUFFER_DECODERS, RELATIVE_DEPTH, JointGBufferDecoder, make_gbuffer_decoder  # noqa: F401
 from .decompose import CONSTANT_BUFFERS, Decompose, apply_coverage as _apply_coverage, parse_constants  # noqa: F401
 from .denoiser import Sampling, check_churn, det_input, stream_seed
+from .albedo_gain import ALBEDO_GAIN_MODES, AlbedoGain
 from .errors import DiffrenError
 from .formats import BUFFER_CHANNELS, GBUFFERS, Camera  # noqa: F401
 from .guided import FRAME_DECODERS, make_frame_decoder  # noqa: F401
@@ -146,6 +147,8 @@ class Renderer:
         self.forward = Render(bundle, self.codec, self.sampling, EnvEncoder(bundle, self.codec, self.sampling, self._timer),
                               decoder=make_frame_decoder(bundle, self.codec, frame_decoder, self._timer),
                               timer=self._timer, guard=self.check_size)
+        #: the albedo-gain post-stage (runtime/albedo_gain.py): decompose's, and what relighting a decomposition applies
+        self.gain = AlbedoGain()
         #: per channel the albedo gain the last ``decompose(albedo_gain="env")`` applied (None: not run / not fitted)
         self.albedo_gains: list | None = None
 
@@ -361,8 +364,6 @@ class Renderer:
         and normal among the buffers; the gains are in :attr:`albedo_gains`; "auto" — "env" where ``env`` is
         given, else "none"; "none" — exposure-invariant as estimated.
         """
-        from .albedo_gain import ALBEDO_GAIN_MODES, AlbedoGain
-
         if albedo_gain not in ALBEDO_GAIN_MODES:
             raise DiffrenError(f"albedo_gain must be one of {', '.join(ALBEDO_GAIN_MODES)}, got '{albedo_gain}'")
         if albedo_gain == "env" and env is None:
@@ -375,8 +376,8 @@ class Renderer:
         self.albedo_gains = None
         if albedo_gain == "env":
             with self._timer.stage("albedo gain"):
-                out, self.albedo_gains = AlbedoGain()(out, rgb, np.asarray(env, np.float32), cameras, env_to_world,
-                                                      threads=self.bundle.threads)
+                out, self.albedo_gains = self.gain(out, rgb, np.asarray(env, np.float32), cameras, env_to_world,
+                                                   threads=self.bundle.threads)
         return out
 
     def _decode_joint(self, lats: dict[str, np.ndarray], pads: tuple, size: tuple[int, int, int],
