@@ -24,6 +24,19 @@ the albedo. On the demo's sample clip a magenta light (mean RGB 0.25 / 0.08 / 0.
 sphere gives a pink estimate; the fit's gains 1.12 / 2.52 / 1.18 give the sphere back its green
 (results/HISTORY.md session 14). ``per_channel=False`` fits one gain for the three channels.
 
+**Per pixel** (``pixel_limit``, 1.5 by default). After the gain, what the render of g·albedo,
+P₀ + g·(P₁ − P₀), still misses at each pixel is the ratio (V − P₀)/(g·(P₁ − P₀)); the albedo is
+multiplied by it, clipped to [1/``pixel_limit``, ``pixel_limit``] (no further renders: the two above
+give it). The frames hold what the networks' 8×-downsampled latents blur, at full resolution: the
+floor's checker, a torus's hole, a pattern on a ball; the clip keeps the classic render's errors
+(interreflections, its screen-space shadows) from turning into more than a 1.5× change, and the
+frames' own noise comes with it. Measured, with the gain (``python scripts/classic_priors_check.py
+pixel-limit SPLIT``, results/stage14/pixel_limit_*.md; the limit chosen on the tuning split): tuning
+albedo PSNR 17.57 → 18.08 dB, si-PSNR 18.99 → 19.45, grey chroma 0.112 → 0.086; then once on the
+held-out split 19.67 → 20.31 dB, 20.72 → 21.34, 0.091 → 0.077. A limit of 2 scored less on both
+(17.83 / 20.09 dB), and so did a 3×3 median of the ratio (17.90 / 20.14 dB) against the frames' noise.
+``pixel_limit=None``: the gain alone.
+
 With the env map known, the albedo follows the frames' exposure: decompose(k·V) gives k× the
 albedo (until it clips), as it physically should for a known light. So ``diffren decompose``'s
 default is ``none`` (exposure-invariant, and always so for footage, which has no env map), while
@@ -55,7 +68,8 @@ MIN_PIXELS = 200
 
 @dataclass
 class AlbedoGain:
-    """Fit and apply the albedo's per-channel gain against the clip's own light (module docstring).
+    """Fit and apply the albedo's per-channel gain, then its per-pixel residual, against the clip's own
+    light (module docstring).
     ``gain_range``: the largest correction either way (a ratio outside it means the renders cannot
     explain the frames: the channel is left alone); ``min_signal``: the smallest albedo-driven part
     P₁ − P₀ of a pixel, relative to the frames' median, for its ratio to count."""
@@ -63,10 +77,22 @@ class AlbedoGain:
     gain_range: tuple[float, float] = (1.0 / 16.0, 16.0)
     min_signal: float = 1e-3
     per_channel: bool = True
+    #: per pixel, the residual of the classic render after the gain, clipped to [1/limit, limit]
+    #: (module docstring, "Per pixel"; chosen on the tuning split); None: the per-channel gain only
+    pixel_limit: float | None = 1.5
+
+    def __post_init__(self):
+        if self.pixel_limit is not None and not float(self.pixel_limit) > 1.0:
+            raise DiffrenError(f"albedo gain: pixel_limit must be > 1 (or None: the gain only), got {self.pixel_limit}")
 
     def fit(self, gbuffers: dict, rgb: np.ndarray, env: np.ndarray, cameras, env_to_world=None,
             threads: int = 1) -> list[float | None]:
         """Per channel (R, G, B) the gain, or None where it could not be fitted."""
+        return self._fit(gbuffers, rgb, env, cameras, env_to_world, threads)[0]
+
+    def _fit(self, gbuffers: dict, rgb: np.ndarray, env: np.ndarray, cameras, env_to_world=None,
+             threads: int = 1) -> tuple[list[float | None], np.ndarray, np.ndarray]:
+        """(:meth:`fit`'s gains, the per-pixel ratio (V − P₀)/(P₁ − P₀) ``[F, H, W, 3]``, where it is usable)."""
         from .hints import preview_render
 
         if gbuffers.get("albedo") is None or gbuffers.get("normal") is None:
@@ -94,16 +120,25 @@ class AlbedoGain:
                 continue
             g = float(np.median(ratio[..., chans][sel]))
             gains.append(g if self.gain_range[0] <= g <= self.gain_range[1] else None)
-        return gains * 3 if not self.per_channel else gains
+        return (gains * 3 if not self.per_channel else gains), ratio, ok
 
     def __call__(self, gbuffers: dict, rgb: np.ndarray, env: np.ndarray, cameras, env_to_world=None,
                  threads: int = 1) -> tuple[dict, list[float | None]]:
-        """→ (the buffers with the albedo multiplied by the fitted gains and clipped to [0, A], the gains)."""
-        gains = self.fit(gbuffers, rgb, env, cameras, env_to_world, threads)
+        """→ (the buffers with the albedo multiplied by the fitted gains and, where ``pixel_limit`` is set,
+        by each pixel's clipped residual ratio, then clipped to [0, A]; the gains). A channel whose gain
+        could not be fitted is left as it is, per pixel too."""
+        gains, ratio, ok = self._fit(gbuffers, rgb, env, cameras, env_to_world, threads)
         out = dict(gbuffers)
         g = np.array([1.0 if x is None else x for x in gains], np.float32)
+        scale = np.broadcast_to(g, ratio.shape)
+        if self.pixel_limit is not None:  # the render of g·albedo is P₀ + g·(P₁ − P₀): its residual ratio per pixel
+            fitted = np.array([x is not None for x in gains])
+            use = ok & fitted
+            lim = np.float32(self.pixel_limit)
+            res = np.where(use, np.clip(ratio / g, 1.0 / lim, lim), 1.0).astype(np.float32)
+            scale = (g * res).astype(np.float32)
         top = np.asarray(gbuffers["alpha"], np.float32) if gbuffers.get("alpha") is not None else np.float32(1.0)
-        out["albedo"] = np.minimum(np.asarray(gbuffers["albedo"], np.float32) * g, top).astype(np.float32)
+        out["albedo"] = np.minimum(np.asarray(gbuffers["albedo"], np.float32) * scale, top).astype(np.float32)
         return out, gains
 
 

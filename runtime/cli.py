@@ -770,7 +770,9 @@ def _post_stage_record(renderer) -> dict:
     gains = renderer.albedo_gains
     if gains is not None:
         rec["albedo_gain"] = {"gains_rgb": [None if g is None else round(float(g), 4) for g in gains],
-                              "how": "per-channel gain fitted against the frames under the clip's own env map "
+                              "pixel_limit": renderer.gain.pixel_limit,
+                              "how": "per-channel gain fitted against the frames under the clip's own env map, then "
+                                     "each pixel's residual ratio within [1/pixel_limit, pixel_limit] "
                                      "(runtime/albedo_gain.py)"}
     turns = renderer.decomposer.floor_turns
     if turns is not None:

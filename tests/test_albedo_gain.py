@@ -57,6 +57,27 @@ def test_gains_of_a_wrongly_scaled_albedo_are_recovered():
     np.testing.assert_allclose(one["albedo"], gb["albedo"], atol=2e-3)
 
 
+def test_per_pixel_errors_within_the_limit_are_recovered_and_beyond_it_moved_by_the_limit():
+    """An estimate wrong by a channel gain and, on 40 % of its pixels, by a per-pixel factor: the gain
+    is the median's (the other 60 % agree), and each pixel's residual ratio then corrects factors within
+    [1/pixel_limit, pixel_limit] exactly and moves the others by exactly the limit."""
+    rng = np.random.default_rng(4)
+    gb, cams, env = _scene(rng)
+    frames = preview_render(gb, env, cams)
+    s = np.float32([0.5, 1.25, 1.1])  # the estimate stays ≤ 1 (the renderer's albedo range)
+    m = rng.choice(np.float32([0.8, 1.25, 1.6, 0.5]), size=(F, H, W, 1))
+    m = np.where(rng.random((F, H, W, 1)) < 0.6, np.float32(1.0), m).astype(np.float32)
+    est = dict(gb, albedo=gb["albedo"] * s * m)
+    out, gains = AlbedoGain(pixel_limit=1.5)(est, frames, env, cams)
+    np.testing.assert_allclose(gains, 1.0 / s, rtol=1e-3)
+    want = gb["albedo"] * m / np.clip(m, 1 / 1.5, 1.5)  # within the limit: the truth; beyond: m / limit of it
+    np.testing.assert_allclose(out["albedo"], want, rtol=3e-3, atol=1e-4)
+    only, _ = AlbedoGain(pixel_limit=None)(est, frames, env, cams)  # the gain alone keeps the per-pixel error
+    np.testing.assert_allclose(only["albedo"], gb["albedo"] * m, rtol=3e-3, atol=1e-4)
+    with pytest.raises(DiffrenError, match="pixel_limit"):
+        AlbedoGain(pixel_limit=1.0)
+
+
 def test_the_gain_keeps_the_albedo_in_range():
     rng = np.random.default_rng(1)
     gb, cams, env = _scene(rng, metal=False)
