@@ -381,6 +381,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "(clip.json \"env\"; runtime/albedo_gain.py, measured in README): the albedo then follows the "
                         "frames' exposure, as it must for a known light; auto = env where the clip has its own env "
                         "map (relight's default); none = exposure-invariant as estimated (decompose's default)")
+    k.add_argument("--source-env", type=Path, default=None, metavar="ENV",
+                   help="the light the frames were captured under (an on-set HDRI or light probe, .exr/.hdr, in the "
+                        "frames' units; world space for a clip directory, the camera's for footage): --albedo-gain "
+                        "fits against it instead of the clip's own env map, and auto then uses it (footage too)")
 
     footage, light, outputs = _footage_options(), _light_options(), _output_options()
 
@@ -757,10 +761,11 @@ def _level_floor(args) -> str:
     return _camera_stage(args, "level_floor")
 
 
-def _post_stage_record(renderer) -> dict:
+def _post_stage_record(renderer, args=None) -> dict:
     """clip.json provenance of the post-stages: the fraction of pixels the static-scene stage held
     still, the frames whose floor the level-floor stage turned (and by how much) and whose floor depth
-    it made a plane (the fit's correlation)."""
+    it made a plane (the fit's correlation), the albedo gains and the light they were fitted against
+    (``args.source_env`` or the clip's own env map)."""
     rec = {}
     if renderer.decomposer.head_ran:
         rec["materials"] = "albedo, roughness and metallic from the material head (runtime/materials.py)"
@@ -771,6 +776,8 @@ def _post_stage_record(renderer) -> dict:
     if gains is not None:
         rec["albedo_gain"] = {"gains_rgb": [None if g is None else round(float(g), 4) for g in gains],
                               "pixel_limit": renderer.gain.pixel_limit,
+                              "light": (str(args.source_env) if getattr(args, "source_env", None) is not None
+                                        else "the clip's own env map"),
                               "how": "per-channel gain fitted against the frames under the clip's own env map, then "
                                      "each pixel's residual ratio within [1/pixel_limit, pixel_limit] "
                                      "(runtime/albedo_gain.py)"}
@@ -795,12 +802,17 @@ def _albedo_gain(args, clip, own: bool = False) -> dict:
     clip's own env map is what the gain is fitted against (``auto`` is resolved by Renderer.decompose);
     ``env`` is refused, with the clip's path, where there is none."""
     mode = _albedo_gain_mode(args)
-    if mode == "env" and clip.env is None:
+    source = getattr(args, "source_env", None)
+    if source is not None and mode == "none":
+        raise UsageError(f"diffren {args.command}: --source-env is the light --albedo-gain fits against; "
+                         f"it does nothing with --albedo-gain none")
+    env, e2w = (_read_env(source), None) if source is not None else (clip.env, clip.env_to_world)
+    if mode == "env" and env is None:
         raise UsageError(f"diffren {args.command}: --albedo-gain env needs the clip's own env map "
-                         f"(clip.json \"env\"); {args.clip} has none")
+                         f"(clip.json \"env\") or --source-env; {args.clip} has none")
     if own:
-        return {"albedo_gain": mode, "own_env": clip.env, "own_env_to_world": clip.env_to_world}
-    return {"albedo_gain": mode, "env": clip.env, "env_to_world": clip.env_to_world}
+        return {"albedo_gain": mode, "own_env": env, "own_env_to_world": e2w}
+    return {"albedo_gain": mode, "env": env, "env_to_world": e2w}
 
 
 def _known(args) -> dict:
@@ -905,7 +917,7 @@ def cmd_decompose(args) -> int:
     meta = _provenance(args, sampler, steps, renderer, buffers=args.buffers, det=det, ensemble=args.ensemble,
                        refine=args.refine,
                        depth="relative: Z in [%g, %g] on surfaces" % RELATIVE_DEPTH,
-                       constants={k: list(v) for k, v in consts.items()}, **_post_stage_record(renderer))
+                       constants={k: list(v) for k, v in consts.items()}, **_post_stage_record(renderer, args))
     out_clip = Clip(gb, clip.cameras, clip.fps, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb)
     _write_result(args.out, clip, out_clip, rows, **_preview_opts(args))
@@ -973,7 +985,7 @@ def cmd_relight(args) -> int:
                                **_albedo_gain(args, clip, own=True))
     meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env), det=det, ensemble=args.ensemble,
                        refine=args.refine,
-                       hint_quality=[hq.lights, hq.steps], **_post_stage_record(renderer),
+                       hint_quality=[hq.lights, hq.steps], **_post_stage_record(renderer, args),
                        constants={k: list(v) for k, v in consts.items()}, **_light_record(args))
     out_clip = Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=e2w, meta=meta)
     rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb) + [("relit", "rgb", rgb)]

@@ -155,3 +155,22 @@ def test_cli_records_the_gains_and_refuses_a_clip_without_env(tmp_path, bundle_d
                      "--albedo-gain", "env"]) != 0
     assert "own env map" in capsys.readouterr().err
     assert not (tmp_path / "e").exists()
+
+
+def test_source_env_gives_clips_without_their_own_light_the_gain(tmp_path, bundle_dir, capsys):
+    """--source-env: the light the frames were captured under (footage has none of its own); the gain is
+    fitted against it, auto uses it, clip.json names it, and with --albedo-gain none it is refused."""
+    bare = make_clip(tmp_path / "bare", frames=2, env=False)
+    light = make_clip(tmp_path / "envclip", frames=2, seed=1) / "env.exr"
+    out = tmp_path / "r"
+    assert cli.main(["relight", str(bare), "--env", str(light), "--source-env", str(light), "--out", str(out),
+                     "--bundle", str(bundle_dir), "--det"]) == 0
+    rec = json.loads((out / "clip.json").read_text())["diffren"]["albedo_gain"]
+    assert rec["light"] == str(light) and len(rec["gains_rgb"]) == 3 and rec["pixel_limit"] == 1.5
+    d = tmp_path / "d"
+    assert cli.main(["decompose", str(bare), "--out", str(d), "--bundle", str(bundle_dir), "--det",
+                     "--albedo-gain", "env", "--source-env", str(light)]) == 0
+    assert json.loads((d / "clip.json").read_text())["diffren"]["albedo_gain"]["light"] == str(light)
+    assert cli.main(["decompose", str(bare), "--out", str(tmp_path / "n"), "--bundle", str(bundle_dir), "--det",
+                     "--source-env", str(light)]) != 0  # decompose's default is none: the light would do nothing
+    assert "does nothing with --albedo-gain none" in capsys.readouterr().err
