@@ -19,6 +19,9 @@ tables say why the others did not.
 * ``pixel-limit`` — the albedo gain's per-pixel residual (runtime/albedo_gain.py ``pixel_limit``,
   which shipped from this check: 1.5, chosen on the tuning split) at several limits and with a 3×3
   median of the ratio against the frames' noise.
+* ``ratio-relight`` — relighting that keeps the frames' own residual against the forward renderer
+  under their own light (relit = F(new) · (V / F(old))^w, whole or by frequency band); needs relit
+  twins (``diffren synth … --relit``).
 * ``normals-from-shape`` — object normals (off the true floor) from shape cues: the object mask
   inflated (a circular profile over its distance transform: shape from contour), with the true and
   the estimated mask, alone and blended with the estimate; and normals back-projected from the
@@ -335,7 +338,62 @@ def refine_variants(r: Renderer, split: str, clips: int | None) -> list[str]:
                   list(variants), rows)
 
 
-CHECKS = {"floor-roughness": floor_roughness, "intrinsic-ratio": intrinsic_ratio, "pixel-limit": pixel_limit,
+# --------------------------------------------------------------------------- ratio relighting
+
+
+def _lowpass(x: np.ndarray, cov: np.ndarray, s: float) -> np.ndarray:
+    w = cov.astype(np.float32)
+    return np.stack([np.stack([cv2.GaussianBlur(x[f, ..., ch] * w[f], (0, 0), s) for ch in range(3)], -1)
+                     / np.maximum(cv2.GaussianBlur(w[f], (0, 0), s), 1e-6)[..., None] for f in range(len(x))])
+
+
+def ratio_relight(r: Renderer, split: str, clips: int | None) -> list[str]:
+    """Relighting as `relight` runs (det. buffers, albedo gain, `fast`) against the relit twin, and the
+    frames' own residual against the forward render under their own light carried over: relit =
+    F(new) · q^w, q = V / F(old) clipped to [1/4, 4], whole or split into its low (Gaussian σ px over
+    the coverage, in log) and high frequencies with their own weights."""
+    from runtime.evaluate import image_scores
+    from runtime.pipeline import QUALITY_PRESETS
+
+    fast = QUALITY_PRESETS["fast"]
+    rows = []
+    for d in list_clips(split)[:clips]:
+        twin = d.with_name(d.name + ".relit")
+        if not twin.is_dir():
+            continue
+        c, t = read_clip(d), read_clip(twin)
+        a, V = c.buffers["alpha"], c.buffers["rgb"]
+        est = r.decompose(V, GBUFFERS, det=True, alpha=a, cameras=c.cameras)
+        est = r.gain(est, V, c.env, c.cameras, c.env_to_world)[0]
+        F = lambda env, e2w: r.render(dict(est), env, c.cameras, e2w, steps=fast.steps, sampler=fast.sampler,  # noqa: E731
+                                      seed=0, hint_quality=fast.hints)
+        new, old = F(t.env, t.env_to_world), F(c.env, c.env_to_world)
+        cov = a[..., 0] > 0.5
+        lq = np.log(np.clip(V / np.maximum(old, 1e-6), 0.25, 4.0)).astype(np.float32)
+        out = {"direct (shipped)": new}
+        for w in (0.25, 0.5, 1.0):
+            out[f"q^{w:g}"] = np.where(cov[..., None], new * np.exp(w * lq), new)
+        for sg in (1.0, 4.0):
+            lf = _lowpass(lq, cov, sg)
+            for whf, wlf in ((0.5, 0.0), (1.0, 0.0), (0.5, 0.25)):
+                out[f"σ {sg:g}: high^{whf:g} low^{wlf:g}"] = np.where(cov[..., None], new * np.exp(whf * (lq - lf) + wlf * lf), new)
+        row = {"clip": d.name}
+        for k, v in out.items():
+            row[k] = float(image_scores(v, t.buffers["rgb"], t.buffers["alpha"])["psnr"])
+        rows.append(row)
+        print(row, flush=True)
+    cols = [k for k in rows[0] if k != "clip"]
+    base = np.array([x["direct (shipped)"] for x in rows])
+    out = [f"Relighting PSNR (dB, Table 2's protocol) against the relit twin; {len(rows)} clips:", "",
+           "| variant | mean | change | worst clip's change | clips better |", "|---|---|---|---|---|"]
+    for k in cols:
+        v = np.array([x[k] for x in rows])
+        out.append(f"| {k} | {v.mean():.3f} | {v.mean() - base.mean():+.3f} | {np.min(v - base):+.2f} | "
+                   f"{int(np.sum(v > base))}/{len(v)} |")
+    return out
+
+
+CHECKS = {"floor-roughness": floor_roughness, "ratio-relight": ratio_relight, "intrinsic-ratio": intrinsic_ratio, "pixel-limit": pixel_limit,
           "normals-from-shape": normals_from_shape, "refine-variants": refine_variants}
 
 
