@@ -251,7 +251,7 @@ def _footage_options() -> argparse.ArgumentParser:
     f.add_argument("--exposure", type=_ev, default=0.0, metavar="EV", help="multiply the linear input by 2^EV")
     f.add_argument("--work-res", type=_work_res, default="auto", metavar="auto|native|N",
                    help="short side the models run at: auto = the bundle's training size for footage and for clip "
-                        "directories over twice that size; native = as given; N pixels")
+                        "directories larger than that (measured in README); native = as given; N pixels")
     f.add_argument("--fit", choices=list(FITS), default="pad",
                    help="make the resized frames a multiple of the models' size by padding (whole frame kept) or "
                         "by cropping the long side (the output is the cropped region); default pad")
@@ -575,7 +575,7 @@ def _read_clip(path: Path, need_env: bool = False, args=None, renderer=None, foo
 
     With ``args``: --frames / --max-frames select frames of a clip directory too; with
     ``resize`` and a ``renderer`` a clip directory is resized like footage where --work-res
-    asks for it (auto: short side over twice the training size). Footage is read at the
+    asks for it (auto: short side over the training size). Footage is read at the
     models' size, one full-resolution frame at a time; the returned FootageClip carries the
     plan that brings results back (:func:`_write_result`)."""
     from .footage import is_footage
@@ -628,7 +628,9 @@ def _work_short_side(args, renderer, footage: bool, height: int = 0, width: int 
         train = 128
     if footage:
         return train
-    return train if min(height, width) > 2 * train else None
+    # a clip directory larger than the training size runs at it too (results/stage14/work_res.md: 12 held-out
+    # scenes at 192² decomposed natively give normals 13.2° and relight at 21.1 dB, at 128² 9.7° and 21.8 dB)
+    return train if min(height, width) > train else None
 
 
 def _select_clip_frames(clip, args):

@@ -358,7 +358,8 @@ def test_folder_glob_image_and_crop(capsys, tmp_path, bundle_dir):
 
 
 def test_clip_directories_frames_and_resize(capsys, tmp_path, bundle_dir):
-    """A clip directory keeps its size (unless over twice the training size), takes --frames."""
+    """A clip directory keeps its size (unless larger than the training size: then the models run at it,
+    results/stage14/work_res.md), takes --frames."""
     clip = make_clip(tmp_path / "c", frames=5)
     out = tmp_path / "o"
     code, _, err = run(capsys, "decompose", clip, "--out", out, "--bundle", bundle_dir, "--buffers", "albedo",
@@ -378,6 +379,16 @@ def test_clip_directories_frames_and_resize(capsys, tmp_path, bundle_dir):
     meta = json.loads((out / "clip.json").read_text())
     assert (c.height, c.width) == (272, 320) and meta["resize"]["work"] == [151, 128]
     np.testing.assert_array_equal(c.buffers["alpha"], read_clip(big).buffers["alpha"])  # its own coverage
+    mid = make_clip(tmp_path / "mid", frames=2, height=160, width=192, gbuffers=False)  # under twice the size too
+    code, _, err = run(capsys, "decompose", mid, "--out", tmp_path / "om", "--bundle", bundle_dir, "--buffers",
+                       "albedo", "--steps", "1")
+    assert code == 0, err
+    meta = json.loads((tmp_path / "om" / "clip.json").read_text())
+    assert read_clip(tmp_path / "om").buffers["albedo"].shape[1:3] == (160, 192) and meta["resize"]["work"][1] == 128
+    code, _, err = run(capsys, "decompose", mid, "--out", tmp_path / "on", "--bundle", bundle_dir, "--buffers",
+                       "albedo", "--steps", "1", "--work-res", "native")
+    assert code == 0, err
+    assert "resize" not in json.loads((tmp_path / "on" / "clip.json").read_text())
 
 
 def test_edit_footage(capsys, tmp_path, bundle_dir, video, hdr_env):
