@@ -449,6 +449,12 @@ def build_parser() -> argparse.ArgumentParser:
     ed.add_argument("--materials", choices=list(MATERIAL_MODES), default="auto",
                     help="where buffers are estimated: auto = albedo, roughness and metallic from the material head "
                          "(runtime/materials.py) where the bundle has one")
+    ed.add_argument("--albedo-gain", choices=list(ALBEDO_GAIN_MODES), default=None,
+                    help="where the albedo is estimated: its gain and per-pixel residual fitted against the frames "
+                         "under the clip's own env map (or --source-env), as relight does; auto (default) = where "
+                         "there is one; env = required; none = as estimated")
+    ed.add_argument("--source-env", type=Path, default=None, metavar="ENV",
+                    help="the light the frames were captured under, for --albedo-gain (see decompose)")
     ed.set_defaults(func=cmd_edit)
 
     dm = sub.add_parser("demo", parents=[common],
@@ -795,8 +801,9 @@ def _post_stage_record(renderer, args=None) -> dict:
 
 
 def _albedo_gain_mode(args) -> str:
-    """``--albedo-gain`` as given, else the command's default: auto for relight, none for decompose."""
-    return getattr(args, "albedo_gain", None) or ("auto" if args.command == "relight" else "none")
+    """``--albedo-gain`` as given, else the command's default: auto for relight and edit (which re-render the
+    estimate), none for decompose."""
+    return getattr(args, "albedo_gain", None) or ("auto" if args.command in ("relight", "edit") else "none")
 
 
 def _albedo_gain(args, clip, own: bool = False) -> dict:
@@ -1027,7 +1034,8 @@ def cmd_edit(args) -> int:
     if args.insert is not None and is_footage(args.clip):
         raise UsageError(f"diffren edit: --insert needs a clip directory scene (an object in its camera and size); "
                          f"{args.clip} is footage: decompose it first and insert into that clip")
-    clip = _read_clip(args.clip, need_env=args.env is None, args=args, renderer=renderer)
+    clip = _read_clip(args.clip, need_env=args.env is None or _albedo_gain_mode(args) != "none", args=args,
+                      renderer=renderer)
     plan = getattr(clip, "plan", None)
     if args.env is not None:
         env = _read_env(args.env, args)
@@ -1055,13 +1063,19 @@ def cmd_edit(args) -> int:
     gb = {b: clip.buffers[b] for b in (*GBUFFERS, "alpha") if b in clip.buffers}
     estimate = list(GBUFFERS) if args.decompose else [b for b in GBUFFERS if b not in gb]
     det = False
+    # the gain corrects an estimated albedo against estimated normals; the clip's own buffers stay as given
+    corrects = {"albedo", "normal"} <= set(estimate)
+    if _albedo_gain_mode(args) == "env" and not corrects:
+        raise UsageError(f"diffren edit: --albedo-gain env corrects an estimated albedo; {args.clip} has its own "
+                         f"albedo or normals (add --decompose to estimate them)")
     if estimate:
         clip.require("rgb")
         det = _use_det(args, renderer)
+        gain = _albedo_gain(args, clip) if corrects else {"albedo_gain": "none"}
         gb.update(renderer.decompose(clip.buffers["rgb"], estimate, steps, sampler, args.seed,
                                      alpha=gb.get("alpha"), det=det, static_scene=_static_scene(args),
                                      cameras=clip.cameras, level_floor=_level_floor(args), ensemble=args.ensemble,
-                                     refine=args.refine, materials=args.materials))
+                                     refine=args.refine, materials=args.materials, **gain))
     before = dict(gb)
     edited, obj_mask = gb, None
     try:
@@ -1093,6 +1107,9 @@ def cmd_edit(args) -> int:
                        mask=str(args.mask) if args.mask is not None else args.mask_where,
                        insert=str(args.insert) if args.insert is not None else None,
                        depth_scale=args.depth_scale if args.insert is not None else None, **_light_record(args))
+    if estimate:  # the decomposition's post-stages, as decompose records them ("materials" here is the edit)
+        for key, v in _post_stage_record(renderer, args).items():
+            meta["diffren"]["material_head" if key == "materials" else key] = v
     if "depth" in estimate:
         meta["diffren"]["depth"] = "relative: Z in [%g, %g] on surfaces" % RELATIVE_DEPTH
     out_clip = Clip({"rgb": rgb1, **{b: v for b, v in edited.items() if v is not None}}, clip.cameras, clip.fps,

@@ -174,3 +174,20 @@ def test_source_env_gives_clips_without_their_own_light_the_gain(tmp_path, bundl
     assert cli.main(["decompose", str(bare), "--out", str(tmp_path / "n"), "--bundle", str(bundle_dir), "--det",
                      "--source-env", str(light)]) != 0  # decompose's default is none: the light would do nothing
     assert "does nothing with --albedo-gain none" in capsys.readouterr().err
+
+
+def test_edit_fits_the_gain_where_it_estimates_the_albedo(tmp_path, bundle_dir):
+    """edit re-renders the estimate like relight, so it takes the same default (auto: the clip's own light)."""
+    clip = make_clip(tmp_path / "clip", frames=2, alpha=True, gbuffers=False)  # R,G,B only: edit decomposes
+    for extra, gains in (([], True), (["--albedo-gain", "none"], False)):
+        out = tmp_path / f"e{len(extra)}"
+        assert cli.main(["edit", str(clip), "--out", str(out), "--roughness", "0.2", "--bundle", str(bundle_dir),
+                         "--det", *extra]) == 0
+        rec = json.loads((out / "clip.json").read_text())["diffren"]
+        assert ("albedo_gain" in rec) == gains and rec["materials"] == {"roughness": 0.2}
+    given = make_clip(tmp_path / "given", frames=2, alpha=True)  # its own albedo and normals: nothing to correct
+    assert cli.main(["edit", str(given), "--out", str(tmp_path / "g"), "--roughness", "0.2", "--bundle",
+                     str(bundle_dir), "--det"]) == 0
+    assert "albedo_gain" not in json.loads((tmp_path / "g" / "clip.json").read_text())["diffren"]
+    assert cli.main(["edit", str(given), "--out", str(tmp_path / "h"), "--roughness", "0.2", "--bundle",
+                     str(bundle_dir), "--det", "--albedo-gain", "env"]) != 0
