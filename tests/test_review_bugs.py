@@ -116,16 +116,25 @@ def test_sources_run_on_python_310():
 def test_edit_decomposes_with_the_det_default_like_decompose(capsys, tmp_path, bundle_dir):
     """`diffren edit` on a clip without G-buffers estimates them as `decompose` does by default
     (the one-step det. model where the bundle has it), so the buffers it does not change are
-    the ones decompose writes."""
+    the ones decompose writes — with the albedo gain as `relight` uses it (edit's default,
+    `--albedo-gain auto`, is relight's: it re-renders the estimate), and without it under
+    `--albedo-gain none`, decompose's default."""
     clip = make_clip(tmp_path / "clip", gbuffers=False)
-    assert cli.main(["decompose", str(clip), "--out", str(tmp_path / "dec"), "--bundle", str(bundle_dir)]) == 0
+    for gain in ("auto", "none"):
+        assert cli.main(["decompose", str(clip), "--out", str(tmp_path / f"dec_{gain}"), "--bundle", str(bundle_dir),
+                         "--albedo-gain", gain]) == 0
     assert cli.main(["edit", str(clip), "--out", str(tmp_path / "ed"), "--bundle", str(bundle_dir),
                      "--roughness", "0.5"]) == 0
+    assert cli.main(["edit", str(clip), "--out", str(tmp_path / "ed_none"), "--bundle", str(bundle_dir),
+                     "--roughness", "0.5", "--albedo-gain", "none"]) == 0
     capsys.readouterr()
-    dec = read_clip(tmp_path / "dec", load_env=False)
-    ed = read_clip(tmp_path / "ed", load_env=False)
-    meta = json.loads((tmp_path / "ed" / "clip.json").read_text())["diffren"]
-    assert meta["det"] is True
-    for b in ("albedo", "normal", "depth", "metallic"):
-        np.testing.assert_array_equal(ed.buffers[b], dec.buffers[b], err_msg=b)
+    for e, d in (("ed", "dec_auto"), ("ed_none", "dec_none")):
+        dec = read_clip(tmp_path / d, load_env=False)
+        ed = read_clip(tmp_path / e, load_env=False)
+        meta = json.loads((tmp_path / e / "clip.json").read_text())["diffren"]
+        assert meta["det"] is True
+        for b in ("albedo", "normal", "depth", "metallic"):
+            np.testing.assert_array_equal(ed.buffers[b], dec.buffers[b], err_msg=f"{e} {b}")
+    assert not np.array_equal(read_clip(tmp_path / "dec_auto", load_env=False).buffers["albedo"],
+                              read_clip(tmp_path / "dec_none", load_env=False).buffers["albedo"])
     assert ed.buffers["rgb"].shape == (F, H, W, 3)
