@@ -786,8 +786,8 @@ def _post_stage_record(renderer, args=None) -> dict:
                               "pixel_limit": renderer.gain.pixel_limit,
                               "light": (str(args.source_env) if getattr(args, "source_env", None) is not None
                                         else "the clip's own env map"),
-                              "how": "per-channel gain fitted against the frames under the clip's own env map, then "
-                                     "each pixel's residual ratio within [1/pixel_limit, pixel_limit] "
+                              "how": "per-channel gain fitted against the frames under that light, then each "
+                                     "pixel's residual ratio within [1/pixel_limit, pixel_limit] "
                                      "(runtime/albedo_gain.py)"}
     turns = renderer.decomposer.floor_turns
     if turns is not None:
