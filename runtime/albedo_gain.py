@@ -66,6 +66,20 @@ ALBEDO_GAIN_MODES = ("none", "env", "auto")
 MIN_PIXELS = 200
 
 
+def albedo_renders(gbuffers: dict, env: np.ndarray, cameras, env_to_world=None,
+                   threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(P₁, P₀): the classic composite (runtime/hints.py ``preview_render``) of the buffers as they are
+    and with albedo 0. The composite is linear in the albedo, so the render of g·albedo is
+    P₀ + g·(P₁ − P₀). Albedo 0 has no diffuse term and only the dielectric F0; its composite has no
+    visibility factor (A·(diffuse·visibility + specular) + (1 − A)·background), so no depth is needed."""
+    from .hints import preview_render
+
+    P1 = preview_render(gbuffers, env, cameras, env_to_world, threads=threads)
+    zero = {k: v for k, v in gbuffers.items() if k != "depth"}
+    zero["albedo"] = np.zeros_like(np.asarray(gbuffers["albedo"], np.float32))
+    return P1, preview_render(zero, env, cameras, env_to_world, threads=threads)
+
+
 @dataclass
 class AlbedoGain:
     """Fit and apply the albedo's per-channel gain, then its per-pixel residual, against the clip's own
@@ -93,17 +107,10 @@ class AlbedoGain:
     def _fit(self, gbuffers: dict, rgb: np.ndarray, env: np.ndarray, cameras, env_to_world=None,
              threads: int = 1) -> tuple[list[float | None], np.ndarray, np.ndarray]:
         """(:meth:`fit`'s gains, the per-pixel ratio (V − P₀)/(P₁ − P₀) ``[F, H, W, 3]``, where it is usable)."""
-        from .hints import preview_render
-
         if gbuffers.get("albedo") is None or gbuffers.get("normal") is None:
             raise DiffrenError("--albedo-gain env needs the albedo and the normals (decompose them too)")
         rgb = np.asarray(rgb, np.float32)
-        P1 = preview_render(gbuffers, env, cameras, env_to_world, threads=threads)
-        # albedo 0: no diffuse term and the dielectric F0 only; its composite has no visibility factor
-        # (runtime/hints.py: A·(diffuse·visibility + specular) + (1 − A)·background), so no depth is needed
-        zero = {k: v for k, v in gbuffers.items() if k != "depth"}
-        zero["albedo"] = np.zeros_like(np.asarray(gbuffers["albedo"], np.float32))
-        P0 = preview_render(zero, env, cameras, env_to_world, threads=threads)
+        P1, P0 = albedo_renders(gbuffers, env, cameras, env_to_world, threads)
         alpha = gbuffers.get("alpha")
         cover = (np.asarray(alpha, np.float32)[..., 0] > 0.5 if alpha is not None
                  else np.linalg.norm(np.asarray(gbuffers["normal"], np.float32), axis=-1) > 0.5)
@@ -130,16 +137,14 @@ class AlbedoGain:
         gains, ratio, ok = self._fit(gbuffers, rgb, env, cameras, env_to_world, threads)
         out = dict(gbuffers)
         g = np.array([1.0 if x is None else x for x in gains], np.float32)
-        scale = np.broadcast_to(g, ratio.shape)
+        scale = g
         if self.pixel_limit is not None:  # the render of g·albedo is P₀ + g·(P₁ − P₀): its residual ratio per pixel
-            fitted = np.array([x is not None for x in gains])
-            use = ok & fitted
+            use = ok & np.array([x is not None for x in gains])
             lim = np.float32(self.pixel_limit)
-            res = np.where(use, np.clip(ratio / g, 1.0 / lim, lim), 1.0).astype(np.float32)
-            scale = (g * res).astype(np.float32)
+            scale = (g * np.where(use, np.clip(ratio / g, 1.0 / lim, lim), 1.0)).astype(np.float32)
         top = np.asarray(gbuffers["alpha"], np.float32) if gbuffers.get("alpha") is not None else np.float32(1.0)
         out["albedo"] = np.minimum(np.asarray(gbuffers["albedo"], np.float32) * scale, top).astype(np.float32)
         return out, gains
 
 
-__all__ = ("ALBEDO_GAIN_MODES", "AlbedoGain", "MIN_PIXELS")
+__all__ = ("ALBEDO_GAIN_MODES", "AlbedoGain", "MIN_PIXELS", "albedo_renders")

@@ -377,10 +377,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "head = require it; none = as decoded")
 
     k.add_argument("--albedo-gain", choices=list(ALBEDO_GAIN_MODES), default=None,
-                   help="env = fit the albedo's per-channel gain against the frames under the clip's own env map "
-                        "(clip.json \"env\"; runtime/albedo_gain.py, measured in README): the albedo then follows the "
-                        "frames' exposure, as it must for a known light; auto = env where the clip has its own env "
-                        "map (relight's default); none = exposure-invariant as estimated (decompose's default)")
+                   help="env = fit the albedo's per-channel gain, then each pixel's residual (within 1.5x), against "
+                        "the frames under the clip's own env map (clip.json \"env\") or --source-env "
+                        "(runtime/albedo_gain.py, measured in README): the albedo then follows the frames' exposure, "
+                        "as it must for a known light; auto = env where there is such a light (relight's default); "
+                        "none = exposure-invariant as estimated (decompose's default)")
     k.add_argument("--source-env", type=Path, default=None, metavar="ENV",
                    help="the light the frames were captured under (an on-set HDRI or light probe, .exr/.hdr, in the "
                         "frames' units; world space for a clip directory, the camera's for footage): --albedo-gain "

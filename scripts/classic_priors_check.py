@@ -45,7 +45,7 @@ import numpy as np
 
 from normal_error_regions import regions
 from runtime import metrics
-from runtime.albedo_gain import AlbedoGain
+from runtime.albedo_gain import AlbedoGain, albedo_renders
 from runtime.bundle import load_bundle
 from runtime.classic import camera_rays
 from runtime.cpu import isa_summary
@@ -53,7 +53,6 @@ from runtime.evaluate import gbuffer_scores, list_clips
 from runtime.formats import GBUFFERS, read_clip
 from runtime.ground import floor_mask
 from runtime.guided import camera_fovs
-from runtime.hints import preview_render
 from runtime.pipeline import Renderer
 from runtime.refine import EdgeRefine
 
@@ -82,11 +81,10 @@ def _table(title: str, cols: list[str], rows: list[dict], fmt: str = "{:.2f}") -
     return out
 
 
-def _render_pair(gb: dict, c) -> tuple[np.ndarray, np.ndarray]:
-    P1 = preview_render(gb, c.env, c.cameras, c.env_to_world)
-    zero = {k: v for k, v in gb.items() if k != "depth"}
-    zero["albedo"] = np.zeros_like(gb["albedo"])
-    return P1, preview_render(zero, c.env, c.cameras, c.env_to_world)
+def _lowpass(x: np.ndarray, cov: np.ndarray, s: float) -> np.ndarray:
+    w = cov.astype(np.float32)
+    return np.stack([np.stack([cv2.GaussianBlur(x[f, ..., ch] * w[f], (0, 0), s) for ch in range(3)], -1)
+                     / np.maximum(cv2.GaussianBlur(w[f], (0, 0), s), 1e-6)[..., None] for f in range(len(x))])
 
 
 # --------------------------------------------------------------------------- floor roughness
@@ -112,7 +110,7 @@ def floor_roughness(r: Renderer, split: str, clips: int | None, oracle: bool) ->
         for rough in ROUGHNESS_GRID:
             g = dict(gb)
             g["roughness"] = np.where(fm[..., None], rough * a, gb["roughness"]).astype(np.float32)
-            P1, P0 = _render_pair(g, c)
+            P1, P0 = albedo_renders(g, c.env, c.cameras, c.env_to_world)
             D = P1 - P0
             ok = fm[..., None] & (D > 1e-4)
             gain = np.array([np.median(((V - P0)[..., ch] / np.where(ok, D, 1.0)[..., ch])[ok[..., ch]]) for ch in range(3)])
@@ -145,10 +143,8 @@ def intrinsic_ratio(r: Renderer, split: str, clips: int | None) -> list[str]:
         est = r.decompose(c.buffers["rgb"], GBUFFERS, det=True, alpha=a, cameras=c.cameras)
         g, _ = gain(est, c.buffers["rgb"], c.env, c.cameras, c.env_to_world)
         V = c.buffers["rgb"]
-        P1, P0 = _render_pair(g, c)
-        D = P1 - P0
-        ok = (D > 1e-3 * np.median(V[cov])) & cov[..., None]
-        ratio = np.where(ok, (V - P0) / np.where(ok, D, 1.0), 1.0)
+        _, ratio, ok = gain._fit(g, V, c.env, c.cameras, c.env_to_world)  # the frames over the gained render
+        ratio = np.where(ok, ratio, 1.0)
         fm = floor_mask(g["normal"], cov)[0] & cov
         variants = {"gain only (session 14)": g["albedo"]}
         for where, m in (("floor", fm), ("all", cov)):
@@ -156,10 +152,8 @@ def intrinsic_ratio(r: Renderer, split: str, clips: int | None) -> list[str]:
                 variants[f"per pixel, {where}, ≤{lim:g}×"] = np.where(m[..., None], g["albedo"] * np.clip(ratio, 1 / lim, lim),
                                                                      g["albedo"])
         lr = np.log(np.clip(ratio, 0.25, 4.0)).astype(np.float32)
-        w = cov.astype(np.float32)
         for s in (2.0, 6.0):
-            low = np.stack([np.stack([cv2.GaussianBlur(lr[f, ..., ch] * w[f], (0, 0), s) for ch in range(3)], -1)
-                            / np.maximum(cv2.GaussianBlur(w[f], (0, 0), s), 1e-6)[..., None] for f in range(len(lr))])
+            low = _lowpass(lr, cov, s)
             variants[f"low frequencies (σ {s:g} px), all"] = g["albedo"] * np.exp(low)
             variants[f"high frequencies (σ {s:g} px), floor"] = np.where(fm[..., None], g["albedo"] * np.exp(lr - low), g["albedo"])
         row = {"clip": d.name}
@@ -339,12 +333,6 @@ def refine_variants(r: Renderer, split: str, clips: int | None) -> list[str]:
 
 
 # --------------------------------------------------------------------------- ratio relighting
-
-
-def _lowpass(x: np.ndarray, cov: np.ndarray, s: float) -> np.ndarray:
-    w = cov.astype(np.float32)
-    return np.stack([np.stack([cv2.GaussianBlur(x[f, ..., ch] * w[f], (0, 0), s) for ch in range(3)], -1)
-                     / np.maximum(cv2.GaussianBlur(w[f], (0, 0), s), 1e-6)[..., None] for f in range(len(x))])
 
 
 def ratio_relight(r: Renderer, split: str, clips: int | None) -> list[str]:
