@@ -23,6 +23,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from .geometry import camera_rays  # noqa: F401  (re-exported: one definition)
+
 from .encodings import equirect_directions, resample_env, sample_env
 
 #: Roughness of each prefiltered level; level 0 is the (downsampled) map itself.
@@ -160,16 +162,6 @@ def _prefiltered(prep: PreparedEnv, dirs: np.ndarray, rough: np.ndarray) -> np.n
 
 
 # --------------------------------------------------------------------------- camera rays
-
-
-def camera_rays(height: int, width: int, fov_y_deg: float) -> np.ndarray:
-    """OpenGL camera-space unit ray directions of pixel centres, ``[H, W, 3]`` (looks down −Z)."""
-    t = np.tan(np.radians(fov_y_deg) / 2.0)
-    aspect = width / height
-    x = ((np.arange(width) + 0.5) / width * 2.0 - 1.0) * t * aspect
-    y = (1.0 - (np.arange(height) + 0.5) / height * 2.0) * t
-    d = np.stack(np.broadcast_arrays(x[None, :], y[:, None], -np.ones((height, width))), axis=-1)
-    return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
 
 # --------------------------------------------------------------------------- shading

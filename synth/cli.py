@@ -28,6 +28,7 @@ import numpy as np
 
 from runtime.errors import DiffrenError
 from runtime.formats import atomic_write_bytes
+from .layouts import V3_KINDS
 
 INDEX_FORMAT = "diffren-synth-index/1"
 
@@ -74,7 +75,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="dataset directory (created; existing clips are kept)")
     p.add_argument("--clips", type=int, required=True, help="number of clips in the dataset")
     p.add_argument("--seed", type=int, required=True, help="dataset seed (clip k's scene is a function of it and k)")
-    p.add_argument("--kind", default="mixed", choices=["objects", "scenes", "mixed"])
+    p.add_argument("--kind", default="mixed", choices=["objects", "scenes", "mixed", *V3_KINDS],
+                   help="version 2: objects | scenes | mixed; version 3 (synth/layouts.py): v3 (a layout per seed) "
+                        "or one layout: " + ", ".join(V3_KINDS[1:]))
     p.add_argument("--res", type=int, default=128, help="frame width = height in pixels")
     p.add_argument("--frames", type=int, default=8)
     p.add_argument("--spp", type=int, default=32, help="samples per pixel of the path-traced frames")
@@ -169,16 +172,19 @@ def run(args) -> int:
     from .render import render_clip
     from .scene import make_scene
 
+    from .layouts import SYNTH_VERSION_V3, make_scene_v3
     from .scene import SYNTH_VERSION
 
+    v3 = args.kind in V3_KINDS
+    version = SYNTH_VERSION_V3 if v3 else SYNTH_VERSION
     todo = []
     for k in range(shard_k, args.clips, shard_n):
         seed = clip_seed(args.seed, k)
         meta = _existing(out / clip_name(k))
-        if meta is not None and _version_of(meta) != SYNTH_VERSION:
+        if meta is not None and _version_of(meta) != version:
             raise DiffrenError(
                 f"{out / clip_name(k)}: was rendered by synth version {_version_of(meta)}, this is version "
-                f"{SYNTH_VERSION} (other scenes for the same seeds); a dataset holds one version: use another --out")
+                f"{version} (other scenes for the same seeds); a dataset holds one version: use another --out")
         if meta is None or (args.relit and _existing(out / (clip_name(k) + ".relit")) is None):
             todo.append((k, seed))
         elif not _matches(meta, _settings(args, seed)):
@@ -192,7 +198,7 @@ def run(args) -> int:
                disable=args.no_progress)
     t0 = time.time()
     for i, (k, seed) in enumerate(todo):
-        desc = make_scene(seed, args.kind, frames=args.frames, env_height=args.env_res)
+        desc = (make_scene_v3 if v3 else make_scene)(seed, args.kind, frames=args.frames, env_height=args.env_res)
         # the .relit twin first: once clip_X has its clip.json, the pair is complete
         if args.relit and _existing(out / (clip_name(k) + ".relit")) is None:
             relit = render_clip(relit_scene(desc), res=args.res, spp=args.spp, aov_spp=args.aov_spp,

@@ -155,6 +155,7 @@ class SceneDesc:
     env: np.ndarray  # [He, 2He, 3] float32
     env_to_world: np.ndarray  # [F, 3, 3]
     info: dict = field(default_factory=dict)
+    version: int = SYNTH_VERSION  # the generator version that made it (synth.layouts: 3)
 
     @property
     def frames(self) -> int:
@@ -162,7 +163,7 @@ class SceneDesc:
 
     def describe(self) -> dict:
         return {
-            "version": SYNTH_VERSION,
+            "version": int(self.version),
             "seed": int(self.seed),
             "kind": self.kind,
             "shapes": [s.describe() for s in self.shapes],

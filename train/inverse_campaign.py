@@ -1,0 +1,589 @@
+"""The inverse renderer's training campaign: resumable, on one core, for as long as it pays.
+
+    diffren train inverse-campaign --state DIR --data DIR --tune DIR [--hours H] [--threads 1]
+
+One process does everything, so that the campaign's compute is one core's:
+
+1. **data** — the training clips are ``diffren synth --kind v3`` clips of one dataset seed, rendered
+   deterministically (clip k's scene is a function of the seed and k); every ``render_every`` steps
+   the campaign renders ``render_clips`` more (a subprocess, one thread) and caches each clip once
+   as float16 arrays (``DIR/cache``), so the data grows while it trains and is cheap to rebuild;
+2. **training** — :class:`train.pixel_inverse.PixelInverseNet` on whole 128² frames, windows of
+   ``window`` frames of ``clips`` clips, each clip through what footage does to frames (exposure,
+   white balance, the LDR path: clipping, the sRGB OETF, noise, 8-bit quantisation, JPEG, blur,
+   decoded as the footage reader decodes), a field of view sometimes replaced by the 40° footage
+   assumes, horizontal mirroring; the input convention is runtime/pixel_inverse.py's;
+3. **figures** — at fixed step counts (:data:`EVAL_STEPS`, then every ``eval_every``) the EMA weights
+   are scored on the tuning split (:func:`evaluate`) and a row is appended to the learning curve
+   (``DIR/curve.jsonl``, and ``results/inverse_campaign/curve.md`` via ``--curve-md``);
+4. **promotion** — the EMA weights become ``DIR/best`` only when object-pixel normals improve and
+   the albedo si-PSNR does not drop;
+5. **state** — ``DIR/last`` (weights, EMA, optimiser, step, core-seconds, RNG) every checkpoint and on
+   SIGTERM/SIGINT; :func:`export_resume` writes the committed resume point (EMA weights + JSON).
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from runtime.encodings import srgb_decode, srgb_encode
+from runtime.errors import DiffrenError
+from runtime.pixel_inverse import EXPOSURE_REFERENCE, network_inputs
+
+from .pixel_inverse import PixelInverseConfig, PixelInverseNet, activate
+
+#: Step counts at which the tuning split is scored (then every ``eval_every`` steps).
+EVAL_STEPS = (250, 500, 1000, 1500, 2000, 3000, 4000, 5000, 6000, 8000, 10000)
+ASSUMED_FOV = 40.0
+CACHE_FORMAT = "diffren-campaign-cache/1"
+
+
+@dataclass
+class CampaignArgs:
+    state: str
+    data: str
+    tune: str
+    data_seed: int = 3000
+    kind: str = "v3"
+    clips: int = 2
+    window: int = 4
+    lr: float = 4e-4
+    warmup: int = 200
+    ema: float = 0.999
+    threads: int = 1
+    hours: float = 1.0
+    max_steps: int = 10 ** 9
+    render_every: int = 250
+    render_clips: int = 8
+    max_train_clips: int = 4000
+    ckpt_every: int = 250
+    eval_every: int = 2000
+    eval_clips: int = 40
+    seed: int = 0
+    curve_md: str | None = None
+    no_render: bool = False
+
+
+# --------------------------------------------------------------------------- data
+
+
+def cache_clip(clip_dir: Path, cache_dir: Path) -> Path:
+    """A clip's buffers as one float16 ``.npz`` (rgb, targets, coverage, object mask, fields of view)."""
+    from runtime.formats import read_clip
+    from synth.layouts import clip_planes, object_mask
+
+    out = cache_dir / f"{clip_dir.name}.npz"
+    if out.is_file():
+        return out
+    c = read_clip(clip_dir)
+    b = c.buffers
+    planes = clip_planes(c.meta) or []
+    obj = object_mask(b["depth"], b["alpha"], c.cameras, planes)
+    fovs = np.array([cam.fov_y_deg for cam in c.cameras], np.float32)
+    s = c.meta.get("synth", {})
+    tmp = cache_dir / f".{clip_dir.name}.tmp.npz"
+    np.savez(tmp, rgb=np.clip(b["rgb"], 0, 65504).astype(np.float16), albedo=b["albedo"].astype(np.float16),
+             normal=b["normal"].astype(np.float16), depth=b["depth"].astype(np.float32),
+             roughness=b["roughness"].astype(np.float16), metallic=b["metallic"].astype(np.float16),
+             alpha=b["alpha"].astype(np.float16), object=obj, fovs=fovs,
+             layout=np.array(s.get("layout", s.get("kind", "?"))))
+    os.replace(tmp, out)
+    return out
+
+
+def load_cached(path: Path) -> dict:
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def targets(c: dict) -> dict[str, np.ndarray]:
+    """Unpremultiplied targets ``[F, H, W, C]`` and the coverage / object masks ``[F, H, W]``."""
+    a = c["alpha"].astype(np.float32)
+    inv = np.where(a > 1e-3, 1.0 / np.maximum(a, 1e-3), 0.0)
+    n = c["normal"].astype(np.float32)
+    n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-6)
+    return {
+        "albedo": np.clip(c["albedo"].astype(np.float32) * inv, 0, 1),
+        "normal": n,
+        "depth": np.maximum(c["depth"].astype(np.float32) * inv, 1e-4),
+        "roughness": np.clip(c["roughness"].astype(np.float32) * inv, 0, 1),
+        "metallic": np.clip(c["metallic"].astype(np.float32) * inv, 0, 1),
+        "cov": a[..., 0] > 0.5,
+        "object": c["object"].astype(bool),
+    }
+
+
+class ClipPool:
+    """The cached training clips, held in memory."""
+
+    def __init__(self, cache_dir: Path):
+        self.cache_dir = cache_dir
+        self.clips: list[dict] = []
+        self.names: set[str] = set()
+
+    def refresh(self, data_dir: Path, limit: int) -> int:
+        self.cache_dir.mkdir(parents=True, exist_ok=True)
+        new = 0
+        for d in sorted(data_dir.glob("clip_?????")):
+            if len(self.clips) >= limit:
+                break
+            if d.name in self.names or not (d / "clip.json").is_file():
+                continue
+            try:
+                self.clips.append(dict(load_cached(cache_clip(d, self.cache_dir)), name=d.name))
+            except Exception as e:  # a clip being written by a renderer: next time
+                print(f"[campaign] skipping {d.name} for now: {e}", flush=True)
+                continue
+            self.names.add(d.name)
+            new += 1
+        return new
+
+
+def _jpeg(img8: np.ndarray, q: int) -> np.ndarray:
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", img8[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(q)])
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1] if ok else img8
+
+
+def footage_transform(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """What a camera and a codec do to linear frames ``[F, H, W, 3]``: exposure, white balance and, in
+    60 % of the clips, the LDR path (clip at 1, sRGB OETF, noise, 8 bits, JPEG, blur), decoded as
+    runtime/footage.py decodes 8-bit sRGB. The result is linear again (the network normalises exposure)."""
+    import cv2
+
+    x = rgb.astype(np.float32)
+    med = float(np.median(x.mean(-1)[x.mean(-1) > 0])) if np.any(x > 0) else 1.0
+    x = x * np.float32(2.0 ** rng.uniform(-1.5, 1.5) * 0.18 / max(med, 1e-6))  # a metered exposure, ±1.5 EV
+    if rng.random() < 0.5:
+        x = x * np.exp(rng.normal(0.0, 0.08, 3)).astype(np.float32)
+    if rng.random() < 0.4:  # HDR input (EXR footage, synthetic clips): mild sensor noise only
+        sigma = rng.uniform(0.0, 0.01)
+        return np.maximum(x + sigma * np.sqrt(np.maximum(x, 0)) * rng.standard_normal(x.shape).astype(np.float32), 0)
+    y = srgb_encode(np.clip(x, 0.0, 1.0))
+    y = y + rng.uniform(0.0, 0.02) * rng.standard_normal(y.shape).astype(np.float32)
+    y8 = np.clip(np.round(y * 255.0), 0, 255).astype(np.uint8)
+    if rng.random() < 0.35:
+        q = int(rng.integers(35, 95))
+        y8 = np.stack([_jpeg(f, q) for f in y8])
+    if rng.random() < 0.15:
+        s = rng.uniform(0.4, 1.0)
+        y8 = np.stack([cv2.GaussianBlur(f, (0, 0), s) for f in y8])
+    return srgb_decode(y8.astype(np.float32) / 255.0)
+
+
+def make_batch(pool: ClipPool, rng: np.random.Generator, clips: int, window: int) -> tuple[torch.Tensor, dict]:
+    xs, ts = [], {k: [] for k in ("albedo", "normal", "depth", "roughness", "metallic", "cov", "object")}
+    for _ in range(clips):
+        c = pool.clips[int(rng.integers(len(pool.clips)))]
+        F = c["rgb"].shape[0]
+        w = min(window, F)
+        f0 = int(rng.integers(0, F - w + 1))
+        sl = slice(f0, f0 + w)
+        sub = {k: (v[sl] if isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == F else v) for k, v in c.items()}
+        t = targets(sub)
+        rgb = footage_transform(sub["rgb"].astype(np.float32), rng)
+        fovs = sub["fovs"] if rng.random() > 0.3 else np.full(w, ASSUMED_FOV, np.float32)
+        if rng.random() < 0.5:  # mirror: x flips, and with it the normals' x
+            rgb = rgb[:, :, ::-1]
+            t = {k: v[:, :, ::-1] for k, v in t.items()}
+            t["normal"] = t["normal"] * np.array([-1.0, 1.0, 1.0], np.float32)
+        xs.append(network_inputs(np.ascontiguousarray(rgb), fovs, reference=EXPOSURE_REFERENCE))
+        for k in ts:
+            ts[k].append(np.ascontiguousarray(t[k]))
+    x = torch.from_numpy(np.concatenate(xs))
+    tt = {k: torch.from_numpy(np.concatenate(v)) for k, v in ts.items()}
+    for k in ("albedo", "normal", "depth", "roughness", "metallic"):
+        tt[k] = tt[k].permute(0, 3, 1, 2).float()
+    tt["cov"], tt["object"] = tt["cov"].float()[:, None], tt["object"].float()[:, None]
+    return x, tt
+
+
+# --------------------------------------------------------------------------- losses
+
+
+def _srgb_t(x: torch.Tensor) -> torch.Tensor:
+    x = x.clamp(0.0, 1.0)
+    return torch.where(x <= 0.0031308, 12.92 * x, 1.055 * x.clamp_min(1e-8) ** (1 / 2.4) - 0.055)
+
+
+def _mean(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    return (v * m).sum() / (m.sum() * v.shape[1] / m.shape[1]).clamp_min(1.0)
+
+
+def losses(raw: torch.Tensor, t: dict) -> dict[str, torch.Tensor]:
+    """Per-buffer losses on covered pixels: the normals' angle, albedo L1 in sRGB plus its per-channel
+    scale-invariant L1, log depth after each frame's shift, roughness L1 plus its per-frame
+    mean-removed L1 (which a constant cannot minimise), metallic as a per-pixel classification (BCE)."""
+    o = activate(raw)
+    cov = t["cov"]
+    cos = (o["normal"] * t["normal"]).sum(1, keepdim=True).clamp(-0.9999, 0.9999)
+    l_n = _mean(torch.acos(cos), cov)
+    ta = _srgb_t(t["albedo"])
+    p = o["albedo"]
+    s = ((p * ta * cov).sum((2, 3), keepdim=True) / (p * p * cov).sum((2, 3), keepdim=True).clamp_min(1e-6)).detach()
+    l_a = _mean((p - ta).abs(), cov) + _mean((s * p - ta).abs(), cov)
+    n = cov.sum((2, 3), keepdim=True).clamp_min(1.0)
+    d, td = o["depth"], torch.log(t["depth"])
+    dd = d - (d * cov).sum((2, 3), keepdim=True) / n
+    tdd = td - (td * cov).sum((2, 3), keepdim=True) / n
+    l_d = _mean((dd - tdd).abs(), cov)
+    r, tr = o["roughness"], t["roughness"]
+    rc = r - (r * cov).sum((2, 3), keepdim=True) / n
+    trc = tr - (tr * cov).sum((2, 3), keepdim=True) / n
+    l_r = _mean((r - tr).abs(), cov) + 0.5 * _mean((rc - trc).abs(), cov)
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(o["metallic_logit"], t["metallic"], reduction="none")
+    l_m = _mean(bce, cov)
+    total = l_n + l_a + 0.5 * l_d + l_r + 0.5 * l_m
+    return {"total": total, "normal": l_n, "albedo": l_a, "depth": l_d, "roughness": l_r, "metallic": l_m}
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+def _angle_deg(p: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return np.degrees(np.arccos(np.clip((p * t).sum(-1), -1.0, 1.0)))
+
+
+def _absrel_scale_shift(p: np.ndarray, t: np.ndarray, m: np.ndarray) -> float:
+    """Depth abs-rel after the per-frame least-squares scale and shift (over masked pixels)."""
+    errs = []
+    for f in range(len(p)):
+        mm = m[f]
+        if mm.sum() < 16:
+            continue
+        x, y = p[f][mm].astype(np.float64), t[f][mm].astype(np.float64)
+        A = np.stack([x, np.ones_like(x)], 1)
+        (a, b), *_ = np.linalg.lstsq(A, y, rcond=None)
+        errs.append(float(np.mean(np.abs(a * x + b - y) / np.maximum(y, 1e-6))))
+    return float(np.mean(errs)) if errs else float("nan")
+
+
+@torch.no_grad()
+def predict(net: PixelInverseNet, rgb: np.ndarray, fovs: np.ndarray, window: int | None = None) -> dict:
+    """Buffers of one clip (runtime/pixel_inverse.py decode_outputs); ``window`` 1: frame by frame."""
+    from runtime.pixel_inverse import decode_outputs
+
+    x = torch.from_numpy(network_inputs(rgb, fovs))
+    F = x.shape[0]
+    w = F if window is None else window
+    raw = torch.cat([net(x[i:i + w], min(w, F - i)) for i in range(0, F, w)])
+    return decode_outputs(raw.numpy())
+
+
+def clip_metrics(pred: dict, t: dict) -> dict:
+    cov, obj = t["cov"], t["object"] & t["cov"]
+    ang = _angle_deg(pred["normal"], t["normal"])
+    pa, ta = srgb_encode(pred["albedo"]), srgb_encode(t["albedo"])
+    from runtime.metrics import si_psnr
+
+    tr, tm = t["roughness"][..., 0][cov], t["metallic"][..., 0][cov]
+    pr, pm = pred["roughness"][..., 0][cov], pred["metallic"][..., 0][cov]
+    corr = float(np.corrcoef(pr, tr)[0, 1]) if tr.std() > 1e-6 and pr.std() > 1e-6 else float("nan")
+    return {
+        "normal_all_deg": float(ang[cov].mean()),
+        "normal_object_deg": float(ang[obj].mean()) if obj.any() else float("nan"),
+        "albedo_si_psnr": si_psnr(pa, ta, cov),
+        "metallic_rmse": float(np.sqrt(np.mean((pm - tm) ** 2))),
+        "metallic_rmse_zero": float(np.sqrt(np.mean(tm ** 2))),
+        "roughness_rmse": float(np.sqrt(np.mean((pr - tr) ** 2))),
+        "roughness_rmse_mean": float(np.sqrt(np.mean((tr.mean() - tr) ** 2))),
+        "roughness_corr": corr,
+        "depth_absrel_ss": _absrel_scale_shift(pred["depth"][..., 0], t["depth"][..., 0], cov),
+    }
+
+
+def _aggregate(rows: list[dict]) -> dict:
+    keys = rows[0].keys()
+    return {k: float(np.nanmean([r[k] for r in rows])) for k in keys}
+
+
+def evaluate(net: PixelInverseNet, tune_clips: list[dict], per_frame: bool = True) -> dict:
+    """Mean metrics over the tuning clips (video, and frame by frame), also for the floorless ones."""
+    out: dict = {}
+    video, single, floorless = [], [], []
+    for c in tune_clips:
+        t = targets(c)
+        rgb = c["rgb"].astype(np.float32)
+        m = clip_metrics(predict(net, rgb, c["fovs"]), t)
+        video.append(m)
+        if str(c["layout"]) == "sky" or not _has_floor(c):
+            floorless.append(m)
+        if per_frame:
+            single.append(clip_metrics(predict(net, rgb, c["fovs"], window=1), t))
+    out["video"] = _aggregate(video)
+    if single:
+        out["per_frame"] = _aggregate(single)
+    if floorless:
+        out["floorless"] = _aggregate(floorless)
+    out["clips"] = len(video)
+    return out
+
+
+def _has_floor(c: dict) -> bool:
+    return bool(c.get("has_floor", True))
+
+
+# --------------------------------------------------------------------------- state
+
+
+class Campaign:
+    def __init__(self, a: CampaignArgs):
+        self.a = a
+        self.dir = Path(a.state)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        torch.set_num_threads(a.threads)
+        torch.manual_seed(a.seed)
+        self.net = PixelInverseNet(PixelInverseConfig())
+        from .ema import EMA
+
+        self.ema = EMA(self.net, a.ema)
+        self.opt = torch.optim.AdamW(self.net.parameters(), lr=a.lr, weight_decay=1e-4, betas=(0.9, 0.99))
+        self.state = {"step": 0, "core_seconds": 0.0, "render_seconds": 0.0, "best": None, "started": _now()}
+        self.rng = np.random.default_rng(a.seed)
+        self._load()
+        self.stop = False
+
+    # ---- persistence
+    def _load(self) -> None:
+        from safetensors.torch import load_file
+
+        last = self.dir / "last"
+        if (last / "state.json").is_file():
+            self.state = json.loads((last / "state.json").read_text())
+            self.net.load_state_dict(load_file(str(last / "model.safetensors")))
+            self.ema.model.load_state_dict(load_file(str(last / "ema.safetensors")))
+            if (last / "optim.pt").is_file():
+                self.opt.load_state_dict(torch.load(last / "optim.pt", weights_only=True))
+            if "rng" in self.state:
+                self.rng.bit_generator.state = self.state["rng"]
+            print(f"[campaign] resumed at step {self.state['step']} "
+                  f"({self.state['core_seconds'] / 3600:.2f} core-hours)", flush=True)
+        elif (self.dir / "resume" / "state.json").is_file():  # the committed resume point (EMA weights only)
+            r = self.dir / "resume"
+            self.state = json.loads((r / "state.json").read_text())
+            w = load_file(str(r / "ema.safetensors"))
+            self.net.load_state_dict(w)
+            self.ema.model.load_state_dict(w)
+            print(f"[campaign] resumed from the committed weights at step {self.state['step']}", flush=True)
+
+    def save(self) -> None:
+        from safetensors.torch import save_file
+
+        last = self.dir / "last"
+        tmp = self.dir / ".last.tmp"
+        tmp.mkdir(exist_ok=True)
+        save_file({k: v.contiguous() for k, v in self.net.state_dict().items()}, str(tmp / "model.safetensors"))
+        save_file({k: v.contiguous() for k, v in self.ema.model.state_dict().items()}, str(tmp / "ema.safetensors"))
+        torch.save(self.opt.state_dict(), tmp / "optim.pt")
+        self.state["rng"] = self.rng.bit_generator.state
+        self.state["args"] = asdict(self.a)
+        self.state["config"] = asdict(self.net.config)
+        (tmp / "state.json").write_text(json.dumps(self.state, indent=1, default=str))
+        if last.exists():
+            import shutil
+
+            shutil.rmtree(last)
+        os.replace(tmp, last)
+
+    # ---- data
+    def render_more(self, target: int) -> None:
+        """Render the training clips up to ``target`` (the synth CLI, one thread; existing clips are kept)."""
+        t0 = time.process_time()
+        w0 = time.time()
+        cmd = [sys.executable, "-m", "synth.cli", "--out", self.a.data, "--clips", str(target), "--seed",
+               str(self.a.data_seed), "--kind", self.a.kind, "--threads", "1", "--no-progress"]
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode != 0:
+            print(f"[campaign] render failed: {r.stderr[-500:]}", flush=True)
+        # the child's CPU time: its wall time on one thread
+        self.state["render_seconds"] += time.time() - w0
+        self.state["core_seconds"] += time.time() - w0 - (time.process_time() - t0)
+
+    # ---- the loop
+    def evaluate_and_record(self, tune: list[dict]) -> None:
+        w0 = time.time()
+        m = evaluate(self.ema.model, tune)
+        row = {"step": self.state["step"], "date": _now(), "core_hours": round(self.state["core_seconds"] / 3600, 3),
+               "train_clips": self.state.get("train_clips", 0), **m, "eval_seconds": round(time.time() - w0, 1)}
+        best = self.state.get("best")
+        v = m["video"]
+        better = best is None or (v["normal_object_deg"] < best["normal_object_deg"]
+                                  and v["albedo_si_psnr"] >= best["albedo_si_psnr"] - 1e-9)
+        row["promoted"] = bool(better)
+        if better:
+            from safetensors.torch import save_file
+
+            b = self.dir / "best"
+            b.mkdir(exist_ok=True)
+            save_file({k: v_.contiguous() for k, v_ in self.ema.model.state_dict().items()},
+                      str(b / "ema.safetensors"))
+            self.state["best"] = {"step": self.state["step"], **v}
+            (b / "state.json").write_text(json.dumps({"step": self.state["step"], "metrics": m,
+                                                      "config": asdict(self.net.config)}, indent=1))
+        with open(self.dir / "curve.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+        print(f"[campaign] step {row['step']}: normals obj {v['normal_object_deg']:.2f}° all "
+              f"{v['normal_all_deg']:.2f}°, albedo si {v['albedo_si_psnr']:.2f} dB, metal {v['metallic_rmse']:.3f} "
+              f"(0: {v['metallic_rmse_zero']:.3f}), rough {v['roughness_rmse']:.3f} (mean: "
+              f"{v['roughness_rmse_mean']:.3f}){' PROMOTED' if better else ''}", flush=True)
+        if self.a.curve_md:
+            write_curve_md(self.dir / "curve.jsonl", Path(self.a.curve_md))
+
+    def run(self) -> dict:
+        a = self.a
+        pool = ClipPool(self.dir / "cache")
+        tune_pool = ClipPool(self.dir / "tune_cache")
+        tune_pool.refresh(Path(a.tune), a.eval_clips)
+        tune = _mark_floors(Path(a.tune), tune_pool)
+        pool.refresh(Path(a.data), a.max_train_clips)
+        if not pool.clips:
+            self.render_more(a.render_clips)
+            pool.refresh(Path(a.data), a.max_train_clips)
+        if not pool.clips:
+            raise DiffrenError(f"{a.data}: no training clips")
+        print(f"[campaign] {len(pool.clips)} training clips, {len(tune)} tuning clips", flush=True)
+        for s in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(s, self._on_signal)
+        deadline = time.time() + a.hours * 3600
+        c0 = time.process_time()
+        last_render = self.state["step"]
+        while not self.stop and time.time() < deadline and self.state["step"] < a.max_steps:
+            step = self.state["step"]
+            lr = a.lr * min(1.0, (step + 1) / a.warmup)
+            for g in self.opt.param_groups:
+                g["lr"] = lr
+            self.net.train()
+            x, t = make_batch(pool, self.rng, a.clips, a.window)
+            out = self.net(x, min(a.window, x.shape[0] // a.clips))
+            ls = losses(out, t)
+            self.opt.zero_grad(set_to_none=True)
+            ls["total"].backward()
+            torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
+            self.opt.step()
+            self.ema.update(self.net, step)
+            self.state["step"] = step = step + 1
+            now = time.process_time()
+            self.state["core_seconds"] += now - c0
+            c0 = now
+            if step % 25 == 0:
+                print(f"[campaign] step {step} loss {ls['total'].item():.4f} (n {ls['normal'].item():.3f} "
+                      f"a {ls['albedo'].item():.3f} d {ls['depth'].item():.3f} r {ls['roughness'].item():.3f} "
+                      f"m {ls['metallic'].item():.3f}) lr {lr:.2e}", flush=True)
+            if step in EVAL_STEPS or (step > EVAL_STEPS[-1] and step % a.eval_every == 0):
+                if len(tune) < a.eval_clips and tune_pool.refresh(Path(a.tune), a.eval_clips):
+                    tune = _mark_floors(Path(a.tune), tune_pool)  # a split still being rendered: the curve's
+                    # rows name how many clips they scored
+                self.evaluate_and_record(tune)
+                c0 = time.process_time()
+            if step % a.ckpt_every == 0:
+                self.save()
+            if not a.no_render and step - last_render >= a.render_every and len(pool.clips) < a.max_train_clips:
+                self.render_more(len(pool.names) + a.render_clips)
+                pool.refresh(Path(a.data), a.max_train_clips)
+                last_render = step
+                c0 = time.process_time()
+            self.state["train_clips"] = len(pool.clips)
+        self.save()
+        return self.state
+
+    def _on_signal(self, *_):
+        self.stop = True
+
+
+def _mark_floors(tune_dir: Path, pool: ClipPool) -> list[dict]:
+    """Tuning clips with ``has_floor`` from their clip.json (a version-3 floor plane, or version 2)."""
+    out = []
+    for c in pool.clips:
+        meta = json.loads((tune_dir / str(c["name"]) / "clip.json").read_text())
+        planes = meta.get("synth", {}).get("planes")
+        has_floor = planes is None or any(p["class"] in ("floor", "table") for p in planes)
+        out.append(dict(c, has_floor=has_floor))
+    return out
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M")
+
+
+def write_curve_md(curve: Path, out: Path) -> None:
+    """The learning curve as a Markdown table (tuning split, EMA weights)."""
+    rows = [json.loads(l) for l in curve.read_text().splitlines() if l.strip()]
+    lines = ["# Inverse campaign: learning curve (tuning split, EMA weights)", "",
+             "`diffren train inverse-campaign` (train/inverse_campaign.py); each row is one evaluation. "
+             "Normals in degrees (object pixels: floor, walls, table and backdrop left out), albedo si-PSNR in dB "
+             "(sRGB, per-channel scale), metallic RMSE against predicting 0, roughness RMSE against the clip's "
+             "mean, depth abs-rel after each frame's scale and shift.", "",
+             "| step | date (UTC) | core-h | train clips | normals obj | normals all | floorless obj | per-frame obj "
+             "| albedo si | metal (0) | rough (mean) | rough corr | depth | promoted |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        v, pf, fl = r["video"], r.get("per_frame", {}), r.get("floorless", {})
+        lines.append(
+            f"| {r['step']} | {r['date']} | {r['core_hours']:.2f} | {r.get('train_clips', '')} | "
+            f"{v['normal_object_deg']:.2f} | {v['normal_all_deg']:.2f} | {fl.get('normal_object_deg', float('nan')):.2f} "
+            f"| {pf.get('normal_object_deg', float('nan')):.2f} | {v['albedo_si_psnr']:.2f} | "
+            f"{v['metallic_rmse']:.3f} ({v['metallic_rmse_zero']:.3f}) | {v['roughness_rmse']:.3f} "
+            f"({v['roughness_rmse_mean']:.3f}) | {v['roughness_corr']:.2f} | {v['depth_absrel_ss']:.3f} | "
+            f"{'yes' if r.get('promoted') else ''} |")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines) + "\n")
+
+
+def export_resume(state_dir: Path, out: Path) -> Path:
+    """The committed resume point: the EMA weights (fp32) and the state JSON (no optimiser: budget)."""
+    import shutil
+
+    last = state_dir / "last"
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copy(last / "ema.safetensors", out / "ema.safetensors")
+    st = json.loads((last / "state.json").read_text())
+    st.pop("rng", None)
+    (out / "state.json").write_text(json.dumps(st, indent=1))
+    if (state_dir / "curve.jsonl").is_file():
+        shutil.copy(state_dir / "curve.jsonl", out / "curve.jsonl")
+    return out
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("inverse-campaign", help="the full-resolution inverse network's resumable training campaign "
+                                                "(train/inverse_campaign.py)")
+    p.add_argument("--state", required=True, help="campaign directory (resumed when it holds a state)")
+    p.add_argument("--data", required=True, help="training clip directory (rendered into as the campaign goes)")
+    p.add_argument("--tune", required=True, help="tuning split (clip directory) scored at fixed step counts")
+    for f, typ, d in (("data-seed", int, 3000), ("hours", float, 1.0), ("max-steps", int, 10 ** 9),
+                      ("threads", int, 1), ("clips", int, 2), ("window", int, 4), ("lr", float, 4e-4),
+                      ("render-every", int, 250), ("render-clips", int, 8), ("max-train-clips", int, 4000),
+                      ("eval-clips", int, 40), ("ckpt-every", int, 250), ("eval-every", int, 2000), ("seed", int, 0)):
+        p.add_argument(f"--{f}", type=typ, default=d)
+    p.add_argument("--kind", default="v3")
+    p.add_argument("--curve-md", default=None, help="also write the learning curve as Markdown here")
+    p.add_argument("--no-render", action="store_true", help="train on the clips there are; render none")
+    p.add_argument("--export-resume", default=None, metavar="DIR",
+                   help="write the committed resume point (EMA weights + state JSON) to DIR and exit")
+
+
+def run_cli(args) -> int:
+    if args.export_resume:
+        print(export_resume(Path(args.state), Path(args.export_resume)))
+        return 0
+    a = CampaignArgs(**{k: v for k, v in vars(args).items() if k in CampaignArgs.__dataclass_fields__})
+    Campaign(a).run()
+    return 0
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(prog="python -m train.inverse_campaign")
+    add_parser(ap.add_subparsers(dest="cmd", required=True))
+    sys.exit(run_cli(ap.parse_args(["inverse-campaign", *sys.argv[1:]])))
