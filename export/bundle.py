@@ -16,15 +16,15 @@ from pathlib import Path
 
 import torch
 
-from runtime.contract import DET_PIXEL_CHANNELS, FORWARD_COND_CHANNELS, LATENT_CHANNELS
-from runtime.formats import GBUFFERS, replace_dir
-from train.checkpoint import checkpoint_paths, load_checkpoint, save_checkpoint
-from train.data import vae_identity
-from train.env_encoder import EnvEncoder, EnvEncoderConfig
-from train.guided_decoder import GuidedDecoderConfig
-from train.tiny_vae import GBufferDecoderConfig, TinyVAEConfig
-from train.unet import SpatioTemporalUNet, UNetConfig
-from train.vae import VAE, VAEConfig
+from diffren.runtime.contract import DET_PIXEL_CHANNELS, FORWARD_COND_CHANNELS, LATENT_CHANNELS
+from diffren.runtime.io.formats import GBUFFERS, replace_dir
+from diffren.train.checkpoint import checkpoint_paths, load_checkpoint, save_checkpoint
+from diffren.train.data import vae_identity
+from diffren.train.env_encoder import EnvEncoder, EnvEncoderConfig
+from diffren.train.guided_decoder import GuidedDecoderConfig
+from diffren.train.tiny_vae import GBufferDecoderConfig, TinyVAEConfig
+from diffren.train.unet import SpatioTemporalUNet, UNetConfig
+from diffren.train.vae import VAE, VAEConfig
 
 from .manifest import build_manifest, graph_entry, write_manifest
 from .onnx_export import DEFAULT_OPSET, export_graph, parity
@@ -126,7 +126,7 @@ def export_bundle(ckpt_dir, out_dir, opset: int = DEFAULT_OPSET, verify: bool = 
     out_dir = Path(out_dir)
     ckpts = load_models(ckpt_dir)
     _check_models(ckpts, vae_identity(ckpt_dir))
-    from train.lora import apply_forward_lora  # the real-domain LoRA, merged before export
+    from diffren.train.lora import apply_forward_lora  # the real-domain LoRA, merged before export
 
     try:
         lora_info = apply_forward_lora(ckpts, ckpt_dir, lora_scale)
@@ -266,24 +266,24 @@ def make_tiny_checkpoints(path_dir, seed: int = 0, with_det: bool = False, with_
     if with_det:
         save_checkpoint(d, "inverse_det", randomize_(SpatioTemporalUNet(inv_cfg), g), inv_cfg, prov)
     if with_tiny_vae:
-        from train.tiny_vae import TinyVAE
+        from diffren.train.tiny_vae import TinyVAE
 
         save_checkpoint(d, "vae_tiny", randomize_(TinyVAE(TINY_TINY_VAE), g), TINY_TINY_VAE,
                         {**prov, "latent_scale": latent_scale, "latent_id": vae_identity(d, "vae")})
     if with_gbuffer_decoder:
-        from train.tiny_vae import GBufferDecoder
+        from diffren.train.tiny_vae import GBufferDecoder
 
         save_checkpoint(d, "gbuffer_decoder", randomize_(GBufferDecoder(TINY_GBUFFER_DECODER), g), TINY_GBUFFER_DECODER,
                         {**prov, "latent_scale": latent_scale, "latent_id": vae_identity(d, "vae")})
     if with_guided_decoder:
-        from train.guided_decoder import GuidedDecoder
+        from diffren.train.guided_decoder import GuidedDecoder
 
         dec = GuidedDecoder(TINY_GUIDED_DECODER)
         if with_guided_decoder != "init":
             randomize_(dec, g)
         save_checkpoint(d, "guided_decoder", dec, TINY_GUIDED_DECODER, {**prov, "exposure_reference": 0.5})
     if with_guided_gbuffer_decoder:
-        from train.guided_decoder import GuidedDecoder, gbuffer_config
+        from diffren.train.guided_decoder import GuidedDecoder, gbuffer_config
 
         cfg = gbuffer_config(widths=(4, 4, 8, 8), latent_blocks=1)
         dec = GuidedDecoder(cfg)
@@ -291,7 +291,7 @@ def make_tiny_checkpoints(path_dir, seed: int = 0, with_det: bool = False, with_
             randomize_(dec, g)
         save_checkpoint(d, "guided_gbuffer_decoder", dec, cfg, {**prov, "rgb_exposure_reference": 0.25})
     if with_material_head:
-        from train.material_head import MaterialHead, small_config
+        from diffren.train.material_head import MaterialHead, small_config
 
         head = MaterialHead(small_config())
         if with_material_head != "init":

@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from pathlib import Path
 
-    from runtime.errors import DiffrenError
+    from diffren.runtime.errors import DiffrenError
 
     from .bundle import ExportError, export_bundle
 

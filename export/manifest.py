@@ -11,11 +11,11 @@ import hashlib
 import json
 from pathlib import Path
 
-import runtime
-from runtime.contract import BUNDLE_FORMAT, FORWARD_COND_CHANNELS, LATENT_CHANNELS
-from runtime.edm import RHO, SIGMA_DATA, SIGMA_DET, SIGMA_MAX, SIGMA_MIN
-from runtime.encodings import ENV_ENCODINGS
-from runtime.formats import CLIP_FORMAT, GBUFFERS
+import diffren.runtime as runtime
+from diffren.runtime.contract import BUNDLE_FORMAT, FORWARD_COND_CHANNELS, LATENT_CHANNELS
+from diffren.runtime.diffusion.edm import RHO, SIGMA_DATA, SIGMA_DET, SIGMA_MAX, SIGMA_MIN
+from diffren.runtime.encodings import ENV_ENCODINGS
+from diffren.runtime.io.formats import CLIP_FORMAT, GBUFFERS
 
 MANIFEST_NAME = "manifest.json"
 

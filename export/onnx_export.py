@@ -18,11 +18,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from runtime.contract import (
-    ENV_CHANNELS, FORWARD_COND_CHANNELS, LATENT_CHANNELS, VAE_DOWNSAMPLE, base_graph, env_feat_names, graph_inputs,
-    graph_outputs,
-)
-from runtime.formats import GBUFFERS
+from diffren.runtime.contract import (ENV_CHANNELS, FORWARD_COND_CHANNELS, LATENT_CHANNELS, VAE_DOWNSAMPLE, base_graph, env_feat_names, graph_inputs, graph_outputs)
+from diffren.runtime.io.formats import GBUFFERS
 
 DEFAULT_OPSET = 18
 
@@ -127,18 +124,18 @@ def example_inputs(graph: str, models: dict, B: int = 2, F: int = 3, h: int | No
     if graph == "vae_decoder":
         return (randn(B * F, LATENT_CHANNELS, h, w),)
     if graph == "guided_decoder":
-        from runtime.hints import GUIDE_CHANNELS
+        from diffren.runtime.shading.hints import GUIDE_CHANNELS
 
         return (randn(B * F, LATENT_CHANNELS, h, w),
                 torch.rand((B * F, GUIDE_CHANNELS, VAE_DOWNSAMPLE * h, VAE_DOWNSAMPLE * w), generator=g))
     if graph == "guided_gbuffer_decoder":
-        from runtime.guided import GBUFFER_GUIDE_CHANNELS
+        from diffren.runtime.models.gbuffer_decoders import GBUFFER_GUIDE_CHANNELS
 
         lat = randn(B * F, FORWARD_COND_CHANNELS, h, w)
         lat[:, LATENT_CHANNELS::LATENT_CHANNELS + 1] = 1.0
         return lat, torch.rand((B * F, GBUFFER_GUIDE_CHANNELS, VAE_DOWNSAMPLE * h, VAE_DOWNSAMPLE * w), generator=g) * 2 - 1
     if graph == "material_head":
-        from runtime.materials import MATERIAL_HEAD_CHANNELS, MULTIPLE
+        from diffren.runtime.models.materials import MATERIAL_HEAD_CHANNELS, MULTIPLE
 
         return (torch.rand((F + 1, MATERIAL_HEAD_CHANNELS, MULTIPLE * max(1, h // 2), MULTIPLE * max(1, w // 2)),
                            generator=g) * 2 - 1,)
@@ -225,7 +222,7 @@ def graph_module(graph: str, models: dict) -> nn.Module:
     if graph == "guided_gbuffer_decoder":
         return models["guided_gbuffer_decoder"]  # forward(latents, guide) → gbuffers
     if graph == "material_head":
-        from train.material_head import MaterialHeadGraph
+        from diffren.train.material_head import MaterialHeadGraph
 
         return MaterialHeadGraph(models["material_head"])  # one clip: x [F, C, H, W] → materials
     if graph == "env_encoder":

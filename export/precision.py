@@ -56,7 +56,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from runtime.bundle import MANIFEST, load_bundle, sha256_file
+from diffren.runtime.models.bundle import MANIFEST, load_bundle, sha256_file
 
 #: Precisions this module makes (fp32 is the bundle's own graph).
 PRECISIONS = ("fp16w", "int8")
@@ -226,8 +226,8 @@ def record_graph_inputs(bundle_dir, clips: Sequence, steps: int = 8, sampler: st
     G-buffer decoder (and a guided one), a decomposition through it (each). At most ``max_frames`` frames (default:
     the bundle's ``train_frames``) of each clip are used.
     """
-    from runtime.formats import GBUFFERS, read_clip
-    from runtime.pipeline import Renderer
+    from diffren.runtime.io.formats import GBUFFERS, read_clip
+    from diffren.runtime.pipelines.renderer import Renderer
 
     bundle = load_bundle(bundle_dir)  # fp32
     # one buffer per denoiser call (buffer_batch=1): one recorded run per buffer and σ, the

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import DiffrenError
+from diffren.runtime.errors import DiffrenError
 
 
 def check_frames(name: str, a: np.ndarray, channels: int | None = None) -> np.ndarray:

@@ -8,7 +8,7 @@
     diffren relight   CLIP --env ENV --out DIR [--no-metal] [--constant …] [--static-scene …] [--level-floor …]
     diffren edit      CLIP --out DIR [--env ENV] [--mask PNG|DIR | --mask-where EXPR] [--albedo R/G/B]
                       [--roughness V] [--metallic V] [--insert OBJ_CLIP [--depth-scale S]] [--decompose]
-                      (runtime/EDITING.md)
+                      (docs/editing.md)
     footage: CLIP of decompose / relight / edit may be a video, a folder or glob of frames, or one image
              (runtime/footage.py): [--frames START:STOP[:STEP]] [--max-frames N] [--input-transfer srgb|linear]
              [--exposure EV] [--work-res auto|native|N] [--fit pad|crop] [--upsample jbu|guided|jbf|bilinear]
@@ -41,17 +41,17 @@ import tempfile
 import time
 from pathlib import Path
 
-from . import __version__
-from .ensemble import ENSEMBLES
-from .materials import MATERIAL_MODES
-from .albedo_gain import ALBEDO_GAIN_MODES
-from .refine import REFINES
-from .errors import ClipError, DiffrenError
-from .formats import GBUFFERS, replace_dir
+from diffren.runtime import __version__
+from diffren.runtime.stages.ensemble import ENSEMBLES
+from diffren.runtime.models.materials import MATERIAL_MODES
+from diffren.runtime.stages.albedo_gain import ALBEDO_GAIN_MODES
+from diffren.runtime.stages.refine import REFINES
+from diffren.runtime.errors import ClipError, DiffrenError
+from diffren.runtime.io.formats import GBUFFERS, replace_dir
 
 #: Subcommands served by other packages: name → module whose ``main(argv) -> int`` runs it.
-DELEGATED = {"synth": "synth.cli", "train": "train.cli", "export": "export.cli", "eval": "runtime.eval_cli",
-             "bench": "export.bench"}
+DELEGATED = {"synth": "diffren.synth.cli", "train": "diffren.train.cli", "export": "diffren.export.cli", "eval": "diffren.runtime.eval.cli",
+             "bench": "diffren.export.bench"}
 #: Packages of the ``[train]`` extra (a missing one gets a hint to install the extras).
 _TRAIN_EXTRAS = {"torch", "mitsuba", "drjit", "onnx", "onnxscript", "safetensors", "skimage"}
 ASSETS = Path(__file__).resolve().parent / "assets"
@@ -105,7 +105,7 @@ def _buffers(s: str) -> list[str]:
 
 def _constants(s: str) -> dict[str, tuple[float, ...]]:
     """``metallic=0,roughness=0.5,albedo=0.8/0.7/0.6`` → {name: values} (checked by pipeline.parse_constants)."""
-    from .pipeline import CONSTANT_BUFFERS
+    from diffren.runtime.pipelines.decompose import CONSTANT_BUFFERS
 
     out = {}
     for item in (i.strip() for i in s.split(",")):
@@ -165,7 +165,7 @@ def _positive_float(s: str) -> float:
 
 
 def _where(s: str) -> str:
-    from .edit import parse_where
+    from diffren.runtime.pipelines.edit import parse_where
 
     try:
         parse_where(s)
@@ -185,7 +185,7 @@ def _churn(s: str) -> float:
 
 
 def _frame_range(s: str) -> tuple:
-    from .footage import parse_frame_range
+    from diffren.runtime.io.footage import parse_frame_range
 
     try:
         return parse_frame_range(s)
@@ -204,7 +204,7 @@ def _ev(s: str) -> float:
 
 
 def _rotate(s: str) -> tuple[float, float]:
-    from .envcontrols import parse_rotate
+    from diffren.runtime.shading.envcontrols import parse_rotate
 
     try:
         return parse_rotate(s)
@@ -236,7 +236,7 @@ def _work_res(s: str):
 
 def _footage_options() -> argparse.ArgumentParser:
     """Footage in (runtime/footage.py): videos, image frames, any resolution."""
-    from .footage import DEFAULT_MAX_FRAMES, FITS, UPSAMPLERS
+    from diffren.runtime.io.footage import DEFAULT_MAX_FRAMES, FITS, UPSAMPLERS
 
     fp = _Parser(add_help=False)
     f = fp.add_argument_group("footage (CLIP as a video, a folder or glob of frames, or one image; runtime/footage.py)")
@@ -295,7 +295,7 @@ def _output_options() -> argparse.ArgumentParser:
 def _report(args, renderer) -> None:
     """--report: index.html in the (already written) output directory, written atomically."""
     if getattr(args, "report", False):
-        from .gallery import write_report
+        from diffren.runtime.outputs.gallery import write_report
 
         write_report(args.out, args.command, renderer.timings if renderer is not None else [])
 
@@ -305,9 +305,12 @@ def _preview_opts(args) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .edm import SAMPLERS
-    from .openvino_engine import ENGINES
-    from .pipeline import FRAME_DECODERS, GBUFFER_DECODERS, QUALITY_PRESETS, VAE_CHOICES
+    from diffren.runtime.diffusion.edm import SAMPLERS
+    from diffren.runtime.models.openvino_engine import ENGINES
+    from diffren.runtime.models.frame_decoders import FRAME_DECODERS
+    from diffren.runtime.models.gbuffer_decoders import GBUFFER_DECODERS
+    from diffren.runtime.pipelines.renderer import QUALITY_PRESETS
+    from diffren.runtime.models.codec import VAE_CHOICES
 
     common = _Parser(add_help=False)
     g = common.add_argument_group("model and sampling")
@@ -464,7 +467,7 @@ def build_parser() -> argparse.ArgumentParser:
     dm.set_defaults(func=cmd_demo)
 
     for name, mod in DELEGATED.items():  # listed for --help; dispatched before parsing
-        side = "" if mod.startswith("runtime.") or mod == "export.bench" else "; needs the [train] extras"
+        side = "" if mod.startswith("runtime.") or mod == "diffren.export.bench" else "; needs the [train] extras"
         sub.add_parser(name, help=f"{name} … ({mod}{side})", add_help=False)
     return p
 
@@ -474,7 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _sampling(args, default_quality: str = "balanced") -> tuple[str, int] | None:
     """(sampler, steps) from --quality, overridden by --sampler / --steps; None = classic renderer."""
-    from .pipeline import quality_preset
+    from diffren.runtime.pipelines.renderer import quality_preset
 
     q = args.quality or default_quality
     preset = quality_preset(q)
@@ -491,7 +494,7 @@ def _sampling(args, default_quality: str = "balanced") -> tuple[str, int] | None
 def _hint_quality(args, default_quality: str = "balanced"):
     """The guided decoder's visibility-hint quality of the --quality tier (runtime/pipeline.py
     Tier.hints; --steps / --sampler do not change it); None for the classic renderer."""
-    from .pipeline import quality_preset
+    from diffren.runtime.pipelines.renderer import quality_preset
 
     preset = quality_preset(args.quality or default_quality)
     return None if preset is None else preset.hints
@@ -534,8 +537,8 @@ def _check_out(out: Path, inputs: list[Path]) -> Path:
 
 
 def _load(args):
-    from .bundle import load_bundle
-    from .pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
 
     bundle = load_bundle(args.bundle, threads=args.threads, cache_dir=args.ort_cache,
                          precision=getattr(args, "precision", "fp32"), engine=getattr(args, "engine", "onnxruntime"))
@@ -550,7 +553,7 @@ def _check_clip_size(renderer, clip_path: Path) -> None:
     """The memory guard on clip.json's declared size, before any frame is read (a clip.json
     that cannot be read here is left to read_clip, which names the problem). Footage is
     checked by :func:`_read_clip` at the size the models will see, before its frames are read."""
-    from .footage import is_footage
+    from diffren.runtime.io.footage import is_footage
 
     if is_footage(clip_path):
         return
@@ -571,7 +574,7 @@ def _c_output_muted():
     the OpenEXR core prints ``(EXR_ERR_BAD_CHUNK_LEADER) …`` to fd 2 and its Python binding
     ``Warning: Exception raised reading pixel data …`` to fd 1, next to the one-line error
     the reader raises."""
-    from .formats import c_output_muted
+    from diffren.runtime.io.formats import c_output_muted
 
     return c_output_muted()
 
@@ -585,7 +588,7 @@ def _read_clip(path: Path, need_env: bool = False, args=None, renderer=None, foo
     asks for it (auto: short side over the training size). Footage is read at the
     models' size, one full-resolution frame at a time; the returned FootageClip carries the
     plan that brings results back (:func:`_write_result`)."""
-    from .footage import is_footage
+    from diffren.runtime.io.footage import is_footage
 
     if is_footage(path):
         if not footage:
@@ -594,7 +597,7 @@ def _read_clip(path: Path, need_env: bool = False, args=None, renderer=None, foo
                              f"{cmd} takes a clip directory with G-buffers: run 'diffren decompose {path} --out GB' "
                              f"first, or use 'diffren relight'")
         return _read_footage(path, args, renderer)
-    from .formats import read_clip
+    from diffren.runtime.io.formats import read_clip
 
     try:
         with _c_output_muted():
@@ -609,7 +612,7 @@ def _read_clip(path: Path, need_env: bool = False, args=None, renderer=None, foo
     if resize and renderer is not None and "rgb" in clip.buffers:
         short = _work_short_side(args, renderer, footage=False, height=clip.height, width=clip.width)
         if short is not None:
-            from .footage import plan_geometry, resize_clip
+            from diffren.runtime.io.footage import plan_geometry, resize_clip
 
             geo = plan_geometry(clip.height, clip.width, short, renderer.bundle.pad_multiple,
                                 getattr(args, "fit", "pad"))
@@ -662,7 +665,7 @@ def _select_clip_frames(clip, args):
 
 
 def _read_footage(path: Path, args, renderer):
-    from .footage import DEFAULT_MAX_FRAMES, FootageSource, plan_geometry, read_footage_lr
+    from diffren.runtime.io.footage import DEFAULT_MAX_FRAMES, FootageSource, plan_geometry, read_footage_lr
 
     if renderer is None:
         raise UsageError(f"{path}: footage needs a model bundle")
@@ -684,7 +687,7 @@ def _read_footage(path: Path, args, renderer):
 
 def _read_env(path: Path, args=None):
     """An env map (.exr / .hdr; an LDR .png/.jpg with a warning), times 2^--env-exposure."""
-    from .envcontrols import read_env_any
+    from diffren.runtime.shading.envcontrols import read_env_any
 
     warnings = []
     with _c_output_muted():  # the warning is printed once the C libraries are done
@@ -706,7 +709,7 @@ def _env_to_world(args, clip):
     """The clip's env_to_world with --rotate / --spin composed in world space (runtime/envcontrols.py)."""
     import numpy as np
 
-    from .envcontrols import compose_env_to_world
+    from diffren.runtime.shading.envcontrols import compose_env_to_world
 
     cams = np.stack([np.asarray(c.cam_to_world, np.float64) for c in clip.cameras])
     return compose_env_to_world(clip.env_to_world, clip.frames, cams, getattr(args, "rotate", None),
@@ -729,7 +732,7 @@ def _write_result(out: Path, in_clip, out_clip, sheet_rows, preview: str = "png"
     """:func:`_write_outputs`, or — for footage and resized clips — the streamed writer that
     upsamples every result frame to the input's resolution (runtime/footage.py), with the
     source and resize records in clip.json."""
-    from .footage import FootageClip, write_upsampled
+    from diffren.runtime.io.footage import FootageClip, write_upsampled
 
     if not isinstance(in_clip, FootageClip):
         if "frames_selected" in in_clip.meta:  # --frames / --max-frames on a clip directory
@@ -740,7 +743,7 @@ def _write_result(out: Path, in_clip, out_clip, sheet_rows, preview: str = "png"
             out_clip.meta[k] = in_clip.meta[k]
     if in_clip.plan is None:
         return _write_outputs(out, out_clip, sheet_rows, preview=preview, exr=exr)
-    from .preview import contact_sheet, encode_png
+    from diffren.runtime.outputs.preview import contact_sheet, encode_png
 
     out_clip.meta["resize"] = {**in_clip.plan.record.get("resize", {}),
                                "preview": "preview.png shows the frames at the models' resolution"}
@@ -756,7 +759,7 @@ def _write_result(out: Path, in_clip, out_clip, sheet_rows, preview: str = "png"
 def _camera_stage(args, name: str) -> str:
     """The mode of a post-stage that reads the clip's cameras (``--static-scene`` / ``--level-floor``):
     auto is off for footage, whose identity cameras are unknown, not static or level."""
-    from .footage import is_footage
+    from diffren.runtime.io.footage import is_footage
 
     mode = getattr(args, name, "auto")
     return "off" if mode == "auto" and is_footage(args.clip) else mode
@@ -838,7 +841,7 @@ def _known(args) -> dict:
             shown = "/".join(map(str, consts["metallic"]))
             raise UsageError(f"diffren {args.command}: --no-metal contradicts --constant metallic={shown}")
         consts["metallic"] = (0.0,)
-    from .pipeline import parse_constants
+    from diffren.runtime.pipelines.decompose import parse_constants
 
     parse_constants(consts)  # range check before any work
     return consts
@@ -858,8 +861,8 @@ def _write_outputs(out: Path, clip, sheet_rows, preview: str = "png", exr: bool 
     temporary sibling directory, which then replaces ``out``; on failure nothing is left
     (not even parent directories this call created). ``preview`` mp4 adds the videos of
     runtime/previews.py, none drops preview.png; ``exr`` False drops the frame_*.exr."""
-    from .formats import write_clip
-    from .preview import contact_sheet, encode_png
+    from diffren.runtime.io.formats import write_clip
+    from diffren.runtime.outputs.preview import contact_sheet, encode_png
 
     png = encode_png(contact_sheet(sheet_rows)) if preview != "none" else None  # before anything touches the disk
     _mark_outputs(clip.meta, preview, exr)
@@ -880,18 +883,18 @@ def _staged_write(out: Path, fill, png: bytes | None, sheet_rows, preview: str, 
     """Assemble an output in a temporary sibling (``fill(target)`` writes the clip directory at
     ``target``), add the previews, then rename it over ``out``; on failure nothing is left
     (runtime/formats.py :func:`staged_output`)."""
-    from .formats import atomic_write_bytes, staged_output
+    from diffren.runtime.io.formats import atomic_write_bytes, staged_output
 
     with staged_output(out) as target:
         staged = Path(fill(target))
         if png is not None:
             atomic_write_bytes(staged / "preview.png", png)
         if preview == "mp4":
-            from .previews import write_previews
+            from diffren.runtime.outputs.previews import write_previews
 
             write_previews(staged, sheet_rows, fps, note=note)
         if not exr:
-            from .previews import drop_exr
+            from diffren.runtime.outputs.previews import drop_exr
 
             drop_exr(staged)
 
@@ -914,9 +917,9 @@ def _open_rgb_clip(args):
 
 
 def cmd_decompose(args) -> int:
-    from .formats import Clip
-    from .pipeline import RELATIVE_DEPTH
-    from .preview import buffer_rows
+    from diffren.runtime.io.formats import Clip
+    from diffren.runtime.models.gbuffer_decoders import RELATIVE_DEPTH
+    from diffren.runtime.outputs.preview import buffer_rows
 
     sampler, steps, consts, renderer, clip = _open_rgb_clip(args)
     det = _use_det(args, renderer)
@@ -940,8 +943,8 @@ def cmd_decompose(args) -> int:
 def cmd_render(args) -> int:
     import numpy as np
 
-    from .formats import Clip
-    from .preview import buffer_rows
+    from diffren.runtime.io.formats import Clip
+    from diffren.runtime.outputs.preview import buffer_rows
 
     preset = _sampling(args)
     _check_out(args.out, [args.clip])
@@ -955,7 +958,7 @@ def cmd_render(args) -> int:
     env = _read_env(args.env, args)
     e2w = _env_to_world(args, clip)
     if preset is None:  # zero steps: the classic composite of the radiance hints (runtime/hints.py)
-        from .hints import preview_render
+        from diffren.runtime.shading.hints import preview_render
 
         sampler, steps = "classic", 0
         try:
@@ -980,8 +983,8 @@ def cmd_render(args) -> int:
 
 
 def cmd_relight(args) -> int:
-    from .formats import Clip
-    from .preview import buffer_rows
+    from diffren.runtime.io.formats import Clip
+    from diffren.runtime.outputs.preview import buffer_rows
 
     sampler, steps, consts, renderer, clip = _open_rgb_clip(args)
     env = _read_env(args.env, args)
@@ -1013,10 +1016,10 @@ def cmd_edit(args) -> int:
     condition re-encodes only the buffers the edit changed (runtime/edit.py)."""
     import numpy as np
 
-    from . import edit as E
-    from .formats import Clip
-    from .pipeline import RELATIVE_DEPTH
-    from .preview import buffer_rows
+    from diffren.runtime.pipelines import edit as E
+    from diffren.runtime.io.formats import Clip
+    from diffren.runtime.models.gbuffer_decoders import RELATIVE_DEPTH
+    from diffren.runtime.outputs.preview import buffer_rows
 
     sampler, steps = _sampling(args)
     materials = {k: v for k, v in (("albedo", args.albedo), ("roughness", args.roughness),
@@ -1030,7 +1033,7 @@ def cmd_edit(args) -> int:
     _check_out(args.out, inputs)
     renderer = _load(args)
     _check_clip_size(renderer, args.clip)
-    from .footage import is_footage
+    from diffren.runtime.io.footage import is_footage
 
     if args.insert is not None and is_footage(args.clip):
         raise UsageError(f"diffren edit: --insert needs a clip directory scene (an object in its camera and size); "
@@ -1131,10 +1134,10 @@ def cmd_edit(args) -> int:
 def cmd_demo(args) -> int:
     import numpy as np
 
-    from .encodings import rotation_y
-    from .formats import Clip, write_clip
-    from .pipeline import GBUFFERS as GB
-    from .preview import buffer_rows, contact_sheet, write_png
+    from diffren.runtime.encodings import rotation_y
+    from diffren.runtime.io.formats import Clip, write_clip
+    from diffren.runtime.io.formats import GBUFFERS as GB
+    from diffren.runtime.outputs.preview import buffer_rows, contact_sheet, write_png
 
     sampler, steps = _sampling(args, default_quality="fast")
     out = Path(args.out)
@@ -1148,7 +1151,7 @@ def cmd_demo(args) -> int:
     det_graph = "inverse_unet_det" if bundle.has_graph("inverse_unet_det") else "inverse_unet"
     for name in (renderer.vae_encoder_graph, renderer.vae_decoder_graph, det_graph, "env_encoder", "forward_unet"):
         bundle.session(name)  # every session the demo uses, made before the timed stages
-    from .encodings import tonemap
+    from diffren.runtime.encodings import tonemap
 
     tonemap(np.ones((1, 1, 3), np.float32))  # imports colour-science (~0.8 s, once per process) here, not in a stage
     t_load = time.perf_counter() - t0
@@ -1195,8 +1198,8 @@ def cmd_demo(args) -> int:
     parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=parent))
     try:
-        from . import gallery
-        from .previews import write_previews
+        from diffren.runtime.outputs import gallery
+        from diffren.runtime.outputs.previews import write_previews
 
         inp = [("input", "rgb", clip.buffers["rgb"])]
         meta = _provenance(args, sampler, steps, renderer)

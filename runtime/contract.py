@@ -44,7 +44,7 @@ D(x; σ) = c_skip·x + c_out·F_θ(c_in·x; c_noise) is applied by the caller in
 """
 from __future__ import annotations
 
-from .formats import BUFFER_CHANNELS, GBUFFERS
+from diffren.runtime.io.formats import BUFFER_CHANNELS, GBUFFERS
 
 LATENT_CHANNELS = 4
 VAE_DOWNSAMPLE = 8

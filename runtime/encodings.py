@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import ClipError
+from diffren.runtime.errors import ClipError
 
 # --------------------------------------------------------------------------- colour
 
@@ -143,8 +143,8 @@ def pack_gbuffer_latents(latents: dict[str, np.ndarray], keep: np.ndarray | None
     the layout of the forward model's condition and of the gbuffer_decoder's input
     (runtime/contract.py). A buffer not given, or with ``keep[n, k] == 0`` (``keep [N, 5]``),
     is zeros with mask 0."""
-    from .contract import FORWARD_COND_CHANNELS, LATENT_CHANNELS
-    from .formats import GBUFFERS
+    from diffren.runtime.contract import FORWARD_COND_CHANNELS, LATENT_CHANNELS
+    from diffren.runtime.io.formats import GBUFFERS
 
     unknown = [b for b in latents if b not in GBUFFERS]
     if unknown or not latents:
@@ -275,3 +275,19 @@ def env_encodings(
         d_cam = equirect_directions(height, width) @ R_cam  # row-vector form of R_camᵀ d_world
         out["dir"] = np.clip(d_cam, -1.0, 1.0).astype(np.float32)
     return {k: out[k] for k in ENV_ENCODINGS if k in out}
+
+
+# --------------------------------------------------------------------------- frames
+
+
+def frame_encodings(rgb: np.ndarray) -> np.ndarray:
+    """Exposure-normalised HDR frames ``[n, H, W, 3]`` → their two encodings ``[n, H, W, 6]``:
+    2·tonemap − 1, then the env maps' log encoding 2·clip(sRGB(log1p(x)/log1p(10⁴))) − 1. What the
+    inverse networks read of the frames (the guided G-buffer decoder, the det. pixel condition, the
+    material head, the full-resolution inverse network)."""
+    # both encodings saturate long before float16's largest value (a cache may store frames as
+    # float16, where a bright texel × the exposure factor overflows to inf): clamp there
+    x = np.clip(np.asarray(rgb, np.float32), 0.0, 65504.0)
+    log = np.clip(srgb_encode(np.clip(np.log1p(x) / np.log1p(10000.0), 0.0, 1.0)), 0.0, 1.0)
+    return np.concatenate([2.0 * tonemap(x) - 1.0, 2.0 * log - 1.0], axis=-1).astype(np.float32)
+

@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.io.formats import Camera
+
 
 def camera_plane_rays(height: int, width: int, fov_y_deg: float) -> np.ndarray:
     """Camera-space ray directions of pixel centres with z = −1, ``[H, W, 3]`` (not unit length):
@@ -30,3 +33,65 @@ def camera_rays_world(camera, height: int, width: int) -> tuple[np.ndarray, np.n
     :class:`runtime.formats.Camera`: the surface at view-space depth Z is ``origin + Z·rays``."""
     C = np.asarray(camera.cam_to_world, np.float64)
     return C[:3, 3], camera_plane_rays(height, width, camera.fov_y_deg) @ C[:3, :3].T
+
+
+def camera_matrices(cameras, F: int) -> np.ndarray:
+    """Cameras (list of :class:`Camera` or ``[F, 4, 4]`` / one ``[4, 4]``) → ``[F, 4, 4]``."""
+    if cameras is None:
+        return np.repeat(np.eye(4)[None], F, axis=0)
+    if isinstance(cameras, np.ndarray):
+        m = cameras.astype(np.float64)
+    else:
+        m = np.stack([np.asarray(c.cam_to_world if isinstance(c, Camera) else c, np.float64) for c in cameras])
+    if m.shape == (4, 4):
+        m = np.repeat(m[None], F, axis=0)
+    if m.shape != (F, 4, 4):
+        raise DiffrenError(f"cameras: need {F} 4x4 cam_to_world matrices, got shape {m.shape}")
+    return m
+
+
+def env_rotations(env_to_world, F: int) -> np.ndarray:
+    """``env_to_world`` (None, one 3×3 or ``[F, 3, 3]``) → ``[F, 3, 3]``."""
+    if env_to_world is None:
+        return np.repeat(np.eye(3)[None], F, axis=0)
+    r = np.asarray(env_to_world, np.float64)
+    if r.shape == (3, 3):
+        r = np.repeat(r[None], F, axis=0)
+    if r.shape != (F, 3, 3):
+        raise DiffrenError(f"env_to_world: need {F} 3x3 rotations, got shape {r.shape}")
+    return r
+
+
+#: Vertical field of view assumed for hints when cameras come as bare matrices (DESIGN §3.1 default).
+DEFAULT_FOV_Y_DEG = 40.0
+
+
+def camera_fovs(cameras, F: int) -> np.ndarray:
+    """Per-frame vertical field of view: from :class:`Camera` objects, else :data:`DEFAULT_FOV_Y_DEG`."""
+    if cameras is not None and not isinstance(cameras, np.ndarray) and len(cameras) == F \
+            and all(isinstance(c, Camera) for c in cameras):
+        return np.asarray([float(c.fov_y_deg) for c in cameras])
+    return np.full(F, DEFAULT_FOV_Y_DEG)
+
+
+def camera_rotations(cameras, frames: int) -> np.ndarray | None:
+    """``[F, 3, 3]`` camera-to-world rotations of ``cameras`` (list of runtime.formats.Camera or
+    ``[F, 4, 4]``), or None where they are not given for every frame."""
+
+    if cameras is None:
+        return None
+    n = np.asarray(cameras).reshape(-1, 4, 4).shape[0] if isinstance(cameras, np.ndarray) else len(cameras)
+    return camera_matrices(cameras, frames)[:, :3, :3] if n == frames else None
+
+
+def cameras_static(cameras, atol: float = 1e-6) -> bool:
+    """True when ``cameras`` (list of runtime.formats.Camera, or ``[F, 4, 4]``) are known, more than
+    one, and identical (pose and field of view)."""
+
+    if cameras is None:
+        return False
+    n = np.asarray(cameras).reshape(-1, 4, 4).shape[0] if isinstance(cameras, np.ndarray) else len(cameras)
+    if n < 2:
+        return False
+    m, fov = camera_matrices(cameras, n), camera_fovs(cameras, n)
+    return bool(np.allclose(m, m[0], atol=atol) and np.allclose(fov, fov[0], atol=atol))

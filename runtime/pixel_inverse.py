@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .encodings import srgb_decode
-from .geometry import camera_rays
+from diffren.runtime.encodings import srgb_decode
+from diffren.runtime.geometry import camera_rays
 
 #: Spatial multiple the network needs (five levels of stride-2 downsampling).
 MULTIPLE = 16
@@ -51,7 +51,7 @@ OUT = channel_slices(OUTPUT_LAYOUT)
 
 def normalise_exposure(rgb: np.ndarray, reference: float = EXPOSURE_REFERENCE) -> np.ndarray:
     """Frames ``[F, H, W, 3]`` scaled so that their median lit luminance is ``reference``."""
-    from .hints import frame_exposure_scale
+    from diffren.runtime.shading.hints import frame_exposure_scale
 
     return (np.asarray(rgb, np.float32) * np.float32(reference / frame_exposure_scale(rgb))).astype(np.float32)
 
@@ -60,7 +60,7 @@ def network_inputs(rgb: np.ndarray, fovs: np.ndarray, hint_depth: np.ndarray | N
                    hint_confidence: np.ndarray | None = None, reference: float = EXPOSURE_REFERENCE) -> np.ndarray:
     """HDR frames ``[F, H, W, 3]`` (any exposure) and per-frame vertical fields of view ``[F]`` →
     the network input ``[F, INPUT_CHANNELS, H, W]`` float32. The hint, where given, is ``[F, H, W]``."""
-    from .guided import frame_encodings
+    from diffren.runtime.encodings import frame_encodings
 
     rgb = np.asarray(rgb, np.float32)
     F, H, W = rgb.shape[:3]

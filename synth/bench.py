@@ -1,4 +1,4 @@
-"""``python -m synth.bench``: synth throughput against spp and resolution.
+"""``python -m diffren.synth.bench``: synth throughput against spp and resolution.
 
 Renders the same few scenes (``--scenes``, half 'objects', half 'scenes', ``--frames``
 frames each) at every (resolution, spp) of the grid with every pass the dataset uses
@@ -57,7 +57,7 @@ def table(rows: list[dict], clip_frames: int = 8) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m synth.bench", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m diffren.synth.bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--res", type=int, nargs="+", default=[64, 128])
     p.add_argument("--spp", type=int, nargs="+", default=[8, 32, 64])
     p.add_argument("--scenes", type=int, default=4)
@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             f"(kernels compile once per process; a dataset run pays it once).\n")
     print(text)
     if a.out:
-        Path(a.out).write_text(f"# synth benchmark\n\n`python -m synth.bench`, {time.strftime('%Y-%m-%d')}\n\n{text}")
+        Path(a.out).write_text(f"# synth benchmark\n\n`python -m diffren.synth.bench`, {time.strftime('%Y-%m-%d')}\n\n{text}")
         print(f"wrote {a.out}")
     return 0
 

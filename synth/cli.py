@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import DiffrenError
-from runtime.formats import atomic_write_bytes
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.io.formats import atomic_write_bytes
 from .layouts import V3_KINDS
 
 INDEX_FORMAT = "diffren-synth-index/1"
@@ -167,7 +167,7 @@ def run(args) -> int:
     except OSError as e:
         raise DiffrenError(f"--out {out}: cannot create it ({e.strerror or e})") from None
 
-    from runtime.formats import write_clip
+    from diffren.runtime.io.formats import write_clip
 
     from .render import render_clip
     from .scene import make_scene
@@ -238,7 +238,7 @@ def main(argv: list[str]) -> int:
     return run(args)
 
 
-if __name__ == "__main__":  # python -m synth.cli ...
+if __name__ == "__main__":  # python -m diffren.synth.cli ...
     import sys
 
     try:

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from runtime.encodings import equirect_directions
+from diffren.runtime.encodings import equirect_directions
 
 ENV_KINDS: tuple[str, ...] = ("sky", "studio", "overcast", "indoor", "colored")
 _LUMA = np.array([0.2126, 0.7152, 0.0722])
@@ -138,7 +138,7 @@ def _sky(rng, d, texel):
     sun_col = np.array([1.0, 1.0 - 0.35 * warm, 1.0 - 0.7 * warm]) * np.array([1.0, 0.97, 0.92])
     sun_col = sun_col / (sun_col @ _LUMA)
     if hard:  # the whole sun in the one texel its direction falls in (the texel is ~1.4° at H = 128)
-        from runtime.encodings import direction_to_uv
+        from diffren.runtime.encodings import direction_to_uv
 
         u, v = direction_to_uv(sun[None])
         mask = np.zeros(d.shape[:2])

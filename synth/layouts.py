@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from runtime.encodings import rotation_y
-from runtime.formats import Camera
+from diffren.runtime.encodings import rotation_y
+from diffren.runtime.io.formats import Camera
 
 from . import meshes
 from .envmaps import make_env
@@ -345,7 +345,7 @@ def object_mask(depth: np.ndarray, alpha: np.ndarray, cameras, planes: list[dict
     """Object pixels ``[F, H, W]`` (bool) of a version-3 clip: covered pixels whose surface point,
     from the depth and the camera, lies off every environment plane by more than PLANE_TOLERANCE of
     its depth. Version-2 clips pass their one floor plane (y = 0)."""
-    from runtime.geometry import camera_rays_world
+    from diffren.runtime.geometry import camera_rays_world
 
     F, H, W = depth.shape[:3]
     out = np.zeros((F, H, W), bool)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import DiffrenError
+from diffren.runtime.errors import DiffrenError
 
 COLUMNS = ("rgb f0", "rgb last", "alpha", "albedo", "normal", "depth", "rough", "metal", "objects", "env")
 
@@ -31,7 +31,7 @@ def clip_tiles(clip, tile: int) -> list[np.ndarray]:
     """The row of display tiles (uint8 RGB ``[tile, tile, 3]``) of one clip."""
     import cv2
 
-    from runtime.encodings import resample_env, srgb_encode, tonemap
+    from diffren.runtime.encodings import resample_env, srgb_encode, tonemap
 
     from .stats import object_mask
 
@@ -82,7 +82,7 @@ def clip_tiles(clip, tile: int) -> list[np.ndarray]:
 def contact_sheet(root: str | Path, out: str | Path, clips: int = 6, tile: int = 128, names: list[str] | None = None) -> Path:
     import cv2
 
-    from runtime.formats import read_clip
+    from diffren.runtime.io.formats import read_clip
 
     from .stats import clip_dirs
 

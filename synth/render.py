@@ -32,8 +32,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from runtime.encodings import sample_env
-from runtime.formats import Clip
+from diffren.runtime.encodings import sample_env
+from diffren.runtime.io.formats import Clip
 
 from .scene import SceneDesc, Shape, _frame_z_to
 

@@ -28,8 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from runtime.encodings import rotation_y
-from runtime.formats import Camera
+from diffren.runtime.encodings import rotation_y
+from diffren.runtime.io.formats import Camera
 
 from . import meshes
 from .envmaps import make_env

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import DiffrenError
+from diffren.runtime.errors import DiffrenError
 
 _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 #: A surface pixel whose world y exceeds this (scene units) is an object, not the floor.
@@ -102,7 +102,7 @@ def _summary(v) -> dict:
 
 
 def dataset_stats(root: str | Path, max_clips: int | None = None, include_relit: bool = False) -> dict:
-    from runtime.formats import read_clip
+    from diffren.runtime.io.formats import read_clip
 
     root = Path(root)
     if not root.is_dir():
@@ -229,7 +229,7 @@ def main(argv: list[str]) -> int:
         shared = sorted(set(st["seeds"]) & (other - {None}))
         st["shared_seeds_with"] = {"dir": a.disjoint_from, "count": len(shared)}
     out = Path(a.out) if a.out else Path(a.dir) / "stats.json"
-    from runtime.formats import atomic_write_bytes
+    from diffren.runtime.io.formats import atomic_write_bytes
 
     atomic_write_bytes(out, (json.dumps(st, indent=1) + "\n").encode())
     for line in summary_lines(st):

@@ -30,8 +30,8 @@ def peak_rss() -> int:
 
 
 def main(bundle, frames, height, width, window, steps, vae=None):
-    from runtime.bundle import load_bundle
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
 
     b = load_bundle(bundle, threads=1)
     r = Renderer(b, window=window or None, vae=vae)
@@ -40,7 +40,7 @@ def main(bundle, frames, height, width, window, steps, vae=None):
     rng = np.random.default_rng(0)
     rgb = (rng.random((frames, height, width, 3)) * 2).astype(np.float32)
     env = (rng.random((16, 32, 3)) * 3).astype(np.float32)
-    from runtime.encodings import tonemap
+    from diffren.runtime.encodings import tonemap
 
     tonemap(np.ones((1, 1, 3), np.float32))  # imports colour-science (~70 MB of Python objects) before measuring
     base = rss_now()

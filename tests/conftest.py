@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime import contract
-from runtime.formats import CLIP_FORMAT, GBUFFERS
+from diffren.runtime import contract
+from diffren.runtime.io.formats import CLIP_FORMAT, GBUFFERS
 
 LEVELS = 3
 FEAT_CH = 8
@@ -169,7 +169,7 @@ def _handmade_bundle(out_dir: Path, seed: int = 0, levels: int = LEVELS, nan_dec
 
 def real_export_available() -> bool:
     try:
-        import export  # noqa: F401  (needs torch: the [train] extras)
+        import diffren.export as export  # noqa: F401  (needs torch: the [train] extras)
     except Exception:
         return False
     return hasattr(export, "make_tiny_checkpoints") and hasattr(export, "export_bundle")
@@ -190,7 +190,7 @@ def tiny_bundle(base: Path, seed: int = 0) -> Path:
         return _BUILT[key]
     out = Path(base) / f"tiny_bundle_{seed}"
     if real_export_available():
-        import export
+        import diffren.export as export
 
         ckpt = Path(base) / f"tiny_ckpt_{seed}"
         export.make_tiny_checkpoints(ckpt, seed, with_det=True, with_tiny_vae=True)
@@ -209,8 +209,8 @@ CLIP_F, CLIP_H, CLIP_W = 2, 40, 24  # neither 40 nor 24 is a multiple of 32
 def make_clip(path: Path, seed=0, rgb=True, gbuffers=True, alpha=False, env=True, frames=CLIP_F,
               height=CLIP_H, width=CLIP_W) -> Path:
     """A random clip directory: RGB, normal/albedo/depth, optional coverage and env map, moving camera and light."""
-    from runtime.encodings import rotation_y
-    from runtime.formats import Camera, Clip, write_clip
+    from diffren.runtime.encodings import rotation_y
+    from diffren.runtime.io.formats import Camera, Clip, write_clip
 
     rng = np.random.default_rng(seed)
     bufs = {}
@@ -276,10 +276,10 @@ def head_bundle(tmp_path_factory):
         pytest.skip("needs the [train] extras")
     import torch
 
-    from export.bundle import randomize_
-    from runtime.contract import DET_PIXEL_CHANNELS
-    from train.checkpoint import load_checkpoint, save_checkpoint
-    from train.unet import grow_pixel_stem
+    from diffren.export.bundle import randomize_
+    from diffren.runtime.contract import DET_PIXEL_CHANNELS
+    from diffren.train.checkpoint import load_checkpoint, save_checkpoint
+    from diffren.train.unet import grow_pixel_stem
 
     base = tmp_path_factory.mktemp("head")
     export.make_tiny_checkpoints(base / "ckpt", 5, with_det=True, with_tiny_vae=True, with_gbuffer_decoder=True,
@@ -295,8 +295,8 @@ def head_bundle(tmp_path_factory):
 @pytest.fixture
 def demo_assets(tmp_path, monkeypatch):
     """A tiny sample clip and one env map in place of the shipped ones, for `diffren demo`."""
-    from runtime import cli
-    from runtime.formats import write_env
+    from diffren.runtime import cli
+    from diffren.runtime.io.formats import write_env
 
     sample = make_clip(tmp_path / "assets" / "sample_clip", gbuffers=False)
     envs = tmp_path / "assets" / "envs"

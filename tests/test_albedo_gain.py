@@ -8,13 +8,13 @@ import json
 import numpy as np
 import pytest
 
-from runtime import cli
-from runtime.albedo_gain import AlbedoGain
-from runtime.bundle import load_bundle
-from runtime.errors import DiffrenError
-from runtime.formats import GBUFFERS, Camera
-from runtime.hints import preview_render
-from runtime.pipeline import Renderer
+from diffren.runtime import cli
+from diffren.runtime.stages.albedo_gain import AlbedoGain
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.io.formats import GBUFFERS, Camera
+from diffren.runtime.shading.hints import preview_render
+from diffren.runtime.pipelines.renderer import Renderer
 from conftest import make_clip
 
 F, H, W = 2, 32, 40

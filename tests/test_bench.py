@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 pytest.importorskip("onnx")
-precision = pytest.importorskip("export.precision")
+precision = pytest.importorskip("diffren.export.precision")
 
 from test_precision import make_full_clip  # noqa: E402
 
@@ -31,7 +31,7 @@ def bench_inputs(tmp_path_factory, bundle_dir):
 def test_quick_bench_writes_table_json_and_plot(bench_inputs, tmp_path):
     import cv2
 
-    from runtime.cli import main
+    from diffren.runtime.cli import main
 
     bundle, split = bench_inputs
     out = tmp_path / "out"
@@ -87,7 +87,7 @@ def test_cv2_plot_backend(bench_inputs, tmp_path):
     """The plot without matplotlib (OpenCV drawing) from a result dict."""
     import cv2
 
-    from export.bench import plot
+    from diffren.export.bench import plot
 
     r = {"ladder": [
         {"task": "render", "precision": p, "sampler": "euler", "steps": n, "resolution": 64, "seconds": 0.01 * n * k,
@@ -100,7 +100,7 @@ def test_cv2_plot_backend(bench_inputs, tmp_path):
 
 
 def test_bench_bad_arguments(bench_inputs, tmp_path, capsys):
-    from runtime.cli import main
+    from diffren.runtime.cli import main
 
     bundle, split = bench_inputs
     assert main(["bench", str(split), "--bundle", str(bundle), "--out", str(tmp_path / "o"), "--precisions", "fp8"]) == 1
@@ -112,8 +112,8 @@ def test_buffer_batch_feeds_the_det_models_pixel_condition(head_bundle):
     """The shipped det. model reads the frames beside the RGB latent (manifest det_pixel_channels): the
     bench's per-graph timing must feed it that condition, as decompose does (it fed the latent alone and
     `diffren bench` failed on the shipped bundle)."""
-    from export.bench import bench_buffer_batch
-    from runtime.bundle import load_bundle
+    from diffren.export.bench import bench_buffer_batch
+    from diffren.runtime.models.bundle import load_bundle
 
     assert load_bundle(head_bundle).det_pixel_channels  # the case this test is about
     rgb = (np.random.default_rng(0).random((2, 40, 24, 3)) * 2).astype(np.float32)

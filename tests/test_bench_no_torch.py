@@ -28,7 +28,7 @@ def _run_without(blocked: tuple[str, ...], code: str, timeout: float = 300) -> s
 def test_bench_help_without_torch_or_onnx():
     """``diffren bench --help`` dispatches (runtime/cli.py imports export.bench) and prints its usage."""
     p = _run_without(("torch", "onnx"), """
-        from runtime.cli import main
+        from diffren.runtime.cli import main
         sys.exit(main(["bench", "--help"]))
     """)
     assert p.returncode == 0, p.stdout + p.stderr
@@ -53,8 +53,8 @@ def test_bench_step_without_torch(blocked, bundle_dir, tmp_path):
     clip = make_clip(tmp_path / "clip", seed=3, alpha=True)
     p = _run_without(blocked, f"""
         import json
-        from runtime.formats import read_clip
-        from export.bench import bench_step, record_step_feeds
+        from diffren.runtime.io.formats import read_clip
+        from diffren.export.bench import bench_step, record_step_feeds
 
         c = read_clip({str(clip)!r})
         case = {{"bufs": dict(c.buffers), "env": c.env, "cams": c.cameras, "e2w": c.env_to_world}}

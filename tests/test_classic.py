@@ -1,8 +1,8 @@
 """Split-sum IBL (runtime/classic.py): analytic identities it must satisfy."""
 import numpy as np
 
-from runtime.classic import dfg_lut, prepare_env, sh9_basis, splitsum_frame
-from runtime.encodings import equirect_directions
+from diffren.runtime.shading.classic import dfg_lut, prepare_env, sh9_basis, splitsum_frame
+from diffren.runtime.encodings import equirect_directions
 
 
 def _flat(H=8, W=8, normal=(0.0, 0.0, 1.0), rough=0.5, metal=0.0, albedo=1.0):
@@ -72,7 +72,7 @@ def test_background_shows_env_along_ray():
 
 def test_ssrt_shadow_falls_away_from_light():
     """A raised block lit from camera-space +X casts its shadow on the −X side only."""
-    from runtime.classic import ssrt_frame
+    from diffren.runtime.shading.classic import ssrt_frame
 
     H = W = 64
     depth = np.full((H, W, 1), 5.0)

@@ -6,11 +6,11 @@ import pytest
 
 pytest.importorskip("mitsuba")
 
-from runtime.classic import prepare_env, splitsum_frame, ssrt_frame  # noqa: E402
-from runtime.encodings import equirect_directions, tonemap  # noqa: E402
-from runtime.metrics import psnr  # noqa: E402
-from synth.render import make_integrators, mitsuba, render_frame, scene_dict  # noqa: E402
-from synth.scene import Camera, Material, SceneDesc, Shape, look_at  # noqa: E402
+from diffren.runtime.shading.classic import prepare_env, splitsum_frame, ssrt_frame  # noqa: E402
+from diffren.runtime.encodings import equirect_directions, tonemap  # noqa: E402
+from diffren.runtime.eval.metrics import psnr  # noqa: E402
+from diffren.synth.render import make_integrators, mitsuba, render_frame, scene_dict  # noqa: E402
+from diffren.synth.scene import Camera, Material, SceneDesc, Shape, look_at  # noqa: E402
 
 RES = 48
 

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from conftest import CLIP_F as F, CLIP_H as H, CLIP_W as W, make_clip
-from runtime import cli
-from runtime.encodings import rotation_y
-from runtime.formats import BUFFER_CHANNELS, read_clip, read_exr, write_clip, write_env
+from diffren.runtime import cli
+from diffren.runtime.encodings import rotation_y
+from diffren.runtime.io.formats import BUFFER_CHANNELS, read_clip, read_exr, write_clip, write_env
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -101,7 +101,7 @@ def test_render_and_relight(capsys, tmp_path, bundle_dir, clip_dir, env_file):
 def test_render_preview_is_the_classic_renderer(capsys, tmp_path, clip_dir, env_file):
     """--quality preview: the classic composite of the radiance hints (split-sum IBL with
     screen-space shadows) on the clip's G-buffers, zero steps, no bundle needed."""
-    from runtime.hints import radiance_hints
+    from diffren.runtime.shading.hints import radiance_hints
 
     out = tmp_path / "pv"
     code, _, err = run(capsys, "render", clip_dir, "--env", env_file, "--out", out, "--quality", "preview",
@@ -363,7 +363,7 @@ def test_read_only_output_directory(capsys, tmp_path, bundle_dir, clip_dir):
 def test_failed_write_leaves_nothing(capsys, tmp_path, bundle_dir, clip_dir, monkeypatch):
     """A write that fails half-way (here: the contact sheet) leaves neither the output nor the
     parent directories it created, nor temporaries."""
-    from runtime import formats
+    from diffren.runtime.io import formats
 
     def fail(path, data):
         raise OSError(28, "No space left on device", str(path))
@@ -400,7 +400,7 @@ def test_bad_input_as_a_process(case, tmp_path, bundle_dir, clip_dir, env_file):
     OpenEXR core and binding report corrupt chunks there themselves): exactly one stderr
     line, nothing on stdout, exit 1, no output."""
     argv = [str(a) for a in CASES[case][0](tmp_path, bundle_dir, clip_dir, env_file)]
-    r = subprocess.run([sys.executable, "-m", "runtime.cli", *argv], cwd=ROOT, capture_output=True, text=True,
+    r = subprocess.run([sys.executable, "-m", "diffren.runtime.cli", *argv], cwd=ROOT, capture_output=True, text=True,
                        timeout=120)
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 1 and len(lines) == 1, r.stderr
@@ -442,14 +442,14 @@ def test_constant_buffers_through_the_cli(capsys, tmp_path, bundle_dir, clip_dir
 
 
 def test_delegated_subcommands(capsys, monkeypatch):
-    monkeypatch.setitem(cli.DELEGATED, "train", "train.no_such_cli_module")
+    monkeypatch.setitem(cli.DELEGATED, "train", "diffren.train.no_such_cli_module")
     code, _, err = run(capsys, "train", "--epochs", "1")
     assert code == 1 and "not available" in err and len(err.strip().splitlines()) == 1
 
     real_import = cli.importlib.import_module
 
     def no_torch(name, *a):
-        if name == "export.cli":
+        if name == "diffren.export.cli":
             raise ModuleNotFoundError("No module named 'torch'", name="torch")
         return real_import(name, *a)
 

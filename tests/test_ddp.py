@@ -33,7 +33,7 @@ def _rows(path):
 
 @pytest.fixture(scope="module")
 def latents(ckpt, image_cache):  # noqa: F811
-    from train.train_vae import build_latents
+    from diffren.train.train_vae import build_latents
 
     return build_latents(image_cache, ckpt, progress=False).path
 
@@ -47,7 +47,7 @@ def test_two_ranks_train_one_model(latents, tmp_path):
     env = {**os.environ, "DIFFREN_RANK_DUMP": str(dump), "OMP_NUM_THREADS": "1",
            "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "train.cli", "forward", "--data", str(latents), "--out", str(out), "--small", "--frames", "3",
+           "-m", "diffren.train.cli", "forward", "--data", str(latents), "--out", str(out), "--small", "--frames", "3",
            "--batch", "2", "--steps", "4", "--ckpt-every", "2", "--log-every", "1", "--threads", "1", "--no-progress"]
     r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -81,7 +81,7 @@ def test_two_ranks_train_one_model(latents, tmp_path):
         assert torch.equal(v, saved[k]) and torch.equal(v, d1["ema"][k]), k
 
     # a single process resumes the two-rank run (rank 0's streams) and continues the log
-    from train.cli import main as train_main
+    from diffren.train.cli import main as train_main
 
     assert train_main(["forward", "--data", str(latents), "--out", str(out), "--small", "--frames", "3",
                        "--batch", "2", "--steps", "5", "--log-every", "1", "--no-progress"]) == 0
@@ -90,8 +90,8 @@ def test_two_ranks_train_one_model(latents, tmp_path):
 
 
 def test_distributed_helpers_single_process(monkeypatch):
-    from runtime.errors import DiffrenError
-    from train import distributed as DI
+    from diffren.runtime.errors import DiffrenError
+    from diffren.train import distributed as DI
 
     monkeypatch.delenv("WORLD_SIZE", raising=False)
     d = DI.setup("cpu")
@@ -109,18 +109,18 @@ def test_distributed_helpers_single_process(monkeypatch):
 
 
 def _script_commands(text: str) -> list[list[str]]:
-    """The `torchrun ... -m train.cli MODE ARGS` commands of the script (continuation lines joined)."""
+    """The `torchrun ... -m diffren.train.cli MODE ARGS` commands of the script (continuation lines joined)."""
     joined = re.sub(r"\\\n", " ", text)
     cmds = []
     for line in joined.splitlines():
         line = line.split(" #")[0].strip()
-        if "-m train.cli" in line:
-            cmds.append(shlex.split(line.split("-m train.cli", 1)[1].split("||")[0].split("&&")[0]))
+        if "-m diffren.train.cli" in line:
+            cmds.append(shlex.split(line.split("-m diffren.train.cli", 1)[1].split("||")[0].split("&&")[0]))
     return cmds
 
 
 def test_train_cuda_script_parses_and_uses_existing_flags(capsys):
-    from train.cli import _parser
+    from diffren.train.cli import _parser
 
     script = REPO / "scripts" / "train_cuda.sh"
     r = subprocess.run(["bash", "-n", str(script)], capture_output=True, text=True)

@@ -12,7 +12,7 @@ pytest.importorskip("torch")
 
 import torch  # noqa: E402
 
-from runtime.errors import DiffrenError  # noqa: E402
+from diffren.runtime.errors import DiffrenError  # noqa: E402
 
 from test_precision import make_full_clip  # noqa: E402
 
@@ -27,7 +27,7 @@ def split(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def ggcache(split, guided_bundles, tmp_path_factory):
-    from train import train_guided_gbuffer as TGG
+    from diffren.train import train_guided_gbuffer as TGG
 
     c = tmp_path_factory.mktemp("e2e_ggc")
     TGG.build_cache(split, guided_bundles["random"], c, show_progress=False)
@@ -35,9 +35,9 @@ def ggcache(split, guided_bundles, tmp_path_factory):
 
 
 def test_pack_latents_is_the_runtime_layout():
-    from runtime.encodings import pack_gbuffer_latents
-    from runtime.formats import GBUFFERS
-    from train.e2e_inverse import pack_latents
+    from diffren.runtime.encodings import pack_gbuffer_latents
+    from diffren.runtime.io.formats import GBUFFERS
+    from diffren.train.e2e_inverse import pack_latents
 
     lat = np.random.default_rng(0).normal(size=(2, 5, 3, 4, 2, 2)).astype(np.float32)  # [B, K, n, 4, h, w]
     ours = pack_latents(torch.from_numpy(lat)).numpy()
@@ -47,8 +47,8 @@ def test_pack_latents_is_the_runtime_layout():
 
 
 def test_invariant_losses():
-    from runtime.contract import GBUFFER_DECODER_SLICES as S
-    from train.e2e_inverse import si_albedo_loss, ssi_depth_loss
+    from diffren.runtime.contract import GBUFFER_DECODER_SLICES as S
+    from diffren.train.e2e_inverse import si_albedo_loss, ssi_depth_loss
 
     g = torch.Generator().manual_seed(0)
     t = torch.rand(2, 9, 8, 8, generator=g) * 2 - 1
@@ -69,8 +69,8 @@ def test_normal_angle_loss():
     """The angle term is the angle between the normals (against arccos of the normalised dot
     product, away from where arccos is ill-conditioned), its gradient is finite where the normals
     agree or oppose, and the options add what they say to the guided decoder's loss."""
-    from runtime.contract import GBUFFER_DECODER_SLICES as S
-    from train.train_guided_gbuffer import loss_fn, normal_angle, scalar_mse
+    from diffren.runtime.contract import GBUFFER_DECODER_SLICES as S
+    from diffren.train.train_guided_gbuffer import loss_fn, normal_angle, scalar_mse
 
     g = torch.Generator().manual_seed(1)
     a, b = torch.randn(2, 3, 6, 6, generator=g), torch.randn(2, 3, 6, 6, generator=g)
@@ -98,10 +98,10 @@ def test_normal_angle_loss():
 def _deployed_codes(bundle, npz) -> tuple[np.ndarray, np.ndarray]:
     """(joint codes, guided codes) ``[F, 9, H, W]`` of a cached clip as the runtime computes them:
     its encoder, Decompose.condition, the det. graph, the joint then the guided decoder."""
-    from runtime.encodings import pack_gbuffer_latents
-    from runtime.formats import GBUFFERS
-    from runtime.guided import GUIDED_GBUFFER_GRAPH, gbuffer_guide
-    from runtime.pipeline import Renderer
+    from diffren.runtime.encodings import pack_gbuffer_latents
+    from diffren.runtime.io.formats import GBUFFERS
+    from diffren.runtime.models.gbuffer_decoders import GUIDED_GBUFFER_GRAPH, gbuffer_guide
+    from diffren.runtime.pipelines.renderer import Renderer
 
     r = Renderer(bundle)
     rgb = np.clip(np.asarray(np.load(npz)["rgb"], np.float32), 0, 65504)
@@ -128,8 +128,8 @@ def _checkpoints_with_tuned(src, tuned, dst):
 def test_chain_is_the_deployed_path(ggcache, guided_bundles):
     """At step 0 the torch chain gives the codes the bundle's graphs give (encoder → det. →
     joint → guided), so what E2E optimises is what `diffren decompose` runs."""
-    from runtime.bundle import load_bundle
-    from train import e2e_inverse as E
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.train import e2e_inverse as E
 
     bundle_dir = guided_bundles["random"]
     a = E.E2EArgs(cache=str(ggcache), bundle=str(bundle_dir), ckpt=str(bundle_dir.parent / "ckpt"), out="unused")
@@ -149,11 +149,11 @@ def test_chain_is_the_deployed_path(ggcache, guided_bundles):
 
 
 def test_train_resume_export(split, ggcache, guided_bundles, tmp_path):
-    from export import export_bundle
-    from runtime.bundle import load_bundle
-    from runtime.formats import read_clip
-    from runtime.pipeline import Renderer
-    from train import e2e_inverse as E
+    from diffren.export import export_bundle
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.io.formats import read_clip
+    from diffren.runtime.pipelines.renderer import Renderer
+    from diffren.train import e2e_inverse as E
 
     bundle_dir = guided_bundles["random"]
     src = bundle_dir.parent / "ckpt"
@@ -171,7 +171,7 @@ def test_train_resume_export(split, ggcache, guided_bundles, tmp_path):
     log = (out / "inverse_e2e.log.csv").read_text().strip().splitlines()
     assert [int(x.split(",")[0]) for x in log[1:]][-1] == 4
     # the fine-tuned weights moved, the frozen joint decoder did not get written
-    from train.checkpoint import load_checkpoint
+    from diffren.train.checkpoint import load_checkpoint
 
     u0, _, _ = load_checkpoint(src, "inverse_det")
     u1, _, _ = load_checkpoint(out, "inverse_det")
@@ -207,10 +207,11 @@ def test_train_resume_export(split, ggcache, guided_bundles, tmp_path):
 def test_pixel_stem_starts_as_the_model_and_learns():
     """grow_pixel_stem: the grown det. UNet gives the old output for any pixel condition (its stem's
     last conv is zero), the stem gets gradients, and space_to_depth is torch's pixel_unshuffle."""
-    from runtime.contract import DET_PIXEL_CHANNELS, VAE_DOWNSAMPLE
-    from runtime.guided import det_pixel_cond, frame_encodings, space_to_depth
-    from runtime.windows import pad_frames
-    from train.unet import SpatioTemporalUNet, UNetConfig, grow_pixel_stem
+    from diffren.runtime.contract import DET_PIXEL_CHANNELS, VAE_DOWNSAMPLE
+    from diffren.runtime.models.det_condition import det_pixel_cond, space_to_depth
+    from diffren.runtime.encodings import frame_encodings
+    from diffren.runtime.diffusion.windows import pad_frames
+    from diffren.train.unet import SpatioTemporalUNet, UNetConfig, grow_pixel_stem
 
     torch.manual_seed(0)
     u = SpatioTemporalUNet(UNetConfig.inverse(channels=(16, 16, 32), head_channels=8, emb_channels=32,
@@ -245,13 +246,13 @@ def test_pixel_cond_trains_exports_and_is_the_deployed_path(split, ggcache, guid
     """--pixel-cond: E2E grows the det. UNet's stem and trains it; the exported bundle records it
     (manifest det_pixel_channels), passes parity, and its decompose path (Decompose.condition)
     gives the torch chain's codes: the runtime's pixel layout is the one trained."""
-    from export import export_bundle
-    from runtime.bundle import load_bundle
-    from runtime.contract import DET_PIXEL_CHANNELS
-    from runtime.formats import GBUFFERS
-    from runtime.pipeline import Renderer
-    from train import e2e_inverse as E
-    from train.checkpoint import load_checkpoint
+    from diffren.export import export_bundle
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.contract import DET_PIXEL_CHANNELS
+    from diffren.runtime.io.formats import GBUFFERS
+    from diffren.runtime.pipelines.renderer import Renderer
+    from diffren.train import e2e_inverse as E
+    from diffren.train.checkpoint import load_checkpoint
 
     bundle_dir = guided_bundles["random"]
     src = bundle_dir.parent / "ckpt"
@@ -277,7 +278,7 @@ def test_pixel_cond_trains_exports_and_is_the_deployed_path(split, ggcache, guid
     assert manifest["det_pixel_channels"] == DET_PIXEL_CHANNELS
     bundle = load_bundle(tmp_path / "bundle")
     assert bundle.det_pixel_channels == DET_PIXEL_CHANNELS and load_bundle(bundle_dir).det_pixel_channels == 0
-    from train.recover import recover_checkpoints  # the stem comes back out of the shipped graph, exactly
+    from diffren.train.recover import recover_checkpoints  # the stem comes back out of the shipped graph, exactly
 
     recover_checkpoints(tmp_path / "bundle", tmp_path / "rec", names=["inverse_det"], log=lambda *a, **k: None)
     ur = load_checkpoint(tmp_path / "rec", "inverse_det")[0]
@@ -308,7 +309,7 @@ def test_pixel_cond_trains_exports_and_is_the_deployed_path(split, ggcache, guid
 def _depth_normal_x_correlation(target: np.ndarray, alpha: np.ndarray) -> float:
     """Correlation of ∂depth/∂column with the normal's x over interior covered pixels: positive in
     OpenGL camera space (x right), where a surface receding to the right faces right."""
-    from train.e2e_inverse import _S
+    from diffren.train.e2e_inverse import _S
 
     d, nx = target[..., _S["depth"].start], target[..., _S["normal"].start]
     a = alpha[..., 0] > 0.99
@@ -321,11 +322,12 @@ def test_augmentation_is_another_valid_clip(ggcache, guided_bundles):
     mirrored frames, its buffers are mirrored with the normal's x negated (the depth/normal relation
     of camera space holds again; left as it was it would flip sign), mirroring twice is the identity;
     both kinds of window are drawn. Without ``augment`` nothing changes."""
-    from runtime.codec import LatentCodec
-    from runtime.bundle import load_bundle
-    from runtime.contract import VAE_DOWNSAMPLE
-    from runtime.guided import frame_encodings, space_to_depth
-    from train import e2e_inverse as E
+    from diffren.runtime.models.codec import LatentCodec
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.contract import VAE_DOWNSAMPLE
+    from diffren.runtime.encodings import frame_encodings
+    from diffren.runtime.models.det_condition import space_to_depth
+    from diffren.train import e2e_inverse as E
 
     bundle_dir = guided_bundles["random"]
     files = sorted(ggcache.glob("clip_*.npz"))[:1]
@@ -366,8 +368,8 @@ def test_chain_is_frame_order_equivariant(ggcache, guided_bundles):
     encoding; every layer but temporal attention is per frame): why training does not reverse windows
     (E2EClips). A check that can fail: the UNet must see the window, so one frame's output changes
     when the others change."""
-    from runtime.bundle import load_bundle
-    from train import e2e_inverse as E
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.train import e2e_inverse as E
 
     bundle_dir = guided_bundles["random"]
     a = E.E2EArgs(cache=str(ggcache), bundle=str(bundle_dir), ckpt=str(bundle_dir.parent / "ckpt"), out="unused")

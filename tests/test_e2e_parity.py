@@ -13,12 +13,13 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("onnx")
 
-from runtime.bundle import load_bundle  # noqa: E402
-from runtime.edm import initial_noise, karras_sigmas  # noqa: E402
-from runtime.encodings import env_encodings, gbuffer_decode, gbuffer_encode, rgb_decode, rgb_encode  # noqa: E402
-from runtime.formats import GBUFFERS  # noqa: E402
-from runtime.metrics import psnr  # noqa: E402
-from runtime.pipeline import Renderer, stream_seed  # noqa: E402
+from diffren.runtime.models.bundle import load_bundle  # noqa: E402
+from diffren.runtime.diffusion.edm import initial_noise, karras_sigmas  # noqa: E402
+from diffren.runtime.encodings import env_encodings, gbuffer_decode, gbuffer_encode, rgb_decode, rgb_encode  # noqa: E402
+from diffren.runtime.io.formats import GBUFFERS  # noqa: E402
+from diffren.runtime.eval.metrics import psnr  # noqa: E402
+from diffren.runtime.pipelines.renderer import Renderer
+from diffren.runtime.diffusion.denoiser import stream_seed  # noqa: E402
 
 F, H, W = 3, 32, 32  # a multiple of the pad size, so neither side pads
 STEPS, SEED = 6, 11
@@ -26,8 +27,8 @@ STEPS, SEED = 6, 11
 
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
-    import export
-    from train.checkpoint import load_checkpoint
+    import diffren.export as export
+    from diffren.train.checkpoint import load_checkpoint
 
     base = tmp_path_factory.mktemp("e2e")
     export.make_tiny_checkpoints(base / "ckpt", seed=5)
@@ -49,7 +50,7 @@ def _torch_decode(vae, lat, scale):  # [N, 4, h, w] scaled → images [N, H, W, 
 
 
 def _torch_sample(denoiser, shape, seed, sigmas, **cond):
-    from train.edm import sample_euler
+    from diffren.train.edm import sample_euler
 
     x = torch.from_numpy(initial_noise(shape, sigmas[0], seed))
     with torch.no_grad():
@@ -57,7 +58,7 @@ def _torch_sample(denoiser, shape, seed, sigmas, **cond):
 
 
 def test_inverse_sampling_torch_vs_runtime(models):
-    from train.edm import EDMDenoiser
+    from diffren.train.edm import EDMDenoiser
 
     nets, scale, renderer = models
     rgb = (np.random.default_rng(0).random((F, H, W, 3)) * 3).astype(np.float32)
@@ -78,7 +79,7 @@ def test_inverse_sampling_torch_vs_runtime(models):
 
 
 def test_forward_sampling_torch_vs_runtime(models):
-    from train.edm import EDMDenoiser
+    from diffren.train.edm import EDMDenoiser
 
     nets, scale, renderer = models
     rng = np.random.default_rng(1)
@@ -112,7 +113,7 @@ def test_forward_sampling_torch_vs_runtime(models):
     lat = _torch_sample(EDMDenoiser(nets["forward"]), (1, F, C, H // 8, W // 8), stream_seed(SEED, 1), sigmas,
                         cond=cond, env_feats=feats)
     ref = rgb_decode(_torch_decode(nets["vae"], lat[0], scale))
-    from runtime.encodings import tonemap
+    from diffren.runtime.encodings import tonemap
 
     value = psnr(tonemap(ours), tonemap(ref))
     print(f"torch vs runtime render: {value:.1f} dB")

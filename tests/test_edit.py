@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from conftest import CLIP_F as F, CLIP_H as H, CLIP_W as W, make_clip
-from runtime import cli
-from runtime import edit as E
-from runtime.errors import DiffrenError
-from runtime.formats import GBUFFERS, Camera, Clip, read_clip, write_clip
+from diffren.runtime import cli
+from diffren.runtime.pipelines import edit as E
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.io.formats import GBUFFERS, Camera, Clip, read_clip, write_clip
 
 
 @pytest.fixture(autouse=True)
@@ -158,8 +158,8 @@ def test_insertion_composites_by_depth():
 
 
 def test_reencode_only_changed_buffers(bundle_dir, ort_cache_dir):
-    from runtime.bundle import load_bundle
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
 
     r = Renderer(load_bundle(bundle_dir, threads=1, cache_dir=ort_cache_dir))
     gb = _gbuffers(seed=3)

@@ -2,10 +2,7 @@
 import numpy as np
 import pytest
 
-from runtime.edm import (
-    SIGMA_DATA, get_sampler, initial_noise, karras_sigmas, precondition, sample_dpmpp_2m,
-    sample_euler, sample_heun,
-)
+from diffren.runtime.diffusion.edm import (SIGMA_DATA, get_sampler, initial_noise, karras_sigmas, precondition, sample_dpmpp_2m, sample_euler, sample_heun)
 
 
 def test_karras_schedule():

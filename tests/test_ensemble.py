@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.ensemble import mean_coverage, mean_estimates, mirror_buffer, mirror_frames, mirror_normals
-from runtime.errors import DiffrenError
-from runtime.formats import GBUFFERS
+from diffren.runtime.stages.ensemble import (mean_coverage, mean_estimates, mirror_buffer, mirror_frames, mirror_normals)
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.io.formats import GBUFFERS
 
 
 def _unit(rng, shape):
@@ -47,7 +47,7 @@ def test_mirror_convention_matches_camera_space(tmp_path):
     """In OpenGL camera space (x right, +Z to the viewer) a surface receding to the right faces right:
     ∂Z/∂column and the normal's x correlate positively. The mirrored buffers must keep that
     (a mirror that left x alone would flip the sign)."""
-    from runtime.formats import read_clip
+    from diffren.runtime.io.formats import read_clip
     from test_precision import make_full_clip
 
     c = read_clip(make_full_clip(tmp_path / "clip", seed=2, frames=1, height=32, width=32))
@@ -71,8 +71,8 @@ def test_mirror_ensemble_is_mirror_equivariant(guided_bundles):
     negated): exact, since both average the same two passes. Without the ensemble the networks are
     not (the assertion below checks that the property is not trivially true). That holds for any
     involution; the convention itself is checked against camera-space geometry below."""
-    from runtime.bundle import load_bundle
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
 
     r = Renderer(load_bundle(guided_bundles["random"], threads=1))
     rgb = _rgb(seed=5)
@@ -93,8 +93,8 @@ def test_mirror_ensemble_is_mirror_equivariant(guided_bundles):
 
 
 def test_unknown_ensemble_is_refused(guided_bundles):
-    from runtime.bundle import load_bundle
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
 
     r = Renderer(load_bundle(guided_bundles["random"], threads=1))
     with pytest.raises(DiffrenError, match="ensemble"):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.evaluate import evaluate_split, gbuffer_scores, to_markdown
+from diffren.runtime.eval.evaluate import evaluate_split, gbuffer_scores, to_markdown
 from test_precision import make_full_clip
 
 
@@ -45,7 +45,7 @@ def test_perfect_and_affine_depth_and_colour_cast():
 
 
 def test_constant_predictor_scores():
-    from runtime.evaluate import constant_gbuffers
+    from diffren.runtime.eval.evaluate import constant_gbuffers
 
     c = constant_gbuffers((2, 4, 4))
     a = np.ones((2, 4, 4, 1), np.float32)
@@ -58,8 +58,8 @@ def test_constant_predictor_scores():
 
 
 def test_eval_reports_the_cycle_check(tmp_path, bundle_dir):
-    from runtime.bundle import load_bundle
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
 
     split = tmp_path / "split"
     make_full_clip(split / "clip_00000", seed=2, frames=2, height=32, width=32)
@@ -70,7 +70,7 @@ def test_eval_reports_the_cycle_check(tmp_path, bundle_dir):
     assert "Ours (det., mirror ensemble)" in r["table3_inverse"]  # and the test-time mirror ensemble
     raw, det = r["table3_inverse"]["Ours (det., no edge refinement)"], r["table3_inverse"]["Ours (det.)"]
     assert raw["normal_angular_deg"] != det["normal_angular_deg"]  # the default refines; that row does not
-    from runtime.evaluate import CONSTANT_PREDICTOR
+    from diffren.runtime.eval.evaluate import CONSTANT_PREDICTOR
 
     assert CONSTANT_PREDICTOR in r["table3_inverse"]  # the reference that ignores the image
     # Table 2: the default (det.) decomposition relit by us and by the classic renderers, same buffers

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import torch
 
-from export.bundle import PARITY_REL_TOL, ExportError, export_bundle, load_models, make_tiny_checkpoints
-from export.cli import main as export_main
-from export.manifest import sha256_file
-from export.onnx_export import parity
-from runtime.contract import BUNDLE_FORMAT, GRAPH_NAMES, base_graph, graph_inputs, graph_outputs
-from runtime.formats import CLIP_FORMAT, GBUFFERS
-from train.checkpoint import load_checkpoint, save_checkpoint
+from diffren.export.bundle import PARITY_REL_TOL, ExportError, export_bundle, load_models, make_tiny_checkpoints
+from diffren.export.cli import main as export_main
+from diffren.export.manifest import sha256_file
+from diffren.export.onnx_export import parity
+from diffren.runtime.contract import BUNDLE_FORMAT, GRAPH_NAMES, base_graph, graph_inputs, graph_outputs
+from diffren.runtime.io.formats import CLIP_FORMAT, GBUFFERS
+from diffren.train.checkpoint import load_checkpoint, save_checkpoint
 
 torch.set_num_threads(1)
 
@@ -85,7 +85,7 @@ def test_bundle_runs_a_denoising_step(bundle):
     """The exported forward graph drives one EDM step from the runtime side (numpy + ORT)."""
     import onnxruntime as ort
 
-    from runtime.edm import precondition
+    from diffren.runtime.diffusion.edm import precondition
 
     out, m = bundle
     env = ort.InferenceSession(str(out / "env_encoder.onnx"), providers=["CPUExecutionProvider"])
@@ -121,8 +121,8 @@ def test_missing_latent_scale_warns_and_mismatch_fails(tmp_path):
         m = export_bundle(tmp_path, tmp_path / "b", verify=False)
     assert m["latent_scale"] == 1.0 and "inverse_unet_det" not in m["graphs"]
     # an env encoder whose widths do not match the forward UNet's cross-attention
-    from export.bundle import randomize_
-    from train.env_encoder import EnvEncoder, EnvEncoderConfig
+    from diffren.export.bundle import randomize_
+    from diffren.train.env_encoder import EnvEncoder, EnvEncoderConfig
 
     bad = EnvEncoderConfig(channels=(8, 16, 8))
     save_checkpoint(tmp_path, "env_encoder", randomize_(EnvEncoder(bad), torch.Generator()), bad, {})
@@ -137,12 +137,12 @@ def test_missing_latent_scale_warns_and_mismatch_fails(tmp_path):
 @pytest.mark.parametrize("graph", [g for g in GRAPH_CKPT if g != "inverse_unet_det"])
 def test_default_config_parity(graph, tmp_path):
     """The full-size default models (random weights) export and match torch too."""
-    from export.bundle import randomize_
-    from export.onnx_export import export_graph
-    from train.env_encoder import EnvEncoder
-    from train.tiny_vae import TinyVAE
-    from train.unet import SpatioTemporalUNet, UNetConfig
-    from train.vae import VAE
+    from diffren.export.bundle import randomize_
+    from diffren.export.onnx_export import export_graph
+    from diffren.train.env_encoder import EnvEncoder
+    from diffren.train.tiny_vae import TinyVAE
+    from diffren.train.unet import SpatioTemporalUNet, UNetConfig
+    from diffren.train.vae import VAE
 
     make = {"vae": VAE, "vae_tiny": TinyVAE, "env_encoder": EnvEncoder,
             "inverse_unet": lambda: SpatioTemporalUNet(UNetConfig.inverse()),

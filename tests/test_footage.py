@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 
 from conftest import make_clip
-from runtime import cli
-from runtime import footage as FT
-from runtime.encodings import resample_env, rotation_y, srgb_decode
-from runtime.envcontrols import compose_env_to_world, ldr_to_hdr, read_env_any, user_rotations
-from runtime.errors import ClipError
-from runtime.formats import Camera, Clip, read_clip, write_clip, write_env, write_exr
+from diffren.runtime import cli
+from diffren.runtime.io import footage as FT
+from diffren.runtime.encodings import resample_env, rotation_y, srgb_decode
+from diffren.runtime.shading.envcontrols import compose_env_to_world, ldr_to_hdr, read_env_any, user_rotations
+from diffren.runtime.errors import ClipError
+from diffren.runtime.io.formats import Camera, Clip, read_clip, write_clip, write_env, write_exr
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -321,7 +321,7 @@ def test_relight_video_with_rotation(capsys, tmp_path, bundle_dir, video, hdr_en
     assert (c.frames, c.width, c.height) == (6, 320, 180) and set(c.buffers) == {"rgb"}
     assert np.all(np.isfinite(c.buffers["rgb"])) and c.buffers["rgb"].min() >= 0
     np.testing.assert_allclose(c.env_to_world, np.repeat(rotation_y(math.pi / 2)[None], 6, 0), atol=1e-9)
-    from runtime.formats import read_env
+    from diffren.runtime.io.formats import read_env
 
     np.testing.assert_allclose(c.env, 2 * read_env(hdr_env), rtol=1e-6)
     meta = json.loads((out / "clip.json").read_text())
@@ -564,7 +564,7 @@ def test_bad_footage_one_line_no_output(case, capsys, tmp_path, bundle_dir, hdr_
 
 def test_unreadable_video_as_a_process(tmp_path, bundle_dir):
     """FFmpeg prints its own complaint ("moov atom not found") to fd 2: muted, one line stays."""
-    r = subprocess.run([sys.executable, "-m", "runtime.cli", "decompose", str(_garbage_video(tmp_path)), "--out",
+    r = subprocess.run([sys.executable, "-m", "diffren.runtime.cli", "decompose", str(_garbage_video(tmp_path)), "--out",
                         str(tmp_path / "out"), "--bundle", str(bundle_dir)], cwd=ROOT, capture_output=True,
                        text=True, timeout=120)
     lines = r.stderr.strip().splitlines()

@@ -4,12 +4,9 @@ import json
 import numpy as np
 import pytest
 
-from runtime.encodings import (
-    direction_to_uv, equirect_directions, env_encodings, gbuffer_decode, gbuffer_encode,
-    resample_env, rgb_decode, rgb_encode, rotation_y,
-)
-from runtime.errors import ClipError
-from runtime.formats import Camera, Clip, read_clip, read_env, write_clip, write_env
+from diffren.runtime.encodings import (direction_to_uv, equirect_directions, env_encodings, gbuffer_decode, gbuffer_encode, resample_env, rgb_decode, rgb_encode, rotation_y)
+from diffren.runtime.errors import ClipError
+from diffren.runtime.io.formats import Camera, Clip, read_clip, read_env, write_clip, write_env
 
 
 def _clip(rng, F=2, H=16, W=24):
@@ -59,7 +56,7 @@ def test_missing_channel_named(tmp_path):
 
 
 def test_nan_and_corrupt_files(tmp_path):
-    from runtime.formats import write_exr
+    from diffren.runtime.io.formats import write_exr
 
     rng = np.random.default_rng(2)
     write_clip(tmp_path / "c", _clip(rng))

@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 
 from conftest import CLIP_F, make_clip
-from runtime import cli, gallery
-from runtime.formats import write_env
+from diffren.runtime import cli
+from diffren.runtime.outputs import gallery
+from diffren.runtime.io.formats import write_env
 
 
 @pytest.fixture(autouse=True)
@@ -258,7 +259,7 @@ def test_gallery_in_chromium(tmp_path, monkeypatch):
     by the browser while its poster still shows."""
     import cv2
 
-    from runtime import previews
+    from diffren.runtime.outputs import previews
 
     out = tmp_path / "g"
     recs = {}

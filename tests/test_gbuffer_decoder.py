@@ -8,16 +8,16 @@ import math
 import numpy as np
 import pytest
 
-from runtime.contract import FORWARD_COND_CHANNELS, GBUFFER_DECODER_CHANNELS, LATENT_CHANNELS
-from runtime.encodings import gbuffer_decode, pack_gbuffer_latents
-from runtime.errors import DiffrenError
-from runtime.formats import GBUFFERS
+from diffren.runtime.contract import FORWARD_COND_CHANNELS, GBUFFER_DECODER_CHANNELS, LATENT_CHANNELS
+from diffren.runtime.encodings import gbuffer_decode, pack_gbuffer_latents
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.io.formats import GBUFFERS
 
 torch = pytest.importorskip("torch")
 
-from export.bundle import export_bundle, make_tiny_checkpoints  # noqa: E402
-from runtime.bundle import load_bundle  # noqa: E402
-from runtime.pipeline import Renderer  # noqa: E402
+from diffren.export.bundle import export_bundle, make_tiny_checkpoints  # noqa: E402
+from diffren.runtime.models.bundle import load_bundle  # noqa: E402
+from diffren.runtime.pipelines.renderer import Renderer  # noqa: E402
 
 
 def test_pack_layout_is_the_forward_condition():
@@ -43,7 +43,7 @@ def test_pack_layout_is_the_forward_condition():
 
 
 def test_model_shapes_and_clamp():
-    from train.tiny_vae import GBufferDecoder, GBufferDecoderConfig
+    from diffren.train.tiny_vae import GBufferDecoder, GBufferDecoderConfig
 
     dec = GBufferDecoder(GBufferDecoderConfig(channels=(8, 8, 8), blocks=(1, 1, 1))).eval()
     x = torch.randn(2, FORWARD_COND_CHANNELS, 3, 5)
@@ -93,7 +93,7 @@ def test_default_choice_and_errors(joint_bundle, bundle_dir):
 def test_runtime_joint_decode_matches_torch(joint_bundle):
     """The runtime's joint decode of given latents = the torch model on the same packing,
     then gbuffer_decode; one graph run per VAE batch, no VAE decoder run."""
-    from train.checkpoint import load_checkpoint
+    from diffren.train.checkpoint import load_checkpoint
 
     ckpt, path = joint_bundle
     dec = load_checkpoint(ckpt, "gbuffer_decoder")[0].eval()
@@ -137,8 +137,8 @@ def test_decompose_joint_runs_one_decode_for_all_buffers(joint_bundle):
 
 
 def test_cli_flag_and_provenance(joint_bundle, tmp_path):
-    from runtime.cli import main
-    from runtime.formats import Camera, Clip, read_clip, write_clip
+    from diffren.runtime.cli import main
+    from diffren.runtime.io.formats import Camera, Clip, read_clip, write_clip
 
     _, path = joint_bundle
     clip = tmp_path / "clip"
@@ -158,9 +158,9 @@ def test_trainer_checkpoints_resumes_and_reports(tmp_path):
     import csv
 
     from tests.test_train import make_clip
-    from runtime.formats import write_clip
-    from train import data as D
-    from train.cli import main as train_main
+    from diffren.runtime.io.formats import write_clip
+    from diffren.train import data as D
+    from diffren.train.cli import main as train_main
 
     data = tmp_path / "data"
     for i in range(2):
@@ -200,8 +200,8 @@ def test_int8_variant_is_calibrated_on_its_own_inputs(joint_bundle, tmp_path):
     a joint decomposition) and writes its int8 variant; the int8 bundle decomposes through it."""
     import shutil
 
-    from export.precision import make_variants
-    from runtime.formats import write_clip
+    from diffren.export.precision import make_variants
+    from diffren.runtime.io.formats import write_clip
     from tests.test_train import make_clip
 
     _, path = joint_bundle

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.formats import GBUFFERS
+from diffren.runtime.io.formats import GBUFFERS
 
 
 
@@ -17,8 +17,8 @@ def _rgb(F=2, H=32, W=48, seed=0):
 def test_guided_is_the_default_and_starts_at_the_joint_decoder(guided_bundles):
     """With its residual at zero the guided decoder returns the joint decoder's buffers, so it
     can only start at the joint decoder's quality."""
-    from runtime.bundle import load_bundle
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
 
     r = Renderer(load_bundle(guided_bundles["init"], threads=1))
     assert r.gbuffer_decoder == "guided" and r.decomposer.exposure_reference == 0.25
@@ -34,8 +34,8 @@ def test_guided_is_the_default_and_starts_at_the_joint_decoder(guided_bundles):
 def test_decompose_is_exposure_invariant(guided_bundles, k):
     """decompose(k·V) = decompose(V): the input is normalised by a positively homogeneous
     statistic (runtime/hints.py frame_exposure_scale) before any network."""
-    from runtime.bundle import load_bundle
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
 
     r = Renderer(load_bundle(guided_bundles["random"], threads=1))
     rgb = _rgb(seed=3)
@@ -49,10 +49,10 @@ def test_edge_refinement_is_the_default_stage_on_the_normalised_frames(guided_bu
     """decompose(refine="edges") (the default) is runtime/refine.py's filter applied to the networks'
     buffers, guided by the exposure-normalised frames, before the coverage; "none" leaves them as
     decoded; an unknown mode is refused."""
-    from runtime.bundle import load_bundle
-    from runtime.errors import DiffrenError
-    from runtime.pipeline import Renderer
-    from runtime.refine import REFINE_BUFFERS, EdgeRefine
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.errors import DiffrenError
+    from diffren.runtime.pipelines.renderer import Renderer
+    from diffren.runtime.stages.refine import REFINE_BUFFERS, EdgeRefine
 
     r = Renderer(load_bundle(guided_bundles["random"], threads=1))
     rgb = _rgb(seed=4)
@@ -72,9 +72,9 @@ def test_edge_refinement_is_the_default_stage_on_the_normalised_frames(guided_bu
 
 
 def test_guided_gbuffer_decoder_needs_both_graphs(guided_bundles, bundle_dir):
-    from runtime.bundle import load_bundle
-    from runtime.errors import DiffrenError
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.errors import DiffrenError
+    from diffren.runtime.pipelines.renderer import Renderer
 
     with pytest.raises(DiffrenError, match="guided_gbuffer_decoder"):
         Renderer(load_bundle(bundle_dir, threads=1), gbuffer_decoder="guided")

@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime import hints as Hm
-from runtime.encodings import direction_to_uv, equirect_directions, tonemap
-from runtime.errors import ClipError
+from diffren.runtime.shading import hints as Hm
+from diffren.runtime.encodings import direction_to_uv, equirect_directions, tonemap
+from diffren.runtime.errors import ClipError
 
 
 def _scene(F=2, H=32, W=32, seed=0):
@@ -53,7 +53,7 @@ def test_hints_scale_linearly_with_the_env_map():
 def test_constant_env_map_gives_the_closed_form_shading():
     """Under a constant map L every prefiltered level is L (normalised kernels), the SH
     irradiance is πL, so diffuse = k_d·L, specular = L·(F0·A + B), background = L."""
-    from runtime.classic import _lut_lookup, dfg_lut
+    from diffren.runtime.shading.classic import _lut_lookup, dfg_lut
 
     gb, cams = _scene(F=1)
     L = np.float32([0.7, 1.1, 2.0])
@@ -70,7 +70,7 @@ def test_constant_env_map_gives_the_closed_form_shading():
     f0 = 0.04 * (1 - metal)[:, None] + base * metal[:, None]
     assert np.all(spec >= 0.0) and np.all(spec <= 1.0 + 1e-5)
     n = gb["normal"][cov]
-    from runtime.classic import camera_rays
+    from diffren.runtime.shading.classic import camera_rays
 
     v = -camera_rays(32, 32, 40.0)[cov[0]]
     nov = np.clip(np.abs(np.sum(n * v, -1)), 1e-4, 1.0)
@@ -154,7 +154,7 @@ def test_guided_inputs_layout():
 
 
 def _render_inputs(F=2, H=32, W=48, seed=4):
-    from runtime.formats import Camera
+    from diffren.runtime.io.formats import Camera
 
     gb, _ = _scene(F, H, W, seed)
     cams = [Camera(40.0, np.eye(4)) for _ in range(F)]
@@ -165,8 +165,8 @@ def test_zero_residual_decoder_renders_the_classic_composite(guided_bundles):
     """The guided decoder starts at the classic image: with its residual at zero, render()
     returns the composite hint of the env map at the caller's exposure (through the
     normalisation and back), up to the 1/1024 cap of the display-space round trip."""
-    from runtime.bundle import load_bundle
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
 
     r = Renderer(load_bundle(guided_bundles["init"], threads=1))
     assert r.frame_decoder == "guided" and r.exposure_reference == 0.5
@@ -183,8 +183,8 @@ def test_zero_residual_decoder_renders_the_classic_composite(guided_bundles):
 @pytest.mark.parametrize("k", [1e-4, 1e-2, 1e2, 1e4])
 def test_render_is_exposure_equivariant(guided_bundles, k):
     """render(k·E) = k·render(E): the networks see the same normalised map whatever k is."""
-    from runtime.bundle import load_bundle
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
 
     r = Renderer(load_bundle(guided_bundles["random"], threads=1))
     gb, cams = _render_inputs()
@@ -202,8 +202,8 @@ def test_render_is_exposure_equivariant(guided_bundles, k):
 
 
 def test_a_sun_1e5_times_the_sky_renders_finite(guided_bundles):
-    from runtime.bundle import load_bundle
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
 
     r = Renderer(load_bundle(guided_bundles["random"], threads=1))
     gb, cams = _render_inputs()
@@ -216,9 +216,9 @@ def test_a_sun_1e5_times_the_sky_renders_finite(guided_bundles):
 
 
 def test_frame_decoder_choice_and_errors(guided_bundles, bundle_dir):
-    from runtime.bundle import load_bundle
-    from runtime.errors import DiffrenError
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.errors import DiffrenError
+    from diffren.runtime.pipelines.renderer import Renderer
 
     assert Renderer(load_bundle(bundle_dir, threads=1)).frame_decoder == "vae"  # no graph: the VAE
     with pytest.raises(DiffrenError, match="no guided_decoder graph"):
@@ -230,9 +230,9 @@ def test_frame_decoder_choice_and_errors(guided_bundles, bundle_dir):
 def test_hints_beside_the_encoders_keep_the_inputs_own_errors(guided_bundles):
     """The hints run on a worker thread while the G-buffers are encoded: a bad input still gets
     the encoder side's clear error (not a worker's), and the next render is unaffected."""
-    from runtime.bundle import load_bundle
-    from runtime.errors import DiffrenError
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.errors import DiffrenError
+    from diffren.runtime.pipelines.renderer import Renderer
 
     r = Renderer(load_bundle(guided_bundles["random"], threads=1))
     gb, cams = _render_inputs()
@@ -253,7 +253,7 @@ def test_a_noisy_convex_surface_does_not_shadow_itself():
     behind its unseen back near the silhouette). With depth noise of 0.3 % (an estimated depth buffer is
     never exact) a ray tested against its own pixel neighbourhood found the noisy surface in front of it:
     10–14 % of the sphere's pixels came out below 0.9 at every quality before the start offset."""
-    from runtime.classic import camera_rays
+    from diffren.runtime.shading.classic import camera_rays
 
     H = W = 64
     d = camera_rays(H, W, 40.0)

@@ -11,7 +11,7 @@ import pytest
 
 pytest.importorskip("torch")
 
-from runtime.formats import GBUFFERS  # noqa: E402
+from diffren.runtime.io.formats import GBUFFERS  # noqa: E402
 from test_precision import make_full_clip  # noqa: E402
 
 
@@ -24,12 +24,12 @@ def split(tmp_path_factory):
 
 
 def test_cache_train_export_and_run(split, guided_bundles, tmp_path):
-    from export import export_bundle
-    from runtime.bundle import load_bundle
-    from runtime.formats import read_clip
-    from runtime.pipeline import Renderer
-    from train import train_guided_decoder as TGD
-    from train import train_guided_gbuffer as TGG
+    from diffren.export import export_bundle
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.io.formats import read_clip
+    from diffren.runtime.pipelines.renderer import Renderer
+    from diffren.train import train_guided_decoder as TGD
+    from diffren.train import train_guided_gbuffer as TGG
 
     bundle = guided_bundles["random"]
     info = TGD.build_cache(split, bundle, tmp_path / "gc", steps=1, extra_steps=2, extra_every=2, show_progress=False)
@@ -40,7 +40,7 @@ def test_cache_train_export_and_run(split, guided_bundles, tmp_path):
     assert again["new"] == 0  # resumable: nothing redone
 
     # two shards fill one cache with what one process makes; hint qualities cycle over the clips
-    from runtime.hints import HintQuality
+    from diffren.runtime.shading.hints import HintQuality
 
     qs = [HintQuality(2, 3), HintQuality(4, 5)]
     kw = dict(steps=1, extra_steps=0, show_progress=False, hint_qualities=qs)
@@ -76,7 +76,7 @@ def test_cache_train_export_and_run(split, guided_bundles, tmp_path):
     # fine-tune: --init starts from a checkpoint's weights (the start's report equals it)
     import torch
 
-    from train.checkpoint import load_checkpoint
+    from diffren.train.checkpoint import load_checkpoint
 
     r4 = TGD.train_guided_decoder(TGD.GuidedDecoderTrainArgs(cache=str(tmp_path / "gc"), out=str(tmp_path / "ft"), steps=1,
                                                              init=str(ckpt), lr=0.0, warmup=1, crop=16, batch=2,
@@ -87,7 +87,7 @@ def test_cache_train_export_and_run(split, guided_bundles, tmp_path):
 
     # a bundle with the new decoders: the tiny checkpoints they were cached with + these two
     base = tmp_path / "base"
-    import export
+    import diffren.export as export
 
     export.make_tiny_checkpoints(base, 3, with_det=True, with_tiny_vae=True, with_gbuffer_decoder=True)
     for n in ("guided_decoder", "guided_gbuffer_decoder"):
@@ -109,7 +109,7 @@ def test_grow_latent_blocks_is_the_identity():
     the new blocks get gradients (they are not dead)."""
     import torch
 
-    from train.guided_decoder import GuidedDecoder, gbuffer_config, grow_latent_blocks
+    from diffren.train.guided_decoder import GuidedDecoder, gbuffer_config, grow_latent_blocks
 
     torch.manual_seed(0)
     m = GuidedDecoder(gbuffer_config(widths=(4, 4, 8, 8), latent_blocks=1))

@@ -6,16 +6,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.formats import GBUFFERS, read_clip
-from runtime.hints import DEFAULT_HINT_QUALITY, LIGHTS, STEPS, HintQuality, radiance_hints
-from runtime.render import camera_matrices, env_rotations
+from diffren.runtime.io.formats import GBUFFERS, read_clip
+from diffren.runtime.shading.hints import DEFAULT_HINT_QUALITY, LIGHTS, STEPS, HintQuality, radiance_hints
+from diffren.runtime.geometry import camera_matrices, env_rotations
 
-SAMPLE = __import__("runtime.cli", fromlist=["SAMPLE_CLIP"]).SAMPLE_CLIP
+SAMPLE = __import__("diffren.runtime.cli", fromlist=["SAMPLE_CLIP"]).SAMPLE_CLIP
 
 
 @pytest.fixture(scope="module")
 def scene():
-    from runtime.guided import camera_fovs
+    from diffren.runtime.geometry import camera_fovs
 
     c = read_clip(SAMPLE)
     F = 2  # two frames of the sample clip (rays are per pixel: enough to see the estimator converge)
@@ -46,7 +46,7 @@ def test_finer_hints_converge(scene):
 
 
 def test_invalid_quality_refused():
-    from runtime.hints import parse_hint_quality
+    from diffren.runtime.shading.hints import parse_hint_quality
 
     with pytest.raises(ValueError):
         HintQuality(0, 12)
@@ -59,7 +59,7 @@ def test_invalid_quality_refused():
 
 
 def test_tiers_order_their_hints():
-    from runtime.pipeline import QUALITY_PRESETS
+    from diffren.runtime.pipelines.renderer import QUALITY_PRESETS
 
     tiers = [QUALITY_PRESETS[k] for k in ("fast", "balanced", "best")]
     cost = [t.hints.lights * t.hints.steps for t in tiers]
@@ -69,8 +69,8 @@ def test_tiers_order_their_hints():
 
 def test_render_uses_the_hint_quality(guided_bundles):
     """The quality given to render reaches the guided decoder's input (and nothing else changes)."""
-    from runtime.bundle import load_bundle
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
 
     r = Renderer(load_bundle(guided_bundles["random"]))
     c = read_clip(SAMPLE)
@@ -84,7 +84,7 @@ def test_render_uses_the_hint_quality(guided_bundles):
 
 def test_march_does_not_depend_on_threads(scene, monkeypatch):
     """The shadow march split over threads marks the same rays: every ray is independent."""
-    import runtime.hints as H
+    import diffren.runtime.shading.hints as H
 
     gb, env, cams, fovs, rots, a = scene
     q = HintQuality(12, 24)

@@ -1,4 +1,4 @@
-"""scripts/latent_space_study.py on tiny configs (2 steps), and the study-only VAE escape."""
+"""experiments/latent_space_study.py on tiny configs (2 steps), and the study-only VAE escape."""
 from __future__ import annotations
 
 import importlib.util
@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _study():
-    spec = importlib.util.spec_from_file_location("latent_space_study", ROOT / "scripts" / "latent_space_study.py")
+    spec = importlib.util.spec_from_file_location("latent_space_study", ROOT / "experiments" / "latent_space_study.py")
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod  # dataclasses look their module up there
     spec.loader.exec_module(mod)
@@ -23,8 +23,8 @@ def _study():
 
 
 def test_contract_check_holds_and_study_escape_is_explicit(tmp_path):
-    from train.checkpoint import load_checkpoint, save_checkpoint
-    from train.vae import VAE, StudyVAEConfig, VAEConfig
+    from diffren.train.checkpoint import load_checkpoint, save_checkpoint
+    from diffren.train.vae import VAE, StudyVAEConfig, VAEConfig
 
     with pytest.raises(ValueError, match="latent_channels"):
         VAEConfig(latent_channels=8)

@@ -8,12 +8,13 @@ import json
 import numpy as np
 import pytest
 
-from runtime import cli
-from runtime.bundle import load_bundle
-from runtime.errors import DiffrenError
-from runtime.formats import GBUFFERS, Camera
-from runtime.ground import FloorPlaneDepth, LevelFloor, WORLD_UP, camera_rotations, floor_mask, rotation_between
-from runtime.pipeline import Renderer
+from diffren.runtime import cli
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.io.formats import GBUFFERS, Camera
+from diffren.runtime.stages.ground import FloorPlaneDepth, LevelFloor, WORLD_UP, floor_mask, rotation_between
+from diffren.runtime.geometry import camera_rotations
+from diffren.runtime.pipelines.renderer import Renderer
 from conftest import make_clip
 
 F, H, W = 3, 48, 40
@@ -121,7 +122,7 @@ def test_floor_mask_finds_the_dominant_upward_orientation():
 def _floor_depth(R: np.ndarray, fov: float, height: float = 1.5) -> np.ndarray:
     """View depth ``[H, W]`` of the level floor y = 0 seen from a camera ``height`` above it (0 where
     the ray misses it)."""
-    from runtime.classic import camera_rays
+    from diffren.runtime.shading.classic import camera_rays
 
     d = camera_rays(H, W, fov)
     nd = d @ (R.T @ WORLD_UP)

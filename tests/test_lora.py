@@ -8,13 +8,12 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from export.bundle import TINY_ENV, TINY_UNET, export_bundle, make_tiny_checkpoints, randomize_  # noqa: E402
-from train.checkpoint import load_checkpoint  # noqa: E402
-from train.cli import main as train_main  # noqa: E402
-from train.lora import (LoRAAdapters, LoRAConfig, attach, load_forward_lora, merge_lora,  # noqa: E402
-                        save_forward_lora, target_layers)
-from train.train_lora import LoRATrainArgs, train_forward_lora  # noqa: E402
-from train.unet import SpatioTemporalUNet, UNetConfig  # noqa: E402
+from diffren.export.bundle import TINY_ENV, TINY_UNET, export_bundle, make_tiny_checkpoints, randomize_  # noqa: E402
+from diffren.train.checkpoint import load_checkpoint  # noqa: E402
+from diffren.train.cli import main as train_main  # noqa: E402
+from diffren.train.lora import (LoRAAdapters, LoRAConfig, attach, load_forward_lora, merge_lora, save_forward_lora, target_layers)
+from diffren.train.train_lora import LoRATrainArgs, train_forward_lora  # noqa: E402
+from diffren.train.unet import SpatioTemporalUNet, UNetConfig  # noqa: E402
 
 from conftest import make_clip  # noqa: E402
 

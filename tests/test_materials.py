@@ -5,11 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.encodings import srgb_decode, srgb_encode
-from runtime.errors import DiffrenError
-from runtime.materials import (
-    HEAD_BUFFERS, HEAD_OUTPUTS, HEAD_READS, MATERIAL_HEAD_CHANNELS, MULTIPLE, head_inputs, input_channel, pad_to,
-)
+from diffren.runtime.encodings import srgb_decode, srgb_encode
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.models.materials import (HEAD_BUFFERS, HEAD_OUTPUTS, HEAD_READS, MATERIAL_HEAD_CHANNELS, MULTIPLE, head_inputs, input_channel, pad_to)
 
 
 def _estimate(rng, F=3, H=40, W=24) -> dict:
@@ -57,11 +55,11 @@ torch = pytest.importorskip("torch")
 
 
 def _torch_head(seed=0, randomise=True):
-    from train.material_head import MaterialHead, small_config
+    from diffren.train.material_head import MaterialHead, small_config
 
     head = MaterialHead(small_config())
     if randomise:
-        from export.bundle import randomize_
+        from diffren.export.bundle import randomize_
 
         randomize_(head, torch.Generator().manual_seed(seed))
     return head.eval()
@@ -109,17 +107,17 @@ def test_batch_of_clips_is_clips_alone():
 
 
 def _renderer(bundle):
-    from runtime.bundle import load_bundle
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
 
     return Renderer(load_bundle(bundle))
 
 
 def test_graph_matches_torch_at_odd_sizes(head_bundle):
     """The runtime's head (padding to MULTIPLE, the ONNX graph, cropping) against the torch checkpoint."""
-    from runtime.bundle import load_bundle
-    from runtime.materials import MaterialHead
-    from train.checkpoint import load_checkpoint
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.models.materials import MaterialHead
+    from diffren.train.checkpoint import load_checkpoint
 
     bundle = load_bundle(head_bundle)
     model, _, _ = load_checkpoint(head_bundle.parent / "ckpt", "material_head")
@@ -192,9 +190,9 @@ def test_trainer_learns_and_resumes(tmp_path, head_bundle, bundle_dir):
     gives the estimate's and the head's RMSE."""
     from conftest import make_clip
 
-    from train.train_material_head import MaterialHeadTrainArgs, build_cache, train_material_head
+    from diffren.train.train_material_head import MaterialHeadTrainArgs, build_cache, train_material_head
 
-    from runtime.formats import read_clip, write_clip
+    from diffren.runtime.io.formats import read_clip, write_clip
 
     data = tmp_path / "clips"
     for k in range(3):  # random clips with true roughness 0.3 and metallic 0.9 everywhere

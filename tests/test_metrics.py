@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from runtime.metrics import angular_error_deg, psnr, rmse, si_psnr, ssim, temporal_flicker
+from diffren.runtime.eval.metrics import angular_error_deg, psnr, rmse, si_psnr, ssim, temporal_flicker
 
 
 def test_ssim_matches_scikit_image():

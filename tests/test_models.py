@@ -5,14 +5,14 @@ import numpy as np
 import pytest
 import torch
 
-import runtime.edm as redm
-from export.bundle import TINY_ENV, TINY_UNET, TINY_VAE, randomize_
-from runtime.contract import FORWARD_COND_CHANNELS
-from train import edm as tedm
-from train.checkpoint import load_checkpoint, save_checkpoint
-from train.env_encoder import EnvEncoder, EnvEncoderConfig
-from train.unet import SpatioTemporalUNet, UNetConfig
-from train.vae import VAE, VAEConfig
+import diffren.runtime.diffusion.edm as redm
+from diffren.export.bundle import TINY_ENV, TINY_UNET, TINY_VAE, randomize_
+from diffren.runtime.contract import FORWARD_COND_CHANNELS
+from diffren.train import edm as tedm
+from diffren.train.checkpoint import load_checkpoint, save_checkpoint
+from diffren.train.env_encoder import EnvEncoder, EnvEncoderConfig
+from diffren.train.unet import SpatioTemporalUNet, UNetConfig
+from diffren.train.vae import VAE, VAEConfig
 
 torch.set_num_threads(1)
 

@@ -10,10 +10,10 @@ import sys
 import numpy as np
 import pytest
 
-from runtime.bundle import load_bundle
-from runtime.errors import BundleError
-from runtime.formats import GBUFFERS
-from runtime.pipeline import Renderer
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.errors import BundleError
+from diffren.runtime.io.formats import GBUFFERS
+from diffren.runtime.pipelines.renderer import Renderer
 
 ov = pytest.importorskip("openvino", reason="OpenVINO is an optional engine (pip install 'diffren[openvino]')")
 
@@ -90,8 +90,8 @@ def test_openvino_runs_the_shipped_int8_variants():
     signal and fails; a model that gets better tightens the bound with it. OpenVINO's int8
     must also stay within 3 dB of onnxruntime's (the engines' int8 kernels differ), and the
     fp32 graphs agree across engines."""
-    from runtime.cli import SAMPLE_CLIP
-    from runtime.formats import read_clip
+    from diffren.runtime.cli import SAMPLE_CLIP
+    from diffren.runtime.io.formats import read_clip
 
     clip = read_clip(SAMPLE_CLIP)
     rgb = clip.buffers["rgb"][:2]
@@ -125,7 +125,7 @@ def test_unknown_engine_is_refused(bundle_dir):
 
 
 def test_openvino_cannot_read_a_corrupt_graph(tmp_path):
-    from runtime.openvino_engine import OpenVINOSession
+    from diffren.runtime.models.openvino_engine import OpenVINOSession
 
     bad = tmp_path / "broken.onnx"
     bad.write_bytes(b"\x08\x07garbage, not a protobuf")
@@ -135,8 +135,8 @@ def test_openvino_cannot_read_a_corrupt_graph(tmp_path):
 
 def test_cli_engine_flag(bundle_dir, tmp_path):
     from conftest import make_clip
-    from runtime import cli
-    from runtime.formats import read_clip
+    from diffren.runtime import cli
+    from diffren.runtime.io.formats import read_clip
 
     clip = make_clip(tmp_path / "in", seed=2)
     out = tmp_path / "out"

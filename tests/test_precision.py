@@ -28,13 +28,13 @@ import numpy as np
 import pytest
 
 pytest.importorskip("onnx")
-precision = pytest.importorskip("export.precision")
+precision = pytest.importorskip("diffren.export.precision")
 
 from conftest import real_export_available, tiny_bundle  # noqa: E402
-from runtime.bundle import load_bundle  # noqa: E402
-from runtime.errors import BundleError  # noqa: E402
-from runtime.formats import GBUFFERS, Camera, Clip, read_clip, write_clip  # noqa: E402
-from runtime.pipeline import Renderer  # noqa: E402
+from diffren.runtime.models.bundle import load_bundle  # noqa: E402
+from diffren.runtime.errors import BundleError  # noqa: E402
+from diffren.runtime.io.formats import GBUFFERS, Camera, Clip, read_clip, write_clip  # noqa: E402
+from diffren.runtime.pipelines.renderer import Renderer  # noqa: E402
 
 FP16W_REL_TOL = 3e-3
 INT8_REL_TOL = 0.5
@@ -44,7 +44,7 @@ INT8_RMS_TOL = 0.3
 def make_full_clip(path: Path, seed: int = 0, frames: int = 2, height: int = 32, width: int = 32) -> Path:
     """A clip with ground truth for everything: R,G,B, A and every G-buffer (a lit disc over
     an env backdrop, DESIGN §3.2 conventions), env map, moving camera."""
-    from runtime.encodings import rotation_y
+    from diffren.runtime.encodings import rotation_y
 
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:height, 0:width]
@@ -87,7 +87,7 @@ def variant_bundle(tmp_path_factory, calib_clip):
     out = tmp_path_factory.mktemp("variants") / "bundle"
     ckpt = base / "tiny_ckpt_0"
     if real_export_available() and (ckpt / "vae.json").is_file():
-        from export.cli import main
+        from diffren.export.cli import main
 
         rc = main(["--ckpt", str(ckpt), "--out", str(out), "--no-verify", "--precision", "fp16w,int8",
                    "--calib", str(calib_clip)])
@@ -105,7 +105,7 @@ def _graphs(bundle_dir):
 def test_manifest_records_every_variant(variant_bundle):
     import onnx
 
-    from runtime.bundle import sha256_file
+    from diffren.runtime.models.bundle import sha256_file
 
     for name, g in _graphs(variant_bundle).items():
         assert g["precision"] == "fp32" and (variant_bundle / g["file"]).is_file()  # the fp32 entry is unchanged
@@ -137,7 +137,7 @@ def test_calibration_spans_sigma(variant_bundle, calib_clip):
     """The UNets' calibration inputs are c_in·x_σ at every σ of the Karras schedule."""
     recs = precision.record_graph_inputs(variant_bundle, [calib_clip], steps=4, log=lambda *a: None)
     c_noise = sorted({float(r["c_noise"][0]) for r in recs["inverse_unet"]})
-    from runtime.edm import karras_sigmas
+    from diffren.runtime.diffusion.edm import karras_sigmas
 
     b = load_bundle(variant_bundle)
     want = sorted(0.25 * np.log(karras_sigmas(4, b.sigma_min, b.sigma_max, b.rho)[:-1]))
@@ -147,8 +147,8 @@ def test_calibration_spans_sigma(variant_bundle, calib_clip):
 
 @pytest.mark.parametrize("prec", ["fp32", "fp16w", "int8"])
 def test_each_precision_loads_and_runs(variant_bundle, calib_clip, prec):
-    from runtime.formats import read_clip
-    from runtime.pipeline import Renderer
+    from diffren.runtime.io.formats import read_clip
+    from diffren.runtime.pipelines.renderer import Renderer
 
     b = load_bundle(variant_bundle, threads=1, precision=prec)
     assert set(b.precisions.values()) == {prec} and not b.notes
@@ -237,7 +237,7 @@ def test_missing_variant_falls_back_to_fp32_with_a_note(variant_bundle, tmp_path
 
 
 def test_cli_precision_option(variant_bundle, calib_clip, tmp_path, capsys):
-    from runtime.cli import main
+    from diffren.runtime.cli import main
 
     rc = main(["decompose", str(calib_clip), "--out", str(tmp_path / "o"), "--bundle", str(variant_bundle),
                "--precision", "int8", "--steps", "1", "--buffers", "albedo", "--threads", "1"])
@@ -266,7 +266,7 @@ def test_fp16w_storage_bundle(tmp_path_factory, calib_clip):
     fp32 graphs survive, and the pipeline's output stays within fp16 weight rounding of fp32."""
     if not real_export_available():
         pytest.skip("needs the training extras (export)")
-    from export.cli import main
+    from diffren.export.cli import main
 
     base = tmp_path_factory.getbasetemp()
     fp32 = tiny_bundle(base)  # export_bundle(ckpt, verify=False): what `diffren export --no-verify` writes
@@ -310,7 +310,7 @@ def test_int8_weights_fit_the_non_vnni_kernels(variant_bundle):
     """Without VNNI/AMX, onnxruntime's x86 int8 kernel sums pairs of u8 × s8 products in a
     saturating int16 (runtime/cpu.py). 7-bit weights (|w| ≤ 64) keep 2·255·64 = 32,640 below
     32,767, so the same file computes exactly on every x86 CPU: checked on every Conv weight."""
-    from runtime.cpu import SAFE_WEIGHT_ABS
+    from diffren.runtime.cpu import SAFE_WEIGHT_ABS
 
     for name, g in _graphs(variant_bundle).items():
         q = g["variants"]["int8"]

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from conftest import make_clip
-from runtime import cli
-from runtime.formats import read_clip, write_env
-from runtime import previews
-from runtime.previews import BROWSER_CODECS, CODECS, SIDE_BY_SIDE, read_back, slug, write_video
+from diffren.runtime import cli
+from diffren.runtime.io.formats import read_clip, write_env
+from diffren.runtime.outputs import previews
+from diffren.runtime.outputs.previews import BROWSER_CODECS, CODECS, SIDE_BY_SIDE, read_back, slug, write_video
 
 cv2 = pytest.importorskip("cv2")
 

@@ -7,10 +7,10 @@ import pytest
 pytest.importorskip("torch")
 pytest.importorskip("skimage")
 
-from runtime.classic import prepare_env, sh9_basis  # noqa: E402
-from runtime.formats import GBUFFERS, read_clip  # noqa: E402
-from train.cli import main as train_main  # noqa: E402
-from train.real import fit_clip_lighting, fit_sh_irradiance, make_real_clips, sh_to_env  # noqa: E402
+from diffren.runtime.shading.classic import prepare_env, sh9_basis  # noqa: E402
+from diffren.runtime.io.formats import GBUFFERS, read_clip  # noqa: E402
+from diffren.train.cli import main as train_main  # noqa: E402
+from diffren.train.real import fit_clip_lighting, fit_sh_irradiance, make_real_clips, sh_to_env  # noqa: E402
 
 #: Irradiance coefficients [9, 3] whose radiance (c / Â_l) is positive everywhere (strong DC term).
 KNOWN_SH = np.array([[3.0, 2.6, 2.2], [0.3, 0.25, 0.2], [0.45, 0.4, 0.45], [-0.2, -0.1, 0.05], [0.075, 0.05, 0.025],

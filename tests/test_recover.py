@@ -11,10 +11,10 @@ import pytest
 torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 
-from export.bundle import export_bundle, make_tiny_checkpoints  # noqa: E402
-from runtime.errors import DiffrenError  # noqa: E402
-from train.checkpoint import load_checkpoint  # noqa: E402
-from train.recover import recover_checkpoints  # noqa: E402
+from diffren.export.bundle import export_bundle, make_tiny_checkpoints  # noqa: E402
+from diffren.runtime.errors import DiffrenError  # noqa: E402
+from diffren.train.checkpoint import load_checkpoint  # noqa: E402
+from diffren.train.recover import recover_checkpoints  # noqa: E402
 
 NAMES = ("vae", "env_encoder", "inverse", "forward", "inverse_det", "vae_tiny", "gbuffer_decoder")
 FP16W_NAMES = ["inverse", "vae_tiny", "gbuffer_decoder"]
@@ -108,12 +108,12 @@ def test_unknown_name_is_a_clear_error(tiny, tmp_path):
 
 def test_cli(tiny, tmp_path):
     base, ckpt, bundles, _ = tiny
-    r = subprocess.run([sys.executable, "-m", "runtime.cli", "train", "recover", "--bundle", str(bundles["fp16w"]),
+    r = subprocess.run([sys.executable, "-m", "diffren.runtime.cli", "train", "recover", "--bundle", str(bundles["fp16w"]),
                         "--out", str(tmp_path / "c"), "--only", "env_encoder"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "env_encoder" in json.loads(r.stdout.strip().splitlines()[-1])
     assert (tmp_path / "c" / "env_encoder.safetensors").is_file()
     assert not (tmp_path / "c" / "forward.json").exists()  # --only: nothing else written
-    r = subprocess.run([sys.executable, "-m", "runtime.cli", "train", "recover", "--bundle", str(tmp_path / "none"),
+    r = subprocess.run([sys.executable, "-m", "diffren.runtime.cli", "train", "recover", "--bundle", str(tmp_path / "none"),
                         "--out", str(tmp_path / "d")], capture_output=True, text=True)
     assert r.returncode != 0 and "Traceback" not in r.stderr and "none" in r.stderr

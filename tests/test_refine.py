@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.errors import DiffrenError
-from runtime.refine import REFINE_BUFFERS, EdgeRefine
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.stages.refine import REFINE_BUFFERS, EdgeRefine
 
 
 def _step_scene(F=2, H=32, W=48, edge=20):

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from conftest import CLIP_F as F, CLIP_H as H, CLIP_W as W, make_clip
-from runtime import cli
-from runtime.encodings import depth_range, gbuffer_encode
-from runtime.formats import Camera, Clip, read_clip, write_clip
+from diffren.runtime import cli
+from diffren.runtime.encodings import depth_range, gbuffer_encode
+from diffren.runtime.io.formats import Camera, Clip, read_clip, write_clip
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from conftest import LEVELS
-from runtime.bundle import load_bundle
-from runtime.errors import BundleError
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.errors import BundleError
 
 # --------------------------------------------------------------------------- tests
 
@@ -101,7 +101,7 @@ def test_refuses_bad_bundles(bundle_dir, tmp_path, tamper, expect):
 
 
 def test_missing_default_bundle_is_clear(monkeypatch, tmp_path):
-    import runtime.bundle as rb
+    import diffren.runtime.models.bundle as rb
 
     monkeypatch.setattr(rb, "DEFAULT_BUNDLE", tmp_path / "nope")
     with pytest.raises(BundleError, match="default model bundle is not installed"):

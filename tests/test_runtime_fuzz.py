@@ -21,8 +21,8 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from conftest import make_clip
-from runtime.errors import ClipError
-from runtime.formats import read_clip, read_env, read_exr, write_exr
+from diffren.runtime.errors import ClipError
+from diffren.runtime.io.formats import read_clip, read_env, read_exr, write_exr
 
 FUZZ = settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 

@@ -6,17 +6,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.bundle import load_bundle
-from runtime.codec import LatentCodec
-from runtime.decoders import JointGBufferDecoder, PerBufferDecoder, VAEFrameDecoder, make_gbuffer_decoder
-from runtime.decompose import Decompose
-from runtime.denoiser import Denoiser, Sampling, stream_seed
-from runtime.errors import DiffrenError
-from runtime.formats import GBUFFERS
-from runtime.pipeline import Renderer
-from runtime.render import EnvEncoder, Render
-from runtime.timing import StageTimer
-from runtime.windows import temporal_windows, window_weights
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.models.codec import LatentCodec
+from diffren.runtime.models.gbuffer_decoders import JointGBufferDecoder, PerBufferDecoder, make_gbuffer_decoder
+from diffren.runtime.models.frame_decoders import VAEFrameDecoder
+from diffren.runtime.pipelines.decompose import Decompose
+from diffren.runtime.diffusion.denoiser import Denoiser, Sampling, stream_seed
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.io.formats import GBUFFERS
+from diffren.runtime.pipelines.renderer import Renderer
+from diffren.runtime.pipelines.render import EnvEncoder, Render
+from diffren.runtime.timing import StageTimer
+from diffren.runtime.diffusion.windows import temporal_windows, window_weights
 
 F, H, W = 3, 40, 24  # neither 40 nor 24 is a multiple of the bundle's padding
 
@@ -73,7 +74,7 @@ def test_denoiser_blends_windows_with_their_weights(bundle):
     assert d.windows == temporal_windows(frames, 4, 2) and len(d.windows) > 1
     x = np.random.default_rng(1).standard_normal(cond.shape).astype(np.float32)
     sigma = 1.5
-    from runtime.edm import precondition
+    from diffren.runtime.diffusion.edm import precondition
 
     c_skip, c_out, c_in, c_noise = precondition(sigma)
     x_in = (c_in * x.astype(np.float64)).astype(np.float32)

@@ -8,12 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime import contract
-from runtime.bundle import load_bundle
-from runtime.encodings import rotation_y
-from runtime.errors import BundleError, DiffrenError
-from runtime.formats import GBUFFERS
-from runtime.pipeline import Renderer, crop_frames, pad_frames, stream_seed
+from diffren.runtime import contract
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.encodings import rotation_y
+from diffren.runtime.errors import BundleError, DiffrenError
+from diffren.runtime.io.formats import GBUFFERS
+from diffren.runtime.pipelines.renderer import Renderer
+from diffren.runtime.diffusion.windows import crop_frames, pad_frames
+from diffren.runtime.diffusion.denoiser import stream_seed
 from conftest import _handmade_bundle
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -159,7 +161,7 @@ def test_det_one_step(bundle_dir):
 def test_det_noise_input_follows_the_manifest(shared_bundle):
     import copy
 
-    from runtime.bundle import Bundle
+    from diffren.runtime.models.bundle import Bundle
 
     if not shared_bundle.has_graph("inverse_unet_det"):
         pytest.skip("bundle has no deterministic model")
@@ -369,8 +371,9 @@ def test_bad_inputs(renderer):
 
 def test_runtime_never_imports_torch_or_mitsuba():
     """… nor OpenVINO unless --engine asks for it (a default bundle load included)."""
-    code = ("import runtime.cli, runtime.pipeline, runtime.bundle, runtime.preview, sys; "
-            "runtime.bundle.load_bundle(); "
+    code = ("import diffren.runtime.cli, diffren.runtime.pipelines.renderer, diffren.runtime.models.bundle, "
+            "diffren.runtime.outputs.preview, diffren, sys; "
+            "diffren.runtime.models.bundle.load_bundle(); "
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'mitsuba', 'drjit', 'openvino')); "
             "assert not bad, bad")
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
@@ -407,7 +410,7 @@ def test_churn_needs_heun_and_a_valid_value(shared_bundle):
 
 
 def test_stacked_rng_draws_per_item():
-    from runtime.edm import StackedRNG
+    from diffren.runtime.diffusion.edm import StackedRNG
 
     gens = lambda: [np.random.Generator(np.random.PCG64(s)) for s in (1, 2)]  # noqa: E731
     both = StackedRNG(gens()).standard_normal((2, 3, 4))

@@ -9,10 +9,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.bundle import load_bundle
-from runtime.errors import DiffrenError
-from runtime.formats import GBUFFERS
-from runtime.pipeline import MAX_FRAME_PIXELS, Renderer
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.io.formats import GBUFFERS
+from diffren.runtime.pipelines.renderer import MAX_FRAME_PIXELS, Renderer
 
 
 @pytest.fixture(scope="module")

@@ -15,10 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.bundle import load_bundle
-from runtime.errors import DiffrenError
-from runtime.formats import GBUFFERS
-from runtime.pipeline import Renderer, parse_constants, temporal_windows, window_weights
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.io.formats import GBUFFERS
+from diffren.runtime.pipelines.renderer import Renderer
+from diffren.runtime.pipelines.decompose import parse_constants
+from diffren.runtime.diffusion.windows import temporal_windows, window_weights
 
 ROOT = Path(__file__).resolve().parent.parent
 

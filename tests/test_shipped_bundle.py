@@ -11,10 +11,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.bundle import DEFAULT_BUNDLE, load_bundle
-from runtime.evaluate import gbuffer_scores, image_scores
-from runtime.formats import GBUFFERS, read_clip
-from runtime.pipeline import Renderer
+from diffren.runtime.models.bundle import DEFAULT_BUNDLE, load_bundle
+from diffren.runtime.eval.evaluate import gbuffer_scores, image_scores
+from diffren.runtime.io.formats import GBUFFERS, read_clip
+from diffren.runtime.pipelines.renderer import Renderer
 
 SAMPLE = DEFAULT_BUNDLE.parent / "sample_clip"
 
@@ -91,7 +91,7 @@ def _reproduce(names, tmp_path):
     checkpoints (train/recover.py) and re-export them as the bundle stores them (fp16w),
     bit for bit in outputs (recover's own check), with torch parity recorded."""
     pytest.importorskip("torch")
-    from train.recover import recover_checkpoints
+    from diffren.train.recover import recover_checkpoints
 
     names = [n for n in names if n in load_bundle().manifest["training"]]
     report = recover_checkpoints(DEFAULT_BUNDLE, tmp_path / "ckpt", names, log=lambda *a: None)

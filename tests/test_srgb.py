@@ -5,7 +5,7 @@ import warnings
 
 import numpy as np
 
-from runtime.encodings import srgb_decode, srgb_encode
+from diffren.runtime.encodings import srgb_decode, srgb_encode
 
 with warnings.catch_warnings():  # its import-time notice that matplotlib is missing
     warnings.simplefilter("ignore")

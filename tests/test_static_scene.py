@@ -7,12 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from runtime import cli
-from runtime.bundle import load_bundle
-from runtime.errors import DiffrenError
-from runtime.formats import GBUFFERS, Camera, read_clip
-from runtime.pipeline import Renderer
-from runtime.temporal import StaticScene, cameras_static
+from diffren.runtime import cli
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.io.formats import GBUFFERS, Camera, read_clip
+from diffren.runtime.pipelines.renderer import Renderer
+from diffren.runtime.stages.temporal import StaticScene
+from diffren.runtime.geometry import cameras_static
 from conftest import make_clip
 
 F, H, W = 5, 24, 16

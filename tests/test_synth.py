@@ -6,15 +6,14 @@ import pytest
 
 pytest.importorskip("mitsuba")
 
-from runtime.encodings import equirect_directions, rotation_y, sample_env
-from runtime.errors import DiffrenError
-from runtime.formats import Camera, read_clip
-from synth.envmaps import ENV_KINDS, horizontal_irradiance, make_env, patch_env, preetham_sky
-from synth.meshes import MESH_KINDS, superquadric, torus
-from synth.render import make_integrators, mitsuba, mitsuba_env_grid, render_clip, render_frame, scene_dict
-from synth.scene import (CAMERA_PATHS, DISK_LIFT, MATERIAL_CLASSES, SHAPE_TYPES, Material, SceneDesc, Shape,
-                         _random_object, look_at, make_scene, projected_extent, random_material)
-from synth.textures import MAX_BASE_COLOR
+from diffren.runtime.encodings import equirect_directions, rotation_y, sample_env
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.io.formats import Camera, read_clip
+from diffren.synth.envmaps import ENV_KINDS, horizontal_irradiance, make_env, patch_env, preetham_sky
+from diffren.synth.meshes import MESH_KINDS, superquadric, torus
+from diffren.synth.render import make_integrators, mitsuba, mitsuba_env_grid, render_clip, render_frame, scene_dict
+from diffren.synth.scene import (CAMERA_PATHS, DISK_LIFT, MATERIAL_CLASSES, SHAPE_TYPES, Material, SceneDesc, Shape, _random_object, look_at, make_scene, projected_extent, random_material)
+from diffren.synth.textures import MAX_BASE_COLOR
 
 WHITE = Material(np.array([0.8, 0.8, 0.8], np.float32), 1.0, 0.0)
 
@@ -232,8 +231,8 @@ def test_camera_framing_fill():
 
 def test_object_coverage_of_rendered_frames():
     """Objects fill a good part of the frame (the measure `diffren synth stats` reports)."""
-    from runtime.formats import Clip
-    from synth.stats import object_mask
+    from diffren.runtime.io.formats import Clip
+    from diffren.synth.stats import object_mask
 
     fr = {"objects": [], "scenes": []}
     for seed in range(8):
@@ -266,7 +265,7 @@ def test_same_seed_same_arrays():
 
 
 def test_cli_resumable_sharded(tmp_path):
-    from synth.cli import clip_seed, main
+    from diffren.synth.cli import clip_seed, main
 
     common = ["--clips", "3", "--seed", "7", "--res", "16", "--frames", "2", "--spp", "2", "--env-res", "16",
               "--no-progress"]
@@ -290,8 +289,8 @@ def test_cli_resumable_sharded(tmp_path):
 
 def test_relit_twin_has_same_geometry_other_light(tmp_path):
     """--relit renders the same scene and cameras under a different env map."""
-    from runtime.formats import read_clip
-    from synth.cli import main
+    from diffren.runtime.io.formats import read_clip
+    from diffren.synth.cli import main
 
     main(["--out", str(tmp_path / "d"), "--clips", "1", "--seed", "5", "--res", "16", "--frames", "2",
           "--spp", "2", "--env-res", "8", "--relit", "--no-progress", "--threads", "1"])
@@ -353,7 +352,7 @@ def test_textured_roughness_metallic_are_what_was_shaded():
     desc = _sphere_scene(np.ones((8, 16, 3), np.float32), look_at([0.0, 0.0, 4.0], [0.0, 0.0, 0.0]), material=mat)
     b = _render(desc, res=32, spp=4, aov_spp=8, beauty=False)
     sub = mi.load_dict(scene_dict(mi, desc, substitute=True))
-    from synth.render import sensor_dict
+    from diffren.synth.render import sensor_dict
 
     sensor = mi.load_dict(sensor_dict(mi, desc.cameras[0].cam_to_world, 30.0, 32, 8))
     uv = np.array(mi.render(sub, sensor=sensor, integrator=mi.load_dict({"type": "aov", "aovs": "uv:uv", "block_size": 32}),
@@ -387,8 +386,8 @@ def test_mesh_sphere_gbuffers_match_primitive_sphere():
 def test_scene_gbuffers_facing_camera_and_depth_geometry():
     """Random v2 scenes: unit normals facing the viewer, depth that puts every surface point
     on or above the floor and floor pixels on it, buffers zero where A = 0."""
-    from runtime.formats import Clip
-    from synth.stats import object_mask, world_points
+    from diffren.runtime.io.formats import Clip
+    from diffren.synth.stats import object_mask, world_points
 
     for seed in (3, 4, 9, 12):
         desc = make_scene(seed, "mixed", frames=1, env_height=8)
@@ -450,7 +449,7 @@ def test_env_extremes_present():
 
 @pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory):
-    from synth.cli import main
+    from diffren.synth.cli import main
 
     out = tmp_path_factory.mktemp("ds") / "d"
     main(["--out", str(out), "--clips", "3", "--seed", "21", "--res", "16", "--frames", "2", "--spp", "2",
@@ -461,7 +460,7 @@ def tiny_dataset(tmp_path_factory):
 def test_resume_into_other_version_refuses_cleanly(tiny_dataset, tmp_path):
     import shutil
 
-    from synth.cli import main
+    from diffren.synth.cli import main
 
     old = tmp_path / "old"
     shutil.copytree(tiny_dataset, old)
@@ -478,7 +477,7 @@ def test_resume_into_other_version_refuses_cleanly(tiny_dataset, tmp_path):
 def test_stats_and_preview_subcommands(tiny_dataset, tmp_path, capsys):
     import cv2
 
-    from synth.cli import main
+    from diffren.synth.cli import main
 
     assert main(["stats", str(tiny_dataset), "--out", str(tmp_path / "s.json")]) == 0
     st = json.loads((tmp_path / "s.json").read_text())

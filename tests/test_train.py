@@ -11,11 +11,11 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from runtime.contract import ENV_CHANNELS, FORWARD_COND_CHANNELS, LATENT_CHANNELS  # noqa: E402
-from runtime.encodings import depth_range, env_encodings, gbuffer_encode, rgb_encode, rotation_y  # noqa: E402
-from runtime.formats import GBUFFERS, Camera, Clip, write_clip  # noqa: E402
-from train import data as D  # noqa: E402
-from train.cli import main as train_main  # noqa: E402
+from diffren.runtime.contract import ENV_CHANNELS, FORWARD_COND_CHANNELS, LATENT_CHANNELS  # noqa: E402
+from diffren.runtime.encodings import depth_range, env_encodings, gbuffer_encode, rgb_encode, rotation_y  # noqa: E402
+from diffren.runtime.io.formats import GBUFFERS, Camera, Clip, write_clip  # noqa: E402
+from diffren.train import data as D  # noqa: E402
+from diffren.train.cli import main as train_main  # noqa: E402
 
 F, H, W = 4, 32, 32
 
@@ -88,7 +88,7 @@ def _log_rows(path):
 
 
 def test_image_cache_holds_the_runtime_encodings(data_dir, image_cache):
-    from runtime.formats import read_clip
+    from diffren.runtime.io.formats import read_clip
 
     assert len(image_cache) == 2
     assert set(image_cache.kinds) == set(D.KINDS) | {"alpha"}
@@ -179,7 +179,7 @@ def test_vae_checkpoints_and_resume(ckpt, image_cache):
 
 
 def test_latent_cache_is_posterior_mean_times_scale(ckpt, image_cache):
-    from train.train_vae import build_latents, load_vae
+    from diffren.train.train_vae import build_latents, load_vae
 
     lat = build_latents(image_cache, ckpt, progress=False)
     vae, scale, vid = load_vae(ckpt)
@@ -215,7 +215,7 @@ def test_denoiser_trains_checkpoints_and_resumes(ckpt, image_cache, mode, name):
     assert json.loads((ckpt / f"{name}.json").read_text())["extra"]["step"] == 5
     assert [int(r["step"]) for r in _log_rows(ckpt / f"{name}.log.csv")] == [1, 2, 3, 4, 5]
     # the checkpoint holds the EMA, the state file the raw weights: they differ after training
-    from train.checkpoint import load_checkpoint
+    from diffren.train.checkpoint import load_checkpoint
 
     ema, _, _ = load_checkpoint(ckpt, name)
     raw = torch.load(ckpt / f"{name}.state.pt", weights_only=True)["model"]
@@ -247,11 +247,11 @@ def test_missing_vae_is_one_clear_error(image_cache, tmp_path, capsys):
 
 def test_tiny_models_overfit_a_fixed_batch(image_cache):
     """Same batch, same noise and σ every step: the loss must fall well below its start."""
-    from train.edm import EDMDenoiser, edm_loss
-    from train.train_denoiser import small_unet_config
-    from train.train_vae import small_vae_config
-    from train.unet import SpatioTemporalUNet
-    from train.vae import VAE
+    from diffren.train.edm import EDMDenoiser, edm_loss
+    from diffren.train.train_denoiser import small_unet_config
+    from diffren.train.train_vae import small_vae_config
+    from diffren.train.unet import SpatioTemporalUNet
+    from diffren.train.vae import VAE
 
     torch.manual_seed(0)
     # the env encodings are smooth images (the random G-buffers are per-pixel noise, which no
@@ -293,8 +293,8 @@ def test_tiny_models_overfit_a_fixed_batch(image_cache):
 def test_decoder_only_finetune_keeps_the_latent_space(ckpt, image_cache, tmp_path):
     """`train vae --decoder-from`: encoder weights bit-identical, decoder changed, the
     latent identity and scale of the source VAE kept, so its latent cache is reused."""
-    from train.checkpoint import load_checkpoint
-    from train.train_vae import build_latents
+    from diffren.train.checkpoint import load_checkpoint
+    from diffren.train.train_vae import build_latents
 
     out = tmp_path / "dec"
     rc = train_main(["vae", "--data", str(image_cache.path), "--out", str(out), "--steps", "3", "--small",
@@ -310,7 +310,7 @@ def test_decoder_only_finetune_keeps_the_latent_space(ckpt, image_cache, tmp_pat
     assert build_latents(image_cache, out, progress=False).path == build_latents(image_cache, ckpt, progress=False).path
     # a full VAE run in the same dir is refused rather than mixed in
     with pytest.raises(Exception, match="already holds a full VAE run"):
-        from train.train_vae import VAETrainArgs, train_vae
+        from diffren.train.train_vae import VAETrainArgs, train_vae
 
         train_vae(VAETrainArgs(data=str(image_cache.path), out=str(ckpt), steps=5, small=True, batch=2, crop=16,
                                decoder_from=str(out), progress=False))
@@ -337,7 +337,7 @@ def test_tiny_vae_distils_into_the_vae_latent_space(ckpt, image_cache, tmp_path)
     assert train_main(args + ["--steps", "42"]) == 0  # resume
     assert [int(r["step"]) for r in _log_rows(out / "vae_tiny.log.csv")] == list(range(1, 43))
     with pytest.raises(Exception, match="multiple of 8"):
-        from train.train_tiny_vae import TinyVAETrainArgs, train_tiny_vae
+        from diffren.train.train_tiny_vae import TinyVAETrainArgs, train_tiny_vae
 
         train_tiny_vae(TinyVAETrainArgs(data=str(image_cache.path), out=str(tmp_path / "t2"), vae=str(ckpt), crop=12,
                                         small=True, progress=False))
@@ -363,8 +363,8 @@ def test_frames_mix_absent_is_the_single_length_run(ckpt, image_cache, tmp_path)
 
 
 def test_window_mix_keeps_the_frames_per_step():
-    from runtime.errors import DiffrenError
-    from train.train_denoiser import WindowMix, parse_frames_mix
+    from diffren.runtime.errors import DiffrenError
+    from diffren.train.train_denoiser import WindowMix, parse_frames_mix
 
     assert parse_frames_mix(None, 8) == [(8, 1.0)]
     assert parse_frames_mix("1:1, 8:3", 8) == [(1, 0.25), (8, 0.75)]

@@ -19,6 +19,9 @@
     diffren train material-head --cache CACHE --out CKPT_DIR --steps N  (train/train_material_head.py)
     diffren train inverse-e2e --cache GGCACHE --bundle BUNDLE --ckpt CKPT_DIR --out DIR --steps N
                               (train/e2e_inverse.py: the det. model fine-tuned end to end through its decoders)
+    diffren train inverse-campaign --state DIR --data DIR --tune DIR [--hours H]
+                              (train/inverse_campaign.py: the full-resolution inverse network's
+                              resumable campaign: renders its data, learning curve, promotion)
     diffren train eval-vae    --data EVAL_DIR --out CKPT_DIR
     diffren train recover     --out CKPT_DIR [--bundle BUNDLE] [--only a,b]   (train/recover.py: the
                               checkpoints a bundle was exported from, rebuilt from its graphs)
@@ -38,7 +41,7 @@ import argparse
 import json
 import sys
 
-from runtime.errors import DiffrenError
+from diffren.runtime.errors import DiffrenError
 
 
 def _common(p: argparse.ArgumentParser, steps_default: int, batch_default: int) -> None:
@@ -269,6 +272,9 @@ def _parser() -> argparse.ArgumentParser:
     from .real_cli import add_parsers  # real domain: real-clips, pseudo-label, forward-lora
 
     add_parsers(sub, _common)
+    from .campaign_cli import add_parser as add_campaign
+
+    add_campaign(sub)
     return ap
 
 
@@ -286,6 +292,11 @@ def main(argv: list[str]) -> int:
 def _run(args, command) -> int:
     from . import data as D
 
+    if args.cmd == "inverse-campaign":
+        from .campaign_cli import run_cli
+
+        return run_cli(args)
+
     if args.cmd == "cache":
         store = D.build_image_cache(args.data, args.cache, workers=args.workers, max_clips=args.max_clips)
         rate = D.cache_read_rate(store)
@@ -300,8 +311,8 @@ def _run(args, command) -> int:
         return 0
 
     if args.cmd == "guided-cache":
-        from runtime.hints import parse_hint_quality
-        from synth.cli import parse_shard
+        from diffren.runtime.shading.hints import parse_hint_quality
+        from diffren.synth.cli import parse_shard
 
         from .train_guided_decoder import build_cache
 
@@ -314,7 +325,7 @@ def _run(args, command) -> int:
                                      parse_shard(args.shard))))
         return 0
     if args.cmd in ("guided-gbuffer-cache", "material-cache"):  # the same arguments, one builder each
-        from synth.cli import parse_shard
+        from diffren.synth.cli import parse_shard
 
         if args.cmd == "guided-gbuffer-cache":
             from .train_guided_gbuffer import build_cache as build

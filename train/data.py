@@ -37,10 +37,10 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from runtime.contract import ENV_CHANNELS, FORWARD_COND_CHANNELS, LATENT_CHANNELS
-from runtime.encodings import ENV_ENCODINGS, depth_range, env_encodings, gbuffer_encode, rgb_encode
-from runtime.errors import ClipError, DiffrenError
-from runtime.formats import GBUFFERS, Clip, read_clip, replace_dir
+from diffren.runtime.contract import ENV_CHANNELS, FORWARD_COND_CHANNELS, LATENT_CHANNELS
+from diffren.runtime.encodings import ENV_ENCODINGS, depth_range, env_encodings, gbuffer_encode, rgb_encode
+from diffren.runtime.errors import ClipError, DiffrenError
+from diffren.runtime.io.formats import GBUFFERS, Clip, read_clip, replace_dir
 
 ENV_KINDS: tuple[str, ...] = tuple(f"env_{e}" for e in ENV_ENCODINGS)  # env_ldr, env_log, env_dir
 #: Every image kind the VAE sees, in a fixed order (cache files are named after them).

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from runtime.errors import DiffrenError
+from diffren.runtime.errors import DiffrenError
 
 DEVICES = ("cpu", "cuda")
 

@@ -53,11 +53,11 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
-from runtime.contract import GBUFFER_DECODER_SLICES, LATENT_CHANNELS
-from runtime.ensemble import mirror_frames, mirror_normals
-from runtime.errors import DiffrenError
-from runtime.formats import GBUFFERS
-from runtime.guided import frame_encodings
+from diffren.runtime.contract import GBUFFER_DECODER_SLICES, LATENT_CHANNELS
+from diffren.runtime.stages.ensemble import mirror_frames, mirror_normals
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.io.formats import GBUFFERS
+from diffren.runtime.encodings import frame_encodings
 
 from .ema import EMA
 from .guided_common import cosine_lr, crop_origin
@@ -142,8 +142,8 @@ class E2EClips:
 
     def __init__(self, files: list[Path], bundle: str, threads: int = 1, show_progress: bool = True,
                  pixel: bool = False, augment: bool = False):
-        from runtime.bundle import load_bundle
-        from runtime.codec import LatentCodec
+        from diffren.runtime.models.bundle import load_bundle
+        from diffren.runtime.models.codec import LatentCodec
 
         if not files:
             raise DiffrenError("inverse-e2e: no cached clips")
@@ -178,8 +178,8 @@ class E2EClips:
         """The det. UNet's condition of frames f0…f0+n of clip ``c``: the RGB latent ``[n, 4, h, w]``,
         and with ``pixel`` the frames space-to-depth after it (runtime/guided.py det_pixel_cond);
         ``enc``: those frames' :meth:`frames`, where the caller has them already."""
-        from runtime.contract import VAE_DOWNSAMPLE
-        from runtime.guided import space_to_depth
+        from diffren.runtime.contract import VAE_DOWNSAMPLE
+        from diffren.runtime.models.det_condition import space_to_depth
 
         lat = c["cond_mirror" if mirror else "cond"][f0:f0 + n]
         if not self.pixel:
@@ -318,7 +318,7 @@ def evaluate(chain: E2EChain, clips: E2EClips) -> dict:
     """Held-out metrics of whole clips (all frames in one window, whole frames decoded): the
     guided and joint outputs' albedo PSNR / si-PSNR (display values), normal angular error,
     roughness / metallic RMSE, on covered pixels."""
-    from runtime.metrics import si_psnr
+    from diffren.runtime.eval.metrics import si_psnr
 
     from .train_guided_gbuffer import code_metrics, mean_reports
 
@@ -356,7 +356,7 @@ def _load_models(a: E2EArgs, out: Path):
     ema_guided, _, guided_extra = load_checkpoint(src, GUIDED_NAME)
     joint, _, _ = load_checkpoint(Path(a.ckpt), JOINT_NAME)
     if a.pixel_cond and not ema_unet.config.pixel_channels:  # grown here; a resumed run has it already
-        from runtime.contract import DET_PIXEL_CHANNELS
+        from diffren.runtime.contract import DET_PIXEL_CHANNELS
 
         from .unet import grow_pixel_stem
 
@@ -377,7 +377,7 @@ def _load_models(a: E2EArgs, out: Path):
 
 
 def train_inverse_e2e(a: E2EArgs) -> dict:
-    from runtime.bundle import load_bundle
+    from diffren.runtime.models.bundle import load_bundle
 
     from .checkpoint import save_checkpoint
 

@@ -19,7 +19,7 @@ from typing import Callable
 import torch
 from torch import nn
 
-from runtime.edm import P_MEAN, P_STD, SIGMA_DATA
+from diffren.runtime.diffusion.edm import P_MEAN, P_STD, SIGMA_DATA
 
 TorchDenoiser = Callable[[torch.Tensor, float], torch.Tensor]
 

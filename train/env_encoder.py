@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from runtime.contract import ENV_CHANNELS
+from diffren.runtime.contract import ENV_CHANNELS
 
 from .layers import Downsample, ResBlock, group_norm
 

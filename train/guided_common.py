@@ -13,8 +13,8 @@ from typing import Callable
 import numpy as np
 import torch
 
-from runtime.errors import DiffrenError
-from runtime.formats import atomic_write_bytes
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.io.formats import atomic_write_bytes
 
 from .ema import EMA
 from .train_vae import (

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from runtime.contract import LATENT_CHANNELS
-from runtime.hints import GUIDE_CHANNELS
+from diffren.runtime.contract import LATENT_CHANNELS
+from diffren.runtime.shading.hints import GUIDE_CHANNELS
 
 
 @dataclass
@@ -125,8 +125,8 @@ def gbuffer_config(**kw) -> GuidedDecoderConfig:
     """The inverse renderer's guided G-buffer decoder (issue 12): the same network reading the
     joint G-buffer decoder's output and the input frames at full resolution (runtime/guided.py
     GBUFFER_GUIDE_LAYOUT) and all five latents + masks, refining the nine G-buffer code channels."""
-    from runtime.contract import FORWARD_COND_CHANNELS, GBUFFER_DECODER_CHANNELS
-    from runtime.guided import GBUFFER_GUIDE_CHANNELS
+    from diffren.runtime.contract import FORWARD_COND_CHANNELS, GBUFFER_DECODER_CHANNELS
+    from diffren.runtime.models.gbuffer_decoders import GBUFFER_GUIDE_CHANNELS
 
     base = dict(guide_channels=GBUFFER_GUIDE_CHANNELS, latent_channels=FORWARD_COND_CHANNELS,
                 out_channels=sum(GBUFFER_DECODER_CHANNELS.values()), out_min=-1.0, out_max=1.0)

@@ -37,14 +37,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from runtime.encodings import srgb_decode, srgb_encode
-from runtime.errors import DiffrenError
-from runtime.pixel_inverse import EXPOSURE_REFERENCE, network_inputs
+from diffren.runtime.encodings import srgb_decode, srgb_encode
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.pixel_inverse import EXPOSURE_REFERENCE, network_inputs
 
+from .campaign_cli import EVAL_STEPS
 from .pixel_inverse import PixelInverseConfig, PixelInverseNet, activate
 
-#: Step counts at which the tuning split is scored (then every ``eval_every`` steps).
-EVAL_STEPS = (250, 500, 1000, 1500, 2000, 3000, 4000, 5000, 6000, 8000, 10000)
 ASSUMED_FOV = 40.0
 CACHE_FORMAT = "diffren-campaign-cache/1"
 
@@ -73,6 +72,7 @@ class CampaignArgs:
     seed: int = 0
     curve_md: str | None = None
     no_render: bool = False
+    eval_at: tuple[int, ...] = EVAL_STEPS
 
 
 # --------------------------------------------------------------------------- data
@@ -80,8 +80,8 @@ class CampaignArgs:
 
 def cache_clip(clip_dir: Path, cache_dir: Path) -> Path:
     """A clip's buffers as one float16 ``.npz`` (rgb, targets, coverage, object mask, fields of view)."""
-    from runtime.formats import read_clip
-    from synth.layouts import clip_planes, object_mask
+    from diffren.runtime.io.formats import read_clip
+    from diffren.synth.layouts import clip_planes, object_mask
 
     out = cache_dir / f"{clip_dir.name}.npz"
     if out.is_file():
@@ -273,7 +273,7 @@ def _absrel_scale_shift(p: np.ndarray, t: np.ndarray, m: np.ndarray) -> float:
 @torch.no_grad()
 def predict(net: PixelInverseNet, rgb: np.ndarray, fovs: np.ndarray, window: int | None = None) -> dict:
     """Buffers of one clip (runtime/pixel_inverse.py decode_outputs); ``window`` 1: frame by frame."""
-    from runtime.pixel_inverse import decode_outputs
+    from diffren.runtime.pixel_inverse import decode_outputs
 
     x = torch.from_numpy(network_inputs(rgb, fovs))
     F = x.shape[0]
@@ -286,7 +286,7 @@ def clip_metrics(pred: dict, t: dict) -> dict:
     cov, obj = t["cov"], t["object"] & t["cov"]
     ang = _angle_deg(pred["normal"], t["normal"])
     pa, ta = srgb_encode(pred["albedo"]), srgb_encode(t["albedo"])
-    from runtime.metrics import si_psnr
+    from diffren.runtime.eval.metrics import si_psnr
 
     tr, tm = t["roughness"][..., 0][cov], t["metallic"][..., 0][cov]
     pr, pm = pred["roughness"][..., 0][cov], pred["metallic"][..., 0][cov]
@@ -339,13 +339,13 @@ def _has_floor(c: dict) -> bool:
 
 
 class Campaign:
-    def __init__(self, a: CampaignArgs):
+    def __init__(self, a: CampaignArgs, config: PixelInverseConfig | None = None):
         self.a = a
         self.dir = Path(a.state)
         self.dir.mkdir(parents=True, exist_ok=True)
         torch.set_num_threads(a.threads)
         torch.manual_seed(a.seed)
-        self.net = PixelInverseNet(PixelInverseConfig())
+        self.net = PixelInverseNet(config or PixelInverseConfig())
         from .ema import EMA
 
         self.ema = EMA(self.net, a.ema)
@@ -402,7 +402,7 @@ class Campaign:
         """Render the training clips up to ``target`` (the synth CLI, one thread; existing clips are kept)."""
         t0 = time.process_time()
         w0 = time.time()
-        cmd = [sys.executable, "-m", "synth.cli", "--out", self.a.data, "--clips", str(target), "--seed",
+        cmd = [sys.executable, "-m", "diffren.synth.cli", "--out", self.a.data, "--clips", str(target), "--seed",
                str(self.a.data_seed), "--kind", self.a.kind, "--threads", "1", "--no-progress"]
         r = subprocess.run(cmd, capture_output=True, text=True)
         if r.returncode != 0:
@@ -481,7 +481,7 @@ class Campaign:
                 print(f"[campaign] step {step} loss {ls['total'].item():.4f} (n {ls['normal'].item():.3f} "
                       f"a {ls['albedo'].item():.3f} d {ls['depth'].item():.3f} r {ls['roughness'].item():.3f} "
                       f"m {ls['metallic'].item():.3f}) lr {lr:.2e}", flush=True)
-            if step in EVAL_STEPS or (step > EVAL_STEPS[-1] and step % a.eval_every == 0):
+            if step in a.eval_at or (step > max(a.eval_at) and step % a.eval_every == 0):
                 if len(tune) < a.eval_clips and tune_pool.refresh(Path(a.tune), a.eval_clips):
                     tune = _mark_floors(Path(a.tune), tune_pool)  # a split still being rendered: the curve's
                     # rows name how many clips they scored
@@ -556,34 +556,9 @@ def export_resume(state_dir: Path, out: Path) -> Path:
     return out
 
 
-def add_parser(sub) -> None:
-    p = sub.add_parser("inverse-campaign", help="the full-resolution inverse network's resumable training campaign "
-                                                "(train/inverse_campaign.py)")
-    p.add_argument("--state", required=True, help="campaign directory (resumed when it holds a state)")
-    p.add_argument("--data", required=True, help="training clip directory (rendered into as the campaign goes)")
-    p.add_argument("--tune", required=True, help="tuning split (clip directory) scored at fixed step counts")
-    for f, typ, d in (("data-seed", int, 3000), ("hours", float, 1.0), ("max-steps", int, 10 ** 9),
-                      ("threads", int, 1), ("clips", int, 2), ("window", int, 4), ("lr", float, 4e-4),
-                      ("render-every", int, 250), ("render-clips", int, 8), ("max-train-clips", int, 4000),
-                      ("eval-clips", int, 40), ("ckpt-every", int, 250), ("eval-every", int, 2000), ("seed", int, 0)):
-        p.add_argument(f"--{f}", type=typ, default=d)
-    p.add_argument("--kind", default="v3")
-    p.add_argument("--curve-md", default=None, help="also write the learning curve as Markdown here")
-    p.add_argument("--no-render", action="store_true", help="train on the clips there are; render none")
-    p.add_argument("--export-resume", default=None, metavar="DIR",
-                   help="write the committed resume point (EMA weights + state JSON) to DIR and exit")
-
-
-def run_cli(args) -> int:
-    if args.export_resume:
-        print(export_resume(Path(args.state), Path(args.export_resume)))
-        return 0
-    a = CampaignArgs(**{k: v for k, v in vars(args).items() if k in CampaignArgs.__dataclass_fields__})
-    Campaign(a).run()
-    return 0
-
-
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(prog="python -m train.inverse_campaign")
+    from .campaign_cli import add_parser, run_cli
+
+    ap = argparse.ArgumentParser(prog="python -m diffren.train.inverse_campaign")
     add_parser(ap.add_subparsers(dest="cmd", required=True))
     sys.exit(run_cli(ap.parse_args(["inverse-campaign", *sys.argv[1:]])))

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from runtime.materials import HEAD_OUTPUTS, LEVELS, MATERIALS_ONLY, MATERIAL_HEAD_CHANNELS, POOL, input_channel
+from diffren.runtime.models.materials import (HEAD_OUTPUTS, LEVELS, MATERIALS_ONLY, MATERIAL_HEAD_CHANNELS, POOL, input_channel)
 
 from .guided_decoder import _norm, _Res
 

@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from runtime.pixel_inverse import IN, INPUT_CHANNELS, OUT, OUTPUT_CHANNELS
+from diffren.runtime.pixel_inverse import IN, INPUT_CHANNELS, OUT, OUTPUT_CHANNELS
 
 from .layers import Downsample, ResBlock, SpatialSelfAttention, group_norm
 from .unet import TemporalAttention

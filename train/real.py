@@ -40,10 +40,10 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.classic import _SH_BAND, prepare_env, sh9_basis
-from runtime.encodings import equirect_directions, srgb_decode
-from runtime.errors import DiffrenError
-from runtime.formats import GBUFFERS, Camera, Clip, read_clip, write_clip
+from diffren.runtime.shading.classic import _SH_BAND, prepare_env, sh9_basis
+from diffren.runtime.encodings import equirect_directions, srgb_decode
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.io.formats import GBUFFERS, Camera, Clip, read_clip, write_clip
 
 from .data import list_clips, log
 
@@ -141,7 +141,7 @@ def make_real_clips(out_dir, photos=PHOTOS, clips_per_photo: int = 2, frames: in
             t0 = math.tan(math.radians(REAL_FOV_Y_DEG) / 2)
             cams = [Camera(math.degrees(2 * math.atan(t0 * w[2] / s0)), np.eye(4)) for w in wins]
             meta = {"real": True, "source": f"skimage.data.{name}", "photo_size": [W, H],
-                    "linearisation": "runtime.encodings.srgb_decode", "exposure": float(exposure),
+                    "linearisation": "diffren.runtime.encodings.srgb_decode", "exposure": float(exposure),
                     "crop_windows": [[round(c, 2) for c in w] for w in wins], "seed": [int(seed), pi, k]}
             clip = Clip({"rgb": rgb}, cams, fps=fps, meta=meta)
             written.append(write_clip(out_dir / f"{name}_{k}", clip))
@@ -250,8 +250,8 @@ def pseudo_label(clips_dir, bundle_dir, out_dir, steps: int = 15, sampler: str =
     seconds and the fit report; residual means) that is also written to
     ``out_dir/pseudo_label.json``.
     """
-    from runtime.bundle import load_bundle
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
 
     bundle = load_bundle(bundle_dir, threads=threads)
     use_det = bundle.has_graph("inverse_unet_det") if det is None else bool(det)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import json
 
-from runtime.errors import DiffrenError
+from diffren.runtime.errors import DiffrenError
 
 REAL_COMMANDS = ("real-clips", "pseudo-label", "forward-lora")
 

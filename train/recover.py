@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from runtime.errors import DiffrenError
+from diffren.runtime.errors import DiffrenError
 
 #: graph-wrapper attribute under which each role's model sits (export/onnx_export.py)
 ROLE_PREFIX = {"vae": "vae.", "unet": "unet.", "env_encoder": "enc.", "gbuffer_decoder": "dec.",
@@ -86,15 +86,15 @@ def _match(value: np.ndarray, prints: dict[str, np.ndarray], taken: set[str]):
 
 
 def _graphs_of(bundle, ckpt: str):
-    from export.bundle import GRAPH_SOURCES
+    from diffren.export.bundle import GRAPH_SOURCES
 
     return [(g, role) for g, (c, role) in GRAPH_SOURCES.items() if c == ckpt and bundle.has_graph(g)]
 
 
 def recover_model(bundle, ckpt: str, tmp: Path, log=print):
     """(model, config, extra) of checkpoint ``ckpt`` rebuilt from ``bundle``'s graphs."""
-    from export.onnx_export import export_graph
-    from train.checkpoint import MODEL_CLASSES, _config_from_dict
+    from diffren.export.onnx_export import export_graph
+    from diffren.train.checkpoint import MODEL_CLASSES, _config_from_dict
 
     entry = (bundle.manifest.get("training") or {}).get(ckpt)
     if not isinstance(entry, dict) or entry.get("class") not in MODEL_CLASSES:
@@ -167,8 +167,8 @@ def check_against_bundle(bundle, model, graphs, tmp: Path, seed: int = 3) -> dic
       (e.g. timestep-embedding frequencies), which no torch weight holds."""
     import onnx
 
-    from export.onnx_export import _n_levels, example_inputs, export_graph, parity, run_onnx
-    from export.precision import fp16w_model
+    from diffren.export.onnx_export import _n_levels, example_inputs, export_graph, parity, run_onnx
+    from diffren.export.precision import fp16w_model
 
     out = {}
     for graph, role in graphs:
@@ -192,8 +192,8 @@ def check_against_bundle(bundle, model, graphs, tmp: Path, seed: int = 3) -> dic
 def recover_checkpoints(bundle_dir, out_dir, names=None, log=print) -> dict:
     """Write ``out_dir/<name>.safetensors + .json`` for every checkpoint of the bundle (or
     ``names``); returns {name: {graph: relative error against the shipped graph}}."""
-    from runtime.bundle import load_bundle
-    from train.checkpoint import save_checkpoint
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.train.checkpoint import save_checkpoint
 
     bundle = load_bundle(bundle_dir)
     names = list(names or (bundle.manifest.get("training") or {}))

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from runtime.contract import LATENT_CHANNELS, VAE_DOWNSAMPLE
+from diffren.runtime.contract import LATENT_CHANNELS, VAE_DOWNSAMPLE
 
 
 @dataclass(frozen=True)
@@ -160,7 +160,7 @@ class GBufferDecoder(nn.Module):
 
     def __init__(self, cfg: GBufferDecoderConfig = GBufferDecoderConfig()):
         super().__init__()
-        from runtime.contract import FORWARD_COND_CHANNELS, GBUFFER_DECODER_CHANNELS
+        from diffren.runtime.contract import FORWARD_COND_CHANNELS, GBUFFER_DECODER_CHANNELS
 
         self.config = cfg
         self.in_channels = FORWARD_COND_CHANNELS

@@ -47,9 +47,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from runtime.edm import P_MEAN, P_STD, SIGMA_DATA, SIGMA_DET
-from runtime.errors import DiffrenError
-from runtime.formats import GBUFFERS
+from diffren.runtime.diffusion.edm import P_MEAN, P_STD, SIGMA_DATA, SIGMA_DET
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.io.formats import GBUFFERS
 
 from . import data as D
 from . import distributed as DI

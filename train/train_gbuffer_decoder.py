@@ -27,10 +27,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from runtime.contract import GBUFFER_DECODER_CHANNELS, GBUFFER_DECODER_SLICES
-from runtime.encodings import pack_gbuffer_latents
-from runtime.errors import DiffrenError
-from runtime.formats import GBUFFERS
+from diffren.runtime.contract import GBUFFER_DECODER_CHANNELS, GBUFFER_DECODER_SLICES
+from diffren.runtime.encodings import pack_gbuffer_latents
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.io.formats import GBUFFERS
 
 from . import data as D
 from .train_vae import (

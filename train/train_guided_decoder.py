@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from runtime.errors import DiffrenError
+from diffren.runtime.errors import DiffrenError
 
 from .guided_common import cache_files, crop_origin, fill_cache, fit
 
@@ -46,12 +46,12 @@ def build_cache(data, bundle, cache, steps: int = 4, extra_steps: int = 15, extr
                 threads: int = 1, seed: int = 0, max_clips: int | None = None, show_progress: bool = True,
                 hint_qualities: list | None = None, shard: tuple[int, int] = (0, 1)) -> dict:
     """Latent, guide and target of every clip of ``data`` under ``bundle`` → ``cache/NAME.npz`` (resumable)."""
-    from runtime.bundle import load_bundle
-    from runtime.encodings import tonemap
-    from runtime.evaluate import list_clips
-    from runtime.formats import GBUFFERS, read_clip
-    from runtime.hints import DEFAULT_HINT_QUALITY
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.encodings import tonemap
+    from diffren.runtime.eval.evaluate import list_clips
+    from diffren.runtime.io.formats import GBUFFERS, read_clip
+    from diffren.runtime.shading.hints import DEFAULT_HINT_QUALITY
+    from diffren.runtime.pipelines.renderer import Renderer
 
     r = Renderer(load_bundle(bundle, threads=threads))
     dirs = list_clips(data)[:max_clips]

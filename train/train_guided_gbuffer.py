@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from runtime.contract import GBUFFER_DECODER_CHANNELS, GBUFFER_DECODER_SLICES
-from runtime.errors import DiffrenError
+from diffren.runtime.contract import GBUFFER_DECODER_CHANNELS, GBUFFER_DECODER_SLICES
+from diffren.runtime.errors import DiffrenError
 
 from .guided_common import cache_files, crop_origin, fill_cache, fit
 
@@ -33,8 +33,8 @@ _S = GBUFFER_DECODER_SLICES
 
 def target_codes(clip) -> np.ndarray:
     """Ground-truth buffer codes ``[F, H, W, 9]`` of a clip (gbuffer_encode; scalars one channel)."""
-    from runtime.encodings import depth_range, gbuffer_encode
-    from runtime.formats import GBUFFERS
+    from diffren.runtime.encodings import depth_range, gbuffer_encode
+    from diffren.runtime.io.formats import GBUFFERS
 
     a = clip.buffers["alpha"]
     parts = []
@@ -47,12 +47,12 @@ def target_codes(clip) -> np.ndarray:
 
 def build_cache(data, bundle, cache, threads: int = 1, max_clips: int | None = None, show_progress: bool = True,
                 shard: tuple[int, int] = (0, 1)) -> dict:
-    from runtime.bundle import load_bundle
-    from runtime.encodings import pack_gbuffer_latents
-    from runtime.evaluate import list_clips
-    from runtime.formats import GBUFFERS, read_clip
-    from runtime.pipeline import Renderer
-    from runtime.windows import crop_frames
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.encodings import pack_gbuffer_latents
+    from diffren.runtime.eval.evaluate import list_clips
+    from diffren.runtime.io.formats import GBUFFERS, read_clip
+    from diffren.runtime.pipelines.renderer import Renderer
+    from diffren.runtime.diffusion.windows import crop_frames
 
     r = Renderer(load_bundle(bundle, threads=threads))
     if r.decomposer.exposure_reference is None:
@@ -82,7 +82,7 @@ def build_cache(data, bundle, cache, threads: int = 1, max_clips: int | None = N
 
 class CacheSampler:
     def __init__(self, files: list[Path]):
-        from runtime.guided import gbuffer_guide
+        from diffren.runtime.models.gbuffer_decoders import gbuffer_guide
 
         if not files:
             raise DiffrenError("guided G-buffer cache: no clips")
@@ -152,7 +152,7 @@ def loss_fn(pred: torch.Tensor, target: torch.Tensor, alpha: torch.Tensor, angle
 @torch.no_grad()
 def evaluate(model, files: list[Path]) -> dict:
     """Held-out metrics of the guided decoder and of its start (the joint decoder's output)."""
-    from runtime.guided import gbuffer_guide
+    from diffren.runtime.models.gbuffer_decoders import gbuffer_guide
 
     model.eval()
     acc = {"guided": [], "joint": []}

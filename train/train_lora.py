@@ -34,8 +34,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from runtime.edm import P_MEAN, P_STD, SIGMA_DATA
-from runtime.errors import DiffrenError
+from diffren.runtime.diffusion.edm import P_MEAN, P_STD, SIGMA_DATA
+from diffren.runtime.errors import DiffrenError
 
 from . import data as D
 from .lora import LORA_NAME, LoRAAdapters, LoRAConfig, attach, load_forward_lora, save_forward_lora

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from runtime.errors import DiffrenError
-from runtime.materials import HEAD_BUFFERS, HEAD_OUTPUTS, head_inputs, input_channel
+from diffren.runtime.errors import DiffrenError
+from diffren.runtime.models.materials import HEAD_BUFFERS, HEAD_OUTPUTS, head_inputs, input_channel
 
 from .guided_common import cache_files, fill_cache, fit
 
@@ -33,10 +33,10 @@ NAME = "material_head"
 
 def build_cache(data, bundle, cache, threads: int = 1, max_clips: int | None = None, show_progress: bool = True,
                 shard: tuple[int, int] = (0, 1)) -> dict:
-    from runtime.bundle import load_bundle
-    from runtime.evaluate import list_clips
-    from runtime.formats import GBUFFERS, read_clip
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.eval.evaluate import list_clips
+    from diffren.runtime.io.formats import GBUFFERS, read_clip
+    from diffren.runtime.pipelines.renderer import Renderer
 
     r = Renderer(load_bundle(bundle, threads=threads))
     dirs = list_clips(data)[:max_clips]
@@ -66,8 +66,8 @@ def load_clip(f: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One cached clip → (head input ``[F, C, H, W]`` f16, target ``[F, 5, H, W]`` f16 in the head's output
     codes (runtime/materials.py HEAD_OUTPUTS: the albedo's sRGB, roughness, metallic), mask ``[F, 1, H, W]``
     bool (true coverage > 0.5), the estimate in the same codes ``[F, 5, H, W]`` f16)."""
-    from runtime.encodings import srgb_encode
-    from runtime.formats import GBUFFERS
+    from diffren.runtime.encodings import srgb_encode
+    from diffren.runtime.io.formats import GBUFFERS
 
     z = np.load(f)
     est = {b: np.asarray(z[f"est_{b}"], np.float32) for b in GBUFFERS}
@@ -108,7 +108,7 @@ class ClipSampler:
 
 def output_layout(channels: int) -> list[tuple[str, slice, slice]]:
     """(buffer, its channels in a head output of ``channels`` channels, in the 5-channel target)."""
-    from runtime.materials import head_outputs
+    from diffren.runtime.models.materials import head_outputs
 
     out, j = [], 0
     full = {b: k for b, k in zip(HEAD_BUFFERS, np.cumsum([0] + [c for _, c in HEAD_OUTPUTS])[:-1])}
@@ -137,7 +137,7 @@ def clip_rmse_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor)
 def evaluate(model, clips) -> dict:
     """Per buffer, the mean over clips (as Table 3) of the RMSE on covered pixels, of the estimate and of the
     head; for the albedo (its sRGB code, as Table 3 scores it) the PSNR."""
-    from runtime.materials import MULTIPLE, pad_to
+    from diffren.runtime.models.materials import MULTIPLE, pad_to
 
     model.eval()
     rows = []

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from runtime.errors import DiffrenError
+from diffren.runtime.errors import DiffrenError
 
 from . import data as D
 from .train_vae import (

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from runtime.errors import DiffrenError
+from diffren.runtime.errors import DiffrenError
 
 from . import data as D
 

@@ -23,8 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from runtime.contract import FORWARD_COND_CHANNELS, LATENT_CHANNELS
-from runtime.formats import GBUFFERS
+from diffren.runtime.contract import FORWARD_COND_CHANNELS, LATENT_CHANNELS
+from diffren.runtime.io.formats import GBUFFERS
 
 from .layers import (
     Attention, Downsample, ResBlock, SpatialSelfAttention, Upsample, group_norm, image_to_tokens, tokens_to_image,

@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from runtime.contract import LATENT_CHANNELS, VAE_DOWNSAMPLE
+from diffren.runtime.contract import LATENT_CHANNELS, VAE_DOWNSAMPLE
 
 from .layers import Downsample, ResBlock, SpatialSelfAttention, Upsample, group_norm
 

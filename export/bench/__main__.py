@@ -1,4 +1,4 @@
-"""``python -m export.bench …``: the same as ``diffren bench …``."""
+"""``python -m diffren.export.bench …``: the same as ``diffren bench …``."""
 from .cli import main
 
 if __name__ == "__main__":

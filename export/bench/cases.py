@@ -6,13 +6,13 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import DiffrenError
+from diffren.runtime.errors import DiffrenError
 
 
 def _clips(split: Path, max_clips: int | None) -> list[Path]:
     if (split / "clip.json").is_file():
         return [split]
-    from runtime.evaluate import list_clips
+    from diffren.runtime.eval.evaluate import list_clips
 
     return list_clips(split)[: max_clips or None]
 
@@ -45,7 +45,7 @@ def _resize_clip(clip, frames: int | None, height: int | None):
 
 
 def _load_cases(paths, frames, height):
-    from runtime.formats import read_clip
+    from diffren.runtime.io.formats import read_clip
 
     out = []
     for p in paths:

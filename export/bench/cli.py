@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from runtime.errors import DiffrenError
+from diffren.runtime.errors import DiffrenError
 
 from .cases import _clips, _load_cases
 from .feeds import record_step_feeds
@@ -72,9 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_bench(a) -> dict:
-    from runtime.bundle import PRECISIONS, load_bundle
-    from runtime.evaluate import PROTOCOL
-    from runtime.formats import atomic_write_bytes
+    from diffren.runtime.models.bundle import PRECISIONS, load_bundle
+    from diffren.runtime.eval.evaluate import PROTOCOL
+    from diffren.runtime.io.formats import atomic_write_bytes
 
     t_start = time.perf_counter()
     out = Path(a.out)
@@ -90,14 +90,14 @@ def run_bench(a) -> dict:
     bad = [p for p in precisions if p not in PRECISIONS]
     if bad:
         raise DiffrenError(f"diffren bench: unknown precision '{bad[0]}'; choose from {', '.join(PRECISIONS)}")
-    from runtime.pipeline import VAE_CHOICES
+    from diffren.runtime.models.codec import VAE_CHOICES
 
     vaes = a.vaes or [v for v, gs in VAE_CHOICES.items() if all(base.has_graph(g) for g in gs)
                       and (not a.quick or v != "tiny-decoder")]
     bad = [v for v in vaes if v not in VAE_CHOICES]
     if bad:
         raise DiffrenError(f"diffren bench: unknown VAE '{bad[0]}'; choose from {', '.join(VAE_CHOICES)}")
-    from runtime.openvino_engine import ENGINES
+    from diffren.runtime.models.openvino_engine import ENGINES
 
     engines, notes_pre = a.engines, []
     if engines is None:
@@ -117,7 +117,7 @@ def run_bench(a) -> dict:
     tasks = a.tasks or ["decompose", "render", "relight"]
     if any(t not in ("decompose", "render", "relight") for t in tasks):
         raise DiffrenError(f"diffren bench: --tasks takes decompose,render,relight, got {','.join(tasks)}")
-    from runtime.edm import SAMPLERS
+    from diffren.runtime.diffusion.edm import SAMPLERS
 
     samplers = a.samplers or (["euler"] if a.quick else ["euler", "heun", "dpmpp_2m"])
     if any(s not in SAMPLERS for s in samplers):

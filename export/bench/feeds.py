@@ -7,9 +7,9 @@ import numpy as np
 def record_step_feeds(bundle_dir, case, threads, seed, decompose: bool = False) -> dict:
     """The forward_unet inputs the pipeline feeds at one step (recorded from a 1-step render);
     with ``decompose``, the inverse_unet inputs of a 1-step decomposition of one buffer."""
-    from runtime.bundle import load_bundle
-    from runtime.formats import GBUFFERS
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.io.formats import GBUFFERS
+    from diffren.runtime.pipelines.renderer import Renderer
 
     bundle = load_bundle(bundle_dir, threads=threads)
     rec = {}

@@ -15,9 +15,10 @@ from .timing import _time_calls
 def bench_vae_graphs(bundle_dir, rgb: np.ndarray, threads: int, repeats: int, peak_gflops=None) -> dict:
     """Median time and FLOPs of one call of each VAE graph (full and tiny) on the clip's frames,
     as the pipeline feeds them (one batch of ``Renderer.batch`` frames, padded size)."""
-    from runtime.bundle import load_bundle
-    from runtime.encodings import rgb_encode
-    from runtime.pipeline import Renderer, pad_frames
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.encodings import rgb_encode
+    from diffren.runtime.pipelines.renderer import Renderer
+    from diffren.runtime.diffusion.windows import pad_frames
 
     bundle = load_bundle(bundle_dir, threads=threads)
     r = Renderer(bundle)
@@ -27,8 +28,8 @@ def bench_vae_graphs(bundle_dir, rgb: np.ndarray, threads: int, repeats: int, pe
     unet = None
     out = {"frames": int(img.shape[0]), "height": int(img.shape[2]), "width": int(img.shape[3]), "threads": threads,
            "repeats": max(1, repeats), "graphs": {}}
-    from runtime.encodings import pack_gbuffer_latents
-    from runtime.formats import GBUFFERS
+    from diffren.runtime.encodings import pack_gbuffer_latents
+    from diffren.runtime.io.formats import GBUFFERS
 
     scaled = lat * np.float32(bundle.latent_scale)
     for g in ("vae_encoder", "vae_encoder_tiny", "vae_decoder", "vae_decoder_tiny", "gbuffer_decoder"):
@@ -60,8 +61,8 @@ def bench_buffer_batch(bundle_dir, rgb: np.ndarray, threads: int, repeats: int, 
     """The inverse denoiser as decompose runs it: one buffer per call (B = 1) against all five
     G-buffers in one call (B = 5, the pipeline's default ``buffer_batch``): ms per buffer
     evaluation, GFLOP/s and % of the GEMM peak, for the sampled and the det. graph."""
-    from runtime.bundle import load_bundle
-    from runtime.formats import GBUFFERS
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.io.formats import GBUFFERS
 
     rec = record_step_feeds(bundle_dir, {"bufs": {"rgb": rgb}, "env": None, "cams": None, "e2w": None},
                             threads, 0, decompose=True)
@@ -74,7 +75,7 @@ def bench_buffer_batch(bundle_dir, rgb: np.ndarray, threads: int, repeats: int, 
             continue
         cond = rec["cond"]  # the RGB latent, as the sampled model reads it
         if graph == "inverse_unet_det" and bundle.det_pixel_channels:  # + the frames (runtime/guided.py)
-            from runtime.pipeline import Renderer
+            from diffren.runtime.pipelines.renderer import Renderer
 
             dec = Renderer(bundle).decomposer
             rgb_n = np.asarray(rgb, np.float32) * np.float32(dec.exposure_factor(rgb))

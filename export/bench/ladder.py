@@ -6,19 +6,19 @@ import time
 
 import numpy as np
 
-from runtime.errors import DiffrenError
+from diffren.runtime.errors import DiffrenError
 
 from .timing import _timed
 
 
 def run_ladder(bundle_dir, cases, tasks, samplers, steps_list, precisions, threads, seed, classic=True, log=print,
                vaes=("full",), engines=("onnxruntime",)):
-    from runtime.bundle import load_bundle
-    from runtime.classic import render_splitsum, render_ssrt
-    from runtime.edm import NFE_PER_STEP
-    from runtime.evaluate import gbuffer_scores, image_scores
-    from runtime.formats import GBUFFERS
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.shading.classic import render_splitsum, render_ssrt
+    from diffren.runtime.diffusion.edm import NFE_PER_STEP
+    from diffren.runtime.eval.evaluate import gbuffer_scores, image_scores
+    from diffren.runtime.io.formats import GBUFFERS
+    from diffren.runtime.pipelines.renderer import Renderer
 
     rows, notes, cold = [], [], []
 

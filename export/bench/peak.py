@@ -62,7 +62,7 @@ def _bf16_gemm_peak(a: np.ndarray, b: np.ndarray, threads: int, repeats: int) ->
         return None
     if "BF16" not in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
         return None
-    from runtime.openvino_engine import OpenVINOSession
+    from diffren.runtime.models.openvino_engine import OpenVINOSession
 
     model = _matmul_model(a.shape[0])
     with tempfile.TemporaryDirectory() as d:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import DiffrenError
+from diffren.runtime.errors import DiffrenError
 
 
 def _quality_key(task):
@@ -108,7 +108,7 @@ def plot(r: dict, path: Path, backend: str = "auto") -> str:
 def _plot_cv2(r, tasks, path: Path) -> None:
     import cv2
 
-    from runtime.formats import atomic_write_bytes
+    from diffren.runtime.io.formats import atomic_write_bytes
 
     W, H, m = 420, 340, 50
     canvas = np.full((H, W * max(1, len(tasks)), 3), 255, np.uint8)

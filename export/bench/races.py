@@ -18,10 +18,10 @@ def bench_targets(bundle_dir, case, threads: int, repeats: int, engines=("onnxru
     * the five G-buffers sampled as one batch vs one at a time (decompose Euler × 4);
     * each engine on the stored graphs (decompose det., render Euler × 4).
     """
-    from runtime.bundle import load_bundle
-    from runtime.evaluate import gbuffer_scores, image_scores
-    from runtime.formats import GBUFFERS
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.eval.evaluate import gbuffer_scores, image_scores
+    from diffren.runtime.io.formats import GBUFFERS
+    from diffren.runtime.pipelines.renderer import Renderer
 
     b, rgb, alpha = case["bufs"], case["bufs"]["rgb"], case["bufs"]["alpha"]
     gb = {k: b[k] for k in GBUFFERS if k in b}

@@ -11,7 +11,7 @@ from .timing import _time_calls
 
 def bench_step(bundle_dir, feeds, precisions, threads, repeats, want_torch, want_ov, log=print) -> dict:
     """One forward_unet evaluation: ORT per precision, true fp16, session tuning, torch, OpenVINO."""
-    from runtime.bundle import load_bundle
+    from diffren.runtime.models.bundle import load_bundle
 
     res: dict = {"graph": "forward_unet", "shapes": {k: list(np.shape(v)) for k, v in feeds.items()},
                  "threads": threads, "ort": {}, "notes": []}
@@ -131,8 +131,8 @@ def _openvino(bundle_dir, res, cast, threads, repeats, ref, precisions):
     except ImportError:
         res["notes"].append("OpenVINO skipped: not installed (pip install openvino)")
         return None
-    from runtime.bundle import load_bundle
-    from runtime.openvino_engine import OpenVINOSession
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.models.openvino_engine import OpenVINOSession
 
     out = {"version": ov.__version__}
 

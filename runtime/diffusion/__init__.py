@@ -1,0 +1,1 @@
+"""EDM sampling: the sigma schedule and samplers, the preconditioned denoiser, frame windows."""

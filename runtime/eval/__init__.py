@@ -1,0 +1,1 @@
+"""Scoring against ground truth: metrics, the inverse/forward evaluation and `diffren eval`."""

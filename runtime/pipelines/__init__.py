@@ -1,0 +1,1 @@
+"""The user-facing jobs, each a sequence of numbered steps: decompose, render, relight, edit."""

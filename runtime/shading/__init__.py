@@ -1,0 +1,1 @@
+"""Classic shading: split-sum, SSRT, radiance hints, env-map lighting controls."""

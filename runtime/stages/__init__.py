@@ -1,0 +1,1 @@
+"""Post-stages of a decomposition: each takes buffers and returns buffers and a record."""

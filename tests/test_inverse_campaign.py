@@ -1,0 +1,93 @@
+"""The inverse campaign (train/inverse_campaign.py): the footage transform, the losses, a short run that
+scores, promotes, checkpoints and resumes where it stopped."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("mitsuba")
+
+from diffren.runtime.encodings import srgb_decode  # noqa: E402
+from diffren.train import inverse_campaign as C  # noqa: E402
+from diffren.train.pixel_inverse import PixelInverseConfig  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def clips(tmp_path_factory):
+    """Three tiny version-3 clips (train) and two (tuning), 32², 2 frames."""
+    from diffren.runtime.io.formats import write_clip
+    from diffren.synth.layouts import make_scene_v3
+    from diffren.synth.render import render_clip
+
+    root = tmp_path_factory.mktemp("campaign")
+    for split, seeds in (("train", (1, 2, 3)), ("tune", (101, 102))):
+        for k, s in enumerate(seeds):
+            c = render_clip(make_scene_v3(s, "v3", frames=2, env_height=16), res=32, spp=2, aov_spp=2, threads=1)
+            write_clip(root / split / f"clip_{k:05d}", c)
+    return root
+
+
+def test_footage_transform_is_linear_ldr_or_hdr():
+    rng = np.random.default_rng(0)
+    x = (np.random.default_rng(1).random((2, 16, 16, 3)) ** 2 * 3).astype(np.float32)
+    grid = srgb_decode(np.arange(256, dtype=np.float32) / 255.0)
+    ldr = 0
+    for _ in range(12):
+        y = C.footage_transform(x, rng)
+        assert y.shape == x.shape and np.isfinite(y).all() and (y >= 0).all()
+        on_grid = np.isin(y, grid).all()
+        ldr += on_grid
+        if on_grid:
+            assert y.max() <= 1.0  # clipped like footage
+    assert 0 < ldr < 12  # both paths are taken
+
+
+def test_losses_are_zero_at_the_truth_and_positive_elsewhere(clips):
+    pool = C.ClipPool(clips / "cache")
+    assert pool.refresh(clips / "train", 10) == 3
+    x, t = C.make_batch(pool, np.random.default_rng(0), 2, 2)
+    # raw outputs that decode to the targets
+    eps = 1e-4
+    a = torch.logit(C._srgb_t(t["albedo"]).clamp(eps, 1 - eps))
+    raw = torch.cat([a, t["normal"], torch.log(t["depth"]), torch.logit(t["roughness"].clamp(eps, 1 - eps)),
+                     torch.logit(t["metallic"].clamp(eps, 1 - eps))], 1)
+    ls = C.losses(raw, t)
+    assert ls["normal"].item() < 0.02 and ls["albedo"].item() < 1e-3 and ls["depth"].item() < 1e-4
+    assert ls["roughness"].item() < 1e-3
+    worse = C.losses(raw + torch.randn_like(raw), t)
+    for k in ("normal", "albedo", "depth", "roughness", "metallic"):
+        assert worse[k].item() > ls[k].item()
+
+
+def test_short_campaign_scores_promotes_and_resumes(clips, tmp_path):
+    small = PixelInverseConfig(widths=(8, 16, 16, 32, 32), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
+                               head_channels=8)
+    a = C.CampaignArgs(state=str(tmp_path / "state"), data=str(clips / "train"), tune=str(clips / "tune"), clips=2,
+                       window=2, max_steps=3, eval_at=(2,), no_render=True, warmup=1, ckpt_every=100,
+                       curve_md=str(tmp_path / "curve.md"))
+    st = C.Campaign(a, config=small).run()
+    assert st["step"] == 3 and st["core_seconds"] > 0
+    rows = [json.loads(l) for l in (tmp_path / "state" / "curve.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [2] and rows[0]["promoted"] and rows[0]["clips"] == 2
+    for k in ("normal_object_deg", "albedo_si_psnr", "metallic_rmse_zero", "roughness_rmse_mean"):
+        assert np.isfinite(rows[0]["video"][k])
+    assert "| 2 |" in (tmp_path / "curve.md").read_text()
+    assert (tmp_path / "state" / "best" / "ema.safetensors").is_file()
+    # resumed: the step count, the optimiser and the curve continue
+    a.max_steps, a.eval_at = 5, (4,)
+    camp = C.Campaign(a, config=small)
+    assert camp.state["step"] == 3
+    st = camp.run()
+    assert st["step"] == 5
+    rows = [json.loads(l) for l in (tmp_path / "state" / "curve.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [2, 4]
+    # the committed resume point: EMA weights and state, enough to go on without the local state
+    out = C.export_resume(tmp_path / "state", tmp_path / "resume")
+    import shutil
+
+    shutil.rmtree(tmp_path / "state" / "last")
+    shutil.copytree(out, tmp_path / "state" / "resume")
+    assert C.Campaign(a, config=small).state["step"] == 5

@@ -1,0 +1,39 @@
+"""``diffren train inverse-campaign``: its arguments (no torch at import; train/inverse_campaign.py runs it)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+#: Step counts at which the tuning split is scored (then every ``--eval-every`` steps).
+EVAL_STEPS = (250, 500, 1000, 1500, 2000, 3000, 4000, 5000, 6000, 8000, 10000)
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("inverse-campaign", help="the full-resolution inverse network's resumable training campaign "
+                                                "(train/inverse_campaign.py)")
+    p.add_argument("--state", required=True, help="campaign directory (resumed when it holds a state)")
+    p.add_argument("--data", required=True, help="training clip directory (rendered into as the campaign goes)")
+    p.add_argument("--tune", required=True, help="tuning split (clip directory) scored at fixed step counts")
+    for f, typ, d in (("data-seed", int, 3000), ("hours", float, 1.0), ("max-steps", int, 10 ** 9),
+                      ("threads", int, 1), ("clips", int, 2), ("window", int, 4), ("lr", float, 4e-4),
+                      ("render-every", int, 250), ("render-clips", int, 8), ("max-train-clips", int, 4000),
+                      ("eval-clips", int, 40), ("ckpt-every", int, 250), ("eval-every", int, 2000), ("seed", int, 0)):
+        p.add_argument(f"--{f}", type=typ, default=d)
+    p.add_argument("--kind", default="v3")
+    p.add_argument("--curve-md", default=None, help="also write the learning curve as Markdown here")
+    p.add_argument("--no-render", action="store_true", help="train on the clips there are; render none")
+    p.add_argument("--eval-at", type=lambda t: tuple(int(x) for x in t.split(",")), default=EVAL_STEPS,
+                   help="step counts scored on the tuning split (then every --eval-every); default "
+                        + ",".join(map(str, EVAL_STEPS)))
+    p.add_argument("--export-resume", default=None, metavar="DIR",
+                   help="write the committed resume point (EMA weights + state JSON) to DIR and exit")
+
+
+def run_cli(args) -> int:
+    from .inverse_campaign import Campaign, CampaignArgs, export_resume
+
+    if args.export_resume:
+        print(export_resume(Path(args.state), Path(args.export_resume)))
+        return 0
+    a = CampaignArgs(**{k: v for k, v in vars(args).items() if k in CampaignArgs.__dataclass_fields__})
+    Campaign(a).run()
+    return 0
