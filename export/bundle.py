@@ -43,10 +43,11 @@ GRAPH_SOURCES: dict[str, tuple[str, str]] = {
     "guided_decoder": ("guided_decoder", "guided_decoder"),
     "guided_gbuffer_decoder": ("guided_gbuffer_decoder", "guided_gbuffer_decoder"),
     "material_head": ("material_head", "material_head"),
+    "pixel_inverse": ("pixel_inverse", "pixel_inverse"),
 }
 #: Checkpoints a bundle may add to the required four (each makes optional graphs).
 OPTIONAL_CHECKPOINTS = ("inverse_det", "vae_tiny", "gbuffer_decoder", "guided_decoder", "guided_gbuffer_decoder",
-                        "material_head")
+                        "material_head", "pixel_inverse")
 #: Accept ORT − torch up to this fraction of the output's max |value| (fp32 graphs).
 PARITY_REL_TOL = 1e-4
 
@@ -239,7 +240,8 @@ def randomize_(model: torch.nn.Module, generator: torch.Generator) -> torch.nn.M
 
 def make_tiny_checkpoints(path_dir, seed: int = 0, with_det: bool = False, with_tiny_vae: bool = False,
                           with_gbuffer_decoder: bool = False, with_guided_decoder: bool | str = False,
-                          with_guided_gbuffer_decoder: bool | str = False, with_material_head: bool | str = False) -> Path:
+                          with_guided_gbuffer_decoder: bool | str = False, with_material_head: bool | str = False,
+                          with_pixel_inverse: bool = False) -> Path:
     """Tiny random models (a few channels) saved as vae, env_encoder, inverse, forward
     (and inverse_det, vae_tiny, gbuffer_decoder, guided_decoder) checkpoints in ``path_dir``:
     enough to build a small bundle fast. ``with_guided_decoder="init"`` keeps the guided
@@ -297,4 +299,10 @@ def make_tiny_checkpoints(path_dir, seed: int = 0, with_det: bool = False, with_
         if with_material_head != "init":
             randomize_(head, g)
         save_checkpoint(d, "material_head", head, small_config(), prov)
+    if with_pixel_inverse:
+        from diffren.train.pixel_inverse import PixelInverseConfig, PixelInverseNet
+
+        cfg = PixelInverseConfig(widths=(4, 8, 8, 16, 16), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
+                                 head_channels=4)
+        save_checkpoint(d, "pixel_inverse", randomize_(PixelInverseNet(cfg), g), cfg, prov)
     return d

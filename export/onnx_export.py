@@ -139,6 +139,11 @@ def example_inputs(graph: str, models: dict, B: int = 2, F: int = 3, h: int | No
 
         return (torch.rand((F + 1, MATERIAL_HEAD_CHANNELS, MULTIPLE * max(1, h // 2), MULTIPLE * max(1, w // 2)),
                            generator=g) * 2 - 1,)
+    if graph == "pixel_inverse":
+        from diffren.runtime.pixel_inverse import INPUT_CHANNELS, MULTIPLE
+
+        return (torch.rand((B * F, INPUT_CHANNELS, MULTIPLE * max(1, h // 2), MULTIPLE * max(1, w // 2)),
+                           generator=g) * 2 - 1, torch.tensor([F], dtype=torch.int64))
     if graph == "gbuffer_decoder":
         lat = randn(B * F, FORWARD_COND_CHANNELS, h, w)
         lat[:, LATENT_CHANNELS::LATENT_CHANNELS + 1] = (torch.rand(B * F, len(GBUFFERS), 1, 1, generator=g) < 0.7).float()
@@ -195,6 +200,8 @@ def dynamic_axes(graph: str, n_levels: int) -> dict[str, dict[int, str]]:
                 "gbuffers": {0: "N", 2: "H", 3: "W"}}
     if graph == "material_head":
         return {"x": {0: "F", 2: "H", 3: "W"}, "materials": {0: "F", 2: "H", 3: "W"}}
+    if graph == "pixel_inverse":
+        return {"x": {0: "N", 2: "H", 3: "W"}, "raw": {0: "N", 2: "H", 3: "W"}}
     feats = {n: {0: "B", 1: "F", 3: "h" if k == 0 else f"h_{k}", 4: "w" if k == 0 else f"w_{k}"}
              for k, n in enumerate(env_feat_names(n_levels))}
     if graph == "env_encoder":
@@ -225,6 +232,8 @@ def graph_module(graph: str, models: dict) -> nn.Module:
         from diffren.train.material_head import MaterialHeadGraph
 
         return MaterialHeadGraph(models["material_head"])  # one clip: x [F, C, H, W] → materials
+    if graph == "pixel_inverse":
+        return models["pixel_inverse"]  # forward(x, frames) → raw
     if graph == "env_encoder":
         return EnvEncoderGraph(models["env_encoder"])
     if graph == "inverse_unet":

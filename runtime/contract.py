@@ -38,6 +38,10 @@ runtime/materials.py head_inputs; H, W multiples of runtime/materials.py MULTIPL
 [F, 5, H, W] (albedo as its sRGB code, roughness, metallic, in [0, 1]; a head without the albedo
 residual: [F, 2, H, W], roughness and metallic; runtime/materials.py head_outputs).
 
+Optional: pixel_inverse (train/pixel_inverse.py: the full-resolution video inverse network) x [N, INPUT_CHANNELS, H, W]
+(N = B·F images of B clips of F frames; runtime/pixel_inverse.py network_inputs; H, W multiples of its MULTIPLE),
+frames [1] int64 (F) → raw [N, OUTPUT_CHANNELS, H, W] (runtime/pixel_inverse.py decode_outputs).
+
 The UNet graphs are the raw network F_θ; the EDM preconditioning
 D(x; σ) = c_skip·x + c_out·F_θ(c_in·x; c_noise) is applied by the caller in float64
 (runtime/edm.py), never inside a graph. "Scaled latent" = latent × latent_scale (manifest).
@@ -77,6 +81,7 @@ OPTIONAL_GRAPHS: dict[str, str] = {
     "guided_decoder": "guided_decoder",
     "guided_gbuffer_decoder": "guided_gbuffer_decoder",
     "material_head": "material_head",
+    "pixel_inverse": "pixel_inverse",
 }
 
 
@@ -95,6 +100,7 @@ GRAPH_IO: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "guided_decoder": (("latent", "guide"), ("image",)),
     "guided_gbuffer_decoder": (("latents", "guide"), ("gbuffers",)),
     "material_head": (("x",), ("materials",)),
+    "pixel_inverse": (("x", "frames"), ("raw",)),
 }
 
 

@@ -17,7 +17,8 @@ Input channels, per pixel (:data:`INPUT_LAYOUT`):
   relative to its median, and a confidence in [0, 1]); zero where no hint is given.
 
 Output channels (:data:`OUTPUT_LAYOUT`): albedo as its sRGB code (sigmoid), the camera-space normal
-(normalised), log depth up to a per-frame shift, roughness (sigmoid) and the metallic logit.
+(normalised), log depth up to a per-frame shift, roughness (sigmoid), the metallic logit and the
+coverage logit (a surface, not the env map's background, at the pixel).
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ MULTIPLE = 16
 INPUT_LAYOUT: tuple[tuple[str, int], ...] = (("frames", 6), ("rays", 3), ("hint_depth", 1), ("hint_confidence", 1))
 INPUT_CHANNELS = sum(c for _, c in INPUT_LAYOUT)
 OUTPUT_LAYOUT: tuple[tuple[str, int], ...] = (("albedo", 3), ("normal", 3), ("depth", 1), ("roughness", 1),
-                                              ("metallic", 1))
+                                              ("metallic", 1), ("coverage", 1))
 OUTPUT_CHANNELS = sum(c for _, c in OUTPUT_LAYOUT)
 #: Exposure the network is trained at: the frames' median lit luminance after normalisation.
 EXPOSURE_REFERENCE = 0.15
@@ -83,7 +84,7 @@ def sigmoid(x: np.ndarray) -> np.ndarray:
 def decode_outputs(raw: np.ndarray) -> dict[str, np.ndarray]:
     """Raw outputs ``[F, OUTPUT_CHANNELS, H, W]`` → unpremultiplied buffers ``[F, H, W, C]``: linear
     albedo, unit normals, depth Z = exp(log depth − its per-frame median) (relative, median 1),
-    roughness, metallic probability."""
+    roughness, metallic probability and the coverage probability (``alpha``)."""
     r = np.asarray(raw, np.float32).transpose(0, 2, 3, 1)
     n = r[..., OUT["normal"]]
     n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-6)
@@ -95,4 +96,5 @@ def decode_outputs(raw: np.ndarray) -> dict[str, np.ndarray]:
         "depth": np.exp(np.clip(logz, -20.0, 20.0)).astype(np.float32),
         "roughness": sigmoid(r[..., OUT["roughness"]]),
         "metallic": sigmoid(r[..., OUT["metallic"]]),
+        "alpha": sigmoid(r[..., OUT["coverage"]]),
     }

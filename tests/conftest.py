@@ -251,7 +251,7 @@ def guided_bundles(tmp_path_factory):
     (zero residual: the forward one returns the classic composite, the G-buffer one the joint
     decoder's output) and "random" (every weight redrawn). Parity of every graph is checked
     at export (export/bundle.py PARITY_REL_TOL) for the random one."""
-    export = pytest.importorskip("export")
+    export = pytest.importorskip("diffren.export")
     if not hasattr(export, "make_tiny_checkpoints"):
         pytest.skip("needs the [train] extras")
     out = {}
@@ -271,7 +271,7 @@ def head_bundle(tmp_path_factory):
     condition (a grown stem, manifest det_pixel_channels), the guided G-buffer decoder (whose checkpoint sets
     the input exposure decompose normalises to), and a material head (runtime/materials.py). Used by
     tests/test_materials.py and the bench's det. feed test; its graphs' parity is checked where each is used."""
-    export = pytest.importorskip("export")
+    export = pytest.importorskip("diffren.export")
     if not hasattr(export, "make_tiny_checkpoints"):
         pytest.skip("needs the [train] extras")
     import torch

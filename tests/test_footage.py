@@ -359,7 +359,7 @@ def test_folder_glob_image_and_crop(capsys, tmp_path, bundle_dir):
 
 def test_clip_directories_frames_and_resize(capsys, tmp_path, bundle_dir):
     """A clip directory keeps its size (unless larger than the training size: then the models run at it,
-    results/stage14/work_res.md), takes --frames."""
+    results/work_res.md), takes --frames."""
     clip = make_clip(tmp_path / "c", frames=5)
     out = tmp_path / "o"
     code, _, err = run(capsys, "decompose", clip, "--out", out, "--bundle", bundle_dir, "--buffers", "albedo",

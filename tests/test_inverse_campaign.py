@@ -53,12 +53,12 @@ def test_losses_are_zero_at_the_truth_and_positive_elsewhere(clips):
     eps = 1e-4
     a = torch.logit(C._srgb_t(t["albedo"]).clamp(eps, 1 - eps))
     raw = torch.cat([a, t["normal"], torch.log(t["depth"]), torch.logit(t["roughness"].clamp(eps, 1 - eps)),
-                     torch.logit(t["metallic"].clamp(eps, 1 - eps))], 1)
+                     torch.logit(t["metallic"].clamp(eps, 1 - eps)), 20 * (2 * t["cov"] - 1)], 1)
     ls = C.losses(raw, t)
     assert ls["normal"].item() < 0.02 and ls["albedo"].item() < 1e-3 and ls["depth"].item() < 1e-4
-    assert ls["roughness"].item() < 1e-3
+    assert ls["roughness"].item() < 1e-3 and ls["coverage"].item() < 1e-6
     worse = C.losses(raw + torch.randn_like(raw), t)
-    for k in ("normal", "albedo", "depth", "roughness", "metallic"):
+    for k in ("normal", "albedo", "depth", "roughness", "metallic", "coverage"):
         assert worse[k].item() > ls[k].item()
 
 

@@ -83,3 +83,60 @@ def test_decode_outputs_numpy_matches_torch_activation():
     raw2 = raw.copy()
     raw2[:, OUT["depth"]] += 3.0
     np.testing.assert_allclose(decode_outputs(raw2)["depth"], b["depth"], rtol=1e-5)
+
+
+@pytest.mark.parametrize("F", [1, 3])
+def test_onnx_export_parity(tmp_path, F):
+    """The pixel_inverse graph on onnxruntime equals torch at clip lengths and sizes other than the
+    traced ones (the frame count is an input)."""
+    pytest.importorskip("onnxruntime")
+    from diffren.export.onnx_export import example_inputs, export_graph, run_onnx, run_torch
+
+    torch.manual_seed(0)
+    models = {"pixel_inverse": PixelInverseNet(SMALL).eval()}
+    path = export_graph("pixel_inverse", models, tmp_path / "pixel_inverse.onnx")
+    for B, h, w in ((1, 2, 2), (2, 4, 6)):
+        inp = example_inputs("pixel_inverse", models, B=B, F=F, h=h, w=w)
+        ref = run_torch("pixel_inverse", models, inp)[0]
+        got = run_onnx(path, "pixel_inverse", 1, inp)[0]
+        assert got.shape == ref.shape
+        assert np.abs(got - ref).max() <= 1e-4 * max(1.0, np.abs(ref).max())
+
+
+def test_estimator_through_an_exported_bundle(tmp_path):
+    """The runtime part (runtime/models/pixel_estimator.py: numpy inputs, padding to the network's
+    multiple, windows, decoding) on onnxruntime equals the torch network on the same frames, and
+    decompose(c·V) = decompose(V)."""
+    from diffren.export.bundle import export_bundle, make_tiny_checkpoints
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.models.pixel_estimator import PixelInverseEstimator, premultiplied
+    from diffren.train.checkpoint import load_checkpoint
+
+    ckpt = make_tiny_checkpoints(tmp_path / "ckpt", 7, with_pixel_inverse=True)
+    export_bundle(ckpt, tmp_path / "bundle", verify=False, log=lambda *a: None)  # parity: checked here
+    bundle = load_bundle(tmp_path / "bundle")
+    assert bundle.has_graph("pixel_inverse")
+    rgb = _frames(F=5, H=40, W=56)  # not multiples of 16: padded and cropped
+    fovs = np.full(5, 40.0)
+    est = PixelInverseEstimator(bundle, window=3)
+    out = est(rgb, fovs)
+    assert out["normal"].shape == (5, 40, 56, 3) and out["alpha"].shape == (5, 40, 56, 1)
+    net = load_checkpoint(ckpt, "pixel_inverse")[0]
+    from diffren.runtime.diffusion.windows import crop_frames, pad_frames
+    from diffren.runtime.pixel_inverse import MULTIPLE
+
+    x = network_inputs(rgb, fovs).transpose(0, 2, 3, 1)
+    xp, pads = pad_frames(x, MULTIPLE)
+    with torch.no_grad():
+        xt = torch.from_numpy(np.ascontiguousarray(xp.transpose(0, 3, 1, 2)))
+        raw = torch.cat([net(xt[i:i + 3], min(3, 5 - i)) for i in range(0, 5, 3)]).numpy()
+    ref = decode_outputs(np.ascontiguousarray(crop_frames(raw.transpose(0, 2, 3, 1), pads).transpose(0, 3, 1, 2)))
+    for k in ("albedo", "normal", "roughness", "metallic", "alpha"):
+        np.testing.assert_allclose(out[k], ref[k], atol=1e-4)
+    np.testing.assert_allclose(np.log(out["depth"]), np.log(ref["depth"]), atol=1e-3)
+    scaled = est(rgb * 37.0, fovs)
+    for k in ("albedo", "normal", "roughness", "metallic"):
+        np.testing.assert_allclose(scaled[k], out[k], atol=1e-4)
+    pm = premultiplied(out)
+    assert set(np.unique(pm["alpha"])) <= {0.0, 1.0}
+    assert np.array_equal(pm["normal"], out["normal"] * pm["alpha"])

@@ -161,7 +161,7 @@ def test_peak_memory_flat_in_frames(bundle_dir, vae):
     RGB, the five G-buffers + coverage, the relit output (16 floats a pixel, 58.7 MB more for 56 more
     frames); the per-window working set must not. So the bound is on the growth, against those bytes
     (analysis), not on a ratio of peaks, which depends on the machine's baseline (full VAE: 387 → 456
-    MB on session 7's machine, 1.18×; 272 → 331 MB on session 8's, 1.22×, the same +59 MB). One
+    MB on one machine, 1.18×; 272 → 331 MB on another, 1.22×, the same +59 MB; 2026-12-16/19). One
     64-frame window instead of overlapping windows of 8 reached 576–658 MB there (+189 MB or more):
     the bound of 1.5 × the clip's bytes (88 MB) fails it."""
     p8 = _memprobe(bundle_dir, 8, 128, 128, steps=2, vae=vae)

@@ -20,7 +20,7 @@ SAMPLE = DEFAULT_BUNDLE.parent / "sample_clip"
 
 #: Floors: measured on the sample clip at export, minus a margin of about 1.5 dB / 3° for other
 #: CPUs' rounding and small re-exports. Stage 3 (2026-12-16): det. normals 11.1° full VAE, albedo
-#: si-PSNR 17.6–18.6 dB; Euler × 4 render through the VAE 17.2–17.8 dB. Stage 4 (session 5, exposure
+#: si-PSNR 17.6–18.6 dB; Euler × 4 render through the VAE 17.2–17.8 dB. Stage 4 (2026-12-16, exposure
 #: normalisation + guided decoders): det. normals 11.0° full VAE / 11.9° tiny per-buffer / 12.0°
 #: tiny joint / 11.7° tiny guided (the default), albedo si-PSNR 18.2–20.6 dB; Euler × 4 render
 #: 31.3 dB through the guided decoder (the default), 17.2 dB through the tiny VAE's decoder.

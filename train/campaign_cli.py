@@ -15,7 +15,8 @@ def add_parser(sub) -> None:
     p.add_argument("--tune", required=True, help="tuning split (clip directory) scored at fixed step counts")
     for f, typ, d in (("data-seed", int, 3000), ("hours", float, 1.0), ("max-steps", int, 10 ** 9),
                       ("threads", int, 1), ("clips", int, 2), ("window", int, 4), ("lr", float, 4e-4),
-                      ("render-every", int, 250), ("render-clips", int, 8), ("max-train-clips", int, 4000),
+                      ("render-every", int, 250), ("render-clips", int, 16), ("spp", int, 16), ("aov-spp", int, 8),
+                      ("max-train-clips", int, 4000),
                       ("eval-clips", int, 40), ("ckpt-every", int, 250), ("eval-every", int, 2000), ("seed", int, 0)):
         p.add_argument(f"--{f}", type=typ, default=d)
     p.add_argument("--kind", default="v3")
@@ -24,13 +25,19 @@ def add_parser(sub) -> None:
     p.add_argument("--eval-at", type=lambda t: tuple(int(x) for x in t.split(",")), default=EVAL_STEPS,
                    help="step counts scored on the tuning split (then every --eval-every); default "
                         + ",".join(map(str, EVAL_STEPS)))
+    p.add_argument("--export-checkpoint", default=None, metavar="CKPT_DIR",
+                   help="write the promoted EMA weights as CKPT_DIR/pixel_inverse.{json,safetensors} (for "
+                        "`diffren export`) and exit")
     p.add_argument("--export-resume", default=None, metavar="DIR",
                    help="write the committed resume point (EMA weights + state JSON) to DIR and exit")
 
 
 def run_cli(args) -> int:
-    from .inverse_campaign import Campaign, CampaignArgs, export_resume
+    from .inverse_campaign import Campaign, CampaignArgs, export_checkpoint, export_resume
 
+    if args.export_checkpoint:
+        print(export_checkpoint(Path(args.state), Path(args.export_checkpoint)))
+        return 0
     if args.export_resume:
         print(export_resume(Path(args.state), Path(args.export_resume)))
         return 0

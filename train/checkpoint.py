@@ -19,6 +19,7 @@ from torch import nn
 from .env_encoder import EnvEncoder, EnvEncoderConfig
 from .guided_decoder import GuidedDecoder, GuidedDecoderConfig
 from .material_head import MaterialHead, MaterialHeadConfig
+from .pixel_inverse import PixelInverseConfig, PixelInverseNet
 from .tiny_vae import GBufferDecoder, GBufferDecoderConfig, TinyVAE, TinyVAEConfig
 from .unet import SpatioTemporalUNet, UNetConfig
 from .vae import VAE, VAEConfig
@@ -34,6 +35,7 @@ MODEL_CLASSES: dict[str, tuple[type[nn.Module], type]] = {
     "GBufferDecoder": (GBufferDecoder, GBufferDecoderConfig),
     "GuidedDecoder": (GuidedDecoder, GuidedDecoderConfig),
     "MaterialHead": (MaterialHead, MaterialHeadConfig),
+    "PixelInverseNet": (PixelInverseNet, PixelInverseConfig),
 }
 
 

@@ -64,12 +64,14 @@ class CampaignArgs:
     hours: float = 1.0
     max_steps: int = 10 ** 9
     render_every: int = 250
-    render_clips: int = 8
+    render_clips: int = 16
     max_train_clips: int = 4000
     ckpt_every: int = 250
     eval_every: int = 2000
     eval_clips: int = 40
     seed: int = 0
+    spp: int = 16
+    aov_spp: int = 8
     curve_md: str | None = None
     no_render: bool = False
     eval_at: tuple[int, ...] = EVAL_STEPS
@@ -225,7 +227,8 @@ def _mean(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
 def losses(raw: torch.Tensor, t: dict) -> dict[str, torch.Tensor]:
     """Per-buffer losses on covered pixels: the normals' angle, albedo L1 in sRGB plus its per-channel
     scale-invariant L1, log depth after each frame's shift, roughness L1 plus its per-frame
-    mean-removed L1 (which a constant cannot minimise), metallic as a per-pixel classification (BCE)."""
+    mean-removed L1 (which a constant cannot minimise), metallic as a per-pixel classification (BCE);
+    coverage (surface or background) as a classification over all pixels."""
     o = activate(raw)
     cov = t["cov"]
     cos = (o["normal"] * t["normal"]).sum(1, keepdim=True).clamp(-0.9999, 0.9999)
@@ -245,8 +248,10 @@ def losses(raw: torch.Tensor, t: dict) -> dict[str, torch.Tensor]:
     l_r = _mean((r - tr).abs(), cov) + 0.5 * _mean((rc - trc).abs(), cov)
     bce = torch.nn.functional.binary_cross_entropy_with_logits(o["metallic_logit"], t["metallic"], reduction="none")
     l_m = _mean(bce, cov)
-    total = l_n + l_a + 0.5 * l_d + l_r + 0.5 * l_m
-    return {"total": total, "normal": l_n, "albedo": l_a, "depth": l_d, "roughness": l_r, "metallic": l_m}
+    l_c = torch.nn.functional.binary_cross_entropy_with_logits(o["coverage_logit"], cov)
+    total = l_n + l_a + 0.5 * l_d + l_r + 0.5 * l_m + 0.2 * l_c
+    return {"total": total, "normal": l_n, "albedo": l_a, "depth": l_d, "roughness": l_r, "metallic": l_m,
+            "coverage": l_c}
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -301,6 +306,7 @@ def clip_metrics(pred: dict, t: dict) -> dict:
         "roughness_rmse_mean": float(np.sqrt(np.mean((tr.mean() - tr) ** 2))),
         "roughness_corr": corr,
         "depth_absrel_ss": _absrel_scale_shift(pred["depth"][..., 0], t["depth"][..., 0], cov),
+        "coverage_error": float(np.mean((pred["alpha"][..., 0] > 0.5) != cov)),
     }
 
 
@@ -345,6 +351,10 @@ class Campaign:
         self.dir.mkdir(parents=True, exist_ok=True)
         torch.set_num_threads(a.threads)
         torch.manual_seed(a.seed)
+        saved = self.dir / "last" / "state.json"
+        if config is None and saved.is_file() and "config" in json.loads(saved.read_text()):
+            cfg = json.loads(saved.read_text())["config"]  # a resumed campaign keeps its network's shape
+            config = PixelInverseConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
         self.net = PixelInverseNet(config or PixelInverseConfig())
         from .ema import EMA
 
@@ -403,7 +413,8 @@ class Campaign:
         t0 = time.process_time()
         w0 = time.time()
         cmd = [sys.executable, "-m", "diffren.synth.cli", "--out", self.a.data, "--clips", str(target), "--seed",
-               str(self.a.data_seed), "--kind", self.a.kind, "--threads", "1", "--no-progress"]
+               str(self.a.data_seed), "--kind", self.a.kind, "--spp", str(self.a.spp), "--aov-spp", str(self.a.aov_spp),
+               "--threads", "1", "--no-progress"]
         r = subprocess.run(cmd, capture_output=True, text=True)
         if r.returncode != 0:
             print(f"[campaign] render failed: {r.stderr[-500:]}", flush=True)
@@ -539,6 +550,26 @@ def write_curve_md(curve: Path, out: Path) -> None:
             f"{'yes' if r.get('promoted') else ''} |")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
+
+
+def export_checkpoint(state_dir: Path, ckpt_dir: Path, which: str = "best") -> Path:
+    """The promoted (``best``) or latest EMA weights as a ``pixel_inverse`` checkpoint (train/checkpoint.py)
+    that ``diffren export`` puts in a bundle, with how they were trained."""
+    from safetensors.torch import load_file
+
+    from .checkpoint import save_checkpoint
+
+    src = state_dir / which
+    meta = json.loads((state_dir / "last" / "state.json").read_text())
+    cfg = meta["config"]
+    config = PixelInverseConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+    net = PixelInverseNet(config)
+    net.load_state_dict(load_file(str(src / "ema.safetensors")))
+    info = json.loads((src / "state.json").read_text()) if (src / "state.json").is_file() else {"step": meta["step"]}
+    extra = {"command": "diffren train inverse-campaign", "campaign_step": int(info.get("step", meta["step"])),
+             "core_hours": round(meta["core_seconds"] / 3600, 3), "args": meta.get("args"),
+             "tuning": info.get("metrics"), "exposure_reference": EXPOSURE_REFERENCE}
+    return save_checkpoint(ckpt_dir, "pixel_inverse", net, config, extra)
 
 
 def export_resume(state_dir: Path, out: Path) -> Path:

@@ -87,6 +87,7 @@ class PixelInverseNet(nn.Module):
             self.head.bias.zero_()
             self.head.bias[OUT["normal"]] = torch.tensor([0.0, 0.0, 1.0])
             self.head.bias[OUT["metallic"]] = -2.0
+            self.head.bias[OUT["coverage"]] = 2.0
 
     def forward(self, x: torch.Tensor, frames) -> torch.Tensor:
         F_ = frames if isinstance(frames, int) else frames.reshape(())
@@ -107,7 +108,7 @@ class PixelInverseNet(nn.Module):
 
 def activate(raw: torch.Tensor) -> dict[str, torch.Tensor]:
     """Raw outputs ``[N, OUTPUT_CHANNELS, H, W]`` → albedo sRGB code, unit normal, log depth,
-    roughness (all in [0, 1] where bounded) and the metallic logit (torch; runtime/pixel_inverse.py
+    roughness (all in [0, 1] where bounded), the metallic and coverage logits (torch; runtime/pixel_inverse.py
     decode_outputs is the numpy side)."""
     return {
         "albedo": torch.sigmoid(raw[:, OUT["albedo"]]),
@@ -115,4 +116,5 @@ def activate(raw: torch.Tensor) -> dict[str, torch.Tensor]:
         "depth": raw[:, OUT["depth"]],
         "roughness": torch.sigmoid(raw[:, OUT["roughness"]]),
         "metallic_logit": raw[:, OUT["metallic"]],
+        "coverage_logit": raw[:, OUT["coverage"]],
     }

@@ -1,0 +1,255 @@
+"""Depth from the clip's own motion: dense correspondence, triangulation with the clip's cameras, a
+per-pixel confidence, and edge-aware filling.
+
+For each frame i and each of its neighbours j (frames i ± ``stride``·k, k = 1 … ``neighbours``):
+
+1. **correspondence** — OpenCV's DIS optical flow between the frames' tone-mapped 8-bit luminance,
+   computed at ``upsample``× the frame size (the frames are small; DIS's patches need texture at
+   their scale), forward (i → j) and backward (j → i);
+2. **consistency** — a match survives where the backward flow at its end point returns within
+   ``fb_tolerance`` pixels of where it started;
+3. **triangulation** — the two rays (the pixel's in camera i, its match's in camera j) meet, in the
+   least-squares sense, at a point whose view-space depth along camera i is the estimate (the rays'
+   forward components are 1, runtime/geometry.py camera_rays_world, so the ray parameter is Z);
+   matches behind either camera are dropped;
+4. **weights** — each estimate is weighted by its parallax (the rays' angle at the point, saturating
+   at ``full_parallax_deg``), its reprojection error into camera j (Gaussian, ``reproj_sigma`` px) and
+   how trackable the pixel is (the structure tensor's smaller eigenvalue: flat regions and straight
+   edges match anywhere along them).
+
+Per pixel the estimates of all neighbours are fused by their weighted median; the confidence is the
+total weight times the agreement of the estimates (the weighted fraction within ``agree_rel`` of the
+median), in [0, 1]. Where the confidence is low the depth is filled edge-aware: a normalised
+convolution of log depth under the frame's guided filter (cv2.ximgproc), so that filled depth follows
+the frame's edges.
+
+The stage returns None (no hint) when the clip's cameras are unknown, fewer than two, or move too
+little: the median parallax of the matched pixels below ``min_parallax_deg`` — a tripod shot, a pure
+rotation (every ray pair meets at infinity) or a single image. The record says which and the
+threshold.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from diffren.runtime.geometry import camera_rays_world
+
+
+@dataclass(frozen=True)
+class MultiViewConfig:
+    neighbours: int = 3
+    stride: int = 1
+    upsample: int = 2
+    fb_tolerance: float = 1.0  # pixels (frame resolution)
+    full_parallax_deg: float = 4.0
+    min_parallax_deg: float = 0.75
+    reproj_sigma: float = 1.0  # pixels
+    agree_rel: float = 0.05
+    texture_eig: float = 4e-4  # structure-tensor min eigenvalue (gray in [0, 1]) of a fully trackable pixel
+    fill_radius: int = 4
+    fill_eps: float = 1e-3
+
+
+@dataclass
+class DepthHint:
+    depth: np.ndarray  # [F, H, W] view-space depth (the cameras' units); filled where confidence is low
+    confidence: np.ndarray  # [F, H, W] in [0, 1]
+    record: dict
+
+    def network_hint(self) -> tuple[np.ndarray, np.ndarray]:
+        """The inverse network's hint channels (runtime/pixel_inverse.py): log depth relative to each
+        frame's confidence-weighted median, and the confidence."""
+        logz = np.log(np.maximum(self.depth, 1e-6))
+        out = np.zeros_like(logz)
+        for f in range(len(logz)):
+            w = self.confidence[f]
+            med = _weighted_median_1d(logz[f].ravel(), w.ravel()) if w.sum() > 0 else float(np.median(logz[f]))
+            out[f] = logz[f] - med
+        return out.astype(np.float32), self.confidence.astype(np.float32)
+
+
+def _gray8(rgb: np.ndarray) -> np.ndarray:
+    from diffren.runtime.encodings import tonemap
+
+    y = tonemap(rgb) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    return np.clip(np.round(y * 255.0), 0, 255).astype(np.uint8)
+
+
+def _flow(a: np.ndarray, b: np.ndarray, up: int) -> np.ndarray:
+    """DIS flow a → b in frame pixels ``[H, W, 2]`` (computed at ``up``× the size)."""
+    import cv2
+
+    H, W = a.shape
+    if up > 1:
+        a = cv2.resize(a, (W * up, H * up), interpolation=cv2.INTER_CUBIC)
+        b = cv2.resize(b, (W * up, H * up), interpolation=cv2.INTER_CUBIC)
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    f = dis.calc(a, b, None)
+    if up > 1:
+        f = cv2.resize(f, (W, H), interpolation=cv2.INTER_AREA) / up
+    return f.astype(np.float32)
+
+
+def _texture(gray: np.ndarray, eig: float) -> np.ndarray:
+    """How trackable each pixel is, in [0, 1]: the structure tensor's smaller eigenvalue (5×5 window)
+    over ``eig`` — flat regions and straight edges (the aperture problem) get little weight."""
+    import cv2
+
+    lam = cv2.cornerMinEigenVal(gray.astype(np.float32) / 255.0, 5, 3)
+    return np.clip(lam / eig, 0.0, 1.0)
+
+
+def _sample(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.remap(img, x.astype(np.float32), y.astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+
+
+def pixel_to_ray(camera, H: int, W: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """World rays (unit forward component) through continuous pixel positions ``x``, ``y`` (pixel
+    centres at integer + 0.5 … here integer indices are centres, as the flow's grid)."""
+    C = np.asarray(camera.cam_to_world, np.float64)
+    t = np.tan(np.radians(camera.fov_y_deg) / 2.0)
+    u = ((x + 0.5) / W * 2.0 - 1.0) * t * (W / H)
+    v = (1.0 - (y + 0.5) / H * 2.0) * t
+    d = np.stack([u, v, -np.ones_like(u)], -1)
+    return d @ C[:3, :3].T
+
+
+def project(camera, H: int, W: int, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World points ``[..., 3]`` → (x, y) pixel positions in ``camera`` and their view-space depth."""
+    C = np.asarray(camera.cam_to_world, np.float64)
+    q = (p - C[:3, 3]) @ C[:3, :3]  # camera coordinates
+    Z = -q[..., 2]
+    t = np.tan(np.radians(camera.fov_y_deg) / 2.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = q[..., 0] / Z / (t * W / H)
+        v = q[..., 1] / Z / t
+    return (u + 1.0) / 2.0 * W - 0.5, (1.0 - v) / 2.0 * H - 0.5, Z
+
+
+def triangulate(o_i, d_i, o_j, d_j) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares meeting point of rays o_i + s·d_i and o_j + u·d_j: (s, u), per pixel."""
+    a = (d_i * d_i).sum(-1)
+    b = (d_i * d_j).sum(-1)
+    c = (d_j * d_j).sum(-1)
+    w = o_i - o_j
+    d = (d_i * w).sum(-1)
+    e = (d_j * w).sum(-1)
+    den = a * c - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (b * e - c * d) / den
+        u = (a * e - b * d) / den
+    return s, u
+
+
+def _pair_estimates(gray, cameras, i: int, j: int, cfg: MultiViewConfig):
+    """Depth estimates of frame i's pixels from frame j, their weights and parallax (degrees)."""
+    H, W = gray[i].shape
+    fw = _flow(gray[i], gray[j], cfg.upsample)
+    bw = _flow(gray[j], gray[i], cfg.upsample)
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    xj, yj = xx + fw[..., 0], yy + fw[..., 1]
+    back = np.stack([_sample(bw[..., 0], xj, yj), _sample(bw[..., 1], xj, yj)], -1)
+    fb = np.linalg.norm(fw + back, axis=-1)
+    ok = np.isfinite(fb) & (fb < cfg.fb_tolerance)
+    o_i, d_i = camera_rays_world(cameras[i], H, W)
+    d_j = pixel_to_ray(cameras[j], H, W, xj.astype(np.float64), yj.astype(np.float64))
+    o_j = np.asarray(cameras[j].cam_to_world, np.float64)[:3, 3]
+    s, u = triangulate(o_i[None, None], d_i, o_j[None, None], d_j)
+    ok &= np.isfinite(s) & (s > 1e-6) & np.isfinite(u) & (u > 1e-6)
+    p = o_i + d_i * np.where(ok, s, 1.0)[..., None]
+    ri, rj = p - o_i, p - o_j
+    cosang = (ri * rj).sum(-1) / np.maximum(np.linalg.norm(ri, axis=-1) * np.linalg.norm(rj, axis=-1), 1e-12)
+    parallax = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+    px, py, _ = project(cameras[j], H, W, p)
+    reproj = np.hypot(px - xj, py - yj)
+    w = np.minimum(parallax / cfg.full_parallax_deg, 1.0) * np.exp(-0.5 * (reproj / cfg.reproj_sigma) ** 2)
+    w = w * _texture(gray[i], cfg.texture_eig)
+    w = np.where(ok & np.isfinite(w), w, 0.0)
+    return np.where(ok, s, np.nan), w, np.where(ok, parallax, np.nan)
+
+
+def _weighted_median_1d(v: np.ndarray, w: np.ndarray) -> float:
+    o = np.argsort(v)
+    c = np.cumsum(w[o])
+    return float(v[o][np.searchsorted(c, 0.5 * c[-1])])
+
+
+def _fuse(est: np.ndarray, w: np.ndarray, agree_rel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel weighted median over the neighbour axis 0 and the confidence."""
+    n = est.shape[0]
+    v = np.where(w > 0, est, np.inf)
+    o = np.argsort(v, axis=0)
+    vs = np.take_along_axis(v, o, 0)
+    ws = np.take_along_axis(np.where(w > 0, w, 0.0), o, 0)
+    c = np.cumsum(ws, 0)
+    total = c[-1]
+    k = np.minimum((c < 0.5 * total[None]).sum(0), n - 1)
+    med = np.take_along_axis(vs, k[None], 0)[0]
+    med = np.where(total > 0, med, np.nan)
+    agree = (np.where(np.abs(est - med[None]) <= agree_rel * med[None], w, 0.0)).sum(0)
+    conf = np.where(total > 0, np.minimum(total / max(1, n) * 2.0, 1.0) * agree / np.maximum(total, 1e-12), 0.0)
+    return med, np.clip(conf, 0.0, 1.0)
+
+
+def fill_edge_aware(depth: np.ndarray, conf: np.ndarray, guide: np.ndarray, radius: int, eps: float) -> np.ndarray:
+    """Log depth filled where the confidence is low: a confidence-weighted guided filter of log depth
+    over the frame (normalised convolution); confident pixels keep their value."""
+    import cv2
+
+    g = guide.astype(np.float32) / 255.0 if guide.dtype == np.uint8 else guide.astype(np.float32)
+    logz = np.where(np.isfinite(depth) & (depth > 0), np.log(np.maximum(depth, 1e-9)), 0.0).astype(np.float32)
+    c = np.where(np.isfinite(depth) & (depth > 0), conf, 0.0).astype(np.float32)
+    num = cv2.ximgproc.guidedFilter(g, logz * c, radius, eps)
+    den = cv2.ximgproc.guidedFilter(g, c, radius, eps)
+    filled = num / np.maximum(den, 1e-6)
+    if (den <= 1e-6).any():  # nothing confident nearby: the frame's confident median
+        filled = np.where(den > 1e-6, filled, float(np.median(logz[c > 0])) if (c > 0).any() else 0.0)
+    return np.exp(np.where(c >= 0.5, logz, filled)).astype(np.float32)
+
+
+class MultiViewDepth:
+    """``(rgb [F, H, W, 3], cameras) -> (DepthHint | None, record)`` (module docstring)."""
+
+    def __init__(self, config: MultiViewConfig = MultiViewConfig()):
+        self.config = config
+
+    def __call__(self, rgb: np.ndarray, cameras) -> tuple[DepthHint | None, dict]:
+        cfg = self.config
+        F = len(rgb)
+        record = {"config": asdict(cfg)}
+        if cameras is None or len(cameras) != F or F < 2:
+            return None, dict(record, hint=False, why="no cameras" if cameras is None else "fewer than two frames")
+        mats = np.stack([np.asarray(c.cam_to_world, np.float64) for c in cameras])
+        if np.allclose(mats[:, :3, 3], mats[0, :3, 3], atol=1e-9):
+            return None, dict(record, hint=False, why="the camera does not move (no baseline)")
+        gray = [_gray8(f) for f in rgb]
+        H, W = gray[0].shape
+        depth = np.zeros((F, H, W), np.float32)
+        conf = np.zeros((F, H, W), np.float32)
+        parallaxes = []
+        for i in range(F):
+            js = [i + s * k * cfg.stride for k in range(1, cfg.neighbours + 1) for s in (-1, 1)]
+            js = [j for j in js if 0 <= j < F]
+            est, wts = [], []
+            for j in js:
+                e, w, par = _pair_estimates(gray, cameras, i, j, cfg)
+                est.append(e)
+                wts.append(w)
+                parallaxes.append(par[np.isfinite(par)])
+            med, c = _fuse(np.stack(est), np.stack(wts), cfg.agree_rel)
+            depth[i] = fill_edge_aware(med, c, gray[i], cfg.fill_radius, cfg.fill_eps)
+            conf[i] = c
+        par = np.concatenate(parallaxes) if parallaxes else np.zeros(0)
+        median_par = float(np.median(par)) if par.size else 0.0
+        record.update(median_parallax_deg=median_par, min_parallax_deg=cfg.min_parallax_deg,
+                      confident_fraction=float((conf >= 0.5).mean()))
+        if median_par < cfg.min_parallax_deg:
+            return None, dict(record, hint=False,
+                              why=f"too little parallax (median {median_par:.2f}° < {cfg.min_parallax_deg}°)")
+        record["hint"] = True
+        return DepthHint(depth, conf, record), record

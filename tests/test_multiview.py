@@ -1,0 +1,102 @@
+"""Depth from the clip's own motion (runtime/stages/multiview.py) on constructed scenes with known
+geometry: a textured disk floor and a sphere, ray-cast from cameras with a known baseline."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("cv2")
+
+from diffren.runtime.geometry import camera_rays_world  # noqa: E402
+from diffren.runtime.io.formats import Camera  # noqa: E402
+from diffren.runtime.stages.multiview import (MultiViewConfig, MultiViewDepth, pixel_to_ray, project,  # noqa: E402
+                                              triangulate)
+from diffren.synth.scene import look_at  # noqa: E402
+
+H = W = 96
+
+
+def _look(origin, target=(0.0, 0.5, 0.0)):
+    return Camera(40.0, look_at(origin, target))
+
+
+def _scene(cams):
+    """Frames (a solid texture: view-independent radiance) and the true view-space depth (0: background)."""
+    rgbs, Zs = [], []
+    for cam in cams:
+        o, d = camera_rays_world(cam, H, W)
+        tf = np.where(d[..., 1] < -1e-9, -o[1] / np.minimum(d[..., 1], -1e-9), np.inf)
+        pf = o + d * np.where(np.isfinite(tf), tf, 0)[..., None]
+        tf = np.where(np.hypot(pf[..., 0], pf[..., 2]) < 3.0, tf, np.inf)
+        oc = o - np.array([0.0, 0.6, 0.0])
+        a, b, c = (d * d).sum(-1), 2 * (d @ oc), oc @ oc - 0.36
+        disc = b * b - 4 * a * c
+        ts = np.where(disc >= 0, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), np.inf)
+        t = np.minimum(tf, ts)
+        p = o + d * np.where(np.isfinite(t), t, 0)[..., None]
+        tex = (0.5 + 0.25 * np.sin(7 * p[..., 0]) * np.cos(5 * p[..., 2] + 3 * p[..., 1])
+               + 0.25 * np.sin(23 * p[..., 0] + 17 * p[..., 2] + 11 * p[..., 1]))
+        rgbs.append(np.where(np.isfinite(t)[..., None], np.repeat(tex[..., None], 3, -1) * 0.8, 0.05))
+        Zs.append(np.where(np.isfinite(t), t, 0.0))
+    return np.stack(rgbs).astype(np.float32), np.stack(Zs)
+
+
+def _orbit(deg_span, frames=6, radius=3.5):
+    return [_look([np.sin(a) * radius, 1.6, np.cos(a) * radius]) for a in np.radians(np.linspace(-1, 1, frames) *
+                                                                                        deg_span / 2)]
+
+
+def test_rays_projection_and_triangulation_are_exact():
+    cam_i, cam_j = _look([0.0, 1.5, 3.0]), _look([0.8, 1.4, 2.8])
+    rng = np.random.default_rng(0)
+    p = rng.uniform([-0.5, 0.0, -0.5], [0.5, 1.0, 0.5], (50, 3))
+    xi, yi, zi = project(cam_i, H, W, p)
+    xj, yj, _ = project(cam_j, H, W, p)
+    d_i, d_j = pixel_to_ray(cam_i, H, W, xi, yi), pixel_to_ray(cam_j, H, W, xj, yj)
+    o_i, o_j = cam_i.cam_to_world[:3, 3], cam_j.cam_to_world[:3, 3]
+    s, _ = triangulate(o_i, d_i, o_j, d_j)
+    np.testing.assert_allclose(s, zi, rtol=1e-9)  # the ray parameter is the view-space depth
+    np.testing.assert_allclose(o_i + d_i * s[:, None], p, atol=1e-9)
+    # pixel centres: the ray through index (x, y) is camera_rays_world's
+    _, grid = camera_rays_world(cam_i, H, W)
+    np.testing.assert_allclose(pixel_to_ray(cam_i, H, W, np.array([7.0]), np.array([11.0]))[0], grid[11, 7], atol=1e-12)
+
+
+def test_triangulated_depth_matches_the_truth_within_the_correspondence_bound():
+    """Mean abs-rel on confident pixels ≤ δ / (f·θ): δ = 0.5 px of correspondence error (DIS at 2×), f the
+    focal length in pixels, θ the baseline angle of the nearest neighbour frame (stereo's δZ/Z ≈ δ·Z/(f·b))."""
+    span, frames = 30.0, 6
+    cams = _orbit(span, frames)
+    rgb, Z = _scene(cams)
+    hint, rec = MultiViewDepth()(rgb, cams)
+    assert hint is not None and rec["hint"]
+    cov = Z > 0
+    conf = (hint.confidence >= 0.5) & cov
+    assert conf.sum() >= 0.4 * cov.sum()
+    rel = np.abs(hint.depth - Z) / np.maximum(Z, 1e-9)
+    f = H / (2 * np.tan(np.radians(40.0) / 2))
+    theta = np.radians(span / (frames - 1))  # neighbours: at least one step of the orbit apart
+    bound = 0.5 / (f * theta)
+    assert rel[conf].mean() <= bound, (rel[conf].mean(), bound)
+    assert np.median(rel[cov]) <= bound  # filled pixels included
+    assert ((hint.confidence >= 0) & (hint.confidence <= 1)).all()
+    logz, c = hint.network_hint()
+    for k in range(frames):
+        assert abs(float(np.median(logz[k][c[k] > 0.5]))) < 0.2
+
+
+@pytest.mark.parametrize("case", ["static", "rotation", "tiny baseline", "single image", "no cameras"])
+def test_no_hint_rather_than_a_wrong_one(case):
+    if case == "static":
+        cams = [_look([0.0, 1.6, 3.5])] * 4
+    elif case == "rotation":  # the camera turns about its centre: every ray pair meets at infinity
+        cams = [_look([0.0, 1.6, 3.5], (np.sin(a) * 2, 0.5, 0.0)) for a in np.radians([-4, -1, 1, 4])]
+    elif case == "tiny baseline":
+        cams = [_look([x, 1.6, 3.5]) for x in (0.0, 0.004, 0.008, 0.012)]
+    else:
+        cams = [_look([0.0, 1.6, 3.5])]
+    rgb, _ = _scene(cams)
+    hint, rec = MultiViewDepth()(rgb, None if case == "no cameras" else cams)
+    assert hint is None and rec["hint"] is False and rec["why"]
+    if case == "tiny baseline":
+        assert rec["median_parallax_deg"] < MultiViewConfig().min_parallax_deg
