@@ -6,7 +6,7 @@ For every clip of a split: the det. decomposition with the clip's coverage and c
 (runtime/evaluate.py ``gbuffer_scores``: PSNR and si-PSNR of the sRGB code on surface pixels, the
 grey-albedo chroma), with the fitted per-channel gains.
 
-    python scripts/albedo_gain_check.py SPLIT [--max-clips N] [--one-gain] [--out results/stage13/albedo_gain_tune.md]
+    python experiments/albedo_gain_check.py SPLIT [--max-clips N] [--one-gain] [--out results/stage13/albedo_gain_tune.md]
 
 ``--one-gain``: one gain for the three channels (``AlbedoGain(per_channel=False)``) instead of the default's
 gain per channel. ``--picture PNG [--picture-clip DIR]``: a sheet of one clip (default: the split's first)
@@ -19,12 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.albedo_gain import AlbedoGain
-from runtime.bundle import load_bundle
-from runtime.cpu import isa_summary
-from runtime.evaluate import gbuffer_scores, list_clips
-from runtime.formats import GBUFFERS, read_clip
-from runtime.pipeline import Renderer
+from diffren.runtime.stages.albedo_gain import AlbedoGain
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.cpu import isa_summary
+from diffren.runtime.eval.evaluate import gbuffer_scores, list_clips
+from diffren.runtime.io.formats import GBUFFERS, read_clip
+from diffren.runtime.pipelines.renderer import Renderer
 
 KEYS = ("albedo_psnr", "albedo_si_psnr", "albedo_grey_chroma")
 
@@ -71,7 +71,7 @@ def main() -> None:
     text = "\n".join(lines) + "\n"
     print(text)
     if a.picture:
-        from runtime.preview import contact_sheet, write_png
+        from diffren.runtime.outputs.preview import contact_sheet, write_png
 
         c = read_clip(a.picture_clip or list_clips(a.split)[0])
         est = r.decompose(c.buffers["rgb"], GBUFFERS, det=True, alpha=c.buffers["alpha"], cameras=c.cameras)

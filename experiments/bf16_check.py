@@ -17,7 +17,7 @@ are interleaved so that all see the same load from the rest of the machine. Repo
 
 Threads: 2 when the other core is idle, else 1 (printed). Writes ``results/bf16.md``.
 
-    python scripts/bf16_check.py [--steps 4] [--out results/bf16.md]
+    python experiments/bf16_check.py [--steps 4] [--out results/bf16.md]
 """
 from __future__ import annotations
 
@@ -34,9 +34,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from train.edm import EDMDenoiser, edm_loss  # noqa: E402
-from train.env_encoder import EnvEncoder, EnvEncoderConfig  # noqa: E402
-from train.unet import SpatioTemporalUNet, UNetConfig  # noqa: E402
+from diffren.train.edm import EDMDenoiser, edm_loss  # noqa: E402
+from diffren.train.env_encoder import EnvEncoder, EnvEncoderConfig  # noqa: E402
+from diffren.train.unet import SpatioTemporalUNet, UNetConfig  # noqa: E402
 
 
 def other_load(seconds: float = 1.0) -> float:
@@ -77,7 +77,7 @@ def make(mode: str, ckpt: Path | None):
     """The real config's UNet (+ env encoder): trained weights from ``ckpt`` when it has them,
     else a fresh init with a random output conv (a zero one would make F_x = 0, the loss exact)."""
     if ckpt is not None and (ckpt / f"{mode}.json").is_file():
-        from train.checkpoint import load_checkpoint
+        from diffren.train.checkpoint import load_checkpoint
 
         unet, cfg, _ = load_checkpoint(ckpt, mode)
         env = load_checkpoint(ckpt, "env_encoder")[0] if mode == "forward" else None
@@ -248,7 +248,7 @@ def main(argv=None) -> int:
     lines = [
         "# bf16 autocast vs fp32: one denoiser training step on this CPU",
         "",
-        f"`python scripts/bf16_check.py` ({wall:.0f} s): the real forward (+ env encoder) and inverse UNet configs, "
+        f"`python experiments/bf16_check.py` ({wall:.0f} s): the real forward (+ env encoder) and inverse UNet configs, "
         f"batch {a.batch} clips × {a.frames} frames of {a.size}×{a.size} latents, random data, Adam; fp32, "
         f"`torch.autocast(\"cpu\", bfloat16)`, and the latter with attention on the math SDPA backend "
         f"(`sdpa_kernel(SDPBackend.MATH)`), from the same weights with the same batches, σ and noise, steps "

@@ -1,8 +1,8 @@
-"""What classic priors can still add to the default (det.) decomposition, measured (issue 12, session 15).
+"""What classic priors can still add to the default (det.) decomposition, measured (issue 12; 2026-12-20).
 
 Each check runs the shipped decomposition (the clip's coverage and cameras given, as ``diffren eval``
 does) on every clip of a split, applies one classic alternative, and scores it with Table 3's
-protocol or the region split of scripts/normal_error_regions.py (true floor / the rest, from the
+protocol or the region split of experiments/normal_error_regions.py (true floor / the rest, from the
 ground-truth normals). One shipped (the albedo gain's per-pixel residual, ``pixel-limit``); the
 tables say why the others did not.
 
@@ -32,7 +32,7 @@ tables say why the others did not.
   to the range kernel's guide (σ_n): whether the refinement's flattening within texture cells, which
   the pictures show as facets on textured objects, costs accuracy.
 
-    python scripts/classic_priors_check.py CHECK SPLIT [--max-clips N] [--oracle] [--out results/stage14/…md]
+    python experiments/classic_priors_check.py CHECK SPLIT [--max-clips N] [--oracle] [--out results/stage14/…md]
 """
 from __future__ import annotations
 
@@ -44,17 +44,17 @@ import cv2
 import numpy as np
 
 from normal_error_regions import regions
-from runtime import metrics
-from runtime.albedo_gain import AlbedoGain, albedo_renders
-from runtime.bundle import load_bundle
-from runtime.classic import camera_rays
-from runtime.cpu import isa_summary
-from runtime.evaluate import gbuffer_scores, list_clips
-from runtime.formats import GBUFFERS, read_clip
-from runtime.ground import floor_mask
-from runtime.guided import camera_fovs
-from runtime.pipeline import Renderer
-from runtime.refine import EdgeRefine
+from diffren.runtime.eval import metrics
+from diffren.runtime.stages.albedo_gain import AlbedoGain, albedo_renders
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.shading.classic import camera_rays
+from diffren.runtime.cpu import isa_summary
+from diffren.runtime.eval.evaluate import gbuffer_scores, list_clips
+from diffren.runtime.io.formats import GBUFFERS, read_clip
+from diffren.runtime.stages.ground import floor_mask
+from diffren.runtime.geometry import camera_fovs
+from diffren.runtime.pipelines.renderer import Renderer
+from diffren.runtime.stages.refine import EdgeRefine
 
 ROUGHNESS_GRID = np.round(np.linspace(0.1, 1.0, 10), 2)
 
@@ -146,7 +146,7 @@ def intrinsic_ratio(r: Renderer, split: str, clips: int | None) -> list[str]:
         _, ratio, ok = gain._fit(g, V, c.env, c.cameras, c.env_to_world)  # the frames over the gained render
         ratio = np.where(ok, ratio, 1.0)
         fm = floor_mask(g["normal"], cov)[0] & cov
-        variants = {"gain only (session 14)": g["albedo"]}
+        variants = {"gain only": g["albedo"]}
         for where, m in (("floor", fm), ("all", cov)):
             for lim in (2.0, 4.0):
                 variants[f"per pixel, {where}, ≤{lim:g}×"] = np.where(m[..., None], g["albedo"] * np.clip(ratio, 1 / lim, lim),
@@ -340,8 +340,8 @@ def ratio_relight(r: Renderer, split: str, clips: int | None) -> list[str]:
     frames' own residual against the forward render under their own light carried over: relit =
     F(new) · q^w, q = V / F(old) clipped to [1/4, 4], whole or split into its low (Gaussian σ px over
     the coverage, in log) and high frequencies with their own weights."""
-    from runtime.evaluate import image_scores
-    from runtime.pipeline import QUALITY_PRESETS
+    from diffren.runtime.eval.evaluate import image_scores
+    from diffren.runtime.pipelines.renderer import QUALITY_PRESETS
 
     fast = QUALITY_PRESETS["fast"]
     rows = []
@@ -397,7 +397,7 @@ def main() -> None:
     r = Renderer(load_bundle(a.bundle))
     kw = {"oracle": a.oracle} if a.check == "floor-roughness" else {}
     lines = CHECKS[a.check](r, a.split, a.max_clips, **kw)
-    text = "\n".join([f"`python scripts/classic_priors_check.py {a.check} {a.split}{' --oracle' if a.oracle else ''}`; "
+    text = "\n".join([f"`python experiments/classic_priors_check.py {a.check} {a.split}{' --oracle' if a.oracle else ''}`; "
                       f"shipped bundle, det. decomposition with the clip's coverage and cameras; CPU {isa_summary()}.", ""]
                      + lines) + "\n"
     print(text)

@@ -1,7 +1,7 @@
 """The det. decomposition's test-time options, measured: the mirror ensemble (runtime/ensemble.py)
 and the edge refinement (runtime/refine.py), quality per buffer and wall time per clip, on a split.
 
-    python scripts/ensemble_check.py /work/data/eval [--bundle DIR] [--max-clips 8] [--threads 2] \
+    python experiments/ensemble_check.py /work/data/eval [--bundle DIR] [--max-clips 8] [--threads 2] \
         [--variants none/none,none/edges,mirror/edges] [--out results/stage10/ensemble.md]
 
 A variant is ENSEMBLE/REFINE (decompose's ``ensemble`` and ``refine``). Quality: `diffren eval`'s
@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.bundle import load_bundle
-from runtime.cpu import isa_summary
-from runtime.evaluate import gbuffer_scores, list_clips
-from runtime.formats import GBUFFERS, read_clip
-from runtime.pipeline import Renderer
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.cpu import isa_summary
+from diffren.runtime.eval.evaluate import gbuffer_scores, list_clips
+from diffren.runtime.io.formats import GBUFFERS, read_clip
+from diffren.runtime.pipelines.renderer import Renderer
 
 COLS = (("albedo_psnr", "albedo PSNR", "{:.2f} dB"), ("albedo_si_psnr", "si-PSNR", "{:.2f} dB"),
         ("normal_angular_deg", "normals", "{:.2f}°"), ("roughness_rmse", "roughness", "{:.3f}"),
@@ -60,7 +60,7 @@ def main() -> None:
             times[m].append(time.perf_counter() - t)
             scores[m].append(gbuffer_scores(est, gt, c.buffers["alpha"]))
     mean = {m: {k: float(np.nanmean([s[k] for s in v])) for k in v[0]} for m, v in scores.items()}
-    lines = ["# Det. decomposition: test-time ensemble / edge refinement (scripts/ensemble_check.py)", "",
+    lines = ["# Det. decomposition: test-time ensemble / edge refinement (experiments/ensemble_check.py)", "",
              f"Split `{a.split}`, {len(clips)} clips, bundle `{bundle.path}`; CPU {isa_summary()}, "
              f"{a.threads} threads. Table 3 protocol; s / clip = median wall time.", "",
              "| ensemble / refine | " + " | ".join(c[1] for c in COLS) + " | s / clip |",

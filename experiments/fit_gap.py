@@ -7,7 +7,7 @@ a sample of the training cache and each further cache given (the held-out split,
 A chain that is poor on its own training clips underfits (capacity, inputs); one that is good there
 and poor elsewhere memorises.
 
-    python scripts/fit_gap.py --ckpt DIR [--ckpt DIR …] --train-cache /work/ggcache --train-clips 0:400:25 \
+    python experiments/fit_gap.py --ckpt DIR [--ckpt DIR …] --train-cache /work/ggcache --train-clips 0:400:25 \
         --cache "clips 600+=/work/ggcache@600::24" --cache held-out=/work/ggcache_eval \
         --cache tuning=/work/ggcache_tune --bundle /work/bundle_cache \
         [--out results/stage8/fit_gap.md]
@@ -20,10 +20,10 @@ from pathlib import Path
 
 import torch
 
-from runtime.bundle import load_bundle
-from runtime.cpu import isa_summary
-from train.checkpoint import load_checkpoint
-from train.e2e_inverse import E2EChain, E2EClips, evaluate
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.cpu import isa_summary
+from diffren.train.checkpoint import load_checkpoint
+from diffren.train.e2e_inverse import E2EChain, E2EClips, evaluate
 
 METRICS = (("albedo_psnr", "albedo PSNR", "{:.2f} dB"), ("albedo_si_psnr", "si-PSNR", "{:.2f} dB"),
            ("normal_angular_deg", "normals", "{:.2f}°"), ("roughness_rmse", "roughness", "{:.3f}"),
@@ -59,7 +59,7 @@ def main() -> None:
         files = sorted(Path(d).glob("clip_*.npz"))
         sets[name] = files[slice(*(int(x) if x else None for x in sl.split(":")))] if sl else files
     clips = {k: E2EClips(v, a.bundle, 1, False) for k, v in sets.items()}
-    lines = ["# Fit on training clips against unseen clips (scripts/fit_gap.py)", "",
+    lines = ["# Fit on training clips against unseen clips (experiments/fit_gap.py)", "",
              f"CPU: {isa_summary()}. Torch chain of each checkpoint, whole clips, the E2E trainer's report.", "",
              "| checkpoint | clips | n | " + " | ".join(m[1] for m in METRICS) + " |",
              "|---|---|---|" + "---|" * len(METRICS)]

@@ -6,7 +6,7 @@ with the level floor's plane step off and at each ``--min-corr``; depth scored a
 (runtime/evaluate.py gbuffer_scores: scale/shift-invariant RMSE over covered pixels, divided by the
 true depth range).
 
-    python scripts/floor_plane_check.py SPLIT [SPLIT …] [--bundle DIR] [--min-corr 0.5,0.7,0.85]
+    python experiments/floor_plane_check.py SPLIT [SPLIT …] [--bundle DIR] [--min-corr 0.5,0.7,0.85]
         [--out results/stage8/floor_plane.md]
 """
 from __future__ import annotations
@@ -16,12 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.bundle import load_bundle
-from runtime.cpu import isa_summary
-from runtime.evaluate import gbuffer_scores, list_clips
-from runtime.formats import read_clip
-from runtime.ground import FloorPlaneDepth
-from runtime.pipeline import Renderer
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.cpu import isa_summary
+from diffren.runtime.eval.evaluate import gbuffer_scores, list_clips
+from diffren.runtime.io.formats import read_clip
+from diffren.runtime.stages.ground import FloorPlaneDepth
+from diffren.runtime.pipelines.renderer import Renderer
 
 
 def check(r: Renderer, split, min_corrs: list[float]) -> dict[str, list[float]]:
@@ -50,7 +50,7 @@ def main() -> None:
     a = ap.parse_args()
     r = Renderer(load_bundle(a.bundle))
     corrs = [float(x) for x in a.min_corr.split(",")]
-    lines = ["# Level floor, plane depth (scripts/floor_plane_check.py)", "",
+    lines = ["# Level floor, plane depth (experiments/floor_plane_check.py)", "",
              f"CPU: {isa_summary()}. Det. decomposition, static-scene stage off; depth si-RMSE (Table 3's metric).", "",
              "| split | clips | variant | depth si-RMSE ↓ | clips worse | largest loss |", "|---|---|---|---|---|---|"]
     for split in a.splits:

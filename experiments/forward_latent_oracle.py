@@ -20,7 +20,7 @@ them needs (``Render.conditions`` holding a condition that reads the hints and f
 least such a condition costs, before its own encoder and the UNet's wider input). Medians of the
 per-(clip, round) ratios to `preview`; issue 11 bounds `fast` at 2×.
 
-    python scripts/forward_latent_oracle.py /work/data/eval [--max-clips 16] [--rounds 3] \
+    python experiments/forward_latent_oracle.py /work/data/eval [--max-clips 16] [--rounds 3] \
         [--out results/stage13/forward_latent_oracle.md]
 """
 from __future__ import annotations
@@ -31,14 +31,14 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.bundle import load_bundle
-from runtime.cpu import isa_summary
-from runtime.encodings import tonemap
-from runtime.evaluate import list_clips
-from runtime.formats import GBUFFERS, read_clip
-from runtime.hints import preview_render
-from runtime.metrics import psnr
-from runtime.pipeline import Renderer, quality_preset
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.cpu import isa_summary
+from diffren.runtime.encodings import tonemap
+from diffren.runtime.eval.evaluate import list_clips
+from diffren.runtime.io.formats import GBUFFERS, read_clip
+from diffren.runtime.shading.hints import preview_render
+from diffren.runtime.eval.metrics import psnr
+from diffren.runtime.pipelines.renderer import Renderer, quality_preset
 
 
 class HintsFirst:

@@ -3,7 +3,7 @@
 
 The ground plane's orientation from the relative depth: a decompose post-stage (issue 12).
 
-Measured on the shipped det. model (results/HISTORY.md, session 7; results/normal_errors.md): 41 % of the
+Measured on the stage-4 det. model (experiments/normal_error_regions.py, 2026-12-16): 41 % of the
 normal error lies on the ground plane, and it is a *bias* — the estimate keeps a near-constant
 floor orientation whatever the camera's pitch. Yet the same decomposition's depth carries the
 pitch: a plane seen by a pinhole camera has an inverse depth that is *affine in the image*,
@@ -35,9 +35,9 @@ no threshold setting better than leaving them alone), on the held-out split unch
 For every clip of a split: the det. decomposition (the clip's coverage given, as `diffren eval`
 does), then its normals as decoded and re-oriented by :class:`GroundPlane`, scored against the
 truth: mean angular error over covered pixels (Table 3's metric) and over the true floor
-(scripts/normal_error_regions.py's region), and how many frames were corrected.
+(experiments/normal_error_regions.py's region), and how many frames were corrected.
 
-    python scripts/ground_plane_check.py SPLIT [--bundle DIR] [--clips N] [--out results/ground_plane.md]
+    python experiments/ground_plane_check.py SPLIT [--bundle DIR] [--clips N] [--out results/ground_plane.md]
         [--grid]   # also a grid of the trust thresholds (choose them on a split that is not the report's)
 """
 from __future__ import annotations
@@ -50,14 +50,14 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime import metrics
-from runtime.bundle import load_bundle
-from runtime.cpu import isa_summary
-from runtime.decoders import RELATIVE_DEPTH
-from runtime.evaluate import list_clips
-from runtime.formats import read_clip
-from runtime.ground import MIN_FLOOR_PIXELS, _angle_deg, _unit, floor_mask, rotation_between
-from runtime.pipeline import Renderer
+from diffren.runtime.eval import metrics
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.cpu import isa_summary
+from diffren.runtime.models.gbuffer_decoders import RELATIVE_DEPTH
+from diffren.runtime.eval.evaluate import list_clips
+from diffren.runtime.io.formats import read_clip
+from diffren.runtime.stages.ground import MIN_FLOOR_PIXELS, _angle_deg, _unit, floor_mask, rotation_between
+from diffren.runtime.pipelines.renderer import Renderer
 
 
 

@@ -4,7 +4,7 @@ Euler × STEPS, once per (lights, march steps), and prints per-clip and mean ton
 the median time per clip. The quality tiers of runtime/pipeline.py QUALITY_PRESETS were chosen
 from its output (results/hint_quality.md).
 
-    python scripts/hint_quality_grid.py /work/data/eval [--bundle DIR] [--steps 2] [--max-clips N] [--configs 12x12,12x24,...]
+    python experiments/hint_quality_grid.py /work/data/eval [--bundle DIR] [--steps 2] [--max-clips N] [--configs 12x12,12x24,...]
 """
 from __future__ import annotations
 
@@ -13,12 +13,12 @@ import time
 
 import numpy as np
 
-from runtime.bundle import load_bundle
-from runtime.cpu import isa_summary
-from runtime.evaluate import image_scores, list_clips
-from runtime.formats import GBUFFERS, read_clip
-from runtime.hints import parse_hint_quality
-from runtime.pipeline import Renderer
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.cpu import isa_summary
+from diffren.runtime.eval.evaluate import image_scores, list_clips
+from diffren.runtime.io.formats import GBUFFERS, read_clip
+from diffren.runtime.shading.hints import parse_hint_quality
+from diffren.runtime.pipelines.renderer import Renderer
 
 
 def main() -> None:

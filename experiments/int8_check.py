@@ -1,6 +1,6 @@
 """fp32 vs int8 on this CPU: quality and time of the default render and decompose on the sample clip.
 
-    python scripts/int8_check.py [--bundle DIR] [--out results/int8.md] [--repeats 3]
+    python experiments/int8_check.py [--bundle DIR] [--out results/int8.md] [--repeats 3]
 
 Prints (and writes) one markdown table with the CPU's SIMD level (runtime/cpu.py), so every
 figure says which ISA it came from. Times are medians of interleaved repeats of the pipeline
@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.bundle import load_bundle
-from runtime.cli import SAMPLE_CLIP
-from runtime.cpu import cpu_flags, isa_summary
-from runtime.evaluate import gbuffer_scores, image_scores
-from runtime.formats import GBUFFERS, read_clip
-from runtime.pipeline import Renderer
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.cli import SAMPLE_CLIP
+from diffren.runtime.cpu import cpu_flags, isa_summary
+from diffren.runtime.eval.evaluate import gbuffer_scores, image_scores
+from diffren.runtime.io.formats import GBUFFERS, read_clip
+from diffren.runtime.pipelines.renderer import Renderer
 
 
 def main() -> None:

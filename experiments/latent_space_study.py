@@ -30,7 +30,7 @@ Measured per candidate:
 The shipped VAE (``--shipped``, /work/ckpt_final4/vae.*) is scored on the same held-out
 frames as the reference for what longer training (and training on all nine kinds) gives.
 
-    python scripts/latent_space_study.py --data /work/data/train2 --eval-data /work/data/eval \\
+    python experiments/latent_space_study.py --data /work/data/train2 --eval-data /work/data/eval \\
         --train-clips 300 --steps 1500 --batch 4 --crop 64 --threads 1 --work /work/study
 
 Trained study VAEs and per-candidate results are kept under ``--work`` and reused when a
@@ -54,8 +54,8 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from runtime.encodings import rgb_encode  # noqa: E402
-from runtime.metrics import psnr  # noqa: E402
+from diffren.runtime.encodings import rgb_encode  # noqa: E402
+from diffren.runtime.eval.metrics import psnr  # noqa: E402
 
 #: key → (label, VAE channel_mult, latent channels). The first is the current latent space.
 CANDIDATES: dict[str, tuple[str, tuple[int, ...], int]] = {
@@ -73,8 +73,8 @@ def load_rgb(data_dir: str | Path, max_clips: int | None = None, frames: int | N
     """RGB frames of the first ``max_clips`` clips of ``data_dir`` (sorted) as
     ``rgb_encode`` images [N, 3, H, W] float32 in [−1, 1]; ``frames``: that many evenly
     spaced frames per clip (default all)."""
-    from runtime.formats import read_clip
-    from train.data import list_clips
+    from diffren.runtime.io.formats import read_clip
+    from diffren.train.data import list_clips
 
     clips = list_clips(data_dir)[:max_clips]
     if not clips:
@@ -107,7 +107,7 @@ def sample_crops(images: np.ndarray, batch: int, rng: np.random.Generator, crop:
 
 def candidate_config(key: str, **over):
     """The study VAE config of candidate ``key`` (``over``: e.g. smaller widths for tests)."""
-    from train.vae import StudyVAEConfig
+    from diffren.train.vae import StudyVAEConfig
 
     _, mult, ch = CANDIDATES[key]
     return StudyVAEConfig(**{"channel_mult": mult, "latent_channels": ch, **over})
@@ -154,7 +154,7 @@ def train_vae_rgb(cfg, images: np.ndarray, s: TrainSettings, eval_images: np.nda
                   log=print) -> tuple[torch.nn.Module, dict]:
     """Train a VAE of ``cfg`` from scratch on ``images`` (the trainer's objective); returns
     (vae in eval mode, info: loss curve, PSNR curve, s/step)."""
-    from train.vae import VAE
+    from diffren.train.vae import VAE
 
     torch.manual_seed(s.seed)
     vae = VAE(cfg)
@@ -229,9 +229,9 @@ def time_vae(vae, size: int = FRAME, frames: int = 8, repeats: int = 5) -> dict:
 def unet_configs(latent_channels: int, small: bool = False) -> dict:
     """The shipped UNet configs with channels adapted to ``latent_channels`` C:
     forward (x C, cond 5·(C+1), env encoder input 3·C) and inverse (x C, cond C)."""
-    from runtime.formats import GBUFFERS
-    from train.env_encoder import EnvEncoderConfig
-    from train.unet import UNetConfig
+    from diffren.runtime.io.formats import GBUFFERS
+    from diffren.train.env_encoder import EnvEncoderConfig
+    from diffren.train.unet import UNetConfig
 
     C = latent_channels
     kw = {"in_channels": C, "out_channels": C}
@@ -269,10 +269,10 @@ def time_unet(latent_channels: int, h: int, w: int, batch: int = 4, frames: int 
 
 def _time_one_unet(ucfg, ecfg, C: int, h: int, w: int, batch: int, frames: int, train_steps: int, infer_repeats: int,
                    seed: int) -> dict:
-    from runtime.formats import GBUFFERS
-    from train.edm import EDMDenoiser, edm_loss
-    from train.env_encoder import EnvEncoder
-    from train.unet import SpatioTemporalUNet
+    from diffren.runtime.io.formats import GBUFFERS
+    from diffren.train.edm import EDMDenoiser, edm_loss
+    from diffren.train.env_encoder import EnvEncoder
+    from diffren.train.unet import SpatioTemporalUNet
 
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
@@ -371,7 +371,7 @@ def run_candidate(key: str, images: np.ndarray, eval_images: np.ndarray, s: Trai
 
 
 def shipped_reference(ckpt_dir: str | Path, eval_images: np.ndarray) -> dict | None:
-    from train.checkpoint import load_checkpoint
+    from diffren.train.checkpoint import load_checkpoint
 
     if not (Path(ckpt_dir) / "vae.json").is_file():
         return None
@@ -389,7 +389,7 @@ def interleaved_timings(results: list[dict], rounds: int = 3, unet_steps: int = 
     replace ``vae_time`` / ``unet`` by the per-quantity median over rounds: the first-pass
     timings ran minutes apart, under whatever else the machine was running then (kept as
     ``timing_first_pass``). The VAE timing does not depend on the weights (fresh init)."""
-    from train.vae import VAE
+    from diffren.train.vae import VAE
 
     per = {r["key"]: [] for r in results}
     for i in range(rounds):
@@ -482,7 +482,7 @@ def write_report(results: list[dict], shipped: dict | None, meta: dict, md: Path
     js.write_text(json.dumps(doc, indent=1))
     s = meta["train"]
     L = ["# The latent space, measured (issue 11 part 4)", ""]
-    L.append(f"Produced by `scripts/latent_space_study.py`. Each candidate VAE (train/vae.py architecture family, "
+    L.append(f"Produced by `experiments/latent_space_study.py`. Each candidate VAE (train/vae.py architecture family, "
              f"base width {results[0]['settings']['vae']['base_channels']}, one ResBlock per level, mid attention) was "
              f"trained from scratch on the RGB frames of {meta['train_clips']} clips of `{meta['data']}` "
              f"({meta['train_images']} frames), {s['steps']} steps, batch {s['batch']}, crop {s['crop']}, lr {s['lr']}, "
@@ -622,7 +622,7 @@ def main(argv=None) -> int:
     if a.timing_rounds:
         interleaved_timings(results, a.timing_rounds, log=log)
     shipped = shipped_reference(a.shipped, eval_images) if a.shipped else None
-    meta = {"command": " ".join(["python", "scripts/latent_space_study.py", *(argv if argv is not None else sys.argv[1:])]),
+    meta = {"command": " ".join(["python", "experiments/latent_space_study.py", *(argv if argv is not None else sys.argv[1:])]),
             "data": a.data, "eval_data": a.eval_data, "train_clips": len(names), "train_images": int(len(images)),
             "eval_clips": len(eval_names), "eval_frames": a.eval_frames, "eval_images": int(len(eval_images)),
             "train": asdict(s), "threads": a.threads, "torch": torch.__version__, "cpu_flags": cpu_flags(),

@@ -2,12 +2,12 @@
 
 For every clip of a split: the det. decomposition with the clip's coverage and cameras, with
 ``level_floor="off"``, with the floor turned but its pixels' own directions kept
-(``LevelFloor(flatten=False)``, sessions 8–13) and as shipped (turned, then flattened to one plane),
+(``LevelFloor(flatten=False)``, the stage before 2026-12-20) and as shipped (turned, then flattened to one plane),
 the static-scene stage off in all three, so that only this stage differs. Scored against the
 truth: mean angular error over covered pixels (Table 3's metric), over the true floor
-(scripts/normal_error_regions.py's region) and over the rest (objects), and the frames it turned.
+(experiments/normal_error_regions.py's region) and over the rest (objects), and the frames it turned.
 
-    python scripts/level_floor_check.py SPLIT [SPLIT …] [--bundle DIR] [--max-turn 25] [--out results/stage7/level_floor.md]
+    python experiments/level_floor_check.py SPLIT [SPLIT …] [--bundle DIR] [--max-turn 25] [--out results/stage7/level_floor.md]
         [--picture results/stage7/level_floor.png]   # the clip with the largest gain: input, truth, estimate, levelled
 """
 from __future__ import annotations
@@ -19,13 +19,13 @@ from pathlib import Path
 import numpy as np
 
 from normal_error_regions import regions
-from runtime import metrics
-from runtime.bundle import load_bundle
-from runtime.cpu import isa_summary
-from runtime.evaluate import list_clips
-from runtime.formats import read_clip
-from runtime.ground import LevelFloor
-from runtime.pipeline import Renderer
+from diffren.runtime.eval import metrics
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.cpu import isa_summary
+from diffren.runtime.eval.evaluate import list_clips
+from diffren.runtime.io.formats import read_clip
+from diffren.runtime.stages.ground import LevelFloor
+from diffren.runtime.pipelines.renderer import Renderer
 
 
 def check(r: Renderer, split, keep: dict | None = None) -> list[dict]:
@@ -93,7 +93,7 @@ def main() -> None:
     if a.out:
         Path(a.out).write_text(text)
     if a.picture and best:
-        from runtime.preview import contact_sheet, write_png
+        from diffren.runtime.outputs.preview import contact_sheet, write_png
 
         write_png(a.picture, contact_sheet(best["rows"]))
 

@@ -4,7 +4,7 @@ covered pixels: the estimate's and the truth's means, their per-pixel correlatio
 least-squares fit truth ≈ a + b·estimate, and the mean over clips of the RMSE (Table 3's aggregation)
 of the estimate, of the split's own mean as a constant and of 0.
 
-    python scripts/material_correlation.py held-out=/work/mcache_eval tuning=/work/mcache_tune \
+    python experiments/material_correlation.py held-out=/work/mcache_eval tuning=/work/mcache_tune \
         [--out results/stage13/material_correlation.md]
 """
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Score trained material heads (train/material_head.py) against the estimate they correct, per split.
 
-    python scripts/material_head_check.py --ckpt C=/work/mh_C --cache held-out=/work/mcache_eval \
+    python experiments/material_head_check.py --ckpt C=/work/mh_C --cache held-out=/work/mcache_eval \
         --cache tuning=/work/mcache_tune --cache "training (every 23rd)=/work/mcache_train3::23" \
         --out results/stage12/material_head.md
 
@@ -16,8 +16,8 @@ from pathlib import Path
 
 import torch
 
-from train.checkpoint import load_checkpoint
-from train.train_material_head import evaluate, load_clip
+from diffren.train.checkpoint import load_checkpoint
+from diffren.train.train_material_head import evaluate, load_clip
 
 
 def main() -> None:
@@ -47,7 +47,7 @@ def main() -> None:
             rows.append(f"| {split} ({len(clips)}) | {name} ({extra.get('step')} steps) | {albedo} | "
                         f"{r['roughness_estimate_rmse']:.4f} → {r['roughness_head_rmse']:.4f} | "
                         f"{r['metallic_estimate_rmse']:.4f} → {r['metallic_head_rmse']:.4f} |")
-    text = ("Material head against the estimate it corrects (`scripts/material_head_check.py`); per buffer the "
+    text = ("Material head against the estimate it corrects (`experiments/material_head_check.py`); per buffer the "
             "mean over clips of the RMSE on covered pixels, estimate → head.\n\n"
             "| split (clips) | head | albedo PSNR (sRGB) ↑ | roughness RMSE ↓ | metallic RMSE ↓ |\n|---|---|---|---|---|\n"
             + "\n".join(rows) + "\n")

@@ -24,7 +24,7 @@ the ground truth (albedo, normal or coverage discontinuity), where upsamplers di
 other columns are over all surface pixels. The upsamplers' parameters were chosen on the
 first seed (the sweep tables); the second seed is held out.
 
-    python scripts/measure_upsampling.py [--seeds 900000,901000] [--clips 4] [--work /tmp/diffren_upsampling]
+    python experiments/measure_upsampling.py [--seeds 900000,901000] [--clips 4] [--work /tmp/diffren_upsampling]
 """
 from __future__ import annotations
 
@@ -40,9 +40,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from runtime import footage as FT  # noqa: E402
-from runtime.evaluate import gbuffer_scores, image_scores  # noqa: E402
-from runtime.formats import GBUFFERS, read_clip  # noqa: E402
+from diffren.runtime.io import footage as FT  # noqa: E402
+from diffren.runtime.eval.evaluate import gbuffer_scores, image_scores  # noqa: E402
+from diffren.runtime.io.formats import GBUFFERS, read_clip  # noqa: E402
 
 METHODS = ("bilinear", "jbf", "guided", "jbu")
 RELIT_METHODS = ("bilinear", "guided", "jbu")
@@ -56,7 +56,7 @@ ND = {"roughness_rmse": 4, "metallic_rmse": 4, "edge_roughness_rmse": 4}
 def synth(out: Path, res: int, clips: int, seed: int) -> None:
     if (out / "index.json").is_file() and len(list(out.glob("clip_*.relit"))) >= clips:
         return
-    cmd = [sys.executable, "-m", "runtime.cli", "synth", "--out", str(out), "--clips", str(clips), "--seed", str(seed),
+    cmd = [sys.executable, "-m", "diffren.runtime.cli", "synth", "--out", str(out), "--clips", str(clips), "--seed", str(seed),
            "--res", str(res), "--frames", "4", "--spp", "16", "--relit", "--no-progress"]
     print("+", " ".join(cmd), flush=True)
     subprocess.run(cmd, cwd=ROOT, check=True)
@@ -191,7 +191,7 @@ def measure(seed: int, lo_dir: Path, hi_dir: Path, clips: int, renderer, det: bo
 def to_markdown(results: dict, bundle, det: bool) -> str:
     seeds = list(results)
     L = ["# Upsampling the footage path: naive vs guided (512² from the models' 128²)", "",
-         f"Produced by `scripts/measure_upsampling.py`: synth clips of seeds {', '.join(map(str, seeds))} "
+         f"Produced by `experiments/measure_upsampling.py`: synth clips of seeds {', '.join(map(str, seeds))} "
          f"({', '.join(str(results[s]['clips']) for s in seeds)} clips, 4 frames each), each rendered at 128² and "
          f"512²; bundle `{Path(bundle.path).name}`, decompose {'det. one-step' if det else 'sampled'}. G-buffers "
          "scored with runtime/evaluate.py `gbuffer_scores` against the 512² ground truth (surface pixels, buffers "
@@ -251,8 +251,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "upsampling.md")
     a = ap.parse_args(argv)
 
-    from runtime.bundle import load_bundle
-    from runtime.pipeline import Renderer
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
 
     bundle = load_bundle(a.bundle, threads=a.threads)
     renderer = Renderer(bundle)

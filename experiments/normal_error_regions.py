@@ -12,7 +12,7 @@ also splits the error into a **bias** (the angle between the mean estimated norm
 one: a wrong plane orientation, i.e. camera pitch) and a **spread** (the mean angle of the
 estimates to their own mean: noise and shading leaking into the normals).
 
-    python scripts/normal_error_regions.py /work/data/eval [--bundle DIR] [--clips 8] [--refine edges|none] \
+    python experiments/normal_error_regions.py /work/data/eval [--bundle DIR] [--clips 8] [--refine edges|none] \
         [--out results/normal_errors.md]
 
 ``--refine``: decompose's edge refinement (runtime/refine.py; the default ``edges``), to see which
@@ -27,12 +27,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from runtime.bundle import load_bundle
-from runtime.cpu import isa_summary
-from runtime.evaluate import list_clips
-from runtime.formats import read_clip
-from runtime.pipeline import Renderer
-from runtime.refine import REFINES
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.cpu import isa_summary
+from diffren.runtime.eval.evaluate import list_clips
+from diffren.runtime.io.formats import read_clip
+from diffren.runtime.pipelines.renderer import Renderer
+from diffren.runtime.stages.refine import REFINES
 
 EDGE_DEG, EDGE_PX, FLOOR_DEG = 20.0, 2, 2.0
 
@@ -108,7 +108,7 @@ def main() -> None:
     lines = [
         "# Where the normal error lies",
         "",
-        f"`python scripts/normal_error_regions.py {a.split} --clips {a.clips}` (bundle: "
+        f"`python experiments/normal_error_regions.py {a.split} --clips {a.clips}` (bundle: "
         f"{a.bundle or 'shipped'}; the det. decomposition, refine {a.refine}). CPU: {isa_summary()}.",
         f"Regions from the ground-truth normals: edge = within {EDGE_PX} px of a > {EDGE_DEG:.0f}° discontinuity; "
         f"floor = the frame's dominant orientation (within {FLOOR_DEG:.0f}°); interior = the rest.",

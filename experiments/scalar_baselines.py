@@ -5,7 +5,7 @@ oracle). An RMSE is only a result where it beats them (issue 12: roughness ≤ 0
 Per clip: the fraction of covered pixels that are metal (truth > 0.5), and each estimate's RMSE and
 mean; then the means over clips (as `diffren eval` averages them).
 
-    python scripts/scalar_baselines.py /work/data/eval [--bundle DIR] [--clips 8] [--out results/scalar_baselines.md]
+    python experiments/scalar_baselines.py /work/data/eval [--bundle DIR] [--clips 8] [--out results/scalar_baselines.md]
 """
 from __future__ import annotations
 
@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.bundle import load_bundle
-from runtime.cpu import isa_summary
-from runtime.evaluate import list_clips
-from runtime.formats import read_clip
-from runtime.pipeline import Renderer
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.cpu import isa_summary
+from diffren.runtime.eval.evaluate import list_clips
+from diffren.runtime.io.formats import read_clip
+from diffren.runtime.pipelines.renderer import Renderer
 
 BUFFERS = ("roughness", "metallic")
 
@@ -57,7 +57,7 @@ def main() -> None:
                                                                                                     (1, "est_mean"))},
                      **{f"{b}_rmse": round(_rmse(x[b][1], x[b][0]), 3) for b in BUFFERS}})
     lines = ["# Roughness and metallic against constant baselines", "",
-             f"`python scripts/scalar_baselines.py {a.split} --clips {a.clips}` (bundle: {a.bundle or 'shipped'}; the "
+             f"`python experiments/scalar_baselines.py {a.split} --clips {a.clips}` (bundle: {a.bundle or 'shipped'}; the "
              f"default det. decomposition; RMSE over covered pixels, mean over clips). CPU: {isa_summary()}.", "",
              "| buffer | predictor | RMSE ↓ |", "|---|---|---|", *table, "", "Per clip:", "", "```",
              *[json.dumps(x) for x in rows], "```", ""]

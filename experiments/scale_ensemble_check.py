@@ -1,10 +1,10 @@
-"""A scale test-time ensemble for the det. decomposition, measured (session 13; not built into the runtime).
+"""A scale test-time ensemble for the det. decomposition, measured 2026-12-20 (not built into the runtime).
 
 The clip's frames (and coverage) are upsampled by SCALE (bilinear), decomposed with the default det. path
 (the clip's cameras given, no edge refinement), and the buffers brought back to the clip's size (area
 averaging; normals renormalised); scored alone and averaged with the 1× estimate, against the truth:
 
-    python scripts/scale_ensemble_check.py /work/data/tune --scale 2 --max-clips 12 --out results/stage12/scale_ensemble_tune.md
+    python experiments/scale_ensemble_check.py /work/data/tune --scale 2 --max-clips 12 --out results/stage12/scale_ensemble_tune.md
 """
 from __future__ import annotations
 
@@ -14,10 +14,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from runtime.bundle import load_bundle
-from runtime.evaluate import gbuffer_scores, list_clips
-from runtime.formats import GBUFFERS, read_clip
-from runtime.pipeline import Renderer
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.eval.evaluate import gbuffer_scores, list_clips
+from diffren.runtime.io.formats import GBUFFERS, read_clip
+from diffren.runtime.pipelines.renderer import Renderer
 
 METRICS = ("normal_angular_deg", "albedo_psnr", "albedo_si_psnr", "roughness_rmse", "metallic_rmse", "depth_si_rmse")
 
@@ -59,7 +59,7 @@ def main() -> None:
         for name, est in zip(rows, (e1, e2, both)):
             rows[name].append(gbuffer_scores(est, gt, alpha))
     lines = [f"Scale ensemble on `{a.split}`, {len(clips)} clips, det. decomposition without refinement "
-             f"(`scripts/scale_ensemble_check.py --scale {a.scale:g}`); means over clips.", "",
+             f"(`experiments/scale_ensemble_check.py --scale {a.scale:g}`); means over clips.", "",
              "| estimate | normals ° | albedo PSNR | albedo si-PSNR | roughness RMSE | metallic RMSE | depth si-RMSE |",
              "|---|---|---|---|---|---|---|"]
     for name, v in rows.items():

@@ -1,20 +1,19 @@
 #!/usr/bin/env bash
-# Stage 10 (session 12): the shipped stage-9 det. chain continued on fresh clips.
-# /work did not survive session 11, so instead of re-rendering the same 2,000 seed-2000 clips stage 9
-# was trained on, new ones are rendered (seed 4000: clip seeds are SeedSequence([S, k]) draws, so no
-# clip repeats a stage-9 one), as many as the session's first ~35 minutes of both cores allow:
+# Stage 10 (2026-12-20), measured and not shipped: the shipped stage-9 det. chain continued on fresh clips
+# (seed 4000: clip seeds are SeedSequence([S, k]) draws, so no clip repeats a stage-9 one), as many as
+# ~35 minutes of both cores allow:
 #   1. synth-v2 clips, seed 4000 (two --shard processes; stopped by hand, the count is in TRAINING.md);
-#      the held-out (seed 900000) and tuning (seed 700000) splits as in sessions 8–11;
+#      the held-out (seed 900000) and tuning (seed 700000) splits as in stages 8–9;
 #   2. their guided G-buffer caches, made with the shipped bundle (E2E uses only the cached frames,
 #      targets and coverage);
 #   3. F, G side by side, one core each, from the shipped stage-9 checkpoints (`diffren train recover`):
 #      F the stage-9 recipe (UNet lr 4e-5), G with UNet lr 1e-4; both mirror their windows (--augment);
-#   4. both scored on the tuning and held-out splits (scripts/fit_gap.py, torch chain), the chosen one
+#   4. both scored on the tuning and held-out splits (experiments/fit_gap.py, torch chain), the chosen one
 #      (WINNER=F|G) exported and evaluated as deployed.
 # Every step resumes where it stopped.
-# Session 12 stopped step 1 at 687 clips (clip_00000 … clip_00688 but 00685 and 00687: the two shards'
+# The measured run stopped step 1 at 687 clips (clip_00000 … clip_00688 but 00685 and 00687: the two shards'
 # clips in flight when they were stopped) and ran step 3 with STEPS=3600:
-#   DATA=/work/data CKPT=/work/ckpt_s9 WORK=/work CLIPS=2000 WINNER=F STEPS=3600 bash scripts/stage10.sh
+#   DATA=/work/data CKPT=/work/ckpt_s9 WORK=/work CLIPS=2000 WINNER=F STEPS=3600 bash experiments/stage10.sh
 set -euo pipefail
 DATA=${DATA:-/work/data}; CKPT=${CKPT:-/work/ckpt_s9}; WORK=${WORK:-/work}; WINNER=${WINNER:-F}
 CLIPS=${CLIPS:-2000}; STEPS=${STEPS:-3600}
@@ -46,7 +45,7 @@ $E2E --out "$WORK/ckpt_F" --seed 50 --lr-unet 4e-5 &
 $E2E --out "$WORK/ckpt_G" --seed 51 --lr-unet 1e-4 &
 wait
 # 4.
-python scripts/fit_gap.py --ckpt "$CKPT" --ckpt "$WORK/ckpt_F" --ckpt "$WORK/ckpt_G" --joint-ckpt "$CKPT" \
+python experiments/fit_gap.py --ckpt "$CKPT" --ckpt "$WORK/ckpt_F" --ckpt "$WORK/ckpt_G" --joint-ckpt "$CKPT" \
   --train-cache "$WORK/ggcache3" --train-clips 0:640:40 --cache "held-out=$WORK/ggcache_eval" --cache "tuning=$WORK/ggcache_tune" --bundle runtime/assets/bundle \
   --out results/stage11/fit_gap.md
 rm -rf "$WORK/ckpt_s10" && cp -r "$CKPT" "$WORK/ckpt_s10"

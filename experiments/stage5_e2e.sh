@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# Stage 5 (session 6): the det. inverse model fine-tuned end to end through its decoders
+# Stage 5 (2026-12-16), measured and not shipped: the det. inverse model fine-tuned end to end through its decoders
 # (train/e2e_inverse.py; issue 12 part 2), on top of the stage-4 bundle. Everything else ships
 # unchanged (re-exported from `diffren train recover`). Every step resumes where it stopped.
-#   DATA=/work/data CKPT=/work/ckpt_final4 WORK=/work bash scripts/stage5_e2e.sh
-# Needs scripts/stage4_guided.sh's bundle copy ($WORK/bundle_cache: the stage-4 bundle with its
+#   DATA=/work/data CKPT=/work/ckpt_final4 WORK=/work bash experiments/stage5_e2e.sh
+# Needs scripts/recipe/03_stage_4.sh's bundle copy ($WORK/bundle_cache: the stage-4 bundle with its
 # exposure references) and guided-gbuffer caches; 800 training clips here.
 set -euo pipefail
 DATA=${DATA:-/work/data}; CKPT=${CKPT:-/work/ckpt_final4}; WORK=${WORK:-/work}

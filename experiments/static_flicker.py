@@ -3,7 +3,7 @@
 the estimate's ≤ 1.5× the truth's). Flicker = mean |frame-to-frame change| of the sRGB albedo over
 pixels covered in both frames (runtime/evaluate.py gbuffer_scores).
 
-    python scripts/static_flicker.py /work/data/eval
+    python experiments/static_flicker.py /work/data/eval
 """
 from __future__ import annotations
 
@@ -11,10 +11,10 @@ import sys
 
 import numpy as np
 
-from runtime.bundle import load_bundle
-from runtime.evaluate import gbuffer_scores, list_clips
-from runtime.formats import GBUFFERS, read_clip
-from runtime.pipeline import Renderer
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.eval.evaluate import gbuffer_scores, list_clips
+from diffren.runtime.io.formats import GBUFFERS, read_clip
+from diffren.runtime.pipelines.renderer import Renderer
 
 
 def main(split: str) -> None:

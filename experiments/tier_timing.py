@@ -7,7 +7,7 @@ both alike; reports per tier the median seconds per clip and the median of the p
 ratios tier / preview, with the stage times of the tiers (the hints run on a worker thread beside
 the encoders and the denoiser, so stage times overlap and need not add up to the wall time).
 
-    python scripts/tier_timing.py /work/data/eval [--bundle DIR] [--threads 2] [--rounds 3] [--max-clips N]
+    python experiments/tier_timing.py /work/data/eval [--bundle DIR] [--threads 2] [--rounds 3] [--max-clips N]
         [--tiers fast,balanced] [--out results/stage7/tier_timing.md]
 """
 from __future__ import annotations
@@ -18,12 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.bundle import load_bundle
-from runtime.cpu import isa_summary
-from runtime.evaluate import list_clips
-from runtime.formats import GBUFFERS, read_clip
-from runtime.hints import preview_render
-from runtime.pipeline import Renderer, quality_preset
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.cpu import isa_summary
+from diffren.runtime.eval.evaluate import list_clips
+from diffren.runtime.io.formats import GBUFFERS, read_clip
+from diffren.runtime.shading.hints import preview_render
+from diffren.runtime.pipelines.renderer import Renderer, quality_preset
 
 
 def main() -> None:

@@ -4,7 +4,7 @@ as given (``native``) and at the bundle's training size (the frames resized down
 up by the default joint bilateral upsampling), scored against the clip's own ground truth with Table 3's
 protocol (runtime/evaluate.py ``gbuffer_scores``), and timed.
 
-    python scripts/work_res_check.py SPLIT [SPLIT …] [--bundle DIR] [--max-clips N] [--out results/stage14/work_res.md]
+    python experiments/work_res_check.py SPLIT [SPLIT …] [--bundle DIR] [--max-clips N] [--out results/stage14/work_res.md]
         [--relight]   # also `diffren relight CLIP --env TWIN/env.exr` against each clip's relit twin (Table 2's protocol)
 
 Splits at other resolutions come from the same seeds as the held-out split, e.g.
@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime import cli
-from runtime.bundle import load_bundle
-from runtime.cpu import isa_summary
-from runtime.evaluate import gbuffer_scores, image_scores, list_clips
-from runtime.formats import GBUFFERS, read_clip
+from diffren.runtime import cli
+from diffren.runtime.models.bundle import load_bundle
+from diffren.runtime.cpu import isa_summary
+from diffren.runtime.eval.evaluate import gbuffer_scores, image_scores, list_clips
+from diffren.runtime.io.formats import GBUFFERS, read_clip
 
 KEYS = (("albedo_psnr", "albedo PSNR", "{:.2f}"), ("albedo_si_psnr", "si-PSNR", "{:.2f}"),
         ("normal_angular_deg", "normals °", "{:.2f}"), ("roughness_rmse", "roughness", "{:.3f}"),

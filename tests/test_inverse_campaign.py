@@ -48,6 +48,7 @@ def test_footage_transform_is_linear_ldr_or_hdr():
 def test_losses_are_zero_at_the_truth_and_positive_elsewhere(clips):
     pool = C.ClipPool(clips / "cache")
     assert pool.refresh(clips / "train", 10) == 3
+    assert all(bool(c["hint_checked"]) for c in pool.clips)  # the geometry hint was looked for once
     x, t = C.make_batch(pool, np.random.default_rng(0), 2, 2)
     # raw outputs that decode to the targets
     eps = 1e-4
@@ -91,3 +92,27 @@ def test_short_campaign_scores_promotes_and_resumes(clips, tmp_path):
     shutil.rmtree(tmp_path / "state" / "last")
     shutil.copytree(out, tmp_path / "state" / "resume")
     assert C.Campaign(a, config=small).state["step"] == 5
+
+
+def test_batches_carry_the_geometry_hint_in_about_half_the_windows(clips):
+    """Clips with a hint get it in ≈ HINT_P of the windows (mirrored with the frames), zeros otherwise."""
+    from diffren.runtime.pixel_inverse import IN
+
+    pool = C.ClipPool(clips / "cache")
+    pool.refresh(clips / "train", 10)
+    for c in pool.clips:  # a known hint: a ramp along x
+        F, H, W = c["rgb"].shape[:3]
+        c["hint_depth"] = np.broadcast_to(np.linspace(-1, 1, W, dtype=np.float16), (F, H, W)).copy()
+        c["hint_confidence"] = np.ones((F, H, W), np.float16)
+    rng = np.random.default_rng(0)
+    with_hint, mirrored = 0, 0
+    n = 60
+    for _ in range(n):
+        x, _ = C.make_batch(pool, rng, 1, 2)
+        h = x[:, IN["hint_depth"]].numpy()
+        if x[:, IN["hint_confidence"]].numpy().max() > 0:
+            with_hint += 1
+            mirrored += bool(h[0, 0, 0, 0] > h[0, 0, 0, -1])  # the ramp runs the other way when mirrored
+        else:
+            assert not h.any()
+    assert abs(with_hint / n - C.HINT_P) < 0.2 and 0 < mirrored < with_hint

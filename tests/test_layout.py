@@ -48,7 +48,7 @@ def _imports(path: Path) -> set[str]:
 def test_code_imports_one_name():
     """No file imports the bare top-level names (runtime, train, export, synth): only diffren.*."""
     bad = []
-    for top in TOPS + ("tests", "scripts", "diffren"):
+    for top in TOPS + ("tests", "scripts", "experiments", "diffren"):
         for p in _py_files(top) if (ROOT / top).is_dir() else []:
             for m in _imports(p):
                 if m.split(".")[0] in TOPS:

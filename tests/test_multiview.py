@@ -100,3 +100,62 @@ def test_no_hint_rather_than_a_wrong_one(case):
     assert hint is None and rec["hint"] is False and rec["why"]
     if case == "tiny baseline":
         assert rec["median_parallax_deg"] < MultiViewConfig().min_parallax_deg
+
+
+def _angle(a, b):
+    return float(np.degrees(np.arccos(np.clip(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)), -1, 1))))
+
+
+def _pose_errors(cams, est):
+    M0 = np.linalg.inv(cams[0].cam_to_world)
+    out = []
+    for j in range(1, len(cams)):
+        true = M0 @ cams[j].cam_to_world
+        got = est[j].cam_to_world
+        dR = got[:3, :3].T @ true[:3, :3]
+        rot_err = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+        rot = float(np.degrees(np.arccos(np.clip((np.trace(true[:3, :3]) - 1) / 2, -1, 1))))
+        out.append((rot_err, rot, _angle(got[:3, 3], true[:3, 3])))
+    return out
+
+
+def test_footage_poses_follow_the_true_ones_up_to_scale():
+    """runtime/stages/poses.py on frames of a moving camera, given the field of view: each frame's rotation
+    error is under 15 % of its true rotation from the first frame, its translation direction within 10°, and
+    depth triangulated from those poses matches the truth after one scale for the clip."""
+    from diffren.runtime.stages.poses import estimate_poses
+
+    cams = _orbit(30.0, 5)
+    rgb, Z = _scene(cams)
+    est, rec = estimate_poses(rgb, 40.0)
+    assert est is not None and rec["estimated"], rec
+    for rot_err, rot, dir_err in _pose_errors(cams, est):
+        assert rot_err < 0.15 * rot and dir_err < 10.0
+    hint, _ = MultiViewDepth()(rgb, est)
+    cov = (Z > 0) & (hint.confidence >= 0.5)
+    s = np.median(Z[cov] / hint.depth[cov])
+    assert np.median(np.abs(s * hint.depth[cov] - Z[cov]) / Z[cov]) < 0.1
+
+
+@pytest.mark.xfail(strict=True, reason="the issue's target (rotation within 1°, translation direction within 3°) "
+                                       "is not met: the tracks drift (runtime/stages/poses.py docstring)")
+def test_footage_poses_meet_the_absolute_target():
+    from diffren.runtime.stages.poses import estimate_poses
+
+    cams = _orbit(30.0, 5)
+    rgb, _ = _scene(cams)
+    est, _ = estimate_poses(rgb, 40.0)
+    assert all(r < 1.0 and d < 3.0 for r, _, d in _pose_errors(cams, est))
+
+
+@pytest.mark.parametrize("case", ["static", "rotation"])
+def test_footage_without_a_baseline_gets_no_poses(case):
+    from diffren.runtime.stages.poses import estimate_poses
+
+    if case == "static":
+        cams = [_look([0.0, 1.6, 3.5])] * 4
+    else:
+        cams = [_look([0.0, 1.6, 3.5], (np.sin(a) * 2, 0.5, 0.0)) for a in np.radians([-6, -2, 2, 6])]
+    rgb, _ = _scene(cams)
+    est, rec = estimate_poses(rgb, 40.0)
+    assert est is None and not rec["estimated"] and rec["why"]

@@ -45,6 +45,8 @@ from .campaign_cli import EVAL_STEPS
 from .pixel_inverse import PixelInverseConfig, PixelInverseNet, activate
 
 ASSUMED_FOV = 40.0
+#: Share of the training windows with a geometry hint that get it (the rest: zeros, confidence 0).
+HINT_P = 0.5
 CACHE_FORMAT = "diffren-campaign-cache/1"
 
 
@@ -109,6 +111,33 @@ def load_cached(path: Path) -> dict:
         return {k: z[k] for k in z.files}
 
 
+def clip_hint(c: dict, cameras) -> dict:
+    """The geometry hint of a cached clip, computed by the runtime stage itself
+    (runtime/stages/multiview.py) from its frames and cameras: ``hint_depth`` / ``hint_confidence``
+    ``[F, H, W]`` float16, or none where the stage gives no hint (static camera, pure rotation)."""
+    from diffren.runtime.stages.multiview import MultiViewDepth
+
+    hint, _ = MultiViewDepth()(c["rgb"].astype(np.float32), cameras)
+    if hint is None:
+        return {"hint_checked": np.array(True)}
+    d, conf = hint.network_hint()
+    return {"hint_checked": np.array(True), "hint_depth": d.astype(np.float16), "hint_confidence": conf.astype(np.float16)}
+
+
+def with_hint(path: Path, clip_dir: Path) -> dict:
+    """A cached clip with its geometry hint (computed once and written back into the cache)."""
+    c = load_cached(path)
+    if "hint_checked" not in c:
+        from diffren.runtime.io.formats import read_clip
+
+        cams = read_clip(clip_dir, buffers=("alpha",), load_env=False).cameras
+        c.update(clip_hint(c, cams))
+        tmp = path.with_name(f".{path.stem}.tmp.npz")
+        np.savez(tmp, **c)
+        os.replace(tmp, path)
+    return c
+
+
 def targets(c: dict) -> dict[str, np.ndarray]:
     """Unpremultiplied targets ``[F, H, W, C]`` and the coverage / object masks ``[F, H, W]``."""
     a = c["alpha"].astype(np.float32)
@@ -143,7 +172,7 @@ class ClipPool:
             if d.name in self.names or not (d / "clip.json").is_file():
                 continue
             try:
-                self.clips.append(dict(load_cached(cache_clip(d, self.cache_dir)), name=d.name))
+                self.clips.append(dict(with_hint(cache_clip(d, self.cache_dir), d), name=d.name))
             except Exception as e:  # a clip being written by a renderer: next time
                 print(f"[campaign] skipping {d.name} for now: {e}", flush=True)
                 continue
@@ -197,11 +226,16 @@ def make_batch(pool: ClipPool, rng: np.random.Generator, clips: int, window: int
         t = targets(sub)
         rgb = footage_transform(sub["rgb"].astype(np.float32), rng)
         fovs = sub["fovs"] if rng.random() > 0.3 else np.full(w, ASSUMED_FOV, np.float32)
+        hint = None  # the geometry hint in half of the windows that have one: the network works without
+        if "hint_depth" in sub and rng.random() < HINT_P:
+            hint = [sub["hint_depth"].astype(np.float32), sub["hint_confidence"].astype(np.float32)]
         if rng.random() < 0.5:  # mirror: x flips, and with it the normals' x
             rgb = rgb[:, :, ::-1]
             t = {k: v[:, :, ::-1] for k, v in t.items()}
             t["normal"] = t["normal"] * np.array([-1.0, 1.0, 1.0], np.float32)
-        xs.append(network_inputs(np.ascontiguousarray(rgb), fovs, reference=EXPOSURE_REFERENCE))
+            hint = None if hint is None else [h[:, :, ::-1] for h in hint]
+        hd, hc = (None, None) if hint is None else (np.ascontiguousarray(hint[0]), np.ascontiguousarray(hint[1]))
+        xs.append(network_inputs(np.ascontiguousarray(rgb), fovs, hd, hc, reference=EXPOSURE_REFERENCE))
         for k in ts:
             ts[k].append(np.ascontiguousarray(t[k]))
     x = torch.from_numpy(np.concatenate(xs))
@@ -276,11 +310,14 @@ def _absrel_scale_shift(p: np.ndarray, t: np.ndarray, m: np.ndarray) -> float:
 
 
 @torch.no_grad()
-def predict(net: PixelInverseNet, rgb: np.ndarray, fovs: np.ndarray, window: int | None = None) -> dict:
-    """Buffers of one clip (runtime/pixel_inverse.py decode_outputs); ``window`` 1: frame by frame."""
+def predict(net: PixelInverseNet, rgb: np.ndarray, fovs: np.ndarray, window: int | None = None,
+            hint: tuple | None = None) -> dict:
+    """Buffers of one clip (runtime/pixel_inverse.py decode_outputs); ``window`` 1: frame by frame;
+    ``hint``: (hint_depth, hint_confidence) of runtime/stages/multiview.py."""
     from diffren.runtime.pixel_inverse import decode_outputs
 
-    x = torch.from_numpy(network_inputs(rgb, fovs))
+    hd, hc = (None, None) if hint is None else (hint[0].astype(np.float32), hint[1].astype(np.float32))
+    x = torch.from_numpy(network_inputs(rgb, fovs, hd, hc))
     F = x.shape[0]
     w = F if window is None else window
     raw = torch.cat([net(x[i:i + w], min(w, F - i)) for i in range(0, F, w)])
@@ -316,14 +353,18 @@ def _aggregate(rows: list[dict]) -> dict:
 
 
 def evaluate(net: PixelInverseNet, tune_clips: list[dict], per_frame: bool = True) -> dict:
-    """Mean metrics over the tuning clips (video, and frame by frame), also for the floorless ones."""
+    """Mean metrics over the tuning clips without the geometry hint (video, and frame by frame), also for
+    the floorless ones; and for the clips with a hint, with it and without it."""
     out: dict = {}
-    video, single, floorless = [], [], []
+    video, single, floorless, hinted, unhinted = [], [], [], [], []
     for c in tune_clips:
         t = targets(c)
         rgb = c["rgb"].astype(np.float32)
         m = clip_metrics(predict(net, rgb, c["fovs"]), t)
         video.append(m)
+        if "hint_depth" in c:  # the same clips with the geometry hint (issue: with vs without)
+            hinted.append(clip_metrics(predict(net, rgb, c["fovs"], hint=(c["hint_depth"], c["hint_confidence"])), t))
+            unhinted.append(m)
         if str(c["layout"]) == "sky" or not _has_floor(c):
             floorless.append(m)
         if per_frame:
@@ -333,6 +374,8 @@ def evaluate(net: PixelInverseNet, tune_clips: list[dict], per_frame: bool = Tru
         out["per_frame"] = _aggregate(single)
     if floorless:
         out["floorless"] = _aggregate(floorless)
+    if hinted:
+        out["hint"], out["no_hint_same_clips"] = _aggregate(hinted), _aggregate(unhinted)
     out["clips"] = len(video)
     return out
 
@@ -536,15 +579,19 @@ def write_curve_md(curve: Path, out: Path) -> None:
              "Normals in degrees (object pixels: floor, walls, table and backdrop left out), albedo si-PSNR in dB "
              "(sRGB, per-channel scale), metallic RMSE against predicting 0, roughness RMSE against the clip's "
              "mean, depth abs-rel after each frame's scale and shift.", "",
+             "Without the geometry hint unless named; 'hint obj' is the object-pixel normal error on the clips "
+             "whose cameras move enough for runtime/stages/multiview.py, with the hint / without it.", "",
              "| step | date (UTC) | core-h | train clips | normals obj | normals all | floorless obj | per-frame obj "
-             "| albedo si | metal (0) | rough (mean) | rough corr | depth | promoted |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| hint obj (without) | albedo si | metal (0) | rough (mean) | rough corr | depth | promoted |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         v, pf, fl = r["video"], r.get("per_frame", {}), r.get("floorless", {})
+        h, nh = r.get("hint"), r.get("no_hint_same_clips")
+        hint = f"{h['normal_object_deg']:.2f} ({nh['normal_object_deg']:.2f})" if h else ""
         lines.append(
             f"| {r['step']} | {r['date']} | {r['core_hours']:.2f} | {r.get('train_clips', '')} | "
             f"{v['normal_object_deg']:.2f} | {v['normal_all_deg']:.2f} | {fl.get('normal_object_deg', float('nan')):.2f} "
-            f"| {pf.get('normal_object_deg', float('nan')):.2f} | {v['albedo_si_psnr']:.2f} | "
+            f"| {pf.get('normal_object_deg', float('nan')):.2f} | {hint} | {v['albedo_si_psnr']:.2f} | "
             f"{v['metallic_rmse']:.3f} ({v['metallic_rmse_zero']:.3f}) | {v['roughness_rmse']:.3f} "
             f"({v['roughness_rmse_mean']:.3f}) | {v['roughness_corr']:.2f} | {v['depth_absrel_ss']:.3f} | "
             f"{'yes' if r.get('promoted') else ''} |")

@@ -209,7 +209,8 @@ def fill_edge_aware(depth: np.ndarray, conf: np.ndarray, guide: np.ndarray, radi
     filled = num / np.maximum(den, 1e-6)
     if (den <= 1e-6).any():  # nothing confident nearby: the frame's confident median
         filled = np.where(den > 1e-6, filled, float(np.median(logz[c > 0])) if (c > 0).any() else 0.0)
-    return np.exp(np.where(c >= 0.5, logz, filled)).astype(np.float32)
+    lo, hi = (float(logz[c > 0].min()), float(logz[c > 0].max())) if (c > 0).any() else (0.0, 0.0)
+    return np.exp(np.where(c >= 0.5, logz, np.clip(filled, lo, hi))).astype(np.float32)
 
 
 class MultiViewDepth:
