@@ -19,14 +19,18 @@ from diffren.train.pixel_inverse import PixelInverseConfig  # noqa: E402
 def clips(tmp_path_factory):
     """Three tiny version-3 clips (train) and two (tuning), 32², 2 frames."""
     from diffren.runtime.io.formats import write_clip
+    from diffren.synth.cli import relit_scene
     from diffren.synth.layouts import make_scene_v3
     from diffren.synth.render import render_clip
 
     root = tmp_path_factory.mktemp("campaign")
     for split, seeds in (("train", (1, 2, 3)), ("tune", (101, 102))):
         for k, s in enumerate(seeds):
-            c = render_clip(make_scene_v3(s, "v3", frames=2, env_height=16), res=32, spp=2, aov_spp=2, threads=1)
-            write_clip(root / split / f"clip_{k:05d}", c)
+            desc = make_scene_v3(s, "v3", frames=2, env_height=16)
+            write_clip(root / split / f"clip_{k:05d}", render_clip(desc, res=32, spp=2, aov_spp=2, threads=1))
+            if split == "tune" and k == 0:  # one relit twin: the relighting score
+                write_clip(root / split / f"clip_{k:05d}.relit",
+                           render_clip(relit_scene(desc), res=32, spp=2, aov_spp=2, threads=1))
     return root
 
 
@@ -73,8 +77,8 @@ def test_short_campaign_scores_promotes_and_resumes(clips, tmp_path):
     assert st["step"] == 3 and st["core_seconds"] > 0
     rows = [json.loads(l) for l in (tmp_path / "state" / "curve.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [2] and rows[0]["promoted"] and rows[0]["clips"] == 2
-    for k in ("normal_object_deg", "albedo_si_psnr", "metallic_rmse_zero", "roughness_rmse_mean"):
-        assert np.isfinite(rows[0]["video"][k])
+    for k in ("normal_object_deg", "albedo_si_psnr", "metallic_rmse_zero", "roughness_rmse_mean", "relight_psnr"):
+        assert np.isfinite(rows[0]["video"][k])  # relighting: the one clip with a twin
     assert "| 2 |" in (tmp_path / "curve.md").read_text()
     assert (tmp_path / "state" / "best" / "ema.safetensors").is_file()
     # resumed: the step count, the optimiser and the curve continue

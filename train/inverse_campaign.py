@@ -17,7 +17,8 @@ One process does everything, so that the campaign's compute is one core's:
    are scored on the tuning split (:func:`evaluate`) and a row is appended to the learning curve
    (``DIR/curve.jsonl``, and ``results/inverse_campaign/curve.md`` via ``--curve-md``);
 4. **promotion** — the EMA weights become ``DIR/best`` only when object-pixel normals improve and
-   the albedo si-PSNR does not drop;
+   neither the relighting PSNR (:class:`RelightScorer`, the runtime's default relighting against the
+   path-traced twins) nor the albedo si-PSNR drops;
 5. **state** — ``DIR/last`` (weights, EMA, optimiser, step, core-seconds, RNG) every checkpoint and on
    SIGTERM/SIGINT; :func:`export_resume` writes the committed resume point (EMA weights + JSON).
 """
@@ -77,6 +78,7 @@ class CampaignArgs:
     curve_md: str | None = None
     no_render: bool = False
     eval_at: tuple[int, ...] = EVAL_STEPS
+    relight: bool = True
 
 
 # --------------------------------------------------------------------------- data
@@ -347,12 +349,53 @@ def clip_metrics(pred: dict, t: dict) -> dict:
     }
 
 
+class RelightScorer:
+    """Relighting PSNR of estimated buffers against the path-traced relit twin (``clip_X.relit``), as the
+    runtime relights by default: the albedo's gain fitted under the clip's own light
+    (runtime/stages/albedo_gain.py), then the shipped forward renderer at the ``fast`` tier under the
+    twin's light; PSNR of the tone-mapped frames over the twin's surface pixels (runtime/eval)."""
+
+    def __init__(self, split: Path, bundle=None, threads: int = 1):
+        from diffren.runtime.models.bundle import load_bundle
+        from diffren.runtime.pipelines.renderer import QUALITY_PRESETS, Renderer
+        from diffren.runtime.stages.albedo_gain import AlbedoGain
+
+        self.split, self.threads = Path(split), threads
+        self.renderer = Renderer(load_bundle(bundle, threads=threads))
+        self.tier = QUALITY_PRESETS["fast"]
+        self.gain = AlbedoGain()
+        self._clips: dict = {}
+
+    def _pair(self, name: str):
+        from diffren.runtime.io.formats import read_clip
+
+        if name not in self._clips:
+            relit = self.split / f"{name}.relit"
+            self._clips[name] = (read_clip(self.split / name), read_clip(relit)) if relit.is_dir() else None
+        return self._clips[name]
+
+    def __call__(self, name: str, pred: dict) -> float | None:
+        from diffren.runtime.eval.evaluate import image_scores
+        from diffren.runtime.models.pixel_estimator import premultiplied
+
+        pair = self._pair(name)
+        if pair is None:
+            return None
+        src, tgt = pair
+        gb = premultiplied(pred)
+        gb, _ = self.gain(gb, src.buffers["rgb"], src.env, src.cameras, src.env_to_world, threads=self.threads)
+        out = self.renderer.render(gb, tgt.env, tgt.cameras, tgt.env_to_world, steps=self.tier.steps,
+                                   sampler=self.tier.sampler, hint_quality=self.tier.hints)
+        return float(image_scores(out, tgt.buffers["rgb"], tgt.buffers["alpha"])["psnr"])
+
+
 def _aggregate(rows: list[dict]) -> dict:
     keys = rows[0].keys()
     return {k: float(np.nanmean([r[k] for r in rows])) for k in keys}
 
 
-def evaluate(net: PixelInverseNet, tune_clips: list[dict], per_frame: bool = True) -> dict:
+def evaluate(net: PixelInverseNet, tune_clips: list[dict], per_frame: bool = True,
+             relight: RelightScorer | None = None) -> dict:
     """Mean metrics over the tuning clips without the geometry hint (video, and frame by frame), also for
     the floorless ones; and for the clips with a hint, with it and without it."""
     out: dict = {}
@@ -360,7 +403,15 @@ def evaluate(net: PixelInverseNet, tune_clips: list[dict], per_frame: bool = Tru
     for c in tune_clips:
         t = targets(c)
         rgb = c["rgb"].astype(np.float32)
-        m = clip_metrics(predict(net, rgb, c["fovs"]), t)
+        pred = predict(net, rgb, c["fovs"])
+        m = clip_metrics(pred, t)
+        if relight is not None:
+            try:
+                r = relight(str(c["name"]), pred)
+            except Exception as e:  # a scoring failure must not stop the campaign: the row says nan
+                print(f"[campaign] relight score of {c['name']} failed: {type(e).__name__}: {e}", flush=True)
+                r = None
+            m["relight_psnr"] = float("nan") if r is None else r
         video.append(m)
         if "hint_depth" in c:  # the same clips with the geometry hint (issue: with vs without)
             hinted.append(clip_metrics(predict(net, rgb, c["fovs"], hint=(c["hint_depth"], c["hint_confidence"])), t))
@@ -407,6 +458,7 @@ class Campaign:
         self.rng = np.random.default_rng(a.seed)
         self._load()
         self.stop = False
+        self.relight: RelightScorer | None = None
 
     # ---- persistence
     def _load(self) -> None:
@@ -468,13 +520,17 @@ class Campaign:
     # ---- the loop
     def evaluate_and_record(self, tune: list[dict]) -> None:
         w0 = time.time()
-        m = evaluate(self.ema.model, tune)
+        if self.relight is None and self.a.relight:
+            self.relight = RelightScorer(Path(self.a.tune))
+        m = evaluate(self.ema.model, tune, relight=self.relight)
         row = {"step": self.state["step"], "date": _now(), "core_hours": round(self.state["core_seconds"] / 3600, 3),
                "train_clips": self.state.get("train_clips", 0), **m, "eval_seconds": round(time.time() - w0, 1)}
         best = self.state.get("best")
         v = m["video"]
+        # promoted when object-pixel normals improve and neither the relighting PSNR nor the albedo drops
         better = best is None or (v["normal_object_deg"] < best["normal_object_deg"]
-                                  and v["albedo_si_psnr"] >= best["albedo_si_psnr"] - 1e-9)
+                                  and v["albedo_si_psnr"] >= best["albedo_si_psnr"] - 1e-9
+                                  and not v.get("relight_psnr", 0.0) < best.get("relight_psnr", float("-inf")))
         row["promoted"] = bool(better)
         if better:
             from safetensors.torch import save_file
@@ -577,13 +633,14 @@ def write_curve_md(curve: Path, out: Path) -> None:
     lines = ["# Inverse campaign: learning curve (tuning split, EMA weights)", "",
              "`diffren train inverse-campaign` (train/inverse_campaign.py); each row is one evaluation. "
              "Normals in degrees (object pixels: floor, walls, table and backdrop left out), albedo si-PSNR in dB "
-             "(sRGB, per-channel scale), metallic RMSE against predicting 0, roughness RMSE against the clip's "
+             "(sRGB, per-channel scale), relighting PSNR against the path-traced twins (the runtime's default "
+             "relighting: albedo gain, the fast tier), metallic RMSE against predicting 0, roughness RMSE against the clip's "
              "mean, depth abs-rel after each frame's scale and shift.", "",
              "Without the geometry hint unless named; 'hint obj' is the object-pixel normal error on the clips "
              "whose cameras move enough for runtime/stages/multiview.py, with the hint / without it.", "",
              "| step | date (UTC) | core-h | train clips | normals obj | normals all | floorless obj | per-frame obj "
-             "| hint obj (without) | albedo si | metal (0) | rough (mean) | rough corr | depth | promoted |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| hint obj (without) | albedo si | relight dB | metal (0) | rough (mean) | rough corr | depth | promoted |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         v, pf, fl = r["video"], r.get("per_frame", {}), r.get("floorless", {})
         h, nh = r.get("hint"), r.get("no_hint_same_clips")
@@ -592,6 +649,7 @@ def write_curve_md(curve: Path, out: Path) -> None:
             f"| {r['step']} | {r['date']} | {r['core_hours']:.2f} | {r.get('train_clips', '')} | "
             f"{v['normal_object_deg']:.2f} | {v['normal_all_deg']:.2f} | {fl.get('normal_object_deg', float('nan')):.2f} "
             f"| {pf.get('normal_object_deg', float('nan')):.2f} | {hint} | {v['albedo_si_psnr']:.2f} | "
+            f"{v.get('relight_psnr', float('nan')):.2f} | "
             f"{v['metallic_rmse']:.3f} ({v['metallic_rmse_zero']:.3f}) | {v['roughness_rmse']:.3f} "
             f"({v['roughness_rmse_mean']:.3f}) | {v['roughness_corr']:.2f} | {v['depth_absrel_ss']:.3f} | "
             f"{'yes' if r.get('promoted') else ''} |")
