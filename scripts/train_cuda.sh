@@ -46,11 +46,11 @@ target() {  # NAME MORE → the absolute --steps: the recovered step + MORE, fix
 }
 RUN=(torchrun --standalone --nproc_per_node "$NGPU")
 # 3. the forward model + env encoder
-"${RUN[@]}" -m train.cli forward --data "$DATA/train3" --out "$CKPT" --steps "$(target forward "$FWD_MORE")" \
+"${RUN[@]}" -m diffren.train.cli forward --data "$DATA/train3" --out "$CKPT" --steps "$(target forward "$FWD_MORE")" \
   --device cuda --precision "$PRECISION" --batch "$BATCH" --frames 8 --frames-mix "$MIX" --lr "$LR" --seed 21 \
   --threads "$THREADS" --ckpt-every 1000 --log-every 50 --no-progress
 # 4. the det. inverse model (from its own recovered checkpoint, not from `inverse`)
-"${RUN[@]}" -m train.cli inverse-det --data "$DATA/train3" --out "$CKPT" --steps "$(target inverse_det "$DET_MORE")" \
+"${RUN[@]}" -m diffren.train.cli inverse-det --data "$DATA/train3" --out "$CKPT" --steps "$(target inverse_det "$DET_MORE")" \
   --device cuda --precision "$PRECISION" --batch "$BATCH" --frames 8 --frames-mix "$MIX" --lr "$LR" --seed 23 \
   --threads "$THREADS" --ckpt-every 1000 --log-every 50 --no-progress
 # 5. export (fp16-stored weights, int8 variants calibrated on four training clips), then the eval

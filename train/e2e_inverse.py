@@ -26,9 +26,9 @@ and the anchor's, so that every decoding path keeps them too). Measured reason (
 0.248) while normals improved; roughness and metallic are per-object constants that 800 clips let
 the shared UNet memorise.
 
-Pixel condition (``pixel_cond``, session 10): the det. UNet is grown by a zero-initialised patch stem
+Pixel condition (``pixel_cond``, stage 8 on): the det. UNet is grown by a zero-initialised patch stem
 (train/unet.py grow_pixel_stem) that reads the frames themselves, space-to-depth at the latent grid
-(runtime/guided.py det_pixel_cond, the same encodings the guided decoder reads), so that the model
+(runtime/models/det_condition.py det_pixel_cond, the same encodings the guided decoder reads), so that the model
 starts exactly where it was and its first layer sees pixels the 8×, 4-channel latent drops; the stem
 has its own learning rate (``lr_pixel``). Measured (runtime/assets/bundle/TRAINING.md stage 8): it
 fits the training clips better and the held-out ones no better, with 985 clips.
@@ -137,7 +137,7 @@ class E2EClips:
     clip the same renderer could have made, a mirrored scene under a mirrored env map. Windows are not
     reversed in time: the chain has no frame-position encoding (train/unet.py TemporalAttention; every
     other layer is per frame), so a reversed window gives the reversed output and the same loss
-    (tests/test_e2e_inverse.py test_chain_is_frame_order_equivariant). Session 11's run E drew a
+    (tests/test_e2e_inverse.py test_chain_is_frame_order_equivariant). The shipped stage-9 run drew a
     reversal too, which changed nothing but its random stream."""
 
     def __init__(self, files: list[Path], bundle: str, threads: int = 1, show_progress: bool = True,
@@ -176,7 +176,7 @@ class E2EClips:
 
     def cond(self, c: dict, f0: int, n: int, mirror: bool = False, enc: np.ndarray | None = None) -> np.ndarray:
         """The det. UNet's condition of frames f0…f0+n of clip ``c``: the RGB latent ``[n, 4, h, w]``,
-        and with ``pixel`` the frames space-to-depth after it (runtime/guided.py det_pixel_cond);
+        and with ``pixel`` the frames space-to-depth after it (runtime/models/det_condition.py det_pixel_cond);
         ``enc``: those frames' :meth:`frames`, where the caller has them already."""
         from diffren.runtime.contract import VAE_DOWNSAMPLE
         from diffren.runtime.models.det_condition import space_to_depth

@@ -45,7 +45,7 @@ class VAEConfig:
 @dataclass(frozen=True)
 class StudyVAEConfig(VAEConfig):
     """A VAEConfig *outside* the contract, for latent-space studies only
-    (scripts/latent_space_study.py): any downsampling 2^(len(channel_mult) − 1) and any
+    (experiments/latent_space_study.py): any downsampling 2^(len(channel_mult) − 1) and any
     number of latent channels. It cannot reach a bundle: checkpoints are loaded through
     train/checkpoint.py's registry, which rebuilds a plain VAEConfig (so the contract check
     above refuses such a checkpoint), and nothing in train/ or export/ constructs this class."""

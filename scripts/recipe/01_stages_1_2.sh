@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
-# The recipe that produced the shipped bundle (runtime/assets/bundle), end to end, on a
-# 2-core CPU. Every step resumes where it stopped; STEPS can be raised and re-run.
-#   DATA=/work/data CKPT=/work/ckpt bash scripts/train_default_bundle.sh
-# Stage 1 (session 1) trains everything; stage 2 (session 2) continues it without touching
-# the latent space: a decoder-only VAE fine-tune (encoder frozen), the tiny VAE distilled
-# into the same latent space, and longer runs of the det. and forward models.
+# Recipe of the shipped bundle, step 1 of 6: stages 1 and 2 (trained 2026-12-13, 2-core CPU; stage 1
+# about 2 h, stage 2 about 1 h 15 min with both cores). Stage 1 trains everything; stage 2 continues it
+# without touching the latent space: a decoder-only VAE fine-tune (encoder frozen), the tiny VAE distilled
+# into the same latent space, longer runs of the det. and forward models.
+# Ships from here: vae_encoder, vae_decoder (fine-tuned), vae_*_tiny, inverse_unet (sampled).
+# The data of these stages was synth generator version 1; today's `--kind mixed` renders version 2.
+# Every step resumes where it stopped; STEPS can be raised and re-run.
+#   DATA=/work/data WORK=/work bash scripts/recipe/01_stages_1_2.sh        → $WORK/bundle_s2
 set -euo pipefail
-DATA=${DATA:-/work/data}; CKPT=${CKPT:-/work/ckpt}
+DATA=${DATA:-/work/data}; WORK=${WORK:-/work}; CKPT=${CKPT:-$WORK/ckpt}
 CKPT2=${CKPT2:-$CKPT.stage2}; DEC=${DEC:-$CKPT.decoder}; FINAL=${FINAL:-$CKPT.final}
 VAE_STEPS=${VAE_STEPS:-3000}; INV_STEPS=${INV_STEPS:-9000}; FWD_STEPS=${FWD_STEPS:-7000}; DET_STEPS=${DET_STEPS:-2000}
 DEC_STEPS=${DEC_STEPS:-6000}; TINY_STEPS=${TINY_STEPS:-4000}; DET2_STEPS=${DET2_STEPS:-5000}; FWD2_STEPS=${FWD2_STEPS:-11000}
@@ -44,5 +46,5 @@ mkdir -p "$FINAL"
 cp "$DEC"/vae.safetensors "$DEC"/vae.json "$FINAL/"
 for n in env_encoder inverse forward inverse_det vae_tiny; do cp "$CKPT2/$n.safetensors" "$CKPT2/$n.json" "$FINAL/"; done
 # 7. export: fp16-stored weights (fp32 compute), int8 variants calibrated on 4 training clips
-diffren export --ckpt "$FINAL" --out runtime/assets/bundle --storage fp16w --precision int8 \
+diffren export --ckpt "$FINAL" --out "$WORK/bundle_s2" --storage fp16w --precision int8 \
   --calib "$DATA/train/clip_00000" "$DATA/train/clip_00001" "$DATA/train/clip_00002" "$DATA/train/clip_00003"
