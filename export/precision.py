@@ -587,7 +587,9 @@ def _random_feeds(entry: dict, manifest: dict, seed: int = 0) -> dict:
                 for _ in range(k):
                     n = -(-n // 2)
                 shape.append(n)
-        if i["dtype"].startswith("int"):
+        if i["name"] == "frames":  # pixel_inverse: the N images are one clip
+            out[i["name"]] = np.full(shape, size["N"], np.int64)
+        elif i["dtype"].startswith("int"):
             out[i["name"]] = np.zeros(shape, np.int64)
         elif i["name"] == "c_noise":
             out[i["name"]] = rng.uniform(np.log(0.02) / 4, np.log(80) / 4, shape).astype(np.float32)

@@ -140,3 +140,25 @@ def test_estimator_through_an_exported_bundle(tmp_path):
     pm = premultiplied(out)
     assert set(np.unique(pm["alpha"])) <= {0.0, 1.0}
     assert np.array_equal(pm["normal"], out["normal"] * pm["alpha"])
+
+
+def test_add_graph_grows_a_bundle_without_touching_its_graphs(tmp_path, bundle_dir):
+    """export/add_graph.py: the new graph is added (parity-checked, its training recorded); every other
+    graph's file and manifest entry are unchanged; the grown bundle loads and runs the estimator."""
+    import json
+
+    from diffren.export.add_graph import add_graph
+    from diffren.export.bundle import make_tiny_checkpoints
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.models.pixel_estimator import PixelInverseEstimator
+
+    ckpt = make_tiny_checkpoints(tmp_path / "ckpt", 9, with_pixel_inverse=True)
+    before = json.loads((bundle_dir / "manifest.json").read_text())
+    out = add_graph(bundle_dir, ckpt, "pixel_inverse", tmp_path / "grown", log=lambda *a: None)
+    assert set(out["graphs"]) == set(before["graphs"]) | {"pixel_inverse"}
+    for g, e in before["graphs"].items():
+        assert out["graphs"][g]["sha256"] == e["sha256"]
+    assert out["training"]["pixel_inverse"]["class"] == "PixelInverseNet"
+    b = load_bundle(tmp_path / "grown")
+    y = PixelInverseEstimator(b)(_frames(F=2, H=32, W=32), np.full(2, 40.0))
+    assert y["normal"].shape == (2, 32, 32, 3) and np.isfinite(y["normal"]).all()

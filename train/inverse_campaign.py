@@ -431,6 +431,37 @@ def evaluate(net: PixelInverseNet, tune_clips: list[dict], per_frame: bool = Tru
     return out
 
 
+def score_shipped(tune_clips: list[dict], split: Path, bundle=None, threads: int = 1) -> dict:
+    """The shipped bundle's default decomposition (the det. path with its post-stages, the clip's cameras)
+    on the same tuning clips and metrics: the figure the campaign's network has to beat to be shipped."""
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
+    from diffren.runtime.io.formats import read_clip
+
+    renderer = Renderer(load_bundle(bundle, threads=threads))
+    relight = RelightScorer(split, bundle, threads)
+    rows, floorless = [], []
+    for c in tune_clips:
+        clip = read_clip(split / str(c["name"]))
+        gb = renderer.decompose(clip.buffers["rgb"], det=True, cameras=clip.cameras)
+        a = gb["alpha"]
+        inv = np.where(a > 1e-3, 1.0 / np.maximum(a, 1e-3), 0.0)
+        pred = {k: gb[k] * inv for k in ("albedo", "normal", "depth", "roughness", "metallic")}
+        n = pred["normal"]
+        pred["normal"] = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-6)
+        pred["alpha"] = a
+        m = clip_metrics(pred, targets(c))
+        r = relight(str(c["name"]), pred)
+        m["relight_psnr"] = float("nan") if r is None else r
+        rows.append(m)
+        if not _has_floor(c):
+            floorless.append(m)
+    out = {"video": _aggregate(rows), "clips": len(rows), "date": _now()}
+    if floorless:
+        out["floorless"] = _aggregate(floorless)
+    return out
+
+
 def _has_floor(c: dict) -> bool:
     return bool(c.get("has_floor", True))
 
@@ -653,6 +684,17 @@ def write_curve_md(curve: Path, out: Path) -> None:
             f"{v['metallic_rmse']:.3f} ({v['metallic_rmse_zero']:.3f}) | {v['roughness_rmse']:.3f} "
             f"({v['roughness_rmse_mean']:.3f}) | {v['roughness_corr']:.2f} | {v['depth_absrel_ss']:.3f} | "
             f"{'yes' if r.get('promoted') else ''} |")
+    shipped = curve.with_name("shipped.json")
+    if shipped.is_file():  # the figure to beat: the shipped bundle's default decomposition, same clips
+        b = json.loads(shipped.read_text())
+        v, fl = b["video"], b.get("floorless", {})
+        lines += ["", f"The shipped bundle's default decomposition (latent det. path, post-stages, the clip's cameras) on "
+                      f"the same {b['clips']} clips, {b['date']} (train/inverse_campaign.py score_shipped): normals obj "
+                      f"{v['normal_object_deg']:.2f}°, all {v['normal_all_deg']:.2f}°, floorless obj "
+                      f"{fl.get('normal_object_deg', float('nan')):.2f}°; albedo si {v['albedo_si_psnr']:.2f} dB; relight "
+                      f"{v['relight_psnr']:.2f} dB; metal {v['metallic_rmse']:.3f} (0: {v['metallic_rmse_zero']:.3f}); "
+                      f"rough {v['roughness_rmse']:.3f} (mean: {v['roughness_rmse_mean']:.3f}), corr "
+                      f"{v['roughness_corr']:.2f}; depth {v['depth_absrel_ss']:.3f}."]
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
 
