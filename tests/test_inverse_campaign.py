@@ -94,7 +94,7 @@ def test_short_campaign_scores_promotes_and_resumes(clips, tmp_path):
     import shutil
 
     shutil.rmtree(tmp_path / "state" / "last")
-    shutil.copytree(out, tmp_path / "state" / "resume")
+    a.resume_from = str(out)
     assert C.Campaign(a, config=small).state["step"] == 5
 
 

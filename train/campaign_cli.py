@@ -27,6 +27,9 @@ def add_parser(sub) -> None:
     p.add_argument("--eval-at", type=lambda t: tuple(int(x) for x in t.split(",")), default=EVAL_STEPS,
                    help="step counts scored on the tuning split (then every --eval-every); default "
                         + ",".join(map(str, EVAL_STEPS)))
+    p.add_argument("--resume-from", default=None, metavar="DIR",
+                   help="where --state holds no state yet: start from this committed resume point "
+                        "(train/campaigns/inverse: EMA weights + state JSON)")
     p.add_argument("--export-checkpoint", default=None, metavar="CKPT_DIR",
                    help="write the promoted EMA weights as CKPT_DIR/pixel_inverse.{json,safetensors} (for "
                         "`diffren export`) and exit")

@@ -79,6 +79,7 @@ class CampaignArgs:
     no_render: bool = False
     eval_at: tuple[int, ...] = EVAL_STEPS
     relight: bool = True
+    resume_from: str | None = None
 
 
 # --------------------------------------------------------------------------- data
@@ -506,8 +507,8 @@ class Campaign:
                 self.rng.bit_generator.state = self.state["rng"]
             print(f"[campaign] resumed at step {self.state['step']} "
                   f"({self.state['core_seconds'] / 3600:.2f} core-hours)", flush=True)
-        elif (self.dir / "resume" / "state.json").is_file():  # the committed resume point (EMA weights only)
-            r = self.dir / "resume"
+        elif self.a.resume_from and (Path(self.a.resume_from) / "state.json").is_file():
+            r = Path(self.a.resume_from)  # the committed resume point (EMA weights only)
             self.state = json.loads((r / "state.json").read_text())
             w = load_file(str(r / "ema.safetensors"))
             self.net.load_state_dict(w)
