@@ -1,4 +1,4 @@
-"""``diffren`` command line (DESIGN §5, contract): a thin layer over :mod:`runtime.pipeline`.
+"""``diffren`` command line (DESIGN §5, contract): parse, build the options, call one pipeline, write its output.
 
     diffren decompose CLIP --out DIR [--buffers albedo,normal,depth,roughness,metallic] [--det]
                                      [--no-metal] [--constant metallic=0,roughness=0.5,albedo=0.8/0.7/0.6]
@@ -10,44 +10,46 @@
                       [--roughness V] [--metallic V] [--insert OBJ_CLIP [--depth-scale S]] [--decompose]
                       (docs/editing.md)
     footage: CLIP of decompose / relight / edit may be a video, a folder or glob of frames, or one image
-             (runtime/footage.py): [--frames START:STOP[:STEP]] [--max-frames N] [--input-transfer srgb|linear]
+             (runtime/io/footage.py): [--frames START:STOP[:STEP]] [--max-frames N] [--input-transfer srgb|linear]
              [--exposure EV] [--work-res auto|native|N] [--fit pad|crop] [--upsample jbu|guided|jbf|bilinear]
-    lighting (render / relight / edit; runtime/envcontrols.py): [--rotate AZ[,EL]] [--spin DEG] [--env-exposure EV]
-    diffren demo      [--out DIR]
-    diffren synth|train|export …      (the training side; needs the [train] extras)
+    lighting (render / relight / edit; runtime/shading/envcontrols.py): [--rotate AZ[,EL]] [--spin DEG]
+             [--env-exposure EV]
+    outputs: [--preview png|mp4|none] [--no-exr] [--report] [--overwrite]
+    diffren demo      [--out DIR] [--overwrite]
+    diffren synth|train|export|eval|bench …      (synth, train, export: the training side; the [train] extras)
     common: --bundle DIR --steps N --sampler euler|heun --seed S --threads T [--quality Q] [--ort-cache DIR]
             [--precision fp32|fp16w|int8] [--vae full|tiny-decoder|tiny]
-            --precision fp32|fp16w|int8   (graph variants written by `diffren export --precision`)
             --window N --overlap K   (frames per denoiser window / shared between windows;
                                       default: the bundle's train_frames and half of it)
+    diffren --version
 
-Outputs are clip directories (DESIGN §3.1) written atomically (the clip and its PNG
-contact sheet ``preview.png`` are assembled in a temporary sibling, then renamed into
-place). A user error (bad argument, bad clip, bad bundle, unwritable output, frames too
-large for the memory budget) exits non-zero with one line on stderr and no traceback,
-and leaves no output behind; the output location and the frame size are checked before
-any model runs.
+Each command builds its job's options (frozen dataclasses, validated when made), checks the output
+location, loads the bundle, calls one pipeline (runtime/pipelines/clips.py, edit.py, demo.py) and writes
+the output object it returns (runtime/outputs/write.py, demo.py). Outputs are clip directories (DESIGN
+§3.1) written atomically (the clip and its PNG contact sheet ``preview.png`` are assembled in a temporary
+sibling, then renamed into place). ``--out`` on an existing, non-empty directory is refused unless
+``--overwrite`` is given (and even then unless it is an earlier output): no run deletes a user's files.
+A user error (bad argument, bad clip, bad bundle, unwritable output, frames too large for the memory
+budget) exits non-zero with one line on stderr and no traceback, and leaves no output behind; the output
+location and the frame size are checked before any model runs.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import math
 import os
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 from diffren.runtime import __version__
-from diffren.runtime.stages.ensemble import ENSEMBLES
 from diffren.runtime.models.materials import MATERIAL_MODES
 from diffren.runtime.stages.albedo_gain import ALBEDO_GAIN_MODES
+from diffren.runtime.stages.ensemble import ENSEMBLES
 from diffren.runtime.stages.refine import REFINES
-from diffren.runtime.errors import ClipError, DiffrenError
-from diffren.runtime.io.formats import GBUFFERS, replace_dir
+from diffren.runtime.errors import DiffrenError, OptionsError
+from diffren.runtime.io.formats import GBUFFERS
 
 #: Subcommands served by other packages: name → module whose ``main(argv) -> int`` runs it.
 DELEGATED = {"synth": "diffren.synth.cli", "train": "diffren.train.cli", "export": "diffren.export.cli", "eval": "diffren.runtime.eval.cli",
@@ -61,8 +63,8 @@ _EXIT_USAGE = 2
 _EXIT_ERROR = 1
 
 
-class UsageError(DiffrenError):
-    """A bad command line."""
+#: A bad command line, or options that do not go together (exit 2).
+UsageError = OptionsError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -213,13 +215,12 @@ def _rotate(s: str) -> tuple[float, float]:
 
 
 def _degrees(s: str) -> float:
+    from diffren.runtime.shading.envcontrols import check_spin
+
     try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected degrees per frame, got '{s}'") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"expected a finite number of degrees, got '{s}'")
-    return v
+        return check_spin(float(s))
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e) if "[" in str(e) else f"expected degrees per frame, got '{s}'") from None
 
 
 def _work_res(s: str):
@@ -276,7 +277,7 @@ def _light_options() -> argparse.ArgumentParser:
 
 
 def _output_options() -> argparse.ArgumentParser:
-    """--preview / --no-exr: the options of every command that writes outputs (runtime/previews.py)."""
+    """--preview / --no-exr / --report / --overwrite: the options of every command that writes a clip."""
     op = _Parser(add_help=False)
     o = op.add_argument_group("outputs (runtime/previews.py)")
     o.add_argument("--preview", choices=["mp4", "png", "none"], default="png",
@@ -289,22 +290,15 @@ def _output_options() -> argparse.ArgumentParser:
     o.add_argument("--report", action="store_true",
                    help="also write index.html: a static gallery of the output (previews, contact sheet, the "
                         "renderer's timings, the settings of clip.json; runtime/gallery.py)")
+    o.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier output at --out (without it an existing, non-empty --out is refused; "
+                        "a directory that is not an output of diffren is refused even with it)")
     return op
 
 
-def _report(args, renderer) -> None:
-    """--report: index.html in the (already written) output directory, written atomically."""
-    if getattr(args, "report", False):
-        from diffren.runtime.outputs.gallery import write_report
 
-        write_report(args.out, args.command, renderer.timings if renderer is not None else [])
-
-
-def _preview_opts(args) -> dict:
-    return {"preview": getattr(args, "preview", "png"), "exr": not getattr(args, "no_exr", False)}
-
-
-def build_parser() -> argparse.ArgumentParser:
+def _common_options() -> argparse.ArgumentParser:
+    """Model and sampling: the options of every command that runs the models."""
     from diffren.runtime.diffusion.edm import SAMPLERS
     from diffren.runtime.models.openvino_engine import ENGINES
     from diffren.runtime.models.frame_decoders import FRAME_DECODERS
@@ -353,6 +347,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--overlap", type=_nonneg_int, default=None, metavar="K",
                    help="frames shared by consecutive windows, blended at every step (default: window // 2)")
 
+    return common
+
+
+def _known_options() -> argparse.ArgumentParser:
+    """Known buffers and the decomposition's post-stages (decompose, relight)."""
     known = _Parser(add_help=False)
     k = known.add_argument_group("known buffers (skip their sampling pass)")
     k.add_argument("--constant", type=_constants, action="append", default=[], metavar="NAME=V,…",
@@ -390,41 +389,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "frames' units; world space for a clip directory, the camera's for footage): --albedo-gain "
                         "fits against it instead of the clip's own env map, and auto then uses it (footage too)")
 
-    footage, light, outputs = _footage_options(), _light_options(), _output_options()
+    return known
 
-    p = _Parser(prog="diffren", description="DiffusionRenderer on onnxruntime CPU: decompose, render, relight.")
-    p.add_argument("--version", action="version", version=f"diffren {__version__}")
-    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    sub.required = True
 
-    d = sub.add_parser("decompose", parents=[common, known, footage, outputs], help="video → G-buffers (inverse rendering)")
-    d.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with R,G,B, a video, image frames or an image")
-    d.add_argument("--out", type=Path, required=True, help="output clip directory")
-    d.add_argument("--buffers", type=_buffers, default=list(GBUFFERS),
-                   help=f"comma-separated subset of {','.join(GBUFFERS)} (default: all)")
-    d.add_argument("--det", action="store_true",
-                   help="the deterministic one-step model; also the default when the bundle has it and no "
-                        "--quality/--steps/--sampler is given (it measured better than sampling)")
-    d.set_defaults(func=cmd_decompose)
-
-    r = sub.add_parser("render", parents=[common, light, outputs], help="G-buffers + env map → video (forward rendering)")
-    r.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with G-buffers and cameras")
-    r.add_argument("--env", type=Path, required=True,
-                   help="equirectangular HDR env map (.exr or .hdr; .png/.jpg accepted with a warning)")
-    r.add_argument("--out", type=Path, required=True, help="output clip directory")
-    r.set_defaults(func=cmd_render)
-
-    rl = sub.add_parser("relight", parents=[common, known, footage, light, outputs], help="video + new env map → relit video")
-    rl.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with R,G,B, a video, image frames or an image")
-    rl.add_argument("--env", type=Path, required=True,
-                    help="equirectangular HDR env map (.exr or .hdr; .png/.jpg accepted with a warning)")
-    rl.add_argument("--out", type=Path, required=True, help="output clip directory")
-    rl.add_argument("--det", action="store_true",
-                    help="decompose with the deterministic one-step model (the default when the bundle has it "
-                         "and no --quality/--steps/--sampler is given)")
-    rl.set_defaults(func=cmd_relight)
-
-    ed = sub.add_parser("edit", parents=[common, footage, light, outputs], help="edit materials / insert an object, then re-render")
+def _add_edit(sub, parents) -> None:
+    ed = sub.add_parser("edit", parents=parents, help="edit materials / insert an object, then re-render")
     ed.add_argument("clip", type=Path, metavar="CLIP",
                     help="clip directory with G-buffers (or R,G,B to decompose), or footage (decomposed)")
     ed.add_argument("--out", type=Path, required=True, help="output clip directory")
@@ -461,18 +430,60 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the light the frames were captured under, for --albedo-gain (see decompose)")
     ed.set_defaults(func=cmd_edit)
 
+
+def build_parser() -> argparse.ArgumentParser:
+    common, known = _common_options(), _known_options()
+    footage, light, outputs = _footage_options(), _light_options(), _output_options()
+
+    p = _Parser(prog="diffren", description="DiffusionRenderer on onnxruntime CPU: decompose, render, relight.")
+    p.add_argument("--version", action="version", version=f"diffren {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    d = sub.add_parser("decompose", parents=[common, known, footage, outputs], help="video → G-buffers (inverse rendering)")
+    d.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with R,G,B, a video, image frames or an image")
+    d.add_argument("--out", type=Path, required=True, help="output clip directory")
+    d.add_argument("--buffers", type=_buffers, default=list(GBUFFERS),
+                   help=f"comma-separated subset of {','.join(GBUFFERS)} (default: all)")
+    d.add_argument("--det", action="store_true",
+                   help="the deterministic one-step model; also the default when the bundle has it and no "
+                        "--quality/--steps/--sampler is given (it measured better than sampling)")
+    d.set_defaults(func=cmd_decompose)
+
+    r = sub.add_parser("render", parents=[common, light, outputs], help="G-buffers + env map → video (forward rendering)")
+    r.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with G-buffers and cameras")
+    r.add_argument("--env", type=Path, required=True,
+                   help="equirectangular HDR env map (.exr or .hdr; .png/.jpg accepted with a warning)")
+    r.add_argument("--out", type=Path, required=True, help="output clip directory")
+    r.set_defaults(func=cmd_render)
+
+    rl = sub.add_parser("relight", parents=[common, known, footage, light, outputs], help="video + new env map → relit video")
+    rl.add_argument("clip", type=Path, metavar="CLIP", help="clip directory with R,G,B, a video, image frames or an image")
+    rl.add_argument("--env", type=Path, required=True,
+                    help="equirectangular HDR env map (.exr or .hdr; .png/.jpg accepted with a warning)")
+    rl.add_argument("--out", type=Path, required=True, help="output clip directory")
+    rl.add_argument("--det", action="store_true",
+                    help="decompose with the deterministic one-step model (the default when the bundle has it "
+                         "and no --quality/--steps/--sampler is given)")
+    rl.set_defaults(func=cmd_relight)
+
+    _add_edit(sub, [common, footage, light, outputs])
+
     dm = sub.add_parser("demo", parents=[common],
                         help="decompose + relight the shipped sample clip; writes mp4 previews and a gallery index.html")
     dm.add_argument("--out", type=Path, default=Path("diffren_demo"), help="output directory (default ./diffren_demo)")
+    dm.add_argument("--overwrite", action="store_true",
+                    help="replace an earlier demo output at --out (without it an existing, non-empty --out is refused)")
     dm.set_defaults(func=cmd_demo)
 
     for name, mod in DELEGATED.items():  # listed for --help; dispatched before parsing
-        side = "" if mod.startswith("runtime.") or mod == "diffren.export.bench" else "; needs the [train] extras"
+        runtime_side = mod.startswith("diffren.runtime.") or mod == "diffren.export.bench"
+        side = "" if runtime_side else "; needs the [train] extras"
         sub.add_parser(name, help=f"{name} … ({mod}{side})", add_help=False)
     return p
 
 
-# --------------------------------------------------------------------------- shared steps
+# --------------------------------------------------------------------------- options from the command line
 
 
 def _sampling(args, default_quality: str = "balanced") -> tuple[str, int] | None:
@@ -492,12 +503,23 @@ def _sampling(args, default_quality: str = "balanced") -> tuple[str, int] | None
 
 
 def _hint_quality(args, default_quality: str = "balanced"):
-    """The guided decoder's visibility-hint quality of the --quality tier (runtime/pipeline.py
+    """The guided decoder's visibility-hint quality of the --quality tier (runtime/pipelines/renderer.py
     Tier.hints; --steps / --sampler do not change it); None for the classic renderer."""
     from diffren.runtime.pipelines.renderer import quality_preset
 
     preset = quality_preset(args.quality or default_quality)
     return None if preset is None else preset.hints
+
+
+def _render_options(args, default_quality: str = "balanced"):
+    """The forward render's options from --quality / --steps / --sampler / --seed (None: the classic renderer)."""
+    from diffren.runtime.pipelines.render import RenderOptions
+
+    preset = _sampling(args, default_quality)
+    if preset is None:
+        return None
+    sampler, steps = preset
+    return RenderOptions(steps, sampler, args.seed, _hint_quality(args, default_quality))
 
 
 def _use_det(args, renderer) -> bool:
@@ -509,251 +531,6 @@ def _use_det(args, renderer) -> bool:
         return True
     explicit = args.quality is not None or bool(args.steps) or bool(args.sampler)
     return not explicit and renderer.bundle.has_graph("inverse_unet_det")
-
-
-def _check_out(out: Path, inputs: list[Path]) -> Path:
-    """Refuse an output path that would overwrite an input, a directory that is not ours, or
-    a location where nothing can be written (probed with a temporary directory, removed)."""
-    out_r = out.resolve()
-    for i in inputs:
-        i_r = i.resolve()
-        if out_r == i_r or i_r in out_r.parents or out_r in i_r.parents:
-            raise UsageError(f"{out}: output would overwrite or nest with the input {i}")
-    if out_r.exists():
-        if not out_r.is_dir() or not (out_r / "clip.json").is_file():
-            raise UsageError(f"{out}: exists and is not a clip directory; refusing to replace it")
-    if out_r.name in ("", ".", ".."):
-        raise UsageError(f"{out}: not a usable output directory name")
-    anc = out_r.parent
-    while not anc.exists():
-        anc = anc.parent
-    if not anc.is_dir():
-        raise DiffrenError(f"{out}: cannot write output here ({anc} is not a directory)")
-    try:
-        os.rmdir(tempfile.mkdtemp(prefix=".diffren-probe-", dir=anc))
-    except OSError as e:
-        raise DiffrenError(f"{out}: cannot write output here ({anc}: {e.strerror or e})") from None
-    return out
-
-
-def _load(args):
-    from diffren.runtime.models.bundle import load_bundle
-    from diffren.runtime.pipelines.renderer import Renderer
-
-    bundle = load_bundle(args.bundle, threads=args.threads, cache_dir=args.ort_cache,
-                         precision=getattr(args, "precision", "fp32"), engine=getattr(args, "engine", "onnxruntime"))
-    for note in bundle.notes:
-        print(f"diffren: note: {note}", file=sys.stderr)
-    return Renderer(bundle, window=args.window, overlap=args.overlap, vae=getattr(args, "vae", None),
-                    churn=getattr(args, "churn", 0.0), gbuffer_decoder=getattr(args, "gbuffer_decoder", None),
-                    frame_decoder=getattr(args, "frame_decoder", None))
-
-
-def _check_clip_size(renderer, clip_path: Path) -> None:
-    """The memory guard on clip.json's declared size, before any frame is read (a clip.json
-    that cannot be read here is left to read_clip, which names the problem). Footage is
-    checked by :func:`_read_clip` at the size the models will see, before its frames are read."""
-    from diffren.runtime.io.footage import is_footage
-
-    if is_footage(clip_path):
-        return
-    try:
-        meta = json.loads((clip_path / "clip.json").read_text())
-        frames, height, width = int(meta["frames"]), int(meta["height"]), int(meta["width"])
-    except Exception:
-        return
-    if frames >= 1 and height >= 1 and width >= 1:
-        try:
-            renderer.check_size(frames, height, width)
-        except DiffrenError as e:
-            raise DiffrenError(f"{clip_path}: {e}") from None
-
-
-def _c_output_muted():
-    """:func:`runtime.formats.c_output_muted`, while C libraries read user files: on a corrupt file
-    the OpenEXR core prints ``(EXR_ERR_BAD_CHUNK_LEADER) …`` to fd 2 and its Python binding
-    ``Warning: Exception raised reading pixel data …`` to fd 1, next to the one-line error
-    the reader raises."""
-    from diffren.runtime.io.formats import c_output_muted
-
-    return c_output_muted()
-
-
-def _read_clip(path: Path, need_env: bool = False, args=None, renderer=None, footage: bool = True,
-               resize: bool = False):
-    """A clip directory, or footage (runtime/footage.py) when ``footage`` (else refused: render).
-
-    With ``args``: --frames / --max-frames select frames of a clip directory too; with
-    ``resize`` and a ``renderer`` a clip directory is resized like footage where --work-res
-    asks for it (auto: short side over the training size). Footage is read at the
-    models' size, one full-resolution frame at a time; the returned FootageClip carries the
-    plan that brings results back (:func:`_write_result`)."""
-    from diffren.runtime.io.footage import is_footage
-
-    if is_footage(path):
-        if not footage:
-            cmd = getattr(args, "command", "render")
-            raise UsageError(f"diffren {cmd}: {path} is footage (a video or image frames), which has no G-buffers; "
-                             f"{cmd} takes a clip directory with G-buffers: run 'diffren decompose {path} --out GB' "
-                             f"first, or use 'diffren relight'")
-        return _read_footage(path, args, renderer)
-    from diffren.runtime.io.formats import read_clip
-
-    try:
-        with _c_output_muted():
-            clip = read_clip(path, load_env=need_env)
-    except (TypeError, ValueError, AttributeError, OverflowError) as e:
-        # read_clip does not yet type-check every clip.json value (tests/test_runtime_fuzz.py's
-        # xfail lists them); until it does, such a value is still one clear line here
-        raise ClipError(f"{path / 'clip.json'}: malformed value ({type(e).__name__}: {e})") from None
-    if args is None:
-        return clip
-    clip = _select_clip_frames(clip, args)
-    if resize and renderer is not None and "rgb" in clip.buffers:
-        short = _work_short_side(args, renderer, footage=False, height=clip.height, width=clip.width)
-        if short is not None:
-            from diffren.runtime.io.footage import plan_geometry, resize_clip
-
-            geo = plan_geometry(clip.height, clip.width, short, renderer.bundle.pad_multiple,
-                                getattr(args, "fit", "pad"))
-            if geo.resized or geo.fit == "crop":
-                try:
-                    renderer.check_size(clip.frames, geo.work_h, geo.work_w)
-                except DiffrenError as e:
-                    raise DiffrenError(f"{path}: {e}") from None
-                clip = resize_clip(clip, geo, getattr(args, "upsample", "jbu"))
-    return clip
-
-
-def _work_short_side(args, renderer, footage: bool, height: int = 0, width: int = 0):
-    """Short side the models run at (None: as given), from --work-res and the bundle's training size."""
-    wr = getattr(args, "work_res", "auto")
-    if wr == "native":
-        return None
-    if isinstance(wr, int):
-        return wr
-    try:
-        train = int(min(renderer.bundle.manifest.get("train_resolution") or (128, 128)))
-    except (TypeError, ValueError):
-        train = 128
-    if footage:
-        return train
-    # a clip directory larger than the training size runs at it too (results/stage14/work_res.md: 12 held-out
-    # scenes at 192² decomposed natively give normals 13.2° and relight at 21.1 dB, at 128² 9.7° and 21.8 dB)
-    return train if min(height, width) > train else None
-
-
-def _select_clip_frames(clip, args):
-    """--frames / --max-frames on a clip directory (buffers, cameras, env_to_world)."""
-    import numpy as np
-
-    rng, mx = getattr(args, "frames", None), getattr(args, "max_frames", None)
-    if rng is None and mx is None:
-        clip.meta.pop("frames_selected", None)  # an earlier output's record, not this selection
-        return clip
-    start, stop, step = rng or (0, None, 1)
-    idx = list(range(start, clip.frames if stop is None else min(stop, clip.frames), step))[:mx]
-    if not idx:
-        raise ClipError(f"{clip.path}: --frames selects no frame of the {clip.frames} there")
-    clip.buffers = {b: np.ascontiguousarray(v[idx]) for b, v in clip.buffers.items()}
-    clip.cameras = [clip.cameras[i] for i in idx]
-    if clip.env_to_world is not None:
-        clip.env_to_world = np.asarray(clip.env_to_world)[idx]
-    clip.meta = {**clip.meta, "frames_selected": {"start": start, "stop": stop, "step": step, "max_frames": mx,
-                                                  "count": len(idx)}}
-    return clip
-
-
-def _read_footage(path: Path, args, renderer):
-    from diffren.runtime.io.footage import DEFAULT_MAX_FRAMES, FootageSource, plan_geometry, read_footage_lr
-
-    if renderer is None:
-        raise UsageError(f"{path}: footage needs a model bundle")
-    src = FootageSource(path, frames=getattr(args, "frames", None), max_frames=getattr(args, "max_frames", None),
-                        transfer=getattr(args, "input_transfer", None), exposure=getattr(args, "exposure", 0.0),
-                        mute=_c_output_muted)
-    short = _work_short_side(args, renderer, footage=True)
-    geo = plan_geometry(src.height, src.width, short, renderer.bundle.pad_multiple, getattr(args, "fit", "pad"))
-    frames = len(src.indices) if src.indices is not None else (getattr(args, "max_frames", None) or DEFAULT_MAX_FRAMES)
-    try:
-        renderer.check_size(frames, geo.work_h, geo.work_w)
-    except DiffrenError as e:
-        raise DiffrenError(f"{path}: {e}") from None
-    clip = read_footage_lr(src, geo, getattr(args, "upsample", "jbu"))
-    for note in src.notes:
-        print(f"diffren: note: {path}: {note}", file=sys.stderr)
-    return clip
-
-
-def _read_env(path: Path, args=None):
-    """An env map (.exr / .hdr; an LDR .png/.jpg with a warning), times 2^--env-exposure."""
-    from diffren.runtime.shading.envcontrols import read_env_any
-
-    warnings = []
-    with _c_output_muted():  # the warning is printed once the C libraries are done
-        env = read_env_any(path, warn=warnings.append, exposure_ev=getattr(args, "env_exposure", 0.0) or 0.0)
-    for w in warnings:
-        print(f"diffren: warning: {w}", file=sys.stderr)
-    return env
-
-
-def _env_exposed(env, args):
-    """A clip's own env map times 2^--env-exposure."""
-    import numpy as np
-
-    ev = getattr(args, "env_exposure", 0.0) or 0.0
-    return env if not ev or env is None else (env * np.float32(2.0 ** ev)).astype(np.float32)
-
-
-def _env_to_world(args, clip):
-    """The clip's env_to_world with --rotate / --spin composed in world space (runtime/envcontrols.py)."""
-    import numpy as np
-
-    from diffren.runtime.shading.envcontrols import compose_env_to_world
-
-    cams = np.stack([np.asarray(c.cam_to_world, np.float64) for c in clip.cameras])
-    return compose_env_to_world(clip.env_to_world, clip.frames, cams, getattr(args, "rotate", None),
-                                getattr(args, "spin", None))
-
-
-def _light_record(args) -> dict:
-    """--rotate / --spin / --env-exposure as given, for clip.json."""
-    rec = {}
-    if getattr(args, "rotate", None) is not None:
-        rec["rotate_deg"] = {"azimuth": args.rotate[0], "elevation": args.rotate[1]}
-    if getattr(args, "spin", None):
-        rec["spin_deg_per_frame"] = args.spin
-    if getattr(args, "env_exposure", 0.0):
-        rec["env_exposure_ev"] = args.env_exposure
-    return {"env_controls": rec} if rec else {}
-
-
-def _write_result(out: Path, in_clip, out_clip, sheet_rows, preview: str = "png", exr: bool = True) -> None:
-    """:func:`_write_outputs`, or — for footage and resized clips — the streamed writer that
-    upsamples every result frame to the input's resolution (runtime/footage.py), with the
-    source and resize records in clip.json."""
-    from diffren.runtime.io.footage import FootageClip, write_upsampled
-
-    if not isinstance(in_clip, FootageClip):
-        if "frames_selected" in in_clip.meta:  # --frames / --max-frames on a clip directory
-            out_clip.meta["frames_selected"] = in_clip.meta["frames_selected"]
-        return _write_outputs(out, out_clip, sheet_rows, preview=preview, exr=exr)
-    for k in ("source", "resize", "frames_selected"):
-        if k in in_clip.meta:
-            out_clip.meta[k] = in_clip.meta[k]
-    if in_clip.plan is None:
-        return _write_outputs(out, out_clip, sheet_rows, preview=preview, exr=exr)
-    from diffren.runtime.outputs.preview import contact_sheet, encode_png
-
-    out_clip.meta["resize"] = {**in_clip.plan.record.get("resize", {}),
-                               "preview": "preview.png shows the frames at the models' resolution"}
-    in_clip.plan.record["resize"] = out_clip.meta["resize"]
-    png = encode_png(contact_sheet(sheet_rows)) if preview != "none" else None  # before anything touches the disk
-    if preview != "mp4" and exr:
-        return write_upsampled(out, out_clip, in_clip.plan, png)
-    _mark_outputs(out_clip.meta, preview, exr, "previews show the frames at the models' resolution")
-    _staged_write(out, lambda target: write_upsampled(target, out_clip, in_clip.plan), png, sheet_rows, preview,
-                  exr, out_clip.fps, note="frames at the models' resolution (the EXR frames are at the input's)")
 
 
 def _camera_stage(args, name: str) -> str:
@@ -773,59 +550,10 @@ def _level_floor(args) -> str:
     return _camera_stage(args, "level_floor")
 
 
-def _post_stage_record(renderer, args=None) -> dict:
-    """clip.json provenance of the post-stages: the fraction of pixels the static-scene stage held
-    still, the frames whose floor the level-floor stage turned (and by how much) and whose floor depth
-    it made a plane (the fit's correlation), the albedo gains and the light they were fitted against
-    (``args.source_env`` or the clip's own env map)."""
-    rec = {}
-    if renderer.decomposer.head_ran:
-        rec["materials"] = "albedo, roughness and metallic from the material head (runtime/materials.py)"
-    frac = renderer.decomposer.static_fraction
-    if frac is not None:
-        rec["static_scene"] = {"still_pixels": round(float(frac), 4), "how": "temporal median (runtime/temporal.py)"}
-    gains = renderer.albedo_gains
-    if gains is not None:
-        rec["albedo_gain"] = {"gains_rgb": [None if g is None else round(float(g), 4) for g in gains],
-                              "pixel_limit": renderer.gain.pixel_limit,
-                              "light": (str(args.source_env) if getattr(args, "source_env", None) is not None
-                                        else "the clip's own env map"),
-                              "how": "per-channel gain fitted against the frames under that light, then each "
-                                     "pixel's residual ratio within [1/pixel_limit, pixel_limit] "
-                                     "(runtime/albedo_gain.py)"}
-    turns = renderer.decomposer.floor_turns
-    if turns is not None:
-        rec["level_floor"] = {"turn_deg": [None if t is None else round(t, 2) for t in turns],
-                              "how": "floor turned to face world up +Y (runtime/ground.py)"}
-        fits = renderer.decomposer.floor_plane_fits
-        if fits is not None:
-            rec["level_floor"]["plane_depth_corr"] = [None if c is None else round(c, 3) for c in fits]
-            rec["level_floor"]["how"] += "; its depth the plane of that normal, fitted per frame"
-    return rec
-
-
 def _albedo_gain_mode(args) -> str:
     """``--albedo-gain`` as given, else the command's default: auto for relight and edit (which re-render the
     estimate), none for decompose."""
     return getattr(args, "albedo_gain", None) or ("auto" if args.command in ("relight", "edit") else "none")
-
-
-def _albedo_gain(args, clip, own: bool = False) -> dict:
-    """The ``--albedo-gain`` keywords of decompose (``own``: of relight, whose ``env`` is the new light): the
-    clip's own env map is what the gain is fitted against (``auto`` is resolved by Renderer.decompose);
-    ``env`` is refused, with the clip's path, where there is none."""
-    mode = _albedo_gain_mode(args)
-    source = getattr(args, "source_env", None)
-    if source is not None and mode == "none":
-        raise UsageError(f"diffren {args.command}: --source-env is the light --albedo-gain fits against; "
-                         f"it does nothing with --albedo-gain none")
-    env, e2w = (_read_env(source), None) if source is not None else (clip.env, clip.env_to_world)
-    if mode == "env" and env is None:
-        raise UsageError(f"diffren {args.command}: --albedo-gain env needs the clip's own env map "
-                         f"(clip.json \"env\") or --source-env; {args.clip} has none")
-    if own:
-        return {"albedo_gain": mode, "own_env": env, "own_env_to_world": e2w}
-    return {"albedo_gain": mode, "env": env, "env_to_world": e2w}
 
 
 def _known(args) -> dict:
@@ -847,404 +575,137 @@ def _known(args) -> dict:
     return consts
 
 
-def _provenance(args, sampler: str, steps: int, renderer, **extra) -> dict:
-    return {"diffren": {"command": args.command, "version": __version__, "bundle": str(renderer.bundle.path),
-                        "sampler": sampler, "steps": steps, "seed": args.seed, "window": renderer.window,
-                        "overlap": renderer.overlap, "vae": renderer.vae, "gbuffer_decoder": renderer.gbuffer_decoder,
-                        "frame_decoder": renderer.frame_decoder, "exposure_reference": renderer.exposure_reference,
-                        "churn": renderer.churn,
-                        "engine": renderer.bundle.engine, "precision": renderer.bundle.precisions, **extra}}
+def _decompose_options(args, renderer, sampling: tuple[str, int], buffers=None, constants=None):
+    """The decomposition's options: the sampling, det. (--det, or the bundle's default), the post-stages."""
+    from diffren.runtime.io.formats import GBUFFERS as GB
+    from diffren.runtime.pipelines.decompose import DecomposeOptions
+
+    sampler, steps = sampling
+    return DecomposeOptions(tuple(buffers or GB), steps, sampler, args.seed, det=_use_det(args, renderer),
+                            constants=constants or {}, ensemble=args.ensemble, materials=args.materials,
+                            refine=args.refine, level_floor=_level_floor(args), static_scene=_static_scene(args),
+                            albedo_gain=_albedo_gain_mode(args))
 
 
-def _write_outputs(out: Path, clip, sheet_rows, preview: str = "png", exr: bool = True) -> None:
-    """Write the clip and its contact sheet ``preview.png`` atomically: both are assembled in a
-    temporary sibling directory, which then replaces ``out``; on failure nothing is left
-    (not even parent directories this call created). ``preview`` mp4 adds the videos of
-    runtime/previews.py, none drops preview.png; ``exr`` False drops the frame_*.exr."""
-    from diffren.runtime.io.formats import write_clip
-    from diffren.runtime.outputs.preview import contact_sheet, encode_png
+def _input_options(args):
+    """Where the input is and how it is read (the footage options, --source-env)."""
+    from diffren.runtime.io.inputs import InputOptions
 
-    png = encode_png(contact_sheet(sheet_rows)) if preview != "none" else None  # before anything touches the disk
-    _mark_outputs(clip.meta, preview, exr)
-    _staged_write(out, lambda target: write_clip(target, clip), png, sheet_rows, preview, exr, clip.fps)
+    return InputOptions(args.clip, frames=getattr(args, "frames", None), max_frames=getattr(args, "max_frames", None),
+                        transfer=getattr(args, "input_transfer", None), exposure=getattr(args, "exposure", 0.0),
+                        work_res=getattr(args, "work_res", "auto"), fit=getattr(args, "fit", "pad"),
+                        upsample=getattr(args, "upsample", "jbu"), source_env=getattr(args, "source_env", None))
 
 
-def _mark_outputs(meta: dict, preview: str, exr: bool, note: str | None = None) -> None:
-    """Record --preview mp4 / --no-exr in clip.json (nothing for the default png with EXR frames)."""
-    if preview == "mp4":
-        meta.setdefault("diffren", {})["previews"] = "previews.json" + (f" ({note})" if note else "")
-    if not exr:
-        meta.setdefault("diffren", {})["exr_frames"] = ("not written (--no-exr): previews only; this is not a "
-                                                        "readable clip directory")
+def _light(args):
+    from diffren.runtime.shading.envcontrols import LightOptions
+
+    return LightOptions(getattr(args, "env", None), getattr(args, "rotate", None), getattr(args, "spin", None),
+                        getattr(args, "env_exposure", 0.0) or 0.0)
 
 
-def _staged_write(out: Path, fill, png: bytes | None, sheet_rows, preview: str, exr: bool, fps: float,
-                  note: str | None = None) -> None:
-    """Assemble an output in a temporary sibling (``fill(target)`` writes the clip directory at
-    ``target``), add the previews, then rename it over ``out``; on failure nothing is left
-    (runtime/formats.py :func:`staged_output`)."""
-    from diffren.runtime.io.formats import atomic_write_bytes, staged_output
+def _outputs(args):
+    from diffren.runtime.outputs.write import OutputOptions
 
-    with staged_output(out) as target:
-        staged = Path(fill(target))
-        if png is not None:
-            atomic_write_bytes(staged / "preview.png", png)
-        if preview == "mp4":
-            from diffren.runtime.outputs.previews import write_previews
+    return OutputOptions(args.out, getattr(args, "preview", "png"), not getattr(args, "no_exr", False),
+                         getattr(args, "report", False), getattr(args, "overwrite", False))
 
-            write_previews(staged, sheet_rows, fps, note=note)
-        if not exr:
-            from diffren.runtime.outputs.previews import drop_exr
 
-            drop_exr(staged)
+def _load(args):
+    """The renderer of --bundle and the model options; the bundle's notes said."""
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
+
+    bundle = load_bundle(args.bundle, threads=args.threads, cache_dir=args.ort_cache,
+                         precision=getattr(args, "precision", "fp32"), engine=getattr(args, "engine", "onnxruntime"))
+    for note in bundle.notes:
+        _note(f"note: {note}")
+    return Renderer(bundle, window=args.window, overlap=args.overlap, vae=getattr(args, "vae", None),
+                    churn=getattr(args, "churn", 0.0), gbuffer_decoder=getattr(args, "gbuffer_decoder", None),
+                    frame_decoder=getattr(args, "frame_decoder", None))
+
+
+def _note(line: str) -> None:
+    """A note or warning for the user (footage conversions, an LDR env map, bundle fallbacks): one stderr line."""
+    print(f"diffren: {line}", file=sys.stderr)
+
+
+def _write(output, args) -> int:
+    """Write a pipeline's output object where --out says, and say so."""
+    from diffren.runtime.outputs.write import write_output
+
+    write_output(output, _outputs(args))
+    print(f"wrote {args.out} {output.summary}")
+    return 0
 
 
 # --------------------------------------------------------------------------- subcommands
-
-
-def _open_rgb_clip(args):
-    """The shared start of decompose / relight: sampling choice, declared constants, output
-    check, bundle, and the input clip (which must have R,G,B), in that order (cheap checks first)."""
-    sampler, steps = _sampling(args)
-    consts = _known(args)
-    _check_out(args.out, [args.clip])
-    renderer = _load(args)
-    _check_clip_size(renderer, args.clip)
-    clip = _read_clip(args.clip, need_env=_albedo_gain_mode(args) != "none", args=args, renderer=renderer,
-                      resize=True)
-    clip.require("rgb")
-    return sampler, steps, consts, renderer, clip
+# each: the options from the command line (cheap checks first), the output location, the model, one
+# pipeline (runtime/pipelines/), its output object written (runtime/outputs/write.py)
 
 
 def cmd_decompose(args) -> int:
-    from diffren.runtime.io.formats import Clip
-    from diffren.runtime.models.gbuffer_decoders import RELATIVE_DEPTH
-    from diffren.runtime.outputs.preview import buffer_rows
+    from diffren.runtime.outputs.write import check_output
+    from diffren.runtime.pipelines.clips import DecomposeJob, decompose_clip
 
-    sampler, steps, consts, renderer, clip = _open_rgb_clip(args)
-    det = _use_det(args, renderer)
-    gb = renderer.decompose(clip.buffers["rgb"], args.buffers, steps, sampler, args.seed, det=det,
-                            alpha=clip.buffers.get("alpha"), constants=consts, static_scene=_static_scene(args),
-                            cameras=clip.cameras, level_floor=_level_floor(args), ensemble=args.ensemble,
-                            refine=args.refine, materials=args.materials, **_albedo_gain(args, clip))
-    meta = _provenance(args, sampler, steps, renderer, buffers=args.buffers, det=det, ensemble=args.ensemble,
-                       refine=args.refine,
-                       depth="relative: Z in [%g, %g] on surfaces" % RELATIVE_DEPTH,
-                       constants={k: list(v) for k, v in consts.items()}, **_post_stage_record(renderer, args))
-    out_clip = Clip(gb, clip.cameras, clip.fps, meta=meta)
-    rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb)
-    _write_result(args.out, clip, out_clip, rows, **_preview_opts(args))
-    _report(args, renderer)
-    how = "det. one-step" if det else f"{sampler} × {steps}"
-    print(f"wrote {args.out} ({', '.join(gb)}; {clip.frames} frames, {how})")
-    return 0
+    sampling, consts, inputs = _sampling(args), _known(args), _input_options(args)
+    check_output(args.out, [args.clip], _outputs(args).overwrite)
+    renderer = _load(args)
+    job = DecomposeJob(inputs, _decompose_options(args, renderer, sampling, args.buffers, consts))
+    return _write(decompose_clip(renderer, job, say=_note), args)
 
 
 def cmd_render(args) -> int:
-    import numpy as np
+    from diffren.runtime.outputs.write import check_output
+    from diffren.runtime.pipelines.clips import RenderJob, render_clip
 
-    from diffren.runtime.io.formats import Clip
-    from diffren.runtime.outputs.preview import buffer_rows
-
-    preset = _sampling(args)
-    _check_out(args.out, [args.clip])
-    renderer = _load(args) if preset is not None else None
-    if renderer is not None:
-        _check_clip_size(renderer, args.clip)
-    clip = _read_clip(args.clip, args=args, footage=False)
-    gb = {b: clip.buffers[b] for b in (*GBUFFERS, "alpha") if b in clip.buffers}
-    if not any(b in gb for b in GBUFFERS):
-        raise ClipError(f"{args.clip}: has none of the G-buffers {','.join(GBUFFERS)}; render needs at least one")
-    env = _read_env(args.env, args)
-    e2w = _env_to_world(args, clip)
-    if preset is None:  # zero steps: the classic composite of the radiance hints (runtime/hints.py)
-        from diffren.runtime.shading.hints import preview_render
-
-        sampler, steps = "classic", 0
-        try:
-            rgb = preview_render(gb, env, clip.cameras, e2w, threads=args.threads or (os.cpu_count() or 1))
-        except ClipError as e:
-            raise ClipError(f"{args.clip}: {e}") from None
-        meta = {"diffren": {"command": "render", "version": __version__, "steps": 0,
-                            "renderer": "classic: split-sum IBL + screen-space shadows (runtime/hints.py)"}}
-    else:
-        sampler, steps = preset
-        hq = _hint_quality(args)
-        rgb = renderer.render(gb, env, clip.cameras, e2w, steps, sampler, args.seed, hint_quality=hq)
-        meta = _provenance(args, sampler, steps, renderer, hint_quality=[hq.lights, hq.steps])
-    meta["diffren"].update(env_source=str(args.env), gbuffers=[b for b in GBUFFERS if b in gb], **_light_record(args))
-    if not np.all(np.isfinite(rgb)):
-        raise DiffrenError(f"{args.clip}: the renderer produced NaN/Inf values")
-    out_clip = Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=e2w, meta=meta)
-    _write_outputs(args.out, out_clip, buffer_rows(gb) + [("rendered", "rgb", rgb)], **_preview_opts(args))
-    _report(args, renderer)
-    print(f"wrote {args.out} ({clip.frames} frames, {sampler} × {steps})")
-    return 0
+    options, inputs, light = _render_options(args), _input_options(args), _light(args)
+    check_output(args.out, [args.clip], _outputs(args).overwrite)
+    renderer = _load(args) if options is not None else None
+    return _write(render_clip(renderer, RenderJob(inputs, light, options, args.threads), say=_note), args)
 
 
 def cmd_relight(args) -> int:
-    from diffren.runtime.io.formats import Clip
-    from diffren.runtime.outputs.preview import buffer_rows
+    from diffren.runtime.outputs.write import check_output
+    from diffren.runtime.pipelines.clips import RelightJob, relight_clip
+    from diffren.runtime.pipelines.relight import RelightOptions
 
-    sampler, steps, consts, renderer, clip = _open_rgb_clip(args)
-    env = _read_env(args.env, args)
-    e2w = _env_to_world(args, clip)
-    det = _use_det(args, renderer)
-    hq = _hint_quality(args)
-    rgb, gb = renderer.relight(clip.buffers["rgb"], env, clip.cameras, e2w, steps, sampler,
-                               args.seed, alpha=clip.buffers.get("alpha"), det=det, constants=consts, hint_quality=hq,
-                               static_scene=_static_scene(args), level_floor=_level_floor(args),
-                               ensemble=args.ensemble, refine=args.refine, materials=args.materials,
-                               **_albedo_gain(args, clip, own=True))
-    meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env), det=det, ensemble=args.ensemble,
-                       refine=args.refine,
-                       hint_quality=[hq.lights, hq.steps], **_post_stage_record(renderer, args),
-                       constants={k: list(v) for k, v in consts.items()}, **_light_record(args))
-    out_clip = Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=e2w, meta=meta)
-    rows = [("input", "rgb", clip.buffers["rgb"])] + buffer_rows(gb) + [("relit", "rgb", rgb)]
-    _write_result(args.out, clip, out_clip, rows, **_preview_opts(args))
-    _report(args, renderer)
-    how = f"decompose det. one-step, render {sampler} × {steps}" if det else f"{sampler} × {steps}"
-    print(f"wrote {args.out} ({clip.frames} frames, {how})")
-    return 0
+    render, consts, inputs, light = _render_options(args), _known(args), _input_options(args), _light(args)
+    check_output(args.out, [args.clip], _outputs(args).overwrite)
+    renderer = _load(args)
+    decompose = _decompose_options(args, renderer, (render.sampler, render.steps), constants=consts)
+    job = RelightJob(inputs, light, RelightOptions(decompose, render))
+    return _write(relight_clip(renderer, job, say=_note), args)
 
 
 def cmd_edit(args) -> int:
-    """Decompose if needed, insert / edit the G-buffers, render before and after under one env.
+    """Decompose if needed, insert / edit the G-buffers, render before and after under one env
+    (runtime/pipelines/edit.py ``edit_clip``)."""
+    from diffren.runtime.outputs.write import check_output
+    from diffren.runtime.pipelines.edit import EditJob, EditOptions, edit_clip
 
-    The env features and the unedited G-buffers' condition are encoded once; the edited
-    condition re-encodes only the buffers the edit changed (runtime/edit.py)."""
-    import numpy as np
-
-    from diffren.runtime.pipelines import edit as E
-    from diffren.runtime.io.formats import Clip
-    from diffren.runtime.models.gbuffer_decoders import RELATIVE_DEPTH
-    from diffren.runtime.outputs.preview import buffer_rows
-
-    sampler, steps = _sampling(args)
-    materials = {k: v for k, v in (("albedo", args.albedo), ("roughness", args.roughness),
-                                   ("metallic", args.metallic)) if v is not None}
-    if not materials and args.insert is None:
-        raise UsageError("diffren edit: nothing to edit; give --albedo, --roughness, --metallic and/or --insert")
-    if (args.mask is not None or args.mask_where) and not materials:
-        raise UsageError("diffren edit: --mask/--mask-where select where materials change; "
-                         "give --albedo, --roughness or --metallic")
-    inputs = [args.clip] + [p for p in (args.insert, args.mask, args.env) if p is not None]
-    _check_out(args.out, inputs)
+    render, inputs, light = _render_options(args), _input_options(args), _light(args)
+    edit = EditOptions(args.albedo, args.roughness, args.metallic, args.mask, args.mask_where, args.insert,
+                       args.depth_scale, args.decompose)
+    check_output(args.out, [args.clip] + [p for p in (args.insert, args.mask, args.env) if p is not None],
+                 _outputs(args).overwrite)
     renderer = _load(args)
-    _check_clip_size(renderer, args.clip)
-    from diffren.runtime.io.footage import is_footage
-
-    if args.insert is not None and is_footage(args.clip):
-        raise UsageError(f"diffren edit: --insert needs a clip directory scene (an object in its camera and size); "
-                         f"{args.clip} is footage: decompose it first and insert into that clip")
-    clip = _read_clip(args.clip, need_env=args.env is None or _albedo_gain_mode(args) != "none", args=args,
-                      renderer=renderer)
-    plan = getattr(clip, "plan", None)
-    if args.env is not None:
-        env = _read_env(args.env, args)
-    elif clip.env is None:
-        what = "footage has no env map" if is_footage(args.clip) else "the clip has no env map (clip.json 'env')"
-        raise ClipError(f"{args.clip}: {what}; give --env ENV")
-    else:
-        env = _env_exposed(clip.env, args)
-    e2w = _env_to_world(args, clip)
-    F, H, W = clip.frames, clip.height, clip.width
-    mask = None
-    if args.mask is not None and plan is not None:  # a mask of the input's size, resized like the frames
-        g = plan.geometry
-        mask = np.stack([g.to_work(m) for m in E.load_mask(args.mask, F, g.in_h, g.in_w)])
-    elif args.mask is not None:
-        mask = E.load_mask(args.mask, F, H, W)  # checked before any model runs
-    obj = None
-    if args.insert is not None:
-        obj_clip = _read_clip(args.insert)
-        obj = {b: obj_clip.buffers[b] for b in (*GBUFFERS, "alpha") if b in obj_clip.buffers}
-        if (obj_clip.frames, obj_clip.height, obj_clip.width) != (F, H, W):
-            raise ClipError(f"{args.insert}: {obj_clip.frames} frames of {obj_clip.width}x{obj_clip.height}, the "
-                            f"scene is {F} frames of {W}x{H}; the object must be in the scene's camera")
-
-    gb = {b: clip.buffers[b] for b in (*GBUFFERS, "alpha") if b in clip.buffers}
-    estimate = list(GBUFFERS) if args.decompose else [b for b in GBUFFERS if b not in gb]
-    det = False
-    # the gain corrects an estimated albedo against estimated normals; the clip's own buffers stay as given
-    corrects = {"albedo", "normal"} <= set(estimate)
-    if _albedo_gain_mode(args) == "env" and not corrects:
-        raise UsageError(f"diffren edit: --albedo-gain env corrects an estimated albedo; {args.clip} has its own "
-                         f"albedo or normals (add --decompose to estimate them)")
-    if estimate:
-        clip.require("rgb")
-        det = _use_det(args, renderer)
-        gain = _albedo_gain(args, clip) if corrects else {"albedo_gain": "none"}
-        gb.update(renderer.decompose(clip.buffers["rgb"], estimate, steps, sampler, args.seed,
-                                     alpha=gb.get("alpha"), det=det, static_scene=_static_scene(args),
-                                     cameras=clip.cameras, level_floor=_level_floor(args), ensemble=args.ensemble,
-                                     refine=args.refine, materials=args.materials, **gain))
-    before = dict(gb)
-    edited, obj_mask = gb, None
-    try:
-        if obj is not None:
-            edited, obj_mask = E.insert_object(edited, obj, args.depth_scale)
-        if materials:
-            if args.mask_where:
-                mask = E.mask_where(edited, args.mask_where)
-            edited, _ = E.edit_materials(edited, mask, **materials)
-    except DiffrenError as e:
-        raise DiffrenError(f"diffren edit: {e}") from None
-    changed = E.changed_buffers(before, edited)
-
-    cond0 = renderer.encode_gbuffers(before)
-    cond1 = E.reencode_gbuffers(renderer, cond0, edited, changed)
-    pads = cond0[1]
-    feats = renderer.encode_env(env, H + pads[0] + pads[1], W + pads[2] + pads[3], clip.cameras,
-                                e2w, frames=F)
-    hq = _hint_quality(args)
-    rgb0 = renderer.render(before, env, clip.cameras, e2w, steps, sampler, args.seed,
-                           gbuffer_cond=cond0, env_features=feats, hint_quality=hq)
-    rgb1 = renderer.render(edited, env, clip.cameras, e2w, steps, sampler, args.seed,
-                           gbuffer_cond=cond1, env_features=feats, hint_quality=hq)
-    if not (np.all(np.isfinite(rgb0)) and np.all(np.isfinite(rgb1))):
-        raise DiffrenError(f"{args.clip}: the renderer produced NaN/Inf values")
-    meta = _provenance(args, sampler, steps, renderer, env_source=str(args.env or "clip"),
-                       estimated=estimate, det=det if estimate else None, changed=list(changed),
-                       materials={k: list(v) if isinstance(v, tuple) else v for k, v in materials.items()},
-                       mask=str(args.mask) if args.mask is not None else args.mask_where,
-                       insert=str(args.insert) if args.insert is not None else None,
-                       depth_scale=args.depth_scale if args.insert is not None else None, **_light_record(args))
-    if estimate:  # the decomposition's post-stages, as decompose records them ("materials" here is the edit)
-        for key, v in _post_stage_record(renderer, args).items():
-            meta["diffren"]["material_head" if key == "materials" else key] = v
-    if "depth" in estimate:
-        meta["diffren"]["depth"] = "relative: Z in [%g, %g] on surfaces" % RELATIVE_DEPTH
-    out_clip = Clip({"rgb": rgb1, **{b: v for b, v in edited.items() if v is not None}}, clip.cameras, clip.fps,
-                    env=env, env_to_world=e2w, meta=meta)
-    rows = [("input", "rgb", clip.buffers["rgb"])] if "rgb" in clip.buffers else []
-    rows += [("before", "rgb", rgb0)] + buffer_rows({b: before[b] for b in changed if b in before}, "before: ")
-    if mask is not None:
-        rows.append(("mask", "alpha", mask))
-    if obj_mask is not None:
-        rows.append(("object mask", "alpha", obj_mask))
-    rows += buffer_rows({b: edited[b] for b in changed if b in edited}, "after: ") + [("after", "rgb", rgb1)]
-    _write_result(args.out, clip, out_clip, rows, **_preview_opts(args))
-    _report(args, renderer)
-    print(f"wrote {args.out} (changed {', '.join(changed) or 'nothing'}; {F} frames, {sampler} × {steps})")
-    return 0
+    decompose = _decompose_options(args, renderer, (render.sampler, render.steps))
+    return _write(edit_clip(renderer, EditJob(inputs, light, edit, decompose, render), say=_note), args)
 
 
 def cmd_demo(args) -> int:
-    import numpy as np
+    from diffren.runtime.outputs.demo import write_demo
+    from diffren.runtime.outputs.write import check_output
+    from diffren.runtime.pipelines.demo import DemoOptions, run_demo
 
-    from diffren.runtime.encodings import rotation_y
-    from diffren.runtime.io.formats import Clip, write_clip
-    from diffren.runtime.io.formats import GBUFFERS as GB
-    from diffren.runtime.outputs.preview import buffer_rows, contact_sheet, write_png
-
-    sampler, steps = _sampling(args, default_quality="fast")
-    out = Path(args.out)
-    if out.exists() and not (out.is_dir() and ((out / "demo.json").is_file() or not any(out.iterdir()))):
-        raise UsageError(f"{out}: exists and is not an earlier demo output; refusing to replace it")
-    if not SAMPLE_CLIP.is_dir():
-        raise DiffrenError(f"{SAMPLE_CLIP}: the sample clip is not installed")
+    options = DemoOptions(SAMPLE_CLIP, DEMO_ENVS, _render_options(args, default_quality="fast"))
+    check_output(args.out, [], args.overwrite, marker="demo.json")
     t0 = time.perf_counter()
     renderer = _load(args)
-    bundle = renderer.bundle
-    det_graph = "inverse_unet_det" if bundle.has_graph("inverse_unet_det") else "inverse_unet"
-    for name in (renderer.vae_encoder_graph, renderer.vae_decoder_graph, det_graph, "env_encoder", "forward_unet"):
-        bundle.session(name)  # every session the demo uses, made before the timed stages
-    from diffren.runtime.encodings import tonemap
-
-    tonemap(np.ones((1, 1, 3), np.float32))  # imports colour-science (~0.8 s, once per process) here, not in a stage
-    t_load = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    clip = _read_clip(SAMPLE_CLIP, need_env=True)
-    clip.require("rgb")
-    if clip.env is None:
-        raise ClipError(f"{SAMPLE_CLIP / 'clip.json'}: the sample clip names no env map")
-    envs = []  # (label, env map, env_to_world per frame)
-    e2w = clip.env_to_world if clip.env_to_world is not None else np.repeat(np.eye(3)[None], clip.frames, 0)
-    envs.append(("own env rotated 180", clip.env, np.einsum("ij,fjk->fik", rotation_y(np.pi), e2w)))
-    for p in sorted(DEMO_ENVS.glob("*.exr")) if DEMO_ENVS.is_dir() else []:
-        envs.append((p.stem, _read_env(p), e2w))
-    t_read = time.perf_counter() - t0
-
-    rows_t = [("load bundle + sessions + imports", t_load, ""), ("read sample clip", t_read, "")]
-    renderer.reset_timings()
-    bundle.reset_stats()
-    # the one-step det. model where the bundle has it: it measured better than sampling on the
-    # held-out split (README, Table 3), and costs one UNet call per buffer
-    det = bundle.has_graph("inverse_unet_det")
-    gb = renderer.decompose(clip.buffers["rgb"], GB, steps, sampler, args.seed, det=det,
-                            alpha=clip.buffers.get("alpha"), cameras=clip.cameras)
-    rows_t += [(s, t, "") for s, t in renderer.timings]
-    evals = bundle.stats["inverse_unet_det" if det else "inverse_unet"].runs // len(GB)
-    renderer.reset_timings()
-    # relit as `diffren relight` does by default: the albedo's gain from the clip's own light
-    # (runtime/albedo_gain.py); the decomposition shown is decompose's default, exposure-invariant
-    t0 = time.perf_counter()
-    gb_relit, gains = renderer.gain(gb, clip.buffers["rgb"], clip.env, clip.cameras, clip.env_to_world,
-                                    threads=bundle.threads)
-    rows_t.append(("albedo gain from the clip's own light (relighting)", time.perf_counter() - t0, ""))
-    gb_cond = renderer.encode_gbuffers(gb_relit)  # once, for every env map
-    rows_t += [(s, t, "") for s, t in renderer.timings]
-    relit = []
-    for label, env, rot in envs:
-        renderer.reset_timings()
-        rgb = renderer.render(gb_relit, env, clip.cameras, rot, steps, sampler, args.seed, gbuffer_cond=gb_cond,
-                              hint_quality=_hint_quality(args, default_quality="fast"))
-        relit.append((label, env, rot, rgb))
-        rows_t += [(f"[{label}] {s.removeprefix('render: ')}", t, "") for s, t in renderer.timings]
-
-    parent = out.resolve().parent
-    parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=parent))
-    try:
-        from diffren.runtime.outputs import gallery
-        from diffren.runtime.outputs.previews import write_previews
-
-        inp = [("input", "rgb", clip.buffers["rgb"])]
-        meta = _provenance(args, sampler, steps, renderer)
-        meta["diffren"]["previews"] = "previews.json"
-        write_clip(tmp / "decomposed", Clip(gb, clip.cameras, clip.fps, meta=meta))
-        write_previews(tmp / "decomposed", inp + buffer_rows(gb), clip.fps)
-        sections = [gallery.section(tmp, "decomposed", "decomposition", images=["decomposition.png"],
-                                    timings=[(s, t) for s, t, _ in rows_t if not s.startswith("[")])]
-        for i, (label, env, rot, rgb) in enumerate(relit):
-            slug = "".join(c if c.isalnum() else "_" for c in label).strip("_")
-            meta = _provenance(args, sampler, steps, renderer, env=label)
-            meta["diffren"]["previews"] = "previews.json"
-            write_clip(tmp / f"relit_{i}_{slug}", Clip({"rgb": rgb}, clip.cameras, clip.fps, env=env, env_to_world=rot,
-                                                       meta=meta))
-            write_previews(tmp / f"relit_{i}_{slug}", inp + [(f"relit: {label}", "rgb", rgb)], clip.fps)
-            sections.append(gallery.section(tmp, f"relit_{i}_{slug}", f"relit: {label}", images=["relighting.png"],
-                                            timings=[(s, t) for s, t, _ in rows_t if s.startswith(f"[{label}] ")]))
-        write_png(tmp / "decomposition.png", contact_sheet(inp + buffer_rows(gb)))
-        write_png(tmp / "relighting.png",
-                  contact_sheet(inp + [(f"relit: {lab}", "rgb", rgb) for lab, _, _, rgb in relit]))
-        summary = {"sampler": sampler, "steps": steps, "seed": args.seed, "unet_evals_per_buffer": evals,
-                   "decompose": "det. one-step" if det else f"{sampler} × {steps}",
-                   "envs": [lab for lab, *_ in relit], "timings_s": {s: round(t, 4) for s, t, _ in rows_t},
-                   "relit_albedo_gains_rgb": [None if g is None else round(float(g), 4) for g in gains],
-                   "bundle": str(bundle.path), "threads": bundle.threads,
-                   "clip": f"{clip.frames} frames {clip.width}x{clip.height}", "gallery": gallery.INDEX}
-        (tmp / "demo.json").write_text(json.dumps(summary, indent=1))
-        gallery.write_gallery(tmp, "diffren demo", sections,
-                              summary={k: v for k, v in summary.items() if k != "timings_s"},
-                              timings=[(s, t) for s, t, _ in rows_t])
-        replace_dir(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-
-    how = "decompose: det. one-step" if det else f"decompose: {sampler} × {steps}"
-    print(f"diffren demo: {clip.frames} frames {clip.width}x{clip.height}, {how} ({evals} UNet evaluations "
-          f"per buffer), render: {sampler} × {steps}, {bundle.threads} threads")
-    w = max(len(s) for s, _, _ in rows_t)
-    print(f"  {'stage':<{w}}  seconds")
-    for s, t, _ in rows_t:
-        print(f"  {s:<{w}}  {t:7.3f}")
-    print(f"  {'total':<{w}}  {sum(t for _, t, _ in rows_t):7.3f}")
-    print(f"wrote {out}/: decomposed/, {', '.join(p.name for p in sorted(out.glob('relit_*')))}, "
-          f"decomposition.png, relighting.png, index.html (gallery)")
+    output = run_demo(renderer, options, load_seconds=time.perf_counter() - t0)
+    write_demo(output, args.out)
+    print("\n".join(output.report_lines(Path(args.out))))
     return 0
 
 

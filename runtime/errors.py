@@ -11,3 +11,7 @@ class ClipError(DiffrenError):
 
 class BundleError(DiffrenError):
     """A model bundle is missing, tampered with (checksum) or of the wrong version."""
+
+
+class OptionsError(DiffrenError):
+    """Options that are out of range or do not go together (the CLI: a bad command line, exit 2)."""

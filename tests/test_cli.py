@@ -129,16 +129,58 @@ def test_same_seed_same_bytes(capsys, tmp_path, bundle_dir, clip_dir, env_file):
     assert outs[0] == outs[1] and outs[0] != outs[2]
 
 
-def test_output_is_replaced_only_when_it_is_a_clip(capsys, tmp_path, bundle_dir, clip_dir):
+def _tree(d: Path) -> dict:
+    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def test_existing_output_is_refused_unless_overwrite(capsys, tmp_path, bundle_dir, clip_dir):
+    """Never delete a user's files: an existing, non-empty --out is refused (one line naming it and
+    --overwrite; the output intact, the user's file in it too); --overwrite replaces an earlier output;
+    a directory that is not one is refused even with --overwrite; an empty directory is used."""
     out = tmp_path / "o"
-    args = ("decompose", clip_dir, "--out", out, "--buffers", "depth", "--bundle", bundle_dir, "--steps", "1")
-    assert run(capsys, *args)[0] == 0
-    assert run(capsys, *args)[0] == 0  # an earlier output clip is replaced
+    args = ("decompose", clip_dir, "--out", out, "--bundle", bundle_dir, "--steps", "1")
+    assert run(capsys, *args, "--buffers", "depth")[0] == 0
+    (out / "notes.txt").write_text("mine")
+    before = _tree(out)
+    code, _, err = run(capsys, *args, "--buffers", "albedo")
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and str(out) in lines[0] and "--overwrite" in lines[0], err
+    assert _tree(out) == before  # intact, the user's file included
+    assert run(capsys, *args, "--buffers", "albedo", "--overwrite")[0] == 0  # replaced
+    assert json.loads((out / "clip.json").read_text())["diffren"]["buffers"] == ["albedo"]
+    assert not (out / "notes.txt").exists() and "albedo.R" in read_exr(out / "frame_0000.exr")
     other = tmp_path / "precious"
     other.mkdir()
     (other / "notes.txt").write_text("keep me")
-    code, _, err = run(capsys, "decompose", clip_dir, "--out", other, "--bundle", bundle_dir, "--steps", "1")
-    assert code != 0 and "refusing" in err and (other / "notes.txt").read_text() == "keep me"
+    for extra in ((), ("--overwrite",)):
+        code, _, err = run(capsys, "decompose", clip_dir, "--out", other, "--bundle", bundle_dir, "--steps", "1",
+                           *extra)
+        assert code == 2 and "refusing" in err and str(other) in err and "Traceback" not in err
+        assert _tree(other) == {"notes.txt": b"keep me"}
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert run(capsys, *args[:3], empty, *args[4:], "--buffers", "depth")[0] == 0 and (empty / "clip.json").is_file()
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    code, _, err = run(capsys, *args[:3], a_file, *args[4:], "--overwrite")
+    assert code == 2 and "not a directory" in err and a_file.read_text() == "x"
+
+
+@pytest.mark.parametrize("command", ["decompose", "render", "relight", "edit", "demo"])
+def test_every_command_refuses_a_non_empty_out(command, capsys, tmp_path, bundle_dir, clip_dir, env_file):
+    """Before any model runs: decompose, render, relight, edit and demo refuse an existing, non-empty --out
+    without --overwrite, naming the directory and the option, and leave it as it was."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "clip.json").write_text("{}")  # an earlier output, even
+    (out / "mine.txt").write_text("keep me")
+    argv = {"decompose": ["decompose", clip_dir], "render": ["render", clip_dir, "--env", env_file],
+            "relight": ["relight", clip_dir, "--env", env_file], "edit": ["edit", clip_dir, "--roughness", "0.5"],
+            "demo": ["demo"]}[command]
+    code, stdout, err = run(capsys, *argv, "--out", out, "--bundle", tmp_path / "no_bundle_needed")
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and str(out) in lines[0] and "--overwrite" in lines[0], err
+    assert _tree(out) == {"clip.json": b"{}", "mine.txt": b"keep me"}
 
 
 # --------------------------------------------------------------------------- user errors
@@ -256,9 +298,32 @@ def _a_file(path):
     return path
 
 
+def _empty_dir(path):
+    path.mkdir()
+    return path
+
+
 CASES = {
     "missing clip dir": (lambda t, b, c, e: ["decompose", t / "nope", "--out", t / "out", "--bundle", b],
                          "not a clip directory"),
+    # a CLIP that is none of the accepted inputs: the line says what is accepted
+    "a .txt as CLIP": (lambda t, b, c, e: ["decompose", _a_file(t / "x.txt"), "--out", t / "out", "--bundle", b],
+                       "not a clip directory, a video or an image; CLIP must be a clip directory",
+                       lambda t: t / "x.txt"),
+    "an empty folder as CLIP": (lambda t, b, c, e: ["relight", _empty_dir(t / "empty"), "--env", e, "--out",
+                                                    t / "out", "--bundle", b], "no frames found",
+                                lambda t: t / "empty"),
+    "a .txt as render's CLIP": (lambda t, b, c, e: ["render", _a_file(t / "gb.txt"), "--env", e, "--out", t / "out",
+                                                    "--bundle", b], "CLIP must be a clip directory with G-buffers"),
+    "--env x.txt": (lambda t, b, c, e: ["relight", c, "--env", _a_file(t / "x.txt"), "--out", t / "out",
+                                        "--bundle", b], "must be HDR (.exr or .hdr) or an LDR panorama (.png, .jpg",
+                    lambda t: t / "x.txt"),
+    "--rotate 1e20": (lambda t, b, c, e: ["relight", c, "--env", e, "--rotate", "1e20", "--out", t / "out",
+                                          "--bundle", b], "expected angles in [-360, 360] degrees, got '1e20'"),
+    "--rotate nan": (lambda t, b, c, e: ["render", c, "--env", e, "--rotate", "90,nan", "--out", t / "out"],
+                     "[-360, 360]"),
+    "--spin 1e9": (lambda t, b, c, e: ["render", c, "--env", e, "--spin", "1e9", "--out", t / "out"],
+                   "expected degrees per frame in [-360, 360]"),
     "missing channel": (lambda t, b, c, e: ["decompose", make_clip(t / "norgb", rgb=False), "--out", t / "out",
                                             "--bundle", b], "'rgb'"),
     "render without g-buffers": (lambda t, b, c, e: ["render", make_clip(t / "nogb", gbuffers=False), "--env", e,
@@ -378,7 +443,7 @@ def test_failed_write_leaves_nothing(capsys, tmp_path, bundle_dir, clip_dir, mon
 
 def test_user_error_as_a_process(tmp_path, bundle_dir):
     """The real process: exit status, one stderr line, no traceback, and no torch imported on the way."""
-    code = ("import sys, runtime.cli as c; rc = c.main(sys.argv[1:]); "
+    code = ("import sys, diffren.runtime.cli as c; rc = c.main(sys.argv[1:]); "
             "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'mitsuba', 'drjit')]; "
             "assert not bad, bad; sys.exit(rc)")
     clip = make_clip(tmp_path / "c", rgb=False)
@@ -473,6 +538,19 @@ def test_help_exits_zero(capsys):
     assert code == 0 and "decompose" in out and "relight" in out
 
 
+def test_version(capsys):
+    """``diffren --version``: diffren's version (diffren.runtime.__version__), in-process and as a process."""
+    import diffren
+    from diffren.runtime import __version__
+
+    assert diffren.__version__ == __version__
+    code, out, _ = run(capsys, "--version")
+    assert code == 0 and out == f"diffren {__version__}\n"
+    r = subprocess.run([sys.executable, "-m", "diffren.runtime.cli", "--version"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout == f"diffren {__version__}\n", r.stderr
+
+
 # --------------------------------------------------------------------------- demo
 
 
@@ -488,12 +566,17 @@ def test_demo(capsys, tmp_path, demo_assets, bundle_dir):
     np.testing.assert_allclose(rot.env_to_world[1], rotation_y(np.pi) @ src.env_to_world[1], atol=1e-12)
     assert "albedo+normal+depth+roughness+metallic: sampling" in stdout and "total" in stdout  # one batch
     assert "decompose: det. one-step" in stdout  # the tiny bundle has inverse_unet_det
-    # a second run replaces the earlier demo output; a foreign directory is refused
-    assert run(capsys, "demo", "--out", out, "--bundle", bundle_dir, "--steps", "1")[0] == 0
+    # a second run is refused, then replaces the earlier demo output with --overwrite; a foreign directory is
+    # refused even with it
+    before = {p.name for p in out.rglob("*")}
+    code, _, err = run(capsys, "demo", "--out", out, "--bundle", bundle_dir, "--steps", "1")
+    assert code == 2 and "--overwrite" in err and {p.name for p in out.rglob("*")} == before
+    assert run(capsys, "demo", "--out", out, "--bundle", bundle_dir, "--steps", "1", "--overwrite")[0] == 0
+    assert json.loads((out / "demo.json").read_text())["steps"] == 1
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "x").write_text("x")
-    code, _, err = run(capsys, "demo", "--out", tmp_path / "mine", "--bundle", bundle_dir)
-    assert code != 0 and "refusing" in err
+    code, _, err = run(capsys, "demo", "--out", tmp_path / "mine", "--bundle", bundle_dir, "--overwrite")
+    assert code != 0 and "refusing" in err and (tmp_path / "mine" / "x").read_text() == "x"
 
 
 def test_demo_without_sample_clip(capsys, tmp_path, monkeypatch, bundle_dir):

@@ -147,8 +147,8 @@ def test_decompose_report(capsys, tmp_path, bundle_dir):
     assert code == 0 and not (tmp_path / "n" / "index.html").exists()
 
 
-def test_render_report_without_model(capsys, tmp_path):
-    """--quality preview: the classic renderer, no model loaded; the page says it has no timings."""
+def _render_report(capsys, tmp_path):
+    """``diffren render --quality preview --preview mp4 --report``: (the output, its parsed page)."""
     clip = make_clip(tmp_path / "clip")
     env = tmp_path / "sky.exr"
     write_env(env, (np.random.default_rng(9).random((16, 32, 3)) * 8).astype(np.float32))
@@ -158,12 +158,23 @@ def test_render_report_without_model(capsys, tmp_path):
     cap = capsys.readouterr()
     assert code == 0, cap.err
     labels = [f["label"] for f in json.loads((out / "previews.json").read_text())["files"]]
-    page = _check_page(out, len(labels))
+    return out, _check_page(out, len(labels))
+
+
+def test_render_report_without_model(capsys, tmp_path):
+    """--quality preview: the classic renderer, no model loaded; the page says it has no timings."""
+    out, page = _render_report(capsys, tmp_path)
     assert "no timings recorded" in page.all_text and "classic" in page.all_text
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
-    # the command's own page in headless Chromium: every preview plays (first frame decoded)
     rec = json.loads((out / "previews.json").read_text())
     assert rec["browser_playable"] and "plays in browsers" in page.all_text
+
+
+def test_render_report_plays_in_chromium(capsys, tmp_path):
+    """The command's own page in headless Chromium: every preview plays (first frame decoded)."""
+    _chromium()  # skipped (before any work) where there is no browser
+    out, page = _render_report(capsys, tmp_path)
+    rec = json.loads((out / "previews.json").read_text())
     boxes = _probe(out, tmp_path)
     assert [unquote(b["src"]) for b in boxes] == [f["file"] for f in rec["files"]]
     for b, f in zip(boxes, rec["files"]):
@@ -204,12 +215,18 @@ addEventListener("load", () => {
 
 
 def _chromium() -> str:
+    """The headless browser: $DIFFREN_CHROMIUM, else the first of :data:`_BROWSERS` on PATH (Debian's
+    /usr/bin/chromium among them). Without one the browser checks skip, saying what to install, unless
+    $DIFFREN_REQUIRE_CHROMIUM is set (.ci/run sets it: there a missing browser fails)."""
     for name in ([os.environ["DIFFREN_CHROMIUM"]] if os.environ.get("DIFFREN_CHROMIUM") else []) + list(_BROWSERS):
         exe = shutil.which(name)
         if exe:
             return exe
-    pytest.fail("headless Chromium is missing: `apt-get install -y chromium` (.ci/run does it), or point "
-                "DIFFREN_CHROMIUM at a Chromium / Chrome binary")
+    msg = ("headless Chromium not found: install it (`apt-get install chromium`; .ci/run does) or point "
+           "DIFFREN_CHROMIUM at a Chromium / Chrome binary")
+    if os.environ.get("DIFFREN_REQUIRE_CHROMIUM"):
+        pytest.fail(msg)
+    pytest.skip(msg)
 
 
 def _browse(page: Path, tmp: Path, *args: str) -> str:
@@ -282,6 +299,7 @@ def test_gallery_in_chromium(tmp_path, monkeypatch):
     assert [unquote(v["src"]) for v in page.videos] == list(files)
     assert [v["data-codec"] for v in page.videos] == [recs[sub]["codec_name"] for sub, _ in files.values()]
 
+    _chromium()  # the page's checks above ran; what follows needs the browser (skipped without one)
     boxes = _probe(out, tmp_path)
     assert [unquote(b["src"]) for b in boxes] == list(files)
     for b in boxes:

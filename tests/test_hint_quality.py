@@ -93,3 +93,33 @@ def test_march_does_not_depend_on_threads(scene, monkeypatch):
     three = radiance_hints(gb, env, cams, fovs, rots, a, q, threads=3)["visibility"]
     np.testing.assert_array_equal(one, three)
     assert (one < 1).any()  # the sample clip has shadows: the test compares something
+
+
+def test_visibility_marches_in_bounded_chunks(scene, monkeypatch):
+    """The shadow rays are marched a chunk at a time (runtime/shading/hints.py ``_RAYS_PER_CHUNK``): the
+    hints depend neither on the chunks nor on the threads, and their memory does not grow with the clip's
+    rays (all at once, 12 frames of 171×128 at 48 lights took 2.9 GB; a chunk takes ~50 MB)."""
+    import tracemalloc
+
+    from diffren.runtime.shading import hints
+
+    gb, env, cams, fovs, rots, a = scene
+    q = HintQuality(lights=48, steps=24)
+    ref = radiance_hints(gb, env, cams, fovs, rots, a, q, threads=1)
+    with monkeypatch.context() as m:
+        m.setattr(hints, "_RAYS_PER_CHUNK", 5000)
+        for threads in (1, 2):
+            got = radiance_hints(gb, env, cams, fovs, rots, a, q, threads=threads)
+            assert all(got[k].tobytes() == ref[k].tobytes() for k in ref), threads
+    c = read_clip(SAMPLE)
+    peaks = {}
+    for F in (2, 8):  # the sample clip's frames: 8 frames hold 4× the rays of 2
+        clip_gb = {b: c.buffers[b][:F] for b in GBUFFERS}
+        tracemalloc.start()
+        radiance_hints(clip_gb, c.env, camera_matrices(None, F), np.full(F, 40.0), None, c.buffers["alpha"][:F], q,
+                       threads=2)
+        peaks[F] = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    rays_8 = int((c.buffers["alpha"][:8] > 0.5).sum()) * q.lights // 2  # about half the lights above the horizon
+    assert peaks[8] < 1.6 * peaks[2] + (16 << 20), peaks
+    assert peaks[8] < 100 * rays_8, (peaks, rays_8)  # all rays at once: ~200 bytes a ray

@@ -113,9 +113,9 @@ def test_no_exr(capsys, tmp_path, odd_clip, env_file):
     assert not list(out.glob("frame_*.exr"))
     assert (out / "clip.json").is_file() and (out / SIDE_BY_SIDE).is_file()
     assert "not a readable clip directory" in json.loads((out / "clip.json").read_text())["diffren"]["exr_frames"]
-    # a rerun may replace it (it has a clip.json)
+    # a rerun may replace it with --overwrite (it has a clip.json)
     code, _, err = run(capsys, "render", odd_clip, "--env", env_file, "--out", out, "--quality", "preview",
-                       "--bundle", tmp_path / "nb", "--no-exr")
+                       "--bundle", tmp_path / "nb", "--no-exr", "--overwrite")
     assert code == 0, err
     assert {p.name for p in out.iterdir()} >= {"clip.json", "preview.png"} and not list(out.glob("*.mp4"))
     code, _, err = run(capsys, "render", odd_clip, "--env", env_file, "--out", tmp_path / "x", "--quality",

@@ -130,132 +130,17 @@ def evaluate_split(
     None (then only the classic baselines of Table 1 are computed)."""
     from tqdm import tqdm
 
-    from diffren.runtime.pipelines.renderer import QUALITY_PRESETS
-
-    fast = QUALITY_PRESETS["fast"]  # the tier of the cycle check and of relighting the det. buffers
     clips = list_clips(split)[: max_clips or None]
-    t1: dict[str, list] = {"SSRT": [], "SplitSum": []}
-    t2: dict[str, list] = {}
-    t3: dict[str, list] = {}
-    t4: dict[str, list] = {}
+    ev = _Eval(renderer, steps, sampler, seed, image_variant)
     grids = []
-    timings: dict[str, float] = {}
-    if renderer is not None:
-        t1.update({"Ours": []})
-        if image_variant:
-            t1["Ours (image)"] = []
-        t3 = {"Ours": []}
-        if image_variant:
-            t3["Ours (image)"] = []
-        if renderer.bundle.has_graph("inverse_unet_det"):
-            t3["Ours (det.)"] = []
-        t3[CONSTANT_PREDICTOR] = []
-        t2 = {"Ours": []}
-
-    def timed(name, fn, *a, **k):
-        t = time.perf_counter()
-        r = fn(*a, **k)
-        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t
-        return r
-
     for path in tqdm(clips, desc="eval", disable=not progress):
         clip = read_clip(path)
         clip.require("rgb", "alpha", *GBUFFERS)
         if clip.env is None:
             raise DiffrenError(f"{path}: eval clips need an env map")
-        gt_rgb, alpha = clip.buffers["rgb"], clip.buffers["alpha"]
-        gb = {b: clip.buffers[b] for b in GBUFFERS}
-        row = {}
-        ss = timed("SplitSum", render_splitsum, gb, clip.env, clip.cameras, clip.env_to_world, alpha)
-        rt = timed("SSRT", render_ssrt, gb, clip.env, clip.cameras, clip.env_to_world, alpha)
-        t1["SplitSum"].append(image_scores(ss, gt_rgb, alpha))
-        t1["SSRT"].append(image_scores(rt, gt_rgb, alpha))
-        row.update(splitsum=ss, ssrt=rt)
-        if renderer is not None:
-            gba = dict(gb, alpha=alpha)
-            ours = timed("Ours render", renderer.render, gba, clip.env, clip.cameras, clip.env_to_world,
-                         steps=steps, sampler=sampler, seed=seed)
-            t1["Ours"].append(image_scores(ours, gt_rgb, alpha))
-            row["ours"] = ours
-            if image_variant:
-                frames = [renderer.render({k: v[f:f + 1] for k, v in gba.items()}, clip.env,
-                                          clip.cameras[f:f + 1],
-                                          None if clip.env_to_world is None else clip.env_to_world[f:f + 1],
-                                          steps=steps, sampler=sampler, seed=seed) for f in range(clip.frames)]
-                t1["Ours (image)"].append(image_scores(np.concatenate(frames), gt_rgb, alpha))
-            t3[CONSTANT_PREDICTOR].append(gbuffer_scores(constant_gbuffers(gt_rgb.shape[:3]), gb, alpha))
-            est = timed("Ours decompose", renderer.decompose, gt_rgb, GBUFFERS, steps, sampler, seed, alpha=alpha,
-                        cameras=clip.cameras)  # as `diffren decompose CLIP` (static scene: auto)
-            t3["Ours"].append(gbuffer_scores(est, gb, alpha))
-            row["est"] = est
-            if "Ours (det.)" in t3:
-                det = timed("Ours decompose (det.)", renderer.decompose, gt_rgb, GBUFFERS, det=True, alpha=alpha,
-                            cameras=clip.cameras)
-                t3["Ours (det.)"].append(gbuffer_scores(det, gb, alpha))
-                row["det"] = det  # the default decomposition: what the grids show
-                # the networks' buffers as decoded, without the edge refinement (runtime/refine.py)
-                det_raw = timed("Ours decompose (det., no refinement)", renderer.decompose, gt_rgb, GBUFFERS,
-                                det=True, alpha=alpha, cameras=clip.cameras, refine="none")
-                t3.setdefault("Ours (det., no edge refinement)", []).append(gbuffer_scores(det_raw, gb, alpha))
-                if renderer.decomposer.head.available:  # roughness, metallic as decoded (runtime/materials.py)
-                    det_nm = timed("Ours decompose (det., no material head)", renderer.decompose, gt_rgb, GBUFFERS,
-                                   det=True, alpha=alpha, cameras=clip.cameras, materials="none")
-                    t3.setdefault("Ours (det., no material head)", []).append(gbuffer_scores(det_nm, gb, alpha))
-                # the test-time mirror ensemble (runtime/ensemble.py): twice the networks, for accuracy
-                det_m = timed("Ours decompose (det., mirror)", renderer.decompose, gt_rgb, GBUFFERS, det=True,
-                              alpha=alpha, cameras=clip.cameras, ensemble="mirror")
-                t3.setdefault("Ours (det., mirror ensemble)", []).append(gbuffer_scores(det_m, gb, alpha))
-                # the albedo's gain from the clip's own light (runtime/albedo_gain.py, `--albedo-gain env`): the
-                # last stage, so applied to the default decomposition
-                det_g = timed("Ours albedo gain (det.)", lambda: renderer.gain(
-                    det, gt_rgb, clip.env, clip.cameras, clip.env_to_world, threads=renderer.bundle.threads)[0])
-                t3.setdefault(GAIN_ROW, []).append(gbuffer_scores(det_g, gb, alpha))
-                # cycle check (issue 12; Ouroboros uses it as a loss): forward(inverse(V), its own env) vs V
-                cyc = timed("Ours cycle", renderer.render, dict(det), clip.env, clip.cameras, clip.env_to_world,
-                            steps=fast.steps, sampler=fast.sampler, seed=seed, hint_quality=fast.hints)
-                t4.setdefault("Ours (det. → fast)", []).append(image_scores(cyc, gt_rgb, alpha))
-                cyc_g = timed("Ours cycle (albedo gain)", renderer.render, dict(det_g), clip.env, clip.cameras,
-                              clip.env_to_world, steps=fast.steps, sampler=fast.sampler, seed=seed,
-                              hint_quality=fast.hints)
-                t4.setdefault("Ours (det., albedo gain from the clip's env → fast)", []).append(
-                    image_scores(cyc_g, gt_rgb, alpha))
-            if image_variant:
-                # each frame with its own camera, as a one-frame clip would get it (level floor: yes;
-                # static scene: no, one frame)
-                per = [renderer.decompose(gt_rgb[f:f + 1], GBUFFERS, steps, sampler, seed, alpha=alpha[f:f + 1],
-                                          cameras=clip.cameras[f:f + 1])
-                       for f in range(clip.frames)]
-                est_img = {b: np.concatenate([p[b] for p in per]) for b in GBUFFERS}
-                t3["Ours (image)"].append(gbuffer_scores(est_img, gb, alpha))
-                if "Ours (det.)" in t3:  # the default (det.) model, one frame at a time
-                    per = [renderer.decompose(gt_rgb[f:f + 1], GBUFFERS, det=True, alpha=alpha[f:f + 1],
-                                              cameras=clip.cameras[f:f + 1])
-                           for f in range(clip.frames)]
-                    t3.setdefault("Ours (det., image)", []).append(
-                        gbuffer_scores({b: np.concatenate([p[b] for p in per]) for b in GBUFFERS}, gb, alpha))
-            relit_dir = path.with_name(path.name + ".relit")
-            if relit_dir.is_dir():
-                tgt = read_clip(relit_dir)
-                relit = timed("Ours relight", renderer.render, dict(est), tgt.env, tgt.cameras, tgt.env_to_world,
-                              steps=steps, sampler=sampler, seed=seed)
-                t2["Ours"].append(image_scores(relit, tgt.buffers["rgb"], tgt.buffers["alpha"]))
-                if "Ours (det.)" in t3:  # the default decomposition, relit by us and by the classic renderers
-                    ta = tgt.buffers["alpha"]
-                    for name, fn in (("Ours (det. buffers)", lambda: renderer.render(
-                                         dict(det), tgt.env, tgt.cameras, tgt.env_to_world, steps=fast.steps,
-                                         sampler=fast.sampler, seed=seed, hint_quality=fast.hints)),
-                                     ("Ours (det. buffers, albedo gain from the source clip's env)",
-                                      lambda: renderer.render(dict(det_g), tgt.env, tgt.cameras, tgt.env_to_world,
-                                                              steps=fast.steps, sampler=fast.sampler, seed=seed,
-                                                              hint_quality=fast.hints)),
-                                     ("SplitSum (det. buffers)", lambda: render_splitsum(
-                                         {b: det[b] for b in GBUFFERS}, tgt.env, tgt.cameras, tgt.env_to_world, alpha)),
-                                     ("SSRT (det. buffers)", lambda: render_ssrt(
-                                         {b: det[b] for b in GBUFFERS}, tgt.env, tgt.cameras, tgt.env_to_world, alpha))):
-                        t2.setdefault(name, []).append(image_scores(fn(), tgt.buffers["rgb"], ta))
+        row = ev.clip(path, clip)
         if len(grids) < 4:
-            grids.append((path.name, gt_rgb, row, gb))
-
+            grids.append((path.name, clip.buffers["rgb"], row, {b: clip.buffers[b] for b in GBUFFERS}))
     result = {
         "split": str(split),
         "clips": len(clips),
@@ -265,11 +150,11 @@ def evaluate_split(
         "gbuffer_decoder": renderer.gbuffer_decoder if renderer is not None else None,
         "steps": steps,
         "seed": seed,
-        "table1_forward": {k: _mean_rows(v) for k, v in t1.items() if v},
-        "table2_relighting": {k: _mean_rows(v) for k, v in t2.items() if v},
-        "table3_inverse": {k: _mean_rows(v) for k, v in t3.items() if v},
-        "table4_cycle": {k: _mean_rows(v) for k, v in t4.items() if v},
-        "seconds_total": timings,
+        "table1_forward": {k: _mean_rows(v) for k, v in ev.t1.items() if v},
+        "table2_relighting": {k: _mean_rows(v) for k, v in ev.t2.items() if v},
+        "table3_inverse": {k: _mean_rows(v) for k, v in ev.t3.items() if v},
+        "table4_cycle": {k: _mean_rows(v) for k, v in ev.t4.items() if v},
+        "seconds_total": ev.timings,
     }
     if out_dir is not None:
         out_dir = Path(out_dir)
@@ -278,6 +163,150 @@ def evaluate_split(
         atomic_write_bytes(out_dir / "eval.md", to_markdown(result).encode())
         _write_grids(out_dir, grids)
     return result
+
+
+class _Eval:
+    """The tables of :func:`evaluate_split` as they fill, clip by clip: Table 1 (forward), 2 (relighting),
+    3 (inverse), 4 (cycle), and the seconds of each method over the split."""
+
+    def __init__(self, renderer, steps: int, sampler: str, seed: int, image_variant: bool):
+        from diffren.runtime.pipelines.renderer import QUALITY_PRESETS
+
+        self.r, self.steps, self.sampler, self.seed, self.image = renderer, steps, sampler, seed, image_variant
+        self.fast = QUALITY_PRESETS["fast"]  # the tier of the cycle check and of relighting the det. buffers
+        self.t1: dict[str, list] = {"SSRT": [], "SplitSum": []}
+        self.t2: dict[str, list] = {}
+        self.t3: dict[str, list] = {}
+        self.t4: dict[str, list] = {}
+        self.timings: dict[str, float] = {}
+        if renderer is not None:
+            self.t1["Ours"] = []
+            if image_variant:
+                self.t1["Ours (image)"] = []
+            self.t3 = {"Ours": []}
+            if image_variant:
+                self.t3["Ours (image)"] = []
+            if renderer.bundle.has_graph("inverse_unet_det"):
+                self.t3["Ours (det.)"] = []
+            self.t3[CONSTANT_PREDICTOR] = []
+            self.t2 = {"Ours": []}
+
+    def timed(self, name, fn, *a, **k):
+        t = time.perf_counter()
+        r = fn(*a, **k)
+        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t
+        return r
+
+    def clip(self, path: Path, clip) -> dict:
+        """Every table's rows of one clip; returns the images of its grid."""
+        gt_rgb, alpha = clip.buffers["rgb"], clip.buffers["alpha"]
+        gb = {b: clip.buffers[b] for b in GBUFFERS}
+        ss = self.timed("SplitSum", render_splitsum, gb, clip.env, clip.cameras, clip.env_to_world, alpha)
+        rt = self.timed("SSRT", render_ssrt, gb, clip.env, clip.cameras, clip.env_to_world, alpha)
+        self.t1["SplitSum"].append(image_scores(ss, gt_rgb, alpha))
+        self.t1["SSRT"].append(image_scores(rt, gt_rgb, alpha))
+        row = {"splitsum": ss, "ssrt": rt}
+        if self.r is None:
+            return row
+        self._forward(clip, gb, row)
+        self.t3[CONSTANT_PREDICTOR].append(gbuffer_scores(constant_gbuffers(gt_rgb.shape[:3]), gb, alpha))
+        r, (steps, sampler, seed) = self.r, (self.steps, self.sampler, self.seed)
+        est = self.timed("Ours decompose", r.decompose, gt_rgb, GBUFFERS, steps, sampler, seed, alpha=alpha,
+                         cameras=clip.cameras)  # as `diffren decompose CLIP` (static scene: auto)
+        self.t3["Ours"].append(gbuffer_scores(est, gb, alpha))
+        row["est"] = est
+        det = det_g = None
+        if "Ours (det.)" in self.t3:
+            det, det_g = self._det(clip, gb, row)
+        if self.image:
+            self._image_inverse(clip, gb)
+        relit_dir = path.with_name(path.name + ".relit")
+        if relit_dir.is_dir():
+            self._relit(read_clip(relit_dir), est, det, det_g, alpha)
+        return row
+
+    def _forward(self, clip, gb: dict, row: dict) -> None:
+        """Table 1: ours from the ground-truth G-buffers, as a clip and (image variant) frame by frame."""
+        r, gt_rgb, alpha = self.r, clip.buffers["rgb"], clip.buffers["alpha"]
+        gba = dict(gb, alpha=alpha)
+        kw = dict(steps=self.steps, sampler=self.sampler, seed=self.seed)
+        ours = self.timed("Ours render", r.render, gba, clip.env, clip.cameras, clip.env_to_world, **kw)
+        self.t1["Ours"].append(image_scores(ours, gt_rgb, alpha))
+        row["ours"] = ours
+        if self.image:
+            frames = [r.render({k: v[f:f + 1] for k, v in gba.items()}, clip.env, clip.cameras[f:f + 1],
+                               None if clip.env_to_world is None else clip.env_to_world[f:f + 1], **kw)
+                      for f in range(clip.frames)]
+            self.t1["Ours (image)"].append(image_scores(np.concatenate(frames), gt_rgb, alpha))
+
+    def _det(self, clip, gb: dict, row: dict) -> tuple[dict, dict]:
+        """Table 3's det. rows (the default decomposition, without refinement / material head, mirrored, with
+        the albedo gain) and Table 4's cycle check; returns (the det. buffers, with the albedo gain)."""
+        r, t3, gt_rgb, alpha, cams = self.r, self.t3, clip.buffers["rgb"], clip.buffers["alpha"], clip.cameras
+        det = self.timed("Ours decompose (det.)", r.decompose, gt_rgb, GBUFFERS, det=True, alpha=alpha, cameras=cams)
+        t3["Ours (det.)"].append(gbuffer_scores(det, gb, alpha))
+        row["det"] = det  # the default decomposition: what the grids show
+        # the networks' buffers as decoded, without the edge refinement (runtime/refine.py)
+        det_raw = self.timed("Ours decompose (det., no refinement)", r.decompose, gt_rgb, GBUFFERS, det=True,
+                             alpha=alpha, cameras=cams, refine="none")
+        t3.setdefault("Ours (det., no edge refinement)", []).append(gbuffer_scores(det_raw, gb, alpha))
+        if r.decomposer.head.available:  # roughness, metallic as decoded (runtime/materials.py)
+            det_nm = self.timed("Ours decompose (det., no material head)", r.decompose, gt_rgb, GBUFFERS, det=True,
+                                alpha=alpha, cameras=cams, materials="none")
+            t3.setdefault("Ours (det., no material head)", []).append(gbuffer_scores(det_nm, gb, alpha))
+        # the test-time mirror ensemble (runtime/ensemble.py): twice the networks, for accuracy
+        det_m = self.timed("Ours decompose (det., mirror)", r.decompose, gt_rgb, GBUFFERS, det=True, alpha=alpha,
+                           cameras=cams, ensemble="mirror")
+        t3.setdefault("Ours (det., mirror ensemble)", []).append(gbuffer_scores(det_m, gb, alpha))
+        # the albedo's gain from the clip's own light (runtime/albedo_gain.py, `--albedo-gain env`): the
+        # last stage, so applied to the default decomposition
+        det_g = self.timed("Ours albedo gain (det.)", lambda: r.gain(
+            det, gt_rgb, clip.env, cams, clip.env_to_world, threads=r.bundle.threads)[0])
+        t3.setdefault(GAIN_ROW, []).append(gbuffer_scores(det_g, gb, alpha))
+        # cycle check (issue 12; Ouroboros uses it as a loss): forward(inverse(V), its own env) vs V
+        fast = dict(steps=self.fast.steps, sampler=self.fast.sampler, seed=self.seed, hint_quality=self.fast.hints)
+        cyc = self.timed("Ours cycle", r.render, dict(det), clip.env, cams, clip.env_to_world, **fast)
+        self.t4.setdefault("Ours (det. → fast)", []).append(image_scores(cyc, gt_rgb, alpha))
+        cyc_g = self.timed("Ours cycle (albedo gain)", r.render, dict(det_g), clip.env, cams, clip.env_to_world, **fast)
+        self.t4.setdefault("Ours (det., albedo gain from the clip's env → fast)", []).append(
+            image_scores(cyc_g, gt_rgb, alpha))
+        return det, det_g
+
+    def _image_inverse(self, clip, gb: dict) -> None:
+        """Table 3's image rows: each frame with its own camera, as a one-frame clip would get it (level
+        floor: yes; static scene: no, one frame)."""
+        r, gt_rgb, alpha = self.r, clip.buffers["rgb"], clip.buffers["alpha"]
+        per = [r.decompose(gt_rgb[f:f + 1], GBUFFERS, self.steps, self.sampler, self.seed, alpha=alpha[f:f + 1],
+                           cameras=clip.cameras[f:f + 1])
+               for f in range(clip.frames)]
+        est_img = {b: np.concatenate([p[b] for p in per]) for b in GBUFFERS}
+        self.t3["Ours (image)"].append(gbuffer_scores(est_img, gb, alpha))
+        if "Ours (det.)" in self.t3:  # the default (det.) model, one frame at a time
+            per = [r.decompose(gt_rgb[f:f + 1], GBUFFERS, det=True, alpha=alpha[f:f + 1],
+                               cameras=clip.cameras[f:f + 1])
+                   for f in range(clip.frames)]
+            self.t3.setdefault("Ours (det., image)", []).append(
+                gbuffer_scores({b: np.concatenate([p[b] for p in per]) for b in GBUFFERS}, gb, alpha))
+
+    def _relit(self, tgt, est: dict, det: dict | None, det_g: dict | None, alpha) -> None:
+        """Table 2: the estimate relit under the relit twin ``tgt``'s light, against its frames; the default
+        decomposition too, relit by us and by the classic renderers."""
+        r, seed, fast = self.r, self.seed, self.fast
+        relit = self.timed("Ours relight", r.render, dict(est), tgt.env, tgt.cameras, tgt.env_to_world,
+                           steps=self.steps, sampler=self.sampler, seed=seed)
+        self.t2["Ours"].append(image_scores(relit, tgt.buffers["rgb"], tgt.buffers["alpha"]))
+        if det is None:
+            return
+        ta, kw = tgt.buffers["alpha"], dict(steps=fast.steps, sampler=fast.sampler, seed=seed, hint_quality=fast.hints)
+        for name, fn in (("Ours (det. buffers)", lambda: r.render(dict(det), tgt.env, tgt.cameras, tgt.env_to_world,
+                                                                  **kw)),
+                         ("Ours (det. buffers, albedo gain from the source clip's env)",
+                          lambda: r.render(dict(det_g), tgt.env, tgt.cameras, tgt.env_to_world, **kw)),
+                         ("SplitSum (det. buffers)", lambda: render_splitsum(
+                             {b: det[b] for b in GBUFFERS}, tgt.env, tgt.cameras, tgt.env_to_world, alpha)),
+                         ("SSRT (det. buffers)", lambda: render_ssrt(
+                             {b: det[b] for b in GBUFFERS}, tgt.env, tgt.cameras, tgt.env_to_world, alpha))):
+            self.t2.setdefault(name, []).append(image_scores(fn(), tgt.buffers["rgb"], ta))
 
 
 def _fmt(v, nd=2):

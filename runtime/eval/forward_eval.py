@@ -86,39 +86,19 @@ def forward_ladder(split, make_renderer, out_dir=None, max_clips: int | None = N
                 outs[f"{tier} ({dec})"] = out
         twin = path.with_name(path.name + ".relit")
         if twin.is_dir():
-            t = read_clip(twin)
-            ta = t.buffers["alpha"]
-            relit.setdefault("SSRT", []).append(image_scores(
-                render_ssrt(gb, t.env, t.cameras, t.env_to_world, alpha), t.buffers["rgb"], ta))
-            relit.setdefault("preview", []).append(image_scores(
-                preview_render(gba, t.env, t.cameras, t.env_to_world, threads=threads), t.buffers["rgb"], ta))
-            for dec, r in renderers.items():
-                out = r.render(gba, t.env, t.cameras, t.env_to_world, fast.steps, fast.sampler, seed,
-                               hint_quality=fast.hints)
-                relit.setdefault(f"fast ({dec})", []).append(image_scores(out, t.buffers["rgb"], ta))
+            _relit_rows(read_clip(twin), gb, gba, alpha, renderers, fast, seed, threads, relit)
         if ci < 2 and renderers:
-            dec = "guided" if "guided" in renderers else "vae"
-            r = renderers[dec]
-            base = image_scores(outs[f"fast ({dec})"], gt, alpha)["psnr"]
-            for k in EXPOSURES:
-                out = r.render(gba, clip.env * np.float32(k), clip.cameras, clip.env_to_world, fast.steps,
-                               fast.sampler, seed, hint_quality=fast.hints)
-                exposure.append({"clip": path.name, "k": k, "decoder": dec, "psnr_k": image_scores(out / np.float32(k), gt, alpha)["psnr"],
-                                 "psnr_1": base})
+            exposure += _exposure_rows(path.name, clip, gba, gt, alpha, renderers, outs, fast, seed)
         if len(grids) < 4:
             grids.append((path.name, kind, gt, outs))
-
-    def mean(v):
-        keys = v[0].keys()
-        return {k: float(np.nanmean([x[k] for x in v])) for k in keys}
 
     result = {
         "split": str(split), "clips": len(clips), "protocol": PROTOCOL, "seed": seed,
         "machine": {"cpu": isa_summary(), "python": platform.python_version(), "threads": threads},
-        "ladder": {name: {kind: {**mean(v), "clips": len(v)} for kind, v in by_kind.items()}
+        "ladder": {name: {kind: {**_mean(v), "clips": len(v)} for kind, v in by_kind.items()}
                    for name, by_kind in rows.items()},
         "seconds_per_clip": {name: float(np.median(v)) for name, v in secs.items()},
-        "relighting_gt_buffers": {k: {**mean(v), "clips": len(v)} for k, v in relit.items()},
+        "relighting_gt_buffers": {k: {**_mean(v), "clips": len(v)} for k, v in relit.items()},
         "exposure": exposure,
         "exposure_max_change_db": (float(max(abs(e["psnr_k"] - e["psnr_1"]) for e in exposure)) if exposure else None),
     }
@@ -129,6 +109,38 @@ def forward_ladder(split, make_renderer, out_dir=None, max_clips: int | None = N
         atomic_write_bytes(out_dir / "forward_ladder.md", to_markdown(result).encode())
         _grids(out_dir, grids)
     return result
+
+
+def _mean(v):
+    keys = v[0].keys()
+    return {k: float(np.nanmean([x[k] for x in v])) for k in keys}
+
+
+def _relit_rows(t, gb, gba, alpha, renderers, fast, seed: int, threads: int, relit: dict) -> None:
+    """The ground-truth G-buffers under the relit twin ``t``'s env map, against its frames (into ``relit``)."""
+    ta = t.buffers["alpha"]
+    relit.setdefault("SSRT", []).append(image_scores(
+        render_ssrt(gb, t.env, t.cameras, t.env_to_world, alpha), t.buffers["rgb"], ta))
+    relit.setdefault("preview", []).append(image_scores(
+        preview_render(gba, t.env, t.cameras, t.env_to_world, threads=threads), t.buffers["rgb"], ta))
+    for dec, r in renderers.items():
+        out = r.render(gba, t.env, t.cameras, t.env_to_world, fast.steps, fast.sampler, seed,
+                       hint_quality=fast.hints)
+        relit.setdefault(f"fast ({dec})", []).append(image_scores(out, t.buffers["rgb"], ta))
+
+
+def _exposure_rows(name: str, clip, gba, gt, alpha, renderers, outs, fast, seed: int) -> list:
+    """render(k·E)/k against render(E) for every k of :data:`EXPOSURES` (tone-mapped PSNR against the truth)."""
+    dec = "guided" if "guided" in renderers else "vae"
+    r = renderers[dec]
+    base = image_scores(outs[f"fast ({dec})"], gt, alpha)["psnr"]
+    rows = []
+    for k in EXPOSURES:
+        out = r.render(gba, clip.env * np.float32(k), clip.cameras, clip.env_to_world, fast.steps,
+                       fast.sampler, seed, hint_quality=fast.hints)
+        rows.append({"clip": name, "k": k, "decoder": dec, "psnr_k": image_scores(out / np.float32(k), gt, alpha)["psnr"],
+                     "psnr_1": base})
+    return rows
 
 
 def to_markdown(r: dict) -> str:

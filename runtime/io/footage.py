@@ -44,7 +44,7 @@ short side exceeds twice the trained size (then they are resized the same way) o
 ``--work-res`` asks for it.
 
 Back to the input's resolution: every result is upsampled *guided by the full-resolution
-input frame* (``--upsample``; results/upsampling.md measures them, scripts/measure_upsampling.py):
+input frame* (``--upsample``; results/upsampling.md measures them, experiments/measure_upsampling.py):
 
 * ``jbu`` (default): joint bilateral upsampling (Kopf et al. 2007): each full-resolution
   pixel is a weighted mean of the 2×2 nearest model-resolution samples (``JBU_RADIUS``),

@@ -143,7 +143,8 @@ def read_env(path: str | os.PathLike) -> np.ndarray:
             raise ClipError(f"{path}: not a readable Radiance .hdr file")
         env = np.ascontiguousarray(bgr[..., ::-1], dtype=np.float32)
     else:
-        raise ClipError(f"{path}: env map must be .exr or .hdr, not '{suffix}'")
+        raise ClipError(f"{path}: env map must be .exr or .hdr, not '{suffix}' (an LDR panorama, .png or .jpg: "
+                        f"runtime.shading.envcontrols.read_env_any)")
     if env.shape[0] < 2 or env.shape[1] < 2:
         raise ClipError(f"{path}: env map of size {env.shape[1]}x{env.shape[0]} is too small")
     if not np.all(np.isfinite(env)):
@@ -233,9 +234,28 @@ def read_clip(path: str | os.PathLike, buffers: tuple[str, ...] | None = None, l
     path = Path(path)
     meta_path = path / "clip.json"
     if not path.is_dir():
-        raise ClipError(f"{path}: not a clip directory")
+        raise ClipError(f"{path}: not a clip directory (a folder with clip.json and frame_*.exr)")
     if not meta_path.is_file():
         raise ClipError(f"{meta_path}: missing (a clip directory needs clip.json)")
+    meta, n_frames, width, height, fps = _read_clip_meta(meta_path)
+    bufs = _read_frames(path, n_frames, width, height, buffers)
+    cameras = _read_cameras(meta, meta_path, n_frames)
+    env = None
+    env_name = meta.get("env")
+    if env_name is not None and not isinstance(env_name, str):
+        raise ClipError(f"{meta_path}: 'env' must be a file name, got {type(env_name).__name__}")
+    if load_env and env_name:
+        env = read_env(path / env_name)
+    e2w = None
+    if meta.get("env_to_world") is not None:
+        e2w = _meta_array(meta["env_to_world"], (n_frames, 3, 3), f"{meta_path}: env_to_world")
+    known = {"format", "width", "height", "frames", "fps", "cameras", "env", "env_to_world"}
+    extra = {k: v for k, v in meta.items() if k not in known}
+    return Clip(bufs, cameras, fps, env, e2w, extra, path)
+
+
+def _read_clip_meta(meta_path: Path) -> tuple[dict, int, int, int, float]:
+    """(clip.json, frames, width, height, fps), checked."""
     try:
         meta = json.loads(meta_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -248,8 +268,12 @@ def read_clip(path: str | os.PathLike, buffers: tuple[str, ...] | None = None, l
     n_frames, width, height = (_meta_int(meta, k, meta_path) for k in ("frames", "width", "height"))
     if n_frames < 1:
         raise ClipError(f"{meta_path}: clip has no frames")
-    fps = _meta_number(meta, "fps", meta_path, default=8.0)
+    return meta, n_frames, width, height, _meta_number(meta, "fps", meta_path, default=8.0)
 
+
+def _read_frames(path: Path, n_frames: int, width: int, height: int,
+                 buffers: tuple[str, ...] | None) -> dict[str, np.ndarray]:
+    """The frame EXRs of a clip directory → buffer → ``[F, H, W, C]`` (``buffers``: only these, all required)."""
     per_buffer: dict[str, list[np.ndarray]] = {}
     for i in range(n_frames):
         fpath = path / _frame_name(i)
@@ -279,7 +303,11 @@ def read_clip(path: str | os.PathLike, buffers: tuple[str, ...] | None = None, l
             )
     if not bufs:
         raise ClipError(f"{path / _frame_name(0)}: holds none of the clip channels {sorted(BUFFER_CHANNELS)}")
+    return bufs
 
+
+def _read_cameras(meta: dict, meta_path: Path, n_frames: int) -> list[Camera]:
+    """clip.json's cameras: none (identity, fov_y 40°), one for every frame, or one per frame."""
     cams_json = meta.get("cameras") or []
     if not isinstance(cams_json, list) or not all(isinstance(c, dict) for c in cams_json):
         raise ClipError(f"{meta_path}: 'cameras' must be a list of objects")
@@ -293,19 +321,7 @@ def read_clip(path: str | os.PathLike, buffers: tuple[str, ...] | None = None, l
         cameras = cameras * n_frames
     if not cameras:
         cameras = [Camera(40.0, np.eye(4)) for _ in range(n_frames)]
-
-    env = None
-    env_name = meta.get("env")
-    if env_name is not None and not isinstance(env_name, str):
-        raise ClipError(f"{meta_path}: 'env' must be a file name, got {type(env_name).__name__}")
-    if load_env and env_name:
-        env = read_env(path / env_name)
-    e2w = None
-    if meta.get("env_to_world") is not None:
-        e2w = _meta_array(meta["env_to_world"], (n_frames, 3, 3), f"{meta_path}: env_to_world")
-    known = {"format", "width", "height", "frames", "fps", "cameras", "env", "env_to_world"}
-    extra = {k: v for k, v in meta.items() if k not in known}
-    return Clip(bufs, cameras, fps, env, e2w, extra, path)
+    return cameras
 
 
 def _meta_int(meta: dict, key: str, where: Path) -> int:

@@ -345,6 +345,18 @@ def load_bundle(path: str | os.PathLike | None = None, threads: int | None = Non
     ``engine``: "onnxruntime" (default), "openvino" or "openvino-bf16" (runtime/openvino_engine.py;
     needs the openvino package, checked here).
     """
+    per_graph = _check_engine_precision(engine, precision)
+    path, mpath, manifest = _read_manifest(path)
+    _check_manifest(manifest, mpath)
+    graphs = manifest["graphs"]
+    _check_graphs(graphs, path, mpath)
+    entries, notes = _choose_variants(graphs, per_graph, path, mpath)
+    return Bundle(path, manifest, threads=threads, cache_dir=Path(cache_dir) if cache_dir else None,
+                  entries=entries, notes=notes, engine=engine)
+
+
+def _check_engine_precision(engine: str, precision) -> dict[str, str]:
+    """The engine checked (openvino importable where asked for); the precision as graph → precision."""
     from diffren.runtime.models.openvino_engine import ENGINES, openvino_module
 
     if engine not in ENGINES:
@@ -358,6 +370,11 @@ def load_bundle(path: str | os.PathLike | None = None, threads: int | None = Non
     for p in per_graph.values():
         if p not in PRECISIONS:
             raise BundleError(f"unknown precision '{p}'; choose one of {', '.join(PRECISIONS)}")
+    return per_graph
+
+
+def _read_manifest(path) -> tuple[Path, Path, dict]:
+    """(the bundle directory, its manifest's path, the manifest) of ``path`` (None: the shipped bundle)."""
     default = path is None
     path = Path(path) if path is not None else DEFAULT_BUNDLE
     mpath = path / MANIFEST
@@ -373,6 +390,11 @@ def load_bundle(path: str | os.PathLike | None = None, threads: int | None = Non
         raise BundleError(f"{mpath}: not valid JSON ({e})") from None
     if not isinstance(manifest, dict):
         raise BundleError(f"{mpath}: expected a JSON object")
+    return path, mpath, manifest
+
+
+def _check_manifest(manifest: dict, mpath: Path) -> None:
+    """The manifest's formats, required keys, G-buffers and constants (EDM's σ_data the runtime's own)."""
     fmt = manifest.get("format")
     if fmt != contract.BUNDLE_FORMAT:
         raise BundleError(f"{mpath}: bundle format '{fmt}' is not supported (this runtime {__version__} "
@@ -398,7 +420,10 @@ def load_bundle(path: str | os.PathLike | None = None, threads: int | None = Non
             raise ValueError(f"env_levels = {manifest['env_levels']!r}")
     except (TypeError, ValueError) as e:
         raise BundleError(f"{mpath}: bad constant ({e})") from None
-    graphs = manifest["graphs"]
+
+
+def _check_graphs(graphs, path: Path, mpath: Path) -> None:
+    """Every graph the runtime needs listed, and every graph it uses present with the manifest's sha256."""
     if not isinstance(graphs, dict):
         raise BundleError(f"{mpath}: 'graphs' must map graph names to entries")
     for name in contract.GRAPH_NAMES:
@@ -416,6 +441,11 @@ def load_bundle(path: str | os.PathLike | None = None, threads: int | None = Non
         if digest != str(g["sha256"]).lower():
             raise BundleError(f"{gpath}: sha256 {digest[:12]}… does not match the manifest's "
                               f"{str(g['sha256'])[:12]}… (file changed or corrupt)")
+
+
+def _choose_variants(graphs: dict, per_graph: dict, path: Path, mpath: Path) -> tuple[dict, list]:
+    """(graph → the manifest entry it runs: the precision variant asked for, checked, or the graph itself,
+    the notes of graphs that fall back to fp32)."""
     entries, notes = {}, []
     for name, g in graphs.items():
         if name not in contract.GRAPH_NAMES and name not in OPTIONAL_GRAPHS:
@@ -443,5 +473,4 @@ def load_bundle(path: str | os.PathLike | None = None, threads: int | None = Non
             _check_int8_exact(vpath, name, v)
         entries[name] = {**v, "precision": v.get("precision", want), "inputs": g.get("inputs"),
                          "outputs": g.get("outputs")}
-    return Bundle(path, manifest, threads=threads, cache_dir=Path(cache_dir) if cache_dir else None,
-                  entries=entries, notes=notes, engine=engine)
+    return entries, notes

@@ -23,8 +23,8 @@ residual has the 2 channels roughness, metallic); the runtime pads and crops.
 The input channels are defined once, here (:func:`head_inputs`), and train/train_material_head.py
 imports them.
 
-Measured (results/HISTORY.md "Session 13"): trained on 894 clips the stage-9 networks had not seen, the head did not
-beat the estimate it corrects on any split (it does fit 8 clips trained on alone), so the shipped bundle
+Measured 2026-12-20 (runtime/assets/bundle/TRAINING.md, stage 11): trained on 894 clips the stage-9
+networks had not seen, the head did not beat the estimate it corrects on any split (it does fit 8 clips trained on alone), so the shipped bundle
 has no ``material_head`` graph and ``materials="auto"`` runs without it.
 """
 from __future__ import annotations

@@ -41,27 +41,29 @@ where the coverage A is 0).
 """
 from __future__ import annotations
 
-from typing import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Mapping
 
 import numpy as np
 
-from diffren.runtime.models.bundle import Bundle
 from diffren.runtime.checks import check_frames, finite
 from diffren.runtime.contract import LATENT_CHANNELS
-from diffren.runtime.models.codec import LatentCodec
-from diffren.runtime.models.gbuffer_decoders import RELATIVE_DEPTH, make_gbuffer_decoder
 from diffren.runtime.diffusion.denoiser import Sampling, det_input, stream_seed
 from diffren.runtime.diffusion.edm import get_sampler
-from diffren.runtime.stages.ensemble import ENSEMBLES, mean_coverage, mean_estimates, mirror_buffer, mirror_frames
 from diffren.runtime.errors import DiffrenError
 from diffren.runtime.io.formats import BUFFER_CHANNELS, GBUFFERS
-from diffren.runtime.shading.hints import frame_exposure_scale
+from diffren.runtime.models.bundle import Bundle
+from diffren.runtime.models.codec import LatentCodec
+from diffren.runtime.models.gbuffer_decoders import RELATIVE_DEPTH, make_gbuffer_decoder
 from diffren.runtime.models.materials import HEAD_READS, MATERIAL_MODES, MaterialHead
-from diffren.runtime.stages.refine import REFINES, EdgeRefine
-from diffren.runtime.stages.ground import LEVEL_FLOOR_MODES, FloorPlaneDepth, LevelFloor
-from diffren.runtime.geometry import camera_rotations
-from diffren.runtime.stages.temporal import STATIC_SCENE_MODES, StaticScene
-from diffren.runtime.geometry import cameras_static
+from diffren.runtime.shading.hints import frame_exposure_scale
+from diffren.runtime.stages.albedo_gain import ALBEDO_GAIN_MODES, AlbedoGain, AlbedoGainStage, SourceLight, gain_mode
+from diffren.runtime.stages.base import StageContext, split_alpha, with_alpha
+from diffren.runtime.stages.ensemble import ENSEMBLES, MirrorEnsemble
+from diffren.runtime.stages.ground import LEVEL_FLOOR_MODES, FloorPlaneDepth, LevelFloor, LevelFloorStage
+from diffren.runtime.stages.material_head import MaterialHeadStage
+from diffren.runtime.stages.refine import REFINES, EdgeRefine, EdgeRefineStage
+from diffren.runtime.stages.temporal import STATIC_SCENE_MODES, StaticScene, StaticSceneStage
 from diffren.runtime.timing import StageTimer
 
 #: Buffers that may be declared constant, with their number of values (DESIGN §3.2 ranges [0, 1]).
@@ -107,14 +109,94 @@ def apply_coverage(name: str, buf: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     return buf
 
 
-class Decompose:
-    """Estimate G-buffers of HDR frames with the inverse model of ``bundle``.
+def _choice(name: str, value: str, choices) -> None:
+    if value not in choices:
+        raise DiffrenError(f"{name} must be one of {', '.join(choices)}, got '{value}'")
 
-    Parts: ``codec`` (the RGB latent), ``sampling`` (denoisers, samplers), ``decoder`` (a
-    G-buffer decoder of :mod:`runtime.decoders`; default per :func:`runtime.decoders.make_gbuffer_decoder`).
-    ``buffer_batch``: buffers sampled together in one denoiser batch (1: one at a time, the
-    smallest memory). ``guard(frames, height, width, what)``: refuses an input too large
-    before any work (e.g. :meth:`runtime.pipeline.Renderer.check_size`).
+
+@dataclass(frozen=True)
+class DecomposeOptions:
+    """What a decomposition does, validated once, when made (a :class:`DiffrenError` naming the value).
+
+    ``buffers``: the G-buffers to estimate (estimated in GBUFFERS order, whatever the order asked);
+    ``steps`` / ``sampler`` / ``seed``: the sampled model's; ``det``: the one-step model instead (steps,
+    sampler and seed unused); ``constants``: buffer → known value (:func:`parse_constants`), written
+    without a sampling pass; the post-stages' modes (runtime/stages/; :meth:`Renderer.decompose
+    <diffren.runtime.pipelines.renderer.Renderer.decompose>` says what each does): ``ensemble``
+    (none | mirror), ``materials`` (auto | head | none), ``refine`` (edges | none), ``level_floor``
+    (auto | off), ``static_scene`` (auto | on | off), ``albedo_gain`` (none | env | auto)."""
+
+    buffers: tuple = GBUFFERS
+    steps: int = 15
+    sampler: str = "euler"
+    seed: int = 0
+    det: bool = False
+    constants: Mapping = field(default_factory=dict)
+    ensemble: str = "none"
+    materials: str = "auto"
+    refine: str = "edges"
+    level_floor: str = "auto"
+    static_scene: str = "auto"
+    albedo_gain: str = "none"
+
+    def __post_init__(self):
+        object.__setattr__(self, "buffers", tuple(dict.fromkeys(self.buffers)))
+        _choice("albedo_gain", self.albedo_gain, ALBEDO_GAIN_MODES)
+        known = parse_constants(self.constants)
+        for name, choices in (("ensemble", ENSEMBLES), ("refine", REFINES), ("materials", MATERIAL_MODES),
+                              ("static_scene", STATIC_SCENE_MODES), ("level_floor", LEVEL_FLOOR_MODES)):
+            _choice(name, getattr(self, name), choices)
+        bad = [b for b in self.buffers if b not in GBUFFERS]
+        if bad or not (self.buffers or known):
+            raise DiffrenError(f"unknown G-buffer '{bad[0] if bad else ''}'; choose from {', '.join(GBUFFERS)}")
+        get_sampler(self.sampler)
+        if not self.det and int(self.steps) < 1:
+            raise DiffrenError(f"steps must be ≥ 1, got {self.steps}")
+
+    @property
+    def known(self) -> dict[str, np.ndarray]:
+        """The declared constants, buffer → float32 values of its channels."""
+        return parse_constants(self.constants)
+
+    @property
+    def sampled(self) -> list[str]:
+        """The buffers the networks estimate, in GBUFFERS order (asked for, not declared constant)."""
+        known = self.known
+        return [b for b in GBUFFERS if b in self.buffers and b not in known]
+
+
+#: clip.json's order of the post-stages' records (``DecomposeOutput.records_json``).
+RECORD_ORDER = ("materials", "static_scene", "albedo_gain", "level_floor")
+
+
+@dataclass
+class DecomposeOutput:
+    """A decomposition: ``buffers`` (the G-buffers asked for and the declared constants, premultiplied by
+    the coverage, and ``alpha`` where a coverage is known), ``records`` (post-stage key → what it did, for
+    the stages that ran: runtime/stages/), ``timings`` ((stage, seconds) of this call, in order) and the
+    ``options`` it ran with."""
+
+    buffers: dict
+    records: dict = field(default_factory=dict)
+    timings: list = field(default_factory=list)
+    options: DecomposeOptions | None = None
+
+    def records_json(self) -> dict:
+        """The records as clip.json holds them (``diffren.<key>``), in :data:`RECORD_ORDER`."""
+        return {k: self.records[k].to_json() for k in RECORD_ORDER if k in self.records}
+
+
+class Decompose:
+    """Estimate G-buffers of HDR frames with the inverse model of ``bundle``: :meth:`run` (options in, a
+    :class:`DecomposeOutput` out, written as numbered steps), or the call (keywords in, buffers out).
+
+    Parts: ``codec`` (the RGB latent), ``sampling`` (denoisers, samplers), ``decoder`` (a G-buffer decoder
+    of :mod:`runtime.models.gbuffer_decoders`; default per ``make_gbuffer_decoder``), and the post-stages'
+    parts (runtime/stages/): ``head``, ``edges``, ``level``, ``plane``, ``static``, ``gain``.
+    ``buffer_batch``: buffers sampled together in one denoiser batch (1: one at a time, the smallest
+    memory). ``guard(frames, height, width, what)``: refuses an input too large before any work (e.g.
+    ``Renderer.check_size``). ``static_fraction``, ``floor_turns``, ``floor_plane_fits``, ``head_ran``,
+    ``albedo_gains``: what the last call's post-stages did (the output's ``records`` say it too).
     """
 
     def __init__(self, bundle: Bundle, codec: LatentCodec, sampling: Sampling, decoder=None,
@@ -125,23 +207,12 @@ class Decompose:
         self.decoder = decoder if decoder is not None else make_gbuffer_decoder(codec, None, self.timer)
         self.buffer_batch = max(1, int(buffer_batch))
         self.guard = guard
-        #: the static-scene post-stage (runtime/temporal.py) and the fraction of pixels it held
-        #: still in the last call (None: it did not run)
-        self.static = StaticScene()
-        self.static_fraction: float | None = None
-        #: the level-floor post-stage (runtime/ground.py) and its per-frame turns in the last call
-        #: (degrees, None for a frame left alone; None: it did not run)
-        self.level = LevelFloor()
-        self.floor_turns: list | None = None
-        #: its second step, the levelled floor's depth made a plane (runtime/ground.py FloorPlaneDepth),
-        #: and per frame the fit's correlation in the last call (None: frame left alone)
-        self.plane = FloorPlaneDepth()
-        self.floor_plane_fits: list | None = None
-        #: the material head (runtime/materials.py) and whether it ran in the last call
-        self.head = MaterialHead(bundle)
-        self.head_ran: bool | None = None
-        #: the edge refinement (runtime/refine.py)
-        self.edges = EdgeRefine()
+        self.static = StaticScene()  # runtime/stages/temporal.py
+        self.level, self.plane = LevelFloor(), FloorPlaneDepth()  # runtime/stages/ground.py
+        self.head = MaterialHead(bundle)  # runtime/models/materials.py
+        self.edges = EdgeRefine()  # runtime/stages/refine.py
+        self.gain = AlbedoGain()  # runtime/stages/albedo_gain.py
+        self.static_fraction = self.floor_turns = self.floor_plane_fits = self.head_ran = self.albedo_gains = None
 
     @property
     def exposure_reference(self) -> float | None:
@@ -165,7 +236,7 @@ class Decompose:
         """The denoiser's ``cond`` from the RGB latent ``cond`` ``[1, F, 4, h, w]`` of the
         exposure-normalised frames ``rgb``: for the det. model of a bundle with a pixel condition
         (manifest ``det_pixel_channels``) the frames themselves follow, space-to-depth
-        (runtime/guided.py det_pixel_cond); otherwise the latent alone."""
+        (runtime/models/det_condition.py); otherwise the latent alone."""
         if not (det and self.bundle.det_pixel_channels):
             return cond
         from diffren.runtime.models.det_condition import det_pixel_cond
@@ -173,51 +244,29 @@ class Decompose:
         with self.timer.stage("pixel condition"):
             return np.concatenate([cond, det_pixel_cond(rgb, self.bundle.pad_multiple)], axis=2)
 
-    def __call__(
-        self,
-        rgb: np.ndarray,
-        buffers: Iterable[str] = GBUFFERS,
-        steps: int = 15,
-        sampler: str = "euler",
-        seed: int = 0,
-        det: bool = False,
-        alpha: np.ndarray | None = None,
-        rgb_latent: tuple[np.ndarray, tuple] | None = None,
-        constants: dict | None = None,
-        static_scene: str = "auto",
-        cameras=None,
-        level_floor: str = "auto",
-        ensemble: str = "none",
-        refine: str = "edges",
-        materials: str = "auto",
-    ) -> dict[str, np.ndarray]:
-        """:meth:`runtime.pipeline.Renderer.decompose`."""
-        consts = parse_constants(constants)
-        if ensemble not in ENSEMBLES:
-            raise DiffrenError(f"ensemble must be one of {', '.join(ENSEMBLES)}, got '{ensemble}'")
-        if refine not in REFINES:
-            raise DiffrenError(f"refine must be one of {', '.join(REFINES)}, got '{refine}'")
-        if materials not in MATERIAL_MODES:
-            raise DiffrenError(f"materials must be one of {', '.join(MATERIAL_MODES)}, got '{materials}'")
-        if materials == "head" and not self.head.available:
+    def post_stages(self) -> list:
+        """The post-stages before the coverage, in order, each ``stage(buffers, ctx) -> (buffers, record)``
+        (runtime/stages/base.py), made from the current parts (so a part swapped in is the one used)."""
+        return [MirrorEnsemble(), MaterialHeadStage(self.head), EdgeRefineStage(self.edges),
+                LevelFloorStage(self.level, self.plane), StaticSceneStage(self.static)]
+
+    def __call__(self, rgb: np.ndarray, buffers: Iterable[str] = GBUFFERS, steps: int = 15, sampler: str = "euler",
+                 seed: int = 0, *, alpha: np.ndarray | None = None, cameras=None, rgb_latent=None,
+                 **options) -> dict[str, np.ndarray]:
+        """:meth:`run` with the :class:`DecomposeOptions` as keywords; returns the buffers."""
+        opts = DecomposeOptions(tuple(buffers), steps, sampler, seed, **options)
+        return self.run(rgb, opts, alpha=alpha, cameras=cameras, rgb_latent=rgb_latent).buffers
+
+    def check_inputs(self, rgb, options: DecomposeOptions, alpha=None, light: SourceLight | None = None):
+        """What the options cannot do with this bundle and these inputs, refused before any work; returns
+        (``rgb``, ``alpha``) as float32 frames."""
+        if options.materials == "head" and not self.head.available:
             raise DiffrenError(f"{self.bundle.path}: bundle has no material head (material_head); use materials none")
-        if static_scene not in STATIC_SCENE_MODES:
-            raise DiffrenError(f"static_scene must be one of {', '.join(STATIC_SCENE_MODES)}, got '{static_scene}'")
-        if level_floor not in LEVEL_FLOOR_MODES:
-            raise DiffrenError(f"level_floor must be one of {', '.join(LEVEL_FLOOR_MODES)}, got '{level_floor}'")
-        self.static_fraction, self.floor_turns, self.floor_plane_fits, self.head_ran = None, None, None, False
-        buffers = list(dict.fromkeys(buffers))
-        bad = [b for b in buffers if b not in GBUFFERS]
-        if bad or not (buffers or consts):
-            raise DiffrenError(f"unknown G-buffer '{bad[0] if bad else ''}'; choose from {', '.join(GBUFFERS)}")
-        # fixed order: results do not depend on the order asked
-        sampled = [b for b in GBUFFERS if b in buffers and b not in consts]
-        get_sampler(sampler)  # fail before any work
-        if materials == "head" and not all(b in sampled for b, _ in HEAD_READS):
+        if options.materials == "head" and not all(b in options.sampled for b, _ in HEAD_READS):
             raise DiffrenError("materials head: the material head reads every buffer of the estimate; decompose "
                                f"all of {', '.join(b for b, _ in HEAD_READS)} (none declared constant)")
-        if not det and int(steps) < 1:
-            raise DiffrenError(f"steps must be ≥ 1, got {steps}")
+        if gain_mode(options.albedo_gain, light) == "env" and light is None:
+            raise DiffrenError("--albedo-gain env needs the clip's own env map (clip.json \"env\")")
         shape = np.shape(rgb)
         if len(shape) == 4 and self.guard is not None:
             self.guard(shape[0], shape[1], shape[2], "rgb")
@@ -226,51 +275,52 @@ class Decompose:
             alpha = check_frames("alpha", alpha, 1)
             if alpha.shape[:3] != rgb.shape[:3]:
                 raise DiffrenError(f"alpha: shape {alpha.shape} does not match rgb {rgb.shape}")
-        graph = DET_GRAPH if det else SAMPLED_GRAPH
-        if det and sampled and not self.bundle.has_graph(graph):
+        if options.det and options.sampled and not self.bundle.has_graph(DET_GRAPH):
             raise DiffrenError(f"{self.bundle.path}: bundle has no deterministic model (inverse_unet_det)")
+        return rgb, alpha
 
-        k = self.exposure_factor(rgb)
-        if k != 1.0:  # the networks (and a guided decoder) see the clip at the reference exposure
-            rgb = rgb * np.float32(k)
-        F, H, W = rgb.shape[:3]
-        run = dict(sampled=sampled, steps=steps, sampler=sampler, seed=seed, det=det)
-        out, alpha_est = self._estimate(rgb, alpha, rgb_latent, **run)
-        if ensemble == "mirror" and out:  # runtime/ensemble.py: the mirrored clip's estimate, mirrored back
-            out_m, alpha_m = self._estimate(mirror_frames(rgb), None if alpha is None else mirror_frames(alpha),
-                                            None, **run)
-            with self.timer.stage("mirror ensemble"):
-                out = mean_estimates(out, {b: mirror_buffer(b, v) for b, v in out_m.items()})
-                if alpha_est is not None:
-                    alpha_est = mean_coverage(alpha_est, mirror_frames(alpha_m))
-        if alpha_est is not None:
-            alpha = alpha_est
-        reads = all(b in out for b, _ in HEAD_READS)
-        # runtime/materials.py; trained on the det. model's estimates, so "auto" uses it with that model only
-        if materials == "head" or (materials == "auto" and det and reads and self.head.available):
-            with self.timer.stage("material head"):
-                out = self.head(out, rgb, alpha)
-            self.head_ran = True
-        if refine == "edges" and out:  # runtime/refine.py: outlines from the frames
-            with self.timer.stage("edge refinement"):
-                out = self.edges(out, rgb, alpha, threads=self.bundle.threads)
-        rotations = camera_rotations(cameras, F) if level_floor == "auto" else None
-        if rotations is not None and "normal" in out:
-            with self.timer.stage("level floor"):  # runtime/ground.py: the floor turned to face world up
-                cover = (alpha[..., 0] > 0.5) if alpha is not None else np.linalg.norm(out["normal"], axis=-1) > 0.5
-                out["normal"], self.floor_turns, floor = self.level.level(out["normal"], cover, rotations)
-                if "depth" in out and floor.any():  # the known camera also fixes the floor's depth profile
-                    from diffren.runtime.geometry import camera_fovs
+    def run(self, rgb: np.ndarray, options: DecomposeOptions | None = None, *, alpha: np.ndarray | None = None,
+            cameras=None, light: SourceLight | None = None, rgb_latent=None) -> DecomposeOutput:
+        """Decompose HDR frames ``rgb [F, H, W, 3]`` (``alpha [F, H, W, 1]``: a known coverage; ``cameras``:
+        the clip's; ``light``: the one the frames were captured under, for the albedo gain; ``rgb_latent``:
+        :meth:`encode_rgb` of these frames, reused)."""
+        opts = options if options is not None else DecomposeOptions()
+        n0 = len(self.timer.records)
+        # 1. check the inputs, before any work
+        frames, alpha = self.check_inputs(rgb, opts, alpha, light)
+        # 2. the frames at the reference exposure: what the networks (and a guided decoder) see
+        k = self.exposure_factor(frames)
+        seen = frames * np.float32(k) if k != 1.0 else frames
+        run = dict(sampled=opts.sampled, steps=opts.steps, sampler=opts.sampler, seed=opts.seed, det=opts.det)
+        ctx = StageContext(seen, opts, self.timer, cameras, alpha_given=alpha is not None, frames=frames,
+                           light=light, threads=self.bundle.threads,
+                           estimate=lambda x, a: self._estimate(x, a, None, **run))
+        # 3. the networks' estimate, and the coverage from its normal where none is given
+        est, alpha_est = self._estimate(seen, alpha, rgb_latent, **run)
+        buffers = with_alpha(est, alpha if alpha is not None else alpha_est)
+        # 4. the post-stages: mirror ensemble, material head, edge refinement, level floor, static scene
+        records = {}
+        for stage in self.post_stages():
+            buffers, rec = stage(buffers, ctx)
+            if rec is not None:
+                records[rec.key] = rec
+        # 5. the declared constants, and every buffer premultiplied by the coverage
+        buffers = self._finish(buffers, opts.known, frames.shape[:3])
+        # 6. the albedo's gain from the frames' own light: the last stage
+        buffers, rec = AlbedoGainStage(self.gain)(buffers, ctx)
+        if rec is not None:
+            records[rec.key] = rec
+        out = DecomposeOutput(buffers, records, list(self.timer.records[n0:]), opts)
+        self._remember(records)
+        return out
 
-                    out["depth"], self.floor_plane_fits = self.plane(out["depth"], floor, rotations,
-                                                                     camera_fovs(cameras, F))
-        if out and F > 1 and (static_scene == "on" or (static_scene == "auto" and cameras_static(cameras)
-                                                         and "normal" in out and "depth" in out)):
-            with self.timer.stage("static scene"):  # runtime/temporal.py: one value per still pixel
-                out, self.static_fraction = self.static(out, alpha)
-        for b, v in consts.items():  # known buffers: no pass
-            out[b] = np.broadcast_to(v, (F, H, W, len(BUFFER_CHANNELS[b]))).astype(np.float32)
-        out = {b: out[b] for b in GBUFFERS if b in out}
+    @staticmethod
+    def _finish(buffers: dict, known: dict, size: tuple) -> dict:
+        """The constants added, GBUFFERS order, the coverage imposed (:func:`apply_coverage`), all finite."""
+        est, alpha = split_alpha(buffers)
+        for b, v in known.items():  # known buffers: no pass
+            est[b] = np.broadcast_to(v, (*size, len(BUFFER_CHANNELS[b]))).astype(np.float32)
+        out = {b: est[b] for b in GBUFFERS if b in est}
         if alpha is not None:
             for b, v in out.items():
                 apply_coverage(b, v, alpha)
@@ -278,6 +328,15 @@ class Decompose:
         for b, v in out.items():
             finite(f"decompose {b}", v)
         return out
+
+    def _remember(self, records: dict) -> None:
+        """The last call's records as attributes (the Python API before :class:`DecomposeOutput`)."""
+        floor, static, gain = records.get("level_floor"), records.get("static_scene"), records.get("albedo_gain")
+        self.static_fraction = static.still_fraction if static is not None else None
+        self.floor_turns = floor.turns if floor is not None else None
+        self.floor_plane_fits = floor.plane_fits if floor is not None else None
+        self.head_ran = "materials" in records
+        self.albedo_gains = gain.gains if gain is not None else None
 
     def _estimate(self, rgb: np.ndarray, alpha: np.ndarray | None, rgb_latent, sampled: list[str], steps: int,
                   sampler: str, seed: int, det: bool) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
@@ -324,4 +383,5 @@ class Decompose:
             return self.sampling.sample(denoise, shape, steps, sampler, seeds)
 
 
-__all__ = ("CONSTANT_BUFFERS", "RELATIVE_DEPTH", "parse_constants", "apply_coverage", "Decompose")
+__all__ = ("CONSTANT_BUFFERS", "RELATIVE_DEPTH", "RECORD_ORDER", "parse_constants", "apply_coverage", "Decompose",
+           "DecomposeOptions", "DecomposeOutput")

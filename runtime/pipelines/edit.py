@@ -30,6 +30,7 @@ has depth (§3.2: Z = 0 off surfaces), else 1 everywhere.
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
@@ -37,8 +38,8 @@ import numpy as np
 
 from diffren.runtime import contract
 from diffren.runtime.encodings import depth_range, gbuffer_encode
-from diffren.runtime.errors import DiffrenError
-from diffren.runtime.io.formats import BUFFER_CHANNELS, GBUFFERS
+from diffren.runtime.errors import DiffrenError, OptionsError
+from diffren.runtime.io.formats import BUFFER_CHANNELS, GBUFFERS, Clip
 
 #: Material buffers an edit may set, with their number of values.
 MATERIAL_BUFFERS = {"albedo": 3, "roughness": 1, "metallic": 1}
@@ -315,5 +316,235 @@ def reencode_gbuffers(renderer, gbuffer_cond: tuple, gbuffers: dict, changed: It
     return cond, pads, (F, H, W)
 
 
-__all__ = ("MATERIAL_BUFFERS", "MASK_WHERE_BUFFERS", "coverage", "as_mask", "edit_materials", "insert_object",
-           "changed_buffers", "load_mask", "parse_where", "mask_where", "reencode_gbuffers")
+# --------------------------------------------------------------------------- the edit pipeline
+
+
+@dataclass(frozen=True)
+class EditOptions:
+    """What ``diffren edit`` changes, validated when made: new ``albedo`` (R/G/B or one value),
+    ``roughness``, ``metallic`` where ``mask`` (a PNG or a folder of one PNG per frame) or
+    ``mask_where`` (:func:`parse_where`) says (everywhere without either); ``insert`` an object clip
+    (its Z × ``depth_scale``); ``decompose_all``: estimate every G-buffer even where the clip has it."""
+
+    albedo: tuple | None = None
+    roughness: float | None = None
+    metallic: float | None = None
+    mask: Path | None = None
+    mask_where: str | None = None
+    insert: Path | None = None
+    depth_scale: float = 1.0
+    decompose_all: bool = False
+
+    def __post_init__(self):
+        if not self.materials and self.insert is None:
+            raise OptionsError("diffren edit: nothing to edit; give --albedo, --roughness, --metallic and/or --insert")
+        if (self.mask is not None or self.mask_where) and not self.materials:
+            raise OptionsError("diffren edit: --mask/--mask-where select where materials change; "
+                               "give --albedo, --roughness or --metallic")
+        if self.mask is not None and self.mask_where:
+            raise OptionsError("diffren edit: give --mask or --mask-where, not both")
+        if self.mask_where:
+            parse_where(self.mask_where)
+        for name, value in self.materials.items():
+            _material_value(name, value)
+        if not (np.isfinite(self.depth_scale) and self.depth_scale > 0):
+            raise OptionsError(f"diffren edit: --depth-scale must be a positive number, got {self.depth_scale}")
+
+    @property
+    def materials(self) -> dict:
+        """The material edits asked for, buffer → value."""
+        return {k: v for k, v in (("albedo", self.albedo), ("roughness", self.roughness),
+                                  ("metallic", self.metallic)) if v is not None}
+
+    def record(self) -> dict:
+        """The edit as clip.json records it."""
+        return {"materials": {k: list(v) if isinstance(v, tuple) else v for k, v in self.materials.items()},
+                "mask": str(self.mask) if self.mask is not None else self.mask_where,
+                "insert": str(self.insert) if self.insert is not None else None,
+                "depth_scale": self.depth_scale if self.insert is not None else None}
+
+
+@dataclass(frozen=True)
+class EditJob:
+    """``diffren edit``: the scene (``input``), the light (``light.env``; None: the clip's own), the edit,
+    the decomposition of the buffers the scene lacks (its ``buffers`` are chosen per clip) and the render."""
+
+    input: object
+    light: object
+    edit: EditOptions
+    decompose: object
+    render: object
+
+    def __post_init__(self):
+        from diffren.runtime.io.footage import is_footage
+        from diffren.runtime.pipelines.clips import check_source_env
+
+        if self.edit.insert is not None and is_footage(self.input.clip):
+            raise OptionsError(f"diffren edit: --insert needs a clip directory scene (an object in its camera and "
+                               f"size); {self.input.clip} is footage: decompose it first and insert into that clip")
+        check_source_env("edit", self.input, self.decompose.albedo_gain)
+
+    @property
+    def inputs(self) -> list:
+        """The files it reads (an output must not overwrite them)."""
+        return [self.input.clip] + [p for p in (self.edit.insert, self.edit.mask, self.light.env) if p is not None]
+
+
+def edit_clip(renderer, job: EditJob, say=None):
+    """Decompose what the clip lacks, insert / edit the G-buffers, render before and after under one light
+    (the env features and the unedited condition encoded once; the edited condition re-encodes only the
+    buffers the edit changed) → a :class:`~runtime.pipelines.clips.ClipOutput`."""
+    from diffren.runtime.io.inputs import read_input
+    from diffren.runtime.pipelines.clips import ClipOutput, _check_finite, _notes
+
+    notes, add = _notes(say)
+    n0 = len(renderer.timings)
+    gain = job.decompose.albedo_gain
+    # 1. read the scene (footage at the models' size; its own env map where it is the light or the gain's)
+    clip = read_input(job.input, renderer, need_env=job.light.env is None or gain != "none", command="edit", say=add)
+    # 2. the light: --env or the clip's own, rotated
+    env, e2w = _edit_light(job, clip, add)
+    # 3. the mask and the inserted object, at the scene's size
+    mask, obj = _edit_mask(job, clip), _edit_object(job, clip)
+    # 4. the buffers the clip lacks (all of them with decompose_all), estimated
+    gb, estimate, records = _estimate_missing(renderer, job, clip, add)
+    # 5. the edit: the object inserted by depth, the materials changed where the mask says
+    before = dict(gb)
+    edited, mask, obj_mask = _apply_edit(job.edit, gb, mask, obj)
+    changed = changed_buffers(before, edited)
+    # 6. render before and after under one light
+    rgb0, rgb1 = _render_before_after(renderer, job, clip, before, edited, changed, env, e2w)
+    _check_finite(job.input.clip, rgb0, rgb1)
+    # 7. the result and its provenance
+    prov = _edit_provenance(renderer, job, estimate, changed, records)
+    out = Clip({"rgb": rgb1, **{b: v for b, v in edited.items() if v is not None}}, clip.cameras, clip.fps,
+               env=env, env_to_world=e2w, meta={"diffren": prov})
+    rows = _edit_rows(clip, before, edited, changed, rgb0, rgb1, mask, obj_mask)
+    o = job.render
+    return ClipOutput("edit", clip, out, rows, list(renderer.timings[n0:]),
+                      f"(changed {', '.join(changed) or 'nothing'}; {clip.frames} frames, {o.sampler} × {o.steps})",
+                      records, notes)
+
+
+def _edit_light(job: EditJob, clip, say) -> tuple:
+    from diffren.runtime.errors import ClipError
+    from diffren.runtime.io.footage import is_footage
+
+    if job.light.env is not None:
+        env = job.light.read(say=say)
+    elif clip.env is None:
+        what = "footage has no env map" if is_footage(job.input.clip) else "the clip has no env map (clip.json 'env')"
+        raise ClipError(f"{job.input.clip}: {what}; give --env ENV")
+    else:
+        env = job.light.expose(clip.env)
+    return env, job.light.env_to_world(clip)
+
+
+def _edit_mask(job: EditJob, clip) -> np.ndarray | None:
+    """``--mask`` at the scene's size: a mask of the input's size resized like the frames (checked before any
+    model runs)."""
+    if job.edit.mask is None:
+        return None
+    plan = getattr(clip, "plan", None)
+    if plan is not None:
+        g = plan.geometry
+        return np.stack([g.to_work(m) for m in load_mask(job.edit.mask, clip.frames, g.in_h, g.in_w)])
+    return load_mask(job.edit.mask, clip.frames, clip.height, clip.width)
+
+
+def _edit_object(job: EditJob, clip) -> dict | None:
+    if job.edit.insert is None:
+        return None
+    from diffren.runtime.errors import ClipError
+    from diffren.runtime.io.inputs import read_clip_dir
+
+    obj_clip = read_clip_dir(job.edit.insert)
+    if (obj_clip.frames, obj_clip.height, obj_clip.width) != (clip.frames, clip.height, clip.width):
+        raise ClipError(f"{job.edit.insert}: {obj_clip.frames} frames of {obj_clip.width}x{obj_clip.height}, the "
+                        f"scene is {clip.frames} frames of {clip.width}x{clip.height}; the object must be in the "
+                        f"scene's camera")
+    return {b: obj_clip.buffers[b] for b in (*GBUFFERS, "alpha") if b in obj_clip.buffers}
+
+
+def _estimate_missing(renderer, job: EditJob, clip, say) -> tuple[dict, list, dict]:
+    """(the scene's G-buffers with those it lacks estimated, the estimated names, the post-stages' records).
+    The albedo gain corrects an estimated albedo against estimated normals: the clip's own stay as given."""
+    from diffren.runtime.pipelines.clips import source_light, with_buffers
+
+    gb = {b: clip.buffers[b] for b in (*GBUFFERS, "alpha") if b in clip.buffers}
+    estimate = list(GBUFFERS) if job.edit.decompose_all else [b for b in GBUFFERS if b not in gb]
+    corrects = {"albedo", "normal"} <= set(estimate)
+    mode = job.decompose.albedo_gain
+    if mode == "env" and not corrects:
+        raise OptionsError(f"diffren edit: --albedo-gain env corrects an estimated albedo; {job.input.clip} has its "
+                           f"own albedo or normals (add --decompose to estimate them)")
+    if not estimate:
+        return gb, estimate, {}
+    clip.require("rgb")
+    mode = mode if corrects else "none"
+    light = source_light("edit", job.input, clip, mode, job.light, say) if corrects else None
+    dec = renderer.run_decompose(clip.buffers["rgb"], with_buffers(job.decompose, estimate, mode),
+                                 alpha=gb.get("alpha"), cameras=clip.cameras, light=light)
+    gb.update(dec.buffers)
+    return gb, estimate, dec.records_json()
+
+
+def _apply_edit(edit: EditOptions, gb: dict, mask, obj) -> tuple:
+    """(the edited G-buffers, the mask used, the inserted object's mask or None)."""
+    edited, obj_mask = gb, None
+    try:
+        if obj is not None:
+            edited, obj_mask = insert_object(edited, obj, edit.depth_scale)
+        if edit.materials:
+            if edit.mask_where:
+                mask = mask_where(edited, edit.mask_where)
+            edited, _ = edit_materials(edited, mask, **edit.materials)
+    except DiffrenError as e:
+        raise DiffrenError(f"diffren edit: {e}") from None
+    return edited, mask, obj_mask
+
+
+def _render_before_after(renderer, job: EditJob, clip, before: dict, edited: dict, changed, env, e2w) -> tuple:
+    cond0 = renderer.encode_gbuffers(before)
+    cond1 = reencode_gbuffers(renderer, cond0, edited, changed)
+    pads = cond0[1]
+    feats = renderer.encode_env(env, clip.height + pads[0] + pads[1], clip.width + pads[2] + pads[3],
+                                clip.cameras, e2w, frames=clip.frames)
+    o = job.render
+    rgb0 = renderer.run_render(before, env, o, cameras=clip.cameras, env_to_world=e2w, gbuffer_cond=cond0,
+                               env_features=feats).rgb
+    rgb1 = renderer.run_render(edited, env, o, cameras=clip.cameras, env_to_world=e2w, gbuffer_cond=cond1,
+                               env_features=feats).rgb
+    return rgb0, rgb1
+
+
+def _edit_provenance(renderer, job: EditJob, estimate: list, changed, records: dict) -> dict:
+    from diffren.runtime.models.gbuffer_decoders import RELATIVE_DEPTH
+    from diffren.runtime.pipelines.clips import RELATIVE_DEPTH_NOTE
+
+    o = job.render
+    prov = renderer.provenance("edit", o.sampler, o.steps, o.seed, env_source=str(job.light.env or "clip"),
+                               estimated=estimate, det=job.decompose.det if estimate else None,
+                               changed=list(changed), **job.edit.record(), **job.light.record())
+    for key, v in records.items():  # the decomposition's post-stages, as decompose records them
+        prov["material_head" if key == "materials" else key] = v  # ("materials" here is the edit)
+    if "depth" in estimate:
+        prov["depth"] = RELATIVE_DEPTH_NOTE % RELATIVE_DEPTH
+    return prov
+
+
+def _edit_rows(clip, before, edited, changed, rgb0, rgb1, mask, obj_mask) -> list:
+    from diffren.runtime.outputs.preview import buffer_rows
+
+    rows = [("input", "rgb", clip.buffers["rgb"])] if "rgb" in clip.buffers else []
+    rows += [("before", "rgb", rgb0)] + buffer_rows({b: before[b] for b in changed if b in before}, "before: ")
+    if mask is not None:
+        rows.append(("mask", "alpha", mask))
+    if obj_mask is not None:
+        rows.append(("object mask", "alpha", obj_mask))
+    return rows + buffer_rows({b: edited[b] for b in changed if b in edited}, "after: ") + [("after", "rgb", rgb1)]
+
+
+__all__ = ("MATERIAL_BUFFERS", "MASK_WHERE_BUFFERS", "EditJob", "EditOptions", "coverage", "as_mask",
+           "edit_clip", "edit_materials", "insert_object", "changed_buffers", "load_mask", "parse_where",
+           "mask_where", "reencode_gbuffers")

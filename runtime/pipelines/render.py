@@ -34,7 +34,7 @@ from diffren.runtime.diffusion.edm import get_sampler
 from diffren.runtime.encodings import env_encodings
 from diffren.runtime.errors import DiffrenError
 from diffren.runtime.geometry import camera_matrices, env_rotations
-from diffren.runtime.io.formats import BUFFER_CHANNELS, GBUFFERS, Camera
+from diffren.runtime.io.formats import BUFFER_CHANNELS, GBUFFERS
 from diffren.runtime.models.frame_decoders import HintGuide
 from diffren.runtime.geometry import camera_fovs
 from diffren.runtime.shading.hints import exposure_scale
@@ -111,6 +111,31 @@ def check_env(env: np.ndarray) -> np.ndarray:
     if not np.all(np.isfinite(env)):
         raise DiffrenError("env: holds NaN/Inf values")
     return env
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """What a forward render does, validated when made: the forward model's ``steps`` × ``sampler`` from
+    ``seed``, and the guided decoder's visibility hint ``hint_quality`` (runtime/shading/hints.py
+    ``HintQuality``; None: its default)."""
+
+    steps: int = 15
+    sampler: str = "euler"
+    seed: int = 0
+    hint_quality: object = None
+
+    def __post_init__(self):
+        get_sampler(self.sampler)
+        if int(self.steps) < 1:
+            raise DiffrenError(f"steps must be ≥ 1, got {self.steps}")
+
+
+@dataclass
+class RenderOutput:
+    """A forward render: radiance ``rgb [F, H, W, 3]`` and the (stage, seconds) of the call."""
+
+    rgb: np.ndarray
+    timings: list
 
 
 @dataclass
@@ -253,5 +278,15 @@ class Render:
             rgb = rgb * np.float32(1.0 / prep.k)
         return finite("render", rgb)
 
+    def run(self, gbuffers: dict[str, np.ndarray], env: np.ndarray, options: RenderOptions | None = None, *,
+            cameras=None, env_to_world=None, gbuffer_cond: tuple | None = None,
+            env_features: list[np.ndarray] | None = None) -> RenderOutput:
+        """:meth:`__call__` with a :class:`RenderOptions`; the radiance with the call's timings."""
+        o = options if options is not None else RenderOptions()
+        n0 = len(self.timer.records)
+        rgb = self(gbuffers, env, cameras, env_to_world, o.steps, o.sampler, o.seed, gbuffer_cond=gbuffer_cond,
+                   env_features=env_features, hint_quality=o.hint_quality)
+        return RenderOutput(rgb, list(self.timer.records[n0:]))
 
-__all__ = ("FORWARD_GRAPH", "EnvEncoder", "Render")
+
+__all__ = ("FORWARD_GRAPH", "EnvEncoder", "Render", "RenderOptions", "RenderOutput")

@@ -13,24 +13,24 @@ and serve every step of the forward sampling.
 :class:`Renderer` is a façade over parts with one job each (a new pipeline stage is a new
 part, not more branches here):
 
-* :mod:`runtime.windows` — spatial padding, temporal windows and their blend weights;
-* :mod:`runtime.denoiser` — :class:`~runtime.denoiser.Denoiser`, the EDM-preconditioned
-  D(x; σ) of one graph over temporal windows, and :class:`~runtime.denoiser.Sampling`
-  (samplers, the det. one step, seed streams);
-* :mod:`runtime.codec` — :class:`~runtime.codec.LatentCodec`: the VAE (batched, streamed)
-  and the RGB / G-buffer encodings;
-* :mod:`runtime.decoders` — latents → outputs: G-buffer decoders (per-buffer VAE, joint
-  graph) and frame decoders (VAE);
-* :mod:`runtime.decompose` — :class:`~runtime.decompose.Decompose`, the inverse stage
-  (constant buffers, coverage);
-* :mod:`runtime.render` — :class:`~runtime.render.Render` and
-  :class:`~runtime.render.EnvEncoder`, the forward stage;
-* :mod:`runtime.timing`, :mod:`runtime.checks` — stage timings, input / output checks.
+* runtime/diffusion/windows.py — spatial padding, temporal windows and their blend weights;
+* runtime/diffusion/denoiser.py — ``Denoiser``, the EDM-preconditioned D(x; σ) of one graph over
+  temporal windows, and ``Sampling`` (samplers, the det. one step, seed streams);
+* runtime/models/codec.py — ``LatentCodec``: the VAE (batched, streamed) and the RGB / G-buffer
+  encodings; runtime/models/gbuffer_decoders.py, frame_decoders.py — latents → outputs;
+* runtime/pipelines/decompose.py — ``Decompose``, the inverse pipeline (numbered steps: the networks'
+  estimate, the post-stages of runtime/stages/, constant buffers, coverage, the albedo gain);
+* runtime/pipelines/render.py — ``Render`` and ``EnvEncoder``, the forward pipeline;
+* runtime/pipelines/relight.py — decompose, then render;
+* runtime/timing.py, runtime/checks.py — stage timings, input / output checks.
 
-Each module's docstring says what it does (EDM preconditioning, the det. model, seeds and
-long videos in :mod:`runtime.denoiser`; batched buffers, constant buffers, coverage and
-relative depth in :mod:`runtime.decompose`). This module keeps the configuration
-(quality presets, size guard) and the names other code imports from it.
+Two ways in: the keyword methods (:meth:`Renderer.decompose`, :meth:`~Renderer.render`,
+:meth:`~Renderer.relight`) return arrays; :meth:`~Renderer.run_decompose`, :meth:`~Renderer.run_render`
+and :meth:`~Renderer.run_relight` take one options dataclass (``DecomposeOptions``, ``RenderOptions``,
+``RelightOptions``, validated when made) and return an output dataclass with the buffers, the post-stages'
+records and the call's timings. The commands' pipelines on clips (footage in, clip directories out) are
+runtime/pipelines/clips.py, edit.py and demo.py. This module keeps the configuration (quality presets,
+size guard) and the names other code imports from it.
 """
 from __future__ import annotations
 
@@ -46,10 +46,11 @@ from diffren.runtime.models.bundle import Bundle
 from diffren.runtime.models.codec import LatentCodec
 from diffren.runtime.models.frame_decoders import make_frame_decoder
 from diffren.runtime.models.gbuffer_decoders import JointGBufferDecoder, make_gbuffer_decoder
-from diffren.runtime.pipelines.decompose import Decompose
-from diffren.runtime.pipelines.render import EnvEncoder, Render
+from diffren.runtime.pipelines.decompose import Decompose, DecomposeOptions, DecomposeOutput
+from diffren.runtime.pipelines.relight import RelightOptions, RelightOutput, relight
+from diffren.runtime.pipelines.render import EnvEncoder, Render, RenderOptions, RenderOutput
 from diffren.runtime.shading.hints import DEFAULT_HINT_QUALITY, HintQuality
-from diffren.runtime.stages.albedo_gain import ALBEDO_GAIN_MODES, AlbedoGain
+from diffren.runtime.stages.albedo_gain import AlbedoGain, SourceLight
 from diffren.runtime.timing import StageTimer
 
 
@@ -63,7 +64,7 @@ class Tier(NamedTuple):
 
 
 #: Quality presets → :class:`Tier`; ``None`` = the classic renderer (zero steps). Measured on the
-#: 16 held-out v2 clips (results/HISTORY.md, session 7; results/stage6), tone-mapped PSNR of the forward render
+#: 16 held-out v2 clips (2026-12-16; the current ladder: results/forward_ladder.md), tone-mapped PSNR of the forward render
 #: from ground-truth buffers: denoiser steps do not buy accuracy here (the guided decoder reads the
 #: full-resolution hints) — 12 × 24 hints: 29.55 dB at Euler × 2, 29.50 at × 4; 48 × 24: 29.67 at
 #: Euler × 4, 29.63 at × 15; 96 × 48: 29.74 at Euler × 4, 29.66 at Heun × 20 — and the sampled inverse
@@ -98,8 +99,10 @@ def quality_preset(name: str) -> Tier | None:
 
 class Renderer:
     """Inverse and forward rendering with one bundle. Stateless between calls except ``timings`` (and
-    ``decomposer.static_fraction`` / ``decomposer.floor_turns`` / ``decomposer.floor_plane_fits``, what
-    the last decomposition's static-scene and level-floor stages did).
+    what the last decomposition's post-stages did, ``albedo_gains`` and ``decomposer.static_fraction`` /
+    ``floor_turns`` / ``floor_plane_fits`` / ``head_ran``; the options-based calls return it instead:
+    :meth:`run_decompose`, :meth:`run_render`, :meth:`run_relight` take an options dataclass and return
+    an output dataclass with the buffers, the post-stages' records and the call's timings).
 
     ``batch``: images per VAE run (memory stays flat as clips grow).
     ``window`` / ``overlap``: frames per denoiser window and frames shared by consecutive
@@ -146,10 +149,21 @@ class Renderer:
         self.forward = Render(bundle, self.codec, self.sampling, EnvEncoder(bundle, self.codec, self.sampling, self._timer),
                               decoder=make_frame_decoder(bundle, self.codec, frame_decoder, self._timer),
                               timer=self._timer, guard=self.check_size)
-        #: the albedo-gain post-stage (runtime/albedo_gain.py): decompose's, and what relighting a decomposition applies
-        self.gain = AlbedoGain()
-        #: per channel the albedo gain the last ``decompose(albedo_gain="env")`` applied (None: not run / not fitted)
-        self.albedo_gains: list | None = None
+
+    @property
+    def gain(self) -> AlbedoGain:
+        """The albedo-gain post-stage's part (runtime/albedo_gain.py): decompose's, and what relighting a
+        decomposition applies (``gain(gbuffers, rgb, env, cameras, env_to_world) -> (gbuffers, gains)``)."""
+        return self.decomposer.gain
+
+    @gain.setter
+    def gain(self, value: AlbedoGain) -> None:
+        self.decomposer.gain = value
+
+    @property
+    def albedo_gains(self) -> list | None:
+        """Per channel the albedo gain the last ``decompose(albedo_gain="env")`` applied (None: not run)."""
+        return self.decomposer.albedo_gains
 
     # ---------------------------------------------------------------- settings (held by the parts)
 
@@ -312,28 +326,12 @@ class Renderer:
         Encoded in streamed chunks of ``batch`` frames (tone map + pad per chunk)."""
         return self.decomposer.encode_rgb(rgb)
 
-    def decompose(
-        self,
-        rgb: np.ndarray,
-        buffers: Iterable[str] = GBUFFERS,
-        steps: int = 15,
-        sampler: str = "euler",
-        seed: int = 0,
-        det: bool = False,
-        alpha: np.ndarray | None = None,
-        rgb_latent: tuple[np.ndarray, tuple] | None = None,
-        constants: dict | None = None,
-        static_scene: str = "auto",
-        cameras=None,
-        level_floor: str = "auto",
-        ensemble: str = "none",
-        refine: str = "edges",
-        materials: str = "auto",
-        albedo_gain: str = "none",
-        env: np.ndarray | None = None,
-        env_to_world=None,
-    ) -> dict[str, np.ndarray]:
-        """Estimate G-buffers of HDR frames ``rgb [F, H, W, 3]``; only ``buffers`` are computed.
+    def decompose(self, rgb: np.ndarray, buffers: Iterable[str] = GBUFFERS, steps: int = 15, sampler: str = "euler",
+                  seed: int = 0, *, alpha: np.ndarray | None = None, cameras=None, env: np.ndarray | None = None,
+                  env_to_world=None, rgb_latent: tuple | None = None, **options) -> dict[str, np.ndarray]:
+        """Estimate G-buffers of HDR frames ``rgb [F, H, W, 3]``; only ``buffers`` are computed. The
+        keywords after ``seed`` other than the inputs (``alpha``, ``cameras``, ``env``, ``env_to_world``,
+        ``rgb_latent``) are :class:`DecomposeOptions`' (:meth:`run_decompose` takes them as one object).
 
         Returns buffer → ``[F, H, W, C]`` in the clip convention, plus ``alpha`` (coverage):
         the given ``alpha [F, H, W, 1]`` if any, else estimated from the decoded normal's
@@ -363,21 +361,17 @@ class Renderer:
         and normal among the buffers; the gains are in :attr:`albedo_gains`; "auto" — "env" where ``env`` is
         given, else "none"; "none" — exposure-invariant as estimated.
         """
-        if albedo_gain not in ALBEDO_GAIN_MODES:
-            raise DiffrenError(f"albedo_gain must be one of {', '.join(ALBEDO_GAIN_MODES)}, got '{albedo_gain}'")
-        if albedo_gain == "env" and env is None:
-            raise DiffrenError("--albedo-gain env needs the clip's own env map (clip.json \"env\")")
-        if albedo_gain == "auto":
-            albedo_gain = "env" if env is not None else "none"
-        out = self.decomposer(rgb, buffers, steps, sampler, seed, det=det, alpha=alpha, rgb_latent=rgb_latent,
-                              static_scene=static_scene, cameras=cameras, level_floor=level_floor,
-                              constants=constants, ensemble=ensemble, refine=refine, materials=materials)
-        self.albedo_gains = None
-        if albedo_gain == "env":
-            with self._timer.stage("albedo gain"):
-                out, self.albedo_gains = self.gain(out, rgb, np.asarray(env, np.float32), cameras, env_to_world,
-                                                   threads=self.bundle.threads)
-        return out
+        opts = DecomposeOptions(tuple(buffers), steps, sampler, seed, **options)
+        light = SourceLight(np.asarray(env, np.float32), env_to_world) if env is not None else None
+        return self.run_decompose(rgb, opts, alpha=alpha, cameras=cameras, light=light, rgb_latent=rgb_latent).buffers
+
+    def run_decompose(self, rgb: np.ndarray, options: DecomposeOptions | None = None, *,
+                      alpha: np.ndarray | None = None, cameras=None, light: SourceLight | None = None,
+                      rgb_latent: tuple | None = None) -> DecomposeOutput:
+        """:meth:`decompose` with its options as one :class:`DecomposeOptions` and ``light`` the frames' own
+        (runtime/stages/albedo_gain.py ``SourceLight``) → a :class:`DecomposeOutput`: the buffers, the
+        post-stages' records, the call's timings (runtime/pipelines/decompose.py ``Decompose.run``)."""
+        return self.decomposer.run(rgb, options, alpha=alpha, cameras=cameras, light=light, rgb_latent=rgb_latent)
 
     def _decode_joint(self, lats: dict[str, np.ndarray], pads: tuple, size: tuple[int, int, int],
                       alpha_out: np.ndarray | None) -> dict[str, np.ndarray]:
@@ -433,40 +427,49 @@ class Renderer:
         return self.forward(gbuffers, env, cameras, env_to_world, steps, sampler, seed,
                             gbuffer_cond=gbuffer_cond, env_features=env_features, hint_quality=hint_quality)
 
-    def relight(
-        self,
-        rgb: np.ndarray,
-        env: np.ndarray,
-        cameras=None,
-        env_to_world=None,
-        steps: int = 15,
-        sampler: str = "euler",
-        seed: int = 0,
-        alpha: np.ndarray | None = None,
-        det: bool = False,
-        constants: dict | None = None,
-        hint_quality=None,
-        static_scene: str = "auto",
-        level_floor: str = "auto",
-        ensemble: str = "none",
-        refine: str = "edges",
-        materials: str = "auto",
-        albedo_gain: str = "none",
-        own_env: np.ndarray | None = None,
-        own_env_to_world=None,
-    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """Decompose ``rgb`` into all G-buffers (``constants`` skip their pass; ``static_scene``,
-        ``level_floor``, ``ensemble``, ``refine``, ``materials`` and ``albedo_gain`` as in :meth:`decompose`, with
-        ``cameras``; ``own_env`` / ``own_env_to_world``: the clip's own light, which ``albedo_gain="env"`` reads),
-        then render them under ``env``.
+    def run_render(self, gbuffers: dict[str, np.ndarray], env: np.ndarray, options: RenderOptions | None = None, *,
+                   cameras=None, env_to_world=None, gbuffer_cond: tuple | None = None,
+                   env_features: list[np.ndarray] | None = None) -> RenderOutput:
+        """:meth:`render` with a :class:`RenderOptions` → a :class:`RenderOutput` (radiance, the call's timings)."""
+        return self.forward.run(gbuffers, env, options, cameras=cameras, env_to_world=env_to_world,
+                                gbuffer_cond=gbuffer_cond, env_features=env_features)
 
-        Returns (relit radiance ``[F, H, W, 3]``, the G-buffers used).
+    def relight(self, rgb: np.ndarray, env: np.ndarray, cameras=None, env_to_world=None, steps: int = 15,
+                sampler: str = "euler", seed: int = 0, *, alpha: np.ndarray | None = None, hint_quality=None,
+                own_env: np.ndarray | None = None, own_env_to_world=None,
+                **options) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Decompose ``rgb`` into all G-buffers (the keywords other than the inputs are
+        :class:`DecomposeOptions`' — ``det``, ``constants``, the post-stages' modes — as in :meth:`decompose`,
+        with ``cameras``; ``own_env`` / ``own_env_to_world``: the clip's own light, which ``albedo_gain="env"``
+        reads), then render them under ``env`` at ``steps`` × ``sampler`` from ``seed``.
+
+        Returns (relit radiance ``[F, H, W, 3]``, the G-buffers used); :meth:`run_relight` returns the
+        records and timings too.
         """
-        gb = self.decompose(rgb, GBUFFERS, steps, sampler, seed, det=det, alpha=alpha, constants=constants,
-                            static_scene=static_scene, cameras=cameras, level_floor=level_floor, ensemble=ensemble,
-                            refine=refine, materials=materials, albedo_gain=albedo_gain, env=own_env,
-                            env_to_world=own_env_to_world)
-        return self.render(gb, env, cameras, env_to_world, steps, sampler, seed, hint_quality=hint_quality), gb
+        opts = RelightOptions(DecomposeOptions(GBUFFERS, steps, sampler, seed, **options),
+                              RenderOptions(steps, sampler, seed, hint_quality))
+        light = SourceLight(np.asarray(own_env, np.float32), own_env_to_world) if own_env is not None else None
+        out = self.run_relight(rgb, env, opts, cameras=cameras, env_to_world=env_to_world, alpha=alpha, light=light)
+        return out.rgb, out.gbuffers
+
+    def run_relight(self, rgb: np.ndarray, env: np.ndarray, options: RelightOptions | None = None, *, cameras=None,
+                    env_to_world=None, alpha: np.ndarray | None = None,
+                    light: SourceLight | None = None) -> RelightOutput:
+        """:meth:`relight` with a :class:`RelightOptions` → a :class:`RelightOutput` (runtime/pipelines/relight.py)."""
+        return relight(self, rgb, env, options, cameras=cameras, env_to_world=env_to_world, alpha=alpha, light=light)
+
+    # ---------------------------------------------------------------- provenance
+
+    def provenance(self, command: str, sampler: str, steps: int, seed: int, **extra) -> dict:
+        """clip.json's ``"diffren"`` record of a command run with this renderer: the command, the version,
+        the bundle, the sampling, this renderer's settings, then ``extra``."""
+        from diffren.runtime import __version__
+
+        return {"command": command, "version": __version__, "bundle": str(self.bundle.path), "sampler": sampler,
+                "steps": steps, "seed": seed, "window": self.window, "overlap": self.overlap, "vae": self.vae,
+                "gbuffer_decoder": self.gbuffer_decoder, "frame_decoder": self.frame_decoder,
+                "exposure_reference": self.exposure_reference, "churn": self.churn, "engine": self.bundle.engine,
+                "precision": self.bundle.precisions, **extra}
 
 
 def _manifest_int(bundle: Bundle, key: str, default: int) -> int:

@@ -364,7 +364,33 @@ def ssrt_frame(
     pix = np.nonzero(covered)
     Pm, nm = P_off[pix], n_c[pix]
 
-    # direct diffuse with shadow rays toward env light samples
+    march = dict(depth=depth, fov_y_deg=fov_y_deg, max_dist=max_dist, thickness=thickness)
+    shadow = _ssrt_shadow(prep, Pm, nm, to_env, seed, **march)  # direct diffuse: shadow rays toward env lights
+    irradiance = np.maximum(sh9_basis(n_c @ to_env.T) @ prep.sh_irradiance, 0.0)
+    kd = (1.0 - sf.metal)[..., None] * base
+    direct_diffuse = kd * irradiance / np.pi
+    direct_diffuse[pix] *= shadow[:, None]
+
+    spec_scale = _spec_scale(sf)
+    spec_env = _prefiltered(prep, sf.r_c @ to_env.T, sf.rough)
+    direct = direct_diffuse + spec_env * spec_scale  # first pass: what a hit pixel emits
+
+    indirect = _ssrt_indirect(Pm, nm, direct, seed, **march)  # one diffuse bounce
+
+    # specular: marched mirror ray; a hit shows the hit pixel's radiance instead of the env
+    hit, where = _march(Pm, sf.r_c[pix], depth, fov_y_deg, max_dist, thickness)
+    spec = spec_env.copy()
+    hp = (pix[0][hit], pix[1][hit])
+    spec[hp] = direct[where[hit, 0], where[hit, 1]]
+
+    surface = direct_diffuse + spec * spec_scale
+    surface[pix] += kd[pix] * indirect
+    return _composite(sf, prep, surface)
+
+
+def _ssrt_shadow(prep: PreparedEnv, Pm, nm, to_env, seed: int, depth, fov_y_deg, max_dist, thickness) -> np.ndarray:
+    """The shadowed fraction ``[M]`` of ``SSRT_LIGHTS`` env light samples at the covered pixels (ray origins
+    ``Pm``, normals ``nm``): shadow rays marched through the depth buffer, weighted by cosine × luminance."""
     l_env, w_env = env_light_samples(prep.env, SSRT_LIGHTS, seed)
     l_cam = l_env @ to_env  # env-local → camera: row form of to_envᵀ l
     cos = np.maximum(nm @ l_cam.T, 0.0)  # [M, L]
@@ -377,20 +403,14 @@ def ssrt_frame(
             vis[np.nonzero(m)[0][hit], j] = 0.0
     num = (cos * vis) @ lum_w
     den = cos @ lum_w
-    shadow = np.where(den > 1e-12, num / np.maximum(den, 1e-12), 1.0)
+    return np.where(den > 1e-12, num / np.maximum(den, 1e-12), 1.0)
 
-    irradiance = np.maximum(sh9_basis(n_c @ to_env.T) @ prep.sh_irradiance, 0.0)
-    kd = (1.0 - sf.metal)[..., None] * base
-    direct_diffuse = kd * irradiance / np.pi
-    direct_diffuse[pix] *= shadow[:, None]
 
-    spec_scale = _spec_scale(sf)
-    spec_env = _prefiltered(prep, sf.r_c @ to_env.T, sf.rough)
-    direct = direct_diffuse + spec_env * spec_scale  # first pass: what a hit pixel emits
-
-    # one diffuse bounce: cosine-distributed rays, hits gather the first-pass radiance
+def _ssrt_indirect(Pm, nm, direct, seed: int, depth, fov_y_deg, max_dist, thickness) -> np.ndarray:
+    """One diffuse bounce ``[M, 3]``: ``SSRT_INDIRECT`` cosine-distributed rays from each covered pixel; a
+    hit gathers the first-pass radiance ``direct`` of the pixel it hits."""
     rng = np.random.Generator(np.random.PCG64(seed + 1))
-    indirect = np.zeros((len(pix[0]), 3))
+    indirect = np.zeros((len(nm), 3))
     t1 = np.where(np.abs(nm[:, 0:1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
     t1 = np.cross(nm, t1)
     t1 /= np.linalg.norm(t1, axis=-1, keepdims=True)
@@ -402,17 +422,7 @@ def ssrt_frame(
         d = t1 * (r * np.cos(ph))[:, None] + t2 * (r * np.sin(ph))[:, None] + nm * np.sqrt(1 - u1)[:, None]
         hit, where = _march(Pm, d, depth, fov_y_deg, max_dist, thickness)
         indirect[hit] += direct[where[hit, 0], where[hit, 1]]
-    indirect /= SSRT_INDIRECT
-
-    # specular: marched mirror ray; a hit shows the hit pixel's radiance instead of the env
-    hit, where = _march(Pm, sf.r_c[pix], depth, fov_y_deg, max_dist, thickness)
-    spec = spec_env.copy()
-    hp = (pix[0][hit], pix[1][hit])
-    spec[hp] = direct[where[hit, 0], where[hit, 1]]
-
-    surface = direct_diffuse + spec * spec_scale
-    surface[pix] += kd[pix] * indirect
-    return _composite(sf, prep, surface)
+    return indirect / SSRT_INDIRECT
 
 
 def render_ssrt(gbuffers: dict, env: np.ndarray, cameras, env_to_world=None, alpha=None, seed: int = 0) -> np.ndarray:

@@ -28,15 +28,21 @@ the map by 2^EV (after the inverse tone curve for an LDR map).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from diffren.runtime.encodings import rotation_y
-from diffren.runtime.errors import ClipError
+from diffren.runtime.errors import ClipError, OptionsError
 
 #: LDR panorama suffixes accepted with a warning (HDR: .exr, .hdr).
 LDR_ENV_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
+#: HDR env-map suffixes (runtime/io/formats.py ``read_env``).
+HDR_ENV_SUFFIXES = (".exr", ".hdr")
+#: Largest rotation accepted, degrees (``--rotate`` azimuth and elevation, ``--spin`` per frame): a
+#: turn either way; beyond it a value is a typo, and far beyond it float precision is gone.
+MAX_DEGREES = 360.0
 #: Largest tone-mapped value the inverse Reinhard curve takes: y ≤ 1 − 1/64 → x ≤ 63.
 LDR_Y_MAX = 1.0 - 1.0 / 64.0
 
@@ -50,9 +56,17 @@ def parse_rotate(s: str) -> tuple[float, float]:
         vals = [float(p) for p in parts]
     except ValueError:
         raise ValueError(f"expected AZ or AZ,EL in degrees, got '{s}'") from None
-    if not all(math.isfinite(v) for v in vals):
-        raise ValueError(f"expected finite angles, got '{s}'")
+    if not all(math.isfinite(v) and abs(v) <= MAX_DEGREES for v in vals):
+        raise ValueError(f"expected angles in [-{MAX_DEGREES:g}, {MAX_DEGREES:g}] degrees, got '{s}'")
     return vals[0], (vals[1] if len(vals) == 2 else 0.0)
+
+
+def check_spin(deg: float) -> float:
+    """``--spin`` degrees per frame, finite and within a turn either way; ValueError with a clear message."""
+    v = float(deg)
+    if not math.isfinite(v) or abs(v) > MAX_DEGREES:
+        raise ValueError(f"expected degrees per frame in [-{MAX_DEGREES:g}, {MAX_DEGREES:g}], got '{deg}'")
+    return v
 
 
 def axis_rotation(axis: np.ndarray, angle_rad: float) -> np.ndarray:
@@ -134,6 +148,9 @@ def read_env_any(path, warn=None, exposure_ev: float = 0.0) -> np.ndarray:
     from diffren.runtime.io.formats import read_env
 
     path = Path(path)
+    if path.suffix.lower() not in HDR_ENV_SUFFIXES + LDR_ENV_SUFFIXES:
+        raise ClipError(f"{path}: an env map must be HDR ({' or '.join(HDR_ENV_SUFFIXES)}) or an LDR panorama "
+                        f"({', '.join(LDR_ENV_SUFFIXES)}, accepted with a warning), not '{path.suffix}'")
     if path.suffix.lower() in LDR_ENV_SUFFIXES:
         if not path.is_file():
             raise ClipError(f"{path}: env map not found")
@@ -151,5 +168,63 @@ def read_env_any(path, warn=None, exposure_ev: float = 0.0) -> np.ndarray:
     return env
 
 
-__all__ = ("LDR_ENV_SUFFIXES", "LDR_Y_MAX", "axis_rotation", "compose_env_to_world", "ldr_to_hdr", "parse_rotate",
-           "read_env_any", "read_ldr_env", "user_rotations")
+@dataclass(frozen=True)
+class LightOptions:
+    """The light a command renders under, validated when made: ``env`` (an env map file; None: the clip's
+    own), ``rotate`` (azimuth, elevation in degrees), ``spin`` (degrees per frame), ``exposure`` (EV)."""
+
+    env: Path | None = None
+    rotate: tuple | None = None
+    spin: float | None = None
+    exposure: float = 0.0
+
+    def __post_init__(self):
+        try:
+            if self.rotate is not None:
+                parse_rotate(",".join(str(v) for v in self.rotate))
+            if self.spin is not None:
+                check_spin(self.spin)
+        except ValueError as e:
+            raise OptionsError(f"env-map rotation: {e}") from None
+        if not math.isfinite(self.exposure) or abs(self.exposure) > 64:
+            raise OptionsError(f"env exposure must be a number of stops in [-64, 64], got {self.exposure}")
+
+    def read(self, path=None, say=None, exposed: bool = True) -> np.ndarray:
+        """The env map at ``path`` (default ``env``; an LDR one with a warning to ``say(line)``), times
+        2^``exposure`` where ``exposed``; what C libraries print meanwhile is muted."""
+        from diffren.runtime.io.formats import c_output_muted
+
+        warnings: list[str] = []
+        with c_output_muted():  # the warning is said once the C libraries are done
+            env = read_env_any(self.env if path is None else path, warn=warnings.append,
+                               exposure_ev=(self.exposure or 0.0) if exposed else 0.0)
+        for w in warnings:
+            if say is not None:
+                say(f"warning: {w}")
+        return env
+
+    def expose(self, env: np.ndarray | None) -> np.ndarray | None:
+        """A clip's own env map times 2^``exposure``."""
+        ev = self.exposure or 0.0
+        return env if not ev or env is None else (env * np.float32(2.0 ** ev)).astype(np.float32)
+
+    def env_to_world(self, clip) -> np.ndarray | None:
+        """The clip's env_to_world with ``rotate`` / ``spin`` composed in world space."""
+        cams = np.stack([np.asarray(c.cam_to_world, np.float64) for c in clip.cameras])
+        return compose_env_to_world(clip.env_to_world, clip.frames, cams, self.rotate, self.spin)
+
+    def record(self) -> dict:
+        """``rotate`` / ``spin`` / ``exposure`` as given, for clip.json (``env_controls``; nothing if none)."""
+        rec = {}
+        if self.rotate is not None:
+            rec["rotate_deg"] = {"azimuth": self.rotate[0], "elevation": self.rotate[1]}
+        if self.spin:
+            rec["spin_deg_per_frame"] = self.spin
+        if self.exposure:
+            rec["env_exposure_ev"] = self.exposure
+        return {"env_controls": rec} if rec else {}
+
+
+__all__ = ("HDR_ENV_SUFFIXES", "LDR_ENV_SUFFIXES", "LDR_Y_MAX", "MAX_DEGREES", "LightOptions", "axis_rotation",
+           "check_spin", "compose_env_to_world", "ldr_to_hdr", "parse_rotate", "read_env_any", "read_ldr_env",
+           "user_rotations")

@@ -53,6 +53,8 @@ STEPS = 12
 START_PX = 1.5
 #: Fewest shadow rays worth a thread of their own in the march (below it, thread start-up costs more).
 _RAYS_PER_THREAD = 65536
+#: Shadow rays marched together (_visibility): ~200 bytes each while marched, so ~50 MB a chunk.
+_RAYS_PER_CHUNK = 1 << 18
 
 
 @dataclass(frozen=True)
@@ -217,7 +219,7 @@ def _march(state: tuple, steps_t: np.ndarray, flat_depth: np.ndarray, H: int, W:
     tested against is the origin's own surface, sampled on the pixel grid, and a grazing or
     noisy surface then shadows itself (measured on the shipped sample clip's estimated buffers at
     the ``fast`` tier's 24 steps: isolated pixels of visibility < 0.3 of their 5×5 median, 1,567
-    before, results/HISTORY.md "Session 13"). Rays leave the batch as they hit or leave the frame."""
+    without the offset, 663 with it; 2026-12-20). Rays leave the batch as they hit or leave the frame."""
     fs, base, rid = state
     half_w, half_h, one, start = np.float32(W * 0.5), np.float32(H * 0.5), np.float32(1.0), np.float32(START_PX)
     for t in steps_t:
@@ -250,9 +252,12 @@ def _visibility(depth: np.ndarray, cover: np.ndarray, n_c: np.ndarray, to_env: n
     Shadow rays from every covered pixel of every frame toward each light sample above its
     horizon, marched in view space through that frame's depth buffer; a step is a hit where
     the ray point lies behind the buffer by less than a thickness of half the clip's depth
-    extent. All rays of the clip are one flat float32 batch (:func:`_march`), split into
-    ``threads`` contiguous parts marched in parallel (numpy releases the GIL in its loops;
-    every ray is independent, so the result does not depend on ``threads``).
+    extent. The covered pixels of the clip are taken in chunks of about :data:`_RAYS_PER_CHUNK`
+    rays (:func:`_visibility_chunk`), ``threads`` chunks marched in parallel (numpy releases the
+    GIL in its loops). Every ray is independent, so the result depends neither on ``threads``
+    nor on the chunks, and the memory is that of ``threads`` chunks, whatever the clip's length,
+    size or light count (all rays at once held ~200 bytes a ray: 2.9 GB for 12 frames of 171×128
+    at 48 lights).
     """
     F, H, W = depth.shape
     vis = np.ones((F, H, W), np.float32)
@@ -267,10 +272,34 @@ def _visibility(depth: np.ndarray, cover: np.ndarray, n_c: np.ndarray, to_env: n
     n = n_c[fi, yi, xi].astype(np.float32)
     P = ray * z[:, None] + n * (2e-3 * z)[:, None]  # view space (P.z = −Z), off the surface
     scale = max(float(z.max() - z.min()), 0.1 * float(z.mean()))
-    thickness = np.float32(0.5 * scale)
     l_cam = np.einsum("kj,fji->fki", prep.light_dirs, to_env).astype(np.float32)  # [F, K, 3]
+    march = dict(l_cam=l_cam, lum=prep.light_lum[None, :].astype(np.float32), flat_depth=depth.reshape(-1),
+                 steps_t=(scale * (np.arange(1, steps + 1) / steps) ** 1.5).astype(np.float32), H=H, W=W,
+                 thickness=np.float32(0.5 * scale))
+    per = max(1, _RAYS_PER_CHUNK // max(1, l_cam.shape[1]))  # pixels per chunk
+    chunks = [slice(s, s + per) for s in range(0, fi.size, per)]
+
+    def run(sl: slice) -> None:  # disjoint pixels: no two chunks write one element of vis
+        vis[fi[sl], yi[sl], xi[sl]] = _visibility_chunk(fi[sl], n[sl], P[sl], sx[sl], sy[sl], **march)
+
+    workers = max(1, min(int(threads), len(chunks), fi.size * l_cam.shape[1] // _RAYS_PER_THREAD + 1))
+    if workers == 1:
+        for sl in chunks:
+            run(sl)
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(workers) as pool:
+            list(pool.map(run, chunks))
+    return vis
+
+
+def _visibility_chunk(fi: np.ndarray, n: np.ndarray, P: np.ndarray, sx: np.ndarray, sy: np.ndarray, l_cam, lum,
+                      flat_depth, steps_t, H: int, W: int, thickness: np.float32) -> np.ndarray:
+    """:func:`_visibility` of ``M`` covered pixels (frame ``fi``, camera-space normal ``n``, ray origin
+    ``P``, pixel scales ``sx``, ``sy``; each ``[M]`` or ``[M, 3]``) → their visibility ``[M]``."""
     cos = np.maximum(np.einsum("mi,mki->mk", n, l_cam[fi]), 0.0)  # [M, K]
-    w = cos * prep.light_lum[None, :].astype(np.float32)
+    w = cos * lum
     den = w.sum(axis=1)
     m_idx, k_idx = np.nonzero(cos > 0)  # the rays worth marching
     occluded = np.zeros(cos.size, bool)
@@ -280,22 +309,10 @@ def _visibility(depth: np.ndarray, cover: np.ndarray, n_c: np.ndarray, to_env: n
     state = (np.stack([E0, -Lr[:, 2], Pm[:, 0] * sxr, Lr[:, 0] * sxr, Pm[:, 1] * syr, Lr[:, 1] * syr,
                        Pm[:, 0] * sxr / E0, Pm[:, 1] * syr / E0]),
              (fi[m_idx] * (H * W)).astype(np.int32), m_idx * cos.shape[1] + k_idx)
-    steps_t = (scale * (np.arange(1, steps + 1) / steps) ** 1.5).astype(np.float32)
-    flat_depth = depth.reshape(-1)
-    parts = max(1, min(int(threads), m_idx.size // _RAYS_PER_THREAD + 1))
-    cuts = np.linspace(0, m_idx.size, parts + 1).astype(np.int64)
-    batches = [(state[0][:, cuts[i]:cuts[i + 1]], state[1][cuts[i]:cuts[i + 1]], state[2][cuts[i]:cuts[i + 1]])
-               for i in range(parts)]
-    if parts == 1:
-        _march(batches[0], steps_t, flat_depth, H, W, thickness, occluded)
-    else:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(parts) as pool:  # disjoint rids: no two parts write one element
-            list(pool.map(lambda b: _march(b, steps_t, flat_depth, H, W, thickness, occluded), batches))
+    del Lr, Pm, sxr, syr, E0, m_idx, k_idx
+    _march(state, steps_t, flat_depth, H, W, thickness, occluded)
     num = (w * ~occluded.reshape(cos.shape)).sum(axis=1)
-    vis[fi, yi, xi] = np.where(den > 1e-12, num / np.maximum(den, 1e-12), 1.0)
-    return vis
+    return np.where(den > 1e-12, num / np.maximum(den, 1e-12), 1.0)
 
 
 def radiance_hints(gbuffers: dict, env: np.ndarray, cam_to_world: np.ndarray, fov_y_deg, env_to_world=None,

@@ -4,7 +4,7 @@ From the frames alone the albedo's scale is open: a surface twice as bright is a
 twice the light as by twice the albedo, and decompose is exposure-invariant by design (it divides
 its input by one robust statistic), so the networks guess the scale from the training scenes'
 priors. Measured on the shipped bundle: about 2 dB of the albedo's PSNR is that one gain per clip
-(results/HISTORY.md). Where the clip's env map is known (clip.json ``"env"``: a rendered clip, or a
+(results/albedo_gain_heldout.md). Where the clip's env map is known (clip.json ``"env"``: a rendered clip, or a
 capture with a light probe in the frames' units), the light is not something to infer, and the
 albedo's gain per colour channel follows from the frames.
 
@@ -22,7 +22,7 @@ A gain per channel (``per_channel=True``, the default), because the light's colo
 frames hold albedo × the light's colour, and networks that do not see the light bake that colour into
 the albedo. On the demo's sample clip a magenta light (mean RGB 0.25 / 0.08 / 0.14) over a pale-green
 sphere gives a pink estimate; the fit's gains 1.12 / 2.52 / 1.18 give the sphere back its green
-(results/HISTORY.md session 14). ``per_channel=False`` fits one gain for the three channels.
+(measured 2026-12-20). ``per_channel=False`` fits one gain for the three channels.
 
 **Per pixel** (``pixel_limit``, 1.5 by default). After the gain, what the render of g·albedo,
 P₀ + g·(P₁ − P₀), still misses at each pixel is the ratio (V − P₀)/(g·(P₁ − P₀)); the albedo is
@@ -30,8 +30,8 @@ multiplied by it, clipped to [1/``pixel_limit``, ``pixel_limit``] (no further re
 give it). The frames hold what the networks' 8×-downsampled latents blur, at full resolution: the
 floor's checker, a torus's hole, a pattern on a ball; the clip keeps the classic render's errors
 (interreflections, its screen-space shadows) from turning into more than a 1.5× change, and the
-frames' own noise comes with it. Measured, with the gain (``python scripts/classic_priors_check.py
-pixel-limit SPLIT``, results/stage14/pixel_limit_*.md; the limit chosen on the tuning split): tuning
+frames' own noise comes with it. Measured, with the gain (``python experiments/classic_priors_check.py
+pixel-limit SPLIT``, results/pixel_limit_*.md; the limit chosen on the tuning split): tuning
 albedo PSNR 17.57 → 18.08 dB, si-PSNR 18.99 → 19.45, grey chroma 0.112 → 0.086; then once on the
 held-out split 19.67 → 20.31 dB, 20.72 → 21.34, 0.091 → 0.077. A limit of 2 scored less on both
 (17.83 / 20.09 dB), and so did a 3×3 median of the ratio (17.90 / 20.14 dB) against the frames' noise.
@@ -43,7 +43,7 @@ default is ``none`` (exposure-invariant, and always so for footage, which has no
 ``diffren relight`` defaults to ``auto``: where the clip has its own env map, its albedo gets the
 scale the known light implies.
 
-Measured (``python scripts/albedo_gain_check.py SPLIT``, results/stage13/albedo_gain_{tune,heldout}.md;
+Measured (``python experiments/albedo_gain_check.py SPLIT``, results/albedo_gain_{tune,heldout}.md;
 default decomposition with the clip's coverage and cameras): tuning split (24 clips) albedo PSNR
 16.37 → 17.57 dB (one gain for all channels: 17.39), then once on the held-out split (16 clips) 17.29 →
 19.67 dB (one gain: 19.32), si-PSNR 20.65 → 20.72, grey-albedo chroma 0.099 → 0.091. It is a median
@@ -147,4 +147,58 @@ class AlbedoGain:
         return out, gains
 
 
-__all__ = ("ALBEDO_GAIN_MODES", "AlbedoGain", "MIN_PIXELS", "albedo_renders")
+@dataclass
+class SourceLight:
+    """The light a clip's frames were captured under: an env map ``[He, We, 3]`` in the frames' units,
+    its ``env_to_world`` (None: identity) and how clip.json names it (``label``)."""
+
+    env: np.ndarray
+    env_to_world: np.ndarray | None = None
+    label: str = "the clip's own env map"
+
+
+@dataclass
+class AlbedoGainRecord:
+    """What the albedo-gain stage did: per channel the gain (None: not fitted), the per-pixel limit, the light."""
+
+    gains: list
+    pixel_limit: float | None
+    light: str
+    key = "albedo_gain"
+
+    def to_json(self) -> dict:
+        return {"gains_rgb": [None if g is None else round(float(g), 4) for g in self.gains],
+                "pixel_limit": self.pixel_limit, "light": self.light,
+                "how": "per-channel gain fitted against the frames under that light, then each pixel's residual "
+                       "ratio within [1/pixel_limit, pixel_limit] (runtime/albedo_gain.py)"}
+
+
+def gain_mode(mode: str, light: SourceLight | None) -> str:
+    """``--albedo-gain`` resolved: "auto" is "env" where the light is known, else "none"."""
+    return ("env" if light is not None else "none") if mode == "auto" else mode
+
+
+class AlbedoGainStage:
+    """The albedo gain as a post-stage, ``stage(buffers, ctx) -> (buffers, record)`` (runtime/stages/base.py),
+    the last one (after the coverage): with ``ctx.options.albedo_gain`` "env" (or "auto" where ``ctx.light``
+    is known), :class:`AlbedoGain` (``part``) fitted against the frames as given, ``ctx.frames``."""
+
+    key = "albedo_gain"
+
+    def __init__(self, part: AlbedoGain | None = None):
+        self.part = part if part is not None else AlbedoGain()
+
+    def __call__(self, buffers: dict, ctx) -> tuple[dict, AlbedoGainRecord | None]:
+        light = ctx.light
+        if gain_mode(ctx.options.albedo_gain, light) != "env":
+            return buffers, None
+        if light is None:
+            raise DiffrenError("--albedo-gain env needs the clip's own env map (clip.json \"env\")")
+        with ctx.timer.stage("albedo gain"):
+            out, gains = self.part(buffers, ctx.frames, np.asarray(light.env, np.float32), ctx.cameras,
+                                   light.env_to_world, threads=ctx.threads)
+        return out, AlbedoGainRecord(gains, self.part.pixel_limit, light.label)
+
+
+__all__ = ("ALBEDO_GAIN_MODES", "AlbedoGain", "AlbedoGainRecord", "AlbedoGainStage", "MIN_PIXELS", "SourceLight",
+           "albedo_renders", "gain_mode")

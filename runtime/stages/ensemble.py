@@ -4,7 +4,7 @@
 averaged with the direct one (twice the networks' cost). A mirrored clip is a clip the same renderer
 could have made (a mirrored scene under a mirrored env map), so both estimates answer the same
 question; their errors are partly independent, and the mean of two estimates has a lower expected
-squared error than their average one (Jensen). Measured in results/HISTORY.md "Session 11".
+squared error than their average one (Jensen). Measured in results/ensemble_refine.md.
 
 The mirror convention lives here, once: every buffer is mirrored along its width, and the normal,
 in OpenGL camera space (x right, DESIGN §3.2), has its x negated. Training's augmentation
@@ -13,6 +13,8 @@ in OpenGL camera space (x right, DESIGN §3.2), has its x negated. Training's au
 from __future__ import annotations
 
 import numpy as np
+
+from diffren.runtime.stages.base import split_alpha, with_alpha
 
 #: decompose(..., ensemble=…): "none" (one pass) or "mirror" (two passes, averaged).
 ENSEMBLES = ("none", "mirror")
@@ -56,5 +58,25 @@ def mean_coverage(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return ((np.asarray(a, np.float32) + np.asarray(b, np.float32)) / 2 >= 0.5).astype(np.float32)
 
 
+class MirrorEnsemble:
+    """The mirror ensemble as a post-stage, ``stage(buffers, ctx) -> (buffers, None)`` (runtime/stages/base.py):
+    with ``ctx.options.ensemble == "mirror"``, the networks' pass (``ctx.estimate``) runs again on the
+    mirrored frames, and its estimate, mirrored back, is averaged with ``buffers`` (an estimated coverage
+    too; a given one is the mirrored pass's input). Its option is its record."""
+
+    key = "ensemble"
+
+    def __call__(self, buffers: dict, ctx) -> tuple[dict, None]:
+        est, alpha = split_alpha(buffers)
+        if ctx.options.ensemble != "mirror" or not est:
+            return buffers, None
+        out_m, alpha_m = ctx.estimate(mirror_frames(ctx.rgb), mirror_frames(alpha) if ctx.alpha_given else None)
+        with ctx.timer.stage("mirror ensemble"):
+            est = mean_estimates(est, {b: mirror_buffer(b, v) for b, v in out_m.items()})
+            if alpha is not None and not ctx.alpha_given:
+                alpha = mean_coverage(alpha, mirror_frames(alpha_m))
+        return with_alpha(est, alpha), None
+
+
 __all__ = ("ENSEMBLES", "MIRROR_NORMAL_AXIS", "mirror_frames", "mirror_normals", "mirror_buffer",
-           "mean_estimates", "mean_coverage")
+           "mean_estimates", "mean_coverage", "MirrorEnsemble")

@@ -1,6 +1,6 @@
 """A level floor: the ground plane of decomposed normals turned to face world up (a decompose post-stage, issue 12).
 
-Measured on the shipped det. model (results/HISTORY.md, session 7; results/normal_errors.md): 41 % of the
+Measured on the stage-4 det. model (experiments/normal_error_regions.py, 2026-12-16): 41 % of the
 normal error lies on the ground plane, and it is a *bias* — the estimate keeps a near-constant
 floor orientation (camera-space z 0.45–0.66) whatever the camera's pitch. Where the clip's
 cameras are known, the pitch is not something to infer: DESIGN §3.3 fixes world space as +Y up,
@@ -11,26 +11,29 @@ near the frame's dominant upward orientation), and where that orientation is wit
 ``max_turn_deg`` of world up — the network saw a floor, only tilted — turns the floor pixels by the
 one rotation that takes their mean to world up, and then (``flatten``, the default) gives every
 floor pixel that up direction: a level floor is one plane, so what the estimate holds beyond its
-mean orientation there is the network's noise and the shading it leaked, not detail (measured,
-results/HISTORY.md session 14, results/stage13/level_floor_*.md, against turning alone: tuning
+mean orientation there is the network's noise and the shading it leaked, not detail (measured
+2026-12-20, results/level_floor_*.md, against turning alone: tuning
 normals 12.50° → 11.35°, the true floor's 3.23° → 1.39°; held-out 11.04° → 9.78°). Each pixel's length,
 which carries the estimated coverage, is kept. A frame whose dominant upward surface is farther from level
 than that (a ramp, a wall-dominated view, no floor) is left alone, and objects are never turned
 (measured: turning the whole frame made the objects worse; what the floor mask takes in of them, faces
 within its 12° of the floor's orientation such as a box's top, is flattened with the floor). Where depth is decoded too,
 :class:`FloorPlaneDepth` then gives the levelled floor the depth profile of the plane its normal
-defines (held-out depth si-RMSE 0.060 → 0.050 on 16 clips, results/stage8/floor_plane.md).
+defines (held-out depth si-RMSE 0.060 → 0.050 on 16 clips, experiments/floor_plane_check.py, 2026-12-20).
 
 When it applies (runtime/cli.py ``--level-floor auto|off``): ``auto`` — the clip's cameras are known
 (clip directories; footage's identity cameras are *unknown*, so never for footage) and normals are
 decoded; ``off`` — never. The depth-based alternative, which needs no cameras, was measured and
-dropped (scripts/ground_plane_check.py: the estimated depth is not accurate enough).
+dropped (experiments/ground_plane_check.py: the estimated depth is not accurate enough).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
+from diffren.runtime.geometry import camera_fovs, camera_rotations
+from diffren.runtime.stages.base import split_alpha, with_alpha
 
 #: ``--level-floor`` choices.
 LEVEL_FLOOR_MODES = ("auto", "off")
@@ -84,7 +87,7 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 @dataclass
 class LevelFloor:
     """Turn each frame's estimated floor to face world up (module docstring). ``max_turn_deg``: the
-    largest correction made (chosen on the tuning split: 25° in session 8; 30° since session 14, when
+    largest correction made (chosen on the tuning split: 25° at first; 30° since 2026-12-20, when
     flattening made the turn worth more: tuning 11.51° → 11.35°, no tuning frame needs 30–50°, the
     held-out split has no frame between 25° and 30°); ``within_deg`` /
     ``min_up``: the floor mask (:func:`floor_mask`); ``flatten``: the turned floor pixels take world
@@ -138,7 +141,7 @@ class FloorPlaneDepth:
     where its slope has the wrong sign (depth that falls with distance). Objects keep their depth."""
 
     trim: float = 0.2
-    min_corr: float = 0.85  # chosen on the tuning split (results/HISTORY.md, session 9)
+    min_corr: float = 0.85  # chosen on the tuning split (experiments/floor_plane_check.py, 2026-12-20)
 
     def __call__(self, depth: np.ndarray, mask: np.ndarray, rotations: np.ndarray, fovs) -> tuple[np.ndarray, list]:
         """``depth [F, H, W, 1]`` (unpremultiplied relative Z), ``mask [F, H, W]`` the levelled floor
@@ -179,5 +182,50 @@ class FloorPlaneDepth:
         return out, fits
 
 
-__all__ = ("FloorPlaneDepth", "LEVEL_FLOOR_MODES", "LevelFloor", "MIN_FLOOR_PIXELS", "WORLD_UP", "floor_mask",
-           "rotation_between")
+@dataclass
+class LevelFloorRecord:
+    """What the level-floor stage did: per frame the floor's turn in degrees (None: left alone) and, where
+    depth was estimated and a floor was turned, per frame the plane fit's correlation (None: left alone)."""
+
+    turns: list
+    plane_fits: list | None = None
+    key = "level_floor"
+
+    def to_json(self) -> dict:
+        rec = {"turn_deg": [None if t is None else round(t, 2) for t in self.turns],
+               "how": "floor turned to face world up +Y (runtime/ground.py)"}
+        if self.plane_fits is not None:
+            rec["plane_depth_corr"] = [None if c is None else round(c, 3) for c in self.plane_fits]
+            rec["how"] += "; its depth the plane of that normal, fitted per frame"
+        return rec
+
+
+class LevelFloorStage:
+    """The level floor as a post-stage, ``stage(buffers, ctx) -> (buffers, record)`` (runtime/stages/base.py):
+    with ``ctx.options.level_floor == "auto"``, where the clip's cameras are known for every frame and the
+    normal is estimated, :class:`LevelFloor` (``level``) turns each frame's floor, then, where depth is
+    estimated too, :class:`FloorPlaneDepth` (``plane``) makes the turned floor's depth its plane."""
+
+    key = "level_floor"
+
+    def __init__(self, level: LevelFloor | None = None, plane: FloorPlaneDepth | None = None):
+        self.level = level if level is not None else LevelFloor()
+        self.plane = plane if plane is not None else FloorPlaneDepth()
+
+    def __call__(self, buffers: dict, ctx) -> tuple[dict, LevelFloorRecord | None]:
+        est, alpha = split_alpha(buffers)
+        rotations = camera_rotations(ctx.cameras, ctx.n_frames) if ctx.options.level_floor == "auto" else None
+        if rotations is None or "normal" not in est:
+            return buffers, None
+        with ctx.timer.stage("level floor"):  # the floor turned to face world up
+            cover = (alpha[..., 0] > 0.5) if alpha is not None else np.linalg.norm(est["normal"], axis=-1) > 0.5
+            est["normal"], turns, floor = self.level.level(est["normal"], cover, rotations)
+            record = LevelFloorRecord(turns)
+            if "depth" in est and floor.any():  # the known camera also fixes the floor's depth profile
+                est["depth"], record.plane_fits = self.plane(est["depth"], floor, rotations,
+                                                             camera_fovs(ctx.cameras, ctx.n_frames))
+        return with_alpha(est, alpha), record
+
+
+__all__ = ("FloorPlaneDepth", "LEVEL_FLOOR_MODES", "LevelFloor", "LevelFloorRecord", "LevelFloorStage",
+           "MIN_FLOOR_PIXELS", "WORLD_UP", "floor_mask", "rotation_between")

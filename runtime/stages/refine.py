@@ -2,7 +2,7 @@
 
 The det. model's buffers come from 8×-downsampled latents: the guided G-buffer decoder restores
 texture, but object outlines stay blurred over a few pixels, and that band carries most of the
-error. Measured on the stage-9 model (results/HISTORY.md "Session 12"): on 16 held-out clips, pixels within
+error. Measured on the stage-9 model (2026-12-20, experiments/normal_error_regions.py): on 16 held-out clips, pixels within
 4 px of a true silhouette or crease are 31 % of the surface and carry 60 % of the normals' summed
 angular error (22° mean there, 4° further away). The frames have those edges sharp.
 
@@ -26,7 +26,7 @@ exposure invariance. Normals are renormalised after filtering. Depth is not refi
 are where the estimate must not be averaged across, and measured it got worse).
 
 The parameters were chosen on the tuning split (seed 700000) and confirmed on the held-out split
-(results/HISTORY.md "Session 12"); the guide's pre-blur by looking at the sample clip's normals (it changes the
+(results/ensemble_refine.md); the guide's pre-blur by looking at the sample clip's normals (it changes the
 metrics by < 0.05°).
 """
 from __future__ import annotations
@@ -38,6 +38,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from diffren.runtime.encodings import tonemap
 from diffren.runtime.errors import DiffrenError
+from diffren.runtime.stages.base import split_alpha, with_alpha
 
 #: decompose(..., refine=…): "edges" (this module) or "none".
 REFINES = ("edges", "none")
@@ -150,4 +151,23 @@ class EdgeRefine:
         return res
 
 
-__all__ = ("REFINES", "REFINE_BUFFERS", "EdgeRefine")
+class EdgeRefineStage:
+    """The edge refinement as a post-stage, ``stage(buffers, ctx) -> (buffers, None)`` (runtime/stages/base.py):
+    with ``ctx.options.refine == "edges"``, :class:`EdgeRefine` (``part``) on the frames ``ctx.rgb`` and
+    the coverage; its option is its record."""
+
+    key = "refine"
+
+    def __init__(self, part: EdgeRefine | None = None):
+        self.part = part if part is not None else EdgeRefine()
+
+    def __call__(self, buffers: dict, ctx) -> tuple[dict, None]:
+        est, alpha = split_alpha(buffers)
+        if ctx.options.refine != "edges" or not est:
+            return buffers, None
+        with ctx.timer.stage("edge refinement"):
+            est = self.part(est, ctx.rgb, alpha, threads=ctx.threads)
+        return with_alpha(est, alpha), None
+
+
+__all__ = ("REFINES", "REFINE_BUFFERS", "EdgeRefine", "EdgeRefineStage")

@@ -4,7 +4,7 @@ Model only what a scene requires: seen by a camera that does not move, a scene w
 materials do not move has the *same* G-buffers in every frame — only the light changes (the
 objects split: fixed camera, rotating env map). The video model's estimate still moves with the
 light (shading leaks into albedo and normals): on the held-out split's static-camera clips its
-albedo flickers at 3.3× the truth's (results/HISTORY.md, session 7). :class:`StaticScene` gives each pixel
+albedo flickers at 3.3× the truth's (2026-12-16, experiments/static_flicker.py). :class:`StaticScene` gives each pixel
 that holds still one value, the temporal **median** of the estimate (robust to the frames where a
 highlight or a shadow fooled the network; normals: the median vector, renormalised, at each
 frame's own length, which carries the estimated coverage).
@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from diffren.runtime.geometry import cameras_static
+from diffren.runtime.stages.base import split_alpha, with_alpha
 from diffren.runtime.stages.ground import _unit
 
 #: ``--static-scene`` choices.
@@ -84,4 +86,39 @@ class StaticScene:
         return out, float(still.mean())
 
 
-__all__ = ("STATIC_SCENE_MODES", "StaticScene")
+@dataclass
+class StaticSceneRecord:
+    """What the static-scene stage did: the fraction of pixels it held still."""
+
+    still_fraction: float
+    key = "static_scene"
+
+    def to_json(self) -> dict:
+        return {"still_pixels": round(float(self.still_fraction), 4), "how": "temporal median (runtime/temporal.py)"}
+
+
+class StaticSceneStage:
+    """The static scene as a post-stage, ``stage(buffers, ctx) -> (buffers, record)`` (runtime/stages/base.py):
+    with ``ctx.options.static_scene`` "on", or "auto" where the clip's cameras are known and identical and
+    normal and depth are estimated, :class:`StaticScene` (``part``) on a clip of more than one frame."""
+
+    key = "static_scene"
+
+    def __init__(self, part: StaticScene | None = None):
+        self.part = part if part is not None else StaticScene()
+
+    def applies(self, est: dict, ctx) -> bool:
+        mode = ctx.options.static_scene
+        auto = mode == "auto" and cameras_static(ctx.cameras) and "normal" in est and "depth" in est
+        return bool(est) and ctx.n_frames > 1 and (mode == "on" or auto)
+
+    def __call__(self, buffers: dict, ctx) -> tuple[dict, StaticSceneRecord | None]:
+        est, alpha = split_alpha(buffers)
+        if not self.applies(est, ctx):
+            return buffers, None
+        with ctx.timer.stage("static scene"):  # one value per still pixel
+            est, fraction = self.part(est, alpha)
+        return with_alpha(est, alpha), StaticSceneRecord(fraction)
+
+
+__all__ = ("STATIC_SCENE_MODES", "StaticScene", "StaticSceneRecord", "StaticSceneStage")
