@@ -372,6 +372,10 @@ def _known_options() -> argparse.ArgumentParser:
                    help="edges = refine albedo, normals, roughness and metallic on the frames with an edge-aware "
                         "filter so outlines follow the frames' edges (runtime/refine.py, measured in README); "
                         "none = the networks' buffers as decoded")
+    k.add_argument("--estimator", choices=["latent", "pixel"], default="latent",
+                   help="latent = the latent diffusion inverse model (its det. one step by default, or sampled); "
+                        "pixel = the full-resolution video network (runtime/models/pixel_estimator.py), where the "
+                        "bundle has its pixel_inverse graph (train/inverse_campaign.py trains it)")
     k.add_argument("--materials", choices=list(MATERIAL_MODES), default="auto",
                    help="auto = with the det. model, re-estimate albedo, roughness and metallic with the bundle's "
                         "material head from the frames and the whole estimate (runtime/materials.py, measured in "
@@ -584,7 +588,7 @@ def _decompose_options(args, renderer, sampling: tuple[str, int], buffers=None, 
     return DecomposeOptions(tuple(buffers or GB), steps, sampler, args.seed, det=_use_det(args, renderer),
                             constants=constants or {}, ensemble=args.ensemble, materials=args.materials,
                             refine=args.refine, level_floor=_level_floor(args), static_scene=_static_scene(args),
-                            albedo_gain=_albedo_gain_mode(args))
+                            albedo_gain=_albedo_gain_mode(args), estimator=args.estimator)
 
 
 def _input_options(args):

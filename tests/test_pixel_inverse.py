@@ -142,23 +142,60 @@ def test_estimator_through_an_exported_bundle(tmp_path):
     assert np.array_equal(pm["normal"], out["normal"] * pm["alpha"])
 
 
-def test_add_graph_grows_a_bundle_without_touching_its_graphs(tmp_path, bundle_dir):
+@pytest.fixture(scope="module")
+def pixel_bundle(tmp_path_factory, bundle_dir):
+    """The tiny bundle grown by a random pixel_inverse graph (export/add_graph.py), and its checkpoint dir."""
+    from diffren.export.add_graph import add_graph
+    from diffren.export.bundle import make_tiny_checkpoints
+
+    base = tmp_path_factory.mktemp("pixel_bundle")
+    ckpt = make_tiny_checkpoints(base / "ckpt", 9, with_pixel_inverse=True)
+    add_graph(bundle_dir, ckpt, "pixel_inverse", base / "bundle", log=lambda *a: None)
+    return base / "bundle"
+
+
+def test_add_graph_grows_a_bundle_without_touching_its_graphs(pixel_bundle, bundle_dir):
     """export/add_graph.py: the new graph is added (parity-checked, its training recorded); every other
     graph's file and manifest entry are unchanged; the grown bundle loads and runs the estimator."""
     import json
 
-    from diffren.export.add_graph import add_graph
-    from diffren.export.bundle import make_tiny_checkpoints
     from diffren.runtime.models.bundle import load_bundle
     from diffren.runtime.models.pixel_estimator import PixelInverseEstimator
 
-    ckpt = make_tiny_checkpoints(tmp_path / "ckpt", 9, with_pixel_inverse=True)
     before = json.loads((bundle_dir / "manifest.json").read_text())
-    out = add_graph(bundle_dir, ckpt, "pixel_inverse", tmp_path / "grown", log=lambda *a: None)
+    out = json.loads((pixel_bundle / "manifest.json").read_text())
     assert set(out["graphs"]) == set(before["graphs"]) | {"pixel_inverse"}
     for g, e in before["graphs"].items():
         assert out["graphs"][g]["sha256"] == e["sha256"]
     assert out["training"]["pixel_inverse"]["class"] == "PixelInverseNet"
-    b = load_bundle(tmp_path / "grown")
+    b = load_bundle(pixel_bundle)
     y = PixelInverseEstimator(b)(_frames(F=2, H=32, W=32), np.full(2, 40.0))
     assert y["normal"].shape == (2, 32, 32, 3) and np.isfinite(y["normal"]).all()
+
+
+def test_decompose_with_the_pixel_estimator(pixel_bundle, bundle_dir, tmp_path):
+    """--estimator pixel: the Python API and the CLI decompose with the full-resolution network (its
+    buffers, premultiplied by its coverage, through the post-stages); a bundle without the graph refuses
+    it before any work."""
+    from diffren.runtime.cli import main
+    from diffren.runtime.errors import DiffrenError
+    from diffren.runtime.io.formats import read_clip
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
+
+    from conftest import make_clip
+
+    rgb = _frames(F=3, H=32, W=48)
+    r = Renderer(load_bundle(pixel_bundle))
+    out = r.decompose(rgb, estimator="pixel")
+    assert set(out) >= {"albedo", "normal", "depth", "roughness", "metallic", "alpha"}
+    a = out["alpha"]
+    assert set(np.unique(a)) <= {0.0, 1.0}
+    n = np.linalg.norm(out["normal"], axis=-1)
+    assert np.allclose(n[a[..., 0] > 0], 1.0, atol=1e-3) and np.all(n[a[..., 0] == 0] == 0)
+    with pytest.raises(DiffrenError, match="pixel_inverse"):
+        Renderer(load_bundle(bundle_dir)).decompose(rgb, estimator="pixel")
+    clip = make_clip(tmp_path / "clip", seed=4)
+    assert main(["decompose", str(clip), "--out", str(tmp_path / "out"), "--bundle", str(pixel_bundle),
+                 "--estimator", "pixel", "--preview", "none"]) == 0
+    assert read_clip(tmp_path / "out").buffers["normal"].shape[:3] == (2, 40, 24)

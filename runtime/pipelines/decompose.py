@@ -51,6 +51,7 @@ from diffren.runtime.contract import LATENT_CHANNELS
 from diffren.runtime.diffusion.denoiser import Sampling, det_input, stream_seed
 from diffren.runtime.diffusion.edm import get_sampler
 from diffren.runtime.errors import DiffrenError
+from diffren.runtime.models.pixel_estimator import PIXEL_INVERSE_GRAPH
 from diffren.runtime.io.formats import BUFFER_CHANNELS, GBUFFERS
 from diffren.runtime.models.bundle import Bundle
 from diffren.runtime.models.codec import LatentCodec
@@ -124,7 +125,10 @@ class DecomposeOptions:
     without a sampling pass; the post-stages' modes (runtime/stages/; :meth:`Renderer.decompose
     <diffren.runtime.pipelines.renderer.Renderer.decompose>` says what each does): ``ensemble``
     (none | mirror), ``materials`` (auto | head | none), ``refine`` (edges | none), ``level_floor``
-    (auto | off), ``static_scene`` (auto | on | off), ``albedo_gain`` (none | env | auto)."""
+    (auto | off), ``static_scene`` (auto | on | off), ``albedo_gain`` (none | env | auto); ``estimator``
+    (:data:`ESTIMATORS`): "latent" — the latent diffusion inverse model (sampled, or its det. one step);
+    "pixel" — the full-resolution video network (the bundle's ``pixel_inverse`` graph,
+    runtime/models/pixel_estimator.py: one pass, sampling options unused)."""
 
     buffers: tuple = GBUFFERS
     steps: int = 15
@@ -138,10 +142,12 @@ class DecomposeOptions:
     level_floor: str = "auto"
     static_scene: str = "auto"
     albedo_gain: str = "none"
+    estimator: str = "latent"
 
     def __post_init__(self):
         object.__setattr__(self, "buffers", tuple(dict.fromkeys(self.buffers)))
         _choice("albedo_gain", self.albedo_gain, ALBEDO_GAIN_MODES)
+        _choice("estimator", self.estimator, ESTIMATORS)
         known = parse_constants(self.constants)
         for name, choices in (("ensemble", ENSEMBLES), ("refine", REFINES), ("materials", MATERIAL_MODES),
                               ("static_scene", STATIC_SCENE_MODES), ("level_floor", LEVEL_FLOOR_MODES)):
@@ -164,6 +170,9 @@ class DecomposeOptions:
         known = self.known
         return [b for b in GBUFFERS if b in self.buffers and b not in known]
 
+
+#: What estimates the buffers (DecomposeOptions.estimator).
+ESTIMATORS = ("latent", "pixel")
 
 #: clip.json's order of the post-stages' records (``DecomposeOutput.records_json``).
 RECORD_ORDER = ("materials", "static_scene", "albedo_gain", "level_floor")
@@ -275,7 +284,10 @@ class Decompose:
             alpha = check_frames("alpha", alpha, 1)
             if alpha.shape[:3] != rgb.shape[:3]:
                 raise DiffrenError(f"alpha: shape {alpha.shape} does not match rgb {rgb.shape}")
-        if options.det and options.sampled and not self.bundle.has_graph(DET_GRAPH):
+        if options.estimator == "pixel" and not self.bundle.has_graph(PIXEL_INVERSE_GRAPH):
+            raise DiffrenError(f"{self.bundle.path}: bundle has no full-resolution inverse network (pixel_inverse); "
+                               "use --estimator latent")
+        if options.estimator == "latent" and options.det and options.sampled and not self.bundle.has_graph(DET_GRAPH):
             raise DiffrenError(f"{self.bundle.path}: bundle has no deterministic model (inverse_unet_det)")
         return rgb, alpha
 
@@ -291,7 +303,8 @@ class Decompose:
         # 2. the frames at the reference exposure: what the networks (and a guided decoder) see
         k = self.exposure_factor(frames)
         seen = frames * np.float32(k) if k != 1.0 else frames
-        run = dict(sampled=opts.sampled, steps=opts.steps, sampler=opts.sampler, seed=opts.seed, det=opts.det)
+        run = dict(sampled=opts.sampled, steps=opts.steps, sampler=opts.sampler, seed=opts.seed, det=opts.det,
+                   estimator=opts.estimator, cameras=cameras)
         ctx = StageContext(seen, opts, self.timer, cameras, alpha_given=alpha is not None, frames=frames,
                            light=light, threads=self.bundle.threads,
                            estimate=lambda x, a: self._estimate(x, a, None, **run))
@@ -339,14 +352,17 @@ class Decompose:
         self.albedo_gains = gain.gains if gain is not None else None
 
     def _estimate(self, rgb: np.ndarray, alpha: np.ndarray | None, rgb_latent, sampled: list[str], steps: int,
-                  sampler: str, seed: int, det: bool) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+                  sampler: str, seed: int, det: bool, estimator: str = "latent",
+                  cameras=None) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
         """One pass of the networks over exposure-normalised frames ``rgb``: the ``sampled`` buffers
-        decoded (the clip convention, before coverage) and, where no ``alpha`` is given and the normal
-        is sampled, the coverage estimated from it (else None)."""
+        decoded (the clip convention, before coverage) and, where no ``alpha`` is given, the coverage
+        estimated (the latent path: from the decoded normal, when it is sampled; else None)."""
         F, H, W = rgb.shape[:3]
         out: dict[str, np.ndarray] = {}
         if not sampled:
             return out, None
+        if estimator == "pixel":
+            return self._estimate_pixel(rgb, alpha, sampled, cameras)
         cond, pads = rgb_latent if rgb_latent is not None else self.codec.encode_rgb(rgb)  # [1, F, 4, h, w], once
         cond = self.condition(cond, rgb, det)
         alpha_out = np.empty((F, H, W, 1), np.float32) if alpha is None and "normal" in sampled else None
@@ -364,6 +380,16 @@ class Decompose:
         if lats:
             out.update(decoder.decode(lats, pads, (F, H, W), alpha_out, guide))
         return out, alpha_out
+
+    def _estimate_pixel(self, rgb: np.ndarray, alpha, sampled: list[str], cameras):
+        """The full-resolution network's pass (runtime/models/pixel_estimator.py): the sampled buffers and,
+        where no ``alpha`` is given, its coverage (hardened at ½)."""
+        from diffren.runtime.geometry import camera_fovs
+        from diffren.runtime.models.pixel_estimator import PixelInverseEstimator
+
+        est = PixelInverseEstimator(self.bundle, self.sampling.window, self.timer)(rgb, camera_fovs(cameras, len(rgb)))
+        out = {b: est[b] for b in sampled}
+        return out, (None if alpha is not None else (est["alpha"] > 0.5).astype(np.float32))
 
     def _sample_group(self, group: list[str], cond: np.ndarray, frames: int, graph: str, steps: int,
                       sampler: str, seed: int, det: bool) -> np.ndarray:

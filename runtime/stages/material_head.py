@@ -35,7 +35,8 @@ class MaterialHeadStage:
     def applies(self, est: dict, ctx) -> bool:
         mode = ctx.options.materials
         reads = all(b in est for b, _ in HEAD_READS)
-        return mode == "head" or (mode == "auto" and ctx.options.det and reads and self.head.available)
+        latent_det = ctx.options.det and getattr(ctx.options, "estimator", "latent") == "latent"
+        return mode == "head" or (mode == "auto" and latent_det and reads and self.head.available)
 
     def __call__(self, buffers: dict, ctx) -> tuple[dict, MaterialHeadRecord | None]:
         est, alpha = split_alpha(buffers)
