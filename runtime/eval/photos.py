@@ -81,7 +81,10 @@ def _sheet(rgb, gb, relit) -> np.ndarray:
              np.repeat(gb["roughness"][0], 3, -1), np.repeat(gb["metallic"][0], 3, -1), tonemap(relit[0])]
     tiles = [np.clip(cv2.resize(t, (W, H)) if t.shape[:2] != (H, W) else t, 0, 1) for t in tiles]
     tiles = [t * (a if i in (1, 2, 3, 4) and a.shape[:2] == (H, W) else 1.0) for i, t in enumerate(tiles)]
-    return (np.concatenate(tiles, 1) * 255).astype(np.uint8)
+    sheet = (np.concatenate(tiles, 1) * 255).astype(np.uint8)
+    if H > 192:  # pictures to look at, not to measure: 192 px tiles
+        sheet = cv2.resize(sheet, (sheet.shape[1] * 192 // H, 192), interpolation=cv2.INTER_AREA)
+    return sheet
 
 
 def measure(out: Path, extra: list[str], bundle: str | None = None) -> dict:
@@ -91,7 +94,10 @@ def measure(out: Path, extra: list[str], bundle: str | None = None) -> dict:
 
     out.mkdir(parents=True, exist_ok=True)
     common = (["--bundle", bundle] if bundle else []) + extra
-    res: dict = {"env": "studio.exr --rotate 90", "options": extra, "photos": {}}
+    import time
+
+    res: dict = {"env": "studio.exr --rotate 90", "options": extra, "bundle": bundle or "the shipped bundle",
+                 "date": time.strftime("%Y-%m-%d"), "photos": {}}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for name in PHOTOS:
@@ -107,7 +113,7 @@ def measure(out: Path, extra: list[str], bundle: str | None = None) -> dict:
             n = gb["normal"] / np.maximum(np.linalg.norm(gb["normal"], axis=-1, keepdims=True), 1e-9)
             res["photos"][name] = {"mean_normal_y": float(n[..., 1][cov].mean()),
                                    "up_fraction": float((n[..., 1][cov] > 0.5).mean())}
-            cv2.imwrite(str(out / f"{name}.png"), _sheet(rgb, gb, relit)[..., ::-1])
+            cv2.imwrite(str(out / f"{name}.jpg"), _sheet(rgb, gb, relit)[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
         step = 6
         pan = tmp / "pan"
         pan.mkdir()
@@ -129,7 +135,9 @@ def measure(out: Path, extra: list[str], bundle: str | None = None) -> dict:
 
 def _markdown(res: dict) -> str:
     lines = ["# Real photographs", "", "`python -m diffren.runtime.eval.photos --out results/photos"
-             + (" -- " + " ".join(res["options"]) if res["options"] else "") + "` (runtime/eval/photos.py)", "",
+             + (" -- " + " ".join(res["options"]) if res["options"] else "") + f"` (runtime/eval/photos.py), {res['date']}, "
+             f"{res['bundle']}. Sheets: input, albedo, normals, roughness, metallic, relit under studio.exr turned 90°.",
+             "",
              "| photo | mean camera-space normal y | pixels facing up (n_y > 0.5) |", "|---|---|---|"]
     for k, v in res["photos"].items():
         lines.append(f"| {k} | {v['mean_normal_y']:+.2f} | {100 * v['up_fraction']:.0f} % |")
