@@ -93,9 +93,15 @@ def test_short_campaign_scores_promotes_and_resumes(clips, tmp_path):
     out = C.export_resume(tmp_path / "state", tmp_path / "resume")
     import shutil
 
-    shutil.rmtree(tmp_path / "state" / "last")
+    shutil.rmtree(tmp_path / "state")
     a.resume_from = str(out)
-    assert C.Campaign(a, config=small).state["step"] == 5
+    resumed = C.Campaign(a)  # the network's shape from the resume point's state
+    assert resumed.state["step"] == 5 and resumed.net.config == small
+    assert (tmp_path / "state" / "curve.jsonl").read_text() == (out / "curve.jsonl").read_text()
+    from safetensors.torch import load_file
+
+    assert all(v.dtype == torch.float16 for v in load_file(str(out / "ema.safetensors")).values()
+               if v.is_floating_point())
 
 
 def test_batches_carry_the_geometry_hint_in_about_half_the_windows(clips):

@@ -478,6 +478,8 @@ class Campaign:
         torch.set_num_threads(a.threads)
         torch.manual_seed(a.seed)
         saved = self.dir / "last" / "state.json"
+        if not saved.is_file() and a.resume_from:
+            saved = Path(a.resume_from) / "state.json"
         if config is None and saved.is_file() and "config" in json.loads(saved.read_text()):
             cfg = json.loads(saved.read_text())["config"]  # a resumed campaign keeps its network's shape
             config = PixelInverseConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
@@ -508,11 +510,15 @@ class Campaign:
             print(f"[campaign] resumed at step {self.state['step']} "
                   f"({self.state['core_seconds'] / 3600:.2f} core-hours)", flush=True)
         elif self.a.resume_from and (Path(self.a.resume_from) / "state.json").is_file():
-            r = Path(self.a.resume_from)  # the committed resume point (EMA weights only)
+            r = Path(self.a.resume_from)  # the committed resume point (EMA weights only, float16)
             self.state = json.loads((r / "state.json").read_text())
-            w = load_file(str(r / "ema.safetensors"))
+            w = {k: v.float() if v.is_floating_point() else v for k, v in load_file(str(r / "ema.safetensors")).items()}
             self.net.load_state_dict(w)
             self.ema.model.load_state_dict(w)
+            if (r / "curve.jsonl").is_file() and not (self.dir / "curve.jsonl").is_file():
+                import shutil
+
+                shutil.copy(r / "curve.jsonl", self.dir / "curve.jsonl")  # the learning curve goes on
             print(f"[campaign] resumed from the committed weights at step {self.state['step']}", flush=True)
 
     def save(self) -> None:
@@ -721,12 +727,18 @@ def export_checkpoint(state_dir: Path, ckpt_dir: Path, which: str = "best") -> P
 
 
 def export_resume(state_dir: Path, out: Path) -> Path:
-    """The committed resume point: the EMA weights (fp32) and the state JSON (no optimiser: budget)."""
+    """The committed resume point: the EMA weights as float16 (half the bytes that stay in git's history;
+    a resumed campaign trains on from them in float32), the state JSON and the learning curve (no
+    optimiser state: the budget)."""
     import shutil
+
+    from safetensors.torch import load_file, save_file
 
     last = state_dir / "last"
     out.mkdir(parents=True, exist_ok=True)
-    shutil.copy(last / "ema.safetensors", out / "ema.safetensors")
+    w = load_file(str(last / "ema.safetensors"))
+    save_file({k: (v.half() if v.is_floating_point() else v).contiguous() for k, v in w.items()},
+              str(out / "ema.safetensors"))
     st = json.loads((last / "state.json").read_text())
     st.pop("rng", None)
     (out / "state.json").write_text(json.dumps(st, indent=1))
