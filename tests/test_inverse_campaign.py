@@ -89,6 +89,12 @@ def test_short_campaign_scores_promotes_and_resumes(clips, tmp_path):
     assert st["step"] == 5
     rows = [json.loads(l) for l in (tmp_path / "state" / "curve.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [2, 4]
+    # the held-out report: the promoted weights beside the shipped bundle, same metrics
+    rep = C.report_heldout(tmp_path / "state", clips / "tune", tmp_path / "heldout.md")
+    assert rep["step"] == json.loads((tmp_path / "state" / "best" / "state.json").read_text())["step"]
+    assert np.isfinite(rep["campaign"]["video"]["relight_psnr"])
+    assert np.isfinite(rep["shipped"]["video"]["normal_object_deg"])
+    assert (tmp_path / "heldout.md").read_text().count("\n| ") == 3  # header and two models
     # the committed resume point: EMA weights and state, enough to go on without the local state
     out = C.export_resume(tmp_path / "state", tmp_path / "resume")
     import shutil

@@ -30,6 +30,10 @@ def add_parser(sub) -> None:
     p.add_argument("--resume-from", default=None, metavar="DIR",
                    help="where --state holds no state yet: start from this committed resume point "
                         "(train/campaigns/inverse: EMA weights + state JSON)")
+    p.add_argument("--report-heldout", default=None, metavar="SPLIT",
+                   help="score the promoted weights and the shipped bundle on this held-out split, write "
+                        "--report-md (default results/inverse_campaign/heldout.md) and exit")
+    p.add_argument("--report-md", default="results/inverse_campaign/heldout.md")
     p.add_argument("--export-checkpoint", default=None, metavar="CKPT_DIR",
                    help="write the promoted EMA weights as CKPT_DIR/pixel_inverse.{json,safetensors} (for "
                         "`diffren export`) and exit")
@@ -38,8 +42,12 @@ def add_parser(sub) -> None:
 
 
 def run_cli(args) -> int:
-    from .inverse_campaign import Campaign, CampaignArgs, export_checkpoint, export_resume
+    from .inverse_campaign import Campaign, CampaignArgs, export_checkpoint, export_resume, report_heldout
 
+    if args.report_heldout:
+        report_heldout(Path(args.state), Path(args.report_heldout), Path(args.report_md), args.threads)
+        print(Path(args.report_md).read_text())
+        return 0
     if args.export_checkpoint:
         print(export_checkpoint(Path(args.state), Path(args.export_checkpoint)))
         return 0

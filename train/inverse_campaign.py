@@ -706,6 +706,49 @@ def write_curve_md(curve: Path, out: Path) -> None:
     out.write_text("\n".join(lines) + "\n")
 
 
+def report_heldout(state_dir: Path, split: Path, out_md: Path, threads: int = 1) -> dict:
+    """The promoted weights and the shipped bundle's default decomposition on a held-out split (the same
+    metrics as the learning curve, relighting against its twins), written as Markdown."""
+    from safetensors.torch import load_file
+
+    torch.set_num_threads(threads)
+    meta = json.loads((state_dir / "last" / "state.json").read_text())
+    cfg = meta["config"]
+    net = PixelInverseNet(PixelInverseConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()}))
+    net.load_state_dict(load_file(str(state_dir / "best" / "ema.safetensors")))
+    net.eval()
+    best = json.loads((state_dir / "best" / "state.json").read_text())
+    pool = ClipPool(state_dir / f"cache_{split.name}")
+    pool.refresh(split, 10 ** 6)
+    clips = _mark_floors(split, pool)
+    ours = evaluate(net, clips, relight=RelightScorer(split, threads=threads))
+    shipped = score_shipped(clips, split, threads=threads)
+    res = {"split": str(split), "clips": len(clips), "date": _now(), "step": best["step"], "campaign": ours,
+           "shipped": shipped}
+    rows = [("the campaign's network (step %d, EMA)" % best["step"], ours["video"], ours.get("floorless", {})),
+            ("the shipped bundle's default (latent det. + post-stages)", shipped["video"], shipped.get("floorless", {}))]
+    lines = [f"# Inverse campaign: held-out split ({len(clips)} clips of {split.name}), {res['date']}", "",
+             "`diffren train inverse-campaign --state DIR --data X --tune X --report-heldout SPLIT` "
+             "(train/inverse_campaign.py report_heldout). Metrics as in curve.md; no geometry hint.", "",
+             "| model | normals obj | normals all | floorless obj | albedo si | relight dB | metal (0) | rough (mean) "
+             "| rough corr | depth |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, v, fl in rows:
+        lines.append(f"| {name} | {v['normal_object_deg']:.2f} | {v['normal_all_deg']:.2f} | "
+                     f"{fl.get('normal_object_deg', float('nan')):.2f} | {v['albedo_si_psnr']:.2f} | "
+                     f"{v.get('relight_psnr', float('nan')):.2f} | {v['metallic_rmse']:.3f} ({v['metallic_rmse_zero']:.3f}) "
+                     f"| {v['roughness_rmse']:.3f} ({v['roughness_rmse_mean']:.3f}) | {v['roughness_corr']:.2f} | "
+                     f"{v['depth_absrel_ss']:.3f} |")
+    if "hint" in ours:
+        lines += ["", f"With the geometry hint, on the {split.name} clips whose cameras move enough: normals obj "
+                      f"{ours['hint']['normal_object_deg']:.2f}° (without: {ours['no_hint_same_clips']['normal_object_deg']:.2f}°)."]
+    lines += ["", f"Per frame (the same weights, one frame at a time): normals obj "
+                  f"{ours['per_frame']['normal_object_deg']:.2f}° (video: {ours['video']['normal_object_deg']:.2f}°)."]
+    out_md.parent.mkdir(parents=True, exist_ok=True)
+    out_md.write_text("\n".join(lines) + "\n")
+    out_md.with_suffix(".json").write_text(json.dumps(res, indent=1))
+    return res
+
+
 def export_checkpoint(state_dir: Path, ckpt_dir: Path, which: str = "best") -> Path:
     """The promoted (``best``) or latest EMA weights as a ``pixel_inverse`` checkpoint (train/checkpoint.py)
     that ``diffren export`` puts in a bundle, with how they were trained."""
