@@ -588,7 +588,7 @@ def _decompose_options(args, renderer, sampling: tuple[str, int], buffers=None, 
     return DecomposeOptions(tuple(buffers or GB), steps, sampler, args.seed, det=_use_det(args, renderer),
                             constants=constants or {}, ensemble=args.ensemble, materials=args.materials,
                             refine=args.refine, level_floor=_level_floor(args), static_scene=_static_scene(args),
-                            albedo_gain=_albedo_gain_mode(args), estimator=args.estimator)
+                            albedo_gain=_albedo_gain_mode(args), estimator=getattr(args, "estimator", "latent"))
 
 
 def _input_options(args):
