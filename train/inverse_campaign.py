@@ -331,7 +331,7 @@ def clip_metrics(pred: dict, t: dict) -> dict:
     cov, obj = t["cov"], t["object"] & t["cov"]
     ang = _angle_deg(pred["normal"], t["normal"])
     pa, ta = srgb_encode(pred["albedo"]), srgb_encode(t["albedo"])
-    from diffren.runtime.eval.metrics import si_psnr
+    from diffren.runtime.eval.metrics import psnr, si_psnr
 
     tr, tm = t["roughness"][..., 0][cov], t["metallic"][..., 0][cov]
     pr, pm = pred["roughness"][..., 0][cov], pred["metallic"][..., 0][cov]
@@ -340,6 +340,7 @@ def clip_metrics(pred: dict, t: dict) -> dict:
         "normal_all_deg": float(ang[cov].mean()),
         "normal_object_deg": float(ang[obj].mean()) if obj.any() else float("nan"),
         "albedo_si_psnr": si_psnr(pa, ta, cov),
+        "albedo_psnr": psnr(pa, ta, cov),  # sees colour casts, which the per-channel scale of si-PSNR forgives
         "metallic_rmse": float(np.sqrt(np.mean((pm - tm) ** 2))),
         "metallic_rmse_zero": float(np.sqrt(np.mean(tm ** 2))),
         "roughness_rmse": float(np.sqrt(np.mean((pr - tr) ** 2))),
@@ -730,11 +731,12 @@ def report_heldout(state_dir: Path, split: Path, out_md: Path, threads: int = 1)
     lines = [f"# Inverse campaign: held-out split ({len(clips)} clips of {split.name}), {res['date']}", "",
              "`diffren train inverse-campaign --state DIR --data X --tune X --report-heldout SPLIT` "
              "(train/inverse_campaign.py report_heldout). Metrics as in curve.md; no geometry hint.", "",
-             "| model | normals obj | normals all | floorless obj | albedo si | relight dB | metal (0) | rough (mean) "
-             "| rough corr | depth |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "| model | normals obj | normals all | floorless obj | albedo si / plain | relight dB | metal (0) "
+             "| rough (mean) | rough corr | depth |", "|---|---|---|---|---|---|---|---|---|---|"]
     for name, v, fl in rows:
         lines.append(f"| {name} | {v['normal_object_deg']:.2f} | {v['normal_all_deg']:.2f} | "
-                     f"{fl.get('normal_object_deg', float('nan')):.2f} | {v['albedo_si_psnr']:.2f} | "
+                     f"{fl.get('normal_object_deg', float('nan')):.2f} | {v['albedo_si_psnr']:.2f} / "
+                     f"{v.get('albedo_psnr', float('nan')):.2f} | "
                      f"{v.get('relight_psnr', float('nan')):.2f} | {v['metallic_rmse']:.3f} ({v['metallic_rmse_zero']:.3f}) "
                      f"| {v['roughness_rmse']:.3f} ({v['roughness_rmse_mean']:.3f}) | {v['roughness_corr']:.2f} | "
                      f"{v['depth_absrel_ss']:.3f} |")
