@@ -372,6 +372,10 @@ def _known_options() -> argparse.ArgumentParser:
                    help="edges = refine albedo, normals, roughness and metallic on the frames with an edge-aware "
                         "filter so outlines follow the frames' edges (runtime/refine.py, measured in README); "
                         "none = the networks' buffers as decoded")
+    k.add_argument("--multiview-depth", choices=["off", "on"], default="off",
+                   help="on = where the clip's cameras move, fuse the depth with the frames' own multi-view "
+                        "triangulation (runtime/stages/multiview.py; the depth is then in the cameras' units, "
+                        "clip.json diffren.multiview_depth says where it came from); off = relative, as estimated")
     k.add_argument("--estimator", choices=["latent", "pixel"], default="latent",
                    help="latent = the latent diffusion inverse model (its det. one step by default, or sampled); "
                         "pixel = the full-resolution video network (runtime/models/pixel_estimator.py), where the "
@@ -588,7 +592,8 @@ def _decompose_options(args, renderer, sampling: tuple[str, int], buffers=None, 
     return DecomposeOptions(tuple(buffers or GB), steps, sampler, args.seed, det=_use_det(args, renderer),
                             constants=constants or {}, ensemble=args.ensemble, materials=args.materials,
                             refine=args.refine, level_floor=_level_floor(args), static_scene=_static_scene(args),
-                            albedo_gain=_albedo_gain_mode(args), estimator=getattr(args, "estimator", "latent"))
+                            albedo_gain=_albedo_gain_mode(args), estimator=getattr(args, "estimator", "latent"),
+                            multiview_depth=getattr(args, "multiview_depth", "off"))
 
 
 def _input_options(args):

@@ -159,3 +159,33 @@ def test_footage_without_a_baseline_gets_no_poses(case):
     rgb, _ = _scene(cams)
     est, rec = estimate_poses(rgb, 40.0)
     assert est is None and not rec["estimated"] and rec["why"]
+
+
+def test_decompose_fuses_the_multiview_depth_where_cameras_move(bundle_dir):
+    """--multiview-depth on: where confident the decomposition's depth is the triangulated, metric one
+    (whatever the network's relative depth was), recorded in the output; a static camera keeps the
+    network's depth and says why."""
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.decompose import DecomposeOptions
+    from diffren.runtime.pipelines.renderer import Renderer
+
+    r = Renderer(load_bundle(bundle_dir))
+    cams = _orbit(30.0, 4)
+    rgb, Z = _scene(cams)
+    ones = np.ones(rgb.shape[:3] + (1,), np.float32)
+    out = r.run_decompose(rgb, DecomposeOptions(det=True, multiview_depth="on"), alpha=ones, cameras=cams)
+    rec = out.records_json()["multiview_depth"]
+    assert rec["depth"].startswith("metric") and rec["confident_pixels"] > 0.2
+    hint, _ = MultiViewDepth()(rgb, cams)
+    sure = (hint.confidence >= 0.99) & (Z > 0)
+    rel = np.abs(out.buffers["depth"][..., 0] - Z) / np.maximum(Z, 1e-9)
+    f = H / (2 * np.tan(np.radians(40.0) / 2))
+    assert np.median(rel[sure]) <= 0.5 / (f * np.radians(30.0 / 3))  # the correspondence bound
+    off = r.run_decompose(rgb, DecomposeOptions(det=True), alpha=ones, cameras=cams)
+    assert "multiview_depth" not in off.records_json()
+    static = [cams[0]] * 4
+    rgb_s, _ = _scene(static)
+    st = r.run_decompose(rgb_s, DecomposeOptions(det=True, multiview_depth="on"), alpha=ones, cameras=static)
+    assert st.records_json()["multiview_depth"]["why"]
+    ref = r.run_decompose(rgb_s, DecomposeOptions(det=True), alpha=ones, cameras=static)
+    np.testing.assert_array_equal(st.buffers["depth"], ref.buffers["depth"])

@@ -52,6 +52,7 @@ from diffren.runtime.diffusion.denoiser import Sampling, det_input, stream_seed
 from diffren.runtime.diffusion.edm import get_sampler
 from diffren.runtime.errors import DiffrenError
 from diffren.runtime.models.pixel_estimator import PIXEL_INVERSE_GRAPH
+from diffren.runtime.stages.multiview_depth import MULTIVIEW_DEPTH_MODES, MultiViewDepthStage
 from diffren.runtime.io.formats import BUFFER_CHANNELS, GBUFFERS
 from diffren.runtime.models.bundle import Bundle
 from diffren.runtime.models.codec import LatentCodec
@@ -128,7 +129,9 @@ class DecomposeOptions:
     (auto | off), ``static_scene`` (auto | on | off), ``albedo_gain`` (none | env | auto); ``estimator``
     (:data:`ESTIMATORS`): "latent" — the latent diffusion inverse model (sampled, or its det. one step);
     "pixel" — the full-resolution video network (the bundle's ``pixel_inverse`` graph,
-    runtime/models/pixel_estimator.py: one pass, sampling options unused)."""
+    runtime/models/pixel_estimator.py: one pass, sampling options unused); ``multiview_depth`` (off | on):
+    the depth fused with the clip's own multi-view triangulation where its cameras move
+    (runtime/stages/multiview_depth.py; the depth is then in the cameras' units)."""
 
     buffers: tuple = GBUFFERS
     steps: int = 15
@@ -143,11 +146,13 @@ class DecomposeOptions:
     static_scene: str = "auto"
     albedo_gain: str = "none"
     estimator: str = "latent"
+    multiview_depth: str = "off"
 
     def __post_init__(self):
         object.__setattr__(self, "buffers", tuple(dict.fromkeys(self.buffers)))
         _choice("albedo_gain", self.albedo_gain, ALBEDO_GAIN_MODES)
         _choice("estimator", self.estimator, ESTIMATORS)
+        _choice("multiview_depth", self.multiview_depth, MULTIVIEW_DEPTH_MODES)
         known = parse_constants(self.constants)
         for name, choices in (("ensemble", ENSEMBLES), ("refine", REFINES), ("materials", MATERIAL_MODES),
                               ("static_scene", STATIC_SCENE_MODES), ("level_floor", LEVEL_FLOOR_MODES)):
@@ -175,7 +180,7 @@ class DecomposeOptions:
 ESTIMATORS = ("latent", "pixel")
 
 #: clip.json's order of the post-stages' records (``DecomposeOutput.records_json``).
-RECORD_ORDER = ("materials", "static_scene", "albedo_gain", "level_floor")
+RECORD_ORDER = ("materials", "static_scene", "albedo_gain", "level_floor", "multiview_depth")
 
 
 @dataclass
@@ -257,7 +262,7 @@ class Decompose:
         """The post-stages before the coverage, in order, each ``stage(buffers, ctx) -> (buffers, record)``
         (runtime/stages/base.py), made from the current parts (so a part swapped in is the one used)."""
         return [MirrorEnsemble(), MaterialHeadStage(self.head), EdgeRefineStage(self.edges),
-                LevelFloorStage(self.level, self.plane), StaticSceneStage(self.static)]
+                LevelFloorStage(self.level, self.plane), StaticSceneStage(self.static), MultiViewDepthStage()]
 
     def __call__(self, rgb: np.ndarray, buffers: Iterable[str] = GBUFFERS, steps: int = 15, sampler: str = "euler",
                  seed: int = 0, *, alpha: np.ndarray | None = None, cameras=None, rgb_latent=None,
@@ -311,7 +316,8 @@ class Decompose:
         # 3. the networks' estimate, and the coverage from its normal where none is given
         est, alpha_est = self._estimate(seen, alpha, rgb_latent, **run)
         buffers = with_alpha(est, alpha if alpha is not None else alpha_est)
-        # 4. the post-stages: mirror ensemble, material head, edge refinement, level floor, static scene
+        # 4. the post-stages: mirror ensemble, material head, edge refinement, level floor, static scene,
+        #    multi-view depth
         records = {}
         for stage in self.post_stages():
             buffers, rec = stage(buffers, ctx)
