@@ -189,3 +189,15 @@ def test_decompose_fuses_the_multiview_depth_where_cameras_move(bundle_dir):
     assert st.records_json()["multiview_depth"]["why"]
     ref = r.run_decompose(rgb_s, DecomposeOptions(det=True), alpha=ones, cameras=static)
     np.testing.assert_array_equal(st.buffers["depth"], ref.buffers["depth"])
+
+
+def test_multiview_eval_fits():
+    """runtime/eval/multiview_eval.py: an affine (or scaled) copy of the truth scores 0 after its fit, and
+    the metric score sees the scale."""
+    from diffren.runtime.eval.multiview_eval import _absrel
+
+    t = np.linspace(1.0, 5.0, 100)
+    m = np.ones(100, bool)
+    assert _absrel(2.0 * t + 0.5, t, m, "scale-shift") < 1e-9
+    assert _absrel(3.0 * t, t, m, "scale") < 1e-9
+    assert abs(_absrel(1.1 * t, t, m, "none") - 0.1) < 1e-9

@@ -1,0 +1,146 @@
+"""Depth from the clip's own motion, measured: runtime/stages/multiview.py (and, for footage, the poses of
+runtime/stages/poses.py) against a synthetic split's true depth.
+
+    python -m diffren.runtime.eval.multiview_eval SPLIT --out results/multiview.md
+
+Per clip whose camera moves (the generator's orbit and dolly paths; pans turn about the camera centre):
+
+* **with the clip's cameras** — depth abs-rel on the covered pixels the stage is confident about
+  (confidence ≥ ½), after each frame's scale and shift (least squares of the relative error), and with no
+  fitting at all (metric);
+* **from an 8-bit video of the same frames** (the sRGB OETF of the clipped linear frames, decoded as the
+  footage reader decodes 8-bit sRGB), with the cameras estimated from the frames at the assumed 40° field of
+  view (the true one where it is known is not given): abs-rel after each frame's scale and shift, and after
+  one scale for the whole clip;
+
+with the fraction of covered pixels that carry a confident hint, and the time per clip.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _absrel(pred, true, m, fit: str) -> float:
+    if m.sum() < 16:
+        return float("nan")
+    p, t = pred[m].astype(np.float64), true[m].astype(np.float64)
+    if fit == "scale-shift":  # the relative error's least squares: rows weighted by 1/t
+        A = np.stack([p, np.ones_like(p)], 1) / t[:, None]
+        (a, b), *_ = np.linalg.lstsq(A, np.ones_like(t), rcond=None)
+        p = a * p + b
+    elif fit == "scale":
+        p = p * np.median(t / p)
+    return float(np.mean(np.abs(p - t) / t))
+
+
+def _per_frame(pred, true, m, fit):
+    vals = [_absrel(pred[f], true[f], m[f], fit) for f in range(len(pred))]
+    vals = [v for v in vals if np.isfinite(v)]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def _as_video(rgb: np.ndarray) -> np.ndarray:
+    from diffren.runtime.encodings import srgb_decode, srgb_encode
+
+    x = rgb * np.float32(0.18 / max(float(np.median(rgb.mean(-1))), 1e-6))  # a metered exposure
+    y8 = np.round(srgb_encode(np.clip(x, 0.0, 1.0)) * 255.0)
+    return srgb_decode(y8 / 255.0)
+
+
+def clip_scores(clip) -> dict | None:
+    from diffren.runtime.stages.multiview import MultiViewDepth
+    from diffren.runtime.stages.poses import estimate_poses
+
+    s = clip.meta.get("synth", {})
+    if s.get("camera_path") not in ("orbit", "dolly"):
+        return None
+    a = clip.buffers["alpha"][..., 0]
+    cov = a > 0.5
+    Z = np.where(cov, clip.buffers["depth"][..., 0] / np.maximum(a, 1e-6), 0.0)
+    out = {"name": clip.path.name if clip.path else "", "layout": s.get("layout", s.get("kind")),
+           "camera_path": s["camera_path"]}
+    t0 = time.perf_counter()
+    hint, rec = MultiViewDepth()(clip.buffers["rgb"], clip.cameras)
+    out["seconds"] = time.perf_counter() - t0
+    if hint is not None:
+        m = cov & (hint.confidence >= 0.5)
+        out.update(hinted=float(m.sum() / max(cov.sum(), 1)), known_ss=_per_frame(hint.depth, Z, m, "scale-shift"),
+                   known_metric=_per_frame(hint.depth, Z, m, "none"))
+    else:
+        out.update(hinted=0.0, why=rec["why"])
+    video = _as_video(clip.buffers["rgb"])
+    cams, prec = estimate_poses(video, 40.0)
+    if cams is not None:
+        hv, _ = MultiViewDepth()(video, cams)
+        if hv is not None:
+            m = cov & (hv.confidence >= 0.5)
+            out.update(video_hinted=float(m.sum() / max(cov.sum(), 1)),
+                       video_ss=_per_frame(hv.depth, Z, m, "scale-shift"), video_scale=_absrel(hv.depth, Z, m, "scale"))
+    else:
+        out.update(video_hinted=0.0, video_why=prec["why"])
+    return out
+
+
+def evaluate(split: Path, max_clips: int | None = None) -> dict:
+    from diffren.runtime.io.formats import read_clip
+
+    rows = []
+    for d in sorted(Path(split).glob("clip_?????"))[:max_clips]:
+        r = clip_scores(read_clip(d))
+        if r is not None:
+            rows.append(r)
+
+    def mean(k):
+        v = [r[k] for r in rows if k in r and np.isfinite(r[k])]
+        return float(np.mean(v)) if v else float("nan")
+
+    keys = ("hinted", "known_ss", "known_metric", "video_hinted", "video_ss", "video_scale", "seconds")
+    return {"split": str(split), "clips": len(rows), "date": time.strftime("%Y-%m-%d"), "rows": rows,
+            "mean": {k: mean(k) for k in keys}}
+
+
+def markdown(res: dict) -> str:
+    m = res["mean"]
+    lines = [f"# Depth from the clip's own motion ({res['clips']} moving-camera clips of {Path(res['split']).name}), "
+             f"{res['date']}", "", f"`python -m diffren.runtime.eval.multiview_eval {res['split']} --out "
+             "results/multiview.md` (runtime/eval/multiview_eval.py). Depth abs-rel on the covered pixels with a "
+             "confident hint (confidence ≥ ½); means over the clips that get one.", "",
+             "| | pixels with a hint | abs-rel, per-frame scale + shift | abs-rel, metric / one scale per clip |",
+             "|---|---|---|---|",
+             f"| with the clip's cameras | {100 * m['hinted']:.0f} % | {m['known_ss']:.3f} | {m['known_metric']:.3f} "
+             "(metric) |",
+             f"| from an 8-bit video, poses estimated | {100 * m['video_hinted']:.0f} % | {m['video_ss']:.3f} | "
+             f"{m['video_scale']:.3f} (one scale) |", "",
+             f"Time per 8-frame clip (the stage with known cameras, one thread): {m['seconds']:.2f} s.", "",
+             "| clip | layout | path | hint | known: ss / metric | video: hint, ss / scale |", "|---|---|---|---|---|---|"]
+    for r in res["rows"]:
+        known = f"{r['known_ss']:.3f} / {r['known_metric']:.3f}" if "known_ss" in r else r.get("why", "")
+        video = (f"{100 * r['video_hinted']:.0f} %, {r['video_ss']:.3f} / {r['video_scale']:.3f}" if "video_ss" in r
+                 else r.get("video_why", "no hint"))
+        lines.append(f"| {r['name']} | {r['layout']} | {r['camera_path']} | {100 * r['hinted']:.0f} % | {known} | {video} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m diffren.runtime.eval.multiview_eval", description=__doc__.split("\n\n")[0])
+    p.add_argument("split")
+    p.add_argument("--out", required=True, help="Markdown file (a .json beside it)")
+    p.add_argument("--max-clips", type=int, default=None)
+    a = p.parse_args(argv)
+    res = evaluate(Path(a.split), a.max_clips)
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(markdown(res))
+    out.with_suffix(".json").write_text(json.dumps(res, indent=1))
+    print(markdown(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
