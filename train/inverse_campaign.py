@@ -516,10 +516,11 @@ class Campaign:
             w = {k: v.float() if v.is_floating_point() else v for k, v in load_file(str(r / "ema.safetensors")).items()}
             self.net.load_state_dict(w)
             self.ema.model.load_state_dict(w)
-            if (r / "curve.jsonl").is_file() and not (self.dir / "curve.jsonl").is_file():
-                import shutil
+            import shutil
 
-                shutil.copy(r / "curve.jsonl", self.dir / "curve.jsonl")  # the learning curve goes on
+            for name in ("curve.jsonl", "shipped.json"):  # the learning curve goes on
+                if (r / name).is_file() and not (self.dir / name).is_file():
+                    shutil.copy(r / name, self.dir / name)
             print(f"[campaign] resumed from the committed weights at step {self.state['step']}", flush=True)
 
     def save(self) -> None:
@@ -787,8 +788,9 @@ def export_resume(state_dir: Path, out: Path) -> Path:
     st = json.loads((last / "state.json").read_text())
     st.pop("rng", None)
     (out / "state.json").write_text(json.dumps(st, indent=1))
-    if (state_dir / "curve.jsonl").is_file():
-        shutil.copy(state_dir / "curve.jsonl", out / "curve.jsonl")
+    for name in ("curve.jsonl", "shipped.json"):  # the learning curve and the figure to beat
+        if (state_dir / name).is_file():
+            shutil.copy(state_dir / name, out / name)
     return out
 
 
