@@ -28,8 +28,8 @@ from diffren.runtime.io.formats import Camera
 
 from . import meshes
 from .envmaps import make_env
-from .scene import (Material, SceneDesc, Shape, _affine, _random_object, _rot, _translate, fit_distance, footprint,
-                    look_at, random_color, random_material, random_texture)
+from .scene import (Material, SceneDesc, Shape, _affine, _direction, _random_object, _rot, _translate, fit_distance,
+                    footprint, look_at, packed_spot, random_material, random_texture)
 from .textures import PHOTOS, PROCEDURAL, pattern
 
 SYNTH_VERSION_V3 = 3
@@ -141,22 +141,10 @@ def _pack(rng: np.random.Generator, n_obj: int, size_range, floorless: bool) -> 
         c, r = footprint(shape)
         pos = -c
         if placed:
-            centre = np.mean([q for q, _ in placed], axis=0)
-            gap = rng.uniform(0.03, 0.3)
-            best = None
-            for a in rng.uniform(0, 2 * np.pi, 8):
-                u = np.array([np.cos(a), np.sin(a)])
-                for s in np.arange(0.0, 8.0, 0.02):
-                    cand = centre + s * u
-                    if all(np.linalg.norm(cand - q) > qr + r + gap for q, qr in placed):
-                        break
-                else:
-                    continue
-                if best is None or s < best[0]:
-                    best = (s, cand)
-            if best is None:
+            spot = packed_spot(rng, placed, r)
+            if spot is None:
                 continue
-            pos = best[1] - c
+            pos = spot - c
         lift = rng.uniform(0.0, 0.6) if floorless else 0.0
         shape = _translate(shape, np.array([pos[0], lift, pos[1]]))
         placed.append((c + pos, r))
@@ -171,10 +159,6 @@ def _roll(cam_to_world: np.ndarray, deg: float) -> np.ndarray:
     m = cam_to_world.copy()
     m[:3, :3] = m[:3, :3] @ _rot([0.0, 0.0, 1.0], np.deg2rad(deg))
     return m
-
-
-def _direction(az: float, el: float) -> np.ndarray:
-    return np.array([np.cos(el) * np.sin(az), np.sin(el), np.cos(el) * np.cos(az)])
 
 
 def v3_cameras(rng: np.random.Generator, points: np.ndarray, frames: int, el_range, fill_range, min_height,

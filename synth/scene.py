@@ -372,6 +372,25 @@ def _translate(shape: Shape, offset: np.ndarray) -> Shape:
     return shape
 
 
+def packed_spot(rng: np.random.Generator, placed: list[tuple[np.ndarray, float]], r: float) -> np.ndarray | None:
+    """Compact packing: along 8 random rays from the placed footprints' centre, the nearest spot (x, z) where a
+    footprint of radius ``r`` clears every placed one by a drawn gap; the nearest of them (None: no room)."""
+    centre = np.mean([q for q, _ in placed], axis=0)
+    gap = rng.uniform(0.03, 0.3)
+    best = None
+    for a in rng.uniform(0, 2 * np.pi, 8):
+        u = np.array([np.cos(a), np.sin(a)])
+        for s in np.arange(0.0, 8.0, 0.02):
+            cand = centre + s * u
+            if all(np.linalg.norm(cand - q) > qr + r + gap for q, qr in placed):
+                break
+        else:
+            continue
+        if best is None or s < best[0]:
+            best = (s, cand)
+    return None if best is None else best[1]
+
+
 def footprint(shape: Shape) -> tuple[np.ndarray, float]:
     """Centre (x, z) of the shape's xz bounding box and the radius of a circle around it
     holding the shape's xz projection."""
@@ -508,24 +527,11 @@ def make_scene(seed: int, kind: str = "scenes", frames: int = 8, env_height: int
         shape = _random_object(rng, _pick_type(rng, n_obj), size)
         c, r = footprint(shape)
         pos = -c
-        if placed:  # compact packing: along a few random rays from the cluster's centre, the
-            # nearest spot clear of every placed footprint (by `gap`); the best of them wins
-            centre = np.mean([q for q, _ in placed], axis=0)
-            gap = rng.uniform(0.03, 0.3)
-            best = None
-            for a in rng.uniform(0, 2 * np.pi, 8):
-                u = np.array([np.cos(a), np.sin(a)])
-                for s in np.arange(0.0, 8.0, 0.02):
-                    cand = centre + s * u
-                    if all(np.linalg.norm(cand - q) > qr + r + gap for q, qr in placed):
-                        break
-                else:
-                    continue
-                if best is None or s < best[0]:
-                    best = (s, cand)
-            if best is None:
+        if placed:
+            spot = packed_spot(rng, placed, r)
+            if spot is None:
                 continue  # no room: fewer objects
-            pos = best[1] - c
+            pos = spot - c
         shape = _translate(shape, np.array([pos[0], 0.0, pos[1]]))
         placed.append((c + pos, r))
         shapes.append(shape)

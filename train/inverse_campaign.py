@@ -43,6 +43,7 @@ from diffren.runtime.errors import DiffrenError
 from diffren.runtime.pixel_inverse import EXPOSURE_REFERENCE, network_inputs
 
 from .campaign_cli import EVAL_STEPS
+from .checkpoint import _config_from_dict
 from .pixel_inverse import PixelInverseConfig, PixelInverseNet, activate
 
 ASSUMED_FOV = 40.0
@@ -483,7 +484,7 @@ class Campaign:
             saved = Path(a.resume_from) / "state.json"
         if config is None and saved.is_file() and "config" in json.loads(saved.read_text()):
             cfg = json.loads(saved.read_text())["config"]  # a resumed campaign keeps its network's shape
-            config = PixelInverseConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+            config = _config_from_dict(PixelInverseConfig, cfg)
         self.net = PixelInverseNet(config or PixelInverseConfig())
         from .ema import EMA
 
@@ -716,7 +717,7 @@ def report_heldout(state_dir: Path, split: Path, out_md: Path, threads: int = 1)
     torch.set_num_threads(threads)
     meta = json.loads((state_dir / "last" / "state.json").read_text())
     cfg = meta["config"]
-    net = PixelInverseNet(PixelInverseConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()}))
+    net = PixelInverseNet(_config_from_dict(PixelInverseConfig, cfg))
     net.load_state_dict(load_file(str(state_dir / "best" / "ema.safetensors")))
     net.eval()
     best = json.loads((state_dir / "best" / "state.json").read_text())
@@ -762,7 +763,7 @@ def export_checkpoint(state_dir: Path, ckpt_dir: Path, which: str = "best") -> P
     src = state_dir / which
     meta = json.loads((state_dir / "last" / "state.json").read_text())
     cfg = meta["config"]
-    config = PixelInverseConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+    config = _config_from_dict(PixelInverseConfig, cfg)
     net = PixelInverseNet(config)
     net.load_state_dict(load_file(str(src / "ema.safetensors")))
     info = json.loads((src / "state.json").read_text()) if (src / "state.json").is_file() else {"step": meta["step"]}

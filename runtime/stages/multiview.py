@@ -146,16 +146,24 @@ def triangulate(o_i, d_i, o_j, d_j) -> tuple[np.ndarray, np.ndarray]:
     return s, u
 
 
-def _pair_estimates(gray, cameras, i: int, j: int, cfg: MultiViewConfig):
-    """Depth estimates of frame i's pixels from frame j, their weights and parallax (degrees)."""
-    H, W = gray[i].shape
-    fw = _flow(gray[i], gray[j], cfg.upsample)
-    bw = _flow(gray[j], gray[i], cfg.upsample)
+def consistent_flow(a: np.ndarray, b: np.ndarray, up: int, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Flow a → b ``[H, W, 2]`` (:func:`_flow`) and where it is forward–backward consistent: the backward flow
+    at each match's end point returns within ``tolerance`` pixels of where it started ``[H, W]``."""
+    H, W = a.shape
+    fw, bw = _flow(a, b, up), _flow(b, a, up)
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
     xj, yj = xx + fw[..., 0], yy + fw[..., 1]
     back = np.stack([_sample(bw[..., 0], xj, yj), _sample(bw[..., 1], xj, yj)], -1)
     fb = np.linalg.norm(fw + back, axis=-1)
-    ok = np.isfinite(fb) & (fb < cfg.fb_tolerance)
+    return fw, np.isfinite(fb) & (fb < tolerance)
+
+
+def _pair_estimates(gray, cameras, i: int, j: int, cfg: MultiViewConfig):
+    """Depth estimates of frame i's pixels from frame j, their weights and parallax (degrees)."""
+    H, W = gray[i].shape
+    fw, ok = consistent_flow(gray[i], gray[j], cfg.upsample, cfg.fb_tolerance)
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    xj, yj = xx + fw[..., 0], yy + fw[..., 1]
     o_i, d_i = camera_rays_world(cameras[i], H, W)
     d_j = pixel_to_ray(cameras[j], H, W, xj.astype(np.float64), yj.astype(np.float64))
     o_j = np.asarray(cameras[j].cam_to_world, np.float64)[:3, 3]

@@ -63,24 +63,10 @@ def gl_camera(R_cv: np.ndarray, t_cv: np.ndarray, fov: float) -> Camera:
     return Camera(float(fov), m)
 
 
-def _step(gray, i: int, j: int, cfg: PoseConfig):
-    """Forward flow i → j and where it is forward–backward consistent, at frame resolution."""
-    from diffren.runtime.stages.multiview import _flow, _sample
-
-    fw = _flow(gray[i], gray[j], 2)
-    bw = _flow(gray[j], gray[i], 2)
-    H, W = gray[i].shape
-    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-    back = np.stack([_sample(bw[..., 0], xx + fw[..., 0], yy + fw[..., 1]),
-                     _sample(bw[..., 1], xx + fw[..., 0], yy + fw[..., 1])], -1)
-    ok = np.isfinite(back).all(-1) & (np.linalg.norm(fw + back, axis=-1) < cfg.fb_tolerance)
-    return fw, ok
-
-
 def _tracks(gray, cfg: PoseConfig) -> tuple[np.ndarray, np.ndarray]:
     """Grid points of frame 0 followed frame to frame (adjacent flows are the accurate ones):
     positions ``[F, P, 2]`` and whether each is still tracked ``[F, P]``."""
-    from diffren.runtime.stages.multiview import _sample, _texture
+    from diffren.runtime.stages.multiview import _sample, _texture, consistent_flow
 
     H, W = gray[0].shape
     yy, xx = np.mgrid[0:H:cfg.grid, 0:W:cfg.grid].astype(np.float32)
@@ -88,7 +74,7 @@ def _tracks(gray, cfg: PoseConfig) -> tuple[np.ndarray, np.ndarray]:
     pos = [np.stack([xx[start], yy[start]], -1)]
     alive = [np.ones(int(start.sum()), bool)]
     for j in range(1, len(gray)):
-        fw, ok = _step(gray, j - 1, j, cfg)
+        fw, ok = consistent_flow(gray[j - 1], gray[j], 2, cfg.fb_tolerance)
         x, y = pos[-1][None, :, 0], pos[-1][None, :, 1]  # remap wants 2-D maps
         f = np.stack([_sample(fw[..., 0], x, y)[0], _sample(fw[..., 1], x, y)[0]], -1)
         good = alive[-1] & np.isfinite(f).all(-1) & (_sample(ok.astype(np.float32), x, y)[0] > 0.99)
