@@ -28,6 +28,7 @@ import numpy as np
 
 from diffren.runtime.errors import DiffrenError
 from diffren.runtime.io.formats import atomic_write_bytes
+from .envmaps import ENV_KIND_CHOICES
 from .layouts import V3_KINDS
 
 INDEX_FORMAT = "diffren-synth-index/1"
@@ -48,6 +49,20 @@ def relit_scene(desc):
 
     rng = np.random.Generator(np.random.PCG64([int(desc.seed), 0x2E117]))
     env, info = make_env(rng, height=desc.env.shape[0])
+    return dataclasses.replace(desc, env=env, info=dict(desc.info, env=info))
+
+
+def with_env_kind(desc, kind: str):
+    """The scene of ``desc`` under an env map of family ``kind`` (``--env-kind``; a pure function of its
+    seed), the clip's env rotation kept."""
+    import dataclasses
+
+    import numpy as np
+
+    from .envmaps import make_env
+
+    rng = np.random.Generator(np.random.PCG64([int(desc.seed), 0xE4F]))
+    env, info = make_env(rng, height=desc.env.shape[0], kind=kind)
     return dataclasses.replace(desc, env=env, info=dict(desc.info, env=info))
 
 
@@ -83,6 +98,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--spp", type=int, default=32, help="samples per pixel of the path-traced frames")
     p.add_argument("--aov-spp", type=int, default=None, help="samples per pixel of the G-buffer passes (min(spp,16))")
     p.add_argument("--env-res", type=int, default=128, help="env map height (width = 2x)")
+    p.add_argument("--env-kind", default=None, choices=list(ENV_KIND_CHOICES),
+                   help="every clip's env map from this family (default: the random mix); lowsun: a hard sun "
+                        "4-20 deg above the horizon")
     p.add_argument("--shard", default="0/1", help="render only clips k with k %% n == shard k (k/n)")
     p.add_argument("--threads", type=int, default=0, help="render threads (0 = all cores)")
     p.add_argument("--relit", action="store_true",
@@ -122,7 +140,10 @@ def _existing(path: Path) -> dict | None:
 
 
 def _settings(args, seed: int) -> dict:
-    return {"seed": seed, "res": args.res, "frames": args.frames, "spp": args.spp}
+    want = {"seed": seed, "res": args.res, "frames": args.frames, "spp": args.spp}
+    if getattr(args, "env_kind", None):
+        want["env_kind"] = args.env_kind
+    return want
 
 
 def _version_of(meta: dict):
@@ -133,7 +154,8 @@ def _version_of(meta: dict):
 def _matches(meta: dict, want: dict) -> bool:
     s = meta.get("synth", {})
     return (s.get("seed") == want["seed"] and meta.get("width") == want["res"] and meta.get("frames") == want["frames"]
-            and s.get("spp") == want["spp"])
+            and s.get("spp") == want["spp"]
+            and ("env_kind" not in want or (s.get("env") or {}).get("kind") == want["env_kind"]))
 
 
 def write_index(out: Path) -> dict:
@@ -199,6 +221,8 @@ def run(args) -> int:
     t0 = time.time()
     for i, (k, seed) in enumerate(todo):
         desc = (make_scene_v3 if v3 else make_scene)(seed, args.kind, frames=args.frames, env_height=args.env_res)
+        if args.env_kind:
+            desc = with_env_kind(desc, args.env_kind)
         # the .relit twin first: once clip_X has its clip.json, the pair is complete
         if args.relit and _existing(out / (clip_name(k) + ".relit")) is None:
             relit = render_clip(relit_scene(desc), res=args.res, spp=args.spp, aov_spp=args.aov_spp,

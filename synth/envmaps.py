@@ -1,6 +1,6 @@
 """Procedural HDR environment maps (equirect, DESIGN §3.3), numpy float32 ``[H, 2H, 3]``.
 
-Five families, each a pure function of a numpy Generator:
+Five families drawn at random (and one on request), each a pure function of a numpy Generator:
 
 * ``sky``      — Preetham et al. 1999 analytic daylight (Perez distribution, turbidity 2–8)
                  plus a sun disc whose horizontal irradiance is 1–12× the sky's (hard suns 20–100×); 30 % are
@@ -11,7 +11,8 @@ Five families, each a pure function of a numpy Generator:
                  grey-ish, soft, with a faint glow where the sun hides;
 * ``indoor``   — the inside of a box room seen from its centre: tinted walls, darker floor,
                  ceiling lamps (panels or discs) and windows (bright, sky-tinted);
-* ``colored``  — dim, saturated gradients plus one or two coloured lights.
+* ``colored``  — dim, saturated gradients plus one or two coloured lights;
+* ``lowsun``   — only on request: a hard sun 4–20° above the horizon (a ``sky`` variant).
 
 Every map is normalised by its measured upper-hemisphere irradiance (so exposure is a
 drawn number, not an accident of the recipe): log-uniform in [0.4, 3] (colored: [0.08,
@@ -121,17 +122,18 @@ def preetham_sky(d: np.ndarray, sun: np.ndarray, turbidity: float) -> np.ndarray
     return np.maximum(XYZ @ _XYZ_TO_SRGB.T, 0.0)
 
 
-def _sky(rng, d, texel):
-    """Preetham sky + sun disc. The sun's radiance is set by the ratio of its horizontal
-    irradiance to the sky's (1–12; 20–100 for 'hard' suns, which fill a single texel: that puts the sun
-    at 1e4–1e6× the median sky radiance); ground = albedo × (sky + sun irradiance)/π."""
-    sun_elev = np.deg2rad(rng.uniform(3.0, 75.0))
+def _sky(rng, d, texel, elevation=(3.0, 75.0), hard_p=0.3):
+    """Preetham sky + sun disc at ``elevation`` degrees. The sun's radiance is set by the ratio of its
+    horizontal irradiance to the sky's (1–12; 20–100 for 'hard' suns — a share ``hard_p`` — which fill a
+    single texel: that puts the sun at 1e4–1e6× the median sky radiance); ground = albedo × (sky + sun
+    irradiance)/π."""
+    sun_elev = np.deg2rad(rng.uniform(*elevation))
     sun = _dir(sun_elev, rng.uniform(0, 2 * np.pi))
     turbidity = rng.uniform(2.0, 8.0)
     sky = preetham_sky(d, sun, turbidity)
     H, W = d.shape[:2]
     omega = texel_solid_angle(H, W)
-    hard = rng.random() < 0.3
+    hard = rng.random() < hard_p
     radius = np.deg2rad(rng.uniform(1.0, 3.0))
     ratio = float(np.exp(rng.uniform(np.log(20.0), np.log(100.0)))) if hard else rng.uniform(1.0, 12.0)
     warm = np.clip(1.0 - sun_elev / np.deg2rad(35.0), 0.0, 1.0)  # redder sun near the horizon
@@ -254,7 +256,17 @@ def _colored(rng, d, texel):
     return env, {}
 
 
-_MAKERS = {"sky": _sky, "studio": _studio, "overcast": _overcast, "indoor": _indoor, "colored": _colored}
+def _lowsun(rng, d, texel):
+    """A low, hard sun (4–20° above the horizon, one texel, 20–100× the sky's horizontal irradiance): long
+    hard shadows with sky-lit interiors, the case screen-space visibility gets wrong most easily. Drawn
+    only when asked for (``diffren synth --env-kind lowsun``), never by the random mix."""
+    return _sky(rng, d, texel, elevation=(4.0, 20.0), hard_p=1.0)
+
+
+_MAKERS = {"sky": _sky, "studio": _studio, "overcast": _overcast, "indoor": _indoor, "colored": _colored,
+           "lowsun": _lowsun}
+#: Every family ``make_env(kind=…)`` accepts (ENV_KINDS, the random mix, plus the ones drawn only on request).
+ENV_KIND_CHOICES: tuple[str, ...] = tuple(_MAKERS)
 
 
 def make_env(rng: np.random.Generator, height: int = 128, kind: str | None = None,
@@ -268,7 +280,7 @@ def make_env(rng: np.random.Generator, height: int = 128, kind: str | None = Non
     if kind is None:
         kind = str(rng.choice(ENV_KINDS, p=[0.35, 0.2, 0.15, 0.15, 0.15]))
     if kind not in _MAKERS:
-        raise ValueError(f"unknown env kind '{kind}' (choose from {', '.join(ENV_KINDS)})")
+        raise ValueError(f"unknown env kind '{kind}' (choose from {', '.join(ENV_KIND_CHOICES)})")
     W = 2 * height
     d = equirect_directions(height, W)
     env, info = _MAKERS[kind](rng, d, np.pi / height)

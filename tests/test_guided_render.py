@@ -101,13 +101,15 @@ def _sun_env(direction, H=32):
 def test_visibility_shadows_the_side_away_from_the_light():
     gb = _box_on_floor()
     cams = np.eye(4)[None]
-    # light from +X (image right), tilted toward the camera: the box shadows the floor on its left
-    h = Hm.radiance_hints(gb, _sun_env([1.0, 0.0, 1.0]), cams, 40.0, None, gb["alpha"])
+    # light from +X (image right), tilted toward the camera and just above the env's horizon (light from
+    # below it stands for the ground's bounce and is never shadowed, runtime/shading/visibility.py): the
+    # box shadows the floor on its left
+    h = Hm.radiance_hints(gb, _sun_env([1.0, 0.1, 1.0]), cams, 40.0, None, gb["alpha"])
     vis = h["visibility"][0, ..., 0]
     left, right = vis[20:28, 8:16], vis[20:28, 32:40]
     assert left.mean() < 0.2 and right.mean() > 0.9, (left.mean(), right.mean())
     # the same light from −X: the shadow moves to the right side
-    h2 = Hm.radiance_hints(gb, _sun_env([-1.0, 0.0, 1.0]), cams, 40.0, None, gb["alpha"])
+    h2 = Hm.radiance_hints(gb, _sun_env([-1.0, 0.1, 1.0]), cams, 40.0, None, gb["alpha"])
     vis2 = h2["visibility"][0, ..., 0]
     assert vis2[20:28, 32:40].mean() < 0.2 and vis2[20:28, 8:16].mean() > 0.9
     # and the composite is darker in the shadow by the light's share of the irradiance
@@ -248,7 +250,7 @@ def test_hints_beside_the_encoders_keep_the_inputs_own_errors(guided_bundles):
 
 
 def test_a_noisy_convex_surface_does_not_shadow_itself():
-    """Shadow acne (runtime/hints.py START_PX): a convex body cannot occlude light arriving above its own
+    """Shadow acne (runtime/shading/visibility.py START_PX): a convex body cannot occlude light arriving above its own
     horizon, so a lone sphere's visibility is 1 but where screen-space tracing is blind (rays that pass
     behind its unseen back near the silhouette). With depth noise of 0.3 % (an estimated depth buffer is
     never exact) a ray tested against its own pixel neighbourhood found the noisy surface in front of it:

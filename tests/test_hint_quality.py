@@ -84,7 +84,7 @@ def test_render_uses_the_hint_quality(guided_bundles):
 
 def test_march_does_not_depend_on_threads(scene, monkeypatch):
     """The shadow march split over threads marks the same rays: every ray is independent."""
-    import diffren.runtime.shading.hints as H
+    import diffren.runtime.shading.visibility as H
 
     gb, env, cams, fovs, rots, a = scene
     q = HintQuality(12, 24)
@@ -96,12 +96,12 @@ def test_march_does_not_depend_on_threads(scene, monkeypatch):
 
 
 def test_visibility_marches_in_bounded_chunks(scene, monkeypatch):
-    """The shadow rays are marched a chunk at a time (runtime/shading/hints.py ``_RAYS_PER_CHUNK``): the
+    """The shadow rays are marched a chunk at a time (runtime/shading/visibility.py ``_RAYS_PER_CHUNK``): the
     hints depend neither on the chunks nor on the threads, and their memory does not grow with the clip's
     rays (all at once, 12 frames of 171×128 at 48 lights took 2.9 GB; a chunk takes ~50 MB)."""
     import tracemalloc
 
-    from diffren.runtime.shading import hints
+    from diffren.runtime.shading import visibility as hints
 
     gb, env, cams, fovs, rots, a = scene
     q = HintQuality(lights=48, steps=24)

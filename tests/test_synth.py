@@ -253,6 +253,17 @@ def test_env_maps_hdr(kind):
         assert env.max() > 100 * np.median(env)  # real dynamic range
 
 
+def test_lowsun_env_is_a_low_hard_sun_and_only_on_request():
+    """``--env-kind lowsun``: a one-texel sun 4–20° above the horizon carrying most of the light; the
+    random mix never draws it."""
+    for seed in range(6):
+        env, info = make_env(np.random.default_rng(seed), 64, "lowsun")
+        elev = np.degrees(np.arcsin(info["sun_dir"][1]))
+        assert 4.0 <= elev <= 20.0 and info["hard_sun"] and info["kind"] == "lowsun"
+        assert 20.0 <= info["sun_to_sky"] <= 100.0
+    assert "lowsun" not in ENV_KINDS
+
+
 # --------------------------------------------------------------------------- determinism + CLI
 
 

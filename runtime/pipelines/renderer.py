@@ -76,9 +76,9 @@ class Tier(NamedTuple):
 #: `--steps` / `--sampler` still override a tier's sampling, not its hints.)
 QUALITY_PRESETS: dict[str, Tier | None] = {
     "preview": None,
-    "fast": Tier("euler", 2, HintQuality(lights=12, steps=24)),
-    "balanced": Tier("euler", 4, HintQuality(lights=48, steps=24)),
-    "best": Tier("euler", 4, HintQuality(lights=96, steps=48)),
+    "fast": Tier("euler", 2, HintQuality(lights=8, steps=24)),
+    "balanced": Tier("euler", 4, HintQuality(lights=16, steps=24)),
+    "best": Tier("euler", 4, HintQuality(lights=32, steps=48)),
 }
 DEFAULT_QUALITY = "balanced"
 #: Frames per denoiser window when the manifest has no ``train_frames`` (DESIGN §4: clips of 8).

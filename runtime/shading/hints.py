@@ -9,15 +9,18 @@ bounce, texture the latent space loses). Kept apart rather than summed:
   (Ramamoorthi & Hanrahan 2001), unshadowed;
 * ``specular``  — split-sum: GGX-prefiltered radiance along the mirror direction at the
   pixel's roughness × (F0·A + B) from the DFG table (Karis 2013; runtime/classic.py);
-* ``visibility``— the light-weighted fraction of ``LIGHTS`` importance-sampled env light
-  directions not occluded in the depth buffer (screen-space shadow rays, ``STEPS`` steps);
+* ``visibility``— the share of the diffuse irradiance not occluded in the depth buffer: ``LIGHTS``
+  screen-space shadow rays per pixel (``STEPS`` steps each), split between the env map's bright
+  texels and its sky, each stratum weighted by its exact share (runtime/shading/visibility.py);
   1 where no depth is given;
 * ``background``— the env map along each camera ray (what A = 0 pixels show);
-* ``composite`` — A·(diffuse·visibility + specular) + (1 − A)·background: the classic image
-  the guided decoder starts from (split-sum with screen-space shadows).
+* ``composite`` — A·(diffuse·visibility + specular) + (1 − A)·background, the visibility taken per colour
+  channel (the bright lights' and the sky's shares of each channel's irradiance, each times its own
+  visibility: a sun's shadow keeps the sky's colour): the classic image the guided decoder starts from
+  (split-sum with screen-space shadows). Where nothing is occluded it is split-sum exactly.
 
-Cost (the point of this module): the env map is prepared once per map (SH, a small GGX
-pyramid stored at one resolution, light samples; cached by content), and every per-pixel
+Cost (the point of this module): the env map is prepared once per map (SH, a small GGX pyramid stored
+at one resolution, the light strata; cached by content), and every per-pixel
 step runs once over all frames of the clip (no Python loop over frames or pixels).
 
 Exposure (DESIGN §4, "exposure-normalised by one scalar"): transport is linear in the env
@@ -34,7 +37,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from diffren.runtime.shading.classic import (_SH_BAND, _lut_lookup, _solid_angles, camera_rays, dfg_lut, env_light_samples, ggx_d, sh9_basis)
+from diffren.runtime.shading.classic import _SH_BAND, _lut_lookup, _solid_angles, camera_rays, dfg_lut, ggx_d, sh9_basis
+from diffren.runtime.shading.visibility import LightStrata, estimate_visibility, light_strata
 from diffren.runtime.encodings import equirect_directions, resample_env, sample_env
 
 #: Hint names and channel counts, in the order the guided decoder reads them.
@@ -45,22 +49,17 @@ PYRAMID_ROUGHNESS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 _PYRAMID_RES = ((64, 64), (32, 32), (16, 32), (16, 16), (16, 16), (16, 16))
 #: Resolution every level is stored at (one gather for all pixels and levels).
 _STORE = (64, 128)
-#: Shadow-ray light samples and march steps of the visibility hint (the guided decoder was
-#: trained on hints of these; :class:`HintQuality` raises both for the costlier tiers).
-LIGHTS = 12
+#: Shadow rays per pixel and march steps of the visibility hint (the guided decoder was trained on
+#: hints of these; :class:`HintQuality` raises both for the costlier tiers).
+LIGHTS = 8
 STEPS = 12
-#: Screen distance (pixels, Chebyshev) a shadow ray travels from its origin before a step can hit (_march).
-START_PX = 1.5
-#: Fewest shadow rays worth a thread of their own in the march (below it, thread start-up costs more).
-_RAYS_PER_THREAD = 65536
-#: Shadow rays marched together (_visibility): ~200 bytes each while marched, so ~50 MB a chunk.
-_RAYS_PER_CHUNK = 1 << 18
 
 
 @dataclass(frozen=True)
 class HintQuality:
-    """How finely the visibility hint is estimated: ``lights`` importance-sampled shadow-ray
-    directions per pixel, each marched in ``steps`` steps through the depth buffer. More of
+    """How finely the visibility hint is estimated: ``lights`` shadow rays per pixel (runtime/shading/
+    visibility.py: half toward the env map's bright texels, half toward its sky), each marched in
+    ``steps`` steps through the depth buffer (the bright ones in twice as many). More of
     either is a less noisy, less biased estimate of the same quantity (the quality tiers of
     runtime/pipeline.py QUALITY_PRESETS trade it for time; the README's forward ladder measures it)."""
 
@@ -129,8 +128,7 @@ class PreparedEnvMap:
 
     sh_irradiance: np.ndarray  # [9, 3]: E(n) = Y(n) @ sh_irradiance
     pyramid: np.ndarray  # [L, 64, 128, 3] GGX-prefiltered radiance per PYRAMID_ROUGHNESS level
-    light_dirs: np.ndarray  # [LIGHTS, 3] importance-sampled directions
-    light_lum: np.ndarray  # [LIGHTS] luminance weight of each sample (L·dω / p)
+    strata: "LightStrata"  # the visibility hint's bright and sky strata (runtime/shading/visibility.py)
     env: np.ndarray  # the map (background lookups)
 
 
@@ -156,11 +154,10 @@ def _ggx_level(src: np.ndarray, rough: float, h: int) -> np.ndarray:
     return pre.reshape(h, 2 * h, 3)
 
 
-def prepare_env_map(env: np.ndarray, lights: int = LIGHTS) -> PreparedEnvMap:
-    """SH irradiance, the GGX pyramid and ``lights`` shadow-ray light samples of ``env`` (cached
-    by content and light count)."""
+def prepare_env_map(env: np.ndarray) -> PreparedEnvMap:
+    """The GGX pyramid and the light strata of ``env`` (irradiance and visibility; cached by content)."""
     env = np.ascontiguousarray(env, np.float32)
-    key = hashlib.sha1(env.tobytes()).digest() + np.asarray(env.shape + (int(lights),), np.int64).tobytes()
+    key = hashlib.sha1(env.tobytes()).digest() + np.asarray(env.shape, np.int64).tobytes()
     hit = _CACHE.get(key)
     if hit is not None:
         _CACHE.move_to_end(key)
@@ -173,9 +170,7 @@ def prepare_env_map(env: np.ndarray, lights: int = LIGHTS) -> PreparedEnvMap:
     for rough, (h, hs) in zip(PYRAMID_ROUGHNESS, _PYRAMID_RES):
         lvl = sources[hs] if rough == 0.0 else _ggx_level(sources[hs], rough, h)
         levels.append(lvl if lvl.shape[:2] == _STORE else resample_env(lvl, *_STORE))
-    dirs, w = env_light_samples(env, int(lights), seed=0)  # the SSRT baseline's sampler, one definition
-    lum = w @ _LUMA
-    prep = PreparedEnvMap((sh * _SH_BAND[:, None]), np.stack(levels).astype(np.float32), dirs, lum, env)
+    prep = PreparedEnvMap((sh * _SH_BAND[:, None]), np.stack(levels).astype(np.float32), light_strata(env), env)
     _CACHE[key] = prep
     while len(_CACHE) > _CACHE_SIZE:
         _CACHE.popitem(last=False)
@@ -202,117 +197,6 @@ def _pyramid_lookup(pyr: np.ndarray, dirs: np.ndarray, rough: np.ndarray) -> np.
         return top * (1 - fy) + bot * fy
 
     return bilinear(lo) * (1 - t) + bilinear(lo + 1) * t
-
-
-def _march(state: tuple, steps_t: np.ndarray, flat_depth: np.ndarray, H: int, W: int, thickness: np.float32,
-           occluded: np.ndarray) -> None:
-    """March one batch of shadow rays through the depth buffers; sets ``occluded[rid]`` on a hit.
-
-    ``state`` = (``[8, N]`` rows E, G, A, B, C, D, c0, r0; base; rid), per ray: the view-space depth along
-    the ray −z(t) = E + G·t and the projective numerators of its pixel column / row,
-    col = W/2 + (A + B·t)/(E + G·t), row = H/2 − (C + D·t)/(E + G·t) (the pinhole projection with the
-    frame's pixel scales folded in, so a step costs one division), and (c0, r0) = (A/E, C/E), its
-    origin's offsets from the frame's centre in pixels; ``base`` the offset of the ray's frame in
-    ``flat_depth``; ``rid`` the flat (pixel, light) index into ``occluded``. A step counts as a hit
-    only once the ray has left its origin's pixel neighbourhood, ≥ :data:`START_PX` pixels away
-    (the contact-shadow start offset of screen-space tracers): within it the depth the ray is
-    tested against is the origin's own surface, sampled on the pixel grid, and a grazing or
-    noisy surface then shadows itself (measured on the shipped sample clip's estimated buffers at
-    the ``fast`` tier's 24 steps: isolated pixels of visibility < 0.3 of their 5×5 median, 1,567
-    without the offset, 663 with it; 2026-12-20). Rays leave the batch as they hit or leave the frame."""
-    fs, base, rid = state
-    half_w, half_h, one, start = np.float32(W * 0.5), np.float32(H * 0.5), np.float32(1.0), np.float32(START_PX)
-    for t in steps_t:
-        if rid.size == 0:
-            break
-        E, G, A, B, C, D, c0, r0 = fs
-        qz = E + G * t
-        front = qz > 1e-4
-        inv = one / np.where(front, qz, one)
-        cx, cy = (A + B * t) * inv, (C + D * t) * inv  # offsets from the frame's centre, pixels
-        col = np.floor(half_w + cx).astype(np.int32).view(np.uint32)  # < 0 wraps past W
-        row = np.floor(half_h - cy).astype(np.int32).view(np.uint32)
-        inside = front & (col < W) & (row < H)
-        away = np.maximum(np.abs(cx - c0), np.abs(cy - r0)) >= start
-        zb = flat_depth[base + np.minimum(row, H - 1).astype(np.int32) * W + np.minimum(col, W - 1).astype(np.int32)]
-        hit = inside & away & (zb > 0) & (qz > zb * np.float32(1.001)) & (qz < zb + thickness)
-        occluded[rid[hit]] = True
-        keep = inside & ~hit
-        # a ray that left the frame stays out (the frustum is convex) and one that hit is already
-        # marked, so dropping them is only worth its gather once enough of the batch is done
-        if np.count_nonzero(keep) < 0.85 * keep.size:
-            idx = np.flatnonzero(keep)
-            fs, base, rid = np.take(fs, idx, axis=1), base[idx], rid[idx]
-
-
-def _visibility(depth: np.ndarray, cover: np.ndarray, n_c: np.ndarray, to_env: np.ndarray, fov: np.ndarray,
-                prep: PreparedEnvMap, steps: int = STEPS, threads: int = 1) -> np.ndarray:
-    """Light-weighted unoccluded fraction of the light samples, ``[F, H, W]`` (1 off-surface).
-
-    Shadow rays from every covered pixel of every frame toward each light sample above its
-    horizon, marched in view space through that frame's depth buffer; a step is a hit where
-    the ray point lies behind the buffer by less than a thickness of half the clip's depth
-    extent. The covered pixels of the clip are taken in chunks of about :data:`_RAYS_PER_CHUNK`
-    rays (:func:`_visibility_chunk`), ``threads`` chunks marched in parallel (numpy releases the
-    GIL in its loops). Every ray is independent, so the result depends neither on ``threads``
-    nor on the chunks, and the memory is that of ``threads`` chunks, whatever the clip's length,
-    size or light count (all rays at once held ~200 bytes a ray: 2.9 GB for 12 frames of 171×128
-    at 48 lights).
-    """
-    F, H, W = depth.shape
-    vis = np.ones((F, H, W), np.float32)
-    fi, yi, xi = np.nonzero(cover)
-    if fi.size == 0:
-        return vis
-    tan_y = np.tan(np.radians(fov) / 2.0).astype(np.float32)
-    sx, sy = (0.5 * W / (tan_y * (W / H)))[fi], (0.5 * H / tan_y)[fi]  # pixels per unit of x/z, y/z
-    z = depth[fi, yi, xi].astype(np.float32)
-    ray = np.stack([((xi + 0.5) / W * 2 - 1) / (2 * sx / W), (1 - (yi + 0.5) / H * 2) / (2 * sy / H),
-                    -np.ones_like(z)], -1).astype(np.float32)
-    n = n_c[fi, yi, xi].astype(np.float32)
-    P = ray * z[:, None] + n * (2e-3 * z)[:, None]  # view space (P.z = −Z), off the surface
-    scale = max(float(z.max() - z.min()), 0.1 * float(z.mean()))
-    l_cam = np.einsum("kj,fji->fki", prep.light_dirs, to_env).astype(np.float32)  # [F, K, 3]
-    march = dict(l_cam=l_cam, lum=prep.light_lum[None, :].astype(np.float32), flat_depth=depth.reshape(-1),
-                 steps_t=(scale * (np.arange(1, steps + 1) / steps) ** 1.5).astype(np.float32), H=H, W=W,
-                 thickness=np.float32(0.5 * scale))
-    per = max(1, _RAYS_PER_CHUNK // max(1, l_cam.shape[1]))  # pixels per chunk
-    chunks = [slice(s, s + per) for s in range(0, fi.size, per)]
-
-    def run(sl: slice) -> None:  # disjoint pixels: no two chunks write one element of vis
-        vis[fi[sl], yi[sl], xi[sl]] = _visibility_chunk(fi[sl], n[sl], P[sl], sx[sl], sy[sl], **march)
-
-    workers = max(1, min(int(threads), len(chunks), fi.size * l_cam.shape[1] // _RAYS_PER_THREAD + 1))
-    if workers == 1:
-        for sl in chunks:
-            run(sl)
-    else:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(workers) as pool:
-            list(pool.map(run, chunks))
-    return vis
-
-
-def _visibility_chunk(fi: np.ndarray, n: np.ndarray, P: np.ndarray, sx: np.ndarray, sy: np.ndarray, l_cam, lum,
-                      flat_depth, steps_t, H: int, W: int, thickness: np.float32) -> np.ndarray:
-    """:func:`_visibility` of ``M`` covered pixels (frame ``fi``, camera-space normal ``n``, ray origin
-    ``P``, pixel scales ``sx``, ``sy``; each ``[M]`` or ``[M, 3]``) → their visibility ``[M]``."""
-    cos = np.maximum(np.einsum("mi,mki->mk", n, l_cam[fi]), 0.0)  # [M, K]
-    w = cos * lum
-    den = w.sum(axis=1)
-    m_idx, k_idx = np.nonzero(cos > 0)  # the rays worth marching
-    occluded = np.zeros(cos.size, bool)
-    Lr, Pm = l_cam[fi[m_idx], k_idx], P[m_idx]
-    sxr, syr = sx[m_idx].astype(np.float32), sy[m_idx].astype(np.float32)
-    E0 = -Pm[:, 2]
-    state = (np.stack([E0, -Lr[:, 2], Pm[:, 0] * sxr, Lr[:, 0] * sxr, Pm[:, 1] * syr, Lr[:, 1] * syr,
-                       Pm[:, 0] * sxr / E0, Pm[:, 1] * syr / E0]),
-             (fi[m_idx] * (H * W)).astype(np.int32), m_idx * cos.shape[1] + k_idx)
-    del Lr, Pm, sxr, syr, E0, m_idx, k_idx
-    _march(state, steps_t, flat_depth, H, W, thickness, occluded)
-    num = (w * ~occluded.reshape(cos.shape)).sum(axis=1)
-    return np.where(den > 1e-12, num / np.maximum(den, 1e-12), 1.0)
 
 
 def radiance_hints(gbuffers: dict, env: np.ndarray, cam_to_world: np.ndarray, fov_y_deg, env_to_world=None,
@@ -363,10 +247,11 @@ def radiance_hints(gbuffers: dict, env: np.ndarray, cam_to_world: np.ndarray, fo
     nov = np.clip(np.abs(nov), 1e-4, 1.0)
     r_c = 2.0 * nov[..., None] * n_c - v_c
 
-    prep = prepare_env_map(env, q.lights)
+    prep = prepare_env_map(env)
     def to_env_px(d):  # camera → env-local, per frame: d @ to_envᵀ (one batched matmul)
         return np.matmul(d.reshape(F, H * W, 3), to_env.transpose(0, 2, 1)).reshape(F, H, W, 3)
-    irradiance = np.maximum(sh9_basis(to_env_px(n_c)) @ prep.sh_irradiance.astype(np.float32), 0.0)
+    n_env = to_env_px(n_c)
+    irradiance = np.maximum(sh9_basis(n_env) @ prep.sh_irradiance.astype(np.float32), 0.0)
     kd = (1.0 - metal)[..., None] * base
     diffuse = kd * irradiance / np.pi
     f0 = 0.04 * (1.0 - metal)[..., None] + base * metal[..., None]
@@ -375,11 +260,16 @@ def radiance_hints(gbuffers: dict, env: np.ndarray, cam_to_world: np.ndarray, fo
     background = sample_env(prep.env, to_env_px(rays))
     if gbuffers.get("depth") is not None:
         depth = (np.asarray(gbuffers["depth"], np.float32) * inv_a)[..., 0]
-        visibility = _visibility(depth, (a[..., 0] > 0.5) & (depth > 0), n_c, to_env, fov, prep, q.steps,
-                                 threads)[..., None]
+        vis, v_b, v_s = estimate_visibility(depth, (a[..., 0] > 0.5) & (depth > 0), n_c, to_env, fov, prep.strata,
+                                            q.lights, q.steps, threads, strata_maps=True)
+        visibility = vis[..., None]
+        e_b, e_s = prep.strata.irradiance(n_env)  # each stratum's share, per colour channel
+        share = (e_b * v_b[..., None] + e_s * v_s[..., None]) / np.maximum(e_b + e_s, 1e-30)
+        shadowed = diffuse * np.where(e_b + e_s > 0, share, visibility)
     else:
         visibility = np.ones((F, H, W, 1), np.float32)
-    composite = np.maximum(a * (diffuse * visibility + specular) + (1.0 - a) * background, 0.0)
+        shadowed = diffuse
+    composite = np.maximum(a * (shadowed + specular) + (1.0 - a) * background, 0.0)
     out = {"diffuse": diffuse, "specular": specular, "visibility": visibility, "background": background,
            "composite": composite}
     return {k: np.ascontiguousarray(v, np.float32) for k, v in out.items()}
