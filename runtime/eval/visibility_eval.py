@@ -4,8 +4,10 @@ synthetic split's true G-buffers, against its path-traced frames.
 
     python -m diffren.runtime.eval.visibility_eval SPLIT [SPLIT …] --out results/visibility.md
 
-Per clip: tone-mapped PSNR of split-sum and of the preview over surface pixels (runtime/eval/evaluate.py's
-protocol), the seconds each took (measured in this run, interleaved), and the visibility hint's
+Per clip: tone-mapped PSNR of split-sum (runtime/shading/classic.py), of the preview's own split-sum
+with the visibility hint set to 1 (its specular from the hints' GGX pyramid: the two split-sums differ
+by a few tenths of a dB on glossy clips, which is not visibility's doing) and of the preview, over
+surface pixels (runtime/eval/evaluate.py's protocol), the seconds each took (measured in this run, interleaved), and the visibility hint's
 **specks** — covered pixels whose visibility is below 0.3 of their 5×5 median (isolated dark pixels: a
 surface shadowing itself). Means by clip kind (objects / scenes / the version-3 layouts) and a
 picture per split (path-traced | split-sum | preview | visibility, each clip's middle frame).
@@ -60,12 +62,16 @@ def clip_row(path: Path, threads: int) -> tuple[dict, np.ndarray]:
     h = hints.radiance_hints(gb, clip.env, camera_matrices(clip.cameras, F), camera_fovs(clip.cameras, F),
                              env_rotations(clip.env_to_world, F), a, threads=threads)
     t_pv = time.perf_counter() - t
+    unshadowed = hints.radiance_hints({k: v for k, v in gb.items() if k != "depth"}, clip.env,  # visibility 1
+                                      camera_matrices(clip.cameras, F), camera_fovs(clip.cameras, F),
+                                      env_rotations(clip.env_to_world, F), a)["composite"]
     cover = (a[..., 0] > 0.5) & (gb["depth"][..., 0] > 0)
     env = s.get("env", {})
     row = {"clip": path.name, "kind": str(s.get("layout") or s.get("kind", "unknown")), "env": env.get("kind"),
            "sun_elevation_deg": (float(np.degrees(np.arcsin(np.clip(env["sun_dir"][1], -1, 1))))
                                  if "sun_dir" in env else None),
            "splitsum_psnr": image_scores(ss, gt, a)["psnr"], "preview_psnr": image_scores(h["composite"], gt, a)["psnr"],
+           "unshadowed_psnr": image_scores(unshadowed, gt, a)["psnr"],
            "splitsum_s": t_ss, "preview_s": t_pv, "specks": specks(h["visibility"][..., 0], cover),
            "covered": int(cover.sum())}
     f = F // 2
@@ -98,11 +104,12 @@ def to_markdown(report: dict) -> str:
             lines.append(f"| {kind} | {len(rs)} | {_mean(rs, 'splitsum_psnr'):.2f} | {_mean(rs, 'preview_psnr'):.2f} | "
                          f"{np.mean(d):+.2f} ({min(d):+.2f}) | {sum(x < 0 for x in d)} | {_mean(rs, 'specks'):.1f} | "
                          f"{_mean(rs, 'splitsum_s'):.2f} | {_mean(rs, 'preview_s'):.2f} |")
-        lines += ["", "| clip | kind | env | sun elevation | split-sum dB | preview dB | specks |", "|---|---|---|---|---|---|---|"]
+        lines += ["", "| clip | kind | env | sun elevation | split-sum dB | preview's split-sum, visibility 1 dB | preview dB "
+                  "| specks |", "|---|---|---|---|---|---|---|---|"]
         for r in rows:
             sun = f"{r['sun_elevation_deg']:.0f}°" if r["sun_elevation_deg"] is not None else "–"
             lines.append(f"| {r['clip']} | {r['kind']} | {r['env']} | {sun} | {r['splitsum_psnr']:.2f} | "
-                         f"{r['preview_psnr']:.2f} | {r['specks']} |")
+                         f"{r.get('unshadowed_psnr', float('nan')):.2f} | {r['preview_psnr']:.2f} | {r['specks']} |")
         if report.get("pictures", {}).get(split):
             lines += ["", f"![{split}]({report['pictures'][split]}) path-traced | split-sum | preview | visibility", ""]
         lines.append("")

@@ -250,8 +250,14 @@ def sky_irradiance(n_env: np.ndarray, strata: LightStrata) -> np.ndarray:
 def depth_buffers(depth: np.ndarray, cover: np.ndarray, fov: np.ndarray) -> np.ndarray:
     """What the march tests against, ``[3, F·H·W]`` float32, per pixel:
 
-    * the view-space depth Z (0 off-surface);
-    * the slope bias — the largest depth change to a 4-neighbour on the same surface (within 5 %);
+    * the view-space depth Z of an occluder (0 off-surface, and 0 on a pixel that straddles a depth edge:
+      one whose depth lies between its two neighbours' on an axis where they differ by over 25 %, and
+      which is on no plane with them — its depth, the mean over the pixel's footprint, is a blend of the
+      near body and the far one, a surface that is not there, and a ray passing behind the body must not
+      stop on it);
+    * the slope bias — the largest depth change to a 4-neighbour on the same surface (within 5 % of Z,
+      or on one plane with the opposite neighbour, linear in 1/Z: a floor seen at a grazing angle changes
+      depth by more than 5 % a pixel, and must neither shadow itself nor count as an edge);
     * the thickness of the surface behind it: max(THICKNESS·Z, twice the distance to the nearest depth
       edge, in the scene's units at Z). A body is taken to be about as deep as it is wide on screen, so a
       large box stops the rays that enter it through a face out of view, while the rays that pass behind
@@ -262,21 +268,30 @@ def depth_buffers(depth: np.ndarray, cover: np.ndarray, fov: np.ndarray) -> np.n
 
     F, H, W = depth.shape
     z = np.where(cover, depth, 0.0).astype(np.float32)
+    w = np.where(z > 0, 1.0 / np.maximum(z, 1e-30), 0.0).astype(np.float32)  # 1/Z: linear on screen for a plane
     slope = np.zeros_like(z)
     edge = ~cover.copy()
+    mixed = np.zeros(z.shape, bool)
     for axis in (1, 2):
         for shift in (1, -1):
             nb = np.roll(z, shift, axis=axis)
             d = np.abs(nb - z)
-            same = (nb > 0) & (z > 0) & (d < 0.05 * z)
+            w_nb, w_op = np.roll(w, shift, axis=axis), np.roll(w, -shift, axis=axis)
+            planar = (w_op > 0) & (np.abs(w_nb - 2.0 * w + w_op) <= 0.1 * np.abs(w_nb - w))
+            same = (nb > 0) & (z > 0) & ((d < 0.05 * z) | planar)
             slope = np.maximum(slope, np.where(same, d, 0.0))
             edge |= (z > 0) & ~same & (nb < z)  # the far side of a depth edge: where a body's silhouette ends
+        a, b = np.roll(z, 1, axis=axis), np.roll(z, -1, axis=axis)
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        w_a, w_b = np.roll(w, 1, axis=axis), np.roll(w, -1, axis=axis)
+        on_plane = np.abs(w_a - 2.0 * w + w_b) <= 0.1 * np.maximum(np.abs(w_a - w), np.abs(w_b - w))
+        mixed |= (lo > 0) & (z > 0) & (hi > 1.25 * lo) & (z > 1.05 * lo) & (1.05 * z < hi) & ~on_plane
     px_per_unit = 0.5 * H / np.tan(np.radians(np.asarray(fov, np.float64)) / 2.0)  # [F], at Z = 1
     thick = np.empty_like(z)
     for f in range(F):
         dist = cv2.distanceTransform((~edge[f]).astype(np.uint8), cv2.DIST_L2, 3)
         thick[f] = np.maximum(THICKNESS * z[f], 2.0 * dist * z[f] / np.float32(px_per_unit[f]))
-    return np.stack([z.reshape(-1), slope.reshape(-1), thick.reshape(-1)])
+    return np.stack([np.where(mixed, 0.0, z).reshape(-1), slope.reshape(-1), thick.reshape(-1)])
 
 
 def march(state: tuple, steps: int, flat_depth: np.ndarray, H: int, W: int, occluded: np.ndarray) -> None:
