@@ -198,3 +198,21 @@ def test_sample_set_is_fixed_across_frames():
                        np.repeat(cover[..., None].astype(np.float32), 2, 0))["visibility"]
     np.testing.assert_array_equal(h[0], h[1])
     assert (h[0] < 0.5).any()
+
+
+def test_no_pixel_faces_the_light():
+    """A wall facing the camera with the sun behind it: no pixel has a bright light to march toward, and
+    the hint is the sky's alone (this crashed once: a frame with no bright ray to rotate)."""
+    env, _ = sun_sky_env()
+    d = equirect_directions(*env.shape[:2])
+    sun = np.array([0.0, 0.3, -1.0]) / np.linalg.norm([0.0, 0.3, -1.0])  # behind a wall that faces +z
+    env = np.where(d[..., 1:2] > 0, 1.0, 0.0) * np.ones(3, np.float32)
+    j, i = np.unravel_index(np.argmax(d.reshape(-1, 3) @ sun), d.shape[:2])
+    env[j, i] = 1e4
+    F = 2
+    depth = np.full((F, H, W, 1), 3.0, np.float32)
+    normal = np.broadcast_to(np.float32([0, 0, 1]), (F, H, W, 3)).copy()
+    gb = {"normal": normal, "depth": depth, "albedo": np.full((F, H, W, 3), 0.5, np.float32)}
+    vis = radiance_hints(gb, env.astype(np.float32), np.broadcast_to(np.eye(4), (F, 4, 4)), FOV, None,
+                         np.ones((F, H, W, 1), np.float32), HintQuality(8, 12))["visibility"]
+    assert np.all(np.isfinite(vis)) and np.allclose(vis, 1.0)  # a lone plane occludes nothing

@@ -316,6 +316,7 @@ def march(state: tuple, steps: int, flat_depth: np.ndarray, H: int, W: int, occl
     itself). Rays leave the batch as they hit or leave the frame."""
     fs, base, rid = state
     half_w, half_h, start = np.float32(W * 0.5), np.float32(H * 0.5), np.float32(START_PX)
+    z_buf, slope_buf, thick_buf = flat_depth
     for i in range(1, int(steps) + 1):
         if rid.size == 0:
             break
@@ -326,9 +327,9 @@ def march(state: tuple, steps: int, flat_depth: np.ndarray, H: int, W: int, occl
         row = np.floor(half_h - (r0 + s * uy)).astype(np.int32).view(np.uint32)
         inside = (col < W) & (row < H)
         at = base + np.minimum(row, H - 1).astype(np.int32) * W + np.minimum(col, W - 1).astype(np.int32)
-        zb = flat_depth[0, at]
-        hit = (inside & (s >= start) & (zb > 0) & (qz > zb * np.float32(1.001) + flat_depth[1, at])
-               & (qz < zb + flat_depth[2, at] + np.abs(qz - q_prev)))
+        zb = np.take(z_buf, at)  # np.take, not fancy indexing: it lets go of the GIL, so threads march in parallel
+        hit = (inside & (s >= start) & (zb > 0) & (qz > zb * np.float32(1.001) + np.take(slope_buf, at))
+               & (qz < zb + np.take(thick_buf, at) + np.abs(qz - q_prev)))
         occluded[rid[hit]] = True
         fs[8] = qz
         keep = inside & ~hit
@@ -378,8 +379,11 @@ def _rotate(fi: np.ndarray, v: np.ndarray, mats: np.ndarray, inverse: bool) -> n
     out = np.empty_like(v, dtype=np.float32)
     cuts = np.flatnonzero(np.diff(fi)) + 1
     for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, fi.size]):
+        if hi == lo:  # no vectors at all (e.g. no pixel faces the one light)
+            continue
         R = mats[fi[lo]]
-        out[lo:hi] = v[lo:hi] @ (R if inverse else R.T)  # rows: (Rᵀ d)ᵀ = d·R, (R d)ᵀ = d·Rᵀ
+        # rows: (Rᵀ d)ᵀ = d·R, (R d)ᵀ = d·Rᵀ; as one [m·k, 3] product (a 3-d operand is m small ones)
+        out[lo:hi] = (v[lo:hi].reshape(-1, 3) @ (R if inverse else R.T)).reshape(v[lo:hi].shape)
     return out
 
 
