@@ -62,13 +62,15 @@ def test_rays_projection_and_triangulation_are_exact():
     np.testing.assert_allclose(pixel_to_ray(cam_i, H, W, np.array([7.0]), np.array([11.0]))[0], grid[11, 7], atol=1e-12)
 
 
-def test_triangulated_depth_matches_the_truth_within_the_correspondence_bound():
-    """Mean abs-rel on confident pixels ≤ δ / (f·θ): δ = 0.5 px of correspondence error (DIS at 2×), f the
-    focal length in pixels, θ the baseline angle of the nearest neighbour frame (stereo's δZ/Z ≈ δ·Z/(f·b))."""
+@pytest.mark.parametrize("method", ["sweep", "flow"])
+def test_triangulated_depth_matches_the_truth_within_the_correspondence_bound(method):
+    """Mean abs-rel on confident pixels ≤ δ / (f·θ): δ = 0.5 px of correspondence error (DIS at 2×; the
+    sweep's planes are finer), f the focal length in pixels, θ the baseline angle of the nearest neighbour
+    frame (stereo's δZ/Z ≈ δ·Z/(f·b))."""
     span, frames = 30.0, 6
     cams = _orbit(span, frames)
     rgb, Z = _scene(cams)
-    hint, rec = MultiViewDepth()(rgb, cams)
+    hint, rec = MultiViewDepth(MultiViewConfig(method=method))(rgb, cams)
     assert hint is not None and rec["hint"]
     cov = Z > 0
     conf = (hint.confidence >= 0.5) & cov
@@ -201,3 +203,25 @@ def test_multiview_eval_fits():
     assert _absrel(2.0 * t + 0.5, t, m, "scale-shift") < 1e-9
     assert _absrel(3.0 * t, t, m, "scale") < 1e-9
     assert abs(_absrel(1.1 * t, t, m, "none") - 0.1) < 1e-9
+
+
+def test_plane_sweep_depth_is_within_half_a_plane_of_the_truth():
+    """runtime/stages/plane_sweep.py alone: on confident pixels the depth is off by less than half the sweep's
+    plane spacing (before the sub-plane refinement): |Δ(1/Z)| ≤ step/2, i.e. abs-rel ≤ step·Z/2 per pixel, the
+    planes being uniform in 1/Z with step = 1/Z_near / planes; and most covered pixels are confident."""
+    from diffren.runtime.stages.multiview import _gray8
+    from diffren.runtime.stages.plane_sweep import SweepConfig, _inverse_depths, _neighbours, plane_sweep_depth
+
+    cams = _orbit(12.0, 6)
+    rgb, Z = _scene(cams)
+    cfg = SweepConfig()
+    depth, conf, par = plane_sweep_depth([_gray8(f).astype(np.float32) / 255.0 for f in rgb], cams, cfg)
+    cov = Z > 0
+    ok = cov & (conf >= 0.5)
+    assert ok.sum() >= 0.4 * cov.sum() and par.size and (conf >= 0).all() and (conf <= 1).all()
+    rel = np.abs(depth - Z) / np.maximum(Z, 1e-9)
+    for i in range(len(cams)):
+        step = _inverse_depths(cams, i, _neighbours(i, len(cams), cfg.neighbours), H, W, cfg)[0]
+        bound = 0.5 * step * Z[i][ok[i]]
+        assert np.mean(rel[i][ok[i]] <= bound) >= 0.9, i  # occlusion boundaries may miss
+        assert rel[i][ok[i]].mean() <= bound.mean(), (rel[i][ok[i]].mean(), bound.mean())

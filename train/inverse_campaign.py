@@ -434,9 +434,10 @@ def evaluate(net: PixelInverseNet, tune_clips: list[dict], per_frame: bool = Tru
     return out
 
 
-def score_shipped(tune_clips: list[dict], split: Path, bundle=None, threads: int = 1) -> dict:
-    """The shipped bundle's default decomposition (the det. path with its post-stages, the clip's cameras)
-    on the same tuning clips and metrics: the figure the campaign's network has to beat to be shipped."""
+def score_shipped(tune_clips: list[dict], split: Path, bundle=None, threads: int = 1, estimator: str = "latent") -> dict:
+    """A bundle's decomposition (the det. path with its post-stages, the clip's cameras) on the same tuning
+    clips and metrics: with the shipped bundle's latent estimator, the figure the campaign's network has to
+    beat to be shipped; with ``estimator="pixel"``, the campaign's network as ``decompose`` runs it."""
     from diffren.runtime.models.bundle import load_bundle
     from diffren.runtime.pipelines.renderer import Renderer
     from diffren.runtime.io.formats import read_clip
@@ -446,7 +447,7 @@ def score_shipped(tune_clips: list[dict], split: Path, bundle=None, threads: int
     rows, floorless = [], []
     for c in tune_clips:
         clip = read_clip(split / str(c["name"]))
-        gb = renderer.decompose(clip.buffers["rgb"], det=True, cameras=clip.cameras)
+        gb = renderer.decompose(clip.buffers["rgb"], det=True, cameras=clip.cameras, estimator=estimator)
         a = gb["alpha"]
         inv = np.where(a > 1e-3, 1.0 / np.maximum(a, 1e-3), 0.0)
         pred = {k: gb[k] * inv for k in ("albedo", "normal", "depth", "roughness", "metallic")}
@@ -605,6 +606,12 @@ class Campaign:
         if not pool.clips:
             raise DiffrenError(f"{a.data}: no training clips")
         print(f"[campaign] {len(pool.clips)} training clips, {len(tune)} tuning clips", flush=True)
+        had = int(self.state.get("train_clips", 0))
+        if len(pool.clips) < had:  # a resume whose data directory is gone: it regrows 16 clips a render
+            print(f"[campaign] the state trained on {had} clips and {a.data} holds {len(pool.clips)}; render them "
+                  f"back beside the campaign (picked up at its next render): python -m diffren.synth.cli --out "
+                  f"{a.data} --clips {had} --seed {a.data_seed} --kind {a.kind} --spp {a.spp} --aov-spp "
+                  f"{a.aov_spp} --threads 1", flush=True)
         for s in (signal.SIGTERM, signal.SIGINT):
             signal.signal(s, self._on_signal)
         deadline = time.time() + a.hours * 3600

@@ -53,8 +53,8 @@ def _as_video(rgb: np.ndarray) -> np.ndarray:
     return srgb_decode(y8 / 255.0)
 
 
-def clip_scores(clip) -> dict | None:
-    from diffren.runtime.stages.multiview import MultiViewDepth
+def clip_scores(clip, method: str = "sweep") -> dict | None:
+    from diffren.runtime.stages.multiview import MultiViewConfig, MultiViewDepth
     from diffren.runtime.stages.poses import estimate_poses
 
     s = clip.meta.get("synth", {})
@@ -66,7 +66,8 @@ def clip_scores(clip) -> dict | None:
     out = {"name": clip.path.name if clip.path else "", "layout": s.get("layout", s.get("kind")),
            "camera_path": s["camera_path"]}
     t0 = time.perf_counter()
-    hint, rec = MultiViewDepth()(clip.buffers["rgb"], clip.cameras)
+    stage = MultiViewDepth(MultiViewConfig(method=method))
+    hint, rec = stage(clip.buffers["rgb"], clip.cameras)
     out["seconds"] = time.perf_counter() - t0
     if hint is not None:
         m = cov & (hint.confidence >= 0.5)
@@ -77,7 +78,7 @@ def clip_scores(clip) -> dict | None:
     video = _as_video(clip.buffers["rgb"])
     cams, prec = estimate_poses(video, 40.0)
     if cams is not None:
-        hv, _ = MultiViewDepth()(video, cams)
+        hv, _ = stage(video, cams)
         if hv is not None:
             m = cov & (hv.confidence >= 0.5)
             out.update(video_hinted=float(m.sum() / max(cov.sum(), 1)),
@@ -87,12 +88,12 @@ def clip_scores(clip) -> dict | None:
     return out
 
 
-def evaluate(split: Path, max_clips: int | None = None) -> dict:
+def evaluate(split: Path, max_clips: int | None = None, method: str = "sweep") -> dict:
     from diffren.runtime.io.formats import read_clip
 
     rows = []
     for d in sorted(Path(split).glob("clip_?????"))[:max_clips]:
-        r = clip_scores(read_clip(d))
+        r = clip_scores(read_clip(d), method)
         if r is not None:
             rows.append(r)
 
@@ -101,15 +102,21 @@ def evaluate(split: Path, max_clips: int | None = None) -> dict:
         return float(np.mean(v)) if v else float("nan")
 
     keys = ("hinted", "known_ss", "known_metric", "video_hinted", "video_ss", "video_scale", "seconds")
-    return {"split": str(split), "clips": len(rows), "date": time.strftime("%Y-%m-%d"), "rows": rows,
+    from diffren.runtime.cpu import isa_summary
+
+    return {"split": str(split), "clips": len(rows), "date": time.strftime("%Y-%m-%d"), "method": method,
+            "cpu": isa_summary(), "rows": rows,
             "mean": {k: mean(k) for k in keys}}
 
 
 def markdown(res: dict) -> str:
     m = res["mean"]
+    method = res.get("method", "sweep")
+    how = {"sweep": "plane sweep, runtime/stages/plane_sweep.py",
+           "flow": "optical flow + triangulation, runtime/stages/multiview.py"}[method]
     lines = [f"# Depth from the clip's own motion ({res['clips']} moving-camera clips of {Path(res['split']).name}), "
-             f"{res['date']}", "", f"`python -m diffren.runtime.eval.multiview_eval {res['split']} --out "
-             "results/multiview.md` (runtime/eval/multiview_eval.py). Depth abs-rel on the covered pixels with a "
+             f"{res['date']}", "", f"`python -m diffren.runtime.eval.multiview_eval {res['split']} --method {method} --out "
+             f"results/multiview.md` ({how}; CPU {res.get('cpu', '?')}). Depth abs-rel on the covered pixels with a "
              "confident hint (confidence ≥ ½); means over the clips that get one.", "",
              "| | pixels with a hint | abs-rel, per-frame scale + shift | abs-rel, metric / one scale per clip |",
              "|---|---|---|---|",
@@ -132,8 +139,10 @@ def main(argv=None) -> int:
     p.add_argument("split")
     p.add_argument("--out", required=True, help="Markdown file (a .json beside it)")
     p.add_argument("--max-clips", type=int, default=None)
+    p.add_argument("--method", choices=("sweep", "flow"), default="sweep",
+                   help="the depth estimator (runtime/stages/multiview.py MultiViewConfig.method)")
     a = p.parse_args(argv)
-    res = evaluate(Path(a.split), a.max_clips)
+    res = evaluate(Path(a.split), a.max_clips, a.method)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(markdown(res))

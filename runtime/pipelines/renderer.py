@@ -64,21 +64,22 @@ class Tier(NamedTuple):
 
 
 #: Quality presets → :class:`Tier`; ``None`` = the classic renderer (zero steps). Measured on the
-#: 16 held-out v2 clips (2026-12-16; the current ladder: results/forward_ladder.md), tone-mapped PSNR of the forward render
-#: from ground-truth buffers: denoiser steps do not buy accuracy here (the guided decoder reads the
-#: full-resolution hints) — 12 × 24 hints: 29.55 dB at Euler × 2, 29.50 at × 4; 48 × 24: 29.67 at
-#: Euler × 4, 29.63 at × 15; 96 × 48: 29.74 at Euler × 4, 29.66 at Heun × 20 — and the sampled inverse
-#: renderer is better at Euler × 4 than at × 15 or Heun × 20 on every buffer (6 clips), while the
-#: visibility hint's light samples × march steps do buy accuracy. So the tiers sample Euler × 4 and
-#: the costlier ones buy finer hints; `fast` samples Euler × 2, which measured better than × 4 on
-#: both sides (forward 12 × 24: 29.55 vs 29.50 dB; sampled inverse, 6 clips: normals 24.0° vs 24.6°,
-#: roughness 0.180 vs 0.199) for half the denoiser time. (Euler × 15 is the official code's default;
-#: `--steps` / `--sampler` still override a tier's sampling, not its hints.)
+#: 16 held-out v2 clips (2026-12-24, AVX2, 1 thread; `python experiments/hint_quality_grid.py
+#: /work/data/eval --configs 2@8x24,2@16x48,4@16x24,4@32x48,2@32x48`), tone-mapped PSNR of the
+#: forward render from ground-truth buffers, and seconds per clip: denoiser steps do not buy
+#: accuracy here (the guided decoder reads the full-resolution hints) — 16 × 24 hints: 29.80 dB at
+#: Euler × 4 against 29.95 for 16 × 48 at × 2; 32 × 48: 29.91 at × 4, 29.96 at × 2 — while the
+#: visibility hint's rays × march steps do: 8 × 24 29.81 (1.03 s), 16 × 48 29.95 (1.38 s),
+#: 32 × 48 29.96 (1.78 s), all at Euler × 2. The sampled inverse renderer is also better at few
+#: steps (Euler × 2 against × 4, 6 clips: normals 24.0° vs 24.6°, roughness 0.180 vs 0.199). So
+#: every tier samples Euler × 2 and the costlier ones buy finer hints (the ladder:
+#: results/forward_ladder.md). (Euler × 15 is the official code's default; `--steps` /
+#: `--sampler` still override a tier's sampling, not its hints.)
 QUALITY_PRESETS: dict[str, Tier | None] = {
     "preview": None,
     "fast": Tier("euler", 2, HintQuality(lights=8, steps=24)),
-    "balanced": Tier("euler", 4, HintQuality(lights=16, steps=24)),
-    "best": Tier("euler", 4, HintQuality(lights=32, steps=48)),
+    "balanced": Tier("euler", 2, HintQuality(lights=16, steps=48)),
+    "best": Tier("euler", 2, HintQuality(lights=32, steps=48)),
 }
 DEFAULT_QUALITY = "balanced"
 #: Frames per denoiser window when the manifest has no ``train_frames`` (DESIGN §4: clips of 8).

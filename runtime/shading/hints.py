@@ -43,10 +43,15 @@ from diffren.runtime.encodings import equirect_directions, resample_env, sample_
 
 #: Hint names and channel counts, in the order the guided decoder reads them.
 HINTS: dict[str, int] = {"diffuse": 3, "specular": 3, "visibility": 1, "background": 3, "composite": 3}
-#: Roughness of each level of the prefiltered pyramid (level 0: the map itself).
-PYRAMID_ROUGHNESS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
-#: (target, source) equirect heights of each level's GGX convolution (width = 2 × height).
-_PYRAMID_RES = ((64, 64), (32, 32), (16, 32), (16, 16), (16, 16), (16, 16))
+#: Roughness of each level of the prefiltered pyramid (level 0: the map itself). The lobe narrows fastest
+#: near 0, where a blend of two levels is furthest from the lobe between them: 0.1 sits between the mirror
+#: and 0.2 (a near-mirror metal under a low sun: 39.83 -> 40.20 dB at visibility 1, the classic
+#: split-sum's 9 levels 40.12; experiments/pyramid_levels.py).
+PYRAMID_ROUGHNESS = (0.0, 0.1, 0.2, 0.4, 0.6, 0.8, 1.0)
+#: (target, source) equirect heights of each level's GGX convolution (width = 2 × height). Every lobe
+#: integrates a 32-high map at least: at 16 rows a sun 12° above the horizon moves by up to half a row
+#: (5.6°), which a rough lobe still shows (16.84 -> 17.01 dB on a rough, sun-lit object).
+_PYRAMID_RES = ((64, 64), (32, 32), (32, 32), (16, 32), (16, 32), (16, 32), (16, 32))
 #: Resolution every level is stored at (one gather for all pixels and levels).
 _STORE = (64, 128)
 #: Shadow rays per pixel and march steps of the visibility hint (the guided decoder was trained on

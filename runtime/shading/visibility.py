@@ -289,7 +289,8 @@ def depth_buffers(depth: np.ndarray, cover: np.ndarray, fov: np.ndarray) -> np.n
     px_per_unit = 0.5 * H / np.tan(np.radians(np.asarray(fov, np.float64)) / 2.0)  # [F], at Z = 1
     thick = np.empty_like(z)
     for f in range(F):
-        dist = cv2.distanceTransform((~edge[f]).astype(np.uint8), cv2.DIST_L2, 3)
+        # a frame with no silhouette at all (a wall filling it) has no distance: cap it at the frame's size
+        dist = np.minimum(cv2.distanceTransform((~edge[f]).astype(np.uint8), cv2.DIST_L2, 3), np.float32(H + W))
         thick[f] = np.maximum(THICKNESS * z[f], 2.0 * dist * z[f] / np.float32(px_per_unit[f]))
     return np.stack([np.where(mixed, 0.0, z).reshape(-1), slope.reshape(-1), thick.reshape(-1)])
 

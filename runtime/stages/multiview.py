@@ -1,5 +1,9 @@
-"""Depth from the clip's own motion: dense correspondence, triangulation with the clip's cameras, a
-per-pixel confidence, and edge-aware filling.
+"""Depth from the clip's own motion: depth with the clip's cameras, a per-pixel confidence, and edge-aware
+filling.
+
+The depth comes from one of two estimators (``MultiViewConfig.method``): ``"sweep"`` (the default), plane
+sweeping with a photometric cost over the neighbouring frames and a confidence from their geometric
+agreement (runtime/stages/plane_sweep.py), or ``"flow"``, dense correspondence and triangulation:
 
 For each frame i and each of its neighbours j (frames i ± ``stride``·k, k = 1 … ``neighbours``):
 
@@ -35,10 +39,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from diffren.runtime.geometry import camera_rays_world
+from diffren.runtime.stages.plane_sweep import SweepConfig, plane_sweep_depth
 
 
 @dataclass(frozen=True)
 class MultiViewConfig:
+    method: str = "sweep"  # "sweep": runtime/stages/plane_sweep.py; "flow": correspondence + triangulation
+    sweep: SweepConfig = SweepConfig()
     neighbours: int = 3
     stride: int = 1
     upsample: int = 2
@@ -225,6 +232,8 @@ class MultiViewDepth:
     """``(rgb [F, H, W, 3], cameras) -> (DepthHint | None, record)`` (module docstring)."""
 
     def __init__(self, config: MultiViewConfig = MultiViewConfig()):
+        if config.method not in ("sweep", "flow"):
+            raise ValueError(f"MultiViewConfig.method: 'sweep' or 'flow', not {config.method!r}")
         self.config = config
 
     def __call__(self, rgb: np.ndarray, cameras) -> tuple[DepthHint | None, dict]:
@@ -241,7 +250,11 @@ class MultiViewDepth:
         depth = np.zeros((F, H, W), np.float32)
         conf = np.zeros((F, H, W), np.float32)
         parallaxes = []
-        for i in range(F):
+        if cfg.method == "sweep":
+            raw, conf, par = plane_sweep_depth([g.astype(np.float32) / 255.0 for g in gray], cameras, cfg.sweep)
+            depth = np.stack([fill_edge_aware(raw[i], conf[i], gray[i], cfg.fill_radius, cfg.fill_eps) for i in range(F)])
+            parallaxes.append(par)
+        for i in range(F if cfg.method == "flow" else 0):
             js = [i + s * k * cfg.stride for k in range(1, cfg.neighbours + 1) for s in (-1, 1)]
             js = [j for j in js if 0 <= j < F]
             est, wts = [], []
