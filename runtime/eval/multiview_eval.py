@@ -53,7 +53,7 @@ def _as_video(rgb: np.ndarray) -> np.ndarray:
     return srgb_decode(y8 / 255.0)
 
 
-def clip_scores(clip, method: str = "sweep") -> dict | None:
+def clip_scores(clip, method: str = "flow") -> dict | None:
     from diffren.runtime.stages.multiview import MultiViewConfig, MultiViewDepth
     from diffren.runtime.stages.poses import estimate_poses
 
@@ -88,7 +88,7 @@ def clip_scores(clip, method: str = "sweep") -> dict | None:
     return out
 
 
-def evaluate(split: Path, max_clips: int | None = None, method: str = "sweep") -> dict:
+def evaluate(split: Path, max_clips: int | None = None, method: str = "flow") -> dict:
     from diffren.runtime.io.formats import read_clip
 
     rows = []
@@ -111,7 +111,7 @@ def evaluate(split: Path, max_clips: int | None = None, method: str = "sweep") -
 
 def markdown(res: dict) -> str:
     m = res["mean"]
-    method = res.get("method", "sweep")
+    method = res.get("method", "flow")
     how = {"sweep": "plane sweep, runtime/stages/plane_sweep.py",
            "flow": "optical flow + triangulation, runtime/stages/multiview.py"}[method]
     lines = [f"# Depth from the clip's own motion ({res['clips']} moving-camera clips of {Path(res['split']).name}), "
@@ -139,7 +139,7 @@ def main(argv=None) -> int:
     p.add_argument("split")
     p.add_argument("--out", required=True, help="Markdown file (a .json beside it)")
     p.add_argument("--max-clips", type=int, default=None)
-    p.add_argument("--method", choices=("sweep", "flow"), default="sweep",
+    p.add_argument("--method", choices=("flow", "sweep"), default="flow",
                    help="the depth estimator (runtime/stages/multiview.py MultiViewConfig.method)")
     a = p.parse_args(argv)
     res = evaluate(Path(a.split), a.max_clips, a.method)

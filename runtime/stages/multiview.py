@@ -1,9 +1,13 @@
 """Depth from the clip's own motion: depth with the clip's cameras, a per-pixel confidence, and edge-aware
 filling.
 
-The depth comes from one of two estimators (``MultiViewConfig.method``): ``"sweep"`` (the default), plane
-sweeping with a photometric cost over the neighbouring frames and a confidence from their geometric
-agreement (runtime/stages/plane_sweep.py), or ``"flow"``, dense correspondence and triangulation:
+The depth comes from one of two estimators (``MultiViewConfig.method``): ``"flow"`` (the default), dense
+correspondence and triangulation, below; or ``"sweep"``, plane sweeping with a photometric cost over the
+neighbouring frames and a confidence from their geometric agreement (runtime/stages/plane_sweep.py). On the
+held-out v3 split the flow is the better one (abs-rel 0.102 at 12 % of the pixels against the sweep's 0.173 at
+9 %, results/multiview.md); the sweep wins on the textured constructed scenes of tests/test_multiview.py.
+
+The flow estimator:
 
 For each frame i and each of its neighbours j (frames i ± ``stride``·k, k = 1 … ``neighbours``):
 
@@ -44,7 +48,7 @@ from diffren.runtime.stages.plane_sweep import SweepConfig, plane_sweep_depth
 
 @dataclass(frozen=True)
 class MultiViewConfig:
-    method: str = "sweep"  # "sweep": runtime/stages/plane_sweep.py; "flow": correspondence + triangulation
+    method: str = "flow"  # "flow": correspondence + triangulation; "sweep": runtime/stages/plane_sweep.py
     sweep: SweepConfig = SweepConfig()
     neighbours: int = 3
     stride: int = 1
