@@ -376,10 +376,12 @@ def _known_options() -> argparse.ArgumentParser:
                    help="on = where the clip's cameras move, fuse the depth with the frames' own multi-view "
                         "triangulation (runtime/stages/multiview.py; the depth is then in the cameras' units, "
                         "clip.json diffren.multiview_depth says where it came from); off = relative, as estimated")
-    k.add_argument("--estimator", choices=["latent", "pixel"], default="latent",
-                   help="latent = the latent diffusion inverse model (its det. one step by default, or sampled); "
-                        "pixel = the full-resolution video network (runtime/models/pixel_estimator.py), where the "
-                        "bundle has its pixel_inverse graph (train/inverse_campaign.py trains it)")
+    k.add_argument("--estimator", choices=["auto", "latent", "pixel"], default="auto",
+                   help="auto = pixel where the bundle has its pixel_inverse graph (the shipped one has), else "
+                        "latent; pixel = the full-resolution video network (runtime/models/pixel_estimator.py; "
+                        "train/inverse_campaign.py trains it), with the clip's multi-view depth as its hint where "
+                        "its cameras move; latent = the latent diffusion inverse model (its det. one step by "
+                        "default, or sampled)")
     k.add_argument("--materials", choices=list(MATERIAL_MODES), default="auto",
                    help="auto = with the det. model, re-estimate albedo, roughness and metallic with the bundle's "
                         "material head from the frames and the whole estimate (runtime/materials.py, measured in "
@@ -592,7 +594,7 @@ def _decompose_options(args, renderer, sampling: tuple[str, int], buffers=None, 
     return DecomposeOptions(tuple(buffers or GB), steps, sampler, args.seed, det=_use_det(args, renderer),
                             constants=constants or {}, ensemble=args.ensemble, materials=args.materials,
                             refine=args.refine, level_floor=_level_floor(args), static_scene=_static_scene(args),
-                            albedo_gain=_albedo_gain_mode(args), estimator=getattr(args, "estimator", "latent"),
+                            albedo_gain=_albedo_gain_mode(args), estimator=getattr(args, "estimator", "auto"),
                             multiview_depth=getattr(args, "multiview_depth", "off"))
 
 

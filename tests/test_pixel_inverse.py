@@ -199,3 +199,46 @@ def test_decompose_with_the_pixel_estimator(pixel_bundle, bundle_dir, tmp_path):
     assert main(["decompose", str(clip), "--out", str(tmp_path / "out"), "--bundle", str(pixel_bundle),
                  "--estimator", "pixel", "--preview", "none"]) == 0
     assert read_clip(tmp_path / "out").buffers["normal"].shape[:3] == (2, 40, 24)
+
+
+def test_auto_estimator_and_the_multiview_hint(pixel_bundle, bundle_dir, monkeypatch):
+    """estimator "auto" (the default) is the pixel network where the bundle has it and the latent model
+    where not; the pixel network gets the clip's multi-view depth as its hint exactly where the cameras
+    move (runtime/stages/multiview.py, as the campaign trains it), and the mirror ensemble's second pass
+    (mirrored frames, which the unmirrored cameras do not fit) gets none."""
+    from diffren.runtime.models import pixel_estimator
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
+    from diffren.runtime.stages.multiview import MultiViewDepth
+
+    from test_multiview import _orbit, _scene
+
+    cams = _orbit(30.0, 4)
+    rgb, _ = _scene(cams)
+    ones = np.ones(rgb.shape[:3] + (1,), np.float32)
+    seen = []
+    call = pixel_estimator.PixelInverseEstimator.__call__
+
+    def spy(self, x, fovs, hint_depth=None, hint_confidence=None):
+        seen.append(None if hint_depth is None else (hint_depth, hint_confidence))
+        return call(self, x, fovs, hint_depth, hint_confidence)
+
+    monkeypatch.setattr(pixel_estimator.PixelInverseEstimator, "__call__", spy)
+    rp = Renderer(load_bundle(pixel_bundle))
+    auto = rp.decompose(rgb, det=True, alpha=ones, cameras=cams)
+    pixel = rp.decompose(rgb, det=True, alpha=ones, cameras=cams, estimator="pixel")
+    for b in auto:
+        np.testing.assert_array_equal(auto[b], pixel[b])
+    assert len(seen) == 2 and seen[0] is not None
+    d, _ = MultiViewDepth()(rgb, cams)[0].network_hint()
+    assert seen[0][0].shape == d.shape and (seen[0][1] > 0).mean() > 0.2
+    rp.decompose(rgb, det=True, alpha=ones, cameras=[cams[0]] * 4)  # a static camera: no hint
+    rp.decompose(rgb, det=True, alpha=ones)  # no cameras: no hint
+    rp.decompose(rgb, det=True, alpha=ones, cameras=cams, ensemble="mirror")
+    assert seen[2] is None and seen[3] is None  # static camera, no cameras
+    assert seen[4] is not None and seen[5] is None  # the ensemble: its own pass hinted, the mirrored not
+    rl = Renderer(load_bundle(bundle_dir))
+    a, lat = rl.decompose(rgb, det=True, alpha=ones), rl.decompose(rgb, det=True, alpha=ones, estimator="latent")
+    for b in a:
+        np.testing.assert_array_equal(a[b], lat[b])
+    assert len(seen) == 6  # the latent bundle never ran the pixel network

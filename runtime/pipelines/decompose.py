@@ -41,7 +41,7 @@ where the coverage A is 0).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Iterable, Mapping
 
 import numpy as np
@@ -127,9 +127,11 @@ class DecomposeOptions:
     <diffren.runtime.pipelines.renderer.Renderer.decompose>` says what each does): ``ensemble``
     (none | mirror), ``materials`` (auto | head | none), ``refine`` (edges | none), ``level_floor``
     (auto | off), ``static_scene`` (auto | on | off), ``albedo_gain`` (none | env | auto); ``estimator``
-    (:data:`ESTIMATORS`): "latent" — the latent diffusion inverse model (sampled, or its det. one step);
-    "pixel" — the full-resolution video network (the bundle's ``pixel_inverse`` graph,
-    runtime/models/pixel_estimator.py: one pass, sampling options unused); ``multiview_depth`` (off | on):
+    (:data:`ESTIMATORS`): "auto" — "pixel" where the bundle has its graph, else "latent"; "latent" — the
+    latent diffusion inverse model (sampled, or its det. one step); "pixel" — the full-resolution video
+    network (the bundle's ``pixel_inverse`` graph, runtime/models/pixel_estimator.py: one pass, sampling
+    options unused; where the clip's cameras move, with the multi-view depth of runtime/stages/multiview.py
+    as its geometry hint, as it was trained); ``multiview_depth`` (off | on):
     the depth fused with the clip's own multi-view triangulation where its cameras move
     (runtime/stages/multiview_depth.py; the depth is then in the cameras' units)."""
 
@@ -145,7 +147,7 @@ class DecomposeOptions:
     level_floor: str = "auto"
     static_scene: str = "auto"
     albedo_gain: str = "none"
-    estimator: str = "latent"
+    estimator: str = "auto"
     multiview_depth: str = "off"
 
     def __post_init__(self):
@@ -177,7 +179,7 @@ class DecomposeOptions:
 
 
 #: What estimates the buffers (DecomposeOptions.estimator).
-ESTIMATORS = ("latent", "pixel")
+ESTIMATORS = ("auto", "latent", "pixel")
 
 #: clip.json's order of the post-stages' records (``DecomposeOutput.records_json``).
 RECORD_ORDER = ("materials", "static_scene", "albedo_gain", "level_floor", "multiview_depth")
@@ -302,6 +304,8 @@ class Decompose:
         the clip's; ``light``: the one the frames were captured under, for the albedo gain; ``rgb_latent``:
         :meth:`encode_rgb` of these frames, reused)."""
         opts = options if options is not None else DecomposeOptions()
+        if opts.estimator == "auto":
+            opts = replace(opts, estimator=self.auto_estimator())
         n0 = len(self.timer.records)
         # 1. check the inputs, before any work
         frames, alpha = self.check_inputs(rgb, opts, alpha, light)
@@ -312,8 +316,9 @@ class Decompose:
                    estimator=opts.estimator, cameras=cameras)
         ctx = StageContext(seen, opts, self.timer, cameras, alpha_given=alpha is not None, frames=frames,
                            light=light, threads=self.bundle.threads,
-                           estimate=lambda x, a: self._estimate(x, a, None, **run))
-        # 3. the networks' estimate, and the coverage from its normal where none is given
+                           estimate=lambda x, a: self._estimate(x, a, None, **run, hint=False))
+        # 3. the networks' estimate (the pixel network with the clip's multi-view hint; a re-run on other
+        #    frames, the mirror ensemble's, without it), and the coverage from its normal where none is given
         est, alpha_est = self._estimate(seen, alpha, rgb_latent, **run)
         buffers = with_alpha(est, alpha if alpha is not None else alpha_est)
         # 4. the post-stages: mirror ensemble, material head, edge refinement, level floor, static scene,
@@ -357,9 +362,15 @@ class Decompose:
         self.head_ran = "materials" in records
         self.albedo_gains = gain.gains if gain is not None else None
 
+    def auto_estimator(self) -> str:
+        """What ``estimator="auto"`` runs with this bundle: "pixel" where it has the ``pixel_inverse``
+        graph (object normals, albedo and relighting all better on the v3 splits: docs/results.md),
+        else "latent"."""
+        return "pixel" if self.bundle.has_graph(PIXEL_INVERSE_GRAPH) else "latent"
+
     def _estimate(self, rgb: np.ndarray, alpha: np.ndarray | None, rgb_latent, sampled: list[str], steps: int,
                   sampler: str, seed: int, det: bool, estimator: str = "latent",
-                  cameras=None) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+                  cameras=None, hint: bool = True) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
         """One pass of the networks over exposure-normalised frames ``rgb``: the ``sampled`` buffers
         decoded (the clip convention, before coverage) and, where no ``alpha`` is given, the coverage
         estimated (the latent path: from the decoded normal, when it is sampled; else None)."""
@@ -368,7 +379,7 @@ class Decompose:
         if not sampled:
             return out, None
         if estimator == "pixel":
-            return self._estimate_pixel(rgb, alpha, sampled, cameras)
+            return self._estimate_pixel(rgb, alpha, sampled, cameras, hint)
         cond, pads = rgb_latent if rgb_latent is not None else self.codec.encode_rgb(rgb)  # [1, F, 4, h, w], once
         cond = self.condition(cond, rgb, det)
         alpha_out = np.empty((F, H, W, 1), np.float32) if alpha is None and "normal" in sampled else None
@@ -387,13 +398,24 @@ class Decompose:
             out.update(decoder.decode(lats, pads, (F, H, W), alpha_out, guide))
         return out, alpha_out
 
-    def _estimate_pixel(self, rgb: np.ndarray, alpha, sampled: list[str], cameras):
+    def _estimate_pixel(self, rgb: np.ndarray, alpha, sampled: list[str], cameras, hint: bool = True):
         """The full-resolution network's pass (runtime/models/pixel_estimator.py): the sampled buffers and,
-        where no ``alpha`` is given, its coverage (hardened at ½)."""
+        where no ``alpha`` is given, its coverage (hardened at ½). With ``cameras`` that move and ``hint``, the
+        network gets runtime/stages/multiview.py's depth of these frames as its hint (as the campaign
+        trains it: train/inverse_campaign.py ``clip_hint``)."""
         from diffren.runtime.geometry import camera_fovs
         from diffren.runtime.models.pixel_estimator import PixelInverseEstimator
 
-        est = PixelInverseEstimator(self.bundle, self.sampling.window, self.timer)(rgb, camera_fovs(cameras, len(rgb)))
+        channels = (None, None)
+        if cameras is not None and hint:  # the clip's own geometry, where its cameras move (else no hint)
+            from diffren.runtime.stages.multiview import MultiViewDepth
+
+            with self.timer.stage("pixel inverse: multi-view hint"):
+                depth_hint, _ = MultiViewDepth()(rgb, cameras)
+            if depth_hint is not None:
+                channels = depth_hint.network_hint()
+        est = PixelInverseEstimator(self.bundle, self.sampling.window, self.timer)(
+            rgb, camera_fovs(cameras, len(rgb)), *channels)
         out = {b: est[b] for b in sampled}
         return out, (None if alpha is not None else (est["alpha"] > 0.5).astype(np.float32))
 
