@@ -132,3 +132,25 @@ def test_batches_carry_the_geometry_hint_in_about_half_the_windows(clips):
         else:
             assert not h.any()
     assert abs(with_hint / n - C.HINT_P) < 0.2 and 0 < mirrored < with_hint
+
+
+def test_extra_data_gives_its_share_of_the_windows(clips):
+    """--extra-data: a second pool gives about ``extra_share`` of the windows (none at 0, all at 1)."""
+    pool = C.ClipPool(clips / "cache")
+    pool.refresh(clips / "train", 10)
+    extra = C.ClipPool(clips / "cache_extra")
+    extra.refresh(clips / "tune", 10)
+    for c in extra.clips:  # a mark to tell them apart: the extra clips' albedo is 0.25 wherever covered
+        c["albedo"] = (0.25 * c["alpha"].astype(np.float32) * np.ones(3, np.float32)).astype(c["albedo"].dtype)
+    rng = np.random.default_rng(0)
+
+    def share(p, n=40):
+        got = 0
+        for _ in range(n):
+            _, t = C.make_batch(pool, rng, 1, 2, extra, p)
+            a = t["albedo"].numpy()
+            got += bool(np.all((np.abs(a - 0.25) < 1e-3) | (a == 0)) and (a > 0).any())
+        return got / n
+
+    assert share(0.0) == 0.0 and share(1.0) == 1.0
+    assert abs(share(0.5) - 0.5) < 0.2

@@ -19,6 +19,11 @@ def add_parser(sub) -> None:
                       ("max-train-clips", int, 4000),
                       ("eval-clips", int, 40), ("ckpt-every", int, 250), ("eval-every", int, 2000), ("seed", int, 0)):
         p.add_argument(f"--{f}", type=typ, default=d)
+    p.add_argument("--extra-data", default=None, metavar="DIR",
+                   help="a second directory of training clips, rendered beforehand (e.g. `diffren synth --kind mixed`, "
+                        "the earlier generator's floors and backgrounds), mixed into the windows")
+    p.add_argument("--extra-share", type=float, default=0.5,
+                   help="share of the training clips drawn from --extra-data (default 0.5)")
     p.add_argument("--kind", default="v3")
     p.add_argument("--curve-md", default=None, help="also write the learning curve as Markdown here")
     p.add_argument("--no-render", action="store_true", help="train on the clips there are; render none")

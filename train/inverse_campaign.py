@@ -7,7 +7,9 @@ One process does everything, so that the campaign's compute is one core's:
 1. **data** — the training clips are ``diffren synth --kind v3`` clips of one dataset seed, rendered
    deterministically (clip k's scene is a function of the seed and k); every ``render_every`` steps
    the campaign renders ``render_clips`` more (a subprocess, one thread) and caches each clip once
-   as float16 arrays (``DIR/cache``), so the data grows while it trains and is cheap to rebuild;
+   as float16 arrays (``DIR/cache``), so the data grows while it trains and is cheap to rebuild; a second,
+   pre-rendered directory (``extra_data``, e.g. the earlier generator's ``--kind mixed`` clips: floors seen
+   from above, the env map behind) gives ``extra_share`` of the training windows (``DIR/cache_extra``);
 2. **training** — :class:`train.pixel_inverse.PixelInverseNet` on whole 128² frames, windows of
    ``window`` frames of ``clips`` clips, each clip through what footage does to frames (exposure,
    white balance, the LDR path: clipping, the sRGB OETF, noise, 8-bit quantisation, JPEG, blur,
@@ -81,6 +83,8 @@ class CampaignArgs:
     eval_at: tuple[int, ...] = EVAL_STEPS
     relight: bool = True
     resume_from: str | None = None
+    extra_data: str | None = None
+    extra_share: float = 0.5
 
 
 # --------------------------------------------------------------------------- data
@@ -218,10 +222,14 @@ def footage_transform(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return srgb_decode(y8.astype(np.float32) / 255.0)
 
 
-def make_batch(pool: ClipPool, rng: np.random.Generator, clips: int, window: int) -> tuple[torch.Tensor, dict]:
+def make_batch(pool: ClipPool, rng: np.random.Generator, clips: int, window: int, extra: ClipPool | None = None,
+               extra_share: float = 0.0) -> tuple[torch.Tensor, dict]:
+    """``clips`` windows of ``window`` frames, each from a clip of ``pool`` (or, with probability
+    ``extra_share``, of ``extra``), through the footage transform; inputs and targets."""
     xs, ts = [], {k: [] for k in ("albedo", "normal", "depth", "roughness", "metallic", "cov", "object")}
     for _ in range(clips):
-        c = pool.clips[int(rng.integers(len(pool.clips)))]
+        src = extra if extra is not None and extra.clips and rng.random() < extra_share else pool
+        c = src.clips[int(rng.integers(len(src.clips)))]
         F = c["rgb"].shape[0]
         w = min(window, F)
         f0 = int(rng.integers(0, F - w + 1))
@@ -605,6 +613,12 @@ class Campaign:
             pool.refresh(Path(a.data), a.max_train_clips)
         if not pool.clips:
             raise DiffrenError(f"{a.data}: no training clips")
+        extra = None
+        if a.extra_data:
+            extra = ClipPool(self.dir / "cache_extra")
+            extra.refresh(Path(a.extra_data), a.max_train_clips)
+            print(f"[campaign] {len(extra.clips)} extra training clips ({a.extra_data}, share {a.extra_share})",
+                  flush=True)
         print(f"[campaign] {len(pool.clips)} training clips, {len(tune)} tuning clips", flush=True)
         had = int(self.state.get("train_clips", 0))
         if len(pool.clips) < had:  # a resume whose data directory is gone: it regrows 16 clips a render
@@ -623,7 +637,7 @@ class Campaign:
             for g in self.opt.param_groups:
                 g["lr"] = lr
             self.net.train()
-            x, t = make_batch(pool, self.rng, a.clips, a.window)
+            x, t = make_batch(pool, self.rng, a.clips, a.window, extra, a.extra_share)
             out = self.net(x, min(a.window, x.shape[0] // a.clips))
             ls = losses(out, t)
             self.opt.zero_grad(set_to_none=True)
@@ -653,6 +667,8 @@ class Campaign:
                 last_render = step
                 c0 = time.process_time()
             self.state["train_clips"] = len(pool.clips)
+            if extra is not None:
+                self.state["extra_clips"] = len(extra.clips)
         self.save()
         return self.state
 

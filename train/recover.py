@@ -40,7 +40,8 @@ from diffren.runtime.errors import DiffrenError
 
 #: graph-wrapper attribute under which each role's model sits (export/onnx_export.py)
 ROLE_PREFIX = {"vae": "vae.", "unet": "unet.", "env_encoder": "enc.", "gbuffer_decoder": "dec.",
-               "guided_decoder": "", "guided_gbuffer_decoder": ""}  # exported unwrapped
+               "guided_decoder": "", "guided_gbuffer_decoder": "",
+               "pixel_inverse": ""}  # exported unwrapped
 FP16_SUFFIX = "_fp16"
 #: the recovered model, exported and stored as the bundle stores it, must give the shipped
 #: graph's outputs to this relative error (same ops, same weights: float noise only)

@@ -19,6 +19,12 @@ from diffren.runtime.timing import StageTimer
 
 #: The bundle graph.
 PIXEL_INVERSE_GRAPH = "pixel_inverse"
+#: Where the estimated coverage counts as covered. Chosen on the two tuning splits (v3, seed 710000, 40 clips;
+#: v2, seed 700000, 24 clips; `python experiments/coverage_threshold.py`, results/coverage_threshold.md): the
+#: mean coverage error of the two is 0.115 at 0.1 against 0.164 at ½ (at ½ the network leaves a fifth of the
+#: v2 frames' surfaces uncovered). It is no lower than calling every pixel covered: the coverage head has
+#: little skill yet, and the threshold keeps it from punching holes in surfaces.
+COVERAGE_THRESHOLD = 0.1
 
 
 class PixelInverseEstimator:
@@ -48,8 +54,8 @@ class PixelInverseEstimator:
 
 def premultiplied(buffers: dict[str, np.ndarray], alpha: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The estimator's buffers premultiplied by the coverage (the given ``alpha`` ``[F, H, W, 1]``,
-    else the estimated one, hardened at 0.5), with ``alpha`` itself."""
-    a = (buffers["alpha"] > 0.5).astype(np.float32) if alpha is None else np.asarray(alpha, np.float32)
+    else the estimated one, hardened at :data:`COVERAGE_THRESHOLD`), with ``alpha`` itself."""
+    a = (buffers["alpha"] > COVERAGE_THRESHOLD).astype(np.float32) if alpha is None else np.asarray(alpha, np.float32)
     out = {k: (v * a).astype(np.float32) for k, v in buffers.items() if k != "alpha"}
     out["alpha"] = a
     return out

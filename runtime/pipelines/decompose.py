@@ -52,6 +52,7 @@ from diffren.runtime.diffusion.denoiser import Sampling, det_input, stream_seed
 from diffren.runtime.diffusion.edm import get_sampler
 from diffren.runtime.errors import DiffrenError
 from diffren.runtime.models.pixel_estimator import PIXEL_INVERSE_GRAPH
+from diffren.runtime.stages.flow_filter import TEMPORAL_MODES, FlowFilter, FlowFilterStage
 from diffren.runtime.stages.multiview_depth import MULTIVIEW_DEPTH_MODES, MultiViewDepthStage
 from diffren.runtime.io.formats import BUFFER_CHANNELS, GBUFFERS
 from diffren.runtime.models.bundle import Bundle
@@ -133,7 +134,9 @@ class DecomposeOptions:
     options unused; where the clip's cameras move, with the multi-view depth of runtime/stages/multiview.py
     as its geometry hint, as it was trained); ``multiview_depth`` (off | on):
     the depth fused with the clip's own multi-view triangulation where its cameras move
-    (runtime/stages/multiview_depth.py; the depth is then in the cameras' units)."""
+    (runtime/stages/multiview_depth.py; the depth is then in the cameras' units); ``temporal`` (flow | off):
+    albedo, normals, roughness and metallic filtered along the frames' optical flow over ± 2 frames
+    (runtime/stages/flow_filter.py)."""
 
     buffers: tuple = GBUFFERS
     steps: int = 15
@@ -149,12 +152,14 @@ class DecomposeOptions:
     albedo_gain: str = "none"
     estimator: str = "auto"
     multiview_depth: str = "off"
+    temporal: str = "off"
 
     def __post_init__(self):
         object.__setattr__(self, "buffers", tuple(dict.fromkeys(self.buffers)))
         _choice("albedo_gain", self.albedo_gain, ALBEDO_GAIN_MODES)
         _choice("estimator", self.estimator, ESTIMATORS)
         _choice("multiview_depth", self.multiview_depth, MULTIVIEW_DEPTH_MODES)
+        _choice("temporal", self.temporal, TEMPORAL_MODES)
         known = parse_constants(self.constants)
         for name, choices in (("ensemble", ENSEMBLES), ("refine", REFINES), ("materials", MATERIAL_MODES),
                               ("static_scene", STATIC_SCENE_MODES), ("level_floor", LEVEL_FLOOR_MODES)):
@@ -182,7 +187,7 @@ class DecomposeOptions:
 ESTIMATORS = ("auto", "latent", "pixel")
 
 #: clip.json's order of the post-stages' records (``DecomposeOutput.records_json``).
-RECORD_ORDER = ("materials", "static_scene", "albedo_gain", "level_floor", "multiview_depth")
+RECORD_ORDER = ("materials", "temporal_filter", "static_scene", "albedo_gain", "level_floor", "multiview_depth")
 
 
 @dataclass
@@ -227,6 +232,7 @@ class Decompose:
         self.level, self.plane = LevelFloor(), FloorPlaneDepth()  # runtime/stages/ground.py
         self.head = MaterialHead(bundle)  # runtime/models/materials.py
         self.edges = EdgeRefine()  # runtime/stages/refine.py
+        self.flow_filter = FlowFilter()  # runtime/stages/flow_filter.py
         self.gain = AlbedoGain()  # runtime/stages/albedo_gain.py
         self.static_fraction = self.floor_turns = self.floor_plane_fits = self.head_ran = self.albedo_gains = None
 
@@ -263,8 +269,9 @@ class Decompose:
     def post_stages(self) -> list:
         """The post-stages before the coverage, in order, each ``stage(buffers, ctx) -> (buffers, record)``
         (runtime/stages/base.py), made from the current parts (so a part swapped in is the one used)."""
-        return [MirrorEnsemble(), MaterialHeadStage(self.head), EdgeRefineStage(self.edges),
-                LevelFloorStage(self.level, self.plane), StaticSceneStage(self.static), MultiViewDepthStage()]
+        return [MirrorEnsemble(), MaterialHeadStage(self.head), FlowFilterStage(self.flow_filter),
+                EdgeRefineStage(self.edges), LevelFloorStage(self.level, self.plane), StaticSceneStage(self.static),
+                MultiViewDepthStage()]
 
     def __call__(self, rgb: np.ndarray, buffers: Iterable[str] = GBUFFERS, steps: int = 15, sampler: str = "euler",
                  seed: int = 0, *, alpha: np.ndarray | None = None, cameras=None, rgb_latent=None,
@@ -400,11 +407,11 @@ class Decompose:
 
     def _estimate_pixel(self, rgb: np.ndarray, alpha, sampled: list[str], cameras, hint: bool = True):
         """The full-resolution network's pass (runtime/models/pixel_estimator.py): the sampled buffers and,
-        where no ``alpha`` is given, its coverage (hardened at ½). With ``cameras`` that move and ``hint``, the
+        where no ``alpha`` is given, its coverage (hardened at ``COVERAGE_THRESHOLD``). With ``cameras`` that move and ``hint``, the
         network gets runtime/stages/multiview.py's depth of these frames as its hint (as the campaign
         trains it: train/inverse_campaign.py ``clip_hint``)."""
         from diffren.runtime.geometry import camera_fovs
-        from diffren.runtime.models.pixel_estimator import PixelInverseEstimator
+        from diffren.runtime.models.pixel_estimator import COVERAGE_THRESHOLD, PixelInverseEstimator
 
         channels = (None, None)
         if cameras is not None and hint:  # the clip's own geometry, where its cameras move (else no hint)
@@ -417,7 +424,7 @@ class Decompose:
         est = PixelInverseEstimator(self.bundle, self.sampling.window, self.timer)(
             rgb, camera_fovs(cameras, len(rgb)), *channels)
         out = {b: est[b] for b in sampled}
-        return out, (None if alpha is not None else (est["alpha"] > 0.5).astype(np.float32))
+        return out, (None if alpha is not None else (est["alpha"] > COVERAGE_THRESHOLD).astype(np.float32))
 
     def _sample_group(self, group: list[str], cond: np.ndarray, frames: int, graph: str, steps: int,
                       sampler: str, seed: int, det: bool) -> np.ndarray:

@@ -1,0 +1,167 @@
+"""Temporal filtering of the estimate along the frames' own motion: the flicker out, the motion kept.
+
+A network run on windows of frames gives estimates that change from frame to frame where the frames
+themselves do not (a pan across one photograph: results/photos/photos.md). :class:`FlowFilter` replaces
+each frame's estimate by a weighted mean of its own and its neighbours' (frames t ± 1 … t ± ``radius``),
+each carried to frame t's pixels by the optical flow between the frames:
+
+1. **correspondence** — DIS flow between the frames' tone-mapped 8-bit luminance in both directions
+   (runtime/stages/multiview.py ``_flow``, at ``upsample``× the frame size), kept where it is
+   forward–backward consistent within ``fb_tolerance`` pixels;
+2. **weights** — a consistent match counts with ``exp(−(ΔI / sigma)²)``, ΔI the luminance difference
+   between frame t and the warped neighbour (occlusions, specular changes and lighting keep their own
+   value), times how well the two agree as patches: the zero-mean normalised cross-correlation over
+   ``window``² pixels, mapped linearly from ``zncc_low`` (weight 0) to ``zncc_high`` (1) — flow between
+   unrelated frames matches single luminances, not patches — except in flat patches (luminance std below
+   ``flat_std`` in both), where there is no texture to correlate; and only where both pixels are covered.
+   Frame t's own value has weight 1;
+3. **the mean** — albedo, roughness and metallic averaged; normals (camera space, DESIGN §3) averaged
+   after rotating the neighbour's into frame t's camera where the clip's cameras are known (by
+   R_tᵀ R_j, R the camera-to-world rotations), then renormalised; depth is left as estimated (relative per frame,
+   it changes with the camera's motion) and the coverage too.
+
+The filter is linear in each buffer with weights from the frames alone, so it is exposure-invariant
+(the luminance is the exposure-normalised frames' the networks saw) and a constant estimate stays
+constant.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from diffren.runtime.stages.base import split_alpha, with_alpha
+
+#: DecomposeOptions.temporal: "flow" — this filter over clips of more than one frame; "off" — per window.
+TEMPORAL_MODES = ("flow", "off")
+#: The buffers it filters (depth is left alone: see the module docstring).
+FILTERED = ("albedo", "normal", "roughness", "metallic")
+
+
+@dataclass(frozen=True)
+class FlowFilterConfig:
+    radius: int = 2
+    upsample: int = 2
+    fb_tolerance: float = 1.0  # pixels (frame resolution)
+    sigma: float = 0.04  # luminance difference (tone-mapped, [0, 1]) at which a match counts e⁻¹
+    window: int = 7
+    zncc_low: float = 0.8
+    zncc_high: float = 0.97
+    flat_std: float = 0.01
+
+
+def _gray(rgb: np.ndarray) -> np.ndarray:
+    from diffren.runtime.encodings import tonemap
+
+    return (tonemap(rgb) @ np.array([0.2126, 0.7152, 0.0722], np.float32)).astype(np.float32)
+
+
+def _patch_agreement(a: np.ndarray, b: np.ndarray, cfg: FlowFilterConfig) -> np.ndarray:
+    """The ZNCC weight of step 2 between luminances ``a`` and ``b`` ``[H, W]`` (b warped; NaN outside)."""
+    import cv2
+
+    ok = np.isfinite(b)
+    b = np.where(ok, b, a)
+
+    def box(x):
+        return cv2.boxFilter(x, -1, (cfg.window, cfg.window), borderType=cv2.BORDER_REFLECT)
+
+    ma, mb = box(a), box(b)
+    va, vb = np.maximum(box(a * a) - ma * ma, 0.0), np.maximum(box(b * b) - mb * mb, 0.0)
+    z = (box(a * b) - ma * mb) / np.sqrt(np.maximum(va * vb, 1e-12))
+    w = np.clip((z - cfg.zncc_low) / (cfg.zncc_high - cfg.zncc_low), 0.0, 1.0)
+    flat = (np.sqrt(va) < cfg.flat_std) & (np.sqrt(vb) < cfg.flat_std)
+    return np.where(ok, np.where(flat, 1.0, w), 0.0).astype(np.float32)
+
+
+def _warp(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``img [H, W, C]`` sampled at ``x``, ``y`` (bilinear; NaN outside)."""
+    import cv2
+
+    out = cv2.remap(np.ascontiguousarray(img, np.float32), x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=np.nan)
+    return out.reshape(img.shape[:2] + img.shape[2:])
+
+
+class FlowFilter:
+    """``(buffers, alpha, rgb, cameras) -> (buffers, fraction)``: the filtered estimate and the fraction of
+    covered pixels that took a neighbour's value with weight ≥ ½ (module docstring)."""
+
+    def __init__(self, config: FlowFilterConfig = FlowFilterConfig()):
+        self.config = config
+
+    def __call__(self, est: dict, alpha: np.ndarray | None, rgb: np.ndarray, cameras=None):
+        from diffren.runtime.stages.multiview import _flow
+
+        cfg = self.config
+        F, H, W = rgb.shape[:3]
+        gray = _gray(rgb)
+        g8 = [np.clip(np.round(g * 255.0), 0, 255).astype(np.uint8) for g in gray]
+        cov = np.ones((F, H, W), bool) if alpha is None else alpha[..., 0] > 0.5
+        names = [b for b in FILTERED if b in est]
+        rot = None
+        if cameras is not None and len(cameras) == F:
+            rot = np.stack([np.asarray(c.cam_to_world, np.float64)[:3, :3] for c in cameras]).astype(np.float32)
+        sums = {b: est[b].astype(np.float32).copy() for b in names}
+        wsum = np.ones((F, H, W), np.float32)
+        strong = np.zeros((F, H, W), bool)
+        yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+        for t in range(F):
+            for j in range(max(0, t - cfg.radius), min(F, t + cfg.radius + 1)):
+                if j == t:
+                    continue
+                fw, bw = _flow(g8[t], g8[j], cfg.upsample), _flow(g8[j], g8[t], cfg.upsample)
+                x, y = xx + fw[..., 0], yy + fw[..., 1]
+                back = _warp(bw, x, y)
+                ok = np.isfinite(back).all(-1) & (np.linalg.norm(fw + np.nan_to_num(back), axis=-1) < cfg.fb_tolerance)
+                gj = _warp(gray[j][..., None], x, y)[..., 0]
+                cj = _warp(cov[j].astype(np.float32)[..., None], x, y)[..., 0]
+                w = np.exp(-((np.nan_to_num(gj, nan=9.0) - gray[t]) / cfg.sigma) ** 2) * _patch_agreement(gray[t], gj, cfg)
+                w = np.where(ok & cov[t] & (np.nan_to_num(cj) > 0.99), w, 0.0).astype(np.float32)
+                for b in names:
+                    v = _warp(est[b][j], x, y)
+                    if b == "normal" and rot is not None:  # neighbour j's camera space → frame t's
+                        v = v @ (rot[t].T @ rot[j]).T
+                    sums[b][t] += w[..., None] * np.nan_to_num(v)
+                wsum[t] += w
+                strong[t] |= w >= 0.5
+        out = dict(est)
+        for b in names:
+            v = sums[b] / wsum[..., None]
+            if b == "normal":
+                v = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-6)
+            out[b] = v.astype(np.float32)
+        fraction = float(strong[cov].mean()) if cov.any() else 0.0
+        return out, fraction
+
+
+@dataclass
+class FlowFilterRecord:
+    key = "temporal_filter"
+    fraction: float
+    config: dict
+
+    def to_json(self) -> dict:
+        return {"filtered": list(FILTERED), "neighbour_weighted_pixels": round(self.fraction, 4),
+                "how": "runtime/stages/flow_filter.py", "config": self.config}
+
+
+class FlowFilterStage:
+    """The filter as a post-stage, ``stage(buffers, ctx) -> (buffers, record)`` (runtime/stages/base.py):
+    with ``ctx.options.temporal`` "flow", on a clip of more than one frame."""
+
+    key = "temporal_filter"
+
+    def __init__(self, part: FlowFilter | None = None):
+        self.part = part if part is not None else FlowFilter()
+
+    def __call__(self, buffers: dict, ctx) -> tuple[dict, FlowFilterRecord | None]:
+        est, alpha = split_alpha(buffers)
+        if getattr(ctx.options, "temporal", "off") != "flow" or ctx.n_frames < 2 or not any(b in est for b in FILTERED):
+            return buffers, None
+        with ctx.timer.stage("temporal filter"):
+            est, fraction = self.part(est, alpha, ctx.rgb, ctx.cameras)
+        return with_alpha(est, alpha), FlowFilterRecord(fraction, asdict(self.part.config))
+
+
+__all__ = ("TEMPORAL_MODES", "FILTERED", "FlowFilterConfig", "FlowFilter", "FlowFilterRecord", "FlowFilterStage")
