@@ -664,6 +664,8 @@ class Campaign:
             if not a.no_render and step - last_render >= a.render_every and len(pool.clips) < a.max_train_clips:
                 self.render_more(len(pool.names) + a.render_clips)
                 pool.refresh(Path(a.data), a.max_train_clips)
+                if extra is not None:  # a directory still being rendered beside the campaign
+                    extra.refresh(Path(a.extra_data), a.max_train_clips)
                 last_render = step
                 c0 = time.process_time()
             self.state["train_clips"] = len(pool.clips)
