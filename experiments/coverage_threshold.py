@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
+THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 
 
 def split_errors(split: Path, renderer, max_clips: int) -> np.ndarray:
@@ -54,8 +54,9 @@ def main(argv=None) -> int:
     res = {s.name: split_errors(s, r, a.max_clips) for s in a.splits}
     means = np.stack([e.mean(0) for e in res.values()])
     lines = [f"# The pixel network's coverage threshold ({time.strftime('%Y-%m-%d')})", "",
-             f"`python experiments/coverage_threshold.py {' '.join(map(str, a.splits))} --bundle {a.bundle} "
-             f"--out {a.out}` ({platform.machine()}). Coverage error: the share of pixels called covered where "
+             f"`python experiments/coverage_threshold.py {' '.join(map(str, a.splits))}"
+             + (f" --bundle {a.bundle}" if a.bundle else "") + f" --out {a.out}` ({platform.machine()}, the "
+             "shipped bundle unless named). Coverage error: the share of pixels called covered where "
              "the truth is not, or the reverse; the last column is calling every pixel covered.", "",
              "| split | clips | " + " | ".join(f"> {t:g}" for t in THRESHOLDS) + " | all covered |",
              "|---|---|" + "---|" * (len(THRESHOLDS) + 1)]

@@ -376,13 +376,14 @@ def _known_options() -> argparse.ArgumentParser:
                    help="on = where the clip's cameras move, fuse the depth with the frames' own multi-view "
                         "triangulation (runtime/stages/multiview.py; the depth is then in the cameras' units, "
                         "clip.json diffren.multiview_depth says where it came from); off = relative, as estimated")
-    k.add_argument("--temporal", choices=["flow", "off"], default="off",
+    k.add_argument("--temporal", choices=["flow", "off"], default="flow",
                    help="flow = filter albedo, normals, roughness and metallic along the frames' own optical flow "
-                        "over ±2 frames (runtime/stages/flow_filter.py: less flicker, motion and occlusions kept); "
-                        "off = as estimated per window")
+                        "over ±2 frames (runtime/stages/flow_filter.py: less flicker, motion and occlusions kept; "
+                        "measured in docs/results.md); off = as estimated per window")
     k.add_argument("--estimator", choices=["auto", "latent", "pixel"], default="auto",
-                   help="auto = pixel where the bundle has its pixel_inverse graph (the shipped one has), else "
-                        "latent; pixel = the full-resolution video network (runtime/models/pixel_estimator.py; "
+                   help="auto = for the det. one-pass decomposition (the default) pixel where the bundle has its "
+                        "pixel_inverse graph (the shipped one has), else latent; with --steps / --quality, latent; "
+                        "pixel = the full-resolution video network (runtime/models/pixel_estimator.py; "
                         "train/inverse_campaign.py trains it), with the clip's multi-view depth as its hint where "
                         "its cameras move; latent = the latent diffusion inverse model (its det. one step by "
                         "default, or sampled)")
@@ -600,7 +601,7 @@ def _decompose_options(args, renderer, sampling: tuple[str, int], buffers=None, 
                             refine=args.refine, level_floor=_level_floor(args), static_scene=_static_scene(args),
                             albedo_gain=_albedo_gain_mode(args), estimator=getattr(args, "estimator", "auto"),
                             multiview_depth=getattr(args, "multiview_depth", "off"),
-                            temporal=getattr(args, "temporal", "off"))
+                            temporal=getattr(args, "temporal", "flow"))
 
 
 def _input_options(args):

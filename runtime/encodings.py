@@ -202,9 +202,14 @@ def sample_env(env: np.ndarray, dirs: np.ndarray) -> np.ndarray:
     fx = (x - x0)[..., None].astype(np.float32)
     fy = (y - y0)[..., None].astype(np.float32)
     x0w, x1w = np.mod(x0, We), np.mod(x0 + 1, We)
-    y1 = np.minimum(y0 + 1, He - 1)
-    top = env[y0, x0w] * (1 - fx) + env[y0, x1w] * fx
-    bot = env[y1, x0w] * (1 - fx) + env[y1, x1w] * fx
+    r0, r1 = y0 * We, np.minimum(y0 + 1, He - 1) * We
+    flat = env.reshape(He * We, -1)
+
+    def at(r, c):  # gathers by flat index: np.take is faster than env[y, x]
+        return np.take(flat, r + c, axis=0)
+
+    top = at(r0, x0w) * (1 - fx) + at(r0, x1w) * fx
+    bot = at(r1, x0w) * (1 - fx) + at(r1, x1w) * fx
     return (top * (1 - fy) + bot * fy).astype(np.float32)
 
 

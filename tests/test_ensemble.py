@@ -76,7 +76,7 @@ def test_mirror_ensemble_is_mirror_equivariant(guided_bundles):
 
     r = Renderer(load_bundle(guided_bundles["random"], threads=1))
     rgb = _rgb(seed=5)
-    kw = dict(det=True, static_scene="off", level_floor="off", refine="none")  # the passes as decoded
+    kw = dict(det=True, static_scene="off", level_floor="off", refine="none", temporal="off")  # the passes as decoded
     e = r.decompose(rgb, GBUFFERS, ensemble="mirror", **kw)
     em = r.decompose(mirror_frames(rgb), GBUFFERS, ensemble="mirror", **kw)
     for b in GBUFFERS:

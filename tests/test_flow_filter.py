@@ -59,6 +59,24 @@ def test_flicker_goes_and_what_moves_with_the_frames_stays():
     assert _change(r) < _change(noisy) / np.sqrt(2)
 
 
+def test_an_estimated_coverage_stops_flickering():
+    """A coverage that drops 10 % of the pixels of a fully covered pan at random in each frame: the vote along
+    the flow gives each interior frame its neighbours' calls too, so the dropped pixels fall to a small share
+    (a pixel stays dropped where three or more of its five frames dropped it, under 1 %, and where the flow
+    is not consistent; asked: under 30 % of the 10 %); a given coverage is not touched (``filter_coverage``
+    off)."""
+    rgb, _ = _pan()
+    rng = np.random.default_rng(3)
+    alpha = (rng.random((F, H, W, 1)) > 0.1).astype(np.float32)
+    est = {"roughness": np.full((F, H, W, 1), 0.5, np.float32)}
+    _, _, voted = FlowFilter()(est, alpha, rgb, filter_coverage=True)
+    inner = (slice(2, F - 2), slice(8, -8), slice(8, -8))
+    assert (alpha[inner] == 0).mean() > 0.08
+    assert (voted[inner] == 0).mean() < 0.3 * (alpha[inner] == 0).mean()
+    out, _ = FlowFilter()(est, alpha, rgb)
+    assert set(out) == set(est)
+
+
 def test_unrelated_frames_keep_their_own_estimate():
     """Where the neighbours show something else (a cut: unrelated textures) nothing is averaged in."""
     rgb = np.stack([np.repeat(_texture(H, W, seed=k)[..., None], 3, -1) for k in range(F)]).astype(np.float32)

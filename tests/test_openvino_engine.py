@@ -98,10 +98,11 @@ def test_openvino_runs_the_shipped_int8_variants():
     cover = clip.buffers["alpha"][:2, ..., 0] > 0.5
     b = load_bundle(None, threads=2, engine="openvino", precision="int8")
     assert b.graph_precision("inverse_unet_det") == "int8"
-    ov_int8 = Renderer(b).decompose(rgb, GBUFFERS, det=True)
-    ort_int8 = Renderer(load_bundle(None, threads=2, precision="int8")).decompose(rgb, GBUFFERS, det=True)
-    ort_fp32 = Renderer(load_bundle(None, threads=2)).decompose(rgb, GBUFFERS, det=True)
-    ov_fp32 = Renderer(load_bundle(None, threads=2, engine="openvino")).decompose(rgb, GBUFFERS, det=True)
+    kw = dict(det=True, estimator="latent")  # the graphs with int8 variants (pixel_inverse has none)
+    ov_int8 = Renderer(b).decompose(rgb, GBUFFERS, **kw)
+    ort_int8 = Renderer(load_bundle(None, threads=2, precision="int8")).decompose(rgb, GBUFFERS, **kw)
+    ort_fp32 = Renderer(load_bundle(None, threads=2)).decompose(rgb, GBUFFERS, **kw)
+    ov_fp32 = Renderer(load_bundle(None, threads=2, engine="openvino")).decompose(rgb, GBUFFERS, **kw)
     for k in GBUFFERS:
         assert np.all(np.isfinite(ov_int8[k])) and np.all(np.isfinite(ort_int8[k]))
         model_err = _model_error(ort_fp32[k], clip.buffers[k][:2], k, cover)

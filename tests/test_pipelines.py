@@ -18,7 +18,7 @@ from diffren.runtime.models.bundle import load_bundle
 from diffren.runtime.pipelines.decompose import DecomposeOptions, DecomposeOutput
 from diffren.runtime.pipelines.relight import RelightOptions, RelightOutput
 from diffren.runtime.pipelines.render import RenderOptions
-from diffren.runtime.pipelines.renderer import Renderer
+from diffren.runtime.pipelines.renderer import DEFAULT_QUALITY, QUALITY_PRESETS, Renderer
 from diffren.runtime.stages.albedo_gain import AlbedoGainStage, SourceLight
 from diffren.runtime.stages.base import StageContext, split_alpha
 from diffren.runtime.timing import StageTimer
@@ -91,15 +91,16 @@ def test_run_decompose_output_carries_buffers_records_and_timings(renderer):
     renderer.decompose(rgb, det=True, cameras=cams)  # an earlier call: not in the output's timings
     n0 = len(renderer.timings)
     out = renderer.run_decompose(rgb, opts, cameras=cams)
-    assert isinstance(out, DecomposeOutput) and out.options is opts
+    # the options it ran with: these, with "auto" resolved to the estimator this bundle has (the latent one)
+    assert isinstance(out, DecomposeOutput) and out.options == dataclasses.replace(opts, estimator="latent")
     want = renderer.decompose(rgb, det=True, cameras=cams, static_scene="on")
     assert list(out.buffers) == list(want) and all(out.buffers[b].tobytes() == want[b].tobytes() for b in want)
     assert out.timings == renderer.timings[n0:n0 + len(out.timings)] and out.timings[0][0] == "encode rgb"
-    assert {"static scene", "level floor", "edge refinement"} <= {s for s, _ in out.timings}
+    assert {"temporal filter", "static scene", "level floor", "edge refinement"} <= {s for s, _ in out.timings}
     # the stages that ran, each with its record; clip.json's entries in clip.json's order
-    assert set(out.records) == {"static_scene", "level_floor"}
+    assert set(out.records) == {"temporal_filter", "static_scene", "level_floor"}
     rec = out.records_json()
-    assert list(rec) == ["static_scene", "level_floor"] and len(rec["level_floor"]["turn_deg"]) == F
+    assert list(rec) == ["temporal_filter", "static_scene", "level_floor"] and len(rec["level_floor"]["turn_deg"]) == F
     assert rec["static_scene"]["still_pixels"] == round(out.records["static_scene"].still_fraction, 4)
     # the legacy attributes say the same
     assert renderer.decomposer.static_fraction == out.records["static_scene"].still_fraction
@@ -107,7 +108,7 @@ def test_run_decompose_output_carries_buffers_records_and_timings(renderer):
     light = SourceLight((np.random.default_rng(2).random((8, 16, 3)) * 3).astype(np.float32))
     gained = renderer.run_decompose(rgb, DecomposeOptions(det=True, albedo_gain="auto"), cameras=cams, light=light)
     assert gained.records["albedo_gain"].light == "the clip's own env map" and renderer.albedo_gains is not None
-    assert list(gained.records_json()) == ["static_scene", "albedo_gain", "level_floor"]
+    assert list(gained.records_json()) == ["temporal_filter", "static_scene", "albedo_gain", "level_floor"]
 
 
 def test_run_relight_output(renderer):
@@ -118,7 +119,7 @@ def test_run_relight_output(renderer):
     want, gb = renderer.relight(rgb, env, None, None, steps=2, seed=1)
     assert out.rgb.tobytes() == want.tobytes() and set(out.gbuffers) == set(gb)
     names = [s for s, _ in out.timings]
-    assert names.index("encode rgb") < names.index("render: sampling") and out.records == {}
+    assert names.index("encode rgb") < names.index("render: sampling") and set(out.records) == {"temporal_filter"}
 
 
 def test_post_stages_take_buffers_and_a_context(renderer):
@@ -130,10 +131,10 @@ def test_post_stages_take_buffers_and_a_context(renderer):
     keys = {b: v.tobytes() for b, v in buffers.items()}
     light = SourceLight((np.random.default_rng(5).random((8, 16, 3)) * 3).astype(np.float32))
     stages = renderer.decomposer.post_stages() + [AlbedoGainStage(renderer.gain)]
-    on = dict(ensemble="mirror", materials="none", refine="edges", level_floor="auto", static_scene="on",
-              albedo_gain="env")
-    off = dict(ensemble="none", materials="none", refine="none", level_floor="off", static_scene="off",
-               albedo_gain="none")
+    on = dict(ensemble="mirror", materials="none", temporal="flow", refine="edges", level_floor="auto",
+              static_scene="on", albedo_gain="env")
+    off = dict(ensemble="none", materials="none", temporal="off", refine="none", level_floor="off",
+               static_scene="off", albedo_gain="none")
     for modes, ran in ((on, True), (off, False)):
         ctx = StageContext(rgb, DecomposeOptions(det=True, **modes), StageTimer(), _still_cameras(),
                            estimate=lambda x, a: split_alpha(renderer.decompose(x, det=True, refine="none")),
@@ -146,8 +147,9 @@ def test_post_stages_take_buffers_and_a_context(renderer):
                 assert out is buffers and rec is None
             elif rec is not None:
                 assert rec.key == stage.key and rec.to_json()
-        assert [s for s, _ in ctx.timer.records] == ([] if not ran else ["mirror ensemble", "edge refinement",
-                                                                         "level floor", "static scene", "albedo gain"])
+        assert [s for s, _ in ctx.timer.records] == ([] if not ran else ["mirror ensemble", "temporal filter",
+                                                                         "edge refinement", "level floor",
+                                                                         "static scene", "albedo gain"])
 
 
 # --------------------------------------------------------------------------- clip pipelines and the CLI
@@ -165,7 +167,8 @@ def test_clip_pipeline_output_is_what_the_cli_writes(capsys, tmp_path, bundle_di
     assert cli.main(["decompose", str(clip), "--out", str(tmp_path / "cli"), "--bundle", str(bundle_dir), "--det",
                      "--ort-cache", str(ort_cache_dir)]) == 0
     r = Renderer(load_bundle(bundle_dir, cache_dir=ort_cache_dir))
-    out = decompose_clip(r, DecomposeJob(InputOptions(clip), DecomposeOptions(steps=4, det=True)))
+    steps = QUALITY_PRESETS[DEFAULT_QUALITY].steps  # the CLI's default sampling, recorded with det. too
+    out = decompose_clip(r, DecomposeJob(InputOptions(clip), DecomposeOptions(steps=steps, det=True)))
     assert isinstance(out, ClipOutput) and out.command == "decompose" and "level_floor" in out.records
     prov = out.clip.meta["diffren"]
     assert prov["command"] == "decompose" and prov["level_floor"] == out.records["level_floor"].to_json()

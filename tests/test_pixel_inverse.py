@@ -237,6 +237,8 @@ def test_auto_estimator_and_the_multiview_hint(pixel_bundle, bundle_dir, monkeyp
     rp.decompose(rgb, det=True, alpha=ones, cameras=cams, ensemble="mirror")
     assert seen[2] is None and seen[3] is None  # static camera, no cameras
     assert seen[4] is not None and seen[5] is None  # the ensemble: its own pass hinted, the mirrored not
+    sampled = rp.decompose(rgb, steps=1, alpha=ones, cameras=cams)  # sampling asked for: the latent model
+    assert len(seen) == 6 and sampled["normal"].shape == auto["normal"].shape
     rl = Renderer(load_bundle(bundle_dir))
     a, lat = rl.decompose(rgb, det=True, alpha=ones), rl.decompose(rgb, det=True, alpha=ones, estimator="latent")
     for b in a:

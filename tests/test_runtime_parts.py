@@ -48,7 +48,7 @@ def test_denoiser_and_sampling_by_hand_match_decompose(bundle):
     by hand, is the Renderer's decomposition of one buffer as decoded (``refine="none"``), byte for byte."""
     r = Renderer(bundle, gbuffer_decoder="per-buffer")
     rgb = _rgb()
-    want = r.decompose(rgb, ["albedo"], steps=3, sampler="euler", seed=5, refine="none")
+    want = r.decompose(rgb, ["albedo"], steps=3, sampler="euler", seed=5, refine="none", temporal="off")
 
     codec = LatentCodec(bundle, r.vae, batch=8)
     cond, pads = codec.encode_rgb(rgb)  # [1, F, 4, h, w]

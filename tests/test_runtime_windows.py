@@ -97,8 +97,8 @@ def test_windows_are_local_and_noise_is_per_frame(bundle):
     does not depend on the clip's length, and a window sees only its own frames."""
     r = Renderer(bundle, window=8, overlap=4)
     video = _ramp_video(20)
-    short = r.decompose(video[:8], ["albedo"], steps=1, seed=5)["albedo"]
-    long = r.decompose(video, ["albedo"], steps=1, seed=5)["albedo"]
+    short = r.decompose(video[:8], ["albedo"], steps=1, seed=5, temporal="off")["albedo"]  # the windows alone
+    long = r.decompose(video, ["albedo"], steps=1, seed=5, temporal="off")["albedo"]
     np.testing.assert_array_equal(short[:4], long[:4])
     assert not np.array_equal(short[4:], long[4:8])  # blended with the second window
 
@@ -125,11 +125,13 @@ def test_seam_metric_overlap_removes_most_of_the_seam(bundle):
     F = 22
     rgb = _ramp_video(F)
     # the full VAE, with which the numbers below were measured (the decoder is per frame either way)
-    ref = Renderer(bundle, window=F, overlap=0, vae="full").decompose(rgb, ["albedo"], det=True)["albedo"]
+    ref = Renderer(bundle, window=F, overlap=0, vae="full").decompose(rgb, ["albedo"], det=True,
+                                                                     temporal="off")["albedo"]
     ratios = {}
     for k in (0, 2, 4):
         wins = temporal_windows(F, 8, k)
-        out = Renderer(bundle, window=8, overlap=k, vae="full").decompose(rgb, ["albedo"], det=True)["albedo"]
+        out = Renderer(bundle, window=8, overlap=k, vae="full").decompose(rgb, ["albedo"], det=True,
+                                                                          temporal="off")["albedo"]  # the windows alone
         ratios[k] = (seam_ratio(out, wins), seam_ratio(ref, wins))
     print("seam ratio (windowed, one window):", {k: tuple(round(v, 3) for v in r) for k, r in ratios.items()})
     assert ratios[0][0] > 3.0  # no overlap: a visible jump at each hand-over

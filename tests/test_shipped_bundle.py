@@ -22,14 +22,18 @@ SAMPLE = DEFAULT_BUNDLE.parent / "sample_clip"
 #: CPUs' rounding and small re-exports. Stage 3 (2026-12-16): det. normals 11.1° full VAE, albedo
 #: si-PSNR 17.6–18.6 dB; Euler × 4 render through the VAE 17.2–17.8 dB. Stage 4 (2026-12-16, exposure
 #: normalisation + guided decoders): det. normals 11.0° full VAE / 11.9° tiny per-buffer / 12.0°
-#: tiny joint / 11.7° tiny guided (the default), albedo si-PSNR 18.2–20.6 dB; Euler × 4 render
-#: 31.3 dB through the guided decoder (the default), 17.2 dB through the tiny VAE's decoder.
+#: tiny joint / 11.7° tiny guided, albedo si-PSNR 18.2–20.6 dB; Euler × 4 render 31.3 dB through the
+#: guided decoder (the default), 17.2 dB through the tiny VAE's decoder. The pixel network (the default
+#: estimator since 2026-12-24, campaign step 6000), with the clip's cameras: normals 5.28°, albedo si-PSNR
+#: 20.68 dB (2026-12-24, AVX-512).
 FLOORS = {
     "det_normal_deg_max": 14.5,
     "det_tiny_normal_deg_max": 15.0,
     "det_joint_normal_deg_max": 15.0,
     "det_guided_normal_deg_max": 14.7,
     "det_albedo_si_psnr_min": 16.3,
+    "pixel_normal_deg_max": 8.3,
+    "pixel_albedo_si_psnr_min": 19.2,
     "render_euler4_psnr_min": 16.3,
     "render_euler4_tiny_psnr_min": 15.7,
     "render_euler4_guided_psnr_min": 29.5,
@@ -48,10 +52,11 @@ def clip():
 
 def test_shipped_bundle_loads_with_its_optional_graphs(shipped):
     for g in ("inverse_unet_det", "vae_encoder_tiny", "vae_decoder_tiny", "gbuffer_decoder", "guided_decoder",
-              "guided_gbuffer_decoder"):
+              "guided_gbuffer_decoder", "pixel_inverse"):
         assert shipped.has_graph(g), g
     r = Renderer(shipped)
     assert r.gbuffer_decoder == "guided" and r.frame_decoder == "guided"  # stage 4's decoders are the defaults
+    assert r.decomposer.auto_estimator() == "pixel"  # the full-resolution network is the default estimator
     assert r.exposure_reference > 0 and r.decomposer.exposure_reference > 0
     assert set(shipped.precisions.values()) <= {"fp32", "fp16w"}
     training = shipped.manifest["training"]
@@ -67,11 +72,23 @@ def test_shipped_bundle_loads_with_its_optional_graphs(shipped):
                                                 ("tiny", "guided", "det_guided_normal_deg_max")])
 def test_det_decompose_quality_floor(shipped, clip, vae, decoder, key):
     b = clip.buffers
-    est = Renderer(shipped, vae=vae, gbuffer_decoder=decoder).decompose(b["rgb"], GBUFFERS, det=True, alpha=b["alpha"])
+    est = Renderer(shipped, vae=vae, gbuffer_decoder=decoder).decompose(b["rgb"], GBUFFERS, det=True, alpha=b["alpha"],
+                                                                        estimator="latent")
     sc = gbuffer_scores(est, {k: b[k] for k in GBUFFERS}, b["alpha"])
     assert all(np.all(np.isfinite(v)) for v in est.values())
     assert sc["normal_angular_deg"] <= FLOORS[key], sc
     assert sc["albedo_si_psnr"] >= FLOORS["det_albedo_si_psnr_min"], sc
+
+
+def test_pixel_decompose_quality_floor(shipped, clip):
+    """The default estimator (the full-resolution network, with the clip's cameras: the multi-view hint and
+    the level floor) on the sample clip."""
+    b = clip.buffers
+    est = Renderer(shipped).decompose(b["rgb"], GBUFFERS, det=True, alpha=b["alpha"], cameras=clip.cameras)
+    sc = gbuffer_scores(est, {k: b[k] for k in GBUFFERS}, b["alpha"])
+    assert all(np.all(np.isfinite(v)) for v in est.values())
+    assert sc["normal_angular_deg"] <= FLOORS["pixel_normal_deg_max"], sc
+    assert sc["albedo_si_psnr"] >= FLOORS["pixel_albedo_si_psnr_min"], sc
 
 
 @pytest.mark.parametrize("vae, frame_decoder, key", [("full", "vae", "render_euler4_psnr_min"),
@@ -103,7 +120,8 @@ def _reproduce(names, tmp_path):
 
 
 def test_shipped_small_graphs_reproduce_from_their_weights(tmp_path):
-    _reproduce(["vae_tiny", "env_encoder", "gbuffer_decoder", "guided_decoder", "guided_gbuffer_decoder"], tmp_path)
+    _reproduce(["vae_tiny", "env_encoder", "gbuffer_decoder", "guided_decoder", "guided_gbuffer_decoder",
+                "pixel_inverse"], tmp_path)
 
 
 @pytest.mark.slow

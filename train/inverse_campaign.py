@@ -442,10 +442,11 @@ def evaluate(net: PixelInverseNet, tune_clips: list[dict], per_frame: bool = Tru
     return out
 
 
-def score_shipped(tune_clips: list[dict], split: Path, bundle=None, threads: int = 1, estimator: str = "latent") -> dict:
+def score_shipped(tune_clips: list[dict], split: Path, bundle=None, threads: int = 1, estimator: str = "auto") -> dict:
     """A bundle's decomposition (the det. path with its post-stages, the clip's cameras) on the same tuning
-    clips and metrics: with the shipped bundle's latent estimator, the figure the campaign's network has to
-    beat to be shipped; with ``estimator="pixel"``, the campaign's network as ``decompose`` runs it."""
+    clips and metrics: with the bundle's default estimator ("auto"), the figure the campaign's network has
+    to beat to be shipped; with ``estimator="latent"`` / ``"pixel"``, that estimator as ``decompose`` runs it.
+    The result's ``how`` names the estimator that ran."""
     from diffren.runtime.models.bundle import load_bundle
     from diffren.runtime.pipelines.renderer import Renderer
     from diffren.runtime.io.formats import read_clip
@@ -468,7 +469,9 @@ def score_shipped(tune_clips: list[dict], split: Path, bundle=None, threads: int
         rows.append(m)
         if not _has_floor(c):
             floorless.append(m)
-    out = {"video": _aggregate(rows), "clips": len(rows), "date": _now()}
+    ran = renderer.decomposer.auto_estimator(det=True) if estimator == "auto" else estimator
+    out = {"video": _aggregate(rows), "clips": len(rows), "date": _now(),
+           "how": f"{ran} estimator, det., post-stages, the clip's cameras"}
     if floorless:
         out["floorless"] = _aggregate(floorless)
     return out
@@ -723,7 +726,8 @@ def write_curve_md(curve: Path, out: Path) -> None:
     if shipped.is_file():  # the figure to beat: the shipped bundle's default decomposition, same clips
         b = json.loads(shipped.read_text())
         v, fl = b["video"], b.get("floorless", {})
-        lines += ["", f"The shipped bundle's default decomposition (latent det. path, post-stages, the clip's cameras) on "
+        how = b.get("how", "latent det. path, post-stages, the clip's cameras")
+        lines += ["", f"The shipped bundle's default decomposition ({how}) on "
                       f"the same {b['clips']} clips, {b['date']} (train/inverse_campaign.py score_shipped): normals obj "
                       f"{v['normal_object_deg']:.2f}°, all {v['normal_all_deg']:.2f}°, floorless obj "
                       f"{fl.get('normal_object_deg', float('nan')):.2f}°; albedo si {v['albedo_si_psnr']:.2f} dB; relight "
@@ -754,7 +758,7 @@ def report_heldout(state_dir: Path, split: Path, out_md: Path, threads: int = 1)
     res = {"split": str(split), "clips": len(clips), "date": _now(), "step": best["step"], "campaign": ours,
            "shipped": shipped}
     rows = [("the campaign's network (step %d, EMA)" % best["step"], ours["video"], ours.get("floorless", {})),
-            ("the shipped bundle's default (latent det. + post-stages)", shipped["video"], shipped.get("floorless", {}))]
+            (f"the shipped bundle's default ({shipped['how']})", shipped["video"], shipped.get("floorless", {}))]
     lines = [f"# Inverse campaign: held-out split ({len(clips)} clips of {split.name}), {res['date']}", "",
              "`diffren train inverse-campaign --state DIR --data X --tune X --report-heldout SPLIT` "
              "(train/inverse_campaign.py report_heldout). Metrics as in curve.md; no geometry hint.", "",

@@ -19,12 +19,12 @@ from diffren.runtime.timing import StageTimer
 
 #: The bundle graph.
 PIXEL_INVERSE_GRAPH = "pixel_inverse"
-#: Where the estimated coverage counts as covered. Chosen on the two tuning splits (v3, seed 710000, 40 clips;
-#: v2, seed 700000, 24 clips; `python experiments/coverage_threshold.py`, results/coverage_threshold.md): the
-#: mean coverage error of the two is 0.115 at 0.1 against 0.164 at ½ (at ½ the network leaves a fifth of the
-#: v2 frames' surfaces uncovered). It is no lower than calling every pixel covered: the coverage head has
-#: little skill yet, and the threshold keeps it from punching holes in surfaces.
-COVERAGE_THRESHOLD = 0.1
+#: Where the estimated coverage counts as covered. Chosen for the shipped weights on the two tuning splits (v3,
+#: seed 710000, 40 clips; v2, seed 700000, 24 clips; `python experiments/coverage_threshold.py`,
+#: results/coverage_threshold.md): the mean coverage error of the two is lowest at 0.6 (0.028; 0.029 at ½,
+#: 0.115 calling every pixel covered). An earlier network, trained on v3 alone, left a fifth of the v2 frames'
+#: surfaces uncovered at ½ and was best at 0.1: re-run the script when the weights change.
+COVERAGE_THRESHOLD = 0.6
 
 
 class PixelInverseEstimator:

@@ -128,7 +128,8 @@ class DecomposeOptions:
     <diffren.runtime.pipelines.renderer.Renderer.decompose>` says what each does): ``ensemble``
     (none | mirror), ``materials`` (auto | head | none), ``refine`` (edges | none), ``level_floor``
     (auto | off), ``static_scene`` (auto | on | off), ``albedo_gain`` (none | env | auto); ``estimator``
-    (:data:`ESTIMATORS`): "auto" — "pixel" where the bundle has its graph, else "latent"; "latent" — the
+    (:data:`ESTIMATORS`): "auto" — with ``det``, "pixel" where the bundle has its graph, else (and for a
+    sampled decomposition) "latent"; "latent" — the
     latent diffusion inverse model (sampled, or its det. one step); "pixel" — the full-resolution video
     network (the bundle's ``pixel_inverse`` graph, runtime/models/pixel_estimator.py: one pass, sampling
     options unused; where the clip's cameras move, with the multi-view depth of runtime/stages/multiview.py
@@ -152,7 +153,7 @@ class DecomposeOptions:
     albedo_gain: str = "none"
     estimator: str = "auto"
     multiview_depth: str = "off"
-    temporal: str = "off"
+    temporal: str = "flow"
 
     def __post_init__(self):
         object.__setattr__(self, "buffers", tuple(dict.fromkeys(self.buffers)))
@@ -312,7 +313,7 @@ class Decompose:
         :meth:`encode_rgb` of these frames, reused)."""
         opts = options if options is not None else DecomposeOptions()
         if opts.estimator == "auto":
-            opts = replace(opts, estimator=self.auto_estimator())
+            opts = replace(opts, estimator=self.auto_estimator(opts.det))
         n0 = len(self.timer.records)
         # 1. check the inputs, before any work
         frames, alpha = self.check_inputs(rgb, opts, alpha, light)
@@ -328,8 +329,9 @@ class Decompose:
         #    frames, the mirror ensemble's, without it), and the coverage from its normal where none is given
         est, alpha_est = self._estimate(seen, alpha, rgb_latent, **run)
         buffers = with_alpha(est, alpha if alpha is not None else alpha_est)
-        # 4. the post-stages: mirror ensemble, material head, edge refinement, level floor, static scene,
-        #    multi-view depth
+        del est, alpha_est  # the stages' outputs replace them: one copy of the clip's buffers at a time
+        # 4. the post-stages: mirror ensemble, material head, temporal filter, edge refinement, level floor,
+        #    static scene, multi-view depth
         records = {}
         for stage in self.post_stages():
             buffers, rec = stage(buffers, ctx)
@@ -369,11 +371,12 @@ class Decompose:
         self.head_ran = "materials" in records
         self.albedo_gains = gain.gains if gain is not None else None
 
-    def auto_estimator(self) -> str:
-        """What ``estimator="auto"`` runs with this bundle: "pixel" where it has the ``pixel_inverse``
-        graph (object normals, albedo and relighting all better on the v3 splits: docs/results.md),
-        else "latent"."""
-        return "pixel" if self.bundle.has_graph(PIXEL_INVERSE_GRAPH) else "latent"
+    def auto_estimator(self, det: bool = True) -> str:
+        """What ``estimator="auto"`` runs with this bundle: for a one-pass (``det``) decomposition "pixel"
+        where it has the ``pixel_inverse`` graph (object normals and relighting better on the v3 held-out
+        split: results/inverse_estimators.md), else "latent"; a sampled decomposition (steps, a quality)
+        is the latent diffusion model's."""
+        return "pixel" if det and self.bundle.has_graph(PIXEL_INVERSE_GRAPH) else "latent"
 
     def _estimate(self, rgb: np.ndarray, alpha: np.ndarray | None, rgb_latent, sampled: list[str], steps: int,
                   sampler: str, seed: int, det: bool, estimator: str = "latent",

@@ -83,8 +83,14 @@ def _lut_lookup(lut: np.ndarray, rough: np.ndarray, nov: np.ndarray) -> np.ndarr
     r0, v0 = np.floor(ri).astype(int), np.floor(vi).astype(int)
     r1, v1 = np.minimum(r0 + 1, size - 1), np.minimum(v0 + 1, size - 1)
     fr, fv = (ri - r0)[..., None], (vi - v0)[..., None]
-    top = lut[r0, v0] * (1 - fv) + lut[r0, v1] * fv
-    bot = lut[r1, v0] * (1 - fv) + lut[r1, v1] * fv
+    flat = lut.reshape(size * lut.shape[1], -1)
+    n = lut.shape[1]
+
+    def at(r, v):  # gathers by flat index: np.take is faster than lut[r, v]
+        return np.take(flat, r * n + v, axis=0)
+
+    top = at(r0, v0) * (1 - fv) + at(r0, v1) * fv
+    bot = at(r1, v0) * (1 - fv) + at(r1, v1) * fv
     return top * (1 - fr) + bot * fr
 
 

@@ -324,13 +324,15 @@ def march(state: tuple, steps: int, flat_depth: np.ndarray, H: int, W: int, occl
         E, G, K, c0, r0, ux, uy, S, q_prev = fs
         s = S * np.float32((i / steps) ** 1.5)
         qz = E * K / (K - s * G)
-        col = np.floor(half_w + c0 + s * ux).astype(np.int32).view(np.uint32)  # < 0 wraps past W
-        row = np.floor(half_h - (r0 + s * uy)).astype(np.int32).view(np.uint32)
-        inside = (col < W) & (row < H)
-        at = base + np.minimum(row, H - 1).astype(np.int32) * W + np.minimum(col, W - 1).astype(np.int32)
-        zb = np.take(z_buf, at)  # np.take, not fancy indexing: it lets go of the GIL, so threads march in parallel
-        hit = (inside & (s >= start) & (zb > 0) & (qz > zb * np.float32(1.001) + np.take(slope_buf, at))
-               & (qz < zb + np.take(thick_buf, at) + np.abs(qz - q_prev)))
+        col = np.floor(half_w + c0 + s * ux).astype(np.int32)
+        row = np.floor(half_h - (r0 + s * uy)).astype(np.int32)
+        inside = (col.view(np.uint32) < W) & (row.view(np.uint32) < H)  # < 0 wraps past W
+        # a point outside the frame reads some other texel (clipped to the buffer), and ``inside`` drops it;
+        # np.take, not fancy indexing: it lets go of the GIL, so threads march in parallel
+        at = base + row * W + col
+        zb = np.take(z_buf, at, mode="clip")
+        hit = (inside & (s >= start) & (zb > 0) & (qz > zb * np.float32(1.001) + np.take(slope_buf, at, mode="clip"))
+               & (qz < zb + np.take(thick_buf, at, mode="clip") + np.abs(qz - q_prev)))
         occluded[rid[hit]] = True
         fs[8] = qz
         keep = inside & ~hit

@@ -18,7 +18,10 @@ each carried to frame t's pixels by the optical flow between the frames:
 3. **the mean** — albedo, roughness and metallic averaged; normals (camera space, DESIGN §3) averaged
    after rotating the neighbour's into frame t's camera where the clip's cameras are known (by
    R_tᵀ R_j, R the camera-to-world rotations), then renormalised; depth is left as estimated (relative per frame,
-   it changes with the camera's motion) and the coverage too.
+   it changes with the camera's motion). An estimated coverage (none was given with the frames) becomes the
+   weighted vote of the frame's own call and its consistent matches' (weight as above, whether covered or
+   not): covered where the vote reaches ½, so that a pixel does not flip between covered and uncovered from
+   frame to frame; a given coverage is left as it is.
 
 The filter is linear in each buffer with weights from the frames alone, so it is exposure-invariant
 (the luminance is the exposure-normalised frames' the networks saw) and a constant estimate stays
@@ -90,7 +93,8 @@ class FlowFilter:
     def __init__(self, config: FlowFilterConfig = FlowFilterConfig()):
         self.config = config
 
-    def __call__(self, est: dict, alpha: np.ndarray | None, rgb: np.ndarray, cameras=None):
+    def __call__(self, est: dict, alpha: np.ndarray | None, rgb: np.ndarray, cameras=None,
+                 filter_coverage: bool = False):
         from diffren.runtime.stages.multiview import _flow
 
         cfg = self.config
@@ -102,37 +106,57 @@ class FlowFilter:
         rot = None
         if cameras is not None and len(cameras) == F:
             rot = np.stack([np.asarray(c.cam_to_world, np.float64)[:3, :3] for c in cameras]).astype(np.float32)
-        sums = {b: est[b].astype(np.float32).copy() for b in names}
-        wsum = np.ones((F, H, W), np.float32)
+        out = dict(est)
+        for b in names:
+            out[b] = np.empty(est[b].shape, np.float32)
+        vote = alpha is not None and filter_coverage  # an estimated coverage: a weighted vote along the flow
+        new_alpha = np.empty_like(alpha) if vote else alpha
         strong = np.zeros((F, H, W), bool)
         yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-        for t in range(F):
+        flows: dict[tuple[int, int], np.ndarray] = {}  # (a, b) → flow a → b, for the frames within reach
+
+        def flow(a: int, b: int) -> np.ndarray:
+            if (a, b) not in flows:
+                flows[(a, b)] = _flow(g8[a], g8[b], cfg.upsample)
+            return flows[(a, b)]
+
+        for t in range(F):  # one frame's sums at a time: the working set does not grow with the clip
+            for key in [k for k in flows if min(k) < t - cfg.radius]:
+                del flows[key]
+            sums = {b: est[b][t].astype(np.float32).copy() for b in names}
+            wsum = np.ones((H, W), np.float32)
+            a_sum, a_w = (cov[t].astype(np.float32), np.ones((H, W), np.float32)) if vote else (None, None)
             for j in range(max(0, t - cfg.radius), min(F, t + cfg.radius + 1)):
                 if j == t:
                     continue
-                fw, bw = _flow(g8[t], g8[j], cfg.upsample), _flow(g8[j], g8[t], cfg.upsample)
+                fw, bw = flow(t, j), flow(j, t)
                 x, y = xx + fw[..., 0], yy + fw[..., 1]
                 back = _warp(bw, x, y)
                 ok = np.isfinite(back).all(-1) & (np.linalg.norm(fw + np.nan_to_num(back), axis=-1) < cfg.fb_tolerance)
                 gj = _warp(gray[j][..., None], x, y)[..., 0]
                 cj = _warp(cov[j].astype(np.float32)[..., None], x, y)[..., 0]
                 w = np.exp(-((np.nan_to_num(gj, nan=9.0) - gray[t]) / cfg.sigma) ** 2) * _patch_agreement(gray[t], gj, cfg)
+                if vote:  # the coverage's vote counts every consistent match, covered or not
+                    wa = np.where(ok & np.isfinite(cj), w, 0.0).astype(np.float32)
+                    a_sum += wa * np.nan_to_num(cj)
+                    a_w += wa
                 w = np.where(ok & cov[t] & (np.nan_to_num(cj) > 0.99), w, 0.0).astype(np.float32)
                 for b in names:
                     v = _warp(est[b][j], x, y)
                     if b == "normal" and rot is not None:  # neighbour j's camera space → frame t's
                         v = v @ (rot[t].T @ rot[j]).T
-                    sums[b][t] += w[..., None] * np.nan_to_num(v)
-                wsum[t] += w
+                    sums[b] += w[..., None] * np.nan_to_num(v)
+                wsum += w
                 strong[t] |= w >= 0.5
-        out = dict(est)
-        for b in names:
-            v = sums[b] / wsum[..., None]
-            if b == "normal":
-                v = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-6)
-            out[b] = v.astype(np.float32)
+            for b in names:
+                v = sums[b] / wsum[..., None]
+                if b == "normal":
+                    v = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-6)
+                out[b][t] = v
+            if vote:
+                new_alpha[t] = (a_sum / a_w >= 0.5)[..., None].astype(new_alpha.dtype)
         fraction = float(strong[cov].mean()) if cov.any() else 0.0
-        return out, fraction
+        return (out, fraction, new_alpha) if filter_coverage else (out, fraction)
 
 
 @dataclass
@@ -160,7 +184,10 @@ class FlowFilterStage:
         if getattr(ctx.options, "temporal", "off") != "flow" or ctx.n_frames < 2 or not any(b in est for b in FILTERED):
             return buffers, None
         with ctx.timer.stage("temporal filter"):
-            est, fraction = self.part(est, alpha, ctx.rgb, ctx.cameras)
+            if ctx.alpha_given:  # the frames' own coverage: as given
+                est, fraction = self.part(est, alpha, ctx.rgb, ctx.cameras)
+            else:  # an estimated coverage is voted on along the flow too
+                est, fraction, alpha = self.part(est, alpha, ctx.rgb, ctx.cameras, filter_coverage=True)
         return with_alpha(est, alpha), FlowFilterRecord(fraction, asdict(self.part.config))
 
 
