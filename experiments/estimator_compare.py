@@ -29,23 +29,13 @@ BASELINE = {"metallic_rmse": "metallic_rmse_zero", "roughness_rmse": "roughness_
 
 
 def score(split: Path, bundle: str | None, options: dict, threads: int = 1) -> dict:
-    from diffren.runtime.pipelines import renderer as R
     from diffren.train.inverse_campaign import ClipPool, _mark_floors, score_shipped
 
     opts = dict(options)
     estimator = opts.pop("estimator", "auto")
-    original = R.Renderer.decompose
-
-    def decompose(self, *a, **k):  # the run's options on top of score_shipped's (det., cameras, estimator)
-        return original(self, *a, **dict(k, **opts))
-
-    R.Renderer.decompose = decompose
-    try:
-        pool = ClipPool(Path("/tmp/diffren_estimator_compare") / f"cache_{split.name}")
-        pool.refresh(split, 10 ** 6)
-        return score_shipped(_mark_floors(split, pool), split, bundle=bundle, threads=threads, estimator=estimator)
-    finally:
-        R.Renderer.decompose = original
+    pool = ClipPool(Path("/tmp/diffren_estimator_compare") / f"cache_{split.name}")
+    pool.refresh(split, 10 ** 6)
+    return score_shipped(_mark_floors(split, pool), split, bundle=bundle, threads=threads, estimator=estimator, **opts)
 
 
 def _row(name: str, split: str, opts: str, sec: dict) -> str:

@@ -35,6 +35,18 @@ def camera_rays_world(camera, height: int, width: int) -> tuple[np.ndarray, np.n
     return C[:3, 3], camera_plane_rays(height, width, camera.fov_y_deg) @ C[:3, :3].T
 
 
+def project(camera, H: int, W: int, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World points ``[..., 3]`` → (x, y) pixel positions in ``camera`` and their view-space depth."""
+    C = np.asarray(camera.cam_to_world, np.float64)
+    q = (p - C[:3, 3]) @ C[:3, :3]  # camera coordinates
+    Z = -q[..., 2]
+    t = np.tan(np.radians(camera.fov_y_deg) / 2.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = q[..., 0] / Z / (t * W / H)
+        v = q[..., 1] / Z / t
+    return (u + 1.0) / 2.0 * W - 0.5, (1.0 - v) / 2.0 * H - 0.5, Z
+
+
 def camera_matrices(cameras, F: int) -> np.ndarray:
     """Cameras (list of :class:`Camera` or ``[F, 4, 4]`` / one ``[4, 4]``) → ``[F, 4, 4]``."""
     if cameras is None:

@@ -442,11 +442,13 @@ def evaluate(net: PixelInverseNet, tune_clips: list[dict], per_frame: bool = Tru
     return out
 
 
-def score_shipped(tune_clips: list[dict], split: Path, bundle=None, threads: int = 1, estimator: str = "auto") -> dict:
+def score_shipped(tune_clips: list[dict], split: Path, bundle=None, threads: int = 1, estimator: str = "auto",
+                  **options) -> dict:
     """A bundle's decomposition (the det. path with its post-stages, the clip's cameras) on the same tuning
     clips and metrics: with the bundle's default estimator ("auto"), the figure the campaign's network has
     to beat to be shipped; with ``estimator="latent"`` / ``"pixel"``, that estimator as ``decompose`` runs it.
-    The result's ``how`` names the estimator that ran."""
+    ``options``: further DecomposeOptions (``temporal="off"``, …). The result's ``how`` names the estimator
+    that ran."""
     from diffren.runtime.models.bundle import load_bundle
     from diffren.runtime.pipelines.renderer import Renderer
     from diffren.runtime.io.formats import read_clip
@@ -456,7 +458,7 @@ def score_shipped(tune_clips: list[dict], split: Path, bundle=None, threads: int
     rows, floorless = [], []
     for c in tune_clips:
         clip = read_clip(split / str(c["name"]))
-        gb = renderer.decompose(clip.buffers["rgb"], det=True, cameras=clip.cameras, estimator=estimator)
+        gb = renderer.decompose(clip.buffers["rgb"], det=True, cameras=clip.cameras, estimator=estimator, **options)
         a = gb["alpha"]
         inv = np.where(a > 1e-3, 1.0 / np.maximum(a, 1e-3), 0.0)
         pred = {k: gb[k] * inv for k in ("albedo", "normal", "depth", "roughness", "metallic")}

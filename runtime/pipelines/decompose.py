@@ -410,9 +410,9 @@ class Decompose:
 
     def _estimate_pixel(self, rgb: np.ndarray, alpha, sampled: list[str], cameras, hint: bool = True):
         """The full-resolution network's pass (runtime/models/pixel_estimator.py): the sampled buffers and,
-        where no ``alpha`` is given, its coverage (hardened at ``COVERAGE_THRESHOLD``). With ``cameras`` that move and ``hint``, the
-        network gets runtime/stages/multiview.py's depth of these frames as its hint (as the campaign
-        trains it: train/inverse_campaign.py ``clip_hint``)."""
+        where no ``alpha`` is given, its coverage (hardened at ``COVERAGE_THRESHOLD``). With ``cameras`` that
+        move and ``hint``, the network gets runtime/stages/multiview.py's depth of these frames as its hint
+        (as the campaign trains it: train/inverse_campaign.py ``clip_hint``)."""
         from diffren.runtime.geometry import camera_fovs
         from diffren.runtime.models.pixel_estimator import COVERAGE_THRESHOLD, PixelInverseEstimator
 

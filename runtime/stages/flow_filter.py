@@ -53,37 +53,37 @@ class FlowFilterConfig:
     flat_std: float = 0.01
 
 
-def _gray(rgb: np.ndarray) -> np.ndarray:
-    from diffren.runtime.encodings import tonemap
-
-    return (tonemap(rgb) @ np.array([0.2126, 0.7152, 0.0722], np.float32)).astype(np.float32)
-
-
-def _patch_agreement(a: np.ndarray, b: np.ndarray, cfg: FlowFilterConfig) -> np.ndarray:
-    """The ZNCC weight of step 2 between luminances ``a`` and ``b`` ``[H, W]`` (b warped; NaN outside)."""
+def _box(x: np.ndarray, cfg: FlowFilterConfig) -> np.ndarray:
     import cv2
 
+    return cv2.boxFilter(x, -1, (cfg.window, cfg.window), borderType=cv2.BORDER_REFLECT)
+
+
+def _patch_stats(a: np.ndarray, cfg: FlowFilterConfig) -> tuple[np.ndarray, np.ndarray]:
+    """A frame's window means and variances of its luminance ``a`` ``[H, W]`` (once per frame)."""
+    ma = _box(a, cfg)
+    return ma, np.maximum(_box(a * a, cfg) - ma * ma, 0.0)
+
+
+def _patch_agreement(a: np.ndarray, stats_a, b: np.ndarray, cfg: FlowFilterConfig) -> np.ndarray:
+    """The ZNCC weight of step 2 between luminances ``a`` (its :func:`_patch_stats` ``stats_a``) and ``b``
+    ``[H, W]`` (b warped; NaN outside)."""
     ok = np.isfinite(b)
     b = np.where(ok, b, a)
-
-    def box(x):
-        return cv2.boxFilter(x, -1, (cfg.window, cfg.window), borderType=cv2.BORDER_REFLECT)
-
-    ma, mb = box(a), box(b)
-    va, vb = np.maximum(box(a * a) - ma * ma, 0.0), np.maximum(box(b * b) - mb * mb, 0.0)
-    z = (box(a * b) - ma * mb) / np.sqrt(np.maximum(va * vb, 1e-12))
+    (ma, va), mb = stats_a, _box(b, cfg)
+    vb = np.maximum(_box(b * b, cfg) - mb * mb, 0.0)
+    z = (_box(a * b, cfg) - ma * mb) / np.sqrt(np.maximum(va * vb, 1e-12))
     w = np.clip((z - cfg.zncc_low) / (cfg.zncc_high - cfg.zncc_low), 0.0, 1.0)
     flat = (np.sqrt(va) < cfg.flat_std) & (np.sqrt(vb) < cfg.flat_std)
     return np.where(ok, np.where(flat, 1.0, w), 0.0).astype(np.float32)
 
 
 def _warp(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """``img [H, W, C]`` sampled at ``x``, ``y`` (bilinear; NaN outside)."""
-    import cv2
+    """``img [H, W, C]`` sampled at ``x``, ``y`` (runtime/stages/multiview.py ``_sample``: bilinear, NaN
+    outside), its channel axis kept where C = 1."""
+    from diffren.runtime.stages.multiview import _sample
 
-    out = cv2.remap(np.ascontiguousarray(img, np.float32), x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                    borderValue=np.nan)
-    return out.reshape(img.shape[:2] + img.shape[2:])
+    return _sample(np.ascontiguousarray(img, np.float32), x, y).reshape(img.shape)
 
 
 class FlowFilter:
@@ -95,11 +95,11 @@ class FlowFilter:
 
     def __call__(self, est: dict, alpha: np.ndarray | None, rgb: np.ndarray, cameras=None,
                  filter_coverage: bool = False):
-        from diffren.runtime.stages.multiview import _flow
+        from diffren.runtime.stages.multiview import _flow, _luminance
 
         cfg = self.config
         F, H, W = rgb.shape[:3]
-        gray = _gray(rgb)
+        gray = _luminance(rgb).astype(np.float32)
         g8 = [np.clip(np.round(g * 255.0), 0, 255).astype(np.uint8) for g in gray]
         cov = np.ones((F, H, W), bool) if alpha is None else alpha[..., 0] > 0.5
         names = [b for b in FILTERED if b in est]
@@ -123,19 +123,21 @@ class FlowFilter:
         for t in range(F):  # one frame's sums at a time: the working set does not grow with the clip
             for key in [k for k in flows if min(k) < t - cfg.radius]:
                 del flows[key]
+            stats_t = _patch_stats(gray[t], cfg)
             sums = {b: est[b][t].astype(np.float32).copy() for b in names}
             wsum = np.ones((H, W), np.float32)
             a_sum, a_w = (cov[t].astype(np.float32), np.ones((H, W), np.float32)) if vote else (None, None)
             for j in range(max(0, t - cfg.radius), min(F, t + cfg.radius + 1)):
                 if j == t:
                     continue
-                fw, bw = flow(t, j), flow(j, t)
+                fw = flow(t, j)
                 x, y = xx + fw[..., 0], yy + fw[..., 1]
-                back = _warp(bw, x, y)
+                back = _warp(flow(j, t), x, y)  # forward–backward consistent within fb_tolerance
                 ok = np.isfinite(back).all(-1) & (np.linalg.norm(fw + np.nan_to_num(back), axis=-1) < cfg.fb_tolerance)
                 gj = _warp(gray[j][..., None], x, y)[..., 0]
                 cj = _warp(cov[j].astype(np.float32)[..., None], x, y)[..., 0]
-                w = np.exp(-((np.nan_to_num(gj, nan=9.0) - gray[t]) / cfg.sigma) ** 2) * _patch_agreement(gray[t], gj, cfg)
+                w = (np.exp(-((np.nan_to_num(gj, nan=9.0) - gray[t]) / cfg.sigma) ** 2)
+                     * _patch_agreement(gray[t], stats_t, gj, cfg))
                 if vote:  # the coverage's vote counts every consistent match, covered or not
                     wa = np.where(ok & np.isfinite(cj), w, 0.0).astype(np.float32)
                     a_sum += wa * np.nan_to_num(cj)

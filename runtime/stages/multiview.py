@@ -42,7 +42,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from diffren.runtime.geometry import camera_rays_world
+from diffren.runtime.geometry import camera_rays_world, project
 from diffren.runtime.stages.plane_sweep import SweepConfig, plane_sweep_depth
 
 
@@ -81,11 +81,15 @@ class DepthHint:
         return out.astype(np.float32), self.confidence.astype(np.float32)
 
 
-def _gray8(rgb: np.ndarray) -> np.ndarray:
+def _luminance(rgb: np.ndarray) -> np.ndarray:
+    """The frames' tone-mapped luminance in [0, 1] (float32), what correspondence is computed on."""
     from diffren.runtime.encodings import tonemap
 
-    y = tonemap(rgb) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
-    return np.clip(np.round(y * 255.0), 0, 255).astype(np.uint8)
+    return tonemap(rgb) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+
+def _gray8(rgb: np.ndarray) -> np.ndarray:
+    return np.clip(np.round(_luminance(rgb) * 255.0), 0, 255).astype(np.uint8)
 
 
 def _flow(a: np.ndarray, b: np.ndarray, up: int) -> np.ndarray:
@@ -128,18 +132,6 @@ def pixel_to_ray(camera, H: int, W: int, x: np.ndarray, y: np.ndarray) -> np.nda
     v = (1.0 - (y + 0.5) / H * 2.0) * t
     d = np.stack([u, v, -np.ones_like(u)], -1)
     return d @ C[:3, :3].T
-
-
-def project(camera, H: int, W: int, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World points ``[..., 3]`` → (x, y) pixel positions in ``camera`` and their view-space depth."""
-    C = np.asarray(camera.cam_to_world, np.float64)
-    q = (p - C[:3, 3]) @ C[:3, :3]  # camera coordinates
-    Z = -q[..., 2]
-    t = np.tan(np.radians(camera.fov_y_deg) / 2.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = q[..., 0] / Z / (t * W / H)
-        v = q[..., 1] / Z / t
-    return (u + 1.0) / 2.0 * W - 0.5, (1.0 - v) / 2.0 * H - 0.5, Z
 
 
 def triangulate(o_i, d_i, o_j, d_j) -> tuple[np.ndarray, np.ndarray]:

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from diffren.runtime.geometry import camera_rays_world
+from diffren.runtime.geometry import camera_rays_world, project
 
 
 @dataclass(frozen=True)
@@ -55,18 +55,6 @@ def _box(x: np.ndarray, k: int) -> np.ndarray:
     c = np.pad(x, pad).cumsum(-2).cumsum(-1)
     s = c[..., k:, k:] - c[..., :-k, k:] - c[..., k:, :-k] + c[..., :-k, :-k]
     return s / np.float32(k * k)
-
-
-def _project(cam, H: int, W: int, p: np.ndarray):
-    """World points ``[..., 3]`` → pixel (x, y) (integer = centre) and view-space depth in ``cam``."""
-    C = np.asarray(cam.cam_to_world, np.float64)
-    q = (p - C[:3, 3]) @ C[:3, :3]
-    Z = -q[..., 2]
-    t = np.tan(np.radians(cam.fov_y_deg) / 2.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x = (q[..., 0] / Z / (t * W / H) + 1.0) * 0.5 * W - 0.5
-        y = (1.0 - q[..., 1] / Z / t) * 0.5 * H - 0.5
-    return x, y, Z
 
 
 def _neighbours(i: int, F: int, k: int) -> list[int]:
@@ -154,6 +142,7 @@ def _best_plane(agg: np.ndarray, inv_z: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 def _texture(gray: np.ndarray, eig: float) -> np.ndarray:
+    """runtime/stages/multiview.py ``_texture`` for luminance in [0, 1]."""
     import cv2
 
     return np.clip(cv2.cornerMinEigenVal(gray.astype(np.float32), 5, 3) / eig, 0.0, 1.0)
@@ -181,7 +170,7 @@ def plane_sweep_depth(gray: list[np.ndarray], cams, cfg: SweepConfig = SweepConf
         o_i, d_i = camera_rays_world(cams[i], H, W)
         p = o_i + depth[i][..., None].astype(np.float64) * d_i
         for j in _neighbours(i, F, cfg.neighbours):
-            x, y, zj = _project(cams[j], H, W, p)
+            x, y, zj = project(cams[j], H, W, p)
             ok = np.isfinite(x) & np.isfinite(y) & (zj > 0)
             dj = cv2.remap(depth[j], np.where(ok, x, -10).astype(np.float32), np.where(ok, y, -10).astype(np.float32),
                            cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
