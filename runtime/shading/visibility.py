@@ -62,6 +62,8 @@ BRIGHT_STEPS = 2
 _RAYS_PER_THREAD = 65536
 #: Shadow rays marched together: ~200 bytes each while marched, so ~50 MB a chunk.
 _RAYS_PER_CHUNK = 1 << 18
+#: The march drops the rays that are done once fewer than this share of its batch is left.
+_COMPACT = 0.7
 #: Side of the sky's octahedral luminance map (the sky rays' weights).
 _SKY_OCT = 32
 #: Bright-stratum resolution (area-averaged).
@@ -216,7 +218,7 @@ def sky_pattern(H: int, W: int, k: int) -> np.ndarray:
 def sky_rays(n: np.ndarray, local: np.ndarray) -> np.ndarray:
     """The pattern ``local`` [M, k, 3] (:func:`sky_pattern` at each pixel) about unit normals ``n`` [M, 3]."""
     t, b = _frame_basis(n)
-    return (local[..., :1] * t[:, None] + local[..., 1:2] * b[:, None] + local[..., 2:] * n[:, None]).astype(np.float32)
+    return np.matmul(local, np.stack([t, b, n.astype(np.float32, copy=False)], 1))  # [M, k, 3] @ rows (t, b, n)
 
 
 def _octahedral(d: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -248,7 +250,8 @@ def sky_irradiance(n_env: np.ndarray, strata: LightStrata) -> np.ndarray:
 
 
 def depth_buffers(depth: np.ndarray, cover: np.ndarray, fov: np.ndarray) -> np.ndarray:
-    """What the march tests against, ``[3, F·H·W]`` float32, per pixel:
+    """What the march tests against, ``[2, F·H·W]`` float32 per pixel: the depth a ray point must be behind,
+    ``lo`` = 1.001·Z + slope (+∞ where there is no occluder), and ``hi`` = Z + thickness, from
 
     * the view-space depth Z of an occluder (0 off-surface, and 0 on a pixel that straddles a depth edge:
       one whose depth lies between its two neighbours' on an axis where they differ by over 25 %, and
@@ -292,14 +295,17 @@ def depth_buffers(depth: np.ndarray, cover: np.ndarray, fov: np.ndarray) -> np.n
         # a frame with no silhouette at all (a wall filling it) has no distance: cap it at the frame's size
         dist = np.minimum(cv2.distanceTransform((~edge[f]).astype(np.uint8), cv2.DIST_L2, 3), np.float32(H + W))
         thick[f] = np.maximum(THICKNESS * z[f], 2.0 * dist * z[f] / np.float32(px_per_unit[f]))
-    return np.stack([np.where(mixed, 0.0, z).reshape(-1), slope.reshape(-1), thick.reshape(-1)])
+    z = np.where(mixed, np.float32(0.0), z)
+    # what the march compares a ray point's depth q with: it hits where lo < q < hi + (the step's advance)
+    lo = np.where(z > 0, z * np.float32(1.001) + slope, np.float32(np.inf))
+    return np.stack([lo.reshape(-1), (z + thick).reshape(-1)]).astype(np.float32, copy=False)
 
 
 def march(state: tuple, steps: int, flat_depth: np.ndarray, H: int, W: int, occluded: np.ndarray) -> None:
     """March one batch of shadow rays through the depth buffers in screen space; sets ``occluded[rid]`` on
     a hit.
 
-    ``state`` = (``[9, N]`` rows E, G, K, c0, r0, ux, uy, S, q; base; rid), per ray: its origin's view-space
+    ``state`` = (nine ``[N]`` arrays E, G, K, c0, r0, ux, uy, S, q; base; rid), per ray: its origin's view-space
     depth E, the depth's rate along the ray G (−z(t) = E + G·t), and its screen line — origin offsets
     (c0, r0) from the frame's centre in pixels, unit direction (ux, uy), length S in pixels; K the rate that
     makes the screen distance s = K·t/(E + G·t) (the pinhole projection of the ray), so the depth at screen
@@ -317,30 +323,33 @@ def march(state: tuple, steps: int, flat_depth: np.ndarray, H: int, W: int, occl
     itself). Rays leave the batch as they hit or leave the frame."""
     fs, base, rid = state
     half_w, half_h, start = np.float32(W * 0.5), np.float32(H * 0.5), np.float32(START_PX)
-    z_buf, slope_buf, thick_buf = flat_depth
+    lo_buf, hi_buf = flat_depth
+    E, G, K, c0, r0, ux, uy, S, q_prev = fs
+    # per ray, once: the depth's numerator E·K, the origin's pixel offsets from the frame's corner
+    EK, cx, cy, uy = E * K, half_w + c0, half_h - r0, -uy
+    live = [EK, G, K, cx, cy, ux, uy, S, q_prev, base, rid]
     for i in range(1, int(steps) + 1):
         if rid.size == 0:
             break
-        E, G, K, c0, r0, ux, uy, S, q_prev = fs
         s = S * np.float32((i / steps) ** 1.5)
-        qz = E * K / (K - s * G)
-        col = np.floor(half_w + c0 + s * ux).astype(np.int32)
-        row = np.floor(half_h - (r0 + s * uy)).astype(np.int32)
+        qz = EK / (K - s * G)
+        col = np.floor(cx + s * ux).astype(np.int32)
+        row = np.floor(cy + s * uy).astype(np.int32)
         inside = (col.view(np.uint32) < W) & (row.view(np.uint32) < H)  # < 0 wraps past W
         # a point outside the frame reads some other texel (clipped to the buffer), and ``inside`` drops it;
         # np.take, not fancy indexing: it lets go of the GIL, so threads march in parallel
         at = base + row * W + col
-        zb = np.take(z_buf, at, mode="clip")
-        hit = (inside & (s >= start) & (zb > 0) & (qz > zb * np.float32(1.001) + np.take(slope_buf, at, mode="clip"))
-               & (qz < zb + np.take(thick_buf, at, mode="clip") + np.abs(qz - q_prev)))
+        hit = (inside & (s >= start) & (qz > np.take(lo_buf, at, mode="clip"))
+               & (qz < np.take(hi_buf, at, mode="clip") + np.abs(qz - q_prev)))
         occluded[rid[hit]] = True
-        fs[8] = qz
+        q_prev = live[8] = qz
         keep = inside & ~hit
         # a ray that left the frame stays out (the frustum is convex) and one that hit is already
-        # marked, so dropping them is only worth its gather once enough of the batch is done
-        if np.count_nonzero(keep) < 0.85 * keep.size:
+        # marked, so dropping them is only worth its gathers once enough of the batch is done
+        if np.count_nonzero(keep) < _COMPACT * keep.size:
             idx = np.flatnonzero(keep)
-            fs, base, rid = np.take(fs, idx, axis=1), base[idx], rid[idx]
+            live = [np.take(a, idx) for a in live]
+            EK, G, K, cx, cy, ux, uy, S, q_prev, base, rid = live
 
 
 def occluded_rays(fi: np.ndarray, P: np.ndarray, dirs: np.ndarray, sx: np.ndarray, sy: np.ndarray,
@@ -363,16 +372,19 @@ def occluded_rays(fi: np.ndarray, P: np.ndarray, dirs: np.ndarray, sx: np.ndarra
     K = vn / E
     t_end = np.where(G < 0, np.minimum(np.float32(max_dist), 0.95 * E / np.maximum(-G, 1e-12)), np.float32(max_dist))
     S = np.minimum(t_end * K / (E + G * t_end), np.float32(W + H))
-    state = np.stack([E, G, K, np.broadcast_to(A / E[:, :1], (M, R)), np.broadcast_to(C / E[:, :1], (M, R)),
-                      vx / vn, vy / vn, S, E]).reshape(9, -1).astype(np.float32, copy=False)
-    base = np.broadcast_to((fi * (H * W)).astype(np.int32)[:, None], (M, R)).reshape(-1)
+    rows = [E, G, K, A / E[:, :1], C / E[:, :1], vx / vn, vy / vn, S]
+    base = (fi * (H * W)).astype(np.int32)[:, None]
     if moves.all():
         keep = np.arange(M * R)
+        flat = lambda a: np.ascontiguousarray(np.broadcast_to(a, (M, R)), np.float32).reshape(-1)  # noqa: E731
     else:
         keep = np.flatnonzero(moves.reshape(-1))
-        state, base = np.ascontiguousarray(state[:, keep]), base[keep]
-    del A, B, C, D, G, vx, vy, vn, K, t_end, S, L
-    march((state, np.ascontiguousarray(base), keep), steps, flat_depth, H, W, occluded)
+        flat = lambda a: np.ascontiguousarray(np.broadcast_to(a, (M, R))[moves], np.float32)  # noqa: E731
+    state = [flat(a) for a in rows]
+    state.append(state[0])  # the previous step's depth: the origin's at first
+    base = np.ascontiguousarray(np.broadcast_to(base, (M, R)).reshape(-1)[keep])
+    del A, B, C, D, G, vx, vy, vn, K, t_end, S, L, rows
+    march((state, base, keep), steps, flat_depth, H, W, occluded)
     return occluded.reshape(M, R)
 
 
@@ -424,7 +436,7 @@ def visibility_chunk(fi, yi, xi, n, P, sx, sy, to_env, strata: LightStrata, rays
         rep = np.maximum.accumulate(np.where(first, np.arange(kb)[None, :], 0), axis=1)
         out[1] = np.take_along_axis(seen, rep, 1).mean(1)
     if ks:
-        d_cam = sky_rays(n, sky_pattern(H, W, ks)[yi, xi])
+        d_cam = sky_rays(n, np.take(sky_pattern(H, W, ks).reshape(H * W, ks, 3), yi * W + xi, axis=0))
         d_env = _rotate(fi, d_cam, to_env, inverse=False)  # [M, K, 3] env-local
         w = sky_radiance(d_env, strata)
         occ = occluded_rays(fi, P, d_cam, sx, sy, flat_depth, steps, max_dist, H, W) & (d_env[..., 1] >= 0)
@@ -471,7 +483,7 @@ def denoise(vis: np.ndarray, cover: np.ndarray, depth: np.ndarray, n_c: np.ndarr
     v_p = np.pad(np.where(cover, vis, 0.0).astype(np.float32), pad)
     z_p = np.pad(np.where(cover, depth, 0.0).astype(np.float32), pad)
     c_p = np.pad(cover, pad)
-    n_p = np.pad(n_c.astype(np.float32), pad + ((0, 0),))
+    n_p = [np.pad(n_c[..., c].astype(np.float32), pad) for c in range(3)]  # one plane per axis: a dot is 3 products
     num = np.zeros((F, H, W), np.float32)
     den = np.zeros((F, H, W), np.float32)
     zs = np.maximum(0.02 * depth, 1e-6).astype(np.float32)
@@ -480,7 +492,8 @@ def denoise(vis: np.ndarray, cover: np.ndarray, depth: np.ndarray, n_c: np.ndarr
         for dx in range(2 * radius + 1):
             sl = (slice(None), slice(dy, dy + H), slice(dx, dx + W))
             wz = np.exp(-np.square((z_p[sl] - depth) / zs))
-            wn = np.square(np.square(np.square(np.maximum(np.einsum("fhwc,fhwc->fhw", n_p[sl], n_c), 0.0))))
+            dot = n_p[0][sl] * n_c[..., 0] + n_p[1][sl] * n_c[..., 1] + n_p[2][sl] * n_c[..., 2]
+            wn = np.square(np.square(np.square(np.maximum(dot, 0.0))))
             wgt = wz * wn * c_p[sl]
             num += wgt * v_p[sl]
             den += wgt
