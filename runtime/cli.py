@@ -47,6 +47,7 @@ from diffren.runtime import __version__
 from diffren.runtime.models.materials import MATERIAL_MODES
 from diffren.runtime.stages.albedo_gain import ALBEDO_GAIN_MODES
 from diffren.runtime.stages.ensemble import ENSEMBLES
+from diffren.runtime.stages.flow_filter import RADIUS as TEMPORAL_RADIUS
 from diffren.runtime.stages.refine import REFINES
 from diffren.runtime.errors import DiffrenError, OptionsError
 from diffren.runtime.io.formats import GBUFFERS
@@ -378,8 +379,12 @@ def _known_options() -> argparse.ArgumentParser:
                         "clip.json diffren.multiview_depth says where it came from); off = relative, as estimated")
     k.add_argument("--temporal", choices=["flow", "off"], default="flow",
                    help="flow = filter albedo, normals, roughness and metallic along the frames' own optical flow "
-                        "over ±2 frames (runtime/stages/flow_filter.py: less flicker, motion and occlusions kept; "
-                        "measured in docs/results.md); off = as estimated per window")
+                        "over ±--temporal-radius frames, and relight's relit frames along the same flow "
+                        "(runtime/stages/flow_filter.py: less flicker, motion and occlusions kept; measured in "
+                        "docs/results.md); off = as estimated per window")
+    k.add_argument("--temporal-radius", type=int, default=TEMPORAL_RADIUS, metavar="N",
+                   help=f"frames either side that --temporal flow averages with (default {TEMPORAL_RADIUS}; "
+                        "larger: steadier on long still shots, the filter's time grows with it)")
     k.add_argument("--estimator", choices=["auto", "latent", "pixel"], default="auto",
                    help="auto = for the det. one-pass decomposition (the default) pixel where the bundle has its "
                         "pixel_inverse graph (the shipped one has), else latent; with --steps / --quality, latent; "
@@ -601,7 +606,8 @@ def _decompose_options(args, renderer, sampling: tuple[str, int], buffers=None, 
                             refine=args.refine, level_floor=_level_floor(args), static_scene=_static_scene(args),
                             albedo_gain=_albedo_gain_mode(args), estimator=getattr(args, "estimator", "auto"),
                             multiview_depth=getattr(args, "multiview_depth", "off"),
-                            temporal=getattr(args, "temporal", "flow"))
+                            temporal=getattr(args, "temporal", "flow"),
+                            temporal_radius=getattr(args, "temporal_radius", TEMPORAL_RADIUS))
 
 
 def _input_options(args):

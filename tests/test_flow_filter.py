@@ -133,3 +133,115 @@ def test_decompose_runs_it_as_a_post_stage(bundle_dir, mode):
     if rec is not None:
         assert rec["how"] == "runtime/stages/flow_filter.py" and 0.0 <= rec["neighbour_weighted_pixels"] <= 1.0
     assert all(np.isfinite(v).all() for v in out.buffers.values())
+
+
+def test_farther_frames_are_reached_through_the_neighbours_flows(monkeypatch):
+    """``chain``: the clip costs 2(F − 1) DIS flows whatever the radius (each neighbour pair both ways), and
+    on a pan the composed flow to a frame three away matches the flow between the two frames (a 9 px shift,
+    to a tenth of a pixel on the interior), so the filtered estimates agree with the unchained filter's."""
+    from dataclasses import replace
+
+    import diffren.runtime.stages.multiview as mv
+
+    rgb, _ = _pan()
+    calls = []
+    real = mv._flow
+    monkeypatch.setattr(mv, "_flow", lambda a, b, up: calls.append(1) or real(a, b, up))
+    noisy = (rgb[..., :1] / 0.8 + np.random.default_rng(4).normal(0, 0.05, (F, H, W, 1))).astype(np.float32)
+    chained = FlowFilter()
+    out, _ = chained({"roughness": noisy}, None, rgb)
+    assert chained.config.radius >= F - 1 and chained.config.chain
+    assert len(calls) == 2 * (F - 1)
+    calls.clear()
+    direct, _ = FlowFilter(replace(chained.config, chain=False))({"roughness": noisy}, None, rgb)
+    assert len(calls) == F * (F - 1)  # every ordered pair within reach
+    inner = (slice(None), slice(8, -8), slice(8, -8))
+    assert np.abs(out["roughness"][inner] - direct["roughness"][inner]).mean() < 0.01
+    g8 = [np.clip(np.round(mv._luminance(f) * 255), 0, 255).astype(np.uint8) for f in rgb]
+    f01, f12, f23 = real(g8[0], g8[1], 2), real(g8[1], g8[2], 2), real(g8[2], g8[3], 2)
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    f02 = f01 + mv._sample(f12, xx + f01[..., 0], yy + f01[..., 1])
+    f03 = f02 + mv._sample(f23, xx + f02[..., 0], yy + f02[..., 1])
+    assert np.nanmean(np.abs(f03[8:-8, 8 + 3 * STEP:W - 8, 0] + 3 * STEP)) < 0.1
+
+
+def test_a_wider_radius_averages_more_frames():
+    """Independent noise on a pan: ±1 frame averages up to 3 samples, the whole clip (±5) 6; the error of
+    the interior frames falls with the number averaged (asked: the wide filter's under 0.8× the narrow's,
+    where 1/√2 is the ideal for 3 → 6 samples), and so does the frame-to-frame change."""
+    from dataclasses import replace
+
+    rgb, _ = _pan()
+    clean = rgb[..., :1] / 0.8
+    noisy = (clean + np.random.default_rng(5).normal(0, 0.05, clean.shape)).astype(np.float32)
+    cfg = FlowFilter().config
+    narrow, _ = FlowFilter(replace(cfg, radius=1))({"roughness": noisy}, None, rgb)
+    wide, _ = FlowFilter(replace(cfg, radius=F - 1))({"roughness": noisy}, None, rgb)
+    inner = (slice(1, F - 1), slice(8, -8), slice(8 + STEP * (F - 1), W - 8 - STEP * (F - 1)))  # in every frame
+    err = lambda r: float(np.abs(r["roughness"][inner] - clean[inner]).mean())  # noqa: E731
+    assert err(wide) < 0.8 * err(narrow), (err(wide), err(narrow))
+    assert _change(wide["roughness"]) < 0.8 * _change(narrow["roughness"])
+
+
+@pytest.mark.parametrize("radius", [0, -2, "two"])
+def test_the_radius_is_validated(radius):
+    from diffren.runtime.errors import DiffrenError
+    from diffren.runtime.pipelines.decompose import DecomposeOptions
+
+    with pytest.raises(DiffrenError, match="temporal_radius"):
+        DecomposeOptions(det=True, temporal_radius=radius)
+
+
+def test_relit_frames_lose_their_flicker_and_keep_the_new_lights_highlight():
+    """filter_relit: relit frames = the pan's content under another light plus per-frame noise (the forward
+    renderer's flicker), and a highlight of the new light that stays at one place on screen while the content
+    pans (so the input's flow does not carry it). The noise falls (asked: below 1/√2 of its error, from up
+    to 11 frames averaged); the highlight keeps its displayed peak within 0.06 (the tone-mapped differences
+    to the neighbours' warped values, 0.1 a frame away and 0.3 two away, are beyond ``guide_sigma``; averaged
+    like the noise it would fall by 0.14); pixels off the coverage are left exactly as they were."""
+    from diffren.runtime.encodings import tonemap
+    from diffren.runtime.stages.flow_filter import filter_relit
+
+    rgb, _ = _pan()
+    rng = np.random.default_rng(6)
+    clean = np.repeat(1.5 * rgb[..., :1], 3, -1)
+    yy, xx = np.mgrid[0:H, 0:W]
+    blob = 3.0 * np.exp(-((yy - 32) ** 2 + (xx - 48) ** 2) / 8.0)[None, ..., None].astype(np.float32)
+    relit = (clean * (1 + rng.normal(0, 0.05, clean.shape)) + blob).astype(np.float32)
+    alpha = np.ones((F, H, W, 1), np.float32)
+    alpha[:, :, :6] = 0.0
+    out, rec = filter_relit(relit, rgb, alpha, None)
+    inner = (slice(1, F - 1), slice(8, -8), slice(8 + STEP * (F - 1), W - 8 - STEP * (F - 1)))
+    far = (np.abs(blob[0, ..., 0]) < 1e-3)[inner[1:]]  # pixels the highlight does not reach
+
+    def err(x):
+        return float(np.abs(x - clean - blob)[inner][:, far].mean())
+
+    err_in, err_out = err(relit), err(out)
+    assert err_out < err_in / np.sqrt(2), (err_in, err_out)
+    peak = np.abs(tonemap(out[:, 32, 48]) - tonemap(relit[:, 32, 48])).max()
+    assert peak < 0.06, peak
+    np.testing.assert_array_equal(out[:, :, :6], relit[:, :, :6])
+    assert rec.to_json()["config"]["radius"] == FlowFilter().config.radius and rec.fraction > 0.5
+    mine = relit.copy()  # in place: the same frames, written over the given array
+    same, _ = filter_relit(mine, rgb, alpha, None, in_place=True)
+    assert same is mine
+    np.testing.assert_array_equal(same, out)
+
+
+@pytest.mark.parametrize("mode", ["flow", "off"])
+def test_relight_filters_its_relit_frames_with_the_estimate(bundle_dir, mode):
+    """relight runs filter_relit after the render where --temporal flow (recorded), not where off."""
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.decompose import DecomposeOptions
+    from diffren.runtime.pipelines.relight import RelightOptions
+    from diffren.runtime.pipelines.render import RenderOptions
+    from diffren.runtime.pipelines.renderer import Renderer
+
+    rgb, _ = _pan()
+    env = np.full((16, 32, 3), 0.5, np.float32)
+    r = Renderer(load_bundle(bundle_dir))
+    out = r.run_relight(rgb, env, RelightOptions(DecomposeOptions(det=True, temporal=mode), RenderOptions(steps=1)))
+    assert (out.relit_filter is not None) == (mode == "flow")
+    assert ("relit temporal filter" in [name for name, _ in out.timings]) == (mode == "flow")
+    assert np.isfinite(out.rgb).all() and out.rgb.shape == rgb.shape

@@ -144,7 +144,8 @@ def test_seam_with_the_sampler(bundle):
     hand-over pairs change no more than the others: ratio within 10 % of 1 (measured 1.02)."""
     F = 22
     wins = temporal_windows(F, 8, 4)
-    out = Renderer(bundle, window=8, overlap=4).decompose(_ramp_video(F), ["albedo"], steps=6, seed=3)["albedo"]
+    out = Renderer(bundle, window=8, overlap=4).decompose(_ramp_video(F), ["albedo"], steps=6, seed=3,
+                                                         temporal="off")["albedo"]  # the windows alone
     assert abs(seam_ratio(out, wins) - 1.0) < 0.1
 
 

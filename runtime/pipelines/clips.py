@@ -236,6 +236,7 @@ def relight_clip(renderer, job: RelightJob, say: Say | None = None) -> ClipOutpu
     # 4. the result and its provenance
     prov = renderer.provenance("relight", r.sampler, r.steps, r.seed, env_source=str(job.light.env), **_how(d),
                                **_hints(r), **out.decomposition.records_json(),
+                               **({"relit_temporal_filter": out.relit_filter.to_json()} if out.relit_filter else {}),
                                constants={k: list(v) for k, v in dict(d.constants or {}).items()},
                                **job.light.record())
     result = Clip({"rgb": out.rgb}, clip.cameras, clip.fps, env=env, env_to_world=e2w, meta={"diffren": prov})

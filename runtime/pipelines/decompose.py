@@ -52,6 +52,7 @@ from diffren.runtime.diffusion.denoiser import Sampling, det_input, stream_seed
 from diffren.runtime.diffusion.edm import get_sampler
 from diffren.runtime.errors import DiffrenError
 from diffren.runtime.models.pixel_estimator import PIXEL_INVERSE_GRAPH
+from diffren.runtime.stages.flow_filter import RADIUS as TEMPORAL_RADIUS
 from diffren.runtime.stages.flow_filter import TEMPORAL_MODES, FlowFilter, FlowFilterStage
 from diffren.runtime.stages.multiview_depth import MULTIVIEW_DEPTH_MODES, MultiViewDepthStage
 from diffren.runtime.io.formats import BUFFER_CHANNELS, GBUFFERS
@@ -136,8 +137,8 @@ class DecomposeOptions:
     as its geometry hint, as it was trained); ``multiview_depth`` (off | on):
     the depth fused with the clip's own multi-view triangulation where its cameras move
     (runtime/stages/multiview_depth.py; the depth is then in the cameras' units); ``temporal`` (flow | off):
-    albedo, normals, roughness and metallic filtered along the frames' optical flow over ± 2 frames
-    (runtime/stages/flow_filter.py)."""
+    albedo, normals, roughness and metallic filtered along the frames' optical flow over ± ``temporal_radius``
+    frames (runtime/stages/flow_filter.py; a relight filters its relit frames along the same flow)."""
 
     buffers: tuple = GBUFFERS
     steps: int = 15
@@ -154,8 +155,15 @@ class DecomposeOptions:
     estimator: str = "auto"
     multiview_depth: str = "off"
     temporal: str = "flow"
+    temporal_radius: int = TEMPORAL_RADIUS
 
     def __post_init__(self):
+        try:
+            object.__setattr__(self, "temporal_radius", int(self.temporal_radius))
+        except (TypeError, ValueError):
+            raise DiffrenError(f"temporal_radius must be a whole number of frames, got {self.temporal_radius!r}") from None
+        if not 1 <= self.temporal_radius <= 64:
+            raise DiffrenError(f"temporal_radius must be 1 … 64 frames, got {self.temporal_radius}")
         object.__setattr__(self, "buffers", tuple(dict.fromkeys(self.buffers)))
         _choice("albedo_gain", self.albedo_gain, ALBEDO_GAIN_MODES)
         _choice("estimator", self.estimator, ESTIMATORS)

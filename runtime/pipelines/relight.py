@@ -39,6 +39,7 @@ class RelightOutput:
     rgb: np.ndarray
     decomposition: DecomposeOutput
     timings: list
+    relit_filter: object = None  # runtime/stages/flow_filter.py RelitFilterRecord, where it ran
 
     @property
     def gbuffers(self) -> dict:
@@ -60,7 +61,16 @@ def relight(renderer, rgb: np.ndarray, env: np.ndarray, options: RelightOptions 
     dec = renderer.run_decompose(rgb, opts.decompose, alpha=alpha, cameras=cameras, light=light)
     # 2. render them under the new light
     rendered = renderer.run_render(dec.buffers, env, opts.render, cameras=cameras, env_to_world=env_to_world)
-    return RelightOutput(rendered.rgb, dec, list(renderer.timings[n0:]))
+    # 3. the relit frames filtered along the input's flow, as the estimate was (``temporal`` / ``temporal_radius``)
+    relit, record = rendered.rgb, None
+    d = opts.decompose
+    if d.temporal == "flow" and len(rgb) > 1:
+        from diffren.runtime.stages.flow_filter import filter_relit
+
+        with renderer.stage_timer.stage("relit temporal filter"):
+            relit, record = filter_relit(relit, rgb, dec.buffers.get("alpha"), cameras, d.temporal_radius,
+                                         in_place=True)  # the render's own array: no second copy of the clip
+    return RelightOutput(relit, dec, list(renderer.timings[n0:]), record)
 
 
 __all__ = ("RelightOptions", "RelightOutput", "relight")

@@ -257,6 +257,11 @@ class Renderer:
         self.decomposer.decoder = make_gbuffer_decoder(self.codec, value, self._timer)
 
     @property
+    def stage_timer(self):
+        """The timer the stages record their (stage, seconds) into (:attr:`timings`)."""
+        return self._timer
+
+    @property
     def timings(self) -> list[tuple[str, float]]:
         """(stage, seconds) of the calls so far, in order."""
         return self._timer.records

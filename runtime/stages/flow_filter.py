@@ -5,9 +5,12 @@ themselves do not (a pan across one photograph: results/photos/photos.md). :clas
 each frame's estimate by a weighted mean of its own and its neighbours' (frames t ± 1 … t ± ``radius``),
 each carried to frame t's pixels by the optical flow between the frames:
 
-1. **correspondence** — DIS flow between the frames' tone-mapped 8-bit luminance in both directions
-   (runtime/stages/multiview.py ``_flow``, at ``upsample``× the frame size), kept where it is
-   forward–backward consistent within ``fb_tolerance`` pixels;
+1. **correspondence** — DIS flow between neighbouring frames' tone-mapped 8-bit luminance in both
+   directions (runtime/stages/multiview.py ``_flow``, at ``upsample``× the frame size); a farther frame
+   is reached by composing them (``chain``: t → t+1 → … → j, each step's flow sampled where the
+   previous one lands, so the clip costs 2(F − 1) flows whatever the radius) or, without ``chain``, by
+   flow between the two frames themselves; kept where it is forward–backward consistent within
+   ``fb_tolerance`` pixels;
 2. **weights** — a consistent match counts with ``exp(−(ΔI / sigma)²)``, ΔI the luminance difference
    between frame t and the warped neighbour (occlusions, specular changes and lighting keep their own
    value), times how well the two agree as patches: the zero-mean normalised cross-correlation over
@@ -29,7 +32,7 @@ constant.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -41,12 +44,18 @@ TEMPORAL_MODES = ("flow", "off")
 FILTERED = ("albedo", "normal", "roughness", "metallic")
 
 
+#: Frames either side a frame is averaged with (DecomposeOptions.temporal_radius).
+RADIUS = 6
+
+
 @dataclass(frozen=True)
 class FlowFilterConfig:
-    radius: int = 2
+    radius: int = RADIUS
+    chain: bool = True  # farther frames through the neighbours' composed flows (module docstring, step 1)
     upsample: int = 2
     fb_tolerance: float = 1.0  # pixels (frame resolution)
     sigma: float = 0.04  # luminance difference (tone-mapped, [0, 1]) at which a match counts e⁻¹
+    guide_sigma: float = 0.15  # the same for the guide's (``guide``: in the display space the metrics use)
     window: int = 7
     zncc_low: float = 0.8
     zncc_high: float = 0.97
@@ -86,6 +95,41 @@ def _warp(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return _sample(np.ascontiguousarray(img, np.float32), x, y).reshape(img.shape)
 
 
+class ClipFlows:
+    """``flows(a, b)`` → the flow from frame a to frame b ``[H, W, 2]`` (NaN where it leaves the frame):
+    DIS between neighbours, each pair once; farther frames composed through them (``chain``, step 1 of the
+    module docstring; a few warps of the flow field, redone per frame rather than kept) or, without
+    ``chain``, DIS between the two (kept)."""
+
+    def __init__(self, gray8, cfg: FlowFilterConfig):
+        self.gray8, self.cfg = gray8, cfg  # gray8(f): frame f's 8-bit luminance
+        self.flows: dict[tuple[int, int], np.ndarray] = {}  # DIS flows
+        self.composed: dict[tuple[int, int], np.ndarray] = {}  # chained, for the current frame
+        H, W = gray8(0).shape
+        self.yy, self.xx = np.mgrid[0:H, 0:W].astype(np.float32)
+
+    def __call__(self, a: int, b: int) -> np.ndarray:
+        from diffren.runtime.stages.multiview import _flow
+
+        if self.cfg.chain and abs(b - a) > 1:  # a → (b ∓ 1), then that frame's step to b where it lands
+            if (a, b) not in self.composed:
+                m = b - 1 if b > a else b + 1
+                f1 = self(a, m)
+                x1 = self.xx + np.nan_to_num(f1[..., 0], nan=-1e6)  # NaN: the chain left the frame, and stays out
+                self.composed[(a, b)] = f1 + _warp(self(m, b), x1, self.yy + np.nan_to_num(f1[..., 1]))
+            return self.composed[(a, b)]
+        if (a, b) not in self.flows:
+            self.flows[(a, b)] = _flow(self.gray8(a), self.gray8(b), self.cfg.upsample)
+        return self.flows[(a, b)]
+
+    def forget_before(self, frame: int) -> None:
+        """A new frame: drop the DIS flows of pairs with a frame before ``frame`` (out of reach from here
+        on) and every composed flow (the working set stays that of one frame's reach, whatever the clip)."""
+        for key in [k for k in self.flows if min(k) < frame]:
+            del self.flows[key]
+        self.composed.clear()
+
+
 class FlowFilter:
     """``(buffers, alpha, rgb, cameras) -> (buffers, fraction)``: the filtered estimate and the fraction of
     covered pixels that took a neighbour's value with weight ≥ ½ (module docstring)."""
@@ -94,71 +138,129 @@ class FlowFilter:
         self.config = config
 
     def __call__(self, est: dict, alpha: np.ndarray | None, rgb: np.ndarray, cameras=None,
-                 filter_coverage: bool = False):
-        from diffren.runtime.stages.multiview import _flow, _luminance
-
+                 filter_coverage: bool = False, names: tuple | None = None, guide: np.ndarray | None = None,
+                 in_place: bool = False):
+        """``names``: the buffers of ``est`` to filter (default: those of :data:`FILTERED` it has);
+        ``guide`` ``[F, H, W, 3]``: HDR frames whose own tone-mapped luminance difference to the warped
+        neighbour's also gates each match, with ``exp(−(ΔI / guide_sigma)²)`` — what the filtered values are
+        themselves, where they may change where the input does not (a highlight under another light); ΔI in
+        the display transform PSNR is measured in (runtime/encodings.py ``tonemap``), so differences the
+        metrics barely see are averaged and those they do see are kept. ``in_place``: the filtered
+        frames are written over ``est``'s own float32 arrays (the caller's, changed), each frame's original
+        kept only while a later frame may still read it (±radius): a clip's copy less."""
         cfg = self.config
         F, H, W = rgb.shape[:3]
-        gray = _luminance(rgb).astype(np.float32)
-        g8 = [np.clip(np.round(g * 255.0), 0, 255).astype(np.uint8) for g in gray]
-        cov = np.ones((F, H, W), bool) if alpha is None else alpha[..., 0] > 0.5
-        names = [b for b in FILTERED if b in est]
+        frames = _Frames(rgb, alpha, guide)
+        names = [b for b in (FILTERED if names is None else names) if b in est]
         rot = None
         if cameras is not None and len(cameras) == F:
             rot = np.stack([np.asarray(c.cam_to_world, np.float64)[:3, :3] for c in cameras]).astype(np.float32)
         out = dict(est)
         for b in names:
-            out[b] = np.empty(est[b].shape, np.float32)
+            out[b] = est[b] if in_place and est[b].dtype == np.float32 else np.empty(est[b].shape, np.float32)
+        originals: dict[tuple[str, int], np.ndarray] = {}  # (buffer, frame) → as estimated, where out is est
         vote = alpha is not None and filter_coverage  # an estimated coverage: a weighted vote along the flow
         new_alpha = np.empty_like(alpha) if vote else alpha
-        strong = np.zeros((F, H, W), bool)
-        yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-        flows: dict[tuple[int, int], np.ndarray] = {}  # (a, b) → flow a → b, for the frames within reach
-
-        def flow(a: int, b: int) -> np.ndarray:
-            if (a, b) not in flows:
-                flows[(a, b)] = _flow(g8[a], g8[b], cfg.upsample)
-            return flows[(a, b)]
-
+        n_strong = n_cov = 0
+        flow = ClipFlows(frames.gray8, cfg)
         for t in range(F):  # one frame's sums at a time: the working set does not grow with the clip
-            for key in [k for k in flows if min(k) < t - cfg.radius]:
-                del flows[key]
-            stats_t = _patch_stats(gray[t], cfg)
+            flow.forget_before(t - cfg.radius)
+            frames.forget_before(t - cfg.radius)
             sums = {b: est[b][t].astype(np.float32).copy() for b in names}
             wsum = np.ones((H, W), np.float32)
-            a_sum, a_w = (cov[t].astype(np.float32), np.ones((H, W), np.float32)) if vote else (None, None)
+            a_sum, a_w = (frames.cov(t).astype(np.float32), np.ones((H, W), np.float32)) if vote else (None, None)
+            strong = np.zeros((H, W), bool)
             for j in range(max(0, t - cfg.radius), min(F, t + cfg.radius + 1)):
                 if j == t:
                     continue
-                fw = flow(t, j)
-                x, y = xx + fw[..., 0], yy + fw[..., 1]
-                back = _warp(flow(j, t), x, y)  # forward–backward consistent within fb_tolerance
-                ok = np.isfinite(back).all(-1) & (np.linalg.norm(fw + np.nan_to_num(back), axis=-1) < cfg.fb_tolerance)
-                gj = _warp(gray[j][..., None], x, y)[..., 0]
-                cj = _warp(cov[j].astype(np.float32)[..., None], x, y)[..., 0]
-                w = (np.exp(-((np.nan_to_num(gj, nan=9.0) - gray[t]) / cfg.sigma) ** 2)
-                     * _patch_agreement(gray[t], stats_t, gj, cfg))
+                (x, y), w, wa, cj = self._match(frames, flow, t, j)
                 if vote:  # the coverage's vote counts every consistent match, covered or not
-                    wa = np.where(ok & np.isfinite(cj), w, 0.0).astype(np.float32)
                     a_sum += wa * np.nan_to_num(cj)
                     a_w += wa
-                w = np.where(ok & cov[t] & (np.nan_to_num(cj) > 0.99), w, 0.0).astype(np.float32)
+                w = np.where(frames.cov(t) & (np.nan_to_num(cj) > 0.99), w, 0.0).astype(np.float32)
                 for b in names:
-                    v = _warp(est[b][j], x, y)
+                    v = _warp(originals.get((b, j), est[b][j]), x, y)
                     if b == "normal" and rot is not None:  # neighbour j's camera space → frame t's
                         v = v @ (rot[t].T @ rot[j]).T
                     sums[b] += w[..., None] * np.nan_to_num(v)
                 wsum += w
-                strong[t] |= w >= 0.5
+                strong |= w >= 0.5
+            n_strong, n_cov = n_strong + int((strong & frames.cov(t)).sum()), n_cov + int(frames.cov(t).sum())
             for b in names:
                 v = sums[b] / wsum[..., None]
                 if b == "normal":
                     v = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-6)
+                if out[b] is est[b]:  # frames t + 1 … t + radius still read frame t as estimated
+                    originals[(b, t)] = est[b][t].copy()
+                    originals.pop((b, t - cfg.radius), None)
                 out[b][t] = v
             if vote:
                 new_alpha[t] = (a_sum / a_w >= 0.5)[..., None].astype(new_alpha.dtype)
-        fraction = float(strong[cov].mean()) if cov.any() else 0.0
+        fraction = n_strong / n_cov if n_cov else 0.0
         return (out, fraction, new_alpha) if filter_coverage else (out, fraction)
+
+    def _match(self, frames: "_Frames", flow: ClipFlows, t: int, j: int):
+        """Frame t's pixels in frame j: (x, y) where they land, the match weight w of step 2 where the flow is
+        consistent (0 elsewhere), the same before the coverage test (``wa``, for the vote) and frame j's
+        coverage warped there (``cj``)."""
+        cfg = self.config
+        H, W = frames.shape
+        yy, xx = flow.yy, flow.xx
+        fw = flow(t, j)
+        x, y = xx + np.nan_to_num(fw[..., 0], nan=-1e6), yy + fw[..., 1]  # NaN: off the frame
+        back = _warp(flow(j, t), x, y)  # forward–backward consistent within fb_tolerance
+        ok = (np.isfinite(back).all(-1) & np.isfinite(fw).all(-1)
+              & (np.linalg.norm(np.nan_to_num(fw) + np.nan_to_num(back), axis=-1) < cfg.fb_tolerance))
+        gt = frames.gray(t)
+        gj = _warp(frames.gray(j)[..., None], x, y)[..., 0]
+        cj = _warp(frames.cov(j).astype(np.float32)[..., None], x, y)[..., 0]
+        w = np.exp(-((np.nan_to_num(gj, nan=9.0) - gt) / cfg.sigma) ** 2) * _patch_agreement(gt, frames.stats(t, cfg), gj, cfg)
+        if frames.guided:
+            yj = _warp(frames.guide(j)[..., None], x, y)[..., 0]
+            w = w * np.exp(-((np.nan_to_num(yj, nan=9.0) - frames.guide(t)) / cfg.guide_sigma) ** 2)
+        w = np.where(ok, w, 0.0).astype(np.float32)
+        return (x, y), w, np.where(np.isfinite(cj), w, 0.0).astype(np.float32), cj
+
+
+class _Frames:
+    """A clip's per-frame views for the filter — luminance (float and 8-bit), the guide's, the coverage,
+    frame t's window statistics — made when first asked for and dropped once out of reach, so that the
+    filter holds a radius of them, not the clip (and the display transform's temporaries are a frame's)."""
+
+    def __init__(self, rgb: np.ndarray, alpha: np.ndarray | None, guide: np.ndarray | None):
+        self.rgb, self.alpha, self.guide_rgb = rgb, alpha, guide
+        self.shape = rgb.shape[1:3]
+        self.guided = guide is not None
+        self._cache: dict[tuple[str, int], np.ndarray] = {}
+
+    def _get(self, kind: str, f: int, make):
+        if (kind, f) not in self._cache:
+            self._cache[(kind, f)] = make()
+        return self._cache[(kind, f)]
+
+    def gray(self, f: int) -> np.ndarray:
+        from diffren.runtime.stages.multiview import _luminance
+
+        return self._get("gray", f, lambda: _luminance(self.rgb[f]).astype(np.float32))
+
+    def gray8(self, f: int) -> np.ndarray:
+        return self._get("gray8", f, lambda: np.clip(np.round(self.gray(f) * 255.0), 0, 255).astype(np.uint8))
+
+    def guide(self, f: int) -> np.ndarray:
+        from diffren.runtime.stages.multiview import _luminance
+
+        return self._get("guide", f, lambda: _luminance(self.guide_rgb[f]).astype(np.float32))
+
+    def cov(self, f: int) -> np.ndarray:
+        return self._get("cov", f, lambda: (np.ones(self.shape, bool) if self.alpha is None
+                                            else self.alpha[f, ..., 0] > 0.5))
+
+    def stats(self, f: int, cfg: FlowFilterConfig):
+        return self._get("stats", f, lambda: _patch_stats(self.gray(f), cfg))
+
+    def forget_before(self, frame: int) -> None:
+        for key in [k for k in self._cache if k[1] < frame]:
+            del self._cache[key]
 
 
 @dataclass
@@ -185,12 +287,41 @@ class FlowFilterStage:
         est, alpha = split_alpha(buffers)
         if getattr(ctx.options, "temporal", "off") != "flow" or ctx.n_frames < 2 or not any(b in est for b in FILTERED):
             return buffers, None
+        radius = int(getattr(ctx.options, "temporal_radius", self.part.config.radius))
+        part = self.part if radius == self.part.config.radius else FlowFilter(replace(self.part.config, radius=radius))
         with ctx.timer.stage("temporal filter"):
             if ctx.alpha_given:  # the frames' own coverage: as given
-                est, fraction = self.part(est, alpha, ctx.rgb, ctx.cameras)
+                est, fraction = part(est, alpha, ctx.rgb, ctx.cameras)
             else:  # an estimated coverage is voted on along the flow too
-                est, fraction, alpha = self.part(est, alpha, ctx.rgb, ctx.cameras, filter_coverage=True)
-        return with_alpha(est, alpha), FlowFilterRecord(fraction, asdict(self.part.config))
+                est, fraction, alpha = part(est, alpha, ctx.rgb, ctx.cameras, filter_coverage=True)
+        return with_alpha(est, alpha), FlowFilterRecord(fraction, asdict(part.config))
 
 
-__all__ = ("TEMPORAL_MODES", "FILTERED", "FlowFilterConfig", "FlowFilter", "FlowFilterRecord", "FlowFilterStage")
+@dataclass
+class RelitFilterRecord:
+    """What :func:`filter_relit` did, for clip.json (``diffren.relit_temporal_filter``)."""
+
+    fraction: float
+    config: dict
+
+    def to_json(self) -> dict:
+        return {"neighbour_weighted_pixels": round(self.fraction, 4), "how": "runtime/stages/flow_filter.py filter_relit",
+                "config": self.config}
+
+
+def filter_relit(relit: np.ndarray, rgb: np.ndarray, alpha: np.ndarray | None, cameras, radius: int = RADIUS,
+                 part: FlowFilter | None = None, in_place: bool = False) -> tuple[np.ndarray, RelitFilterRecord]:
+    """Relit frames ``relit`` [F, H, W, 3] filtered along the input frames' ``rgb`` own flow, as the estimate
+    they were rendered from was (the same correspondence and gates), each match also gated by the relit
+    frames' own tone-mapped luminance difference (``guide_sigma``: a highlight of the new light that moves over a
+    surface keeps its place) and only on covered pixels (``alpha``: the background is the env map, exact).
+    The forward renderer's own flicker (a pan across one photograph: 10.6 % → 2.5 % frame to frame,
+    results/photos/photos.md) goes with it. ``in_place``: ``relit`` (float32) is overwritten (FlowFilter)."""
+    part = part if part is not None else FlowFilter(FlowFilterConfig(radius=int(radius)))
+    if int(radius) != part.config.radius:
+        part = FlowFilter(replace(part.config, radius=int(radius)))
+    out, fraction = part({"rgb": relit}, alpha, rgb, cameras, names=("rgb",), guide=relit, in_place=in_place)
+    return out["rgb"], RelitFilterRecord(fraction, asdict(part.config))
+
+
+__all__ = ("TEMPORAL_MODES", "FILTERED", "RADIUS", "ClipFlows", "RelitFilterRecord", "filter_relit", "FlowFilterConfig", "FlowFilter", "FlowFilterRecord", "FlowFilterStage")
