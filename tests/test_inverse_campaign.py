@@ -95,6 +95,13 @@ def test_short_campaign_scores_promotes_and_resumes(clips, tmp_path):
     assert np.isfinite(rep["campaign"]["video"]["relight_psnr"])
     assert np.isfinite(rep["shipped"]["video"]["normal_object_deg"])
     assert (tmp_path / "heldout.md").read_text().count("\n| ") == 3  # header and two models
+    # the shipped checkpoint names the promoted step and the core-hours at its figures, not the campaign's now
+    from diffren.train.checkpoint import read_checkpoint_meta
+
+    C.export_checkpoint(tmp_path / "state", tmp_path / "ckpt")
+    extra = read_checkpoint_meta(tmp_path / "ckpt", "pixel_inverse")["extra"]
+    best = next(r for r in rows if r["step"] == extra["campaign_step"])
+    assert extra["campaign_step"] == rep["step"] and extra["core_hours"] == best["core_hours"]
     # the committed resume point: EMA weights and state, enough to go on without the local state
     out = C.export_resume(tmp_path / "state", tmp_path / "resume")
     import shutil

@@ -798,8 +798,15 @@ def export_checkpoint(state_dir: Path, ckpt_dir: Path, which: str = "best") -> P
     net = PixelInverseNet(config)
     net.load_state_dict(load_file(str(src / "ema.safetensors")))
     info = json.loads((src / "state.json").read_text()) if (src / "state.json").is_file() else {"step": meta["step"]}
-    extra = {"command": "diffren train inverse-campaign", "campaign_step": int(info.get("step", meta["step"])),
-             "core_hours": round(meta["core_seconds"] / 3600, 3), "args": meta.get("args"),
+    step = int(info.get("step", meta["step"]))
+    hours = round(meta["core_seconds"] / 3600, 3)  # the campaign's so far; the curve has them at the step's figures
+    curve = state_dir / "curve.jsonl"
+    for line in (curve.read_text().splitlines() if curve.is_file() and which == "best" else []):
+        row = json.loads(line)
+        if int(row.get("step", -1)) == step and "core_hours" in row:
+            hours = row["core_hours"]
+    extra = {"command": "diffren train inverse-campaign", "campaign_step": step,
+             "core_hours": hours, "args": meta.get("args"),
              "tuning": info.get("metrics"), "exposure_reference": EXPOSURE_REFERENCE}
     return save_checkpoint(ckpt_dir, "pixel_inverse", net, config, extra)
 
