@@ -87,6 +87,29 @@ def test_triangulated_depth_matches_the_truth_within_the_correspondence_bound(me
         assert abs(float(np.median(logz[k][c[k] > 0.5]))) < 0.2
 
 
+@pytest.mark.parametrize("chain", [False, True])
+def test_each_pair_of_frames_costs_one_flow_each_way(monkeypatch, chain):
+    """The stage computes a pair's DIS flow once for both frames' estimates (ClipFlows): without ``chain``
+    2 flows per pair of frames within reach, with it 2 per neighbouring pair, 2(F − 1), whatever the
+    partners; and the composed flows give the same depth within the correspondence bound above."""
+    import diffren.runtime.stages.multiview as mv
+
+    span, frames = 30.0, 6
+    cams = _orbit(span, frames)
+    rgb, Z = _scene(cams)
+    calls = []
+    real = mv._flow
+    monkeypatch.setattr(mv, "_flow", lambda a, b, up: calls.append((a.sum(), b.sum())) or real(a, b, up))
+    cfg = MultiViewConfig(neighbours=3, chain=chain)
+    hint, _ = MultiViewDepth(cfg)(rgb, cams)
+    pairs = sum(1 for i in range(frames) for j in range(i + 1, frames) if j - i <= cfg.neighbours)
+    assert len(calls) == (2 * (frames - 1) if chain else 2 * pairs)
+    cov, conf = Z > 0, (hint.confidence >= 0.5) & (Z > 0)
+    rel = np.abs(hint.depth - Z) / np.maximum(Z, 1e-9)
+    bound = 0.5 / (H / (2 * np.tan(np.radians(40.0) / 2)) * np.radians(span / (frames - 1)))
+    assert conf.sum() >= 0.4 * cov.sum() and rel[conf].mean() <= bound, (rel[conf].mean(), bound)
+
+
 @pytest.mark.parametrize("case", ["static", "rotation", "tiny baseline", "single image", "no cameras"])
 def test_no_hint_rather_than_a_wrong_one(case):
     if case == "static":

@@ -53,7 +53,7 @@ def _as_video(rgb: np.ndarray) -> np.ndarray:
     return srgb_decode(y8 / 255.0)
 
 
-def clip_scores(clip, method: str = "flow") -> dict | None:
+def clip_scores(clip, method: str = "flow", **config) -> dict | None:
     from diffren.runtime.stages.multiview import MultiViewConfig, MultiViewDepth
     from diffren.runtime.stages.poses import estimate_poses
 
@@ -66,7 +66,7 @@ def clip_scores(clip, method: str = "flow") -> dict | None:
     out = {"name": clip.path.name if clip.path else "", "layout": s.get("layout", s.get("kind")),
            "camera_path": s["camera_path"]}
     t0 = time.perf_counter()
-    stage = MultiViewDepth(MultiViewConfig(method=method))
+    stage = MultiViewDepth(MultiViewConfig(method=method, **config))
     hint, rec = stage(clip.buffers["rgb"], clip.cameras)
     out["seconds"] = time.perf_counter() - t0
     if hint is not None:
@@ -88,12 +88,12 @@ def clip_scores(clip, method: str = "flow") -> dict | None:
     return out
 
 
-def evaluate(split: Path, max_clips: int | None = None, method: str = "flow") -> dict:
+def evaluate(split: Path, max_clips: int | None = None, method: str = "flow", **config) -> dict:
     from diffren.runtime.io.formats import read_clip
 
     rows = []
     for d in sorted(Path(split).glob("clip_?????"))[:max_clips]:
-        r = clip_scores(read_clip(d), method)
+        r = clip_scores(read_clip(d), method, **config)
         if r is not None:
             rows.append(r)
 
@@ -105,7 +105,7 @@ def evaluate(split: Path, max_clips: int | None = None, method: str = "flow") ->
     from diffren.runtime.cpu import isa_summary
 
     return {"split": str(split), "clips": len(rows), "date": time.strftime("%Y-%m-%d"), "method": method,
-            "cpu": isa_summary(), "rows": rows,
+            "config": config, "cpu": isa_summary(), "rows": rows,
             "mean": {k: mean(k) for k in keys}}
 
 
@@ -115,7 +115,9 @@ def markdown(res: dict) -> str:
     how = {"sweep": "plane sweep, runtime/stages/plane_sweep.py",
            "flow": "optical flow + triangulation, runtime/stages/multiview.py"}[method]
     lines = [f"# Depth from the clip's own motion ({res['clips']} moving-camera clips of {Path(res['split']).name}), "
-             f"{res['date']}", "", f"`python -m diffren.runtime.eval.multiview_eval {res['split']} --method {method} --out "
+             f"{res['date']}", "", f"`python -m diffren.runtime.eval.multiview_eval {res['split']} --method {method}"
+             + "".join(f" --{k} {v}" if not isinstance(v, bool) else (f" --{k}" if v else "") for k, v in res.get("config", {}).items())
+             + " --out "
              f"results/multiview.md` ({how}; CPU {res.get('cpu', '?')}). Depth abs-rel on the covered pixels with a "
              "confident hint (confidence ≥ ½); means over the clips that get one.", "",
              "| | pixels with a hint | abs-rel, per-frame scale + shift | abs-rel, metric / one scale per clip |",
@@ -141,8 +143,11 @@ def main(argv=None) -> int:
     p.add_argument("--max-clips", type=int, default=None)
     p.add_argument("--method", choices=("flow", "sweep"), default="flow",
                    help="the depth estimator (runtime/stages/multiview.py MultiViewConfig.method)")
+    p.add_argument("--neighbours", type=int, default=None, help="partner frames each side (MultiViewConfig.neighbours)")
+    p.add_argument("--chain", action="store_true", help="partners through the neighbours' composed flows")
     a = p.parse_args(argv)
-    res = evaluate(Path(a.split), a.max_clips, a.method)
+    config = {k: v for k, v in (("neighbours", a.neighbours), ("chain", a.chain)) if v}
+    res = evaluate(Path(a.split), a.max_clips, a.method, **config)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(markdown(res))

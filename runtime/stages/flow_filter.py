@@ -37,6 +37,7 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from diffren.runtime.stages.base import split_alpha, with_alpha
+from diffren.runtime.stages.multiview import ClipFlows
 
 #: DecomposeOptions.temporal: "flow" — this filter over clips of more than one frame; "off" — per window.
 TEMPORAL_MODES = ("flow", "off")
@@ -95,41 +96,6 @@ def _warp(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return _sample(np.ascontiguousarray(img, np.float32), x, y).reshape(img.shape)
 
 
-class ClipFlows:
-    """``flows(a, b)`` → the flow from frame a to frame b ``[H, W, 2]`` (NaN where it leaves the frame):
-    DIS between neighbours, each pair once; farther frames composed through them (``chain``, step 1 of the
-    module docstring; a few warps of the flow field, redone per frame rather than kept) or, without
-    ``chain``, DIS between the two (kept)."""
-
-    def __init__(self, gray8, cfg: FlowFilterConfig):
-        self.gray8, self.cfg = gray8, cfg  # gray8(f): frame f's 8-bit luminance
-        self.flows: dict[tuple[int, int], np.ndarray] = {}  # DIS flows
-        self.composed: dict[tuple[int, int], np.ndarray] = {}  # chained, for the current frame
-        H, W = gray8(0).shape
-        self.yy, self.xx = np.mgrid[0:H, 0:W].astype(np.float32)
-
-    def __call__(self, a: int, b: int) -> np.ndarray:
-        from diffren.runtime.stages.multiview import _flow
-
-        if self.cfg.chain and abs(b - a) > 1:  # a → (b ∓ 1), then that frame's step to b where it lands
-            if (a, b) not in self.composed:
-                m = b - 1 if b > a else b + 1
-                f1 = self(a, m)
-                x1 = self.xx + np.nan_to_num(f1[..., 0], nan=-1e6)  # NaN: the chain left the frame, and stays out
-                self.composed[(a, b)] = f1 + _warp(self(m, b), x1, self.yy + np.nan_to_num(f1[..., 1]))
-            return self.composed[(a, b)]
-        if (a, b) not in self.flows:
-            self.flows[(a, b)] = _flow(self.gray8(a), self.gray8(b), self.cfg.upsample)
-        return self.flows[(a, b)]
-
-    def forget_before(self, frame: int) -> None:
-        """A new frame: drop the DIS flows of pairs with a frame before ``frame`` (out of reach from here
-        on) and every composed flow (the working set stays that of one frame's reach, whatever the clip)."""
-        for key in [k for k in self.flows if min(k) < frame]:
-            del self.flows[key]
-        self.composed.clear()
-
-
 class FlowFilter:
     """``(buffers, alpha, rgb, cameras) -> (buffers, fraction)``: the filtered estimate and the fraction of
     covered pixels that took a neighbour's value with weight ≥ ½ (module docstring)."""
@@ -162,7 +128,7 @@ class FlowFilter:
         vote = alpha is not None and filter_coverage  # an estimated coverage: a weighted vote along the flow
         new_alpha = np.empty_like(alpha) if vote else alpha
         n_strong = n_cov = 0
-        flow = ClipFlows(frames.gray8, cfg)
+        flow = ClipFlows(frames.gray8, cfg.upsample, cfg.chain)
         for t in range(F):  # one frame's sums at a time: the working set does not grow with the clip
             flow.forget_before(t - cfg.radius)
             frames.forget_before(t - cfg.radius)
@@ -324,4 +290,4 @@ def filter_relit(relit: np.ndarray, rgb: np.ndarray, alpha: np.ndarray | None, c
     return out["rgb"], RelitFilterRecord(fraction, asdict(part.config))
 
 
-__all__ = ("TEMPORAL_MODES", "FILTERED", "RADIUS", "ClipFlows", "RelitFilterRecord", "filter_relit", "FlowFilterConfig", "FlowFilter", "FlowFilterRecord", "FlowFilterStage")
+__all__ = ("TEMPORAL_MODES", "FILTERED", "RADIUS", "RelitFilterRecord", "filter_relit", "FlowFilterConfig", "FlowFilter", "FlowFilterRecord", "FlowFilterStage")

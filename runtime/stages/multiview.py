@@ -4,7 +4,7 @@ filling.
 The depth comes from one of two estimators (``MultiViewConfig.method``): ``"flow"`` (the default), dense
 correspondence and triangulation, below; or ``"sweep"``, plane sweeping with a photometric cost over the
 neighbouring frames and a confidence from their geometric agreement (runtime/stages/plane_sweep.py). On the
-held-out v3 split the flow is the better one (abs-rel 0.102 at 12 % of the pixels against the sweep's 0.173 at
+held-out v3 split the flow is the better one (abs-rel 0.095 at 13 % of the pixels against the sweep's 0.173 at
 9 %, results/multiview.md); the sweep wins on the textured constructed scenes of tests/test_multiview.py.
 
 The flow estimator:
@@ -13,7 +13,10 @@ For each frame i and each of its neighbours j (frames i ± ``stride``·k, k = 1 
 
 1. **correspondence** — OpenCV's DIS optical flow between the frames' tone-mapped 8-bit luminance,
    computed at ``upsample``× the frame size (the frames are small; DIS's patches need texture at
-   their scale), forward (i → j) and backward (j → i);
+   their scale), forward (i → j) and backward (j → i), each pair's once (:class:`ClipFlows`); with
+   ``chain`` (the default) only between neighbouring frames, a farther partner reached by composing them
+   (DIS loses large motions: the whole 8-frame clip as partners, composed, gives abs-rel 0.095 at 13 %
+   against 0.102 at 12 % for three partners each side by their own DIS, in 0.38 s a clip against 0.45);
 2. **consistency** — a match survives where the backward flow at its end point returns within
    ``fb_tolerance`` pixels of where it started;
 3. **triangulation** — the two rays (the pixel's in camera i, its match's in camera j) meet, in the
@@ -50,7 +53,8 @@ from diffren.runtime.stages.plane_sweep import SweepConfig, plane_sweep_depth
 class MultiViewConfig:
     method: str = "flow"  # "flow": correspondence + triangulation; "sweep": runtime/stages/plane_sweep.py
     sweep: SweepConfig = SweepConfig()
-    neighbours: int = 3
+    neighbours: int = 7
+    chain: bool = True  # farther partners through the neighbours' composed flows (ClipFlows), not their own DIS
     stride: int = 1
     upsample: int = 2
     fb_tolerance: float = 1.0  # pixels (frame resolution)
@@ -107,6 +111,42 @@ def _flow(a: np.ndarray, b: np.ndarray, up: int) -> np.ndarray:
     return f.astype(np.float32)
 
 
+class ClipFlows:
+    """``flows(a, b)`` → the flow from frame a to frame b ``[H, W, 2]`` (NaN where it leaves the frame):
+    DIS between neighbours (:func:`_flow`, at ``upsample``× the size), each pair once; farther frames composed
+    through them (``chain``: a → a+1 → … → b, each step's flow sampled where the previous one lands; a few
+    warps of the flow field, redone after :meth:`forget_before` rather than kept) or, without ``chain``, DIS
+    between the two (kept). Shared by the temporal filter (runtime/stages/flow_filter.py) and this stage."""
+
+    def __init__(self, gray8, upsample: int, chain: bool = True):
+        self.gray8 = gray8  # gray8(f): frame f's 8-bit luminance
+        self.upsample, self.chain = int(upsample), bool(chain)
+        self.flows: dict[tuple[int, int], np.ndarray] = {}  # DIS flows
+        self.composed: dict[tuple[int, int], np.ndarray] = {}  # chained, for the current frame
+        H, W = gray8(0).shape
+        self.yy, self.xx = np.mgrid[0:H, 0:W].astype(np.float32)
+
+    def __call__(self, a: int, b: int) -> np.ndarray:
+        if self.chain and abs(b - a) > 1:  # a → (b ∓ 1), then that frame's step to b where it lands
+            if (a, b) not in self.composed:
+                m = b - 1 if b > a else b + 1
+                f1 = self(a, m)
+                x1 = self.xx + np.nan_to_num(f1[..., 0], nan=-1e6)  # NaN: the chain left the frame, and stays out
+                step = _sample(self(m, b), x1, self.yy + np.nan_to_num(f1[..., 1])).reshape(f1.shape)
+                self.composed[(a, b)] = f1 + step
+            return self.composed[(a, b)]
+        if (a, b) not in self.flows:
+            self.flows[(a, b)] = _flow(self.gray8(a), self.gray8(b), self.upsample)
+        return self.flows[(a, b)]
+
+    def forget_before(self, frame: int) -> None:
+        """A new frame: drop the DIS flows of pairs with a frame before ``frame`` (out of reach from here
+        on) and every composed flow (the working set stays that of one frame's reach, whatever the clip)."""
+        for key in [k for k in self.flows if min(k) < frame]:
+            del self.flows[key]
+        self.composed.clear()
+
+
 def _texture(gray: np.ndarray, eig: float) -> np.ndarray:
     """How trackable each pixel is, in [0, 1]: the structure tensor's smaller eigenvalue (5×5 window)
     over ``eig`` — flat regions and straight edges (the aperture problem) get little weight."""
@@ -161,12 +201,16 @@ def consistent_flow(a: np.ndarray, b: np.ndarray, up: int, tolerance: float) -> 
     return fw, np.isfinite(fb) & (fb < tolerance)
 
 
-def _pair_estimates(gray, cameras, i: int, j: int, cfg: MultiViewConfig):
-    """Depth estimates of frame i's pixels from frame j, their weights and parallax (degrees)."""
+def _pair_estimates(gray, cameras, i: int, j: int, cfg: MultiViewConfig, flows: ClipFlows):
+    """Depth estimates of frame i's pixels from frame j, their weights and parallax (degrees); ``flows``
+    the clip's (each pair's flow computed once, for both frames' estimates)."""
     H, W = gray[i].shape
-    fw, ok = consistent_flow(gray[i], gray[j], cfg.upsample, cfg.fb_tolerance)
+    fw, bw = flows(i, j), flows(j, i)
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-    xj, yj = xx + fw[..., 0], yy + fw[..., 1]
+    xj, yj = xx + np.nan_to_num(fw[..., 0], nan=-1e6), yy + np.nan_to_num(fw[..., 1])
+    back = np.stack([_sample(bw[..., 0], xj, yj), _sample(bw[..., 1], xj, yj)], -1)  # forward–backward check
+    fb = np.linalg.norm(fw + back, axis=-1)
+    ok = np.isfinite(fb) & (fb < cfg.fb_tolerance)
     o_i, d_i = camera_rays_world(cameras[i], H, W)
     d_j = pixel_to_ray(cameras[j], H, W, xj.astype(np.float64), yj.astype(np.float64))
     o_j = np.asarray(cameras[j].cam_to_world, np.float64)[:3, 3]
@@ -250,12 +294,14 @@ class MultiViewDepth:
             raw, conf, par = plane_sweep_depth([g.astype(np.float32) / 255.0 for g in gray], cameras, cfg.sweep)
             depth = np.stack([fill_edge_aware(raw[i], conf[i], gray[i], cfg.fill_radius, cfg.fill_eps) for i in range(F)])
             parallaxes.append(par)
+        flows = ClipFlows(lambda f: gray[f], cfg.upsample, cfg.chain)
         for i in range(F if cfg.method == "flow" else 0):
+            flows.forget_before(i - cfg.neighbours * cfg.stride)
             js = [i + s * k * cfg.stride for k in range(1, cfg.neighbours + 1) for s in (-1, 1)]
             js = [j for j in js if 0 <= j < F]
             est, wts = [], []
             for j in js:
-                e, w, par = _pair_estimates(gray, cameras, i, j, cfg)
+                e, w, par = _pair_estimates(gray, cameras, i, j, cfg, flows)
                 est.append(e)
                 wts.append(w)
                 parallaxes.append(par[np.isfinite(par)])
