@@ -16,7 +16,8 @@ For each frame i and each of its neighbours j (frames i ± ``stride``·k, k = 1 
    their scale), forward (i → j) and backward (j → i), each pair's once (:class:`ClipFlows`); with
    ``chain`` (the default) only between neighbouring frames, a farther partner reached by composing them
    (DIS loses large motions: the whole 8-frame clip as partners, composed, gives abs-rel 0.095 at 13 %
-   against 0.102 at 12 % for three partners each side by their own DIS, in 0.38 s a clip against 0.45);
+   against 0.102 at 12 % for three partners each side by their own DIS, at the same time: 1.55 s for six
+   held-out clips on one thread, where computing each pair's flows anew for both its frames took 2.3 s);
 2. **consistency** — a match survives where the backward flow at its end point returns within
    ``fb_tolerance`` pixels of where it started;
 3. **triangulation** — the two rays (the pixel's in camera i, its match's in camera j) meet, in the
