@@ -161,3 +161,24 @@ def test_extra_data_gives_its_share_of_the_windows(clips):
 
     assert share(0.0) == 0.0 and share(1.0) == 1.0
     assert abs(share(0.5) - 0.5) < 0.2
+
+
+def test_promotion_weighs_a_drop_against_its_standard_error():
+    """promotes: the normals must improve; relighting or albedo may drop by less than the standard error of the
+    mean clip-by-clip difference (here the differences ±0.3 dB about −0.01: SE 0.3·√(40/39)/√40 ≈ 0.05), not by
+    more, and not at all without both steps' per-clip figures for the same clips."""
+    rng = np.random.default_rng(0)
+    names = [f"clip_{i:05d}" for i in range(40)]
+    base = rng.normal(20.0, 2.0, 40)
+    best = {"normal_object_deg": 28.6, "relight_psnr": float(base.mean()), "albedo_si_psnr": 19.9}
+    best_clips = {"names": names, "relight_psnr": list(base), "albedo_si_psnr": [19.9] * 40}
+    d = np.where(np.arange(40) % 2 == 0, 0.3, -0.3) - 0.01
+    now_clips = {"names": names, "relight_psnr": list(base + d), "albedo_si_psnr": [20.1] * 40}
+    now = {"normal_object_deg": 28.2, "relight_psnr": float((base + d).mean()), "albedo_si_psnr": 20.1}
+    assert C.promotes(now, best, now_clips, best_clips)
+    assert not C.promotes(now, best)  # no per-clip figures: any drop blocks it
+    assert not C.promotes(now, best, now_clips, dict(best_clips, names=names[::-1]))  # other clips
+    assert not C.promotes(dict(now, normal_object_deg=28.6), best, now_clips, best_clips)  # normals not better
+    far = dict(now_clips, relight_psnr=list(base + d - 0.2))
+    assert not C.promotes(dict(now, relight_psnr=float((base + d - 0.2).mean())), best, far, best_clips)
+    assert C.promotes(now, None)

@@ -439,7 +439,36 @@ def evaluate(net: PixelInverseNet, tune_clips: list[dict], per_frame: bool = Tru
     if hinted:
         out["hint"], out["no_hint_same_clips"] = _aggregate(hinted), _aggregate(unhinted)
     out["clips"] = len(video)
+    out["per_clip"] = {"names": [str(c["name"]) for c in tune_clips],
+                       **{k: [float(m.get(k, float("nan"))) for m in video] for k in PAIRED}}
     return out
+
+
+#: The figures that must not get worse for a promotion, compared clip by clip (:func:`promotes`).
+PAIRED = ("relight_psnr", "albedo_si_psnr")
+
+
+def promotes(now: dict, best: dict | None, now_clips: dict | None = None, best_clips: dict | None = None) -> bool:
+    """Whether tuning figures ``now`` (``evaluate``'s "video") replace ``best``'s: object-pixel normals lower,
+    and neither the relighting PSNR nor the albedo si-PSNR lower by more than the standard error of its mean
+    clip-by-clip difference (a non-inferiority margin: a drop that the clips do not tell from zero, like the
+    0.003 dB a step that gained 0.44° in the normals lost, does not block it). Without both steps' per-clip
+    figures for the same clips (``evaluate``'s "per_clip"), any drop blocks it."""
+    if best is None:
+        return True
+    if not now["normal_object_deg"] < best["normal_object_deg"]:
+        return False
+    same = bool(now_clips and best_clips and now_clips.get("names") == best_clips.get("names"))
+    for k in PAIRED:
+        a, b = now.get(k, float("nan")), best.get(k, float("-inf"))
+        margin = 0.0
+        if same:
+            d = np.asarray(now_clips[k], np.float64) - np.asarray(best_clips[k], np.float64)
+            d = d[np.isfinite(d)]
+            margin = float(np.std(d, ddof=1) / np.sqrt(d.size)) if d.size > 1 else 0.0
+        if a < b - margin - 1e-9:
+            return False
+    return True
 
 
 def score_shipped(tune_clips: list[dict], split: Path, bundle=None, threads: int = 1, estimator: str = "auto",
@@ -582,10 +611,9 @@ class Campaign:
                "train_clips": self.state.get("train_clips", 0), **m, "eval_seconds": round(time.time() - w0, 1)}
         best = self.state.get("best")
         v = m["video"]
+        clips = row.pop("per_clip", None)  # kept with the best weights, not in every curve row
         # promoted when object-pixel normals improve and neither the relighting PSNR nor the albedo drops
-        better = best is None or (v["normal_object_deg"] < best["normal_object_deg"]
-                                  and v["albedo_si_psnr"] >= best["albedo_si_psnr"] - 1e-9
-                                  and not v.get("relight_psnr", 0.0) < best.get("relight_psnr", float("-inf")))
+        better = promotes(v, best, clips, (best or {}).get("per_clip"))
         row["promoted"] = bool(better)
         if better:
             from safetensors.torch import save_file
@@ -594,7 +622,7 @@ class Campaign:
             b.mkdir(exist_ok=True)
             save_file({k: v_.contiguous() for k, v_ in self.ema.model.state_dict().items()},
                       str(b / "ema.safetensors"))
-            self.state["best"] = {"step": self.state["step"], **v}
+            self.state["best"] = {"step": self.state["step"], **v, "per_clip": clips}
             (b / "state.json").write_text(json.dumps({"step": self.state["step"], "metrics": m,
                                                       "config": asdict(self.net.config)}, indent=1))
         with open(self.dir / "curve.jsonl", "a") as f:
@@ -605,6 +633,24 @@ class Campaign:
               f"{v['roughness_rmse_mean']:.3f}){' PROMOTED' if better else ''}", flush=True)
         if self.a.curve_md:
             write_curve_md(self.dir / "curve.jsonl", Path(self.a.curve_md))
+
+    def _score_best_per_clip(self, tune: list[dict]) -> None:
+        """A best from before per-clip figures were kept (or whose tuning clips changed): scored again, clip
+        by clip, so that :func:`promotes` can weigh a drop against its standard error."""
+        best, path = self.state.get("best"), self.dir / "best" / "ema.safetensors"
+        names = [str(c["name"]) for c in tune]
+        if not best or (best.get("per_clip") or {}).get("names") == names or not path.is_file():
+            return
+        from safetensors.torch import load_file
+
+        w0 = time.time()
+        if self.relight is None and self.a.relight:
+            self.relight = RelightScorer(Path(self.a.tune))
+        net = PixelInverseNet(self.net.config)
+        net.load_state_dict(load_file(str(path)))
+        best["per_clip"] = evaluate(net.eval(), tune, per_frame=False, relight=self.relight)["per_clip"]
+        self.state["core_seconds"] += time.time() - w0  # one core, as the loop
+        print(f"[campaign] the best weights (step {best['step']}) scored again clip by clip", flush=True)
 
     def run(self) -> dict:
         a = self.a
@@ -625,6 +671,7 @@ class Campaign:
             print(f"[campaign] {len(extra.clips)} extra training clips ({a.extra_data}, share {a.extra_share})",
                   flush=True)
         print(f"[campaign] {len(pool.clips)} training clips, {len(tune)} tuning clips", flush=True)
+        self._score_best_per_clip(tune)
         had = int(self.state.get("train_clips", 0))
         if len(pool.clips) < had:  # a resume whose data directory is gone: it regrows 16 clips a render
             print(f"[campaign] the state trained on {had} clips and {a.data} holds {len(pool.clips)}; render them "
