@@ -25,15 +25,15 @@ SAMPLE = DEFAULT_BUNDLE.parent / "sample_clip"
 #: tiny joint / 11.7° tiny guided, albedo si-PSNR 18.2–20.6 dB; Euler × 4 render 31.3 dB through the
 #: guided decoder (the default), 17.2 dB through the tiny VAE's decoder. The pixel network (the default
 #: estimator since 2026-12-24), with the clip's cameras: campaign step 6000 normals 5.28°, albedo si-PSNR
-#: 20.68 dB; step 10000 (shipped) 5.28°, 20.64 dB (2026-12-24, AVX-512).
+#: 20.68 dB; step 10000 5.28°, 20.64 dB; step 16000 (shipped) 4.52°, 22.21 dB (2026-12-24, AVX-512).
 FLOORS = {
     "det_normal_deg_max": 14.5,
     "det_tiny_normal_deg_max": 15.0,
     "det_joint_normal_deg_max": 15.0,
     "det_guided_normal_deg_max": 14.7,
     "det_albedo_si_psnr_min": 16.3,
-    "pixel_normal_deg_max": 8.3,
-    "pixel_albedo_si_psnr_min": 19.2,
+    "pixel_normal_deg_max": 7.5,
+    "pixel_albedo_si_psnr_min": 20.7,
     "render_euler4_psnr_min": 16.3,
     "render_euler4_tiny_psnr_min": 15.7,
     "render_euler4_guided_psnr_min": 29.5,
