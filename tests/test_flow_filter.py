@@ -245,3 +245,18 @@ def test_relight_filters_its_relit_frames_with_the_estimate(bundle_dir, mode):
     assert (out.relit_filter is not None) == (mode == "flow")
     assert ("relit temporal filter" in [name for name, _ in out.timings]) == (mode == "flow")
     assert np.isfinite(out.rgb).all() and out.rgb.shape == rgb.shape
+
+
+def test_the_relit_filter_weighs_the_frames_at_the_networks_exposure():
+    """filter_relit's weights come from the frames at the exposure the networks saw (``exposure``, as relight
+    passes it): the same frames 4× brighter with a factor ¼ give the same relit frames, bit for bit; without
+    the factor the tone-mapped frames, and so the weights, differ."""
+    from diffren.runtime.stages.flow_filter import filter_relit
+
+    rgb, _ = _pan()
+    relit = (1.5 * rgb * (1 + np.random.default_rng(7).normal(0, 0.05, rgb.shape))).astype(np.float32)
+    ref, _ = filter_relit(relit, rgb, None, None)
+    same, _ = filter_relit(relit, 4.0 * rgb, None, None, exposure=0.25)
+    np.testing.assert_array_equal(same, ref)
+    other, _ = filter_relit(relit, 4.0 * rgb, None, None)
+    assert np.abs(other - ref).max() > 1e-4

@@ -69,7 +69,8 @@ def relight(renderer, rgb: np.ndarray, env: np.ndarray, options: RelightOptions 
 
         with renderer.stage_timer.stage("relit temporal filter"):
             relit, record = filter_relit(relit, rgb, dec.buffers.get("alpha"), cameras, d.temporal_radius,
-                                         in_place=True)  # the render's own array: no second copy of the clip
+                                         in_place=True,  # the render's own array: no second copy of the clip
+                                         exposure=renderer.decomposer.exposure_factor(rgb))
     return RelightOutput(relit, dec, list(renderer.timings[n0:]), record)
 
 

@@ -37,7 +37,7 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from diffren.runtime.stages.base import split_alpha, with_alpha
-from diffren.runtime.stages.multiview import ClipFlows
+from diffren.runtime.stages.multiview import ClipFlows, fb_check
 
 #: DecomposeOptions.temporal: "flow" — this filter over clips of more than one frame; "off" — per window.
 TEMPORAL_MODES = ("flow", "off")
@@ -103,9 +103,13 @@ class FlowFilter:
     def __init__(self, config: FlowFilterConfig = FlowFilterConfig()):
         self.config = config
 
+    def with_radius(self, radius: int) -> "FlowFilter":
+        """This filter, reaching ``radius`` frames either side."""
+        return self if int(radius) == self.config.radius else FlowFilter(replace(self.config, radius=int(radius)))
+
     def __call__(self, est: dict, alpha: np.ndarray | None, rgb: np.ndarray, cameras=None,
                  filter_coverage: bool = False, names: tuple | None = None, guide: np.ndarray | None = None,
-                 in_place: bool = False):
+                 in_place: bool = False, exposure: float = 1.0):
         """``names``: the buffers of ``est`` to filter (default: those of :data:`FILTERED` it has);
         ``guide`` ``[F, H, W, 3]``: HDR frames whose own tone-mapped luminance difference to the warped
         neighbour's also gates each match, with ``exp(−(ΔI / guide_sigma)²)`` — what the filtered values are
@@ -113,10 +117,12 @@ class FlowFilter:
         the display transform PSNR is measured in (runtime/encodings.py ``tonemap``), so differences the
         metrics barely see are averaged and those they do see are kept. ``in_place``: the filtered
         frames are written over ``est``'s own float32 arrays (the caller's, changed), each frame's original
-        kept only while a later frame may still read it (±radius): a clip's copy less."""
+        kept only while a later frame may still read it (±radius): a clip's copy less. ``exposure``: the factor
+        that brings ``rgb`` to the exposure the networks saw (Decompose.exposure_factor), so that the weights
+        do not depend on the camera's."""
         cfg = self.config
         F, H, W = rgb.shape[:3]
-        frames = _Frames(rgb, alpha, guide)
+        frames = _Frames(rgb, alpha, guide, exposure)
         names = [b for b in (FILTERED if names is None else names) if b in est]
         rot = None
         if cameras is not None and len(cameras) == F:
@@ -170,13 +176,7 @@ class FlowFilter:
         consistent (0 elsewhere), the same before the coverage test (``wa``, for the vote) and frame j's
         coverage warped there (``cj``)."""
         cfg = self.config
-        H, W = frames.shape
-        yy, xx = flow.yy, flow.xx
-        fw = flow(t, j)
-        x, y = xx + np.nan_to_num(fw[..., 0], nan=-1e6), yy + fw[..., 1]  # NaN: off the frame
-        back = _warp(flow(j, t), x, y)  # forward–backward consistent within fb_tolerance
-        ok = (np.isfinite(back).all(-1) & np.isfinite(fw).all(-1)
-              & (np.linalg.norm(np.nan_to_num(fw) + np.nan_to_num(back), axis=-1) < cfg.fb_tolerance))
+        x, y, ok = fb_check(flow(t, j), flow(j, t), cfg.fb_tolerance)
         gt = frames.gray(t)
         gj = _warp(frames.gray(j)[..., None], x, y)[..., 0]
         cj = _warp(frames.cov(j).astype(np.float32)[..., None], x, y)[..., 0]
@@ -193,8 +193,8 @@ class _Frames:
     frame t's window statistics — made when first asked for and dropped once out of reach, so that the
     filter holds a radius of them, not the clip (and the display transform's temporaries are a frame's)."""
 
-    def __init__(self, rgb: np.ndarray, alpha: np.ndarray | None, guide: np.ndarray | None):
-        self.rgb, self.alpha, self.guide_rgb = rgb, alpha, guide
+    def __init__(self, rgb: np.ndarray, alpha: np.ndarray | None, guide: np.ndarray | None, exposure: float = 1.0):
+        self.rgb, self.alpha, self.guide_rgb, self.k = rgb, alpha, guide, np.float32(exposure)
         self.shape = rgb.shape[1:3]
         self.guided = guide is not None
         self._cache: dict[tuple[str, int], np.ndarray] = {}
@@ -207,10 +207,13 @@ class _Frames:
     def gray(self, f: int) -> np.ndarray:
         from diffren.runtime.stages.multiview import _luminance
 
-        return self._get("gray", f, lambda: _luminance(self.rgb[f]).astype(np.float32))
+        return self._get("gray", f, lambda: _luminance(self.rgb[f] * self.k if self.k != 1 else self.rgb[f])
+                         .astype(np.float32))
 
     def gray8(self, f: int) -> np.ndarray:
-        return self._get("gray8", f, lambda: np.clip(np.round(self.gray(f) * 255.0), 0, 255).astype(np.uint8))
+        from diffren.runtime.stages.multiview import _to8
+
+        return self._get("gray8", f, lambda: _to8(self.gray(f)))
 
     def guide(self, f: int) -> np.ndarray:
         from diffren.runtime.stages.multiview import _luminance
@@ -253,8 +256,7 @@ class FlowFilterStage:
         est, alpha = split_alpha(buffers)
         if getattr(ctx.options, "temporal", "off") != "flow" or ctx.n_frames < 2 or not any(b in est for b in FILTERED):
             return buffers, None
-        radius = int(getattr(ctx.options, "temporal_radius", self.part.config.radius))
-        part = self.part if radius == self.part.config.radius else FlowFilter(replace(self.part.config, radius=radius))
+        part = self.part.with_radius(getattr(ctx.options, "temporal_radius", self.part.config.radius))
         with ctx.timer.stage("temporal filter"):
             if ctx.alpha_given:  # the frames' own coverage: as given
                 est, fraction = part(est, alpha, ctx.rgb, ctx.cameras)
@@ -276,17 +278,18 @@ class RelitFilterRecord:
 
 
 def filter_relit(relit: np.ndarray, rgb: np.ndarray, alpha: np.ndarray | None, cameras, radius: int = RADIUS,
-                 part: FlowFilter | None = None, in_place: bool = False) -> tuple[np.ndarray, RelitFilterRecord]:
+                 part: FlowFilter | None = None, in_place: bool = False,
+                 exposure: float = 1.0) -> tuple[np.ndarray, RelitFilterRecord]:
     """Relit frames ``relit`` [F, H, W, 3] filtered along the input frames' ``rgb`` own flow, as the estimate
     they were rendered from was (the same correspondence and gates), each match also gated by the relit
     frames' own tone-mapped luminance difference (``guide_sigma``: a highlight of the new light that moves over a
     surface keeps its place) and only on covered pixels (``alpha``: the background is the env map, exact).
     The forward renderer's own flicker (a pan across one photograph: 10.6 % → 2.5 % frame to frame,
-    results/photos/photos.md) goes with it. ``in_place``: ``relit`` (float32) is overwritten (FlowFilter)."""
-    part = part if part is not None else FlowFilter(FlowFilterConfig(radius=int(radius)))
-    if int(radius) != part.config.radius:
-        part = FlowFilter(replace(part.config, radius=int(radius)))
-    out, fraction = part({"rgb": relit}, alpha, rgb, cameras, names=("rgb",), guide=relit, in_place=in_place)
+    results/photos/photos.md) goes with it. ``in_place``: ``relit`` (float32) is overwritten; ``exposure``: as
+    for FlowFilter (the input frames' weights those the decomposition's filter had)."""
+    part = (part if part is not None else FlowFilter()).with_radius(radius)
+    out, fraction = part({"rgb": relit}, alpha, rgb, cameras, names=("rgb",), guide=relit, in_place=in_place,
+                         exposure=exposure)
     return out["rgb"], RelitFilterRecord(fraction, asdict(part.config))
 
 

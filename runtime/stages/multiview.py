@@ -93,8 +93,13 @@ def _luminance(rgb: np.ndarray) -> np.ndarray:
     return tonemap(rgb) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
+def _to8(y: np.ndarray) -> np.ndarray:
+    """Luminance in [0, 1] → the 8-bit image DIS reads."""
+    return np.clip(np.round(y * 255.0), 0, 255).astype(np.uint8)
+
+
 def _gray8(rgb: np.ndarray) -> np.ndarray:
-    return np.clip(np.round(_luminance(rgb) * 255.0), 0, 255).astype(np.uint8)
+    return _to8(_luminance(rgb))
 
 
 def _flow(a: np.ndarray, b: np.ndarray, up: int) -> np.ndarray:
@@ -190,28 +195,29 @@ def triangulate(o_i, d_i, o_j, d_j) -> tuple[np.ndarray, np.ndarray]:
     return s, u
 
 
-def consistent_flow(a: np.ndarray, b: np.ndarray, up: int, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
-    """Flow a → b ``[H, W, 2]`` (:func:`_flow`) and where it is forward–backward consistent: the backward flow
-    at each match's end point returns within ``tolerance`` pixels of where it started ``[H, W]``."""
-    H, W = a.shape
-    fw, bw = _flow(a, b, up), _flow(b, a, up)
+def fb_check(fw: np.ndarray, bw: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where flow ``fw`` (a → b, ``[H, W, 2]``, NaN where it leaves the frame) lands, (x, y), and where it
+    is forward–backward consistent: the backward flow ``bw`` (b → a) at its end point returns within
+    ``tolerance`` pixels of where it started ``[H, W]``."""
+    H, W = fw.shape[:2]
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-    xj, yj = xx + fw[..., 0], yy + fw[..., 1]
-    back = np.stack([_sample(bw[..., 0], xj, yj), _sample(bw[..., 1], xj, yj)], -1)
+    x, y = xx + np.nan_to_num(fw[..., 0], nan=-1e6), yy + np.nan_to_num(fw[..., 1])  # NaN: off the frame
+    back = np.stack([_sample(bw[..., 0], x, y), _sample(bw[..., 1], x, y)], -1)
     fb = np.linalg.norm(fw + back, axis=-1)
-    return fw, np.isfinite(fb) & (fb < tolerance)
+    return x, y, np.isfinite(fb) & (fb < tolerance)
+
+
+def consistent_flow(a: np.ndarray, b: np.ndarray, up: int, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Flow a → b ``[H, W, 2]`` (:func:`_flow`) and where it is forward–backward consistent (:func:`fb_check`)."""
+    fw = _flow(a, b, up)
+    return fw, fb_check(fw, _flow(b, a, up), tolerance)[2]
 
 
 def _pair_estimates(gray, cameras, i: int, j: int, cfg: MultiViewConfig, flows: ClipFlows):
     """Depth estimates of frame i's pixels from frame j, their weights and parallax (degrees); ``flows``
     the clip's (each pair's flow computed once, for both frames' estimates)."""
     H, W = gray[i].shape
-    fw, bw = flows(i, j), flows(j, i)
-    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-    xj, yj = xx + np.nan_to_num(fw[..., 0], nan=-1e6), yy + np.nan_to_num(fw[..., 1])
-    back = np.stack([_sample(bw[..., 0], xj, yj), _sample(bw[..., 1], xj, yj)], -1)  # forward–backward check
-    fb = np.linalg.norm(fw + back, axis=-1)
-    ok = np.isfinite(fb) & (fb < cfg.fb_tolerance)
+    xj, yj, ok = fb_check(flows(i, j), flows(j, i), cfg.fb_tolerance)
     o_i, d_i = camera_rays_world(cameras[i], H, W)
     d_j = pixel_to_ray(cameras[j], H, W, xj.astype(np.float64), yj.astype(np.float64))
     o_j = np.asarray(cameras[j].cam_to_world, np.float64)[:3, 3]
