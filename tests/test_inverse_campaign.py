@@ -72,7 +72,7 @@ def test_short_campaign_scores_promotes_and_resumes(clips, tmp_path):
                                head_channels=8)
     a = C.CampaignArgs(state=str(tmp_path / "state"), data=str(clips / "train"), tune=str(clips / "tune"), clips=2,
                        window=2, max_steps=3, eval_at=(2,), no_render=True, warmup=1, ckpt_every=100,
-                       curve_md=str(tmp_path / "curve.md"))
+                       curve_md=str(tmp_path / "curve.md"), precision="fp32")
     st = C.Campaign(a, config=small).run()
     assert st["step"] == 3 and st["core_seconds"] > 0
     rows = [json.loads(l) for l in (tmp_path / "state" / "curve.jsonl").read_text().splitlines()]
@@ -82,11 +82,13 @@ def test_short_campaign_scores_promotes_and_resumes(clips, tmp_path):
     assert "| 2 |" in (tmp_path / "curve.md").read_text()
     assert (tmp_path / "state" / "best" / "ema.safetensors").is_file()
     # resumed: the step count, the optimiser and the curve continue
-    a.max_steps, a.eval_at = 5, (4,)
+    a.max_steps, a.eval_at, a.precision = 5, (4,), "bf16"
     camp = C.Campaign(a, config=small)
     assert camp.state["step"] == 3
     st = camp.run()
-    assert st["step"] == 5
+    assert st["step"] == 5 and st["steps_by_precision"] == {"fp32": 3, "bf16": 2}  # bfloat16 autocast resumed
+    assert "to step 4 by the forward's precision" in (md := (tmp_path / "curve.md").read_text())
+    assert "float32 3, bfloat16 1" in md  # the curve's row at step 4
     rows = [json.loads(l) for l in (tmp_path / "state" / "curve.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [2, 4]
     # the held-out report: the promoted weights beside the shipped bundle, same metrics

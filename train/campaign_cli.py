@@ -24,6 +24,9 @@ def add_parser(sub) -> None:
                         "the earlier generator's floors and backgrounds), mixed into the windows")
     p.add_argument("--extra-share", type=float, default=0.5,
                    help="share of the training clips drawn from --extra-data (default 0.5)")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                   help="the network's forward in training: bfloat16 autocast or float32; auto (default) times "
+                        "both on this CPU and keeps bfloat16 where it is at least 1.15x as fast (train/precision.py)")
     p.add_argument("--kind", default="v3")
     p.add_argument("--curve-md", default=None, help="also write the learning curve as Markdown here")
     p.add_argument("--no-render", action="store_true", help="train on the clips there are; render none")

@@ -47,6 +47,7 @@ from diffren.runtime.pixel_inverse import EXPOSURE_REFERENCE, network_inputs
 from .campaign_cli import EVAL_STEPS
 from .checkpoint import _config_from_dict
 from .pixel_inverse import PixelInverseConfig, PixelInverseNet, activate
+from .precision import autocast, choose_precision
 
 ASSUMED_FOV = 40.0
 #: Share of the training windows with a geometry hint that get it (the rest: zeros, confidence 0).
@@ -85,6 +86,7 @@ class CampaignArgs:
     resume_from: str | None = None
     extra_data: str | None = None
     extra_share: float = 0.5
+    precision: str = "auto"
 
 
 # --------------------------------------------------------------------------- data
@@ -608,7 +610,8 @@ class Campaign:
             self.relight = RelightScorer(Path(self.a.tune))
         m = evaluate(self.ema.model, tune, relight=self.relight)
         row = {"step": self.state["step"], "date": _now(), "core_hours": round(self.state["core_seconds"] / 3600, 3),
-               "train_clips": self.state.get("train_clips", 0), **m, "eval_seconds": round(time.time() - w0, 1)}
+               "train_clips": self.state.get("train_clips", 0), **m, "eval_seconds": round(time.time() - w0, 1),
+               "steps_by_precision": dict(self._steps_by_precision())}
         best = self.state.get("best")
         v = m["video"]
         clips = row.pop("per_clip", None)  # kept with the best weights, not in every curve row
@@ -680,6 +683,7 @@ class Campaign:
                   f"{a.aov_spp} --threads 1", flush=True)
         for s in (signal.SIGTERM, signal.SIGINT):
             signal.signal(s, self._on_signal)
+        precision = self._resolve_precision(pool, extra)
         deadline = time.time() + a.hours * 3600
         c0 = time.process_time()
         last_render = self.state["step"]
@@ -690,14 +694,16 @@ class Campaign:
                 g["lr"] = lr
             self.net.train()
             x, t = make_batch(pool, self.rng, a.clips, a.window, extra, a.extra_share)
-            out = self.net(x, min(a.window, x.shape[0] // a.clips))
-            ls = losses(out, t)
+            with autocast(precision):
+                out = self.net(x, min(a.window, x.shape[0] // a.clips))
+            ls = losses(out.float(), t)
             self.opt.zero_grad(set_to_none=True)
             ls["total"].backward()
             torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
             self.opt.step()
             self.ema.update(self.net, step)
             self.state["step"] = step = step + 1
+            self._steps_by_precision()[precision] += 1
             now = time.process_time()
             self.state["core_seconds"] += now - c0
             c0 = now
@@ -725,6 +731,24 @@ class Campaign:
                 self.state["extra_clips"] = len(extra.clips)
         self.save()
         return self.state
+
+    def _steps_by_precision(self) -> dict:
+        # steps taken before the precision was recorded ran in float32
+        return self.state.setdefault("steps_by_precision", {"fp32": self.state["step"], "bf16": 0})
+
+    def _resolve_precision(self, pool: ClipPool, extra: ClipPool | None) -> str:
+        """``--precision auto``: bfloat16 autocast where it trains this network faster on this CPU
+        (train/precision.py); the probe's time counts in the core-hours."""
+        a = self.a
+        w0 = time.time()
+        x, _ = make_batch(pool, np.random.default_rng(a.seed + 1), a.clips, a.window, extra, a.extra_share)
+        frames = min(a.window, x.shape[0] // a.clips)
+        precision, how = choose_precision(a.precision, self.net, lambda net: net(x, frames))
+        self.state["core_seconds"] += time.time() - w0
+        self._steps_by_precision()
+        self.state["precision"] = how
+        print(f"[campaign] precision {precision} ({how})", flush=True)
+        return precision
 
     def _on_signal(self, *_):
         self.stop = True
@@ -771,6 +795,11 @@ def write_curve_md(curve: Path, out: Path) -> None:
             f"{v['metallic_rmse']:.3f} ({v['metallic_rmse_zero']:.3f}) | {v['roughness_rmse']:.3f} "
             f"({v['roughness_rmse_mean']:.3f}) | {v['roughness_corr']:.2f} | {v['depth_absrel_ss']:.3f} | "
             f"{'yes' if r.get('promoted') else ''} |")
+    if rows and rows[-1].get("steps_by_precision"):
+        sp = rows[-1]["steps_by_precision"]
+        lines += ["", f"Training steps to step {rows[-1]['step']} by the forward's precision (train/precision.py: "
+                      f"bfloat16 autocast where the CPU trains faster with it): float32 {sp.get('fp32', 0)}, "
+                      f"bfloat16 {sp.get('bf16', 0)}."]
     shipped = curve.with_name("shipped.json")
     if shipped.is_file():  # the figure to beat: the shipped bundle's default decomposition, same clips
         b = json.loads(shipped.read_text())
