@@ -52,7 +52,7 @@ def test_footage_transform_is_linear_ldr_or_hdr():
 def test_losses_are_zero_at_the_truth_and_positive_elsewhere(clips):
     pool = C.ClipPool(clips / "cache")
     assert pool.refresh(clips / "train", 10) == 3
-    assert all(bool(c["hint_checked"]) for c in pool.clips)  # the geometry hint was looked for once
+    assert all(int(c["hint_version"]) == C.HINT_VERSION for c in pool.clips)  # the hint was looked for once
     x, t = C.make_batch(pool, np.random.default_rng(0), 2, 2)
     # raw outputs that decode to the targets
     eps = 1e-4

@@ -87,6 +87,21 @@ def test_triangulated_depth_matches_the_truth_within_the_correspondence_bound(me
         assert abs(float(np.median(logz[k][c[k] > 0.5]))) < 0.2
 
 
+@pytest.mark.parametrize("method", ["sweep", "flow"])
+def test_the_hint_does_not_depend_on_the_exposure(method):
+    """The stage meters the clip itself: a clip 100× darker (as dim as some rendered clips, where DIS saw
+    no texture in the tone-mapped frames as they came) or 8× brighter gives the same hint; the scale is a
+    power of two, so the metered frames are the same floats."""
+    cams = _orbit(30.0, 6)
+    rgb, Z = _scene(cams)
+    ref, _ = MultiViewDepth(MultiViewConfig(method=method))(rgb, cams)
+    for k in (2.0 ** -7, 8.0):
+        h, _ = MultiViewDepth(MultiViewConfig(method=method))(rgb * np.float32(k), cams)
+        np.testing.assert_array_equal(h.depth, ref.depth)
+        np.testing.assert_array_equal(h.confidence, ref.confidence)
+    assert (ref.confidence[Z > 0] >= 0.5).mean() >= 0.4
+
+
 @pytest.mark.parametrize("chain", [False, True])
 def test_each_pair_of_frames_costs_one_flow_each_way(monkeypatch, chain):
     """The stage computes a pair's DIS flow once for both frames' estimates (ClipFlows): without ``chain``

@@ -53,6 +53,9 @@ ASSUMED_FOV = 40.0
 #: Share of the training windows with a geometry hint that get it (the rest: zeros, confidence 0).
 HINT_P = 0.5
 CACHE_FORMAT = "diffren-campaign-cache/1"
+#: The cached hints' version: 2 since runtime/stages/multiview.py meters the clip's exposure itself (the hints
+#: of version 1 came from the frames as rendered, and dark clips had almost none); older ones are recomputed.
+HINT_VERSION = 2
 
 
 @dataclass
@@ -129,17 +132,21 @@ def clip_hint(c: dict, cameras) -> dict:
 
     hint, _ = MultiViewDepth()(c["rgb"].astype(np.float32), cameras)
     if hint is None:
-        return {"hint_checked": np.array(True)}
+        return {"hint_version": np.array(HINT_VERSION)}
     d, conf = hint.network_hint()
-    return {"hint_checked": np.array(True), "hint_depth": d.astype(np.float16), "hint_confidence": conf.astype(np.float16)}
+    return {"hint_version": np.array(HINT_VERSION), "hint_depth": d.astype(np.float16),
+            "hint_confidence": conf.astype(np.float16)}
 
 
 def with_hint(path: Path, clip_dir: Path) -> dict:
-    """A cached clip with its geometry hint (computed once and written back into the cache)."""
+    """A cached clip with its geometry hint (computed once per :data:`HINT_VERSION` and written back into
+    the cache)."""
     c = load_cached(path)
-    if "hint_checked" not in c:
+    if int(c.get("hint_version", 1)) != HINT_VERSION:
         from diffren.runtime.io.formats import read_clip
 
+        for k in ("hint_checked", "hint_version", "hint_depth", "hint_confidence"):
+            c.pop(k, None)
         cams = read_clip(clip_dir, buffers=("alpha",), load_env=False).cameras
         c.update(clip_hint(c, cams))
         tmp = path.with_name(f".{path.stem}.tmp.npz")

@@ -4,19 +4,22 @@ filling.
 The depth comes from one of two estimators (``MultiViewConfig.method``): ``"flow"`` (the default), dense
 correspondence and triangulation, below; or ``"sweep"``, plane sweeping with a photometric cost over the
 neighbouring frames and a confidence from their geometric agreement (runtime/stages/plane_sweep.py). On the
-held-out v3 split the flow is the better one (abs-rel 0.095 at 13 % of the pixels against the sweep's 0.173 at
-9 %, results/multiview.md); the sweep wins on the textured constructed scenes of tests/test_multiview.py.
+held-out v3 split the flow is the better one (abs-rel 0.100 at 26 % of the pixels against the sweep's 0.159 at
+15 %, results/multiview.md); the sweep wins on the textured constructed scenes of tests/test_multiview.py.
 
 The flow estimator:
 
 For each frame i and each of its neighbours j (frames i ± ``stride``·k, k = 1 … ``neighbours``):
 
-1. **correspondence** — OpenCV's DIS optical flow between the frames' tone-mapped 8-bit luminance,
+1. **correspondence** — OpenCV's DIS optical flow between the frames' tone-mapped 8-bit luminance at one
+   metered exposure (the clip scaled so that its median lit luminance is ``exposure_reference``, the
+   networks' reference: the hint does not depend on the input's exposure; a dark clip tone-mapped as it
+   came left DIS no texture),
    computed at ``upsample``× the frame size (the frames are small; DIS's patches need texture at
    their scale), forward (i → j) and backward (j → i), each pair's once (:class:`ClipFlows`); with
    ``chain`` (the default) only between neighbouring frames, a farther partner reached by composing them
-   (DIS loses large motions: the whole 8-frame clip as partners, composed, gives abs-rel 0.095 at 13 %
-   against 0.102 at 12 % for three partners each side by their own DIS, at the same time: 1.55 s for six
+   (DIS loses large motions: the whole 8-frame clip as partners, composed, gave abs-rel 0.095 at 13 %
+   against 0.102 at 12 %, on the frames at their rendered exposure, for three partners each side by their own DIS, at the same time: 1.55 s for six
    held-out clips on one thread, where computing each pair's flows anew for both its frames took 2.3 s);
 2. **consistency** — a match survives where the backward flow at its end point returns within
    ``fb_tolerance`` pixels of where it started;
@@ -47,6 +50,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from diffren.runtime.geometry import camera_rays_world, project
+from diffren.runtime.pixel_inverse import EXPOSURE_REFERENCE
 from diffren.runtime.stages.plane_sweep import SweepConfig, plane_sweep_depth
 
 
@@ -66,6 +70,7 @@ class MultiViewConfig:
     texture_eig: float = 4e-4  # structure-tensor min eigenvalue (gray in [0, 1]) of a fully trackable pixel
     fill_radius: int = 4
     fill_eps: float = 1e-3
+    exposure_reference: float = EXPOSURE_REFERENCE  # median lit luminance the frames are scaled to
 
 
 @dataclass
@@ -292,7 +297,10 @@ class MultiViewDepth:
         mats = np.stack([np.asarray(c.cam_to_world, np.float64) for c in cameras])
         if np.allclose(mats[:, :3, 3], mats[0, :3, 3], atol=1e-9):
             return None, dict(record, hint=False, why="the camera does not move (no baseline)")
-        gray = [_gray8(f) for f in rgb]
+        from diffren.runtime.shading.hints import frame_exposure_scale
+
+        k = np.float32(cfg.exposure_reference / frame_exposure_scale(rgb))  # frame by frame: no copy of the clip
+        gray = [_gray8(f * k) for f in rgb]
         H, W = gray[0].shape
         depth = np.zeros((F, H, W), np.float32)
         conf = np.zeros((F, H, W), np.float32)
