@@ -618,7 +618,7 @@ class Campaign:
         m = evaluate(self.ema.model, tune, relight=self.relight)
         row = {"step": self.state["step"], "date": _now(), "core_hours": round(self.state["core_seconds"] / 3600, 3),
                "train_clips": self.state.get("train_clips", 0), **m, "eval_seconds": round(time.time() - w0, 1),
-               "steps_by_precision": dict(self._steps_by_precision())}
+               "steps_by_precision": dict(self._steps_by_precision()), "hint_version": HINT_VERSION}
         best = self.state.get("best")
         v = m["video"]
         clips = row.pop("per_clip", None)  # kept with the best weights, not in every curve row
@@ -802,6 +802,11 @@ def write_curve_md(curve: Path, out: Path) -> None:
             f"{v['metallic_rmse']:.3f} ({v['metallic_rmse_zero']:.3f}) | {v['roughness_rmse']:.3f} "
             f"({v['roughness_rmse_mean']:.3f}) | {v['roughness_corr']:.2f} | {v['depth_absrel_ss']:.3f} | "
             f"{'yes' if r.get('promoted') else ''} |")
+    v2 = [r["step"] for r in rows if r.get("hint_version", 1) >= 2]
+    if v2 and v2[0] != rows[0]["step"]:
+        lines += ["", f"From step {v2[0]} the geometry hints (training and 'hint obj') are those of the multi-view stage "
+                      "that meters the clip's exposure itself (train/inverse_campaign.py HINT_VERSION 2); before it, "
+                      "of the frames at their rendered exposure, where dark clips got almost none."]
     if rows and rows[-1].get("steps_by_precision"):
         sp = rows[-1]["steps_by_precision"]
         lines += ["", f"Training steps to step {rows[-1]['step']} by the forward's precision (train/precision.py: "
