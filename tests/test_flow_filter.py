@@ -146,7 +146,7 @@ def test_farther_frames_are_reached_through_the_neighbours_flows(monkeypatch):
     rgb, _ = _pan()
     calls = []
     real = mv._flow
-    monkeypatch.setattr(mv, "_flow", lambda a, b, up: calls.append(1) or real(a, b, up))
+    monkeypatch.setattr(mv, "_flow", lambda a, b, up, dis=None: calls.append(1) or real(a, b, up, dis))
     noisy = (rgb[..., :1] / 0.8 + np.random.default_rng(4).normal(0, 0.05, (F, H, W, 1))).astype(np.float32)
     chained = FlowFilter()
     out, _ = chained({"roughness": noisy}, None, rgb)

@@ -114,7 +114,7 @@ def test_each_pair_of_frames_costs_one_flow_each_way(monkeypatch, chain):
     rgb, Z = _scene(cams)
     calls = []
     real = mv._flow
-    monkeypatch.setattr(mv, "_flow", lambda a, b, up: calls.append((a.sum(), b.sum())) or real(a, b, up))
+    monkeypatch.setattr(mv, "_flow", lambda a, b, up, dis=None: calls.append((a.sum(), b.sum())) or real(a, b, up, dis))
     cfg = MultiViewConfig(neighbours=3, chain=chain)
     hint, _ = MultiViewDepth(cfg)(rgb, cams)
     pairs = sum(1 for i in range(frames) for j in range(i + 1, frames) if j - i <= cfg.neighbours)

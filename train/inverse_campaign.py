@@ -53,9 +53,10 @@ ASSUMED_FOV = 40.0
 #: Share of the training windows with a geometry hint that get it (the rest: zeros, confidence 0).
 HINT_P = 0.5
 CACHE_FORMAT = "diffren-campaign-cache/1"
-#: The cached hints' version: 2 since runtime/stages/multiview.py meters the clip's exposure itself (the hints
-#: of version 1 came from the frames as rendered, and dark clips had almost none); older ones are recomputed.
-HINT_VERSION = 2
+#: The cached hints' version: 3 since runtime/stages/multiview.py meters the clip's exposure itself and computes
+#: denser DIS flows (DEPTH_DIS); those of version 1 came from the frames as rendered, where dark clips had almost
+#: none. Older ones are recomputed.
+HINT_VERSION = 3
 
 
 @dataclass
@@ -802,11 +803,12 @@ def write_curve_md(curve: Path, out: Path) -> None:
             f"{v['metallic_rmse']:.3f} ({v['metallic_rmse_zero']:.3f}) | {v['roughness_rmse']:.3f} "
             f"({v['roughness_rmse_mean']:.3f}) | {v['roughness_corr']:.2f} | {v['depth_absrel_ss']:.3f} | "
             f"{'yes' if r.get('promoted') else ''} |")
-    v2 = [r["step"] for r in rows if r.get("hint_version", 1) >= 2]
-    if v2 and v2[0] != rows[0]["step"]:
-        lines += ["", f"From step {v2[0]} the geometry hints (training and 'hint obj') are those of the multi-view stage "
-                      "that meters the clip's exposure itself (train/inverse_campaign.py HINT_VERSION 2); before it, "
-                      "of the frames at their rendered exposure, where dark clips got almost none."]
+    v3 = [r["step"] for r in rows if r.get("hint_version", 1) >= 3]
+    if v3 and v3[0] != rows[0]["step"]:
+        lines += ["", f"From step {v3[0]} the geometry hints (training and 'hint obj') are those of the multi-view stage "
+                      "that meters the clip's exposure itself and computes denser flows (train/inverse_campaign.py "
+                      "HINT_VERSION 3); before it, of the frames at their rendered exposure, where dark clips got "
+                      "almost none."]
     if rows and rows[-1].get("steps_by_precision"):
         sp = rows[-1]["steps_by_precision"]
         lines += ["", f"Training steps to step {rows[-1]['step']} by the forward's precision (train/precision.py: "

@@ -14,7 +14,8 @@ For each frame i and each of its neighbours j (frames i ± ``stride``·k, k = 1 
 1. **correspondence** — OpenCV's DIS optical flow between the frames' tone-mapped 8-bit luminance at one
    metered exposure (the clip scaled so that its median lit luminance is ``exposure_reference``, the
    networks' reference: the hint does not depend on the input's exposure; a dark clip tone-mapped as it
-   came left DIS no texture),
+   came left DIS no texture), with 6-px patches every 2 px and 20 refinement iterations
+   (:data:`DEPTH_DIS`),
    computed at ``upsample``× the frame size (the frames are small; DIS's patches need texture at
    their scale), forward (i → j) and backward (j → i), each pair's once (:class:`ClipFlows`); with
    ``chain`` (the default) only between neighbouring frames, a farther partner reached by composing them
@@ -55,6 +56,20 @@ from diffren.runtime.stages.plane_sweep import SweepConfig, plane_sweep_depth
 
 
 @dataclass(frozen=True)
+class DisParams:
+    """DIS settings over OpenCV's MEDIUM preset (the defaults here are the preset's: 8-px patches every 3 px,
+    5 variational refinement iterations)."""
+    patch: int = 8
+    stride: int = 3
+    refine_iters: int = 5
+
+
+#: The depth stage's DIS: small, dense patches and more variational refinement (chosen on the v3 tuning
+#: split, 23 moving clips: abs-rel 0.094 at 28 % of the pixels with the preset → 0.078 at 26 %, 1.3× the time).
+DEPTH_DIS = DisParams(patch=6, stride=2, refine_iters=20)
+
+
+@dataclass(frozen=True)
 class MultiViewConfig:
     method: str = "flow"  # "flow": correspondence + triangulation; "sweep": runtime/stages/plane_sweep.py
     sweep: SweepConfig = SweepConfig()
@@ -71,6 +86,7 @@ class MultiViewConfig:
     fill_radius: int = 4
     fill_eps: float = 1e-3
     exposure_reference: float = EXPOSURE_REFERENCE  # median lit luminance the frames are scaled to
+    dis: DisParams | None = DEPTH_DIS  # None: OpenCV's MEDIUM preset
 
 
 @dataclass
@@ -107,8 +123,9 @@ def _gray8(rgb: np.ndarray) -> np.ndarray:
     return _to8(_luminance(rgb))
 
 
-def _flow(a: np.ndarray, b: np.ndarray, up: int) -> np.ndarray:
-    """DIS flow a → b in frame pixels ``[H, W, 2]`` (computed at ``up``× the size)."""
+def _flow(a: np.ndarray, b: np.ndarray, up: int, dis_params: DisParams | None = None) -> np.ndarray:
+    """DIS flow a → b in frame pixels ``[H, W, 2]`` (computed at ``up``× the size; ``dis_params``: None
+    for OpenCV's MEDIUM preset)."""
     import cv2
 
     H, W = a.shape
@@ -116,6 +133,10 @@ def _flow(a: np.ndarray, b: np.ndarray, up: int) -> np.ndarray:
         a = cv2.resize(a, (W * up, H * up), interpolation=cv2.INTER_CUBIC)
         b = cv2.resize(b, (W * up, H * up), interpolation=cv2.INTER_CUBIC)
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    if dis_params is not None:
+        dis.setPatchSize(dis_params.patch)
+        dis.setPatchStride(dis_params.stride)
+        dis.setVariationalRefinementIterations(dis_params.refine_iters)
     f = dis.calc(a, b, None)
     if up > 1:
         f = cv2.resize(f, (W, H), interpolation=cv2.INTER_AREA) / up
@@ -129,9 +150,9 @@ class ClipFlows:
     warps of the flow field, redone after :meth:`forget_before` rather than kept) or, without ``chain``, DIS
     between the two (kept). Shared by the temporal filter (runtime/stages/flow_filter.py) and this stage."""
 
-    def __init__(self, gray8, upsample: int, chain: bool = True):
+    def __init__(self, gray8, upsample: int, chain: bool = True, dis_params: DisParams | None = None):
         self.gray8 = gray8  # gray8(f): frame f's 8-bit luminance
-        self.upsample, self.chain = int(upsample), bool(chain)
+        self.upsample, self.chain, self.dis_params = int(upsample), bool(chain), dis_params
         self.flows: dict[tuple[int, int], np.ndarray] = {}  # DIS flows
         self.composed: dict[tuple[int, int], np.ndarray] = {}  # chained, for the current frame
         H, W = gray8(0).shape
@@ -147,7 +168,7 @@ class ClipFlows:
                 self.composed[(a, b)] = f1 + step
             return self.composed[(a, b)]
         if (a, b) not in self.flows:
-            self.flows[(a, b)] = _flow(self.gray8(a), self.gray8(b), self.upsample)
+            self.flows[(a, b)] = _flow(self.gray8(a), self.gray8(b), self.upsample, self.dis_params)
         return self.flows[(a, b)]
 
     def forget_before(self, frame: int) -> None:
@@ -309,7 +330,7 @@ class MultiViewDepth:
             raw, conf, par = plane_sweep_depth([g.astype(np.float32) / 255.0 for g in gray], cameras, cfg.sweep)
             depth = np.stack([fill_edge_aware(raw[i], conf[i], gray[i], cfg.fill_radius, cfg.fill_eps) for i in range(F)])
             parallaxes.append(par)
-        flows = ClipFlows(lambda f: gray[f], cfg.upsample, cfg.chain)
+        flows = ClipFlows(lambda f: gray[f], cfg.upsample, cfg.chain, cfg.dis)
         for i in range(F if cfg.method == "flow" else 0):
             flows.forget_before(i - cfg.neighbours * cfg.stride)
             js = [i + s * k * cfg.stride for k in range(1, cfg.neighbours + 1) for s in (-1, 1)]
