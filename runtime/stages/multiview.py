@@ -123,6 +123,15 @@ def _gray8(rgb: np.ndarray) -> np.ndarray:
     return _to8(_luminance(rgb))
 
 
+def metered_gray8(rgb: np.ndarray, reference: float = EXPOSURE_REFERENCE) -> list[np.ndarray]:
+    """The frames ``[F, H, W, 3]``' 8-bit tone-mapped luminance at one metered exposure (the clip scaled so
+    that its median lit luminance is ``reference``), frame by frame (no scaled copy of the clip)."""
+    from diffren.runtime.shading.hints import frame_exposure_scale
+
+    k = np.float32(reference / frame_exposure_scale(rgb))
+    return [_gray8(f * k) for f in rgb]
+
+
 def _flow(a: np.ndarray, b: np.ndarray, up: int, dis_params: DisParams | None = None) -> np.ndarray:
     """DIS flow a → b in frame pixels ``[H, W, 2]`` (computed at ``up``× the size; ``dis_params``: None
     for OpenCV's MEDIUM preset)."""
@@ -318,10 +327,7 @@ class MultiViewDepth:
         mats = np.stack([np.asarray(c.cam_to_world, np.float64) for c in cameras])
         if np.allclose(mats[:, :3, 3], mats[0, :3, 3], atol=1e-9):
             return None, dict(record, hint=False, why="the camera does not move (no baseline)")
-        from diffren.runtime.shading.hints import frame_exposure_scale
-
-        k = np.float32(cfg.exposure_reference / frame_exposure_scale(rgb))  # frame by frame: no copy of the clip
-        gray = [_gray8(f * k) for f in rgb]
+        gray = metered_gray8(rgb, cfg.exposure_reference)
         H, W = gray[0].shape
         depth = np.zeros((F, H, W), np.float32)
         conf = np.zeros((F, H, W), np.float32)
