@@ -178,7 +178,8 @@ def test_footage_poses_follow_the_true_ones_up_to_scale():
 
 
 @pytest.mark.xfail(strict=True, reason="the issue's target (rotation within 1°, translation direction within 3°) "
-                                       "is not met: the tracks drift (runtime/stages/poses.py docstring)")
+                                       "is not met at 30° (1.5°): the tracks drift, and the bundle adjustment "
+                                       "fits the drifted tracks (runtime/stages/poses.py docstring)")
 def test_footage_poses_meet_the_absolute_target():
     from diffren.runtime.stages.poses import estimate_poses
 

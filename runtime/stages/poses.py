@@ -20,10 +20,14 @@ The first frame's camera is the identity (the env map stays in its axes, as toda
 cam_to_world matrices (runtime/formats.py Camera) in units of the reference baseline. The record holds
 what was estimated and how well it fits (inlier fractions, reprojection RMSE in pixels).
 
-Measured on a ray-cast orbit of 30° over 5 frames (tests/test_multiview.py): rotation errors grow
-with the distance from the reference pair, about a tenth of the true rotation (0.9° at 7.5°, 3.2° at
-30°): the tracks drift as adjacent flows' errors add up. A joint refinement of all poses and points
-(bundle adjustment) is what would remove it; it is not done.
+5. **refinement** — every pose and the triangulated points are refined together by their reprojection
+   error in every frame that still tracks them (bundle adjustment, runtime/stages/bundle_adjust.py, a
+   Huber loss of 1 px), and the scale is set again from the reference pair.
+
+Measured on a ray-cast orbit of 30° over 5 frames (tests/test_multiview.py): rotation errors of 0.31, 0.67,
+0.97 and 1.52° at 7.5, 15, 22.5 and 30° (0.86 … 3.15° before the refinement). What is left is the tracks'
+drift: adjacent flows' errors add up along each track, and the refinement fits the drifted tracks (0.25 px
+RMSE); with exact correspondences it recovers the poses (tests/test_bundle_adjust.py).
 """
 from __future__ import annotations
 
@@ -45,6 +49,8 @@ class PoseConfig:
     homography_ratio: float = 0.95  # homography inliers ≥ this × essential inliers: rotation / planar
     min_points: int = 40
     min_pnp_points: int = 20
+    refine: bool = True  # bundle adjustment of all poses and points (runtime/stages/bundle_adjust.py)
+    max_refine_points: int = 1500  # points refined (evenly drawn from the triangulated ones)
 
 
 def intrinsics(fov_y_deg: float, H: int, W: int) -> np.ndarray:
@@ -127,9 +133,8 @@ def estimate_poses(rgb: np.ndarray, fov_y_deg: float = 40.0,
     X = (X[:3] / X[3]).T
     front = (X[:, 2] > 0) & ((X @ R.T + t.T)[:, 2] > 0)
     X, ids = X[front], ids[good][front]
-    cams: list[Camera | None] = [None] * F
-    cams[0] = Camera(float(fov_y_deg), np.eye(4))
-    cams[ref] = gl_camera(R, t, fov_y_deg)
+    Rs, ts = [np.eye(3)] * F, [np.zeros(3)] * F
+    Rs[ref], ts[ref] = R, t.reshape(3)
     errs = []
     for j in range(1, F):
         if j == ref:
@@ -142,10 +147,34 @@ def estimate_poses(rgb: np.ndarray, fov_y_deg: float = 40.0,
                                                  iterationsCount=200, flags=cv2.SOLVEPNP_ITERATIVE)
         if not ok or inl is None or len(inl) < cfg.min_pnp_points:
             return None, dict(record, why=f"frame {j}: no pose fits")
-        Rj = cv2.Rodrigues(rvec)[0]
-        cams[j] = gl_camera(Rj, tvec, fov_y_deg)
-        proj = (obj[inl.ravel()] @ Rj.T + tvec.T) @ K.T
+        Rs[j], ts[j] = cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+        proj = (obj[inl.ravel()] @ Rs[j].T + tvec.T) @ K.T
         errs.append(float(np.sqrt(np.mean(np.sum((proj[:, :2] / proj[:, 2:3] - img[inl.ravel()]) ** 2, 1)))))
-    record.update(estimated=True, points=int(len(X)), reprojection_rmse_px=float(np.mean(errs)) if errs else 0.0,
+    Rs, ts = np.stack(Rs), np.stack(ts)
+    record.update(points=int(len(X)), pnp_reprojection_rmse_px=float(np.mean(errs)) if errs else 0.0)
+    if cfg.refine:
+        Rs, ts, rec = _refine(Rs, ts, X, ids, pos, alive, K, ref, cfg)
+        record["bundle_adjustment"] = rec
+    record.update(estimated=True, reprojection_rmse_px=record.get("bundle_adjustment", {}).get(
+        "reprojection_rmse_px", record["pnp_reprojection_rmse_px"]),
                   scale="the baseline from frame 0 to the reference frame is 1")
-    return cams, record
+    return [Camera(float(fov_y_deg), np.eye(4))] + [gl_camera(Rs[j], ts[j], fov_y_deg) for j in range(1, F)], record
+
+
+def _refine(Rs, ts, X, ids, pos, alive, K, ref: int, cfg: PoseConfig):
+    """Bundle adjustment (runtime/stages/bundle_adjust.py) of every frame's pose and up to
+    ``max_refine_points`` of the triangulated points, over every frame that still tracks them; the scale is
+    then set again so that the reference frame's camera centre is 1 from frame 0's."""
+    from diffren.runtime.stages.bundle_adjust import bundle_adjust
+
+    keep = np.arange(len(X))
+    if len(keep) > cfg.max_refine_points:
+        keep = keep[np.linspace(0, len(keep) - 1, cfg.max_refine_points).round().astype(int)]
+    Xk, idk = X[keep], ids[keep]
+    seen = alive[:, idk]  # [F, P]
+    cam, pt = np.nonzero(seen)
+    obs = pos[cam, idk[pt]]
+    Rs, ts, Xk, rec = bundle_adjust(Rs, ts, Xk, cam, pt, obs, K)
+    c_ref = -Rs[ref].T @ ts[ref]
+    scale = 1.0 / max(float(np.linalg.norm(c_ref)), 1e-12)
+    return Rs, ts * scale, dict(rec, points=int(len(Xk)))
