@@ -9,7 +9,8 @@ against their constants, depth, coverage, and relighting against the path-traced
 
 Each ``--run NAME:SPLIT[:key=value,…]`` decomposes every clip of SPLIT (det., the clip's cameras, the
 default post-stages) with those DecomposeOptions and scores it; the JSON of each run goes beside the
-Markdown. The splits: v3 held-out ``diffren synth --out /work/data/v3_heldout --clips 24 --seed 910000
+Markdown; ``footage=1``: the clips as footage (8-bit frames, identity cameras; score_shipped ``footage``),
+with ``poses=estimate`` the multi-view stages' poses estimated from the frames. The splits: v3 held-out ``diffren synth --out /work/data/v3_heldout --clips 24 --seed 910000
 --kind v3 --relit``; v2 held-out ``diffren synth --out /work/data/eval --clips 16 --seed 900000 --kind mixed
 --res 128 --frames 8 --spp 64 --relit``.
 """
@@ -33,9 +34,11 @@ def score(split: Path, bundle: str | None, options: dict, threads: int = 1) -> d
 
     opts = dict(options)
     estimator = opts.pop("estimator", "auto")
+    footage = opts.pop("footage", "0") in ("1", "true", "yes")
     pool = ClipPool(Path("/tmp/diffren_estimator_compare") / f"cache_{split.name}")
     pool.refresh(split, 10 ** 6)
-    return score_shipped(_mark_floors(split, pool), split, bundle=bundle, threads=threads, estimator=estimator, **opts)
+    return score_shipped(_mark_floors(split, pool), split, bundle=bundle, threads=threads, estimator=estimator,
+                         footage=footage, **opts)
 
 
 def _row(name: str, split: str, opts: str, sec: dict) -> str:
@@ -63,7 +66,7 @@ def main(argv=None) -> int:
         t0 = time.time()
         r = score(Path(split), a.bundle, opts)
         r["seconds"] = round(time.time() - t0, 1)
-        out[f"{name}:{split}"] = dict(r, options=opts)
+        out[spec] = dict(r, options=opts)  # the whole spec: two runs of one estimator on one split differ
         print(f"{name} {split} {opts}: {json.dumps(r['video'])}", flush=True)
         label = ",".join(f"{k}={v}" for k, v in opts.items() if k != "estimator")
         rows.append(_row(name, f"{Path(split).name} ({r['clips']})", label, r["video"]))

@@ -377,6 +377,11 @@ def _known_options() -> argparse.ArgumentParser:
                    help="on = where the clip's cameras move, fuse the depth with the frames' own multi-view "
                         "triangulation (runtime/stages/multiview.py; the depth is then in the cameras' units, "
                         "clip.json diffren.multiview_depth says where it came from); off = relative, as estimated")
+    k.add_argument("--poses", choices=["auto", "estimate", "off"], default="auto",
+                   help="estimate = where the clip's cameras do not move, estimate relative poses from the frames "
+                        "for the multi-view geometry (the network's hint, --multiview-depth; "
+                        "runtime/stages/footage_poses.py, clip.json diffren.poses records them); auto = estimate "
+                        "for footage with --multiview-depth on, else off; off = none")
     k.add_argument("--temporal", choices=["flow", "off"], default="flow",
                    help="flow = filter albedo, normals, roughness and metallic along the frames' own optical flow "
                         "over ±--temporal-radius frames, and relight's relit frames along the same flow "
@@ -566,6 +571,18 @@ def _static_scene(args) -> str:
     return _camera_stage(args, "static_scene")
 
 
+def _poses(args) -> str:
+    """``--poses``: auto is estimate for footage (identity cameras: unknown) whose depth is asked to be
+    multi-view (``--multiview-depth on``), else off: as the network's hint alone the estimated poses measured
+    level (docs/results.md), and they cost time."""
+    from diffren.runtime.io.footage import is_footage
+
+    mode = getattr(args, "poses", "auto")
+    if mode != "auto":
+        return mode
+    return "estimate" if is_footage(args.clip) and getattr(args, "multiview_depth", "off") == "on" else "off"
+
+
 def _level_floor(args) -> str:
     return _camera_stage(args, "level_floor")
 
@@ -606,6 +623,7 @@ def _decompose_options(args, renderer, sampling: tuple[str, int], buffers=None, 
                             refine=args.refine, level_floor=_level_floor(args), static_scene=_static_scene(args),
                             albedo_gain=_albedo_gain_mode(args), estimator=getattr(args, "estimator", "auto"),
                             multiview_depth=getattr(args, "multiview_depth", "off"),
+                            poses=_poses(args),
                             temporal=getattr(args, "temporal", "flow"),
                             temporal_radius=getattr(args, "temporal_radius", TEMPORAL_RADIUS))
 

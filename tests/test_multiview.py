@@ -232,6 +232,55 @@ def test_decompose_fuses_the_multiview_depth_where_cameras_move(bundle_dir):
     np.testing.assert_array_equal(st.buffers["depth"], ref.buffers["depth"])
 
 
+def test_footage_gets_estimated_poses_for_its_multiview_depth(bundle_dir):
+    """poses="estimate" on footage of a moving camera (the identity camera for every frame): the multi-view
+    stages get the poses estimated from the frames, recorded in the output, and the fused depth follows the
+    truth up to one scale for the clip (the estimated poses' unit is the reference baseline); with "off" the
+    identity cameras give no hint, and a static shot gets no poses and says why."""
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.decompose import DecomposeOptions
+    from diffren.runtime.pipelines.renderer import Renderer
+
+    r = Renderer(load_bundle(bundle_dir))
+    cams = _orbit(30.0, 5)
+    rgb, Z = _scene(cams)
+    ident = [Camera(40.0, np.eye(4))] * len(cams)
+    ones = np.ones(rgb.shape[:3] + (1,), np.float32)
+    out = r.run_decompose(rgb, DecomposeOptions(det=True, multiview_depth="on", poses="estimate"), alpha=ones,
+                          cameras=ident)
+    rec = out.records_json()
+    assert rec["poses"]["cameras"].startswith("estimated") and rec["poses"]["reprojection_rmse_px"] < 1.0
+    assert rec["multiview_depth"]["depth"].startswith("metric")
+    d = out.buffers["depth"][..., 0]
+    cov = Z > 0
+    s = np.median(Z[cov] / d[cov])
+    assert np.median(np.abs(s * d[cov] - Z[cov]) / Z[cov]) < 0.1
+    off = r.run_decompose(rgb, DecomposeOptions(det=True, multiview_depth="on"), alpha=ones, cameras=ident)
+    assert "poses" not in off.records_json() and off.records_json()["multiview_depth"]["why"]
+    still, _ = _scene([cams[0]] * 5)
+    st = r.run_decompose(still, DecomposeOptions(det=True, poses="estimate"), alpha=ones, cameras=ident)
+    assert st.records_json()["poses"]["why"]
+
+
+def test_cli_poses_auto_estimates_for_footage_with_multiview_depth(tmp_path):
+    from types import SimpleNamespace
+
+    from diffren.runtime.cli import _poses
+
+    img = tmp_path / "frame.png"
+    import cv2
+
+    cv2.imwrite(str(img), np.zeros((8, 8, 3), np.uint8))
+    clip_dir = tmp_path / "clip"
+    clip_dir.mkdir()
+    (clip_dir / "clip.json").write_text("{}")
+    assert _poses(SimpleNamespace(poses="auto", clip=str(img), multiview_depth="on")) == "estimate"
+    assert _poses(SimpleNamespace(poses="auto", clip=str(img), multiview_depth="off")) == "off"
+    assert _poses(SimpleNamespace(poses="auto", clip=str(clip_dir), multiview_depth="on")) == "off"
+    assert _poses(SimpleNamespace(poses="off", clip=str(img), multiview_depth="on")) == "off"
+    assert _poses(SimpleNamespace(poses="estimate", clip=str(clip_dir))) == "estimate"
+
+
 def test_multiview_eval_fits():
     """runtime/eval/multiview_eval.py: an affine (or scaled) copy of the truth scores 0 after its fit, and
     the metric score sees the scale."""

@@ -482,12 +482,14 @@ def promotes(now: dict, best: dict | None, now_clips: dict | None = None, best_c
 
 
 def score_shipped(tune_clips: list[dict], split: Path, bundle=None, threads: int = 1, estimator: str = "auto",
-                  **options) -> dict:
+                  footage: bool = False, **options) -> dict:
     """A bundle's decomposition (the det. path with its post-stages, the clip's cameras) on the same tuning
     clips and metrics: with the bundle's default estimator ("auto"), the figure the campaign's network has
     to beat to be shipped; with ``estimator="latent"`` / ``"pixel"``, that estimator as ``decompose`` runs it.
-    ``options``: further DecomposeOptions (``temporal="off"``, …). The result's ``how`` names the estimator
-    that ran."""
+    ``footage``: the clips as footage instead — the frames through 8 bits (the sRGB OETF of the metered,
+    clipped frames, decoded as the footage reader decodes), the identity camera for every frame, and the
+    camera stages off as the CLI has them for footage. ``options``: further DecomposeOptions
+    (``temporal="off"``, ``poses="estimate"``, …). The result's ``how`` names the estimator that ran."""
     from diffren.runtime.models.bundle import load_bundle
     from diffren.runtime.pipelines.renderer import Renderer
     from diffren.runtime.io.formats import read_clip
@@ -497,7 +499,14 @@ def score_shipped(tune_clips: list[dict], split: Path, bundle=None, threads: int
     rows, floorless = [], []
     for c in tune_clips:
         clip = read_clip(split / str(c["name"]))
-        gb = renderer.decompose(clip.buffers["rgb"], det=True, cameras=clip.cameras, estimator=estimator, **options)
+        rgb, cams = clip.buffers["rgb"], clip.cameras
+        if footage:
+            from diffren.runtime.eval.multiview_eval import _as_video
+            from diffren.runtime.io.formats import Camera
+
+            rgb, cams = _as_video(rgb), [Camera(ASSUMED_FOV, np.eye(4))] * len(rgb)
+            options = {"level_floor": "off", "static_scene": "off", **options}
+        gb = renderer.decompose(rgb, det=True, cameras=cams, estimator=estimator, **options)
         a = gb["alpha"]
         inv = np.where(a > 1e-3, 1.0 / np.maximum(a, 1e-3), 0.0)
         pred = {k: gb[k] * inv for k in ("albedo", "normal", "depth", "roughness", "metallic")}
@@ -512,7 +521,7 @@ def score_shipped(tune_clips: list[dict], split: Path, bundle=None, threads: int
             floorless.append(m)
     ran = renderer.decomposer.auto_estimator(det=True) if estimator == "auto" else estimator
     out = {"video": _aggregate(rows), "clips": len(rows), "date": _now(),
-           "how": f"{ran} estimator, det., post-stages, the clip's cameras"}
+           "how": f"{ran} estimator, det., post-stages, " + ("as 8-bit footage" if footage else "the clip's cameras")}
     if floorless:
         out["floorless"] = _aggregate(floorless)
     return out

@@ -54,6 +54,7 @@ from diffren.runtime.errors import DiffrenError
 from diffren.runtime.models.pixel_estimator import PIXEL_INVERSE_GRAPH
 from diffren.runtime.stages.flow_filter import RADIUS as TEMPORAL_RADIUS
 from diffren.runtime.stages.flow_filter import TEMPORAL_MODES, FlowFilter, FlowFilterStage
+from diffren.runtime.stages.footage_poses import POSES_MODES, FootagePoses, cameras_move
 from diffren.runtime.stages.multiview_depth import MULTIVIEW_DEPTH_MODES, MultiViewDepthStage
 from diffren.runtime.io.formats import BUFFER_CHANNELS, GBUFFERS
 from diffren.runtime.models.bundle import Bundle
@@ -136,7 +137,10 @@ class DecomposeOptions:
     options unused; where the clip's cameras move, with the multi-view depth of runtime/stages/multiview.py
     as its geometry hint, as it was trained); ``multiview_depth`` (off | on):
     the depth fused with the clip's own multi-view triangulation where its cameras move
-    (runtime/stages/multiview_depth.py; the depth is then in the cameras' units); ``temporal`` (flow | off):
+    (runtime/stages/multiview_depth.py; the depth is then in the cameras' units); ``poses`` (off | estimate):
+    with estimate, where the clip's cameras do not move (footage), the multi-view stages get poses estimated
+    from the frames (runtime/stages/footage_poses.py; the other stages keep the clip's cameras; the CLI's
+    ``--poses auto`` is estimate for footage); ``temporal`` (flow | off):
     albedo, normals, roughness and metallic filtered along the frames' optical flow over ± ``temporal_radius``
     frames (runtime/stages/flow_filter.py; a relight filters its relit frames along the same flow)."""
 
@@ -154,6 +158,7 @@ class DecomposeOptions:
     albedo_gain: str = "none"
     estimator: str = "auto"
     multiview_depth: str = "off"
+    poses: str = "off"
     temporal: str = "flow"
     temporal_radius: int = TEMPORAL_RADIUS
 
@@ -168,6 +173,7 @@ class DecomposeOptions:
         _choice("albedo_gain", self.albedo_gain, ALBEDO_GAIN_MODES)
         _choice("estimator", self.estimator, ESTIMATORS)
         _choice("multiview_depth", self.multiview_depth, MULTIVIEW_DEPTH_MODES)
+        _choice("poses", self.poses, POSES_MODES)
         _choice("temporal", self.temporal, TEMPORAL_MODES)
         known = parse_constants(self.constants)
         for name, choices in (("ensemble", ENSEMBLES), ("refine", REFINES), ("materials", MATERIAL_MODES),
@@ -196,7 +202,8 @@ class DecomposeOptions:
 ESTIMATORS = ("auto", "latent", "pixel")
 
 #: clip.json's order of the post-stages' records (``DecomposeOutput.records_json``).
-RECORD_ORDER = ("materials", "temporal_filter", "static_scene", "albedo_gain", "level_floor", "multiview_depth")
+RECORD_ORDER = ("poses", "materials", "temporal_filter", "static_scene", "albedo_gain", "level_floor",
+                "multiview_depth")
 
 
 @dataclass
@@ -328,10 +335,16 @@ class Decompose:
         # 2. the frames at the reference exposure: what the networks (and a guided decoder) see
         k = self.exposure_factor(frames)
         seen = frames * np.float32(k) if k != 1.0 else frames
+        #    and the cameras of the multi-view stages: the clip's where they move, else (footage) estimated
+        records, geometry_cameras = {}, cameras
+        if opts.poses == "estimate" and not cameras_move(cameras):
+            with self.timer.stage("poses from the frames"):
+                geometry_cameras, rec = FootagePoses()(seen, cameras, opts.poses)
+            records[rec.key] = rec
         run = dict(sampled=opts.sampled, steps=opts.steps, sampler=opts.sampler, seed=opts.seed, det=opts.det,
-                   estimator=opts.estimator, cameras=cameras)
+                   estimator=opts.estimator, cameras=geometry_cameras)
         ctx = StageContext(seen, opts, self.timer, cameras, alpha_given=alpha is not None, frames=frames,
-                           light=light, threads=self.bundle.threads,
+                           light=light, threads=self.bundle.threads, geometry_cameras=geometry_cameras,
                            estimate=lambda x, a: self._estimate(x, a, None, **run, hint=False))
         # 3. the networks' estimate (the pixel network with the clip's multi-view hint; a re-run on other
         #    frames, the mirror ensemble's, without it), and the coverage from its normal where none is given
@@ -340,7 +353,6 @@ class Decompose:
         del est, alpha_est  # the stages' outputs replace them: one copy of the clip's buffers at a time
         # 4. the post-stages: mirror ensemble, material head, temporal filter, edge refinement, level floor,
         #    static scene, multi-view depth
-        records = {}
         for stage in self.post_stages():
             buffers, rec = stage(buffers, ctx)
             if rec is not None:

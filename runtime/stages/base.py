@@ -28,7 +28,9 @@ class StageContext:
     ``estimate(rgb, alpha)``: the networks' pass again, on other frames (the mirror ensemble);
     ``frames``: the frames as given (the albedo gain fits against them); ``light``: the light they
     were captured under (runtime/stages/albedo_gain.py ``SourceLight``; None: not known);
-    ``threads``: CPU threads a stage may use; ``timer``: where each stage records its seconds."""
+    ``threads``: CPU threads a stage may use; ``timer``: where each stage records its seconds;
+    ``geometry_cameras``: the cameras of the multi-view stages (the clip's, or for footage the poses estimated
+    from its frames: runtime/stages/footage_poses.py; None: the clip's)."""
 
     rgb: np.ndarray
     options: Any
@@ -39,6 +41,7 @@ class StageContext:
     frames: np.ndarray | None = None
     light: Any = None
     threads: int = 1
+    geometry_cameras: Any = None
 
     @property
     def n_frames(self) -> int:

@@ -70,7 +70,8 @@ class MultiViewDepthStage:
         if getattr(ctx.options, "multiview_depth", "off") != "on" or "depth" not in est:
             return buffers, None
         with ctx.timer.stage("multi-view depth"):
-            hint, rec = self.part(ctx.frames if ctx.frames is not None else ctx.rgb, ctx.cameras)
+            cams = ctx.geometry_cameras if ctx.geometry_cameras is not None else ctx.cameras
+            hint, rec = self.part(ctx.frames if ctx.frames is not None else ctx.rgb, cams)
             if hint is None:
                 return buffers, MultiViewDepthRecord(False, rec["why"])
             cover = alpha[..., 0] > 0.5 if alpha is not None else np.ones(est["depth"].shape[:3], bool)
