@@ -77,7 +77,8 @@ def main(argv=None) -> int:
     md = [f"# The inverse estimators as decompose runs them ({time.strftime('%Y-%m-%d')})", "",
           f"`python experiments/estimator_compare.py --out {a.out} " + " ".join(f"--run {s}" for s in a.run)
           + (f" --bundle {a.bundle}" if a.bundle else "") + f"` — CPU {isa_summary()}, one thread. Det., the "
-          "clip's cameras (the pixel network's multi-view hint and the level floor), the default post-stages; "
+          "clip's cameras (the pixel network's multi-view hint and the level floor; footage=1: the frames through "
+          "8 bits and the identity cameras, the camera stages off), the default post-stages; "
           "metallic and roughness RMSE with the constant that scores best in brackets (0, the clip's mean). "
           "Object normals leave out floor, walls, tables and backdrops.", "", head, *rows]
     if floorless:

@@ -96,7 +96,8 @@ def bundle_adjust(R: np.ndarray, t: np.ndarray, X: np.ndarray, cam: np.ndarray, 
             S = np.zeros((nc, 6, nc, 6))
             S[np.arange(nc), :, np.arange(nc), :] = Hcc + lam * (np.einsum("nii->ni", Hcc)[..., None] * np.eye(6)
                                                                  + 1e-9 * np.eye(6))
-            S -= np.einsum("pjac,pkbc->jakb", Y, Hcp)
+            A = Y.transpose(1, 2, 0, 3).reshape(6 * nc, 3 * P)  # Σ_p Y_p·Hcp_pᵀ as one matrix product
+            S -= (A @ Hcp.transpose(1, 2, 0, 3).reshape(6 * nc, 3 * P).T).reshape(nc, 6, nc, 6)
             b = -gc + np.einsum("pjac,pc->ja", Y, gp)
             try:
                 dc = np.linalg.solve(S.reshape(6 * nc, 6 * nc), b.reshape(-1)).reshape(nc, 6)
