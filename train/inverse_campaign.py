@@ -814,10 +814,10 @@ def write_curve_md(curve: Path, out: Path) -> None:
             f"{'yes' if r.get('promoted') else ''} |")
     v3 = [r["step"] for r in rows if r.get("hint_version", 1) >= 3]
     if v3 and v3[0] != rows[0]["step"]:
-        lines += ["", f"From step {v3[0]} the geometry hints (training and 'hint obj') are those of the multi-view stage "
-                      "that meters the clip's exposure itself and computes denser flows (train/inverse_campaign.py "
-                      "HINT_VERSION 3); before it, of the frames at their rendered exposure, where dark clips got "
-                      "almost none."]
+        lines += ["", f"The rows from step {v3[0]} on score 'hint obj' with the hints of the multi-view stage that meters "
+                      "the clip's exposure itself and computes denser flows (train/inverse_campaign.py HINT_VERSION 3), "
+                      "and the campaign has trained on those since its restart before that row; the earlier rows and "
+                      "steps used the frames at their rendered exposure, where dark clips got almost none."]
     if rows and rows[-1].get("steps_by_precision"):
         sp = rows[-1]["steps_by_precision"]
         lines += ["", f"Training steps to step {rows[-1]['step']} by the forward's precision (train/precision.py: "
