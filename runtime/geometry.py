@@ -96,6 +96,15 @@ def camera_rotations(cameras, frames: int) -> np.ndarray | None:
     return camera_matrices(cameras, frames)[:, :3, :3] if n == frames else None
 
 
+def cameras_have_baseline(cameras) -> bool:
+    """True when ``cameras`` (list of runtime.formats.Camera) are more than one and not all at the first one's
+    centre: what triangulation needs (a pure rotation turns without a baseline)."""
+    if cameras is None or len(cameras) < 2:
+        return False
+    c = np.stack([np.asarray(cam.cam_to_world, np.float64)[:3, 3] for cam in cameras])
+    return not np.allclose(c, c[0], atol=1e-9)
+
+
 def cameras_static(cameras, atol: float = 1e-6) -> bool:
     """True when ``cameras`` (list of runtime.formats.Camera, or ``[F, 4, 4]``) are known, more than
     one, and identical (pose and field of view)."""

@@ -54,7 +54,8 @@ from diffren.runtime.errors import DiffrenError
 from diffren.runtime.models.pixel_estimator import PIXEL_INVERSE_GRAPH
 from diffren.runtime.stages.flow_filter import RADIUS as TEMPORAL_RADIUS
 from diffren.runtime.stages.flow_filter import TEMPORAL_MODES, FlowFilter, FlowFilterStage
-from diffren.runtime.stages.footage_poses import POSES_MODES, FootagePoses, cameras_move
+from diffren.runtime.geometry import cameras_have_baseline
+from diffren.runtime.stages.footage_poses import POSES_MODES, FootagePoses
 from diffren.runtime.stages.multiview_depth import MULTIVIEW_DEPTH_MODES, MultiViewDepthStage
 from diffren.runtime.io.formats import BUFFER_CHANNELS, GBUFFERS
 from diffren.runtime.models.bundle import Bundle
@@ -337,9 +338,9 @@ class Decompose:
         seen = frames * np.float32(k) if k != 1.0 else frames
         #    and the cameras of the multi-view stages: the clip's where they move, else (footage) estimated
         records, geometry_cameras = {}, cameras
-        if opts.poses == "estimate" and not cameras_move(cameras):
+        if opts.poses == "estimate" and not cameras_have_baseline(cameras):
             with self.timer.stage("poses from the frames"):
-                geometry_cameras, rec = FootagePoses()(seen, cameras, opts.poses)
+                geometry_cameras, rec = FootagePoses()(seen, cameras)
             records[rec.key] = rec
         run = dict(sampled=opts.sampled, steps=opts.steps, sampler=opts.sampler, seed=opts.seed, det=opts.det,
                    estimator=opts.estimator, cameras=geometry_cameras)

@@ -43,24 +43,15 @@ class PosesRecord:
         return out
 
 
-def cameras_move(cameras) -> bool:
-    """Whether the clip's cameras have a baseline (not all at the first one's centre)."""
-    if cameras is None or len(cameras) < 2:
-        return False
-    c = np.stack([np.asarray(cam.cam_to_world, np.float64)[:3, 3] for cam in cameras])
-    return not np.allclose(c, c[0], atol=1e-9)
-
-
 class FootagePoses:
-    """``(rgb, cameras, mode) -> (cameras for the multi-view stages, PosesRecord | None)``: the clip's own
-    where they move or ``mode`` is "off" (no record), else the estimated ones where the frames allow."""
+    """``(rgb, cameras) -> (cameras for the multi-view stages, PosesRecord)``, for a clip whose cameras have no
+    baseline (runtime/geometry.py cameras_have_baseline; the caller checks): the estimated ones where the
+    frames allow, else the clip's, and the record says why."""
 
-    def __call__(self, rgb: np.ndarray, cameras, mode: str = "estimate"):
+    def __call__(self, rgb: np.ndarray, cameras):
         from diffren.runtime.io.footage import IDENTITY_FOV_DEG
         from diffren.runtime.stages.poses import estimate_poses
 
-        if mode == "off" or cameras_move(cameras):
-            return cameras, None
         fov = float(cameras[0].fov_y_deg) if cameras is not None and len(cameras) else float(IDENTITY_FOV_DEG)
         if len(rgb) < 2:
             return cameras, PosesRecord(False, "a single frame", fov)
@@ -70,4 +61,4 @@ class FootagePoses:
         return est, PosesRecord(True, "", fov, rec)
 
 
-__all__ = ("POSES_MODES", "FootagePoses", "PosesRecord", "cameras_move")
+__all__ = ("POSES_MODES", "FootagePoses", "PosesRecord")

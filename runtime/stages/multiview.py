@@ -50,7 +50,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from diffren.runtime.geometry import camera_rays_world, project
+from diffren.runtime.geometry import camera_rays_world, cameras_have_baseline, project
 from diffren.runtime.pixel_inverse import EXPOSURE_REFERENCE
 from diffren.runtime.stages.plane_sweep import SweepConfig, plane_sweep_depth
 
@@ -324,8 +324,7 @@ class MultiViewDepth:
         record = {"config": asdict(cfg)}
         if cameras is None or len(cameras) != F or F < 2:
             return None, dict(record, hint=False, why="no cameras" if cameras is None else "fewer than two frames")
-        mats = np.stack([np.asarray(c.cam_to_world, np.float64) for c in cameras])
-        if np.allclose(mats[:, :3, 3], mats[0, :3, 3], atol=1e-9):
+        if not cameras_have_baseline(cameras):
             return None, dict(record, hint=False, why="the camera does not move (no baseline)")
         gray = metered_gray8(rgb, cfg.exposure_reference)
         H, W = gray[0].shape
