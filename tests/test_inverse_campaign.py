@@ -67,6 +67,38 @@ def test_losses_are_zero_at_the_truth_and_positive_elsewhere(clips):
         assert worse[k].item() > ls[k].item()
 
 
+def test_object_weighted_normal_loss_moves_weight_to_object_pixels():
+    """With object_normal_weight W the normals' loss weighs object pixels 1 + W against the rest, its weights'
+    mean kept at 1: one error everywhere scores the same; an error on the object pixels alone scores more, one
+    on the floor alone less, than without the weight."""
+    H = W = 8
+    normal = torch.zeros(1, 3, H, W)
+    normal[:, 2] = 1.0
+    obj = torch.zeros(1, 1, H, W)
+    obj[..., :, : W // 4] = 1.0  # a quarter of the pixels are the object's
+    t = {"albedo": torch.full((1, 3, H, W), 0.5), "normal": normal, "depth": torch.ones(1, 1, H, W),
+         "roughness": torch.full((1, 1, H, W), 0.5), "metallic": torch.zeros(1, 1, H, W),
+         "cov": torch.ones(1, 1, H, W), "object": obj}
+    tilted = torch.tensor([0.0, np.sin(0.3), np.cos(0.3)], dtype=torch.float32).view(1, 3, 1, 1)
+
+    def raw_with(mask):
+        n = torch.where(mask.bool(), tilted.expand(1, 3, H, W), normal)
+        return torch.cat([torch.zeros(1, 3, H, W), n, torch.zeros(1, 4, H, W)], 1)
+
+    def l_n(mask, w):
+        return C.losses(raw_with(mask), t, object_normal_weight=w)["normal"].item()
+
+    everywhere, on_object, on_floor = torch.ones(1, 1, H, W), obj, 1.0 - obj
+    assert abs(l_n(everywhere, 2.0) - l_n(everywhere, 0.0)) < 1e-5
+    assert abs(l_n(everywhere, 0.0) - 0.3) < 1e-3
+    assert l_n(on_object, 2.0) > l_n(on_object, 0.0) + 0.05
+    assert l_n(on_floor, 2.0) < l_n(on_floor, 0.0) - 0.05
+    # object pixels weigh 3×: the object's quarter carries 3 / (3 + 3) of the loss (the rest the angle of the
+    # cosine's clamp at 0.9999, where the loss bottoms out)
+    floor_angle = float(np.arccos(0.9999))
+    assert abs(l_n(on_object, 2.0) - (0.3 * 0.5 + floor_angle * 0.5)) < 1e-4
+
+
 def test_short_campaign_scores_promotes_and_resumes(clips, tmp_path):
     small = PixelInverseConfig(widths=(8, 16, 16, 32, 32), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
                                head_channels=8)

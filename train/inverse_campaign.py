@@ -91,6 +91,7 @@ class CampaignArgs:
     extra_data: str | None = None
     extra_share: float = 0.5
     precision: str = "auto"
+    object_normal_weight: float = 0.0
 
 
 # --------------------------------------------------------------------------- data
@@ -280,15 +281,21 @@ def _mean(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     return (v * m).sum() / (m.sum() * v.shape[1] / m.shape[1]).clamp_min(1.0)
 
 
-def losses(raw: torch.Tensor, t: dict) -> dict[str, torch.Tensor]:
-    """Per-buffer losses on covered pixels: the normals' angle, albedo L1 in sRGB plus its per-channel
+def losses(raw: torch.Tensor, t: dict, object_normal_weight: float = 0.0) -> dict[str, torch.Tensor]:
+    """Per-buffer losses on covered pixels: the normals' angle (object pixels weighted
+    1 + ``object_normal_weight`` against floor, walls and backdrops, the weights' mean over the covered
+    pixels kept at 1, so only where the loss looks moves), albedo L1 in sRGB plus its per-channel
     scale-invariant L1, log depth after each frame's shift, roughness L1 plus its per-frame
     mean-removed L1 (which a constant cannot minimise), metallic as a per-pixel classification (BCE);
     coverage (surface or background) as a classification over all pixels."""
     o = activate(raw)
     cov = t["cov"]
     cos = (o["normal"] * t["normal"]).sum(1, keepdim=True).clamp(-0.9999, 0.9999)
-    l_n = _mean(torch.acos(cos), cov)
+    if object_normal_weight:
+        w = cov * (1.0 + object_normal_weight * t["object"])
+        l_n = (torch.acos(cos) * w).sum() / w.sum().clamp_min(1e-6)
+    else:
+        l_n = _mean(torch.acos(cos), cov)
     ta = _srgb_t(t["albedo"])
     p = o["albedo"]
     s = ((p * ta * cov).sum((2, 3), keepdim=True) / (p * p * cov).sum((2, 3), keepdim=True).clamp_min(1e-6)).detach()
@@ -713,7 +720,7 @@ class Campaign:
             x, t = make_batch(pool, self.rng, a.clips, a.window, extra, a.extra_share)
             with autocast(precision):
                 out = self.net(x, min(a.window, x.shape[0] // a.clips))
-            ls = losses(out.float(), t)
+            ls = losses(out.float(), t, a.object_normal_weight)
             self.opt.zero_grad(set_to_none=True)
             ls["total"].backward()
             torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
