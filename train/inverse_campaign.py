@@ -635,7 +635,8 @@ class Campaign:
         m = evaluate(self.ema.model, tune, relight=self.relight)
         row = {"step": self.state["step"], "date": _now(), "core_hours": round(self.state["core_seconds"] / 3600, 3),
                "train_clips": self.state.get("train_clips", 0), **m, "eval_seconds": round(time.time() - w0, 1),
-               "steps_by_precision": dict(self._steps_by_precision()), "hint_version": HINT_VERSION}
+               "steps_by_precision": dict(self._steps_by_precision()), "hint_version": HINT_VERSION,
+               "object_normal_weight": self.a.object_normal_weight}
         best = self.state.get("best")
         v = m["video"]
         clips = row.pop("per_clip", None)  # kept with the best weights, not in every curve row
@@ -825,6 +826,13 @@ def write_curve_md(curve: Path, out: Path) -> None:
                       "the clip's exposure itself and computes denser flows (train/inverse_campaign.py HINT_VERSION 3), "
                       "and the campaign has trained on those since its restart before that row; the earlier rows and "
                       "steps used the frames at their rendered exposure, where dark clips got almost none."]
+    weighted = [r for r in rows if r.get("object_normal_weight", 0.0)]
+    if weighted:
+        w = weighted[0]
+        prev = rows[rows.index(w) - 1]["step"] if rows.index(w) else 0
+        lines += ["", f"The rows from step {w['step']} on come from training whose normals' loss weighs object pixels "
+                      f"{1 + w['object_normal_weight']:g}× against floor, walls and backdrops (`--object-normal-weight "
+                      f"{w['object_normal_weight']:g}`, from step {prev})."]
     if rows and rows[-1].get("steps_by_precision"):
         sp = rows[-1]["steps_by_precision"]
         lines += ["", f"Training steps to step {rows[-1]['step']} by the forward's precision (train/precision.py: "
