@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Recipe of the shipped bundle, step 1 of 6: stages 1 and 2 (trained 2026-12-13, 2-core CPU; stage 1
+# Recipe of the shipped bundle, step 1 of 7: stages 1 and 2 (trained 2026-12-13, 2-core CPU; stage 1
 # about 2 h, stage 2 about 1 h 15 min with both cores). Stage 1 trains everything; stage 2 continues it
 # without touching the latent space: a decoder-only VAE fine-tune (encoder frozen), the tiny VAE distilled
 # into the same latent space, longer runs of the det. and forward models.

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Recipe of the shipped bundle, step 2 of 6: stage 3 (trained 2026-12-16, about 1 h 15 min with both cores).
+# Recipe of the shipped bundle, step 2 of 7: stage 3 (trained 2026-12-16, about 1 h 15 min with both cores).
 # From step 1's bundle, on synth-v2 data. The checkpoints are rebuilt from the bundle's graphs
 # (`diffren train recover`, exact: re-exporting them reproduces every graph), then, in the same latent
 # space (the VAE is unchanged):

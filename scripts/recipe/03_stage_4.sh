@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Recipe of the shipped bundle, step 3 of 6: stage 4, the guided decoders (trained 2026-12-16).
+# Recipe of the shipped bundle, step 3 of 7: stage 4, the guided decoders (trained 2026-12-16).
 # Step 2's graphs are unchanged (re-exported bit for bit from `diffren train recover`); the new graphs
 # are trained on the *deployed* paths' own latents:
 #   * guided_decoder (forward): the forward UNet's Euler×4 latents (and Euler×15 for every 3rd clip)

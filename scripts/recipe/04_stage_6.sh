@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Recipe of the shipped bundle, step 4 of 6: stage 6 (trained 2026-12-16), on top of step 3's checkpoints:
+# Recipe of the shipped bundle, step 4 of 7: stage 6 (trained 2026-12-16), on top of step 3's checkpoints:
 #   1. 2,000 synth-v2 training clips (seed 2000; the first 600 are step 3's);
 #   2. the forward guided decoder fine-tuned (--init, step 3's) on a guided cache whose new clips have
 #      their radiance hints at the quality tiers' settings (12x24 / 48x24 by clip parity; step 3's

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Recipe of the shipped bundle, step 5 of 6: stage 7 (trained 2026-12-20), on top of step 4's bundle:
+# Recipe of the shipped bundle, step 5 of 7: stage 7 (trained 2026-12-20), on top of step 4's bundle:
 #   1. the guided G-buffer cache of the synth-v2 training clips (the deployed det. path of step 4's
 #      bundle; end-to-end training recomputes the det. latents from the cached frames). The shipped
 #      stage-7 run saw 985 clips (two shards stopped after 40 min); step 6 caches all 2,000;

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Recipe of the shipped bundle, step 6 of 6: stage 9 (trained 2026-12-20), the det. inverse chain with the
+# Recipe of the shipped bundle, step 6 of 7: stage 9 (trained 2026-12-20), the det. inverse chain with the
 # pixel condition, on all 2,000 synth-v2 clips. On top of step 5's checkpoints and its guided G-buffer cache
 # (all 2,000 clips here; end-to-end training recomputes the det. latents from the cached frames):
 #   1. the cache of any clip step 5 did not cache, and of the tuning split (seed 700000, 24 clips, never
