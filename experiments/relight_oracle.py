@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     from diffren.runtime.io.formats import read_clip
     from diffren.runtime.models.bundle import load_bundle
     from diffren.runtime.pipelines.renderer import Renderer
-    from diffren.train.inverse_campaign import ClipPool, RelightScorer, _now, targets
+    from diffren.train.inverse_campaign import ClipPool, RelightScorer, _now, targets, unpremultiplied
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("split", type=Path)
@@ -73,11 +73,7 @@ def main(argv=None) -> int:
         if not (a.split / f"{c['name']}.relit").is_dir():
             continue
         clip = read_clip(a.split / str(c["name"]))
-        gb = renderer.decompose(clip.buffers["rgb"], det=True, cameras=clip.cameras)
-        al = gb["alpha"]
-        inv = np.where(al > 1e-3, 1.0 / np.maximum(al, 1e-3), 0.0)
-        pred = {k: gb[k] * inv for k in ("albedo", "normal", "depth", "roughness", "metallic")}
-        pred["alpha"] = al
+        pred = unpremultiplied(renderer.decompose(clip.buffers["rgb"], det=True, cameras=clip.cameras))
         truth = targets(c)
         rows["estimate"].append(score(str(c["name"]), pred))
         for k, (how, bufs) in VARIANTS.items():

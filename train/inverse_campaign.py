@@ -291,11 +291,8 @@ def losses(raw: torch.Tensor, t: dict, object_normal_weight: float = 0.0) -> dic
     o = activate(raw)
     cov = t["cov"]
     cos = (o["normal"] * t["normal"]).sum(1, keepdim=True).clamp(-0.9999, 0.9999)
-    if object_normal_weight:
-        w = cov * (1.0 + object_normal_weight * t["object"])
-        l_n = (torch.acos(cos) * w).sum() / w.sum().clamp_min(1e-6)
-    else:
-        l_n = _mean(torch.acos(cos), cov)
+    w = cov * (1.0 + object_normal_weight * t["object"])  # with weight 0: cov, the plain mean
+    l_n = (torch.acos(cos) * w).sum() / w.sum().clamp_min(1.0)
     ta = _srgb_t(t["albedo"])
     p = o["albedo"]
     s = ((p * ta * cov).sum((2, 3), keepdim=True) / (p * p * cov).sum((2, 3), keepdim=True).clamp_min(1e-6)).detach()
@@ -488,6 +485,18 @@ def promotes(now: dict, best: dict | None, now_clips: dict | None = None, best_c
     return True
 
 
+def unpremultiplied(gb: dict) -> dict:
+    """A decomposition's premultiplied buffers (``decompose``'s output) → the unpremultiplied ones the metrics
+    and :class:`RelightScorer` take (unit normals), with ``alpha`` kept."""
+    a = gb["alpha"]
+    inv = np.where(a > 1e-3, 1.0 / np.maximum(a, 1e-3), 0.0)
+    pred = {k: gb[k] * inv for k in ("albedo", "normal", "depth", "roughness", "metallic")}
+    n = pred["normal"]
+    pred["normal"] = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-6)
+    pred["alpha"] = a
+    return pred
+
+
 def score_shipped(tune_clips: list[dict], split: Path, bundle=None, threads: int = 1, estimator: str = "auto",
                   footage: bool = False, **options) -> dict:
     """A bundle's decomposition (the det. path with its post-stages, the clip's cameras) on the same tuning
@@ -513,13 +522,7 @@ def score_shipped(tune_clips: list[dict], split: Path, bundle=None, threads: int
 
             rgb, cams = _as_video(rgb), [Camera(ASSUMED_FOV, np.eye(4))] * len(rgb)
             options = {"level_floor": "off", "static_scene": "off", **options}
-        gb = renderer.decompose(rgb, det=True, cameras=cams, estimator=estimator, **options)
-        a = gb["alpha"]
-        inv = np.where(a > 1e-3, 1.0 / np.maximum(a, 1e-3), 0.0)
-        pred = {k: gb[k] * inv for k in ("albedo", "normal", "depth", "roughness", "metallic")}
-        n = pred["normal"]
-        pred["normal"] = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-6)
-        pred["alpha"] = a
+        pred = unpremultiplied(renderer.decompose(rgb, det=True, cameras=cams, estimator=estimator, **options))
         m = clip_metrics(pred, targets(c))
         r = relight(str(c["name"]), pred)
         m["relight_psnr"] = float("nan") if r is None else r
