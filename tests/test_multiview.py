@@ -70,7 +70,7 @@ def test_triangulated_depth_matches_the_truth_within_the_correspondence_bound(me
     span, frames = 30.0, 6
     cams = _orbit(span, frames)
     rgb, Z = _scene(cams)
-    hint, rec = MultiViewDepth(MultiViewConfig(method=method))(rgb, cams)
+    hint, rec = MultiViewDepth(MultiViewConfig(method=method, consistent_views=0))(rgb, cams)  # the fusion alone
     assert hint is not None and rec["hint"]
     cov = Z > 0
     conf = (hint.confidence >= 0.5) & cov
@@ -99,7 +99,7 @@ def test_the_hint_does_not_depend_on_the_exposure(method):
         h, _ = MultiViewDepth(MultiViewConfig(method=method))(rgb * np.float32(k), cams)
         np.testing.assert_array_equal(h.depth, ref.depth)
         np.testing.assert_array_equal(h.confidence, ref.confidence)
-    assert (ref.confidence[Z > 0] >= 0.5).mean() >= 0.4
+    assert (ref.confidence[Z > 0] >= 0.5).mean() >= 0.25  # a quarter of the surface: the equality compares a real hint
 
 
 @pytest.mark.parametrize("chain", [False, True])
@@ -115,7 +115,7 @@ def test_each_pair_of_frames_costs_one_flow_each_way(monkeypatch, chain):
     calls = []
     real = mv._flow
     monkeypatch.setattr(mv, "_flow", lambda a, b, up, dis=None: calls.append((a.sum(), b.sum())) or real(a, b, up, dis))
-    cfg = MultiViewConfig(neighbours=3, chain=chain)
+    cfg = MultiViewConfig(neighbours=3, chain=chain, consistent_views=0)  # the fusion alone
     hint, _ = MultiViewDepth(cfg)(rgb, cams)
     pairs = sum(1 for i in range(frames) for j in range(i + 1, frames) if j - i <= cfg.neighbours)
     assert len(calls) == (2 * (frames - 1) if chain else 2 * pairs)
@@ -313,3 +313,67 @@ def test_plane_sweep_depth_is_within_half_a_plane_of_the_truth():
         bound = 0.5 * step * Z[i][ok[i]]
         assert np.mean(rel[i][ok[i]] <= bound) >= 0.9, i  # occlusion boundaries may miss
         assert rel[i][ok[i]].mean() <= bound.mean(), (rel[i][ok[i]].mean(), bound.mean())
+
+
+
+def _floor_depth(cams):
+    """View-space depth of the plane y = 0 (NaN where a pixel's ray misses it or it is 50 units away)."""
+    Zs = []
+    for cam in cams:
+        o, d = camera_rays_world(cam, H, W)
+        t = np.where(d[..., 1] < -1e-9, -o[1] / np.minimum(d[..., 1], -1e-9), np.nan)
+        Zs.append(np.where(t < 50.0, t, np.nan))
+    return np.stack(Zs).astype(np.float32)
+
+
+def test_geometric_consistency_confirms_true_depth_and_rejects_an_error_no_other_frame_shares():
+    """The fusion check (runtime/stages/multiview.py geometric_consistency) on a plane seen from an orbit (no
+    occlusion): with the true depth in every frame, every pixel whose point lies inside ``need`` other frames
+    (1 px from their borders, where bilinear sampling has all four neighbours) is confirmed; the depth's
+    bilinear interpolation error is second order, far below ``rel``. One frame's depth 10 % too far, ten
+    times the tolerance, is confirmed by no other frame, while the others keep theirs where all five
+    others see them (four remain); no depth: 0."""
+    from diffren.runtime.stages.multiview import geometric_consistency
+
+    cams = _orbit(30.0, 6)
+    depth = _floor_depth(cams)
+    cov = np.isfinite(depth)
+    conf = cov.astype(np.float32)
+    in_view = np.zeros(depth.shape)
+    for i, cam in enumerate(cams):
+        o, d = camera_rays_world(cam, H, W)
+        p = o + d * np.nan_to_num(depth[i])[..., None]
+        for j, other in enumerate(cams):
+            if j != i:
+                x, y, _ = project(other, H, W, p)
+                in_view[i] += (x >= 1) & (x <= W - 2) & (y >= 1) & (y <= H - 2)
+    seen = cov & (in_view >= 4)
+    assert seen.sum() >= 0.5 * cov.sum()
+    g = geometric_consistency(depth, conf, cams, need=4, rel=0.01)
+    assert g.shape == depth.shape and ((g >= 0) & (g <= 1)).all()
+    assert (g[seen] == 1).mean() >= 0.99
+    assert (g[~cov] == 0).all()
+    bad = depth.copy()
+    bad[2] *= 1.10
+    g = geometric_consistency(bad, conf, cams, need=4, rel=0.01)
+    assert (g[2][cov[2]] > 0).mean() <= 0.01
+    everywhere = cov & (in_view == 5)  # in view of all five others: four good ones remain
+    for k in (0, 1, 3, 4, 5):
+        assert (g[k][everywhere[k]] == 1).mean() >= 0.99
+
+
+def test_the_cross_frame_check_keeps_most_confident_pixels_and_lowers_their_error():
+    """The stage's default cross-frame check against the fusion alone on the constructed orbit (a scene whose
+    radiance does not depend on the view, so the fusion's errors are correspondence noise, not occlusion):
+    the pixels it keeps are a subset of the fusion's confident ones, at least half of them, and their mean
+    depth error is lower (the check's purpose)."""
+    cams = _orbit(30.0, 6)
+    rgb, Z = _scene(cams)
+    cov = Z > 0
+    plain, _ = MultiViewDepth(MultiViewConfig(consistent_views=0))(rgb, cams)
+    checked, rec = MultiViewDepth()(rgb, cams)
+    assert rec["config"]["consistent_views"] > 0
+    a, b = (plain.confidence >= 0.5) & cov, (checked.confidence >= 0.5) & cov
+    assert not (b & ~a).any() and b.sum() >= 0.5 * a.sum()
+    rel = lambda h, m: float((np.abs(h.depth - Z) / np.maximum(Z, 1e-9))[m].mean())  # noqa: E731
+    assert rel(checked, b) < rel(plain, a)

@@ -53,10 +53,11 @@ ASSUMED_FOV = 40.0
 #: Share of the training windows with a geometry hint that get it (the rest: zeros, confidence 0).
 HINT_P = 0.5
 CACHE_FORMAT = "diffren-campaign-cache/1"
-#: The cached hints' version: 3 since runtime/stages/multiview.py meters the clip's exposure itself and computes
-#: denser DIS flows (DEPTH_DIS); those of version 1 came from the frames as rendered, where dark clips had almost
-#: none. Older ones are recomputed.
-HINT_VERSION = 3
+#: The cached hints' version: 4 since runtime/stages/multiview.py checks each pixel's point against the other
+#: frames' depth (geometric_consistency); 3 since it meters the clip's exposure itself and computes denser DIS
+#: flows (DEPTH_DIS); those of version 1 came from the frames as rendered, where dark clips had almost none.
+#: Older ones are recomputed.
+HINT_VERSION = 4
 
 
 @dataclass

@@ -35,7 +35,15 @@ For each frame i and each of its neighbours j (frames i ± ``stride``·k, k = 1 
 
 Per pixel the estimates of all neighbours are fused by their weighted median; the confidence is the
 total weight times the agreement of the estimates (the weighted fraction within ``agree_rel`` of the
-median), in [0, 1]. Where the confidence is low the depth is filled edge-aware: a normalised
+median), in [0, 1]. Then the **cross-frame check** of multi-view stereo fusion
+(:func:`geometric_consistency`): a pixel's point, projected into the other frames, must land where their own
+fused depth agrees within ``consistency_rel`` in at least ``consistent_views`` of them, or its confidence is
+scaled down by the fraction that do — the flows of one frame's partners can agree on a wrong match (the far
+floor, a surface occluded in the partners), another frame's own estimate seldom repeats it. Chosen on the v3
+tuning split (experiments/multiview_consistency.py, results/multiview_consistency.md): 4 views within 2 %
+keep 17.6 % of the covered pixels at abs-rel 0.048 (per-frame scale + shift), where no check kept 28.1 % at
+0.078 — the setting that keeps the most pixels at ≤ 0.05. Where the confidence is low the depth is filled
+edge-aware: a normalised
 convolution of log depth under the frame's guided filter (cv2.ximgproc), so that filled depth follows
 the frame's edges.
 
@@ -87,6 +95,8 @@ class MultiViewConfig:
     fill_eps: float = 1e-3
     exposure_reference: float = EXPOSURE_REFERENCE  # median lit luminance the frames are scaled to
     dis: DisParams | None = DEPTH_DIS  # None: OpenCV's MEDIUM preset
+    consistent_views: int = 4  # other frames whose own fused depth must agree with a pixel's point (0: off)
+    consistency_rel: float = 0.02  # their agreement: |Z_j(x_j) − Z_j(p)| ≤ consistency_rel · Z_j(p)
 
 
 @dataclass
@@ -293,6 +303,33 @@ def _fuse(est: np.ndarray, w: np.ndarray, agree_rel: float) -> tuple[np.ndarray,
     return med, np.clip(conf, 0.0, 1.0)
 
 
+def geometric_consistency(depth: np.ndarray, conf: np.ndarray, cameras, need: int, rel: float,
+                          reach: int | None = None) -> np.ndarray:
+    """How far each pixel's fused depth is confirmed by the other frames' own fused depth, in [0, 1]
+    ``[F, H, W]``: the pixel's point projected into frame j (``reach``: only frames within that many of it,
+    the fusion's partners; None: all) lands where frame j's depth (its confident pixels, bilinear; NaN
+    elsewhere) is within ``rel`` of the point's depth in camera j; the count of such frames over ``need``,
+    saturating at 1 (the fusion check of multi-view stereo: an error that the neighbours' flows share, an
+    occlusion or a repeated texture, is seldom repeated by another frame's own estimate). A frame with fewer
+    partners than ``need`` (a short clip) needs all of them."""
+    F, H, W = depth.shape
+    ok_d = np.where(conf >= 0.5, depth, np.nan).astype(np.float32)
+    out = np.zeros((F, H, W), np.float32)
+    for i in range(F):
+        o_i, d_i = camera_rays_world(cameras[i], H, W)
+        p = o_i + d_i * np.nan_to_num(depth[i], nan=1.0)[..., None]
+        partners = [j for j in range(F) if j != i and (reach is None or abs(j - i) <= reach)]
+        count = np.zeros((H, W), np.float32)
+        for j in partners:
+            x, y, z = project(cameras[j], H, W, p)
+            zj = _sample(ok_d[j], np.nan_to_num(x, nan=-1e6), np.nan_to_num(y, nan=-1e6))
+            with np.errstate(invalid="ignore"):
+                count += (np.abs(zj - z) <= rel * z) & (z > 0)
+        n = max(1, min(need, len(partners)))
+        out[i] = np.where(np.isfinite(depth[i]), np.minimum(count / n, 1.0), 0.0)
+    return out
+
+
 def fill_edge_aware(depth: np.ndarray, conf: np.ndarray, guide: np.ndarray, radius: int, eps: float) -> np.ndarray:
     """Log depth filled where the confidence is low: a confidence-weighted guided filter of log depth
     over the frame (normalised convolution); confident pixels keep their value."""
@@ -336,6 +373,7 @@ class MultiViewDepth:
             depth = np.stack([fill_edge_aware(raw[i], conf[i], gray[i], cfg.fill_radius, cfg.fill_eps) for i in range(F)])
             parallaxes.append(par)
         flows = ClipFlows(lambda f: gray[f], cfg.upsample, cfg.chain, cfg.dis)
+        fused = np.full((F, H, W), np.nan, np.float32)  # the flow's per-frame fused depth, before filling
         for i in range(F if cfg.method == "flow" else 0):
             flows.forget_before(i - cfg.neighbours * cfg.stride)
             js = [i + s * k * cfg.stride for k in range(1, cfg.neighbours + 1) for s in (-1, 1)]
@@ -347,8 +385,13 @@ class MultiViewDepth:
                 wts.append(w)
                 parallaxes.append(par[np.isfinite(par)])
             med, c = _fuse(np.stack(est), np.stack(wts), cfg.agree_rel)
-            depth[i] = fill_edge_aware(med, c, gray[i], cfg.fill_radius, cfg.fill_eps)
-            conf[i] = c
+            fused[i], conf[i] = med, c
+        if cfg.method == "flow":
+            if cfg.consistent_views > 0:
+                conf = conf * geometric_consistency(fused, conf, cameras, cfg.consistent_views, cfg.consistency_rel,
+                                                    cfg.neighbours * cfg.stride)
+            for i in range(F):
+                depth[i] = fill_edge_aware(fused[i], conf[i], gray[i], cfg.fill_radius, cfg.fill_eps)
         par = np.concatenate(parallaxes) if parallaxes else np.zeros(0)
         median_par = float(np.median(par)) if par.size else 0.0
         record.update(median_parallax_deg=median_par, min_parallax_deg=cfg.min_parallax_deg,
