@@ -216,3 +216,18 @@ def test_promotion_weighs_a_drop_against_its_standard_error():
     far = dict(now_clips, relight_psnr=list(base + d - 0.2))
     assert not C.promotes(dict(now, relight_psnr=float((base + d - 0.2).mean())), best, far, best_clips)
     assert C.promotes(now, None)
+
+
+def test_metallic_weight_scales_the_classification_in_the_total_only():
+    """``metallic_weight`` multiplies the metallic BCE in the total loss: the per-buffer losses stay the same,
+    and the totals of two weights differ by the weights' difference times the BCE."""
+    torch.manual_seed(0)
+    H = W = 8
+    raw = torch.randn(1, 10, H, W)
+    t = {"albedo": torch.full((1, 3, H, W), 0.5), "normal": torch.nn.functional.normalize(torch.randn(1, 3, H, W), dim=1),
+         "depth": torch.ones(1, 1, H, W), "roughness": torch.full((1, 1, H, W), 0.5),
+         "metallic": (torch.rand(1, 1, H, W) > 0.5).float(), "cov": torch.ones(1, 1, H, W), "object": torch.ones(1, 1, H, W)}
+    a, b = C.losses(raw, t, metallic_weight=C.METALLIC_WEIGHT), C.losses(raw, t, metallic_weight=2.0)
+    for k in ("normal", "albedo", "depth", "roughness", "metallic", "coverage"):
+        assert torch.equal(a[k], b[k])
+    assert abs((b["total"] - a["total"]).item() - (2.0 - C.METALLIC_WEIGHT) * a["metallic"].item()) < 1e-5

@@ -30,6 +30,9 @@ def add_parser(sub) -> None:
     p.add_argument("--object-normal-weight", type=float, default=0.0, metavar="W",
                    help="the normals' loss weighs object pixels 1 + W against floor, walls and backdrops (their "
                         "mean weight kept at 1; default 0: all covered pixels alike)")
+    p.add_argument("--metallic-weight", type=float, default=None, metavar="W",
+                   help="the metallic classification's weight in the total loss (default 0.5, "
+                        "train/inverse_campaign.py METALLIC_WEIGHT)")
     p.add_argument("--kind", default="v3")
     p.add_argument("--curve-md", default=None, help="also write the learning curve as Markdown here")
     p.add_argument("--no-render", action="store_true", help="train on the clips there are; render none")
@@ -65,6 +68,7 @@ def run_cli(args) -> int:
     if args.export_resume:
         print(export_resume(Path(args.state), Path(args.export_resume)))
         return 0
-    a = CampaignArgs(**{k: v for k, v in vars(args).items() if k in CampaignArgs.__dataclass_fields__})
+    a = CampaignArgs(**{k: v for k, v in vars(args).items()  # None: the dataclass's default
+                        if k in CampaignArgs.__dataclass_fields__ and v is not None})
     Campaign(a).run()
     return 0

@@ -58,6 +58,8 @@ CACHE_FORMAT = "diffren-campaign-cache/1"
 #: flows (DEPTH_DIS); those of version 1 came from the frames as rendered, where dark clips had almost none.
 #: Older ones are recomputed.
 HINT_VERSION = 4
+#: The metallic classification's weight in the total loss (``--metallic-weight``).
+METALLIC_WEIGHT = 0.5
 
 
 @dataclass
@@ -93,6 +95,7 @@ class CampaignArgs:
     extra_share: float = 0.5
     precision: str = "auto"
     object_normal_weight: float = 0.0
+    metallic_weight: float = METALLIC_WEIGHT
 
 
 # --------------------------------------------------------------------------- data
@@ -282,12 +285,14 @@ def _mean(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     return (v * m).sum() / (m.sum() * v.shape[1] / m.shape[1]).clamp_min(1.0)
 
 
-def losses(raw: torch.Tensor, t: dict, object_normal_weight: float = 0.0) -> dict[str, torch.Tensor]:
+def losses(raw: torch.Tensor, t: dict, object_normal_weight: float = 0.0,
+           metallic_weight: float = METALLIC_WEIGHT) -> dict[str, torch.Tensor]:
     """Per-buffer losses on covered pixels: the normals' angle (object pixels weighted
     1 + ``object_normal_weight`` against floor, walls and backdrops, the weights' mean over the covered
     pixels kept at 1, so only where the loss looks moves), albedo L1 in sRGB plus its per-channel
     scale-invariant L1, log depth after each frame's shift, roughness L1 plus its per-frame
-    mean-removed L1 (which a constant cannot minimise), metallic as a per-pixel classification (BCE);
+    mean-removed L1 (which a constant cannot minimise), metallic as a per-pixel classification (BCE, weighted
+    ``metallic_weight`` in the total);
     coverage (surface or background) as a classification over all pixels."""
     o = activate(raw)
     cov = t["cov"]
@@ -310,7 +315,7 @@ def losses(raw: torch.Tensor, t: dict, object_normal_weight: float = 0.0) -> dic
     bce = torch.nn.functional.binary_cross_entropy_with_logits(o["metallic_logit"], t["metallic"], reduction="none")
     l_m = _mean(bce, cov)
     l_c = torch.nn.functional.binary_cross_entropy_with_logits(o["coverage_logit"], cov)
-    total = l_n + l_a + 0.5 * l_d + l_r + 0.5 * l_m + 0.2 * l_c
+    total = l_n + l_a + 0.5 * l_d + l_r + metallic_weight * l_m + 0.2 * l_c
     return {"total": total, "normal": l_n, "albedo": l_a, "depth": l_d, "roughness": l_r, "metallic": l_m,
             "coverage": l_c}
 
@@ -640,7 +645,7 @@ class Campaign:
         row = {"step": self.state["step"], "date": _now(), "core_hours": round(self.state["core_seconds"] / 3600, 3),
                "train_clips": self.state.get("train_clips", 0), **m, "eval_seconds": round(time.time() - w0, 1),
                "steps_by_precision": dict(self._steps_by_precision()), "hint_version": HINT_VERSION,
-               "object_normal_weight": self.a.object_normal_weight}
+               "object_normal_weight": self.a.object_normal_weight, "metallic_weight": self.a.metallic_weight}
         best = self.state.get("best")
         v = m["video"]
         clips = row.pop("per_clip", None)  # kept with the best weights, not in every curve row
@@ -725,7 +730,7 @@ class Campaign:
             x, t = make_batch(pool, self.rng, a.clips, a.window, extra, a.extra_share)
             with autocast(precision):
                 out = self.net(x, min(a.window, x.shape[0] // a.clips))
-            ls = losses(out.float(), t, a.object_normal_weight)
+            ls = losses(out.float(), t, a.object_normal_weight, a.metallic_weight)
             self.opt.zero_grad(set_to_none=True)
             ls["total"].backward()
             torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
