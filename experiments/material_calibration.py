@@ -79,7 +79,7 @@ def main() -> None:
     Hd = predictions(net, a.heldout, a.cache / a.heldout.name)
     lines = [f"# Calibrating the network's roughness and metallic (step {step}, EMA), {time.strftime('%Y-%m-%d')}", "",
              f"`python experiments/material_calibration.py --state {a.state} --tune {a.tune} --heldout {a.heldout} "
-             f"--cache DIR --out {a.out}` (CPU {isa_summary()}). Covered pixels; RMSE is the mean over clips of the per-clip RMSE; "
+             f"--cache {a.cache} --out {a.out}` (CPU {isa_summary()}). Covered pixels; RMSE is the mean over clips of the per-clip RMSE; "
              f"fits on {a.tune.name} ({len(T)} clips), applied to {a.heldout.name} ({len(Hd)} clips).", "",
              "Metallic reliability: the truth's mean per band of the predicted probability.", "",
              "| split | p < 0.05 | 0.05–0.2 | 0.2–0.5 | 0.5–0.8 | ≥ 0.8 |", "|---|---|---|---|---|---|"]
