@@ -231,3 +231,32 @@ def test_metallic_weight_scales_the_classification_in_the_total_only():
     for k in ("normal", "albedo", "depth", "roughness", "metallic", "coverage"):
         assert torch.equal(a[k], b[k])
     assert abs((b["total"] - a["total"]).item() - (2.0 - C.METALLIC_WEIGHT) * a["metallic"].item()) < 1e-5
+
+
+def test_renderer_id_names_the_forward_graphs_only():
+    m = {"graphs": {k: {"sha256": f"{i:064x}"} for i, k in enumerate(C.FORWARD_GRAPHS + ("pixel_inverse",))}}
+    rid = C.renderer_id(m)
+    m["graphs"]["pixel_inverse"]["sha256"] = "f" * 64  # another inverse network: the same renderer
+    assert C.renderer_id(m) == rid
+    m["graphs"]["guided_decoder"]["sha256"] = "e" * 64  # another forward decoder: another renderer
+    assert C.renderer_id(m) != rid
+
+
+def test_a_best_scored_by_another_renderer_is_scored_again(clips, tmp_path):
+    """The promotion compares relighting figures of one forward renderer: a best whose figures came from
+    another one (the bundle's forward graphs changed) is scored again at the next start, and its figures
+    and renderer replaced; the step stays the best."""
+    small = PixelInverseConfig(widths=(8, 16, 16, 32, 32), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
+                               head_channels=8)
+    a = C.CampaignArgs(state=str(tmp_path / "state"), data=str(clips / "train"), tune=str(clips / "tune"), clips=2,
+                       window=2, max_steps=2, eval_at=(2,), no_render=True, warmup=1, ckpt_every=100, precision="fp32")
+    C.Campaign(a, config=small).run()
+    saved = tmp_path / "state" / "last" / "state.json"
+    st = json.loads(saved.read_text())
+    rid, true_relight = st["best"]["renderer"], st["best"]["relight_psnr"]
+    assert rid and np.isfinite(true_relight)
+    st["best"].update(renderer="another", relight_psnr=-1.0)
+    saved.write_text(json.dumps(st))
+    st = C.Campaign(a, config=small).run()  # no steps left: only the start's checks
+    assert st["best"]["renderer"] == rid and st["best"]["step"] == 2
+    assert abs(st["best"]["relight_psnr"] - true_relight) < 1e-6

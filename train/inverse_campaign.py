@@ -392,7 +392,10 @@ class RelightScorer:
         from diffren.runtime.stages.albedo_gain import AlbedoGain
 
         self.split, self.threads = Path(split), threads
-        self.renderer = Renderer(load_bundle(bundle, threads=threads))
+        b = load_bundle(bundle, threads=threads)
+        self.renderer = Renderer(b)
+        #: which forward renderer scores (its graphs' hashes): relight figures of another one do not compare
+        self.renderer_id = renderer_id(b.manifest)
         self.tier = QUALITY_PRESETS["fast"]
         self.gain = AlbedoGain()
         self._clips: dict = {}
@@ -418,6 +421,16 @@ class RelightScorer:
         out = self.renderer.render(gb, tgt.env, tgt.cameras, tgt.env_to_world, steps=self.tier.steps,
                                    sampler=self.tier.sampler, hint_quality=self.tier.hints)
         return float(image_scores(out, tgt.buffers["rgb"], tgt.buffers["alpha"])["psnr"])
+
+
+#: The graphs `relight` runs at the ``fast`` tier after the decomposition (the forward path).
+FORWARD_GRAPHS = ("env_encoder", "forward_unet", "guided_decoder", "vae_encoder")
+
+
+def renderer_id(manifest: dict) -> str:
+    """A bundle's forward renderer as the first 12 hex digits of its forward graphs' sha256 values, joined."""
+    g = manifest.get("graphs", {})
+    return "-".join(str(g[k].get("sha256", "?"))[:12] for k in FORWARD_GRAPHS if k in g)
 
 
 def _aggregate(rows: list[dict]) -> dict:
@@ -645,7 +658,8 @@ class Campaign:
         row = {"step": self.state["step"], "date": _now(), "core_hours": round(self.state["core_seconds"] / 3600, 3),
                "train_clips": self.state.get("train_clips", 0), **m, "eval_seconds": round(time.time() - w0, 1),
                "steps_by_precision": dict(self._steps_by_precision()), "hint_version": HINT_VERSION,
-               "object_normal_weight": self.a.object_normal_weight, "metallic_weight": self.a.metallic_weight}
+               "object_normal_weight": self.a.object_normal_weight, "metallic_weight": self.a.metallic_weight,
+               "renderer": self.relight.renderer_id if self.relight is not None else None}
         best = self.state.get("best")
         v = m["video"]
         clips = row.pop("per_clip", None)  # kept with the best weights, not in every curve row
@@ -659,7 +673,8 @@ class Campaign:
             b.mkdir(exist_ok=True)
             save_file({k: v_.contiguous() for k, v_ in self.ema.model.state_dict().items()},
                       str(b / "ema.safetensors"))
-            self.state["best"] = {"step": self.state["step"], **v, "per_clip": clips}
+            self.state["best"] = {"step": self.state["step"], **v, "per_clip": clips,
+                                  "renderer": row["renderer"]}
             (b / "state.json").write_text(json.dumps({"step": self.state["step"], "metrics": m,
                                                       "config": asdict(self.net.config)}, indent=1))
         with open(self.dir / "curve.jsonl", "a") as f:
@@ -672,22 +687,33 @@ class Campaign:
             write_curve_md(self.dir / "curve.jsonl", Path(self.a.curve_md))
 
     def _score_best_per_clip(self, tune: list[dict]) -> None:
-        """A best from before per-clip figures were kept (or whose tuning clips changed): scored again, clip
-        by clip, so that :func:`promotes` can weigh a drop against its standard error."""
+        """A best from before per-clip figures were kept, whose tuning clips changed, or whose relighting was
+        scored by another forward renderer (the bundle's forward graphs changed, :func:`renderer_id`): scored
+        again, clip by clip, so that :func:`promotes` compares figures of one renderer and can weigh a drop
+        against its standard error. A new renderer replaces the best's figures (the step stays the best)."""
         best, path = self.state.get("best"), self.dir / "best" / "ema.safetensors"
         names = [str(c["name"]) for c in tune]
-        if not best or (best.get("per_clip") or {}).get("names") == names or not path.is_file():
+        if not best or not path.is_file():
+            return
+        if self.relight is None and self.a.relight:
+            self.relight = RelightScorer(Path(self.a.tune))
+        now = self.relight.renderer_id if self.relight is not None else None
+        same_clips = (best.get("per_clip") or {}).get("names") == names
+        same_renderer = now is None or best.get("renderer") == now
+        if same_clips and same_renderer:
             return
         from safetensors.torch import load_file
 
         w0 = time.time()
-        if self.relight is None and self.a.relight:
-            self.relight = RelightScorer(Path(self.a.tune))
         net = PixelInverseNet(self.net.config)
         net.load_state_dict(load_file(str(path)))
-        best["per_clip"] = evaluate(net.eval(), tune, per_frame=False, relight=self.relight)["per_clip"]
+        m = evaluate(net.eval(), tune, per_frame=False, relight=self.relight)
+        best["per_clip"] = m["per_clip"]
+        if not same_renderer:
+            best.update(m["video"], renderer=now)
         self.state["core_seconds"] += time.time() - w0  # one core, as the loop
-        print(f"[campaign] the best weights (step {best['step']}) scored again clip by clip", flush=True)
+        why = "clip by clip" if same_renderer else f"with the bundle's forward renderer {now}"
+        print(f"[campaign] the best weights (step {best['step']}) scored again {why}", flush=True)
 
     def run(self) -> dict:
         a = self.a
@@ -842,6 +868,16 @@ def write_curve_md(curve: Path, out: Path) -> None:
         lines += ["", f"The rows from step {w['step']} on come from training whose normals' loss weighs object pixels "
                       f"{1 + w['object_normal_weight']:g}× against floor, walls and backdrops (`--object-normal-weight "
                       f"{w['object_normal_weight']:g}`, from step {prev})."]
+    renderers = [r.get("renderer") for r in rows]
+    for k in range(1, len(rows)):
+        if renderers[k - 1] and renderers[k] and renderers[k] != renderers[k - 1]:  # None: not recorded
+            lines += ["", f"From step {rows[k]['step']} on the relighting column is scored by another forward renderer "
+                          f"(`{renderers[k]}`, train/inverse_campaign.py renderer_id): compare it within one renderer "
+                          "(the campaign scores its best weights again when the renderer changes)."]
+    metal = [r for r in rows if r.get("metallic_weight", METALLIC_WEIGHT) != METALLIC_WEIGHT]
+    if metal:
+        lines += ["", f"The rows from step {metal[0]['step']} on come from training with the metallic classification "
+                      f"weighted {metal[0]['metallic_weight']:g} (`--metallic-weight`; default {METALLIC_WEIGHT:g})."]
     if rows and rows[-1].get("steps_by_precision"):
         sp = rows[-1]["steps_by_precision"]
         lines += ["", f"Training steps to step {rows[-1]['step']} by the forward's precision (train/precision.py: "
