@@ -22,7 +22,7 @@ GRID = [(0, 0.0)] + [(v, r) for v in (1, 2, 3, 4, 5) for r in (0.01, 0.02, 0.03)
 
 def main() -> None:
     from diffren.runtime.cpu import isa_summary
-    from diffren.runtime.eval.multiview_eval import _per_frame
+    from diffren.runtime.eval.multiview_eval import known_scores, moving_camera, true_depth
     from diffren.runtime.io.formats import read_clip
     from diffren.runtime.stages.multiview import MultiViewConfig, MultiViewDepth
 
@@ -30,8 +30,7 @@ def main() -> None:
     ap.add_argument("split")
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
-    clips = [c for c in (read_clip(d) for d in sorted(Path(a.split).glob("clip_?????")))
-             if c.meta.get("synth", {}).get("camera_path") in ("orbit", "dolly")]
+    clips = [c for c in (read_clip(d) for d in sorted(Path(a.split).glob("clip_?????"))) if moving_camera(c)]
     default = MultiViewConfig()
     lines = [f"# Cross-frame consistency of the multi-view depth ({len(clips)} moving-camera clips of "
              f"{Path(a.split).name}), {time.strftime('%Y-%m-%d')}", "",
@@ -46,15 +45,11 @@ def main() -> None:
         stage = MultiViewDepth(MultiViewConfig(consistent_views=views, consistency_rel=rel or 0.03))
         rows, t0 = [], time.perf_counter()
         for c in clips:
-            al = c.buffers["alpha"][..., 0]
-            cov = al > 0.5
-            Z = np.where(cov, c.buffers["depth"][..., 0] / np.maximum(al, 1e-6), 0.0)
             h, _ = stage(c.buffers["rgb"], c.cameras)
             if h is None:
                 continue
-            m = cov & (h.confidence >= 0.5)
-            rows.append((m.sum() / max(cov.sum(), 1), _per_frame(h.depth, Z, m, "scale-shift"),
-                         _per_frame(h.depth, Z, m, "none")))
+            k = known_scores(h, *true_depth(c))
+            rows.append((k["hinted"], k["known_ss"], k["known_metric"]))
         r = np.array(rows, np.float64)
         mark = " (default)" if (views, rel or 0.03) == (default.consistent_views, default.consistency_rel) or \
             (views == 0 and default.consistent_views == 0) else ""

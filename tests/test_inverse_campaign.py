@@ -234,12 +234,17 @@ def test_metallic_weight_scales_the_classification_in_the_total_only():
 
 
 def test_renderer_id_names_the_forward_graphs_only():
-    m = {"graphs": {k: {"sha256": f"{i:064x}"} for i, k in enumerate(C.FORWARD_GRAPHS + ("pixel_inverse",))}}
-    rid = C.renderer_id(m)
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.pipelines.renderer import Renderer
+
+    graphs = C.forward_graphs(Renderer(load_bundle()))  # the shipped bundle's default forward path
+    assert "guided_decoder" in graphs and "forward_unet" in graphs
+    m = {"graphs": {k: {"sha256": f"{i:064x}"} for i, k in enumerate(graphs + ("pixel_inverse",))}}
+    rid = C.renderer_id(m, graphs)
     m["graphs"]["pixel_inverse"]["sha256"] = "f" * 64  # another inverse network: the same renderer
-    assert C.renderer_id(m) == rid
+    assert C.renderer_id(m, graphs) == rid
     m["graphs"]["guided_decoder"]["sha256"] = "e" * 64  # another forward decoder: another renderer
-    assert C.renderer_id(m) != rid
+    assert C.renderer_id(m, graphs) != rid
 
 
 def test_a_best_scored_by_another_renderer_is_scored_again(clips, tmp_path):

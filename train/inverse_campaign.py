@@ -395,7 +395,7 @@ class RelightScorer:
         b = load_bundle(bundle, threads=threads)
         self.renderer = Renderer(b)
         #: which forward renderer scores (its graphs' hashes): relight figures of another one do not compare
-        self.renderer_id = renderer_id(b.manifest)
+        self.renderer_id = renderer_id(b.manifest, forward_graphs(self.renderer))
         self.tier = QUALITY_PRESETS["fast"]
         self.gain = AlbedoGain()
         self._clips: dict = {}
@@ -423,14 +423,22 @@ class RelightScorer:
         return float(image_scores(out, tgt.buffers["rgb"], tgt.buffers["alpha"])["psnr"])
 
 
-#: The graphs `relight` runs at the ``fast`` tier after the decomposition (the forward path).
-FORWARD_GRAPHS = ("env_encoder", "forward_unet", "guided_decoder", "vae_encoder")
+def forward_graphs(renderer) -> tuple[str, ...]:
+    """The bundle graphs a Renderer's forward path runs (runtime/pipelines/render.py): the G-buffers' VAE
+    encoder, the env encoder, the forward UNet and the frame decoder it decodes with."""
+    from diffren.runtime.models.frame_decoders import GUIDED_GRAPH
+    from diffren.runtime.pipelines.render import FORWARD_GRAPH, EnvEncoder
+
+    codec = renderer.codec
+    decoder = GUIDED_GRAPH if renderer.frame_decoder == "guided" else codec.decoder_graph
+    return codec.encoder_graph, EnvEncoder.graph, FORWARD_GRAPH, decoder
 
 
-def renderer_id(manifest: dict) -> str:
-    """A bundle's forward renderer as the first 12 hex digits of its forward graphs' sha256 values, joined."""
+def renderer_id(manifest: dict, graphs: tuple[str, ...]) -> str:
+    """A forward renderer (its ``graphs``, :func:`forward_graphs`) as the first 12 hex digits of those graphs'
+    sha256 values in the bundle's manifest, joined."""
     g = manifest.get("graphs", {})
-    return "-".join(str(g[k].get("sha256", "?"))[:12] for k in FORWARD_GRAPHS if k in g)
+    return "-".join(str(g[k].get("sha256", "?"))[:12] for k in graphs if k in g)
 
 
 def _aggregate(rows: list[dict]) -> dict:

@@ -53,16 +53,34 @@ def _as_video(rgb: np.ndarray) -> np.ndarray:
     return srgb_decode(y8 / 255.0)
 
 
+def moving_camera(clip) -> bool:
+    """Whether a synthetic clip's camera orbits or dollies (the clips this evaluation scores)."""
+    return clip.meta.get("synth", {}).get("camera_path") in ("orbit", "dolly")
+
+
+def true_depth(clip) -> tuple[np.ndarray, np.ndarray]:
+    """A clip's covered pixels ``[F, H, W]`` and its true view-space depth there (0 elsewhere)."""
+    a = clip.buffers["alpha"][..., 0]
+    cov = a > 0.5
+    return cov, np.where(cov, clip.buffers["depth"][..., 0] / np.maximum(a, 1e-6), 0.0)
+
+
+def known_scores(hint, cov: np.ndarray, Z: np.ndarray) -> dict:
+    """A hint against the true depth: the covered pixels with a confident hint (confidence ≥ ½) and their
+    abs-rel after each frame's best scale and shift and with no fitting (metric)."""
+    m = cov & (hint.confidence >= 0.5)
+    return {"hinted": float(m.sum() / max(cov.sum(), 1)), "known_ss": _per_frame(hint.depth, Z, m, "scale-shift"),
+            "known_metric": _per_frame(hint.depth, Z, m, "none")}
+
+
 def clip_scores(clip, method: str = "flow", **config) -> dict | None:
     from diffren.runtime.stages.multiview import MultiViewConfig, MultiViewDepth
     from diffren.runtime.stages.poses import estimate_poses
 
     s = clip.meta.get("synth", {})
-    if s.get("camera_path") not in ("orbit", "dolly"):
+    if not moving_camera(clip):
         return None
-    a = clip.buffers["alpha"][..., 0]
-    cov = a > 0.5
-    Z = np.where(cov, clip.buffers["depth"][..., 0] / np.maximum(a, 1e-6), 0.0)
+    cov, Z = true_depth(clip)
     out = {"name": clip.path.name if clip.path else "", "layout": s.get("layout", s.get("kind")),
            "camera_path": s["camera_path"]}
     t0 = time.perf_counter()
@@ -70,9 +88,7 @@ def clip_scores(clip, method: str = "flow", **config) -> dict | None:
     hint, rec = stage(clip.buffers["rgb"], clip.cameras)
     out["seconds"] = time.perf_counter() - t0
     if hint is not None:
-        m = cov & (hint.confidence >= 0.5)
-        out.update(hinted=float(m.sum() / max(cov.sum(), 1)), known_ss=_per_frame(hint.depth, Z, m, "scale-shift"),
-                   known_metric=_per_frame(hint.depth, Z, m, "none"))
+        out.update(known_scores(hint, cov, Z))
     else:
         out.update(hinted=0.0, why=rec["why"])
     video = _as_video(clip.buffers["rgb"])
