@@ -51,6 +51,10 @@ def add_graph(bundle_dir, ckpt_dir, graph: str, out_dir, log=print) -> dict:
         if not worst <= PARITY_REL_TOL:
             raise ExportError(f"{graph}: ONNX output differs from torch (relative {worst:.3g} > {PARITY_REL_TOL})")
         manifest["graphs"][graph] = graph_entry(path)
+        from .precision import INT8_EXCLUDED
+
+        if graph in INT8_EXCLUDED:  # kept float by design, as export records it (no int8 note at run time)
+            manifest["graphs"][graph]["int8_excluded"] = INT8_EXCLUDED[graph]
         manifest.setdefault("training", {})[ckpt_name] = {"class": type(model).__name__, "config": _asdict(cfg),
                                                           **extra}
         manifest.setdefault("export_parity", {})[graph] = rec[0]

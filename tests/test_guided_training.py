@@ -123,3 +123,55 @@ def test_grow_latent_blocks_is_the_identity():
     assert g.mid[2].b.weight.grad.abs().sum() > 0
     with pytest.raises(ValueError):
         grow_latent_blocks(g, 2)
+
+
+def test_subcell_shift_crops_move_latent_guide_and_target_together(tmp_path):
+    """A crop at a sub-cell offset: its guide and target start at that pixel, and its latent is the
+    latent of content moved by that fraction of a cell. Content linear in x and y makes each
+    resampled latent cell equal to the mean of the guide's pixels under it, for every offset."""
+    from diffren.train.train_guided_decoder import CacheSampler, subcell_shift
+
+    d, h, w, F = 8, 6, 7, 2
+    yy, xx = np.mgrid[0:h * d, 0:w * d].astype(np.float64)
+    img = (0.01 * xx + 0.02 * yy)  # full resolution, linear
+    cells = img.reshape(h, d, w, d).mean((1, 3))  # the latent: cell means on the grid
+    lat = np.repeat(np.stack([cells, -cells])[None], F, 0).astype(np.float32)  # [F, 2, h, w]
+    # channels: the linear content, and each pixel's own x and y (exact in fp16)
+    guide = np.repeat(np.stack([img, xx, yy], -1)[None], F, 0).astype(np.float16)
+    np.savez(tmp_path / "clip_00000.npz", latent=lat, guide=guide, target=guide)
+
+    shifted = subcell_shift(lat[0], 0.25, 0.5)
+    np.testing.assert_allclose(shifted[0], img[2:2 + (h - 1) * d, 4:4 + (w - 1) * d]
+                               .reshape(h - 1, d, w - 1, d).mean((1, 3)), atol=1e-5)
+    np.testing.assert_allclose(subcell_shift(lat[0], 0.0, 0.0), lat[0, :, :-1, :-1])
+
+    rng = np.random.default_rng(3)
+    for share, expect_offgrid in ((0.0, False), (1.0, True)):
+        s = CacheSampler([tmp_path / "clip_00000.npz"], shift=share)
+        L, G, T = s.sample(16, rng, 32)
+        assert L.shape == (16, 2, 4, 4) and G.shape == (16, 3, 32, 32)
+        torch = pytest.importorskip("torch")
+        assert torch.equal(G, T)
+        # each latent cell is the mean of the guide pixels under it (to fp16 rounding of the guide)
+        means = G[:, 0].reshape(16, 4, d, 4, d).mean((2, 4))
+        torch.testing.assert_close(L[:, 0], means, atol=2e-3, rtol=0)
+        # a crop's origin pixel (x0, y0): off the latent grid when either is not a multiple of d
+        x0, y0 = G[:, 1, 0, 0].numpy().astype(int), G[:, 2, 0, 0].numpy().astype(int)
+        assert np.any((x0 % d != 0) | (y0 % d != 0)) == expect_offgrid
+    with pytest.raises(Exception):
+        CacheSampler([tmp_path / "clip_00000.npz"], shift=1.5)
+
+
+def test_a_replaced_guided_decoder_stays_out_of_int8(guided_bundles, tmp_path):
+    """export/add_graph.py replacing the forward guided decoder (as a fine-tune ships) records that it has
+    no int8 variant by design, as export does: ``--precision int8`` runs it as stored, without a note."""
+    from diffren.export.add_graph import add_graph
+    from diffren.export.precision import INT8_EXCLUDED
+    from diffren.runtime.models.bundle import load_bundle
+
+    src = guided_bundles["random"]
+    ckpt = src.parent / "ckpt"
+    manifest = add_graph(src, ckpt, "guided_decoder", tmp_path / "b", log=lambda *a: None)
+    assert manifest["graphs"]["guided_decoder"]["int8_excluded"] == INT8_EXCLUDED["guided_decoder"]
+    b = load_bundle(tmp_path / "b", precision="int8")
+    assert not any("graph 'guided_decoder'" in n for n in b.notes)

@@ -25,6 +25,8 @@
     diffren train eval-vae    --data EVAL_DIR --out CKPT_DIR
     diffren train recover     --out CKPT_DIR [--bundle BUNDLE] [--only a,b]   (train/recover.py: the
                               checkpoints a bundle was exported from, rebuilt from its graphs)
+    diffren train wise-ft     --base CKPT_DIR --tuned CKPT_DIR --name NAME --alpha A --out CKPT_DIR
+                              (train/wise_ft.py: a fine-tune interpolated with its starting point)
     diffren train real-clips   --out DIR [--photos a,b] [--clips-per-photo K]     (train/real.py)
     diffren train pseudo-label --clips DIR --bundle BUNDLE --out DIR [--steps N]  (train/real.py)
     diffren train forward-lora --data SYNTH_DIR --real REAL_DIR --out CKPT_DIR --steps N [--init DIR]
@@ -148,6 +150,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--bundle", default=None, help="model bundle (default: the shipped one)")
     p.add_argument("--only", default=None, help="comma-separated checkpoint names (default: all the manifest records)")
 
+    p = sub.add_parser("wise-ft", help="a fine-tuned checkpoint interpolated with its starting point (train/wise_ft.py)")
+    p.add_argument("--base", required=True, help="checkpoint directory the fine-tune started from")
+    p.add_argument("--tuned", required=True, help="checkpoint directory of the fine-tune")
+    p.add_argument("--name", required=True, help="checkpoint name in both (e.g. guided_decoder)")
+    p.add_argument("--alpha", type=float, required=True, help="0: the base, 1: the fine-tune")
+    p.add_argument("--out", required=True, help="checkpoint directory to write")
+
     p = sub.add_parser("guided-cache", help="the forward model's latents + radiance hints of a clip directory, "
                                             "for the guided decoder (train/train_guided_decoder.py)")
     p.add_argument("--data", required=True, help="clip directory (clips with R,G,B, G-buffers and env map)")
@@ -176,6 +185,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--init", default=None, help="checkpoint directory to fine-tune from")
     p.add_argument("--ckpt-every", type=int, default=500)
     p.add_argument("--eval-cache", default=None, help="guided cache of a held-out split for the report")
+    p.add_argument("--shift", type=float, default=0.0,
+                   help="share of crops at a random sub-cell offset, their latent resampled there (0-1)")
     p.add_argument("--no-progress", action="store_true")
 
     def cache_parser(cmd: str, help_: str) -> None:
@@ -310,6 +321,12 @@ def _run(args, command) -> int:
         print(json.dumps(recover_checkpoints(args.bundle, args.out, names, log=D.log)))
         return 0
 
+    if args.cmd == "wise-ft":
+        from .wise_ft import wise_ft
+
+        print(json.dumps(wise_ft(args.base, args.tuned, args.name, args.alpha, args.out, command=command)))
+        return 0
+
     if args.cmd == "guided-cache":
         from diffren.runtime.shading.hints import parse_hint_quality
         from diffren.synth.cli import parse_shard
@@ -375,7 +392,7 @@ def _run(args, command) -> int:
         g = TGD.GuidedDecoderTrainArgs(cache=args.cache, out=args.out, steps=args.steps, seed=args.seed, batch=args.batch,
                                        crop=args.crop, lr=args.lr, threads=args.threads, small=args.small, init=args.init,
                                        ckpt_every=args.ckpt_every, eval_cache=args.eval_cache, command=command,
-                                       progress=not args.no_progress)
+                                       progress=not args.no_progress, shift=args.shift)
         print(json.dumps(TGD.train_guided_decoder(g)))
         return 0
 

@@ -83,12 +83,27 @@ def build_cache(data, bundle, cache, steps: int = 4, extra_steps: int = 15, extr
     return fill_cache(Path(cache), dirs, info, arrays_of, "guided cache", show_progress, shard)
 
 
-class CacheSampler:
-    """Random frames (with aligned crops) from a guided cache: (latent, guide, target) tensors."""
+def subcell_shift(lat: np.ndarray, fy: float, fx: float) -> np.ndarray:
+    """A latent ``[C, h+1, w+1]`` resampled bilinearly at the fractional cell offset ``(fy, fx)`` in [0, 1):
+    ``[C, h, w]``, the latent of content moved by less than one cell."""
+    a = (1.0 - fy) * lat[:, :-1] + fy * lat[:, 1:]
+    return (1.0 - fx) * a[:, :, :-1] + fx * a[:, :, 1:]
 
-    def __init__(self, files: list[Path]):
+
+class CacheSampler:
+    """Random frames (with aligned crops) from a guided cache: (latent, guide, target) tensors.
+
+    ``shift``: the share of crops that start at a random pixel inside a latent cell rather than on
+    the latent grid, their latent resampled to that sub-cell offset (:func:`subcell_shift`). A clip
+    panning by a few pixels a frame moves its content by fractions of a cell; the decoder that saw
+    only grid-aligned crops may place detail by the latent grid, which then flickers."""
+
+    def __init__(self, files: list[Path], shift: float = 0.0):
         if not files:
             raise DiffrenError("guided cache: no clips")
+        if not 0.0 <= shift <= 1.0:
+            raise DiffrenError(f"sub-cell shift share must be in [0, 1], got {shift}")
+        self.shift = float(shift)
         self.clips = []
         for f in files:
             z = np.load(f)
@@ -103,10 +118,17 @@ class CacheSampler:
             f = int(rng.integers(lat.shape[0]))
             h, w = lat.shape[-2:]
             d = guide.shape[1] // h
-            y, x, cl = crop_origin(rng, h, w, d, crop)
-            L.append(lat[f, :, y:y + cl, x:x + cl])
-            G.append(guide[f, d * y:d * (y + cl), d * x:d * (x + cl)].transpose(2, 0, 1))
-            T.append(target[f, d * y:d * (y + cl), d * x:d * (x + cl)].transpose(2, 0, 1))
+            shifted = self.shift > 0.0 and rng.random() < self.shift
+            # a shifted crop needs one spare cell below and right of it
+            y, x, cl = crop_origin(rng, h - shifted, w - shifted, d, crop)
+            oy, ox = (int(rng.integers(d)), int(rng.integers(d))) if shifted else (0, 0)
+            if shifted:
+                L.append(subcell_shift(lat[f, :, y:y + cl + 1, x:x + cl + 1], oy / d, ox / d))
+            else:
+                L.append(lat[f, :, y:y + cl, x:x + cl])
+            py, px = d * y + oy, d * x + ox
+            G.append(guide[f, py:py + d * cl, px:px + d * cl].transpose(2, 0, 1))
+            T.append(target[f, py:py + d * cl, px:px + d * cl].transpose(2, 0, 1))
         as_t = lambda a: torch.from_numpy(np.ascontiguousarray(np.stack(a), np.float32))  # noqa: E731
         return as_t(L), as_t(G), as_t(T)
 
@@ -135,6 +157,7 @@ class GuidedDecoderTrainArgs:
     log_every: int = 10
     command: list[str] | None = None
     progress: bool = True
+    shift: float = 0.0  # share of crops at a sub-cell offset (CacheSampler)
 
 
 def _grad_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -180,14 +203,14 @@ def train_guided_decoder(a: GuidedDecoderTrainArgs) -> dict:
     if not info_cache.get("exposure_reference"):
         raise DiffrenError(f"{a.cache}: made with a bundle that has no exposure_reference; the guided decoder "
                            f"learns the normalised exposure (set the bundle manifest's exposure_reference)")
-    sampler = CacheSampler(train_files)
+    sampler = CacheSampler(train_files, a.shift)
 
     def batch_loss(model, rng):
         lat, guide, target = sampler.sample(a.batch, rng, a.crop)
         return loss_fn(model(lat, guide), target, a.grad_weight)
 
     extra = {"cache": info_cache, "train_clips": len(train_files), "eval_clips": [f.stem for f in eval_files],
-             "exposure_reference": info_cache.get("exposure_reference")}
+             "exposure_reference": info_cache.get("exposure_reference"), "subcell_shift": a.shift}
     return fit(NAME, a, small_config() if a.small else GuidedDecoderConfig(), batch_loss,
                lambda ema: evaluate(ema, eval_files), extra,
                lambda step, ev: {"step": step, "psnr": ev, "clips": extra["eval_clips"]})
