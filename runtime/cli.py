@@ -2,7 +2,7 @@
 
     diffren decompose CLIP --out DIR [--buffers albedo,normal,depth,roughness,metallic] [--det]
                                      [--no-metal] [--constant metallic=0,roughness=0.5,albedo=0.8/0.7/0.6]
-                                     [--static-scene auto|on|off] [--level-floor auto|off] [--ensemble none|mirror]
+                                     [--static-scene auto|on|off] [--level-floor auto|off] [--ensemble auto|none|mirror]
                                      [--refine edges|none] [--materials auto|head|none]
     diffren render    CLIP --env ENV --out DIR [--quality preview|fast|balanced|best]   (preview: classic)
     diffren relight   CLIP --env ENV --out DIR [--no-metal] [--constant …] [--static-scene …] [--level-floor …]
@@ -366,9 +366,10 @@ def _known_options() -> argparse.ArgumentParser:
                    help="turn the estimated floor to face world up and make its depth that plane's "
                         "(runtime/ground.py): auto = where the clip's cameras are known (never for footage); "
                         "off = as estimated")
-    k.add_argument("--ensemble", choices=list(ENSEMBLES), default="none",
+    k.add_argument("--ensemble", choices=list(ENSEMBLES), default="auto",
                    help="mirror = also decompose the clip mirrored left-right and average the two estimates "
-                        "(runtime/ensemble.py; twice the networks' time, measured in README)")
+                        "(runtime/stages/ensemble.py; twice the networks' time); auto = mirror for the "
+                        "full-resolution pixel network, none for the latent model")
     k.add_argument("--refine", choices=list(REFINES), default="edges",
                    help="edges = refine albedo, normals, roughness and metallic on the frames with an edge-aware "
                         "filter so outlines follow the frames' edges (runtime/refine.py, measured in README); "
@@ -440,8 +441,9 @@ def _add_edit(sub, parents) -> None:
     ed.add_argument("--det", action="store_true",
                     help="decompose with the deterministic one-step model (the default when the bundle has it "
                          "and no --quality/--steps/--sampler is given)")
-    ed.add_argument("--ensemble", choices=list(ENSEMBLES), default="none",
-                    help="where buffers are estimated: mirror = also decompose the clip mirrored and average")
+    ed.add_argument("--ensemble", choices=list(ENSEMBLES), default="auto",
+                    help="where buffers are estimated: mirror = also decompose the clip mirrored and average; "
+                         "auto = mirror for the pixel network")
     ed.add_argument("--refine", choices=list(REFINES), default="edges",
                     help="where buffers are estimated: edges = outlines refined on the frames (runtime/refine.py)")
     ed.add_argument("--materials", choices=list(MATERIAL_MODES), default="auto",

@@ -99,3 +99,12 @@ def test_unknown_ensemble_is_refused(guided_bundles):
     r = Renderer(load_bundle(guided_bundles["random"], threads=1))
     with pytest.raises(DiffrenError, match="ensemble"):
         r.decompose(_rgb(), GBUFFERS, det=True, ensemble="flip")
+
+
+def test_auto_is_the_mirror_for_the_pixel_network_only():
+    from diffren.runtime.stages.ensemble import ENSEMBLES, resolve_ensemble
+
+    assert resolve_ensemble("auto", "pixel") == "mirror" and resolve_ensemble("auto", "latent") == "none"
+    for mode in ("none", "mirror"):
+        assert resolve_ensemble(mode, "pixel") == mode == resolve_ensemble(mode, "latent")
+    assert ENSEMBLES[0] == "auto"

@@ -44,7 +44,7 @@ def _still_cameras():
 
 
 @pytest.mark.parametrize("bad, match", [
-    (dict(ensemble="flip"), "ensemble must be one of none, mirror"),
+    (dict(ensemble="flip"), "ensemble must be one of auto, none, mirror"),
     (dict(refine="sharpen"), "refine must be one of"),
     (dict(materials="yes"), "materials must be one of"),
     (dict(level_floor="on"), "level_floor must be one of"),
@@ -91,8 +91,10 @@ def test_run_decompose_output_carries_buffers_records_and_timings(renderer):
     renderer.decompose(rgb, det=True, cameras=cams)  # an earlier call: not in the output's timings
     n0 = len(renderer.timings)
     out = renderer.run_decompose(rgb, opts, cameras=cams)
-    # the options it ran with: these, with "auto" resolved to the estimator this bundle has (the latent one)
-    assert isinstance(out, DecomposeOutput) and out.options == dataclasses.replace(opts, estimator="latent")
+    # the options it ran with: these, with "auto" resolved to the estimator this bundle has (the latent one) and
+    # the ensemble it gets (one pass)
+    assert isinstance(out, DecomposeOutput) and out.options == dataclasses.replace(opts, estimator="latent",
+                                                                                   ensemble="none")
     want = renderer.decompose(rgb, det=True, cameras=cams, static_scene="on")
     assert list(out.buffers) == list(want) and all(out.buffers[b].tobytes() == want[b].tobytes() for b in want)
     assert out.timings == renderer.timings[n0:n0 + len(out.timings)] and out.timings[0][0] == "encode rgb"
@@ -137,7 +139,7 @@ def test_post_stages_take_buffers_and_a_context(renderer):
                static_scene="off", albedo_gain="none")
     for modes, ran in ((on, True), (off, False)):
         ctx = StageContext(rgb, DecomposeOptions(det=True, **modes), StageTimer(), _still_cameras(),
-                           estimate=lambda x, a: split_alpha(renderer.decompose(x, det=True, refine="none")),
+                           estimate=lambda x, a, h=None: split_alpha(renderer.decompose(x, det=True, refine="none")),
                            frames=rgb, light=light)
         for stage in stages:
             out, rec = stage(buffers, ctx)

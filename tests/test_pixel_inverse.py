@@ -204,8 +204,8 @@ def test_decompose_with_the_pixel_estimator(pixel_bundle, bundle_dir, tmp_path):
 def test_auto_estimator_and_the_multiview_hint(pixel_bundle, bundle_dir, monkeypatch):
     """estimator "auto" (the default) is the pixel network where the bundle has it and the latent model
     where not; the pixel network gets the clip's multi-view depth as its hint exactly where the cameras
-    move (runtime/stages/multiview.py, as the campaign trains it), and the mirror ensemble's second pass
-    (mirrored frames, which the unmirrored cameras do not fit) gets none."""
+    move (runtime/stages/multiview.py, as the campaign trains it), computed once: the mirror ensemble's second
+    pass (mirrored frames) gets it mirrored, the mirrored scene's depth."""
     from diffren.runtime.models import pixel_estimator
     from diffren.runtime.models.bundle import load_bundle
     from diffren.runtime.pipelines.renderer import Renderer
@@ -225,22 +225,33 @@ def test_auto_estimator_and_the_multiview_hint(pixel_bundle, bundle_dir, monkeyp
 
     monkeypatch.setattr(pixel_estimator.PixelInverseEstimator, "__call__", spy)
     rp = Renderer(load_bundle(pixel_bundle))
-    auto = rp.decompose(rgb, det=True, alpha=ones, cameras=cams)
-    pixel = rp.decompose(rgb, det=True, alpha=ones, cameras=cams, estimator="pixel")
+    auto = rp.decompose(rgb, det=True, alpha=ones, cameras=cams, ensemble="none")
+    pixel = rp.decompose(rgb, det=True, alpha=ones, cameras=cams, estimator="pixel", ensemble="none")
     for b in auto:
         np.testing.assert_array_equal(auto[b], pixel[b])
     assert len(seen) == 2 and seen[0] is not None
     d, _ = MultiViewDepth()(rgb, cams)[0].network_hint()
     assert seen[0][0].shape == d.shape and (seen[0][1] > 0).mean() > 0.2
-    rp.decompose(rgb, det=True, alpha=ones, cameras=[cams[0]] * 4)  # a static camera: no hint
-    rp.decompose(rgb, det=True, alpha=ones)  # no cameras: no hint
+    rp.decompose(rgb, det=True, alpha=ones, cameras=[cams[0]] * 4, ensemble="none")  # a static camera: no hint
+    rp.decompose(rgb, det=True, alpha=ones, ensemble="none")  # no cameras: no hint
     rp.decompose(rgb, det=True, alpha=ones, cameras=cams, ensemble="mirror")
     assert seen[2] is None and seen[3] is None  # static camera, no cameras
-    assert seen[4] is not None and seen[5] is None  # the ensemble: its own pass hinted, the mirrored not
+    assert seen[4] is not None and seen[5] is not None  # the ensemble: both passes hinted, the second mirrored
+    for direct, mirrored in zip(seen[4], seen[5]):
+        np.testing.assert_array_equal(mirrored, direct[:, :, ::-1])
+    np.testing.assert_array_equal(seen[4][0], seen[0][0])
+    default = rp.decompose(rgb, det=True, alpha=ones, cameras=cams)  # ensemble "auto": the mirror, for this network
+    mirrored = rp.decompose(rgb, det=True, alpha=ones, cameras=cams, ensemble="mirror")
+    assert len(seen) == 10
+    for b in default:
+        np.testing.assert_array_equal(default[b], mirrored[b])
     sampled = rp.decompose(rgb, steps=1, alpha=ones, cameras=cams)  # sampling asked for: the latent model
-    assert len(seen) == 6 and sampled["normal"].shape == auto["normal"].shape
+    assert len(seen) == 10 and sampled["normal"].shape == auto["normal"].shape
     rl = Renderer(load_bundle(bundle_dir))
     a, lat = rl.decompose(rgb, det=True, alpha=ones), rl.decompose(rgb, det=True, alpha=ones, estimator="latent")
     for b in a:
         np.testing.assert_array_equal(a[b], lat[b])
-    assert len(seen) == 6  # the latent bundle never ran the pixel network
+    one = rl.decompose(rgb, det=True, alpha=ones, ensemble="none")  # "auto" is one pass for the latent model
+    for b in a:
+        np.testing.assert_array_equal(a[b], one[b])
+    assert len(seen) == 10  # the latent bundle never ran the pixel network

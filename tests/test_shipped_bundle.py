@@ -26,8 +26,9 @@ SAMPLE = DEFAULT_BUNDLE.parent / "sample_clip"
 #: guided decoder (the default), 17.2 dB through the tiny VAE's decoder. The pixel network (the default
 #: estimator since 2026-12-24), with the clip's cameras: campaign step 6000 normals 5.28°, albedo si-PSNR
 #: 20.68 dB; step 10000 5.28°, 20.64 dB; step 16000 4.52°, 22.21 dB; step 18000 4.48°, 22.69 dB; step 24000
-#: 3.91°, 23.52 dB; step 32000 3.79°, 23.51 dB (2026-12-24, AVX-512); step 42000 (shipped) 3.45°, 23.51 dB
-#: (2026-12-25, AVX-512).
+#: 3.91°, 23.52 dB; step 32000 3.79°, 23.51 dB (2026-12-24, AVX-512); step 42000 3.45°, 23.51 dB; step 44000
+#: (shipped) 3.53°, 23.58 dB (2026-12-25, AVX-512). The guided decoder fine-tuned on v3 scenes (WiSE-FT,
+#: 2026-12-25): Euler × 4 render 34.47 dB (the decoder before it: 34.44 dB).
 FLOORS = {
     "det_normal_deg_max": 14.5,
     "det_tiny_normal_deg_max": 15.0,

@@ -25,6 +25,7 @@ from diffren.runtime.shading.classic import render_splitsum, render_ssrt
 from diffren.runtime.encodings import srgb_encode, tonemap
 from diffren.runtime.errors import DiffrenError
 from diffren.runtime.io.formats import GBUFFERS, atomic_write_bytes, read_clip
+from diffren.runtime.stages.ensemble import resolve_ensemble
 
 PROTOCOL = (
     "tone map sRGB(x/(1+x)); PSNR over surface pixels (GT A>0.5); SSIM over whole frames, predictions "
@@ -254,10 +255,13 @@ class _Eval:
             det_nm = self.timed("Ours decompose (det., no material head)", r.decompose, gt_rgb, GBUFFERS, det=True,
                                 alpha=alpha, cameras=cams, materials="none")
             t3.setdefault("Ours (det., no material head)", []).append(gbuffer_scores(det_nm, gb, alpha))
-        # the test-time mirror ensemble (runtime/ensemble.py): twice the networks, for accuracy
-        det_m = self.timed("Ours decompose (det., mirror)", r.decompose, gt_rgb, GBUFFERS, det=True, alpha=alpha,
-                           cameras=cams, ensemble="mirror")
-        t3.setdefault("Ours (det., mirror ensemble)", []).append(gbuffer_scores(det_m, gb, alpha))
+        # the test-time mirror ensemble (runtime/stages/ensemble.py): the default for the pixel network; the
+        # row is the other choice (one pass where the default mirrors, the mirror where it does not)
+        other = "none" if resolve_ensemble("auto", r.decomposer.auto_estimator(True)) == "mirror" else "mirror"
+        det_m = self.timed(f"Ours decompose (det., ensemble {other})", r.decompose, gt_rgb, GBUFFERS, det=True,
+                           alpha=alpha, cameras=cams, ensemble=other)
+        label = "Ours (det., no mirror ensemble)" if other == "none" else "Ours (det., mirror ensemble)"
+        t3.setdefault(label, []).append(gbuffer_scores(det_m, gb, alpha))
         # the albedo's gain from the clip's own light (runtime/albedo_gain.py, `--albedo-gain env`): the
         # last stage, so applied to the default decomposition
         det_g = self.timed("Ours albedo gain (det.)", lambda: r.gain(

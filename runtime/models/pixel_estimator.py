@@ -21,12 +21,12 @@ from diffren.runtime.timing import StageTimer
 PIXEL_INVERSE_GRAPH = "pixel_inverse"
 #: Where the estimated coverage counts as covered. Chosen for the shipped weights on the two tuning splits (v3,
 #: seed 710000, 40 clips; v2, seed 700000, 24 clips; `python experiments/coverage_threshold.py`,
-#: results/coverage_threshold.md): for the step-42000 weights the mean coverage error of the two is lowest at 0.5
-#: (0.008, level with 0.3–0.6 to three places; 0.115 calling every pixel covered); step 32000 was best at 0.4,
-#: step 24000 at 0.2, step 18000 at 0.5, steps 16000 and 10000 at 0.4. Earlier weights were best at
-#: 0.6 (step 6000) and at 0.1 (a network trained on v3 alone, which left a fifth of the v2 frames' surfaces
-#: uncovered at ½): re-run the script when the weights change.
-COVERAGE_THRESHOLD = 0.5
+#: results/coverage_threshold.md): for the step-44000 weights the mean coverage error of the two is lowest at 0.4
+#: (0.008, level with 0.3–0.5 to three places; 0.115 calling every pixel covered); step 42000 was best at 0.5,
+#: step 32000 at 0.4, step 24000 at 0.2, step 18000 at 0.5, steps 16000 and 10000 at 0.4. Earlier weights were
+#: best at 0.6 (step 6000) and at 0.1 (a network trained on v3 alone, which left a fifth of the v2 frames'
+#: surfaces uncovered at ½): re-run the script when the weights change.
+COVERAGE_THRESHOLD = 0.4
 
 
 class PixelInverseEstimator:

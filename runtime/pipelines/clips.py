@@ -85,7 +85,7 @@ def check_source_env(command: str, inputs: InputOptions, mode: str) -> None:
 
 
 def _how(options: DecomposeOptions) -> dict:
-    """The decomposition's part of clip.json's provenance."""
+    """The decomposition's part of clip.json's provenance (the options as they ran: "auto" resolved)."""
     return {"det": options.det, "ensemble": options.ensemble, "refine": options.refine}
 
 
@@ -119,7 +119,7 @@ def decompose_clip(renderer, job: DecomposeJob, say: Say | None = None) -> ClipO
                                  light=light)
     # 4. the result and its provenance
     prov = renderer.provenance("decompose", opts.sampler, opts.steps, opts.seed, buffers=list(opts.buffers),
-                               **_how(opts), depth=RELATIVE_DEPTH_NOTE % RELATIVE_DEPTH,
+                               **_how(dec.options or opts), depth=RELATIVE_DEPTH_NOTE % RELATIVE_DEPTH,
                                constants={k: list(v) for k, v in dict(opts.constants or {}).items()},
                                **dec.records_json())
     out = Clip(dec.buffers, clip.cameras, clip.fps, meta={"diffren": prov})
@@ -234,7 +234,8 @@ def relight_clip(renderer, job: RelightJob, say: Say | None = None) -> ClipOutpu
     out = renderer.run_relight(clip.buffers["rgb"], env, job.relight, cameras=clip.cameras, env_to_world=e2w,
                                alpha=clip.buffers.get("alpha"), light=light)
     # 4. the result and its provenance
-    prov = renderer.provenance("relight", r.sampler, r.steps, r.seed, env_source=str(job.light.env), **_how(d),
+    prov = renderer.provenance("relight", r.sampler, r.steps, r.seed, env_source=str(job.light.env),
+                               **_how(out.decomposition.options or d),
                                **_hints(r), **out.decomposition.records_json(),
                                **({"relit_temporal_filter": out.relit_filter.to_json()} if out.relit_filter else {}),
                                constants={k: list(v) for k, v in dict(d.constants or {}).items()},

@@ -65,7 +65,7 @@ from diffren.runtime.models.materials import HEAD_READS, MATERIAL_MODES, Materia
 from diffren.runtime.shading.hints import frame_exposure_scale
 from diffren.runtime.stages.albedo_gain import ALBEDO_GAIN_MODES, AlbedoGain, AlbedoGainStage, SourceLight, gain_mode
 from diffren.runtime.stages.base import StageContext, split_alpha, with_alpha
-from diffren.runtime.stages.ensemble import ENSEMBLES, MirrorEnsemble
+from diffren.runtime.stages.ensemble import ENSEMBLES, MirrorEnsemble, resolve_ensemble
 from diffren.runtime.stages.ground import LEVEL_FLOOR_MODES, FloorPlaneDepth, LevelFloor, LevelFloorStage
 from diffren.runtime.stages.material_head import MaterialHeadStage
 from diffren.runtime.stages.refine import REFINES, EdgeRefine, EdgeRefineStage
@@ -129,7 +129,7 @@ class DecomposeOptions:
     sampler and seed unused); ``constants``: buffer → known value (:func:`parse_constants`), written
     without a sampling pass; the post-stages' modes (runtime/stages/; :meth:`Renderer.decompose
     <diffren.runtime.pipelines.renderer.Renderer.decompose>` says what each does): ``ensemble``
-    (none | mirror), ``materials`` (auto | head | none), ``refine`` (edges | none), ``level_floor``
+    (auto | none | mirror; auto: mirror for the pixel estimator), ``materials`` (auto | head | none), ``refine`` (edges | none), ``level_floor``
     (auto | off), ``static_scene`` (auto | on | off), ``albedo_gain`` (none | env | auto); ``estimator``
     (:data:`ESTIMATORS`): "auto" — with ``det``, "pixel" where the bundle has its graph, else (and for a
     sampled decomposition) "latent"; "latent" — the
@@ -151,7 +151,7 @@ class DecomposeOptions:
     seed: int = 0
     det: bool = False
     constants: Mapping = field(default_factory=dict)
-    ensemble: str = "none"
+    ensemble: str = "auto"
     materials: str = "auto"
     refine: str = "edges"
     level_floor: str = "auto"
@@ -330,6 +330,8 @@ class Decompose:
         opts = options if options is not None else DecomposeOptions()
         if opts.estimator == "auto":
             opts = replace(opts, estimator=self.auto_estimator(opts.det))
+        if opts.ensemble == "auto":
+            opts = replace(opts, ensemble=resolve_ensemble(opts.ensemble, opts.estimator))
         n0 = len(self.timer.records)
         # 1. check the inputs, before any work
         frames, alpha = self.check_inputs(rgb, opts, alpha, light)
@@ -344,12 +346,14 @@ class Decompose:
             records[rec.key] = rec
         run = dict(sampled=opts.sampled, steps=opts.steps, sampler=opts.sampler, seed=opts.seed, det=opts.det,
                    estimator=opts.estimator, cameras=geometry_cameras)
+        # 3. the networks' estimate (the pixel network with the clip's multi-view hint, computed once: a re-run
+        #    on other frames, the mirror ensemble's, gets it transformed as its frames are), and the coverage
+        #    from its normal where none is given
+        hint = self._pixel_hint(seen, geometry_cameras) if opts.estimator == "pixel" and opts.sampled else None
         ctx = StageContext(seen, opts, self.timer, cameras, alpha_given=alpha is not None, frames=frames,
                            light=light, threads=self.bundle.threads, geometry_cameras=geometry_cameras,
-                           estimate=lambda x, a: self._estimate(x, a, None, **run, hint=False))
-        # 3. the networks' estimate (the pixel network with the clip's multi-view hint; a re-run on other
-        #    frames, the mirror ensemble's, without it), and the coverage from its normal where none is given
-        est, alpha_est = self._estimate(seen, alpha, rgb_latent, **run)
+                           estimate=lambda x, a, h=None: self._estimate(x, a, None, **run, hint=h), hint=hint)
+        est, alpha_est = self._estimate(seen, alpha, rgb_latent, **run, hint=hint)
         buffers = with_alpha(est, alpha if alpha is not None else alpha_est)
         del est, alpha_est  # the stages' outputs replace them: one copy of the clip's buffers at a time
         # 4. the post-stages: mirror ensemble, material head, temporal filter, edge refinement, level floor,
@@ -401,7 +405,7 @@ class Decompose:
 
     def _estimate(self, rgb: np.ndarray, alpha: np.ndarray | None, rgb_latent, sampled: list[str], steps: int,
                   sampler: str, seed: int, det: bool, estimator: str = "latent",
-                  cameras=None, hint: bool = True) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+                  cameras=None, hint=None) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
         """One pass of the networks over exposure-normalised frames ``rgb``: the ``sampled`` buffers
         decoded (the clip convention, before coverage) and, where no ``alpha`` is given, the coverage
         estimated (the latent path: from the decoded normal, when it is sampled; else None)."""
@@ -429,22 +433,26 @@ class Decompose:
             out.update(decoder.decode(lats, pads, (F, H, W), alpha_out, guide))
         return out, alpha_out
 
-    def _estimate_pixel(self, rgb: np.ndarray, alpha, sampled: list[str], cameras, hint: bool = True):
+    def _pixel_hint(self, rgb: np.ndarray, cameras) -> tuple[np.ndarray, np.ndarray] | None:
+        """The pixel network's geometry hint channels (depth, confidence ``[F, H, W]``): runtime/stages/multiview.py's
+        depth of these frames where ``cameras`` move (as the campaign trains it: train/inverse_campaign.py
+        ``clip_hint``), else None."""
+        if cameras is None:
+            return None
+        from diffren.runtime.stages.multiview import MultiViewDepth
+
+        with self.timer.stage("pixel inverse: multi-view hint"):
+            depth_hint, _ = MultiViewDepth()(rgb, cameras)
+        return None if depth_hint is None else depth_hint.network_hint()
+
+    def _estimate_pixel(self, rgb: np.ndarray, alpha, sampled: list[str], cameras, hint=None):
         """The full-resolution network's pass (runtime/models/pixel_estimator.py): the sampled buffers and,
-        where no ``alpha`` is given, its coverage (hardened at ``COVERAGE_THRESHOLD``). With ``cameras`` that
-        move and ``hint``, the network gets runtime/stages/multiview.py's depth of these frames as its hint
-        (as the campaign trains it: train/inverse_campaign.py ``clip_hint``)."""
+        where no ``alpha`` is given, its coverage (hardened at ``COVERAGE_THRESHOLD``). ``hint``: the geometry
+        hint channels of these frames (:meth:`_pixel_hint`; None: no hint)."""
         from diffren.runtime.geometry import camera_fovs
         from diffren.runtime.models.pixel_estimator import COVERAGE_THRESHOLD, PixelInverseEstimator
 
-        channels = (None, None)
-        if cameras is not None and hint:  # the clip's own geometry, where its cameras move (else no hint)
-            from diffren.runtime.stages.multiview import MultiViewDepth
-
-            with self.timer.stage("pixel inverse: multi-view hint"):
-                depth_hint, _ = MultiViewDepth()(rgb, cameras)
-            if depth_hint is not None:
-                channels = depth_hint.network_hint()
+        channels = (None, None) if hint is None else hint
         est = PixelInverseEstimator(self.bundle, self.sampling.window, self.timer)(
             rgb, camera_fovs(cameras, len(rgb)), *channels)
         out = {b: est[b] for b in sampled}

@@ -355,8 +355,9 @@ class Renderer:
         static (e.g. tripod footage); "off" — per-frame values always. ``level_floor``
         (runtime/ground.py): "auto" — where ``cameras`` are given, each frame's estimated floor is
         made one level plane (DESIGN §3.3: +Y up) when it is within 30° of it; "off" — never.
-        ``ensemble`` (runtime/ensemble.py): "none" — one pass; "mirror" — the clip is also decomposed
-        mirrored left-right and the two estimates averaged (twice the networks' time). ``refine``
+        ``ensemble`` (runtime/stages/ensemble.py): "none" — one pass; "mirror" — the clip is also decomposed
+        mirrored left-right and the two estimates averaged (twice the networks' time); "auto" (the default) —
+        "mirror" for the full-resolution pixel network, "none" for the latent model. ``refine``
         (runtime/refine.py): "edges" — albedo, normal, roughness and metallic refined on the frames by an
         edge-aware filter, so that outlines follow the frames' edges; "none" — as decoded. ``materials``
         (runtime/materials.py): "auto" — with ``det``, where the bundle has a material head and every buffer is decoded,

@@ -25,7 +25,9 @@ class StageContext:
     ``options``: the decomposition's options (runtime/pipelines/decompose.py ``DecomposeOptions``:
     each stage reads its own mode there, and ``det``); ``cameras``: the clip's (None: unknown);
     ``alpha_given``: the coverage came with the frames (the ensemble averages estimated ones only);
-    ``estimate(rgb, alpha)``: the networks' pass again, on other frames (the mirror ensemble);
+    ``estimate(rgb, alpha, hint)``: the networks' pass again, on other frames (the mirror ensemble), with
+    ``hint`` the pixel network's geometry hint channels transformed as those frames are (None: none);
+    ``hint``: the hint channels (depth, confidence ``[F, H, W]``) the first pass read, None where it read none;
     ``frames``: the frames as given (the albedo gain fits against them); ``light``: the light they
     were captured under (runtime/stages/albedo_gain.py ``SourceLight``; None: not known);
     ``threads``: CPU threads a stage may use; ``timer``: where each stage records its seconds;
@@ -37,11 +39,12 @@ class StageContext:
     timer: StageTimer
     cameras: Any = None
     alpha_given: bool = False
-    estimate: Callable[[np.ndarray, np.ndarray | None], tuple[dict, np.ndarray | None]] | None = None
+    estimate: Callable[..., tuple[dict, np.ndarray | None]] | None = None
     frames: np.ndarray | None = None
     light: Any = None
     threads: int = 1
     geometry_cameras: Any = None
+    hint: tuple | None = None
 
     @property
     def n_frames(self) -> int:

@@ -16,10 +16,22 @@ import numpy as np
 
 from diffren.runtime.stages.base import split_alpha, with_alpha
 
-#: decompose(..., ensemble=…): "none" (one pass) or "mirror" (two passes, averaged).
-ENSEMBLES = ("none", "mirror")
+#: decompose(..., ensemble=…): "auto" (the default: "mirror" for the one-pass full-resolution network, "none"
+#: for the latent model, whose sampled pass it would double; :func:`resolve_ensemble`), "none" (one pass) or
+#: "mirror" (two passes, averaged).
+ENSEMBLES = ("auto", "none", "mirror")
 #: The camera-space axis a left-right mirror negates (OpenGL: x right).
 MIRROR_NORMAL_AXIS = 0
+
+
+def resolve_ensemble(mode: str, estimator: str) -> str:
+    """What ``ensemble=mode`` runs with the (resolved) ``estimator``: "auto" is "mirror" for "pixel" (chosen on
+    the two tuning splits with the step-44000 network, object normals −0.4° / −0.2°, albedo si-PSNR +0.32 /
+    +0.04 dB, relighting +0.08 dB on v3; 17 % more decompose time on the sample clip, one thread:
+    docs/results.md, "The mirror ensemble") and "none" for the latent model."""
+    if mode != "auto":
+        return mode
+    return "mirror" if estimator == "pixel" else "none"
 
 
 def mirror_frames(x: np.ndarray) -> np.ndarray:
@@ -62,7 +74,9 @@ class MirrorEnsemble:
     """The mirror ensemble as a post-stage, ``stage(buffers, ctx) -> (buffers, None)`` (runtime/stages/base.py):
     with ``ctx.options.ensemble == "mirror"``, the networks' pass (``ctx.estimate``) runs again on the
     mirrored frames, and its estimate, mirrored back, is averaged with ``buffers`` (an estimated coverage
-    too; a given one is the mirrored pass's input). Its option is its record."""
+    too; a given one is the mirrored pass's input). The pixel network's geometry hint (a depth map and its
+    confidence) is mirrored with the frames: the mirrored scene's depth is the mirrored depth. Its option is
+    its record."""
 
     key = "ensemble"
 
@@ -70,7 +84,8 @@ class MirrorEnsemble:
         est, alpha = split_alpha(buffers)
         if ctx.options.ensemble != "mirror" or not est:
             return buffers, None
-        out_m, alpha_m = ctx.estimate(mirror_frames(ctx.rgb), mirror_frames(alpha) if ctx.alpha_given else None)
+        hint = None if ctx.hint is None else tuple(np.ascontiguousarray(np.asarray(c)[:, :, ::-1]) for c in ctx.hint)
+        out_m, alpha_m = ctx.estimate(mirror_frames(ctx.rgb), mirror_frames(alpha) if ctx.alpha_given else None, hint)
         with ctx.timer.stage("mirror ensemble"):
             est = mean_estimates(est, {b: mirror_buffer(b, v) for b, v in out_m.items()})
             if alpha is not None and not ctx.alpha_given:

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Recipe of the shipped bundle, step 7 of 7: the full-resolution inverse network (pixel_inverse, the default
+# Recipe of the shipped bundle, step 7 of 8: the full-resolution inverse network (pixel_inverse, the default
 # estimator), trained by the resumable campaign (train/inverse_campaign.py, docs/training.md) on one core.
 #   1. the splits: v3 tuning (seed 710000, 40 clips, with path-traced relit twins: the campaign scores and
 #      promotes on it), v3 held-out (seed 910000, 24 clips: reported, never chosen on) and 96 clips of the earlier
@@ -8,9 +8,8 @@
 #      windows of 4 frames of 2 clips under bfloat16 autocast where the CPU gains from it, weighs object pixels 3×
 #      in the normals' loss, scores the EMA weights on the tuning split every 2000 steps and promotes them when
 #      object-pixel normals improve and neither relighting nor albedo drops by more than its standard error.
-#      Run it again (it resumes) until the learning curve flattens: the shipped weights are its step 32000,
-#      7.99 core-hours (runtime/assets/bundle/TRAINING.md says how that campaign went, steps 28000–32000 a branch
-#      that became the main line);
+#      Run it again (it resumes) until the learning curve flattens (runtime/assets/bundle/TRAINING.md says which
+#      step shipped and how the campaign went; steps 28000–32000 were a branch that became the main line);
 #   3. export the promoted weights, add them to step 6's bundle, choose the coverage threshold on the two tuning
 #      splits (set runtime/models/pixel_estimator.py COVERAGE_THRESHOLD to what it prints), report held-out.
 #   DATA=/work/data WORK=/work HOURS=2 bash scripts/recipe/07_inverse_campaign.sh     → $BUNDLE (default $WORK/bundle)
