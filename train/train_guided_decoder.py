@@ -95,8 +95,9 @@ class CacheSampler:
 
     ``shift``: the share of crops that start at a random pixel inside a latent cell rather than on
     the latent grid, their latent resampled to that sub-cell offset (:func:`subcell_shift`). A clip
-    panning by a few pixels a frame moves its content by fractions of a cell; the decoder that saw
-    only grid-aligned crops may place detail by the latent grid, which then flickers."""
+    panning by a few pixels a frame moves its content by fractions of a cell, which grid-aligned crops
+    never show the decoder. (Measured on the v3 fine-tune: not what made its relit pan change more;
+    runtime/assets/bundle/TRAINING.md, "guided_decoder on v3 scenes".)"""
 
     def __init__(self, files: list[Path], shift: float = 0.0):
         if not files:

@@ -25,7 +25,8 @@ from .checkpoint import load_checkpoint, read_checkpoint_meta, save_checkpoint
 def interpolate_state(base: dict, tuned: dict, alpha: float) -> dict:
     """``(1 − alpha) · base + alpha · tuned`` for every floating-point tensor; the tuned value otherwise."""
     if set(base) != set(tuned):
-        raise DiffrenError(f"wise-ft: the checkpoints hold different tensors ({sorted(set(base) ^ set(tuned))[:4]} …)")
+        odd = sorted(set(base) ^ set(tuned))[:4]
+        raise DiffrenError(f"wise-ft: the checkpoints hold different tensors ({odd} …)")
     out = {}
     for k, t in tuned.items():
         b = base[k]

@@ -129,10 +129,10 @@ class DecomposeOptions:
     sampler and seed unused); ``constants``: buffer → known value (:func:`parse_constants`), written
     without a sampling pass; the post-stages' modes (runtime/stages/; :meth:`Renderer.decompose
     <diffren.runtime.pipelines.renderer.Renderer.decompose>` says what each does): ``ensemble``
-    (auto | none | mirror; auto: mirror for the pixel estimator), ``materials`` (auto | head | none), ``refine`` (edges | none), ``level_floor``
-    (auto | off), ``static_scene`` (auto | on | off), ``albedo_gain`` (none | env | auto); ``estimator``
-    (:data:`ESTIMATORS`): "auto" — with ``det``, "pixel" where the bundle has its graph, else (and for a
-    sampled decomposition) "latent"; "latent" — the
+    (auto | none | mirror; auto: mirror for the pixel estimator), ``materials`` (auto | head | none),
+    ``refine`` (edges | none), ``level_floor`` (auto | off), ``static_scene`` (auto | on | off),
+    ``albedo_gain`` (none | env | auto); ``estimator`` (:data:`ESTIMATORS`): "auto" — with ``det``, "pixel"
+    where the bundle has its graph, else (and for a sampled decomposition) "latent"; "latent" — the
     latent diffusion inverse model (sampled, or its det. one step); "pixel" — the full-resolution video
     network (the bundle's ``pixel_inverse`` graph, runtime/models/pixel_estimator.py: one pass, sampling
     options unused; where the clip's cameras move, with the multi-view depth of runtime/stages/multiview.py
