@@ -100,7 +100,8 @@ def main(argv=None) -> int:
     for k in variants:
         v = np.array(rows[k])
         d = v - base
-        what = {"truth": "true " + " + ".join(b if b != "alpha" else "coverage" for b in VARIANTS[k][1])}.get(VARIANTS[k][0], k)
+        named = " + ".join(b if b != "alpha" else "coverage" for b in VARIANTS[k][1])
+        what = {"truth": "true " + named}.get(VARIANTS[k][0], k)
         lines.append(f"| {what} | {v.mean():.2f} | {d.mean():+.2f} ± {d.std(ddof=1) / np.sqrt(len(d)):.2f} |")
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text("\n".join(lines) + "\n")

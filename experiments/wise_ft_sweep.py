@@ -17,28 +17,18 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
 NAME = "guided_decoder"
 
 
 def pan_relit_change(bundle: Path, threads: int = 1) -> float:
     """The photographs' pan relit as runtime/eval/photos.py relights it; its frame-to-frame change."""
-    import cv2
+    from diffren.runtime.eval.photos import PAN_STEP, pan_change, relight_pan, write_pan
 
-    from diffren.runtime.eval.photos import ENV, _run, pan_change, pan_frames, photo
-    from diffren.runtime.io.formats import read_clip
-
-    step = 6
     with tempfile.TemporaryDirectory() as tmp:
-        pan = Path(tmp) / "pan"
-        pan.mkdir()
-        for k, f in enumerate(pan_frames(photo("astronaut"), step=step)):
-            cv2.imwrite(str(pan / f"f_{k:02d}.png"), f[..., ::-1])
-        out = Path(tmp) / "relit"
-        _run(["relight", str(pan), "--env", str(ENV), "--rotate", "90", "--out", str(out), "--preview", "none",
-              "--bundle", str(bundle), "--threads", str(threads)])
-        return pan_change(read_clip(out).buffers["rgb"], step)
+        relit = relight_pan(write_pan(Path(tmp) / "pan"), Path(tmp) / "relit",
+                            ["--bundle", str(bundle), "--threads", str(threads)])
+        return pan_change(relit, PAN_STEP)
 
 
 def main(argv=None) -> int:

@@ -54,6 +54,28 @@ def pan_normal_change_deg(n: np.ndarray, step: int, border: int = 8) -> float:
     return float(np.degrees(np.arccos(np.clip(dot, -1.0, 1.0))).mean())
 
 
+#: The pan's photograph and its step (px a frame).
+PAN_PHOTO, PAN_STEP = "astronaut", 6
+
+
+def write_pan(dst: Path, step: int = PAN_STEP) -> Path:
+    """The pan's frames as a directory of PNGs ``dst`` (the footage ``relight`` and ``decompose`` read)."""
+    import cv2
+
+    dst.mkdir(parents=True, exist_ok=True)
+    for k, f in enumerate(pan_frames(photo(PAN_PHOTO), step=step)):
+        cv2.imwrite(str(dst / f"f_{k:02d}.png"), f[..., ::-1])
+    return dst
+
+
+def relight_pan(pan: Path, out: Path, common: list[str]) -> np.ndarray:
+    """``diffren relight`` of the pan ``pan`` (:func:`write_pan`) under studio.exr turned 90° → the relit frames."""
+    from diffren.runtime.io.formats import read_clip
+
+    _run(["relight", str(pan), "--env", str(ENV), "--rotate", "90", "--out", str(out), "--preview", "none", *common])
+    return read_clip(out).buffers["rgb"]
+
+
 def _run(argv: list[str]) -> None:
     from diffren.runtime.cli import main
 
@@ -114,18 +136,13 @@ def measure(out: Path, extra: list[str], bundle: str | None = None) -> dict:
             res["photos"][name] = {"mean_normal_y": float(n[..., 1][cov].mean()),
                                    "up_fraction": float((n[..., 1][cov] > 0.5).mean())}
             cv2.imwrite(str(out / f"{name}.jpg"), _sheet(rgb, gb, relit)[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
-        step = 6
-        pan = tmp / "pan"
-        pan.mkdir()
-        for k, f in enumerate(pan_frames(photo("astronaut"), step=step)):
-            cv2.imwrite(str(pan / f"f_{k:02d}.png"), f[..., ::-1])
-        _run(["relight", str(pan), "--env", str(ENV), "--rotate", "90", "--out", str(tmp / "pan_relit"),
-              "--preview", "none", *common])
+        step = PAN_STEP
+        pan = write_pan(tmp / "pan", step)
+        relit = relight_pan(pan, tmp / "pan_relit", common)
         _run(["decompose", str(pan), "--out", str(tmp / "pan_gb"), "--preview", "none", *common])
-        relit = read_clip(tmp / "pan_relit").buffers["rgb"]
         normal = read_clip(tmp / "pan_gb").buffers["normal"]
-        frames = np.stack([_linear(f) for f in pan_frames(photo("astronaut"), step=step)])
-        res["pan"] = {"photo": "astronaut", "frames": len(relit), "step_px": step,
+        frames = np.stack([_linear(f) for f in pan_frames(photo(PAN_PHOTO), step=step)])
+        res["pan"] = {"photo": PAN_PHOTO, "frames": len(relit), "step_px": step,
                       "relit_change": pan_change(relit, step), "normal_change_deg": pan_normal_change_deg(normal, step),
                       "input_change": pan_change(frames, step)}
     (out / "photos.json").write_text(json.dumps(res, indent=1))

@@ -35,7 +35,7 @@ def resolve_ensemble(mode: str, estimator: str) -> str:
 
 
 def mirror_frames(x: np.ndarray) -> np.ndarray:
-    """Frames ``[F, H, W, C]`` mirrored left-right (a contiguous copy)."""
+    """Frames ``[F, H, W, C]`` (or per-pixel maps ``[F, H, W]``) mirrored left-right (a contiguous copy)."""
     return np.ascontiguousarray(np.asarray(x)[:, :, ::-1])
 
 
@@ -84,7 +84,7 @@ class MirrorEnsemble:
         est, alpha = split_alpha(buffers)
         if ctx.options.ensemble != "mirror" or not est:
             return buffers, None
-        hint = None if ctx.hint is None else tuple(np.ascontiguousarray(np.asarray(c)[:, :, ::-1]) for c in ctx.hint)
+        hint = None if ctx.hint is None else tuple(mirror_frames(c) for c in ctx.hint)
         out_m, alpha_m = ctx.estimate(mirror_frames(ctx.rgb), mirror_frames(alpha) if ctx.alpha_given else None, hint)
         with ctx.timer.stage("mirror ensemble"):
             est = mean_estimates(est, {b: mirror_buffer(b, v) for b, v in out_m.items()})
