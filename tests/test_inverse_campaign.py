@@ -265,3 +265,34 @@ def test_a_best_scored_by_another_renderer_is_scored_again(clips, tmp_path):
     st = C.Campaign(a, config=small).run()  # no steps left: only the start's checks
     assert st["best"]["renderer"] == rid and st["best"]["step"] == 2
     assert abs(st["best"]["relight_psnr"] - true_relight) < 1e-6
+
+
+def test_the_resume_point_keeps_the_promoted_weights_or_scores_the_resumed_ones(clips, tmp_path):
+    """A resume on a machine without the local state ships what was promoted: the resume point carries the
+    promoted weights where they are not the EMA's; one without them scores the resumed weights, which then
+    are the figure to beat (the promoted step's figures kept beside them)."""
+    import shutil
+
+    from safetensors.torch import load_file
+
+    small = PixelInverseConfig(widths=(8, 16, 16, 32, 32), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
+                               head_channels=8)
+    a = C.CampaignArgs(state=str(tmp_path / "state"), data=str(clips / "train"), tune=str(clips / "tune"), clips=2,
+                       window=2, max_steps=3, eval_at=(2,), no_render=True, warmup=1, ckpt_every=100, precision="fp32")
+    C.Campaign(a, config=small).run()  # promoted at step 2, stopped at 3
+    best = load_file(str(tmp_path / "state" / "best" / "ema.safetensors"))
+    out = C.export_resume(tmp_path / "state", tmp_path / "resume")
+    assert (out / "best.safetensors").is_file()
+    shutil.rmtree(tmp_path / "state")
+    a.resume_from = str(out)
+    st = C.Campaign(a).run()  # no steps left: only the start's checks
+    assert st["best"]["step"] == 2
+    kept = load_file(str(tmp_path / "state" / "best" / "ema.safetensors"))
+    assert all(torch.allclose(kept[k], best[k].half().float()) for k in best if best[k].is_floating_point())
+    # an older resume point, without the promoted weights
+    (out / "best.safetensors").unlink()
+    shutil.rmtree(tmp_path / "state")
+    st = C.Campaign(a).run()
+    assert st["best"]["step"] == 3 and st["best"]["replaced"]["step"] == 2
+    assert np.isfinite(st["best"]["normal_object_deg"]) and st["best"]["per_clip"]["names"]
+    assert (tmp_path / "state" / "best" / "ema.safetensors").is_file()

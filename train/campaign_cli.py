@@ -35,7 +35,7 @@ def add_parser(sub) -> None:
                         "train/inverse_campaign.py METALLIC_WEIGHT)")
     p.add_argument("--kind", default="v3")
     p.add_argument("--curve-md", default=None, help="also write the learning curve as Markdown here")
-    p.add_argument("--no-render", action="store_true", help="train on the clips there are; render none")
+    p.add_argument("--no-render", action="store_true", help="render no clips (train on the ones there are and on those a renderer beside it writes)")
     p.add_argument("--no-relight", dest="relight", action="store_false",
                    help="do not score relighting (the tuning split has no relit twins, or to save time)")
     p.add_argument("--eval-at", type=lambda t: tuple(int(x) for x in t.split(",")), default=EVAL_STEPS,

@@ -597,7 +597,7 @@ class Campaign:
 
     # ---- persistence
     def _load(self) -> None:
-        from safetensors.torch import load_file
+        from safetensors.torch import load_file, save_file
 
         last = self.dir / "last"
         if (last / "state.json").is_file():
@@ -621,6 +621,14 @@ class Campaign:
             for name in ("curve.jsonl", "shipped.json"):  # the learning curve goes on
                 if (r / name).is_file() and not (self.dir / name).is_file():
                     shutil.copy(r / name, self.dir / name)
+            if (r / "best.safetensors").is_file():  # the promoted weights, where they are not the EMA's
+                b = self.dir / "best"
+                b.mkdir(exist_ok=True)
+                save_file({k: v.float() if v.is_floating_point() else v
+                           for k, v in load_file(str(r / "best.safetensors")).items()}, str(b / "ema.safetensors"))
+            elif (self.state.get("best") or {}).get("step") == self.state["step"]:
+                (self.dir / "best").mkdir(exist_ok=True)
+                shutil.copy(r / "ema.safetensors", self.dir / "best" / "ema.safetensors")
             print(f"[campaign] resumed from the committed weights at step {self.state['step']}", flush=True)
 
     def save(self) -> None:
@@ -701,7 +709,10 @@ class Campaign:
         against its standard error. A new renderer replaces the best's figures (the step stays the best)."""
         best, path = self.state.get("best"), self.dir / "best" / "ema.safetensors"
         names = [str(c["name"]) for c in tune]
-        if not best or not path.is_file():
+        if best and not path.is_file():
+            self._score_resumed_as_best(tune)
+            return
+        if not best:
             return
         if self.relight is None and self.a.relight:
             self.relight = RelightScorer(Path(self.a.tune))
@@ -722,6 +733,32 @@ class Campaign:
         self.state["core_seconds"] += time.time() - w0  # one core, as the loop
         why = "clip by clip" if same_renderer else f"with the bundle's forward renderer {now}"
         print(f"[campaign] the best weights (step {best['step']}) scored again {why}", flush=True)
+
+    def _score_resumed_as_best(self, tune: list[dict]) -> None:
+        """A resume point whose promoted weights are not kept (an earlier export wrote only the EMA): the
+        resumed weights are scored on the tuning clips with this bundle's renderer and become the figure to
+        beat, with the promoted step's figures kept beside it (``replaced``); a later step is promoted only
+        when it beats weights that are here to ship."""
+        from safetensors.torch import save_file
+
+        old = self.state["best"]
+        if self.relight is None and self.a.relight:
+            self.relight = RelightScorer(Path(self.a.tune))
+        w0 = time.time()
+        m = evaluate(self.ema.model.eval(), tune, per_frame=False, relight=self.relight)
+        self.state["core_seconds"] += time.time() - w0
+        b = self.dir / "best"
+        b.mkdir(exist_ok=True)
+        save_file({k: v.contiguous() for k, v in self.ema.model.state_dict().items()}, str(b / "ema.safetensors"))
+        self.state["best"] = {"step": self.state["step"], **m["video"], "per_clip": m["per_clip"],
+                              "renderer": self.relight.renderer_id if self.relight is not None else None,
+                              "replaced": {k: v for k, v in old.items() if k != "per_clip"}}
+        (b / "state.json").write_text(json.dumps({"step": self.state["step"], "metrics": m,
+                                                  "config": asdict(self.net.config)}, indent=1))
+        v = m["video"]
+        print(f"[campaign] the promoted weights of step {old['step']} are not in the resume point: the resumed "
+              f"weights (step {self.state['step']}) scored {v['normal_object_deg']:.2f}° object normals, relight "
+              f"{v.get('relight_psnr', float('nan')):.2f} dB, and are the figure to beat", flush=True)
 
     def run(self) -> dict:
         a = self.a
@@ -787,9 +824,10 @@ class Campaign:
                 c0 = time.process_time()
             if step % a.ckpt_every == 0:
                 self.save()
-            if not a.no_render and step - last_render >= a.render_every and len(pool.clips) < a.max_train_clips:
-                self.render_more(len(pool.names) + a.render_clips)
-                pool.refresh(Path(a.data), a.max_train_clips)
+            if step - last_render >= a.render_every and len(pool.clips) < a.max_train_clips:
+                if not a.no_render:
+                    self.render_more(len(pool.names) + a.render_clips)
+                pool.refresh(Path(a.data), a.max_train_clips)  # with --no-render: the clips rendered beside it
                 if extra is not None:  # a directory still being rendered beside the campaign
                     extra.refresh(Path(a.extra_data), a.max_train_clips)
                 last_render = step
@@ -997,6 +1035,13 @@ def export_resume(state_dir: Path, out: Path) -> Path:
     for name in ("curve.jsonl", "shipped.json"):  # the learning curve and the figure to beat
         if (state_dir / name).is_file():
             shutil.copy(state_dir / name, out / name)
+    best = st.get("best") or {}
+    (out / "best.safetensors").unlink(missing_ok=True)
+    if best and best.get("step") != st["step"] and (state_dir / "best" / "ema.safetensors").is_file():
+        # the promoted weights, so that a resume on another machine can still ship them
+        b = load_file(str(state_dir / "best" / "ema.safetensors"))
+        save_file({k: (v.half() if v.is_floating_point() else v).contiguous() for k, v in b.items()},
+                  str(out / "best.safetensors"))
     return out
 
 
