@@ -2,7 +2,10 @@
 pixels whose covered / uncovered call differs from the truth) at each threshold, on tuning splits.
 
     python experiments/coverage_threshold.py /work/data/v3_tune /work/data/tune_v2 --bundle B \
-        --out results/coverage_threshold.md
+        --out results/coverage_threshold.md [--set]
+
+``--set`` writes the threshold of lowest mean error into B's manifest (the ``pixel_inverse`` entry's
+``coverage_threshold``, which decompose reads: runtime/models/pixel_estimator.py coverage_threshold).
 
 The splits: ``diffren synth --out /work/data/v3_tune --clips 40 --seed 710000 --kind v3 --relit`` and
 ``diffren synth --out /work/data/tune_v2 --clips 24 --seed 700000 --kind mixed --res 128 --frames 8 --spp 64``.
@@ -49,7 +52,12 @@ def main(argv=None) -> int:
     p.add_argument("--bundle", default=None)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--max-clips", type=int, default=40)
+    p.add_argument("--set", action="store_true",
+                   help="write the threshold of lowest mean error into the bundle's manifest (needs --bundle)")
     a = p.parse_args(argv)
+    if a.set and not a.bundle:
+        p.error("--set writes into a bundle's manifest: name it with --bundle (the shipped one is set by the "
+                "recipe that ships it)")
     r = Renderer(load_bundle(a.bundle, threads=1))
     res = {s.name: split_errors(s, r, a.max_clips) for s in a.splits}
     means = np.stack([e.mean(0) for e in res.values()])
@@ -66,6 +74,14 @@ def main(argv=None) -> int:
     lines.append("| mean of the splits | | " + " | ".join(f"{v:.3f}" for v in mm) + " |")
     best = THRESHOLDS[int(np.argmin(mm[:-1]))]
     lines += ["", f"Lowest mean error at {best:g}."]
+    if a.set:
+        import json
+
+        mpath = Path(a.bundle) / "manifest.json"
+        m = json.loads(mpath.read_text())
+        m["graphs"]["pixel_inverse"]["coverage_threshold"] = float(best)
+        mpath.write_text(json.dumps(m, indent=1))
+        lines[-1] += f" Written into {mpath} (graphs.pixel_inverse.coverage_threshold)."
     a.out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

@@ -64,6 +64,9 @@ def add_graph(bundle_dir, ckpt_dir, graph: str, out_dir, log=print) -> dict:
 
             manifest = store_fp16w(tmp, log=log)  # only the new graph is not fp16w yet
         replace_dir(tmp, out_dir)
+        if graph == "pixel_inverse":
+            log("pixel_inverse: the coverage threshold is the default until chosen for these weights: "
+                f"python experiments/coverage_threshold.py SPLITS --bundle {out_dir} --set --out FILE")
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

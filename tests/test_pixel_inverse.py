@@ -255,3 +255,29 @@ def test_auto_estimator_and_the_multiview_hint(pixel_bundle, bundle_dir, monkeyp
     for b in a:
         np.testing.assert_array_equal(a[b], one[b])
     assert len(seen) == 10  # the latent bundle never ran the pixel network
+
+
+def test_decompose_hardens_the_coverage_at_the_manifests_threshold(pixel_bundle, tmp_path):
+    """The coverage threshold belongs to the weights: decompose reads it from the bundle's pixel_inverse
+    entry (runtime/models/pixel_estimator.py coverage_threshold), the default where the entry names none."""
+    import json
+    import shutil
+
+    from diffren.runtime.models.bundle import load_bundle
+    from diffren.runtime.models.pixel_estimator import COVERAGE_THRESHOLD, PixelInverseEstimator, coverage_threshold
+    from diffren.runtime.pipelines.renderer import Renderer
+
+    assert coverage_threshold(load_bundle(pixel_bundle)) == COVERAGE_THRESHOLD  # add_graph sets none
+    rgb = _frames(F=2, H=32, W=32)
+    est = PixelInverseEstimator(load_bundle(pixel_bundle))(rgb, np.full(2, 40.0))["alpha"]
+    covered = {}
+    for q in (0.2, 0.8):
+        t = float(np.quantile(est, q))
+        b = tmp_path / f"b{q}"
+        shutil.copytree(pixel_bundle, b)
+        m = json.loads((b / "manifest.json").read_text())
+        m["graphs"]["pixel_inverse"]["coverage_threshold"] = t
+        (b / "manifest.json").write_text(json.dumps(m))
+        assert coverage_threshold(load_bundle(b)) == t
+        covered[q] = float(Renderer(load_bundle(b)).decompose(rgb, estimator="pixel", ensemble="none")["alpha"].mean())
+    assert covered[0.2] > covered[0.8] + 0.2  # ≈ 0.8 against ≈ 0.2 of the pixels

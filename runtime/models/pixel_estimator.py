@@ -19,14 +19,18 @@ from diffren.runtime.timing import StageTimer
 
 #: The bundle graph.
 PIXEL_INVERSE_GRAPH = "pixel_inverse"
-#: Where the estimated coverage counts as covered. Chosen for the shipped weights on the two tuning splits (v3,
-#: seed 710000, 40 clips; v2, seed 700000, 24 clips; `python experiments/coverage_threshold.py`,
-#: results/coverage_threshold.md): for the step-44000 weights the mean coverage error of the two is lowest at 0.4
-#: (0.008, level with 0.3–0.5 to three places; 0.115 calling every pixel covered); step 42000 was best at 0.5,
-#: step 32000 at 0.4, step 24000 at 0.2, step 18000 at 0.5, steps 16000 and 10000 at 0.4. Earlier weights were
-#: best at 0.6 (step 6000) and at 0.1 (a network trained on v3 alone, which left a fifth of the v2 frames'
-#: surfaces uncovered at ½): re-run the script when the weights change.
+#: Where the estimated coverage counts as covered, for a bundle whose ``pixel_inverse`` manifest entry names
+#: no ``coverage_threshold`` (the threshold belongs to the weights: `python experiments/coverage_threshold.py
+#: SPLITS --bundle B --set` chooses it on tuning splits and writes it into B's manifest; the shipped bundle's,
+#: results/coverage_threshold.md). 0.4 is what the first bundles with the graph were chosen at.
 COVERAGE_THRESHOLD = 0.4
+
+
+def coverage_threshold(bundle: Bundle) -> float:
+    """The bundle's coverage threshold for its ``pixel_inverse`` graph (:data:`COVERAGE_THRESHOLD` where its
+    manifest names none)."""
+    entry = bundle.manifest.get("graphs", {}).get(PIXEL_INVERSE_GRAPH, {})
+    return float(entry.get("coverage_threshold", COVERAGE_THRESHOLD))
 
 
 class PixelInverseEstimator:
@@ -54,10 +58,12 @@ class PixelInverseEstimator:
         return decode_outputs(np.ascontiguousarray(crop_frames(raw, pads).transpose(0, 3, 1, 2)))
 
 
-def premultiplied(buffers: dict[str, np.ndarray], alpha: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def premultiplied(buffers: dict[str, np.ndarray], alpha: np.ndarray | None = None,
+                  threshold: float = COVERAGE_THRESHOLD) -> dict[str, np.ndarray]:
     """The estimator's buffers premultiplied by the coverage (the given ``alpha`` ``[F, H, W, 1]``,
-    else the estimated one, hardened at :data:`COVERAGE_THRESHOLD`), with ``alpha`` itself."""
-    a = (buffers["alpha"] > COVERAGE_THRESHOLD).astype(np.float32) if alpha is None else np.asarray(alpha, np.float32)
+    else the estimated one, hardened at ``threshold``: the bundle's :func:`coverage_threshold`), with
+    ``alpha`` itself."""
+    a = (buffers["alpha"] > threshold).astype(np.float32) if alpha is None else np.asarray(alpha, np.float32)
     out = {k: (v * a).astype(np.float32) for k, v in buffers.items() if k != "alpha"}
     out["alpha"] = a
     return out

@@ -447,16 +447,17 @@ class Decompose:
 
     def _estimate_pixel(self, rgb: np.ndarray, alpha, sampled: list[str], cameras, hint=None):
         """The full-resolution network's pass (runtime/models/pixel_estimator.py): the sampled buffers and,
-        where no ``alpha`` is given, its coverage (hardened at ``COVERAGE_THRESHOLD``). ``hint``: the geometry
-        hint channels of these frames (:meth:`_pixel_hint`; None: no hint)."""
+        where no ``alpha`` is given, its coverage (hardened at the bundle's ``coverage_threshold``). ``hint``: the
+        geometry hint channels of these frames (:meth:`_pixel_hint`; None: no hint)."""
         from diffren.runtime.geometry import camera_fovs
-        from diffren.runtime.models.pixel_estimator import COVERAGE_THRESHOLD, PixelInverseEstimator
+        from diffren.runtime.models.pixel_estimator import PixelInverseEstimator, coverage_threshold
 
         channels = (None, None) if hint is None else hint
         est = PixelInverseEstimator(self.bundle, self.sampling.window, self.timer)(
             rgb, camera_fovs(cameras, len(rgb)), *channels)
         out = {b: est[b] for b in sampled}
-        return out, (None if alpha is not None else (est["alpha"] > COVERAGE_THRESHOLD).astype(np.float32))
+        cut = coverage_threshold(self.bundle)
+        return out, (None if alpha is not None else (est["alpha"] > cut).astype(np.float32))
 
     def _sample_group(self, group: list[str], cond: np.ndarray, frames: int, graph: str, steps: int,
                       sampler: str, seed: int, det: bool) -> np.ndarray:

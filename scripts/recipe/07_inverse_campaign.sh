@@ -11,7 +11,7 @@
 #      Run it again (it resumes) until the learning curve flattens (runtime/assets/bundle/TRAINING.md says which
 #      step shipped and how the campaign went; steps 28000–32000 were a branch that became the main line);
 #   3. export the promoted weights, add them to step 6's bundle, choose the coverage threshold on the two tuning
-#      splits (set runtime/models/pixel_estimator.py COVERAGE_THRESHOLD to what it prints), report held-out.
+#      splits (written into the new bundle's manifest by --set), report held-out.
 #   DATA=/work/data WORK=/work HOURS=2 bash scripts/recipe/07_inverse_campaign.sh     → $BUNDLE (default $WORK/bundle)
 set -euo pipefail
 DATA=${DATA:-/work/data}; WORK=${WORK:-/work}; PREV=${PREV:-$WORK/bundle}; BUNDLE=${BUNDLE:-$WORK/bundle_s7}
@@ -31,6 +31,7 @@ taskset -c 0 diffren train inverse-campaign --state "$STATE" --data "$DATA/v3_tr
 diffren train inverse-campaign --state "$STATE" --data "$DATA/v3_train_s16" --tune "$DATA/v3_tune" \
   --export-checkpoint "$WORK/ckpt_pixel_inverse"
 python -m diffren.export.add_graph --bundle "$PREV" --ckpt "$WORK/ckpt_pixel_inverse" --graph pixel_inverse --out "$BUNDLE"
-python experiments/coverage_threshold.py "$DATA/v3_tune" "$DATA/tune_v2" --bundle "$BUNDLE" --out "$WORK/coverage_threshold.md"
+python experiments/coverage_threshold.py "$DATA/v3_tune" "$DATA/tune_v2" --bundle "$BUNDLE" --set \
+  --out "$WORK/coverage_threshold.md"
 python experiments/estimator_compare.py --bundle "$BUNDLE" --out "$WORK/inverse_estimators.md" \
   --run pixel:"$DATA/v3_heldout":estimator=pixel
