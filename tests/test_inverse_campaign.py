@@ -129,6 +129,11 @@ def test_short_campaign_scores_promotes_and_resumes(clips, tmp_path):
     assert np.isfinite(rep["campaign"]["video"]["relight_psnr"])
     assert np.isfinite(rep["shipped"]["video"]["normal_object_deg"])
     assert (tmp_path / "heldout.md").read_text().count("\n| ") == 3  # header and two models
+    # the figure to beat, shown under the learning curve
+    shipped = C.write_shipped(tmp_path / "state", clips / "tune")
+    assert json.loads(shipped.read_text())["video"]["normal_object_deg"] == rep["shipped"]["video"]["normal_object_deg"]
+    C.write_curve_md(tmp_path / "state" / "curve.jsonl", tmp_path / "curve.md")
+    assert "The shipped bundle's default decomposition" in (tmp_path / "curve.md").read_text()
     # the shipped checkpoint names the promoted step and the core-hours at its figures, not the campaign's now
     from diffren.train.checkpoint import read_checkpoint_meta
 

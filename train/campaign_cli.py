@@ -51,12 +51,17 @@ def add_parser(sub) -> None:
     p.add_argument("--export-checkpoint", default=None, metavar="CKPT_DIR",
                    help="write the promoted EMA weights as CKPT_DIR/pixel_inverse.{json,safetensors} (for "
                         "`diffren export`) and exit")
+    p.add_argument("--score-shipped", nargs="?", const="", default=None, metavar="BUNDLE",
+                   help="score a bundle's default decomposition (the shipped one unless named) on the --tune split, "
+                        "write it to STATE/shipped.json (the figure the campaign's network has to beat, shown "
+                        "under the learning curve) and exit")
     p.add_argument("--export-resume", default=None, metavar="DIR",
                    help="write the committed resume point (EMA weights + state JSON) to DIR and exit")
 
 
 def run_cli(args) -> int:
-    from .inverse_campaign import Campaign, CampaignArgs, export_checkpoint, export_resume, report_heldout
+    from .inverse_campaign import (Campaign, CampaignArgs, export_checkpoint, export_resume, report_heldout,
+                                  write_shipped)
 
     if args.report_heldout:
         report_heldout(Path(args.state), Path(args.report_heldout), Path(args.report_md), args.threads)
@@ -64,6 +69,9 @@ def run_cli(args) -> int:
         return 0
     if args.export_checkpoint:
         print(export_checkpoint(Path(args.state), Path(args.export_checkpoint)))
+        return 0
+    if args.score_shipped is not None:
+        print(write_shipped(Path(args.state), Path(args.tune), args.score_shipped or None, args.threads))
         return 0
     if args.export_resume:
         print(export_resume(Path(args.state), Path(args.export_resume)))

@@ -989,6 +989,19 @@ def report_heldout(state_dir: Path, split: Path, out_md: Path, threads: int = 1)
     return res
 
 
+def write_shipped(state_dir: Path, split: Path, bundle: str | None = None, threads: int = 1) -> Path:
+    """A bundle's default decomposition (:func:`score_shipped`) on the tuning split, as
+    ``state_dir/shipped.json``: the figure the campaign's network has to beat to be shipped."""
+    pool = ClipPool(state_dir / "tune_cache")
+    pool.refresh(split, 10 ** 6)
+    res = score_shipped(_mark_floors(split, pool), split, bundle=bundle, threads=threads)
+    if bundle:
+        res["bundle"] = str(bundle)
+    state_dir.mkdir(parents=True, exist_ok=True)
+    (state_dir / "shipped.json").write_text(json.dumps(res, indent=1))
+    return state_dir / "shipped.json"
+
+
 def export_checkpoint(state_dir: Path, ckpt_dir: Path, which: str = "best") -> Path:
     """The promoted (``best``) or latest EMA weights as a ``pixel_inverse`` checkpoint (train/checkpoint.py)
     that ``diffren export`` puts in a bundle, with how they were trained."""
