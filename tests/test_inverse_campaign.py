@@ -301,3 +301,30 @@ def test_the_resume_point_keeps_the_promoted_weights_or_scores_the_resumed_ones(
     assert st["best"]["step"] == 3 and st["best"]["replaced"]["step"] == 2
     assert np.isfinite(st["best"]["normal_object_deg"]) and st["best"]["per_clip"]["names"]
     assert (tmp_path / "state" / "best" / "ema.safetensors").is_file()
+
+
+def test_a_decay_branch_lets_the_rate_fall_to_zero_and_scores_its_end(clips, tmp_path):
+    """--decay-steps N on a copy of the state: the learning rate falls linearly from where the branch starts
+    to 0 over N steps, the run stops there with its EMA scored (a curve row naming the decay), and a resumed
+    branch goes on with the decay it started."""
+    import shutil
+
+    small = PixelInverseConfig(widths=(8, 16, 16, 32, 32), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
+                               head_channels=8)
+    a = C.CampaignArgs(state=str(tmp_path / "main"), data=str(clips / "train"), tune=str(clips / "tune"), clips=2,
+                       window=2, max_steps=2, eval_at=(100,), no_render=True, warmup=1, ckpt_every=100,
+                       precision="fp32", relight=False)
+    C.Campaign(a, config=small).run()
+    shutil.copytree(tmp_path / "main", tmp_path / "branch")
+    a.state, a.decay_steps, a.max_steps = str(tmp_path / "branch"), 4, 10 ** 9
+    a.hours = 0.0  # stopped at once: the branch's start is recorded, no step taken
+    st = C.Campaign(a, config=small).run()
+    assert st["decay"] == {"from": 2, "steps": 4} and st["step"] == 2
+    a.hours = 1.0
+    camp = C.Campaign(a, config=small)
+    st = camp.run()
+    assert st["step"] == 6 and st["decay"]["from"] == 2  # resumed: the decay it started, not a new one
+    assert [camp._decay_factor(s) for s in (2, 3, 5, 6)] == [1.0, 0.75, 0.25, 0.0]
+    assert camp.opt.param_groups[0]["lr"] == pytest.approx(a.lr * 0.25)  # the last step's rate
+    rows = [json.loads(l) for l in (tmp_path / "branch" / "curve.jsonl").read_text().splitlines()]
+    assert rows[-1]["step"] == 6 and rows[-1]["decay"] == {"from": 2, "steps": 4}

@@ -33,6 +33,9 @@ def add_parser(sub) -> None:
     p.add_argument("--metallic-weight", type=float, default=None, metavar="W",
                    help="the metallic classification's weight in the total loss (default 0.5, "
                         "train/inverse_campaign.py METALLIC_WEIGHT)")
+    p.add_argument("--decay-steps", type=int, default=0, metavar="N",
+                   help="a decay branch (run it on a copy of the state): the learning rate falls linearly to 0 "
+                        "over N steps from where it starts, the EMA weights are scored at the end, and it stops")
     p.add_argument("--kind", default="v3")
     p.add_argument("--curve-md", default=None, help="also write the learning curve as Markdown here")
     p.add_argument("--no-render", action="store_true", help="render no clips (train on the ones there are and on those a renderer beside it writes)")

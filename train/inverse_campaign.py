@@ -23,6 +23,11 @@ One process does everything, so that the campaign's compute is one core's:
    path-traced twins) nor the albedo si-PSNR drops;
 5. **state** — ``DIR/last`` (weights, EMA, optimiser, step, core-seconds, RNG) every checkpoint and on
    SIGTERM/SIGINT; :func:`export_resume` writes the committed resume point (EMA weights + JSON).
+
+The learning rate stays constant after its warm-up, so the campaign can go on for as long as it pays; a
+**decay branch** (``decay_steps``, warmup–stable–decay) starts from a copy of the state, lets the rate fall
+linearly to 0 over that many steps, scores the EMA weights at its end and stops: a candidate to ship, while
+the main line trains on at the constant rate.
 """
 from __future__ import annotations
 
@@ -96,6 +101,7 @@ class CampaignArgs:
     precision: str = "auto"
     object_normal_weight: float = 0.0
     metallic_weight: float = METALLIC_WEIGHT
+    decay_steps: int = 0
 
 
 # --------------------------------------------------------------------------- data
@@ -675,6 +681,7 @@ class Campaign:
                "train_clips": self.state.get("train_clips", 0), **m, "eval_seconds": round(time.time() - w0, 1),
                "steps_by_precision": dict(self._steps_by_precision()), "hint_version": HINT_VERSION,
                "object_normal_weight": self.a.object_normal_weight, "metallic_weight": self.a.metallic_weight,
+               **({"decay": self.state["decay"]} if self.state.get("decay") else {}),
                "renderer": self.relight.renderer_id if self.relight is not None else None}
         best = self.state.get("best")
         v = m["video"]
@@ -792,9 +799,16 @@ class Campaign:
         deadline = time.time() + a.hours * 3600
         c0 = time.process_time()
         last_render = self.state["step"]
-        while not self.stop and time.time() < deadline and self.state["step"] < a.max_steps:
+        max_steps = a.max_steps
+        if a.decay_steps > 0:  # a decay branch: resumed, it goes on with the decay it started
+            decay = self.state.setdefault("decay", {"from": self.state["step"], "steps": int(a.decay_steps)})
+            max_steps = min(max_steps, decay["from"] + decay["steps"])
+            print(f"[campaign] decay branch: the learning rate falls to 0 from step {decay['from']} to "
+                  f"{decay['from'] + decay['steps']}", flush=True)
+        last_eval = None
+        while not self.stop and time.time() < deadline and self.state["step"] < max_steps:
             step = self.state["step"]
-            lr = a.lr * min(1.0, (step + 1) / a.warmup)
+            lr = a.lr * min(1.0, (step + 1) / a.warmup) * self._decay_factor(step)
             for g in self.opt.param_groups:
                 g["lr"] = lr
             self.net.train()
@@ -821,6 +835,7 @@ class Campaign:
                     tune = _mark_floors(Path(a.tune), tune_pool)  # a split still being rendered: the curve's
                     # rows name how many clips they scored
                 self.evaluate_and_record(tune)
+                last_eval = step
                 c0 = time.process_time()
             if step % a.ckpt_every == 0:
                 self.save()
@@ -835,8 +850,14 @@ class Campaign:
             self.state["train_clips"] = len(pool.clips)
             if extra is not None:
                 self.state["extra_clips"] = len(extra.clips)
+        if a.decay_steps > 0 and self.state["step"] >= max_steps and last_eval != self.state["step"]:
+            self.evaluate_and_record(tune)  # the decayed weights: the branch's figure
         self.save()
         return self.state
+
+    def _decay_factor(self, step: int) -> float:
+        d = self.state.get("decay")
+        return 1.0 if not d else max(0.0, 1.0 - (step - d["from"]) / d["steps"])
 
     def _steps_by_precision(self) -> dict:
         # steps taken before the precision was recorded ran in float32
