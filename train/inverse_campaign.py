@@ -800,7 +800,7 @@ class Campaign:
         c0 = time.process_time()
         last_render = self.state["step"]
         max_steps = a.max_steps
-        if a.decay_steps > 0:  # a decay branch: resumed, it goes on with the decay it started
+        if a.decay_steps > 0 or self.state.get("decay"):  # a decay branch: resumed, it goes on with its decay
             decay = self.state.setdefault("decay", {"from": self.state["step"], "steps": int(a.decay_steps)})
             max_steps = min(max_steps, decay["from"] + decay["steps"])
             print(f"[campaign] decay branch: the learning rate falls to 0 from step {decay['from']} to "
@@ -850,7 +850,7 @@ class Campaign:
             self.state["train_clips"] = len(pool.clips)
             if extra is not None:
                 self.state["extra_clips"] = len(extra.clips)
-        if a.decay_steps > 0 and self.state["step"] >= max_steps and last_eval != self.state["step"]:
+        if self.state.get("decay") and self.state["step"] >= max_steps and last_eval != self.state["step"]:
             self.evaluate_and_record(tune)  # the decayed weights: the branch's figure
         self.save()
         return self.state
