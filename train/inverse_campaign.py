@@ -486,13 +486,24 @@ def evaluate(net: PixelInverseNet, tune_clips: list[dict], per_frame: bool = Tru
     if hinted:
         out["hint"], out["no_hint_same_clips"] = _aggregate(hinted), _aggregate(unhinted)
     out["clips"] = len(video)
-    out["per_clip"] = {"names": [str(c["name"]) for c in tune_clips],
-                       **{k: [float(m.get(k, float("nan"))) for m in video] for k in PAIRED}}
+    out["per_clip"] = per_clip_figures(tune_clips, video)
     return out
+
+
+def per_clip_figures(clips: list[dict], rows: list[dict], keys: tuple[str, ...] | None = None) -> dict:
+    """The clips' names and, per key (default :data:`PAIRED`), each clip's figure: what a clip-by-clip
+    comparison of two models on the same clips takes (:func:`promotes`, experiments/paired_compare.py)."""
+    keys = PAIRED if keys is None else keys
+    return {"names": [str(c["name"]) for c in clips],
+            **{k: [float(m.get(k, float("nan"))) for m in rows] for k in keys}}
 
 
 #: The figures that must not get worse for a promotion, compared clip by clip (:func:`promotes`).
 PAIRED = ("relight_psnr", "albedo_si_psnr")
+#: The figures kept clip by clip for a bundle (:func:`score_shipped`): a candidate is compared with the shipped
+#: bundle on them, clip by clip (experiments/paired_compare.py).
+SHIP_KEYS = ("normal_object_deg", "normal_all_deg", "relight_psnr", "albedo_si_psnr", "metallic_rmse",
+             "roughness_rmse", "depth_absrel_ss")
 
 
 def promotes(now: dict, best: dict | None, now_clips: dict | None = None, best_clips: dict | None = None) -> bool:
@@ -564,7 +575,8 @@ def score_shipped(tune_clips: list[dict], split: Path, bundle=None, threads: int
             floorless.append(m)
     ran = renderer.decomposer.auto_estimator(det=True) if estimator == "auto" else estimator
     out = {"video": _aggregate(rows), "clips": len(rows), "date": _now(),
-           "how": f"{ran} estimator, det., post-stages, " + ("as 8-bit footage" if footage else "the clip's cameras")}
+           "how": f"{ran} estimator, det., post-stages, " + ("as 8-bit footage" if footage else "the clip's cameras"),
+           "per_clip": per_clip_figures(tune_clips, rows, SHIP_KEYS)}
     if floorless:
         out["floorless"] = _aggregate(floorless)
     return out
