@@ -328,3 +328,41 @@ def test_a_decay_branch_lets_the_rate_fall_to_zero_and_scores_its_end(clips, tmp
     assert camp.opt.param_groups[0]["lr"] == pytest.approx(a.lr * 0.25)  # the last step's rate
     rows = [json.loads(l) for l in (tmp_path / "branch" / "curve.jsonl").read_text().splitlines()]
     assert rows[-1]["step"] == 6 and rows[-1]["decay"] == {"from": 2, "steps": 4}
+
+
+def test_rollback_to_best_makes_the_promoted_weights_the_main_line(clips, tmp_path):
+    """--rollback-to-best: the state's network and EMA become the promoted weights, the optimiser state goes,
+    the step count goes on and the state says when, to which step and why."""
+    from safetensors.torch import load_file
+
+    small = PixelInverseConfig(widths=(8, 16, 16, 32, 32), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
+                               head_channels=8)
+    a = C.CampaignArgs(state=str(tmp_path / "state"), data=str(clips / "train"), tune=str(clips / "tune"), clips=2,
+                       window=2, max_steps=3, eval_at=(1,), no_render=True, warmup=1, ckpt_every=100,
+                       precision="fp32", relight=False)
+    C.Campaign(a, config=small).run()  # promoted at step 1, stopped at 3
+    best = load_file(str(tmp_path / "state" / "best" / "ema.safetensors"))
+    st = C.rollback_to_best(tmp_path / "state", "a test")
+    assert st["rollbacks"][-1]["at"] == 3 and st["rollbacks"][-1]["to"] == 1 and st["rollbacks"][-1]["why"] == "a test"
+    assert not (tmp_path / "state" / "last" / "optim.pt").exists()
+    camp = C.Campaign(a, config=small)
+    assert camp.state["step"] == 3
+    for k, v in camp.net.state_dict().items():
+        assert torch.equal(v, best[k]) and torch.equal(camp.ema.model.state_dict()[k], best[k])
+    with pytest.raises(C.DiffrenError, match="no promoted weights"):
+        (tmp_path / "state" / "best" / "ema.safetensors").unlink()
+        C.rollback_to_best(tmp_path / "state", "again")
+
+
+def test_min_clips_renders_before_the_first_step(clips, tmp_path):
+    """--min-clips N: a data directory with fewer clips is rendered up to N (the synth CLI, the campaign's
+    seed) before any step is taken."""
+    data = tmp_path / "train"  # empty: the first render gives render_clips, --min-clips the rest
+    small = PixelInverseConfig(widths=(8, 16, 16, 32, 32), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
+                               head_channels=8)
+    a = C.CampaignArgs(state=str(tmp_path / "state"), data=str(data), tune=str(clips / "tune"), clips=2, window=2,
+                       max_steps=1, eval_at=(100,), warmup=1, ckpt_every=100, precision="fp32", relight=False,
+                       min_clips=3, render_clips=1, render_every=10 ** 6, spp=1, aov_spp=1)
+    st = C.Campaign(a, config=small).run()
+    assert st["train_clips"] == 3 and (data / "clip_00002" / "clip.json").is_file() and st["step"] == 1
+    assert st["render_seconds"] > 0

@@ -33,6 +33,12 @@ def add_parser(sub) -> None:
     p.add_argument("--metallic-weight", type=float, default=None, metavar="W",
                    help="the metallic classification's weight in the total loss (default 0.5, "
                         "train/inverse_campaign.py METALLIC_WEIGHT)")
+    p.add_argument("--min-clips", type=int, default=0, metavar="N",
+                   help="render until the data directory holds N training clips before taking a step (a lost "
+                        "data directory grows back first: a few clips are fitted, not learnt from); default 0")
+    p.add_argument("--rollback-to-best", default=None, metavar="WHY",
+                   help="make the promoted weights the state's network and EMA (the optimiser state goes; the "
+                        "state records the rollback and WHY) and exit")
     p.add_argument("--decay-steps", type=int, default=0, metavar="N",
                    help="a decay branch (run it on a copy of the state): the learning rate falls linearly to 0 "
                         "over N steps from where it starts, the EMA weights are scored at the end, and it stops")
@@ -64,7 +70,7 @@ def add_parser(sub) -> None:
 
 def run_cli(args) -> int:
     from .inverse_campaign import (Campaign, CampaignArgs, export_checkpoint, export_resume, report_heldout,
-                                  write_shipped)
+                                  rollback_to_best, write_shipped)
 
     if args.report_heldout:
         report_heldout(Path(args.state), Path(args.report_heldout), Path(args.report_md), args.threads)
@@ -72,6 +78,10 @@ def run_cli(args) -> int:
         return 0
     if args.export_checkpoint:
         print(export_checkpoint(Path(args.state), Path(args.export_checkpoint)))
+        return 0
+    if args.rollback_to_best is not None:
+        st = rollback_to_best(Path(args.state), args.rollback_to_best)
+        print(f"{args.state}: the network and EMA are step {st['best']['step']}'s again (at step {st['step']})")
         return 0
     if args.score_shipped is not None:
         print(write_shipped(Path(args.state), Path(args.tune), args.score_shipped or None, args.threads))

@@ -102,6 +102,7 @@ class CampaignArgs:
     object_normal_weight: float = 0.0
     metallic_weight: float = METALLIC_WEIGHT
     decay_steps: int = 0
+    min_clips: int = 0
 
 
 # --------------------------------------------------------------------------- data
@@ -807,8 +808,16 @@ class Campaign:
                   f"{a.aov_spp} --threads 1", flush=True)
         for s in (signal.SIGTERM, signal.SIGINT):
             signal.signal(s, self._on_signal)
-        precision = self._resolve_precision(pool, extra)
         deadline = time.time() + a.hours * 3600
+        while not a.no_render and len(pool.clips) < min(a.min_clips, a.max_train_clips) and not self.stop \
+                and time.time() < deadline:  # a data directory being rebuilt: too few clips to train on yet
+            print(f"[campaign] {len(pool.clips)} training clips, fewer than --min-clips {a.min_clips}: rendering "
+                  f"before training", flush=True)
+            self.render_more(min(len(pool.names) + 4 * a.render_clips, a.min_clips))
+            if not pool.refresh(Path(a.data), a.max_train_clips):
+                break  # the renderer adds none: train on what there is
+        self.state["train_clips"] = len(pool.clips)
+        precision = self._resolve_precision(pool, extra)
         c0 = time.process_time()
         last_render = self.state["step"]
         max_steps = a.max_steps
@@ -1060,6 +1069,26 @@ def export_checkpoint(state_dir: Path, ckpt_dir: Path, which: str = "best") -> P
              "core_hours": hours, "args": meta.get("args"),
              "tuning": info.get("metrics"), "exposure_reference": EXPOSURE_REFERENCE}
     return save_checkpoint(ckpt_dir, "pixel_inverse", net, config, extra)
+
+
+def rollback_to_best(state_dir: Path, why: str) -> dict:
+    """The main line goes on from the promoted weights: ``last``'s network and EMA become ``best``'s, the
+    optimiser state goes (its moments belong to the weights left behind), and the state records the rollback
+    (``rollbacks``: at which step, to which, why). The step count and the core-hours go on: the steps
+    trained since the best were spent."""
+    from safetensors.torch import load_file, save_file
+
+    last, best = state_dir / "last", state_dir / "best" / "ema.safetensors"
+    st = json.loads((last / "state.json").read_text())
+    if not st.get("best") or not best.is_file():
+        raise DiffrenError(f"{state_dir}: no promoted weights to go back to")
+    w = load_file(str(best))
+    for name in ("model.safetensors", "ema.safetensors"):
+        save_file({k: v.contiguous() for k, v in w.items()}, str(last / name))
+    (last / "optim.pt").unlink(missing_ok=True)
+    st.setdefault("rollbacks", []).append({"at": st["step"], "to": st["best"]["step"], "why": why, "date": _now()})
+    (last / "state.json").write_text(json.dumps(st, indent=1, default=str))
+    return st
 
 
 def export_resume(state_dir: Path, out: Path) -> Path:
