@@ -345,6 +345,8 @@ def test_rollback_to_best_makes_the_promoted_weights_the_main_line(clips, tmp_pa
     st = C.rollback_to_best(tmp_path / "state", "a test")
     assert st["rollbacks"][-1]["at"] == 3 and st["rollbacks"][-1]["to"] == 1 and st["rollbacks"][-1]["why"] == "a test"
     assert not (tmp_path / "state" / "last" / "optim.pt").exists()
+    C.write_curve_md(tmp_path / "state" / "curve.jsonl", tmp_path / "curve.md")
+    assert "At step 3" in (md := (tmp_path / "curve.md").read_text()) and "of step 1 (`--rollback-to-best`): a test" in md
     camp = C.Campaign(a, config=small)
     assert camp.state["step"] == 3
     for k, v in camp.net.state_dict().items():

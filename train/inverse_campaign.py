@@ -971,6 +971,10 @@ def write_curve_md(curve: Path, out: Path) -> None:
         lines += ["", f"Training steps to step {rows[-1]['step']} by the forward's precision (train/precision.py: "
                       f"bfloat16 autocast where the CPU trains faster with it): float32 {sp.get('fp32', 0)}, "
                       f"bfloat16 {sp.get('bf16', 0)}."]
+    state = curve.parent / "last" / "state.json"
+    for r in (json.loads(state.read_text()).get("rollbacks", []) if state.is_file() else []):
+        lines += ["", f"At step {r['at']} ({r['date']}) the main line went back to the promoted weights of step "
+                      f"{r['to']} (`--rollback-to-best`): {r['why']}."]
     shipped = curve.with_name("shipped.json")
     if shipped.is_file():  # the figure to beat: the shipped bundle's default decomposition, same clips
         b = json.loads(shipped.read_text())
