@@ -25,7 +25,8 @@ STATE=${STATE:-$WORK/campaign/inverse}; HOURS=${HOURS:-2}
   --frames 8 --spp 32
 # 2. (taskset -c 0 keeps it on one core; run again to go on)
 taskset -c 0 diffren train inverse-campaign --state "$STATE" --data "$DATA/v3_train_s16" --tune "$DATA/v3_tune" \
-  --extra-data "$DATA/train_v2" --extra-share 0.4 --object-normal-weight 2 --hours "$HOURS" --threads 1 \
+  --extra-data "$DATA/train_v2" --extra-share 0.4 --object-normal-weight 2 --min-clips 1000 --hours "$HOURS" \
+  --threads 1 \
   --curve-md results/inverse_campaign/curve.md
 # 3.
 diffren train inverse-campaign --state "$STATE" --data "$DATA/v3_train_s16" --tune "$DATA/v3_tune" \
