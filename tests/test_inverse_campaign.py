@@ -283,7 +283,8 @@ def test_the_resume_point_keeps_the_promoted_weights_or_scores_the_resumed_ones(
     small = PixelInverseConfig(widths=(8, 16, 16, 32, 32), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
                                head_channels=8)
     a = C.CampaignArgs(state=str(tmp_path / "state"), data=str(clips / "train"), tune=str(clips / "tune"), clips=2,
-                       window=2, max_steps=3, eval_at=(2,), no_render=True, warmup=1, ckpt_every=100, precision="fp32")
+                       window=2, max_steps=3, eval_at=(2,), no_render=True, warmup=1, ckpt_every=100, precision="fp32",
+                       relight=False)
     C.Campaign(a, config=small).run()  # promoted at step 2, stopped at 3
     best = load_file(str(tmp_path / "state" / "best" / "ema.safetensors"))
     out = C.export_resume(tmp_path / "state", tmp_path / "resume")
