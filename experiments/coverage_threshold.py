@@ -77,9 +77,11 @@ def main(argv=None) -> int:
     if a.set:
         import json
 
+        from diffren.runtime.models.pixel_estimator import PIXEL_INVERSE_GRAPH
+
         mpath = Path(a.bundle) / "manifest.json"
         m = json.loads(mpath.read_text())
-        m["graphs"]["pixel_inverse"]["coverage_threshold"] = float(best)
+        m["graphs"][PIXEL_INVERSE_GRAPH]["coverage_threshold"] = float(best)
         mpath.write_text(json.dumps(m, indent=1))
         lines[-1] += f" Written into {mpath} (graphs.pixel_inverse.coverage_threshold)."
     a.out.write_text("\n".join(lines) + "\n")

@@ -703,16 +703,7 @@ class Campaign:
         better = promotes(v, best, clips, (best or {}).get("per_clip"))
         row["promoted"] = bool(better)
         if better:
-            from safetensors.torch import save_file
-
-            b = self.dir / "best"
-            b.mkdir(exist_ok=True)
-            save_file({k: v_.contiguous() for k, v_ in self.ema.model.state_dict().items()},
-                      str(b / "ema.safetensors"))
-            self.state["best"] = {"step": self.state["step"], **v, "per_clip": clips,
-                                  "renderer": row["renderer"]}
-            (b / "state.json").write_text(json.dumps({"step": self.state["step"], "metrics": m,
-                                                      "config": asdict(self.net.config)}, indent=1))
+            self._save_best(m, row["renderer"])
         with open(self.dir / "curve.jsonl", "a") as f:
             f.write(json.dumps(row) + "\n")
         print(f"[campaign] step {row['step']}: normals obj {v['normal_object_deg']:.2f}° all "
@@ -721,6 +712,18 @@ class Campaign:
               f"{v['roughness_rmse_mean']:.3f}){' PROMOTED' if better else ''}", flush=True)
         if self.a.curve_md:
             write_curve_md(self.dir / "curve.jsonl", Path(self.a.curve_md))
+
+    def _save_best(self, m: dict, renderer: str | None, **extra) -> None:
+        """The EMA weights as ``DIR/best`` with their figures ``m`` (:func:`evaluate`), and the state's best."""
+        from safetensors.torch import save_file
+
+        b = self.dir / "best"
+        b.mkdir(exist_ok=True)
+        save_file({k: v.contiguous() for k, v in self.ema.model.state_dict().items()}, str(b / "ema.safetensors"))
+        self.state["best"] = {"step": self.state["step"], **m["video"], "per_clip": m["per_clip"],
+                              "renderer": renderer, **extra}
+        (b / "state.json").write_text(json.dumps({"step": self.state["step"], "metrics": m,
+                                                  "config": asdict(self.net.config)}, indent=1))
 
     def _score_best_per_clip(self, tune: list[dict]) -> None:
         """A best from before per-clip figures were kept, whose tuning clips changed, or whose relighting was
@@ -759,22 +762,14 @@ class Campaign:
         resumed weights are scored on the tuning clips with this bundle's renderer and become the figure to
         beat, with the promoted step's figures kept beside it (``replaced``); a later step is promoted only
         when it beats weights that are here to ship."""
-        from safetensors.torch import save_file
-
         old = self.state["best"]
         if self.relight is None and self.a.relight:
             self.relight = RelightScorer(Path(self.a.tune))
         w0 = time.time()
         m = evaluate(self.ema.model.eval(), tune, per_frame=False, relight=self.relight)
         self.state["core_seconds"] += time.time() - w0
-        b = self.dir / "best"
-        b.mkdir(exist_ok=True)
-        save_file({k: v.contiguous() for k, v in self.ema.model.state_dict().items()}, str(b / "ema.safetensors"))
-        self.state["best"] = {"step": self.state["step"], **m["video"], "per_clip": m["per_clip"],
-                              "renderer": self.relight.renderer_id if self.relight is not None else None,
-                              "replaced": {k: v for k, v in old.items() if k != "per_clip"}}
-        (b / "state.json").write_text(json.dumps({"step": self.state["step"], "metrics": m,
-                                                  "config": asdict(self.net.config)}, indent=1))
+        self._save_best(m, self.relight.renderer_id if self.relight is not None else None,
+                        replaced={k: v for k, v in old.items() if k != "per_clip"})
         v = m["video"]
         print(f"[campaign] the promoted weights of step {old['step']} are not in the resume point: the resumed "
               f"weights (step {self.state['step']}) scored {v['normal_object_deg']:.2f}° object normals, relight "

@@ -58,12 +58,10 @@ class PixelInverseEstimator:
         return decode_outputs(np.ascontiguousarray(crop_frames(raw, pads).transpose(0, 3, 1, 2)))
 
 
-def premultiplied(buffers: dict[str, np.ndarray], alpha: np.ndarray | None = None,
-                  threshold: float = COVERAGE_THRESHOLD) -> dict[str, np.ndarray]:
+def premultiplied(buffers: dict[str, np.ndarray], alpha: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The estimator's buffers premultiplied by the coverage (the given ``alpha`` ``[F, H, W, 1]``,
-    else the estimated one, hardened at ``threshold``: the bundle's :func:`coverage_threshold`), with
-    ``alpha`` itself."""
-    a = (buffers["alpha"] > threshold).astype(np.float32) if alpha is None else np.asarray(alpha, np.float32)
+    else the estimated one, hardened at :data:`COVERAGE_THRESHOLD`), with ``alpha`` itself."""
+    a = (buffers["alpha"] > COVERAGE_THRESHOLD).astype(np.float32) if alpha is None else np.asarray(alpha, np.float32)
     out = {k: (v * a).astype(np.float32) for k, v in buffers.items() if k != "alpha"}
     out["alpha"] = a
     return out

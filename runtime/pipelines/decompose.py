@@ -330,8 +330,7 @@ class Decompose:
         opts = options if options is not None else DecomposeOptions()
         if opts.estimator == "auto":
             opts = replace(opts, estimator=self.auto_estimator(opts.det))
-        if opts.ensemble == "auto":
-            opts = replace(opts, ensemble=resolve_ensemble(opts.ensemble, opts.estimator))
+        opts = replace(opts, ensemble=resolve_ensemble(opts.ensemble, opts.estimator))
         n0 = len(self.timer.records)
         # 1. check the inputs, before any work
         frames, alpha = self.check_inputs(rgb, opts, alpha, light)
