@@ -142,21 +142,10 @@ def test_no_hint_rather_than_a_wrong_one(case):
         assert rec["median_parallax_deg"] < MultiViewConfig().min_parallax_deg
 
 
-def _angle(a, b):
-    return float(np.degrees(np.arccos(np.clip(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)), -1, 1))))
-
-
 def _pose_errors(cams, est):
-    M0 = np.linalg.inv(cams[0].cam_to_world)
-    out = []
-    for j in range(1, len(cams)):
-        true = M0 @ cams[j].cam_to_world
-        got = est[j].cam_to_world
-        dR = got[:3, :3].T @ true[:3, :3]
-        rot_err = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
-        rot = float(np.degrees(np.arccos(np.clip((np.trace(true[:3, :3]) - 1) / 2, -1, 1))))
-        out.append((rot_err, rot, _angle(got[:3, 3], true[:3, 3])))
-    return out
+    from diffren.runtime.stages.poses import pose_errors
+
+    return pose_errors(cams, est)
 
 
 def test_footage_poses_follow_the_true_ones_up_to_scale():

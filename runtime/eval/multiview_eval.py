@@ -13,7 +13,10 @@ Per clip whose camera moves (the generator's orbit and dolly paths; pans turn ab
   view (the true one where it is known is not given): abs-rel after each frame's scale and shift, and after
   one scale for the whole clip;
 
-with the fraction of covered pixels that carry a confident hint, and the time per clip.
+with the fraction of covered pixels that carry a confident hint, and the time per clip; and the estimated poses
+against the clip's true cameras (runtime/stages/poses.py ``pose_errors``: the worst frame's rotation error and
+translation direction error), at the assumed 40° and, to separate the estimator's error from the assumed
+focal length's, with the clip's own field of view.
 """
 from __future__ import annotations
 
@@ -75,7 +78,7 @@ def known_scores(hint, cov: np.ndarray, Z: np.ndarray) -> dict:
 
 def clip_scores(clip, method: str = "flow", **config) -> dict | None:
     from diffren.runtime.stages.multiview import MultiViewConfig, MultiViewDepth
-    from diffren.runtime.stages.poses import estimate_poses
+    from diffren.runtime.stages.poses import estimate_poses, pose_errors
 
     s = clip.meta.get("synth", {})
     if not moving_camera(clip):
@@ -93,6 +96,13 @@ def clip_scores(clip, method: str = "flow", **config) -> dict | None:
         out.update(hinted=0.0, why=rec["why"])
     video = _as_video(clip.buffers["rgb"])
     cams, prec = estimate_poses(video, 40.0)
+    for key, fov in (("pose40", 40.0), ("pose_fov", float(clip.cameras[0].fov_y_deg))):
+        est = cams if key == "pose40" else estimate_poses(video, fov)[0]
+        if est is not None:
+            errs = pose_errors(clip.cameras, est)
+            out[key] = {"rot_err_max": max(e[0] for e in errs), "rot_max": max(e[1] for e in errs),
+                        "dir_err_max": max(e[2] for e in errs)}
+    out["fov_y_deg"] = float(clip.cameras[0].fov_y_deg)
     if cams is not None:
         hv, _ = stage(video, cams)
         if hv is not None:
@@ -120,9 +130,16 @@ def evaluate(split: Path, max_clips: int | None = None, method: str = "flow", **
     keys = ("hinted", "known_ss", "known_metric", "video_hinted", "video_ss", "video_scale", "seconds")
     from diffren.runtime.cpu import isa_summary
 
+    poses = {}
+    for key in ("pose40", "pose_fov"):
+        got = [r[key] for r in rows if key in r]
+        poses[key] = {"estimated": len(got), "median_rot_err_max": float(np.median([g["rot_err_max"] for g in got]))
+                      if got else float("nan"), "median_dir_err_max": float(np.median([g["dir_err_max"] for g in got]))
+                      if got else float("nan"), "within_target": sum(g["rot_err_max"] < 1.0 and g["dir_err_max"] < 3.0
+                                                                      for g in got)}
     return {"split": str(split), "clips": len(rows), "date": time.strftime("%Y-%m-%d"), "method": method,
             "config": config, "cpu": isa_summary(), "rows": rows,
-            "mean": {k: mean(k) for k in keys}}
+            "mean": {k: mean(k) for k in keys}, "poses": poses}
 
 
 def markdown(res: dict) -> str:
@@ -142,13 +159,28 @@ def markdown(res: dict) -> str:
              "(metric) |",
              f"| from an 8-bit video, poses estimated | {100 * m['video_hinted']:.0f} % | {m['video_ss']:.3f} | "
              f"{m['video_scale']:.3f} (one scale) |", "",
-             f"Time per 8-frame clip (the stage with known cameras, one thread): {m['seconds']:.2f} s.", "",
-             "| clip | layout | path | hint | known: ss / metric | video: hint, ss / scale |", "|---|---|---|---|---|---|"]
+             f"Time per 8-frame clip (the stage with known cameras, one thread): {m['seconds']:.2f} s.", ""]
+    if "poses" in res:
+        lines += ["Poses estimated from the 8-bit video against the clip's cameras (the worst frame of each clip; medians "
+                  "over the clips that get poses; the target is rotation within 1° and translation direction within 3°):",
+                  "", "| field of view | clips with poses | rotation error ° | translation direction error ° | "
+                  "clips within the target |", "|---|---|---|---|---|"]
+        for key, name in (("pose40", "assumed 40° (footage)"), ("pose_fov", "the clip's own")):
+            q = res["poses"][key]
+            lines.append(f"| {name} | {q['estimated']} | {q['median_rot_err_max']:.2f} | {q['median_dir_err_max']:.2f} | "
+                         f"{q['within_target']} |")
+        lines.append("")
+    lines += ["| clip | layout | path | fov ° | hint | known: ss / metric | video: hint, ss / scale | poses at 40°: "
+              "rot / dir ° | own fov: rot / dir ° (of rot °) |", "|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         known = f"{r['known_ss']:.3f} / {r['known_metric']:.3f}" if "known_ss" in r else r.get("why", "")
         video = (f"{100 * r['video_hinted']:.0f} %, {r['video_ss']:.3f} / {r['video_scale']:.3f}" if "video_ss" in r
                  else r.get("video_why", "no hint"))
-        lines.append(f"| {r['name']} | {r['layout']} | {r['camera_path']} | {100 * r['hinted']:.0f} % | {known} | {video} |")
+        pz = ["—" if k not in r else f"{r[k]['rot_err_max']:.2f} / {r[k]['dir_err_max']:.1f}" for k in ("pose40", "pose_fov")]
+        if "pose_fov" in r:
+            pz[1] += f" ({r['pose_fov']['rot_max']:.1f})"
+        lines.append(f"| {r['name']} | {r['layout']} | {r['camera_path']} | {r.get('fov_y_deg', float('nan')):.0f} | "
+                     f"{100 * r['hinted']:.0f} % | {known} | {video} | {pz[0]} | {pz[1]} |")
     return "\n".join(lines) + "\n"
 
 
