@@ -366,3 +366,34 @@ def test_the_cross_frame_check_keeps_most_confident_pixels_and_lowers_their_erro
     assert not (b & ~a).any() and b.sum() >= 0.5 * a.sum()
     rel = lambda h, m: float((np.abs(h.depth - Z) / np.maximum(Z, 1e-9))[m].mean())  # noqa: E731
     assert rel(checked, b) < rel(plain, a)
+
+
+def test_pose_errors_measure_rotation_and_direction_up_to_scale():
+    """runtime/stages/poses.py pose_errors: the truth scores 0 whatever the estimate's scale and world; a
+    rotation added to one camera is its rotation error; a translation turned in the plane is its angle."""
+    from diffren.runtime.encodings import rotation_y
+    from diffren.runtime.stages.poses import pose_errors
+
+    cams = _orbit(30.0, 4)
+    M0 = np.linalg.inv(cams[0].cam_to_world)
+    rel = [M0 @ c.cam_to_world for c in cams]  # the estimate's world is the first camera's
+    scaled = []
+    for m in rel:
+        m = m.copy()
+        m[:3, 3] *= 0.37
+        scaled.append(Camera(40.0, m))
+    for r_err, rot, d_err in pose_errors(cams, scaled):  # arccos near 1: float64 resolves ~1e-5°
+        assert r_err < 1e-5 and d_err < 1e-5 and rot > 0
+    turned = [c for c in scaled]
+    m = turned[3].cam_to_world.copy()
+    m[:3, :3] = m[:3, :3] @ rotation_y(np.radians(2.0))[:3, :3]
+    turned[3] = Camera(40.0, m)
+    assert abs(pose_errors(cams, turned)[2][0] - 2.0) < 1e-6
+    m = scaled[1].cam_to_world.copy()
+    axis = np.cross(m[:3, 3], [0.0, 1.0, 0.0])
+    axis /= np.linalg.norm(axis)
+    a = np.radians(5.0)  # Rodrigues about an axis perpendicular to the translation
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    m[:3, 3] = (np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K) @ m[:3, 3]
+    turned = [scaled[0], Camera(40.0, m)] + scaled[2:]
+    assert abs(pose_errors(cams, turned)[0][2] - 5.0) < 1e-6
