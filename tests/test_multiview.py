@@ -9,6 +9,7 @@ pytest.importorskip("cv2")
 
 from diffren.runtime.geometry import camera_rays_world  # noqa: E402
 from diffren.runtime.io.formats import Camera  # noqa: E402
+from diffren.runtime.stages.poses import pose_errors  # noqa: E402
 from diffren.runtime.stages.multiview import (MultiViewConfig, MultiViewDepth, pixel_to_ray, project,  # noqa: E402
                                               triangulate)
 from diffren.synth.scene import look_at  # noqa: E402
@@ -142,12 +143,6 @@ def test_no_hint_rather_than_a_wrong_one(case):
         assert rec["median_parallax_deg"] < MultiViewConfig().min_parallax_deg
 
 
-def _pose_errors(cams, est):
-    from diffren.runtime.stages.poses import pose_errors
-
-    return pose_errors(cams, est)
-
-
 def test_footage_poses_follow_the_true_ones_up_to_scale():
     """runtime/stages/poses.py on frames of a moving camera, given the field of view: each frame's rotation
     error is under 15 % of its true rotation from the first frame, its translation direction within 10°, and
@@ -158,7 +153,7 @@ def test_footage_poses_follow_the_true_ones_up_to_scale():
     rgb, Z = _scene(cams)
     est, rec = estimate_poses(rgb, 40.0)
     assert est is not None and rec["estimated"], rec
-    for rot_err, rot, dir_err in _pose_errors(cams, est):
+    for rot_err, rot, dir_err in pose_errors(cams, est):
         assert rot_err < 0.15 * rot and dir_err < 10.0
     hint, _ = MultiViewDepth()(rgb, est)
     cov = (Z > 0) & (hint.confidence >= 0.5)
@@ -175,7 +170,7 @@ def test_footage_poses_meet_the_absolute_target():
     cams = _orbit(30.0, 5)
     rgb, _ = _scene(cams)
     est, _ = estimate_poses(rgb, 40.0)
-    assert all(r < 1.0 and d < 3.0 for r, _, d in _pose_errors(cams, est))
+    assert all(r < 1.0 and d < 3.0 for r, _, d in pose_errors(cams, est))
 
 
 @pytest.mark.parametrize("case", ["static", "rotation"])
@@ -371,8 +366,9 @@ def test_the_cross_frame_check_keeps_most_confident_pixels_and_lowers_their_erro
 def test_pose_errors_measure_rotation_and_direction_up_to_scale():
     """runtime/stages/poses.py pose_errors: the truth scores 0 whatever the estimate's scale and world; a
     rotation added to one camera is its rotation error; a translation turned in the plane is its angle."""
+    import cv2
+
     from diffren.runtime.encodings import rotation_y
-    from diffren.runtime.stages.poses import pose_errors
 
     cams = _orbit(30.0, 4)
     M0 = np.linalg.inv(cams[0].cam_to_world)
@@ -384,7 +380,7 @@ def test_pose_errors_measure_rotation_and_direction_up_to_scale():
         scaled.append(Camera(40.0, m))
     for r_err, rot, d_err in pose_errors(cams, scaled):  # arccos near 1: float64 resolves ~1e-5°
         assert r_err < 1e-5 and d_err < 1e-5 and rot > 0
-    turned = [c for c in scaled]
+    turned = list(scaled)
     m = turned[3].cam_to_world.copy()
     m[:3, :3] = m[:3, :3] @ rotation_y(np.radians(2.0))[:3, :3]
     turned[3] = Camera(40.0, m)
@@ -392,8 +388,6 @@ def test_pose_errors_measure_rotation_and_direction_up_to_scale():
     m = scaled[1].cam_to_world.copy()
     axis = np.cross(m[:3, 3], [0.0, 1.0, 0.0])
     axis /= np.linalg.norm(axis)
-    a = np.radians(5.0)  # Rodrigues about an axis perpendicular to the translation
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    m[:3, 3] = (np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K) @ m[:3, 3]
+    m[:3, 3] = cv2.Rodrigues(axis * np.radians(5.0))[0] @ m[:3, 3]  # about an axis perpendicular to it
     turned = [scaled[0], Camera(40.0, m)] + scaled[2:]
     assert abs(pose_errors(cams, turned)[0][2] - 5.0) < 1e-6

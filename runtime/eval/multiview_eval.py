@@ -96,13 +96,11 @@ def clip_scores(clip, method: str = "flow", **config) -> dict | None:
         out.update(hinted=0.0, why=rec["why"])
     video = _as_video(clip.buffers["rgb"])
     cams, prec = estimate_poses(video, 40.0)
-    for key, fov in (("pose40", 40.0), ("pose_fov", float(clip.cameras[0].fov_y_deg))):
-        est = cams if key == "pose40" else estimate_poses(video, fov)[0]
-        if est is not None:
-            errs = pose_errors(clip.cameras, est)
-            out[key] = {"rot_err_max": max(e[0] for e in errs), "rot_max": max(e[1] for e in errs),
-                        "dir_err_max": max(e[2] for e in errs)}
     out["fov_y_deg"] = float(clip.cameras[0].fov_y_deg)
+    for key, est in (("pose40", cams), ("pose_fov", estimate_poses(video, out["fov_y_deg"])[0])):
+        if est is not None:
+            rot_err, rot, dir_err = np.max(pose_errors(clip.cameras, est), axis=0)
+            out[key] = {"rot_err_max": float(rot_err), "rot_max": float(rot), "dir_err_max": float(dir_err)}
     if cams is not None:
         hv, _ = stage(video, cams)
         if hv is not None:
@@ -130,13 +128,14 @@ def evaluate(split: Path, max_clips: int | None = None, method: str = "flow", **
     keys = ("hinted", "known_ss", "known_metric", "video_hinted", "video_ss", "video_scale", "seconds")
     from diffren.runtime.cpu import isa_summary
 
-    poses = {}
-    for key in ("pose40", "pose_fov"):
+    def pose_summary(key):
         got = [r[key] for r in rows if key in r]
-        poses[key] = {"estimated": len(got), "median_rot_err_max": float(np.median([g["rot_err_max"] for g in got]))
-                      if got else float("nan"), "median_dir_err_max": float(np.median([g["dir_err_max"] for g in got]))
-                      if got else float("nan"), "within_target": sum(g["rot_err_max"] < 1.0 and g["dir_err_max"] < 3.0
-                                                                      for g in got)}
+        med = lambda k: float(np.median([g[k] for g in got])) if got else float("nan")  # noqa: E731
+        return {"estimated": len(got), "median_rot_err_max": med("rot_err_max"),
+                "median_dir_err_max": med("dir_err_max"),
+                "within_target": sum(g["rot_err_max"] < 1.0 and g["dir_err_max"] < 3.0 for g in got)}
+
+    poses = {key: pose_summary(key) for key in ("pose40", "pose_fov")}
     return {"split": str(split), "clips": len(rows), "date": time.strftime("%Y-%m-%d"), "method": method,
             "config": config, "cpu": isa_summary(), "rows": rows,
             "mean": {k: mean(k) for k in keys}, "poses": poses}

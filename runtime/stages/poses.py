@@ -161,6 +161,10 @@ def estimate_poses(rgb: np.ndarray, fov_y_deg: float = 40.0,
     return [Camera(float(fov_y_deg), np.eye(4))] + [gl_camera(Rs[j], ts[j], fov_y_deg) for j in range(1, F)], record
 
 
+def _rotation_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
 def pose_errors(true: list[Camera], est: list[Camera]) -> list[tuple[float, float, float]]:
     """Estimated cameras against the true ones, frame by frame from the second: (rotation error °, the true
     rotation from the first frame °, translation direction error °). Both sets are taken relative to their
@@ -171,12 +175,10 @@ def pose_errors(true: list[Camera], est: list[Camera]) -> list[tuple[float, floa
     for j in range(1, len(true)):
         t = M0 @ np.asarray(true[j].cam_to_world, np.float64)
         g = E0 @ np.asarray(est[j].cam_to_world, np.float64)
-        dR = g[:3, :3].T @ t[:3, :3]
-        rot_err = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0))))
-        rot = float(np.degrees(np.arccos(np.clip((np.trace(t[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
         a, b = g[:3, 3], t[:3, 3]
         cos = float(a @ b / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-12))
-        out.append((rot_err, rot, float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))))
+        out.append((_rotation_deg(g[:3, :3].T @ t[:3, :3]), _rotation_deg(t[:3, :3]),
+                    float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))))
     return out
 
 
