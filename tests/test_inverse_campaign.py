@@ -3,6 +3,7 @@ scores, promotes, checkpoints and resumes where it stopped."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -154,6 +155,23 @@ def test_short_campaign_scores_promotes_and_resumes(clips, tmp_path):
 
     assert all(v.dtype == torch.float16 for v in load_file(str(out / "ema.safetensors")).values()
                if v.is_floating_point())
+
+
+def test_a_pool_past_its_memory_budget_reads_clips_when_drawn(clips):
+    """Clips beyond ``memory_gb`` are kept as their cache paths and read when drawn: the batches are the
+    same as from a pool that holds every clip."""
+    held = C.ClipPool(clips / "cache")
+    held.refresh(clips / "train", 10)
+    size = sum(v.nbytes for v in held.clips[0].values() if isinstance(v, np.ndarray))
+    lazy = C.ClipPool(clips / "cache", memory_gb=1.5 * size / 2 ** 30)  # room for one clip
+    lazy.refresh(clips / "train", 10)
+    assert len(lazy) == len(held) == 3 and isinstance(lazy.clips[0], dict)
+    assert all(isinstance(c, Path) for c in lazy.clips[1:]) and lazy.held_bytes == size
+    assert lazy.get(2)["name"] == held.clips[2]["name"]
+    for seed in range(4):
+        xa, ta = C.make_batch(held, np.random.default_rng(seed), 2, 2)
+        xb, tb = C.make_batch(lazy, np.random.default_rng(seed), 2, 2)
+        assert torch.equal(xa, xb) and all(torch.equal(ta[k], tb[k]) for k in ta)
 
 
 def test_batches_carry_the_geometry_hint_in_about_half_the_windows(clips):

@@ -16,7 +16,7 @@ def add_parser(sub) -> None:
     for f, typ, d in (("data-seed", int, 3000), ("hours", float, 1.0), ("max-steps", int, 10 ** 9),
                       ("threads", int, 1), ("clips", int, 2), ("window", int, 4), ("lr", float, 4e-4),
                       ("render-every", int, 250), ("render-clips", int, 16), ("spp", int, 16), ("aov-spp", int, 8),
-                      ("max-train-clips", int, 4000),
+                      ("max-train-clips", int, 6000), ("pool-memory-gb", float, 8.0),
                       ("eval-clips", int, 40), ("ckpt-every", int, 250), ("eval-every", int, 2000), ("seed", int, 0)):
         p.add_argument(f"--{f}", type=typ, default=d)
     p.add_argument("--extra-data", default=None, metavar="DIR",

@@ -84,7 +84,8 @@ class CampaignArgs:
     max_steps: int = 10 ** 9
     render_every: int = 250
     render_clips: int = 16
-    max_train_clips: int = 4000
+    max_train_clips: int = 6000
+    pool_memory_gb: float = 8.0
     ckpt_every: int = 250
     eval_every: int = 2000
     eval_clips: int = 40
@@ -186,12 +187,32 @@ def targets(c: dict) -> dict[str, np.ndarray]:
 
 
 class ClipPool:
-    """The cached training clips, held in memory."""
+    """The cached training clips: held in memory up to ``memory_gb`` of arrays, and beyond that read from
+    their cached ``.npz`` each time one is drawn (:meth:`get`; ~12 ms a clip, the OS's page cache keeping
+    what fits), so that the data can grow past the machine's memory."""
 
-    def __init__(self, cache_dir: Path):
+    def __init__(self, cache_dir: Path, memory_gb: float = float("inf")):
         self.cache_dir = cache_dir
-        self.clips: list[dict] = []
+        self.memory_bytes = memory_gb * 2 ** 30
+        self.held_bytes = 0
+        self.clips: list[dict | Path] = []  # a clip's arrays, or the path they are read from when drawn
         self.names: set[str] = set()
+
+    def __len__(self) -> int:
+        return len(self.clips)
+
+    def get(self, i: int) -> dict:
+        c = self.clips[i]
+        return c if isinstance(c, dict) else dict(load_cached(c), name=c.stem)
+
+    def _add(self, path: Path, clip_dir: Path) -> None:
+        c = with_hint(path, clip_dir)
+        size = sum(v.nbytes for v in c.values() if isinstance(v, np.ndarray))
+        if self.held_bytes + size <= self.memory_bytes:
+            self.clips.append(dict(c, name=clip_dir.name))
+            self.held_bytes += size
+        else:
+            self.clips.append(path)
 
     def refresh(self, data_dir: Path, limit: int) -> int:
         self.cache_dir.mkdir(parents=True, exist_ok=True)
@@ -202,7 +223,7 @@ class ClipPool:
             if d.name in self.names or not (d / "clip.json").is_file():
                 continue
             try:
-                self.clips.append(dict(with_hint(cache_clip(d, self.cache_dir), d), name=d.name))
+                self._add(cache_clip(d, self.cache_dir), d)
             except Exception as e:  # a clip being written by a renderer: next time
                 print(f"[campaign] skipping {d.name} for now: {e}", flush=True)
                 continue
@@ -250,8 +271,8 @@ def make_batch(pool: ClipPool, rng: np.random.Generator, clips: int, window: int
     ``extra_share``, of ``extra``), through the footage transform; inputs and targets."""
     xs, ts = [], {k: [] for k in ("albedo", "normal", "depth", "roughness", "metallic", "cov", "object")}
     for _ in range(clips):
-        src = extra if extra is not None and extra.clips and rng.random() < extra_share else pool
-        c = src.clips[int(rng.integers(len(src.clips)))]
+        src = extra if extra is not None and len(extra) and rng.random() < extra_share else pool
+        c = src.get(int(rng.integers(len(src))))
         F = c["rgb"].shape[0]
         w = min(window, F)
         f0 = int(rng.integers(0, F - w + 1))
@@ -777,7 +798,8 @@ class Campaign:
 
     def run(self) -> dict:
         a = self.a
-        pool = ClipPool(self.dir / "cache")
+        share = a.extra_share if a.extra_data else 0.0  # the memory budget, split as the draws are
+        pool = ClipPool(self.dir / "cache", a.pool_memory_gb * (1.0 - share))
         tune_pool = ClipPool(self.dir / "tune_cache")
         tune_pool.refresh(Path(a.tune), a.eval_clips)
         tune = _mark_floors(Path(a.tune), tune_pool)
@@ -789,11 +811,12 @@ class Campaign:
             raise DiffrenError(f"{a.data}: no training clips")
         extra = None
         if a.extra_data:
-            extra = ClipPool(self.dir / "cache_extra")
+            extra = ClipPool(self.dir / "cache_extra", a.pool_memory_gb * share)
             extra.refresh(Path(a.extra_data), a.max_train_clips)
-            print(f"[campaign] {len(extra.clips)} extra training clips ({a.extra_data}, share {a.extra_share})",
-                  flush=True)
-        print(f"[campaign] {len(pool.clips)} training clips, {len(tune)} tuning clips", flush=True)
+            print(f"[campaign] {len(extra)} extra training clips ({a.extra_data}, share {a.extra_share}; "
+                  f"{extra.held_bytes / 2 ** 30:.1f} GiB held in memory)", flush=True)
+        print(f"[campaign] {len(pool)} training clips ({pool.held_bytes / 2 ** 30:.1f} GiB held in memory, the "
+              f"rest read when drawn), {len(tune)} tuning clips", flush=True)
         self._score_best_per_clip(tune)
         had = int(self.state.get("train_clips", 0))
         if len(pool.clips) < had:  # a resume whose data directory is gone: it regrows 16 clips a render
