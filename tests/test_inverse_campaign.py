@@ -174,6 +174,36 @@ def test_a_pool_past_its_memory_budget_reads_clips_when_drawn(clips):
         assert torch.equal(xa, xb) and all(torch.equal(ta[k], tb[k]) for k in ta)
 
 
+def test_zoom_is_a_longer_lens_with_exact_rays():
+    """A frame whose pixels hold their own camera-plane ray (linear in the pixel position) zoomed by s holds
+    the rays of the narrower field of view tan(fov'/2) = s·tan(fov/2): the crop and the fov agree. Bound:
+    OpenCV's bilinear warp places samples on a 1/32-pixel grid, so half of that times the ray's slope."""
+    from diffren.runtime.geometry import camera_plane_rays
+
+    F, H, W, fov = 2, 48, 64, 50.0
+    rays = camera_plane_rays(H, W, fov).astype(np.float32)
+    sub = {"rgb": np.broadcast_to(rays, (F, H, W, 3)).copy(), "object": np.zeros((F, H, W), bool),
+           "fovs": np.full(F, fov, np.float32), "layout": np.array("x")}
+    sub["object"][:, H // 2:, W // 2:] = True
+    for s in (0.55, 0.8):
+        z = C.zoom(sub, s)
+        want = camera_plane_rays(H, W, float(z["fovs"][0]))
+        slope = 2 * np.tan(np.radians(fov) / 2) / H  # the rays' change per source pixel
+        assert np.abs(z["rgb"] - want).max() <= slope / 64 + 1e-6
+        assert np.isclose(np.tan(np.radians(z["fovs"][0]) / 2), s * np.tan(np.radians(fov) / 2))
+        assert z["object"].dtype == bool and z["object"][:, -1, -1].all() and not z["object"][:, 0, 0].any()
+        assert z["layout"] == sub["layout"]
+
+
+def test_batches_without_zoom_draw_what_they_drew_before(clips):
+    pool = C.ClipPool(clips / "cache")
+    pool.refresh(clips / "train", 10)
+    xa, _ = C.make_batch(pool, np.random.default_rng(3), 2, 2)
+    xb, _ = C.make_batch(pool, np.random.default_rng(3), 2, 2, zoom_p=0.0)
+    xc, _ = C.make_batch(pool, np.random.default_rng(3), 2, 2, zoom_p=1.0)
+    assert torch.equal(xa, xb) and not torch.equal(xa, xc)
+
+
 def test_batches_carry_the_geometry_hint_in_about_half_the_windows(clips):
     """Clips with a hint get it in ≈ HINT_P of the windows (mirrored with the frames), zeros otherwise."""
     from diffren.runtime.pixel_inverse import IN

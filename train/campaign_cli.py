@@ -27,6 +27,9 @@ def add_parser(sub) -> None:
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
                    help="the network's forward in training: bfloat16 autocast or float32; auto (default) times "
                         "both on this CPU and keeps bfloat16 where it is at least 1.15x as fast (train/precision.py)")
+    p.add_argument("--zoom-p", type=float, default=0.0, metavar="P",
+                   help="share of the training windows seen through a longer lens: a central crop of 55-100 %% of "
+                        "the frame resampled to its size, the field of view narrowed to match (default 0)")
     p.add_argument("--object-normal-weight", type=float, default=0.0, metavar="W",
                    help="the normals' loss weighs object pixels 1 + W against floor, walls and backdrops (their "
                         "mean weight kept at 1; default 0: all covered pixels alike)")

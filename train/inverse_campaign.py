@@ -86,6 +86,7 @@ class CampaignArgs:
     render_clips: int = 16
     max_train_clips: int = 6000
     pool_memory_gb: float = 8.0
+    zoom_p: float = 0.0
     ckpt_every: int = 250
     eval_every: int = 2000
     eval_clips: int = 40
@@ -265,10 +266,42 @@ def footage_transform(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return srgb_decode(y8.astype(np.float32) / 255.0)
 
 
+#: What :func:`zoom` resamples with bilinear weights (premultiplied buffers: their average is the covered
+#: surface's); the masks and the hint (valid or not per pixel) are taken from the nearest pixel.
+ZOOM_LINEAR = ("rgb", "albedo", "normal", "depth", "roughness", "metallic", "alpha")
+
+
+def zoom(sub: dict, scale: float) -> dict:
+    """A window's frames and buffers seen through a longer lens: the central ``scale`` of each frame,
+    resampled to the frame's size (an affine map about the centre, so the samples at the crop's border
+    come from the pixels beyond it), and the fields of view narrowed to match (tan(fov'/2) = scale ·
+    tan(fov/2)), so the camera rays stay exact. Camera-space normals and depth do not change."""
+    import cv2
+
+    F, H, W = sub["rgb"].shape[:3]
+    # output pixel centre x ↦ the source's: (x + ½)·scale + (W − W·scale)/2 − ½, likewise in y
+    m = np.array([[scale, 0.0, 0.5 * scale + 0.5 * W * (1 - scale) - 0.5],
+                  [0.0, scale, 0.5 * scale + 0.5 * H * (1 - scale) - 0.5]], np.float64)
+    out = dict(sub)
+    for k, v in sub.items():
+        if not (isinstance(v, np.ndarray) and v.ndim >= 3 and v.shape[:3] == (F, H, W)):
+            continue
+        flags = (cv2.INTER_LINEAR if k in ZOOM_LINEAR else cv2.INTER_NEAREST) | cv2.WARP_INVERSE_MAP
+        src = v.astype(np.float32)
+        res = np.stack([cv2.warpAffine(np.ascontiguousarray(fr), m, (W, H), flags=flags,
+                                       borderMode=cv2.BORDER_REPLICATE) for fr in src])
+        out[k] = res.reshape(v.shape).astype(v.dtype)
+    tan = np.tan(np.radians(np.asarray(sub["fovs"], np.float64)) / 2) * scale
+    out["fovs"] = np.degrees(2 * np.arctan(tan)).astype(np.float32)
+    return out
+
+
 def make_batch(pool: ClipPool, rng: np.random.Generator, clips: int, window: int, extra: ClipPool | None = None,
-               extra_share: float = 0.0) -> tuple[torch.Tensor, dict]:
+               extra_share: float = 0.0, zoom_p: float = 0.0, zoom_min: float = 0.55) -> tuple[torch.Tensor, dict]:
     """``clips`` windows of ``window`` frames, each from a clip of ``pool`` (or, with probability
-    ``extra_share``, of ``extra``), through the footage transform; inputs and targets."""
+    ``extra_share``, of ``extra``), through the footage transform; inputs and targets. With probability
+    ``zoom_p`` a window is seen through a longer lens (:func:`zoom`, a central crop of a uniform share in
+    [``zoom_min``, 1) of its size)."""
     xs, ts = [], {k: [] for k in ("albedo", "normal", "depth", "roughness", "metallic", "cov", "object")}
     for _ in range(clips):
         src = extra if extra is not None and len(extra) and rng.random() < extra_share else pool
@@ -278,6 +311,8 @@ def make_batch(pool: ClipPool, rng: np.random.Generator, clips: int, window: int
         f0 = int(rng.integers(0, F - w + 1))
         sl = slice(f0, f0 + w)
         sub = {k: (v[sl] if isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == F else v) for k, v in c.items()}
+        if zoom_p > 0 and rng.random() < zoom_p:
+            sub = zoom(sub, float(rng.uniform(zoom_min, 1.0)))
         t = targets(sub)
         rgb = footage_transform(sub["rgb"].astype(np.float32), rng)
         fovs = sub["fovs"] if rng.random() > 0.3 else np.full(w, ASSUMED_FOV, np.float32)
@@ -851,7 +886,7 @@ class Campaign:
             for g in self.opt.param_groups:
                 g["lr"] = lr
             self.net.train()
-            x, t = make_batch(pool, self.rng, a.clips, a.window, extra, a.extra_share)
+            x, t = make_batch(pool, self.rng, a.clips, a.window, extra, a.extra_share, a.zoom_p)
             with autocast(precision):
                 out = self.net(x, min(a.window, x.shape[0] // a.clips))
             ls = losses(out.float(), t, a.object_normal_weight, a.metallic_weight)
