@@ -52,7 +52,7 @@ def main(argv=None) -> int:
     runs = [s for s in cand if s in base and "per_clip" in base[s] and "per_clip" in cand[s]]
     if not runs:
         raise SystemExit(f"{a.base} and {a.candidate} share no run with per-clip figures")
-    lines = [f"# A candidate against the shipped bundle, clip by clip ({time.strftime('%Y-%m-%d')})", "",
+    lines = [f"# A candidate against a base, clip by clip ({time.strftime('%Y-%m-%d')})", "",
              f"`python experiments/paired_compare.py --base {a.base} --candidate {a.candidate} --out {a.out}`. Each "
              f"cell: the candidate's mean per-clip difference (candidate − base) ± its standard error; "
              f"better / worse: by more than {Z:g} standard errors; –: these clips do not tell the two apart.", "",

@@ -417,3 +417,33 @@ def test_min_clips_renders_before_the_first_step(clips, tmp_path):
     st = C.Campaign(a, config=small).run()
     assert st["train_clips"] == 3 and (data / "clip_00002" / "clip.json").is_file() and st["step"] == 1
     assert st["render_seconds"] > 0
+
+
+def test_network_compare_scores_states_clip_by_clip_for_paired_compare(clips, tmp_path):
+    """experiments/network_compare.py: a state's EMA weights (last, and best with @best) scored on a split with
+    every SHIP_KEYS figure per clip; a network against itself differs by exactly 0 on every clip."""
+    import importlib.util
+
+    root = Path(__file__).resolve().parents[1] / "experiments"
+    mods = {}
+    for name in ("network_compare", "paired_compare"):
+        spec = importlib.util.spec_from_file_location(name, root / f"{name}.py")
+        mods[name] = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mods[name])
+    small = PixelInverseConfig(widths=(8, 16, 16, 32, 32), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
+                               head_channels=8)
+    a = C.CampaignArgs(state=str(tmp_path / "s"), data=str(clips / "train"), tune=str(clips / "tune"), clips=2,
+                       window=2, max_steps=2, eval_at=(1,), no_render=True, warmup=1, ckpt_every=100,
+                       precision="fp32", relight=False)
+    C.Campaign(a, config=small).run()
+    out = tmp_path / "nets"
+    assert mods["network_compare"].main(["--split", str(clips / "tune"), "--net", f"last={tmp_path / 's'}",
+                                         "--net", f"again={tmp_path / 's'}", "--net", f"best={tmp_path / 's'}@best",
+                                         "--out", str(out), "--cache", str(tmp_path / "cache")]) == 0
+    last, again, best = (json.loads((out / f"{n}.json").read_text())["tune"] for n in ("last", "again", "best"))
+    assert (last["step"], best["step"]) == (2, 1) and last["per_clip"]["names"] == ["clip_00000", "clip_00001"]
+    assert set(C.SHIP_KEYS) <= set(last["per_clip"])
+    for k in C.SHIP_KEYS:
+        m, se, n = mods["paired_compare"].paired(last, again, k)
+        assert n >= 1 and m == 0.0
+    assert np.isfinite(last["video"]["relight_psnr"])  # the split's one relit twin

@@ -1,4 +1,4 @@
-"""experiments/paired_compare.py: a candidate against the shipped bundle, clip by clip."""
+"""experiments/paired_compare.py: a candidate against a base (the shipped bundle, another network), clip by clip."""
 from __future__ import annotations
 
 import importlib.util

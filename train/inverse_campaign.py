@@ -543,7 +543,7 @@ def evaluate(net: PixelInverseNet, tune_clips: list[dict], per_frame: bool = Tru
     if hinted:
         out["hint"], out["no_hint_same_clips"] = _aggregate(hinted), _aggregate(unhinted)
     out["clips"] = len(video)
-    out["per_clip"] = per_clip_figures(tune_clips, video)
+    out["per_clip"] = per_clip_figures(tune_clips, video, SHIP_KEYS)  # promotes() reads PAIRED of them
     return out
 
 
