@@ -16,6 +16,11 @@ from diffren.train import inverse_campaign as C  # noqa: E402
 from diffren.train.pixel_inverse import PixelInverseConfig  # noqa: E402
 
 
+#: A network small enough for a test's few steps.
+SMALL = PixelInverseConfig(widths=(8, 16, 16, 32, 32), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
+                           head_channels=8)
+
+
 @pytest.fixture(scope="module")
 def clips(tmp_path_factory):
     """Three tiny version-3 clips (train) and two (tuning), 32², 2 frames."""
@@ -101,12 +106,10 @@ def test_object_weighted_normal_loss_moves_weight_to_object_pixels():
 
 
 def test_short_campaign_scores_promotes_and_resumes(clips, tmp_path):
-    small = PixelInverseConfig(widths=(8, 16, 16, 32, 32), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
-                               head_channels=8)
     a = C.CampaignArgs(state=str(tmp_path / "state"), data=str(clips / "train"), tune=str(clips / "tune"), clips=2,
                        window=2, max_steps=3, eval_at=(2,), no_render=True, warmup=1, ckpt_every=100,
                        curve_md=str(tmp_path / "curve.md"), precision="fp32")
-    st = C.Campaign(a, config=small).run()
+    st = C.Campaign(a, config=SMALL).run()
     assert st["step"] == 3 and st["core_seconds"] > 0
     rows = [json.loads(l) for l in (tmp_path / "state" / "curve.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [2] and rows[0]["promoted"] and rows[0]["clips"] == 2
@@ -116,7 +119,7 @@ def test_short_campaign_scores_promotes_and_resumes(clips, tmp_path):
     assert (tmp_path / "state" / "best" / "ema.safetensors").is_file()
     # resumed: the step count, the optimiser and the curve continue
     a.max_steps, a.eval_at, a.precision = 5, (4,), "bf16"
-    camp = C.Campaign(a, config=small)
+    camp = C.Campaign(a, config=SMALL)
     assert camp.state["step"] == 3
     st = camp.run()
     assert st["step"] == 5 and st["steps_by_precision"] == {"fp32": 3, "bf16": 2}  # bfloat16 autocast resumed
@@ -149,7 +152,7 @@ def test_short_campaign_scores_promotes_and_resumes(clips, tmp_path):
     shutil.rmtree(tmp_path / "state")
     a.resume_from = str(out)
     resumed = C.Campaign(a)  # the network's shape from the resume point's state
-    assert resumed.state["step"] == 5 and resumed.net.config == small
+    assert resumed.state["step"] == 5 and resumed.net.config == SMALL
     assert (tmp_path / "state" / "curve.jsonl").read_text() == (out / "curve.jsonl").read_text()
     from safetensors.torch import load_file
 
@@ -304,18 +307,16 @@ def test_a_best_scored_by_another_renderer_is_scored_again(clips, tmp_path):
     """The promotion compares relighting figures of one forward renderer: a best whose figures came from
     another one (the bundle's forward graphs changed) is scored again at the next start, and its figures
     and renderer replaced; the step stays the best."""
-    small = PixelInverseConfig(widths=(8, 16, 16, 32, 32), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
-                               head_channels=8)
     a = C.CampaignArgs(state=str(tmp_path / "state"), data=str(clips / "train"), tune=str(clips / "tune"), clips=2,
                        window=2, max_steps=2, eval_at=(2,), no_render=True, warmup=1, ckpt_every=100, precision="fp32")
-    C.Campaign(a, config=small).run()
+    C.Campaign(a, config=SMALL).run()
     saved = tmp_path / "state" / "last" / "state.json"
     st = json.loads(saved.read_text())
     rid, true_relight = st["best"]["renderer"], st["best"]["relight_psnr"]
     assert rid and np.isfinite(true_relight)
     st["best"].update(renderer="another", relight_psnr=-1.0)
     saved.write_text(json.dumps(st))
-    st = C.Campaign(a, config=small).run()  # no steps left: only the start's checks
+    st = C.Campaign(a, config=SMALL).run()  # no steps left: only the start's checks
     assert st["best"]["renderer"] == rid and st["best"]["step"] == 2
     assert abs(st["best"]["relight_psnr"] - true_relight) < 1e-6
 
@@ -328,12 +329,10 @@ def test_the_resume_point_keeps_the_promoted_weights_or_scores_the_resumed_ones(
 
     from safetensors.torch import load_file
 
-    small = PixelInverseConfig(widths=(8, 16, 16, 32, 32), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
-                               head_channels=8)
     a = C.CampaignArgs(state=str(tmp_path / "state"), data=str(clips / "train"), tune=str(clips / "tune"), clips=2,
                        window=2, max_steps=3, eval_at=(2,), no_render=True, warmup=1, ckpt_every=100, precision="fp32",
                        relight=False)
-    C.Campaign(a, config=small).run()  # promoted at step 2, stopped at 3
+    C.Campaign(a, config=SMALL).run()  # promoted at step 2, stopped at 3
     best = load_file(str(tmp_path / "state" / "best" / "ema.safetensors"))
     out = C.export_resume(tmp_path / "state", tmp_path / "resume")
     assert (out / "best.safetensors").is_file()
@@ -358,19 +357,17 @@ def test_a_decay_branch_lets_the_rate_fall_to_zero_and_scores_its_end(clips, tmp
     branch goes on with the decay it started."""
     import shutil
 
-    small = PixelInverseConfig(widths=(8, 16, 16, 32, 32), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
-                               head_channels=8)
     a = C.CampaignArgs(state=str(tmp_path / "main"), data=str(clips / "train"), tune=str(clips / "tune"), clips=2,
                        window=2, max_steps=2, eval_at=(100,), no_render=True, warmup=1, ckpt_every=100,
                        precision="fp32", relight=False)
-    C.Campaign(a, config=small).run()
+    C.Campaign(a, config=SMALL).run()
     shutil.copytree(tmp_path / "main", tmp_path / "branch")
     a.state, a.decay_steps, a.max_steps = str(tmp_path / "branch"), 4, 10 ** 9
     a.hours = 0.0  # stopped at once: the branch's start is recorded, no step taken
-    st = C.Campaign(a, config=small).run()
+    st = C.Campaign(a, config=SMALL).run()
     assert st["decay"] == {"from": 2, "steps": 4} and st["step"] == 2
     a.hours = 1.0
-    camp = C.Campaign(a, config=small)
+    camp = C.Campaign(a, config=SMALL)
     st = camp.run()
     assert st["step"] == 6 and st["decay"]["from"] == 2  # resumed: the decay it started, not a new one
     assert [camp._decay_factor(s) for s in (2, 3, 5, 6)] == [1.0, 0.75, 0.25, 0.0]
@@ -384,19 +381,17 @@ def test_rollback_to_best_makes_the_promoted_weights_the_main_line(clips, tmp_pa
     the step count goes on and the state says when, to which step and why."""
     from safetensors.torch import load_file
 
-    small = PixelInverseConfig(widths=(8, 16, 16, 32, 32), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
-                               head_channels=8)
     a = C.CampaignArgs(state=str(tmp_path / "state"), data=str(clips / "train"), tune=str(clips / "tune"), clips=2,
                        window=2, max_steps=3, eval_at=(1,), no_render=True, warmup=1, ckpt_every=100,
                        precision="fp32", relight=False)
-    C.Campaign(a, config=small).run()  # promoted at step 1, stopped at 3
+    C.Campaign(a, config=SMALL).run()  # promoted at step 1, stopped at 3
     best = load_file(str(tmp_path / "state" / "best" / "ema.safetensors"))
     st = C.rollback_to_best(tmp_path / "state", "a test")
     assert st["rollbacks"][-1]["at"] == 3 and st["rollbacks"][-1]["to"] == 1 and st["rollbacks"][-1]["why"] == "a test"
     assert not (tmp_path / "state" / "last" / "optim.pt").exists()
     C.write_curve_md(tmp_path / "state" / "curve.jsonl", tmp_path / "curve.md")
     assert "At step 3" in (md := (tmp_path / "curve.md").read_text()) and "of step 1 (`--rollback-to-best`): a test" in md
-    camp = C.Campaign(a, config=small)
+    camp = C.Campaign(a, config=SMALL)
     assert camp.state["step"] == 3
     for k, v in camp.net.state_dict().items():
         assert torch.equal(v, best[k]) and torch.equal(camp.ema.model.state_dict()[k], best[k])
@@ -409,12 +404,11 @@ def test_min_clips_renders_before_the_first_step(clips, tmp_path):
     """--min-clips N: a data directory with fewer clips is rendered up to N (the synth CLI, the campaign's
     seed) before any step is taken."""
     data = tmp_path / "train"  # empty: the first render gives render_clips, --min-clips the rest
-    small = PixelInverseConfig(widths=(8, 16, 16, 32, 32), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
-                               head_channels=8)
+
     a = C.CampaignArgs(state=str(tmp_path / "state"), data=str(data), tune=str(clips / "tune"), clips=2, window=2,
                        max_steps=1, eval_at=(100,), warmup=1, ckpt_every=100, precision="fp32", relight=False,
                        min_clips=3, render_clips=1, render_every=10 ** 6, spp=1, aov_spp=1)
-    st = C.Campaign(a, config=small).run()
+    st = C.Campaign(a, config=SMALL).run()
     assert st["train_clips"] == 3 and (data / "clip_00002" / "clip.json").is_file() and st["step"] == 1
     assert st["render_seconds"] > 0
 
@@ -430,12 +424,11 @@ def test_network_compare_scores_states_clip_by_clip_for_paired_compare(clips, tm
         spec = importlib.util.spec_from_file_location(name, root / f"{name}.py")
         mods[name] = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(mods[name])
-    small = PixelInverseConfig(widths=(8, 16, 16, 32, 32), enc_blocks=(1, 1, 1, 1, 1), dec_blocks=(1, 1, 1, 1, 1),
-                               head_channels=8)
+
     a = C.CampaignArgs(state=str(tmp_path / "s"), data=str(clips / "train"), tune=str(clips / "tune"), clips=2,
                        window=2, max_steps=2, eval_at=(1,), no_render=True, warmup=1, ckpt_every=100,
                        precision="fp32", relight=False)
-    C.Campaign(a, config=small).run()
+    C.Campaign(a, config=SMALL).run()
     out = tmp_path / "nets"
     assert mods["network_compare"].main(["--split", str(clips / "tune"), "--net", f"last={tmp_path / 's'}",
                                          "--net", f"again={tmp_path / 's'}", "--net", f"best={tmp_path / 's'}@best",
