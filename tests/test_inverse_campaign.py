@@ -115,7 +115,11 @@ def test_short_campaign_scores_promotes_and_resumes(clips, tmp_path):
     assert [r["step"] for r in rows] == [2] and rows[0]["promoted"] and rows[0]["clips"] == 2
     for k in ("normal_object_deg", "albedo_si_psnr", "metallic_rmse_zero", "roughness_rmse_mean", "relight_psnr"):
         assert np.isfinite(rows[0]["video"][k])  # relighting: the one clip with a twin
-    assert "| 2 |" in (tmp_path / "curve.md").read_text()
+    assert "| 2 |" in (md := (tmp_path / "curve.md").read_text()) and "![the learning curve](curve.png)" in md
+    import cv2
+
+    img = cv2.imread(str(tmp_path / "curve.png"))
+    assert img is not None and img.shape[1] > img.shape[0] and (img < 128).any()  # a picture, with its lines
     assert (tmp_path / "state" / "best" / "ema.safetensors").is_file()
     # resumed: the step count, the optimiser and the curve continue
     a.max_steps, a.eval_at, a.precision = 5, (4,), "bf16"

@@ -1041,6 +1041,11 @@ def write_curve_md(curve: Path, out: Path) -> None:
                       f"rough {v['roughness_rmse']:.3f} (mean: {v['roughness_rmse_mean']:.3f}), corr "
                       f"{v['roughness_corr']:.2f}; depth {v['depth_absrel_ss']:.3f}."]
     out.parent.mkdir(parents=True, exist_ok=True)
+    from .curve_plot import plot_curve
+
+    png = plot_curve({"main line": rows}, out.with_suffix(".png"),
+                     title=f"inverse campaign: tuning split, EMA weights ({_now()[:10]})")
+    lines[2:2] = [f"![the learning curve]({png.name})", ""]
     out.write_text("\n".join(lines) + "\n")
 
 
