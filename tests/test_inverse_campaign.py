@@ -366,7 +366,7 @@ def test_a_decay_branch_lets_the_rate_fall_to_zero_and_scores_its_end(clips, tmp
                        precision="fp32", relight=False)
     C.Campaign(a, config=SMALL).run()
     shutil.copytree(tmp_path / "main", tmp_path / "branch")
-    a.state, a.decay_steps, a.max_steps = str(tmp_path / "branch"), 4, 10 ** 9
+    a.state, a.decay_steps, a.max_steps, a.zoom_p = str(tmp_path / "branch"), 4, 10 ** 9, 0.5
     a.hours = 0.0  # stopped at once: the branch's start is recorded, no step taken
     st = C.Campaign(a, config=SMALL).run()
     assert st["decay"] == {"from": 2, "steps": 4} and st["step"] == 2
@@ -377,7 +377,9 @@ def test_a_decay_branch_lets_the_rate_fall_to_zero_and_scores_its_end(clips, tmp
     assert [camp._decay_factor(s) for s in (2, 3, 5, 6)] == [1.0, 0.75, 0.25, 0.0]
     assert camp.opt.param_groups[0]["lr"] == pytest.approx(a.lr * 0.25)  # the last step's rate
     rows = [json.loads(l) for l in (tmp_path / "branch" / "curve.jsonl").read_text().splitlines()]
-    assert rows[-1]["step"] == 6 and rows[-1]["decay"] == {"from": 2, "steps": 4}
+    assert rows[-1]["step"] == 6 and rows[-1]["decay"] == {"from": 2, "steps": 4} and rows[-1]["zoom_p"] == 0.5
+    C.write_curve_md(tmp_path / "branch" / "curve.jsonl", tmp_path / "curve.md")
+    assert "(`--zoom-p 0.5`, from step 2)" in (tmp_path / "curve.md").read_text()  # where the branch began
 
 
 def test_rollback_to_best_makes_the_promoted_weights_the_main_line(clips, tmp_path):

@@ -750,6 +750,8 @@ class Campaign:
                "train_clips": self.state.get("train_clips", 0), **m, "eval_seconds": round(time.time() - w0, 1),
                "steps_by_precision": dict(self._steps_by_precision()), "hint_version": HINT_VERSION,
                "object_normal_weight": self.a.object_normal_weight, "metallic_weight": self.a.metallic_weight,
+               **({"zoom_p": self.a.zoom_p, "zoom_from": self.state.get("zoom_from")}
+                  if self.a.zoom_p else {}),
                **({"decay": self.state["decay"]} if self.state.get("decay") else {}),
                "renderer": self.relight.renderer_id if self.relight is not None else None}
         best = self.state.get("best")
@@ -879,6 +881,8 @@ class Campaign:
             max_steps = min(max_steps, decay["from"] + decay["steps"])
             print(f"[campaign] decay branch: the learning rate falls to 0 from step {decay['from']} to "
                   f"{decay['from'] + decay['steps']}", flush=True)
+        if a.zoom_p:
+            self.state.setdefault("zoom_from", self.state["step"])
         last_eval = None
         while not self.stop and time.time() < deadline and self.state["step"] < max_steps:
             step = self.state["step"]
@@ -1019,6 +1023,11 @@ def write_curve_md(curve: Path, out: Path) -> None:
     if metal:
         lines += ["", f"The rows from step {metal[0]['step']} on come from training with the metallic classification "
                       f"weighted {metal[0]['metallic_weight']:g} (`--metallic-weight`; default {METALLIC_WEIGHT:g})."]
+    zoomed = [r for r in rows if r.get("zoom_p")]
+    if zoomed:
+        lines += ["", f"The rows from step {zoomed[0]['step']} on come from training that shows "
+                      f"{100 * zoomed[0]['zoom_p']:g} % of the windows through a longer lens (`--zoom-p "
+                      f"{zoomed[0]['zoom_p']:g}`, from step {zoomed[0].get('zoom_from', '?')})."]
     if rows and rows[-1].get("steps_by_precision"):
         sp = rows[-1]["steps_by_precision"]
         lines += ["", f"Training steps to step {rows[-1]['step']} by the forward's precision (train/precision.py: "
