@@ -28,8 +28,9 @@ def _ticks(lo: float, hi: float, n: int = 5) -> list[float]:
 
 
 def plot_curve(series: dict[str, list[dict]], path: Path, title: str = "", min_hours: float = 0.1) -> Path:
-    """``series``: name → curve rows (``{"core_hours", "video": {...}, "promoted"}``). Core-hours on a log axis
-    (from ``min_hours``), so the first hour and the last ones both show. Writes ``path`` (PNG)."""
+    """``series``: name → curve rows (``{"core_hours", "video": {...}, "promoted"}``). Core-hours from
+    ``min_hours`` on a log axis where they span more than a decade (the first hour and the last ones both
+    show), else on a linear one. Writes ``path`` (PNG)."""
     import cv2
 
     from diffren.runtime.io.formats import atomic_write_bytes
@@ -42,7 +43,11 @@ def plot_curve(series: dict[str, list[dict]], path: Path, title: str = "", min_h
         cv2.putText(canvas, title, (10, 20), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     pts_all = [r for rows in series.values() for r in rows if r.get("core_hours", 0) >= min_hours]
     hours = [r["core_hours"] for r in pts_all] or [min_hours, 1.0]
-    lx0, lx1 = math.log10(min_hours), math.log10(max(hours) * 1.1)
+    h1 = max(hours) * 1.02
+    log = math.log10(h1 / min_hours) > 1  # a log axis where the curve spans a decade, else a linear one
+    fx = math.log10 if log else (lambda h: h)  # noqa: E731
+    lx0, lx1 = fx(min_hours), fx(h1)
+    hticks = [h for h in (0.1, 0.3, 1, 3, 10, 30, 100) if min_hours <= h <= h1] if log else _ticks(min_hours, h1)
     for k, (key, label, _) in enumerate(PANELS):
         x0 = k * W
         vals = [r["video"].get(key, float("nan")) for r in pts_all]
@@ -50,20 +55,19 @@ def plot_curve(series: dict[str, list[dict]], path: Path, title: str = "", min_h
         lo, hi = min(vals), max(vals)
         pad = 0.05 * (hi - lo or 1.0)
         lo, hi = lo - pad, hi + pad
-        px = lambda h: int(x0 + ml + (math.log10(h) - lx0) / (lx1 - lx0) * (W - ml - mr))  # noqa: E731
+        px = lambda h: int(x0 + ml + (fx(h) - lx0) / (lx1 - lx0) * (W - ml - mr))  # noqa: E731
         py = lambda v: int(y_off + mt + (hi - v) / (hi - lo) * (H - mt - mb))  # noqa: E731
         cv2.rectangle(canvas, (x0 + ml, y_off + mt), (x0 + W - mr, y_off + H - mb), (0, 0, 0), 1)
         cv2.putText(canvas, label, (x0 + ml, y_off + mt - 10), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
         for v in _ticks(lo, hi):
             cv2.line(canvas, (x0 + ml, py(v)), (x0 + W - mr, py(v)), (225, 225, 225), 1)
             cv2.putText(canvas, f"{v:g}", (x0 + 4, py(v) + 4), font, 0.35, (60, 60, 60), 1, cv2.LINE_AA)
-        for h in (0.1, 0.3, 1, 3, 10, 30, 100):
-            if min_hours <= h <= 10 ** lx1:
-                cv2.line(canvas, (px(h), y_off + mt), (px(h), y_off + H - mb), (225, 225, 225), 1)
-                cv2.putText(canvas, f"{h:g}", (px(h) - 8, y_off + H - mb + 14), font, 0.35, (60, 60, 60), 1,
-                            cv2.LINE_AA)
-        cv2.putText(canvas, "core-hours (log)", (x0 + W // 2 - 50, y_off + H - 10), font, 0.4, (0, 0, 0), 1,
-                    cv2.LINE_AA)
+        for h in hticks:
+            cv2.line(canvas, (px(h), y_off + mt), (px(h), y_off + H - mb), (225, 225, 225), 1)
+            cv2.putText(canvas, f"{h:g}", (px(h) - 8, y_off + H - mb + 14), font, 0.35, (60, 60, 60), 1,
+                        cv2.LINE_AA)
+        cv2.putText(canvas, "core-hours" + (" (log)" if log else ""), (x0 + W // 2 - 50, y_off + H - 10), font,
+                    0.4, (0, 0, 0), 1, cv2.LINE_AA)
         if key == "relight_psnr":  # relighting figures of another forward renderer are not comparable
             rows0 = next(iter(series.values()), [])
             for a, b in zip(rows0, rows0[1:]):
