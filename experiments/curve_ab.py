@@ -15,10 +15,11 @@ import json
 import time
 from pathlib import Path
 
-#: (figure, column title, format)
-COLUMNS = (("normal_object_deg", "normals obj °", "{:.2f}"), ("normal_all_deg", "normals all °", "{:.2f}"),
-           ("albedo_si_psnr", "albedo si dB", "{:.2f}"), ("relight_psnr", "relight dB", "{:.2f}"),
-           ("metallic_rmse", "metal", "{:.3f}"), ("roughness_rmse", "rough", "{:.3f}"))
+#: (the row's section, figure, column title, format): "video" is every tuning clip, "floorless" those without a floor
+COLUMNS = (("video", "normal_object_deg", "normals obj °", "{:.2f}"), ("video", "normal_all_deg", "normals all °", "{:.2f}"),
+           ("floorless", "normal_object_deg", "floorless obj °", "{:.2f}"),
+           ("video", "albedo_si_psnr", "albedo si dB", "{:.2f}"), ("video", "relight_psnr", "relight dB", "{:.2f}"),
+           ("video", "metallic_rmse", "metal", "{:.3f}"), ("video", "roughness_rmse", "rough", "{:.3f}"))
 
 
 def _rows(path: Path) -> list[dict]:
@@ -51,12 +52,11 @@ def main(argv=None) -> int:
              f"`python experiments/curve_ab.py --base \"{a.base}\" --candidate \"{a.candidate}\" --from {a.start} "
              f"--out {a.out}`: the two lines' rows on the tuning split (EMA weights), at the steps both scored.", "",
              f"![both curves]({a.out.with_suffix('.png').name})", "",
-             "| step | line | core-h | " + " | ".join(c for _, c, _ in COLUMNS) + " | promoted |",
+             "| step | line | core-h | " + " | ".join(c for _, _, c, _ in COLUMNS) + " | promoted |",
              "|---|---|---|" + "---|" * len(COLUMNS) + "---|"]
     for s in steps:
         for name, r in ((bn, base[s]), (cn, cand[s])):
-            v = r["video"]
-            cells = [f.format(v.get(k, float("nan"))) for k, _, f in COLUMNS]
+            cells = [f.format(r.get(sec, {}).get(k, float("nan"))) for sec, k, _, f in COLUMNS]
             lines.append(f"| {s} | {name} | {r['core_hours']:.2f} | " + " | ".join(cells) +
                          f" | {'yes' if r.get('promoted') else ''} |")
     a.out.parent.mkdir(parents=True, exist_ok=True)

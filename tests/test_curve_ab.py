@@ -34,7 +34,7 @@ def test_the_table_holds_the_shared_steps_of_both_lines_and_the_picture_both_cur
     table = [line for line in md.splitlines() if line.startswith("| ") and line[2].isdigit()]
     assert [line.split(" | ")[:2] for line in table] == [["| 2000", "main"], ["| 2000", "zoom"], ["| 3000", "main"],
                                                           ["| 3000", "zoom"]]  # 1000: before --from; 4000: one line
-    assert "| 21.50 |" in table[3] and table[3].endswith("| yes |") and "![both curves](ab.png)" in md
+    assert "| 21.50 |" in table[3] and "| nan |" in table[3] and table[3].endswith("| yes |") and "![both curves](ab.png)" in md
     img = cv2.imread(str(tmp_path / "ab.png"))
     orange = (np.abs(img.astype(int) - (14, 127, 255)).sum(-1) < 60).sum()  # the second series' colour (BGR)
     blue = (np.abs(img.astype(int) - (180, 119, 31)).sum(-1) < 60).sum()
