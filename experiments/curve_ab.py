@@ -40,7 +40,7 @@ def main(argv=None) -> int:
     p.add_argument("--from", dest="start", type=int, required=True, help="the first step of the table and picture")
     p.add_argument("--out", type=Path, required=True, help="Markdown file; the picture goes beside it (.png)")
     a = p.parse_args(argv)
-    from diffren.train.curve_plot import plot_curve
+    from diffren.train.curve_plot import PANELS, plot_curve
 
     (bn, bp), (cn, cp) = _named(a.base), _named(a.candidate)
     base = {r["step"]: r for r in _rows(bp) if r["step"] >= a.start}
@@ -61,7 +61,8 @@ def main(argv=None) -> int:
                          f" | {'yes' if r.get('promoted') else ''} |")
     a.out.parent.mkdir(parents=True, exist_ok=True)
     plot_curve({bn: [base[s] for s in sorted(base)], cn: [cand[s] for s in sorted(cand)]}, a.out.with_suffix(".png"),
-               title=f"{cn} against {bn}: tuning split, EMA weights", min_hours=min(base[s]["core_hours"] for s in steps))
+               title=f"{cn} against {bn}: tuning split, EMA weights", min_hours=min(base[s]["core_hours"] for s in steps),
+               panels=PANELS[:1] + (("normal_all_deg", "all-pixel normals (deg)", True),) + PANELS[1:])
     a.out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

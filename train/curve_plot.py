@@ -27,16 +27,17 @@ def _ticks(lo: float, hi: float, n: int = 5) -> list[float]:
     return [float(v) for v in np.arange(math.ceil(lo / step) * step, hi + 1e-9, step)]
 
 
-def plot_curve(series: dict[str, list[dict]], path: Path, title: str = "", min_hours: float = 0.1) -> Path:
+def plot_curve(series: dict[str, list[dict]], path: Path, title: str = "", min_hours: float = 0.1,
+               panels: tuple = PANELS) -> Path:
     """``series``: name → curve rows (``{"core_hours", "video": {...}, "promoted"}``). Core-hours from
     ``min_hours`` on a log axis where they span more than a decade (the first hour and the last ones both
-    show), else on a linear one. Writes ``path`` (PNG)."""
+    show), else on a linear one; ``panels`` as :data:`PANELS`. Writes ``path`` (PNG)."""
     import cv2
 
     from diffren.runtime.io.formats import atomic_write_bytes
 
     W, H, ml, mr, mt, mb = 430, 300, 56, 14, 34, 44
-    canvas = np.full((H + (28 if title else 0), W * len(PANELS), 3), 255, np.uint8)
+    canvas = np.full((H + (28 if title else 0), W * len(panels), 3), 255, np.uint8)
     y_off = 28 if title else 0
     font = cv2.FONT_HERSHEY_SIMPLEX
     if title:
@@ -48,7 +49,7 @@ def plot_curve(series: dict[str, list[dict]], path: Path, title: str = "", min_h
     fx = math.log10 if log else (lambda h: h)  # noqa: E731
     lx0, lx1 = fx(min_hours), fx(h1)
     hticks = [h for h in (0.1, 0.3, 1, 3, 10, 30, 100) if min_hours <= h <= h1] if log else _ticks(min_hours, h1)
-    for k, (key, label, _) in enumerate(PANELS):
+    for k, (key, label, _) in enumerate(panels):
         x0 = k * W
         vals = [r["video"].get(key, float("nan")) for r in pts_all]
         vals = [v for v in vals if np.isfinite(v)] or [0.0, 1.0]
