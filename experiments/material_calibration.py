@@ -12,7 +12,6 @@ prediction carries no usable information under that metric.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -57,10 +56,8 @@ def grid_fit(clips, key, logit, a_grid, b_grid):
 
 
 def main() -> None:
-    from safetensors.torch import load_file
-
     from diffren.runtime.cpu import isa_summary
-    from diffren.train.inverse_campaign import PixelInverseConfig, PixelInverseNet, _config_from_dict
+    from diffren.train.inverse_campaign import state_network
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--state", type=Path, required=True, help="the campaign's state directory (best/ is scored)")
@@ -70,11 +67,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
     torch.set_num_threads(1)
-    cfg = json.loads((a.state / "last" / "state.json").read_text())["config"]
-    net = PixelInverseNet(_config_from_dict(PixelInverseConfig, cfg))
-    net.load_state_dict(load_file(str(a.state / "best" / "ema.safetensors")))
-    net.eval()
-    step = json.loads((a.state / "best" / "state.json").read_text())["step"]
+    net, best = state_network(a.state, "best")
+    step = best["step"]
     T = predictions(net, a.tune, a.cache / a.tune.name)
     Hd = predictions(net, a.heldout, a.cache / a.heldout.name)
     lines = [f"# Calibrating the network's roughness and metallic (step {step}, EMA), {time.strftime('%Y-%m-%d')}", "",

@@ -17,20 +17,6 @@ import time
 from pathlib import Path
 
 
-def load_ema(state_dir: Path, which: str = "last"):
-    from safetensors.torch import load_file
-
-    from diffren.train.checkpoint import _config_from_dict
-    from diffren.train.pixel_inverse import PixelInverseConfig, PixelInverseNet
-
-    meta = json.loads((state_dir / "last" / "state.json").read_text())
-    net = PixelInverseNet(_config_from_dict(PixelInverseConfig, meta["config"]))
-    net.load_state_dict(load_file(str(state_dir / which / "ema.safetensors")))
-    net.eval()
-    step = json.loads((state_dir / which / "state.json").read_text())["step"]
-    return net, int(step)
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--split", type=Path, required=True, help="clip directory with .relit twins")
@@ -41,7 +27,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     import torch
 
-    from diffren.train.inverse_campaign import ClipPool, RelightScorer, _mark_floors, evaluate
+    from diffren.train.inverse_campaign import ClipPool, RelightScorer, _mark_floors, evaluate, state_network
 
     torch.set_num_threads(a.threads)
     pool = ClipPool(a.cache / f"cache_{a.split.name}")
@@ -53,7 +39,8 @@ def main(argv=None) -> int:
         name, _, where = spec.partition("=")
         d, _, which = where.partition("@")
         t0 = time.time()
-        net, step = load_ema(Path(d), which or "last")
+        net, st = state_network(Path(d), which or "last")
+        step = int(st["step"])
         with torch.no_grad():
             res = evaluate(net, clips, relight=relight)
         res.update(step=step, state=d, weights=which or "last", seconds=round(time.time() - t0, 1),

@@ -1058,18 +1058,23 @@ def write_curve_md(curve: Path, out: Path) -> None:
     out.write_text("\n".join(lines) + "\n")
 
 
+def state_network(state_dir: Path, which: str = "best") -> tuple[PixelInverseNet, dict]:
+    """A campaign state's EMA weights (``which``: ``best``, the promoted ones, or ``last``) as an eval-mode
+    network of the state's config, and that directory's ``state.json``."""
+    from safetensors.torch import load_file
+
+    cfg = json.loads((state_dir / "last" / "state.json").read_text())["config"]
+    net = PixelInverseNet(_config_from_dict(PixelInverseConfig, cfg))
+    net.load_state_dict(load_file(str(state_dir / which / "ema.safetensors")))
+    net.eval()
+    return net, json.loads((state_dir / which / "state.json").read_text())
+
+
 def report_heldout(state_dir: Path, split: Path, out_md: Path, threads: int = 1) -> dict:
     """The promoted weights and the shipped bundle's default decomposition on a held-out split (the same
     metrics as the learning curve, relighting against its twins), written as Markdown."""
-    from safetensors.torch import load_file
-
     torch.set_num_threads(threads)
-    meta = json.loads((state_dir / "last" / "state.json").read_text())
-    cfg = meta["config"]
-    net = PixelInverseNet(_config_from_dict(PixelInverseConfig, cfg))
-    net.load_state_dict(load_file(str(state_dir / "best" / "ema.safetensors")))
-    net.eval()
-    best = json.loads((state_dir / "best" / "state.json").read_text())
+    net, best = state_network(state_dir, "best")
     pool = ClipPool(state_dir / f"cache_{split.name}")
     pool.refresh(split, 10 ** 6)
     clips = _mark_floors(split, pool)
