@@ -76,24 +76,26 @@ class _Parser(argparse.ArgumentParser):
 # --------------------------------------------------------------------------- argument types
 
 
-def _positive_int(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got '{s}'") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got '{s}'")
-    return v
+def _number(cast, what: str, ok):
+    """An argparse type: ``cast`` of the text, refused as "expected {what}" unless ``ok(value)``."""
+
+    def parse(s: str):
+        try:
+            v = cast(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got '{s}'") from None
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"expected {what}, got '{s}'")
+        return v
+
+    return parse
 
 
-def _seed(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer ≥ 0, got '{s}'") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer ≥ 0, got '{s}'")
-    return v
+_positive_int = _number(int, "a positive integer", lambda v: v >= 1)
+_nonneg_int = _number(int, "an integer ≥ 0", lambda v: v >= 0)
+_seed = _nonneg_int
+_positive_float = _number(float, "a positive number", lambda v: 0 < v < math.inf)
+_churn = _number(float, "a number ≥ 0", lambda v: 0 <= v < math.inf)
 
 
 def _buffers(s: str) -> list[str]:
@@ -129,16 +131,6 @@ def _constants(s: str) -> dict[str, tuple[float, ...]]:
     return out
 
 
-def _nonneg_int(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer ≥ 0, got '{s}'") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer ≥ 0, got '{s}'")
-    return v
-
-
 def _unit_values(s: str) -> tuple[float, ...]:
     """``0.8/0.2/0.1`` or ``0.5`` → values, each in [0, 1]."""
     try:
@@ -157,16 +149,6 @@ def _unit(s: str) -> float:
     return vals[0]
 
 
-def _positive_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got '{s}'") from None
-    if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got '{s}'")
-    return v
-
-
 def _where(s: str) -> str:
     from diffren.runtime.pipelines.edit import parse_where
 
@@ -175,16 +157,6 @@ def _where(s: str) -> str:
     except DiffrenError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
     return s
-
-
-def _churn(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number ≥ 0, got '{s}'") from None
-    if not math.isfinite(v) or v < 0:
-        raise argparse.ArgumentTypeError(f"expected a number ≥ 0, got '{s}'")
-    return v
 
 
 def _frame_range(s: str) -> tuple:
