@@ -22,3 +22,18 @@ def test_pan_change_is_zero_for_a_pure_shift_and_measures_what_changes():
     tilted = n.copy()
     tilted[1::2, ..., 0] = np.tan(np.radians(10.0))  # every other frame's normals tilted by 10°
     assert abs(pan_normal_change_deg(tilted, 6) - 10.0) < 1e-3
+
+
+def test_markdown_reports_the_pans_buffers_where_measured():
+    from diffren.runtime.eval.photos import _markdown
+
+    res = {"options": [], "date": "2026-12-25", "bundle": "B", "photos": {"astronaut": {"mean_normal_y": 0.05,
+                                                                                       "up_fraction": 0.03}},
+           "pan": {"photo": "astronaut", "frames": 12, "step_px": 6, "relit_change": 0.041, "normal_change_deg": 0.61,
+                   "input_change": 0.0}}
+    old = _markdown(res)  # a record written before the buffers were measured still reads
+    assert "**4.1 %**" in old and "no-metal" not in old
+    res["pan"].update(relit_change_no_metal=0.029, metallic_mean=0.48,
+                      buffer_change={"albedo": 0.0066, "roughness": 0.0045, "metallic": 0.0054})
+    new = _markdown(res)
+    assert "albedo 0.66 %" in new and "metallic 0.54 %" in new and "`--no-metal` the frames change by 2.9 %" in new

@@ -10,6 +10,8 @@
   the same content shifted. After undoing the shift, over the overlap with ``border`` px left out:
   the relit frames' change (mean |frame k+1 − frame k| of the linear frames over their mean |value|)
   and the normals' change (mean angle between consecutive frames' normals). The input's own change is 0.
+  Beside them: the albedo's, roughness's and metallic's change, and the relit frames' change with
+  ``--no-metal`` (how much of it the metallic estimate's moving reflections make).
 
 Writes ``photos.md`` / ``photos.json`` and the sheets to ``--out``. Needs scikit-image (the [train] extra).
 """
@@ -56,6 +58,8 @@ def pan_normal_change_deg(n: np.ndarray, step: int, border: int = 8) -> float:
 
 #: The pan's photograph and its step (px a frame).
 PAN_PHOTO, PAN_STEP = "astronaut", 6
+#: The estimated buffers whose frame-to-frame change the pan reports beside the normals'.
+PAN_BUFFERS = ("albedo", "roughness", "metallic")
 
 
 def write_pan(dst: Path, step: int = PAN_STEP) -> Path:
@@ -139,12 +143,19 @@ def measure(out: Path, extra: list[str], bundle: str | None = None) -> dict:
         step = PAN_STEP
         pan = write_pan(tmp / "pan", step)
         relit = relight_pan(pan, tmp / "pan_relit", common)
+        # the same pan relit as if nothing in it were metal: how much of the relit frames' change the metallic
+        # estimate's reflections make (a moving reflection is kept by the relit frames' filter)
+        relit_no_metal = relight_pan(pan, tmp / "pan_relit_no_metal", [*common, "--no-metal"])
         _run(["decompose", str(pan), "--out", str(tmp / "pan_gb"), "--preview", "none", *common])
-        normal = read_clip(tmp / "pan_gb").buffers["normal"]
+        pan_gb = read_clip(tmp / "pan_gb").buffers
         frames = np.stack([_linear(f) for f in pan_frames(photo(PAN_PHOTO), step=step)])
         res["pan"] = {"photo": PAN_PHOTO, "frames": len(relit), "step_px": step,
-                      "relit_change": pan_change(relit, step), "normal_change_deg": pan_normal_change_deg(normal, step),
-                      "input_change": pan_change(frames, step)}
+                      "relit_change": pan_change(relit, step),
+                      "normal_change_deg": pan_normal_change_deg(pan_gb["normal"], step),
+                      "input_change": pan_change(frames, step),
+                      "relit_change_no_metal": pan_change(relit_no_metal, step),
+                      "buffer_change": {k: pan_change(pan_gb[k], step) for k in PAN_BUFFERS},
+                      "metallic_mean": float(pan_gb["metallic"].mean())}
     (out / "photos.json").write_text(json.dumps(res, indent=1))
     (out / "photos.md").write_text(_markdown(res))
     return res
@@ -162,6 +173,11 @@ def _markdown(res: dict) -> str:
     lines += ["", f"Pan across {p['photo']}: {p['frames']} frames, the window moving {p['step_px']} px a frame; after "
               f"undoing the shift the relit frames change by **{100 * p['relit_change']:.1f} %** frame to frame (the "
               f"input: {100 * p['input_change']:.1f} %) and the normals by **{p['normal_change_deg']:.2f}°**."]
+    if "buffer_change" in p:
+        lines[-1] += (" The estimate's other buffers: " + ", ".join(f"{k} {100 * v:.2f} %" for k, v in
+                                                               p["buffer_change"].items())
+                      + f" (mean metallic {p['metallic_mean']:.2f}); relit with `--no-metal` the frames change by "
+                      f"{100 * p['relit_change_no_metal']:.1f} %.")
     return "\n".join(lines) + "\n"
 
 
