@@ -161,6 +161,25 @@ def test_footage_poses_follow_the_true_ones_up_to_scale():
     assert np.median(np.abs(s * hint.depth[cov] - Z[cov]) / Z[cov]) < 0.1
 
 
+def test_footage_poses_with_a_named_reference_frame():
+    """``reference=`` names the reference pair's second frame: the default's own gives the same cameras, another
+    frame gives a pose set of its own, still within the bounds above."""
+    from diffren.runtime.stages.poses import estimate_poses
+
+    cams = _orbit(30.0, 5)
+    rgb, _ = _scene(cams)
+    est, rec = estimate_poses(rgb, 40.0)
+    same, rec_same = estimate_poses(rgb, 40.0, reference=rec["reference_frame"])
+    assert rec_same["reference_frame"] == rec["reference_frame"]
+    assert all(np.array_equal(a.cam_to_world, b.cam_to_world) for a, b in zip(est, same))
+    other = 4 if rec["reference_frame"] != 4 else 3
+    alt, rec_alt = estimate_poses(rgb, 40.0, reference=other)
+    assert alt is not None and rec_alt["reference_frame"] == other, rec_alt
+    assert not np.allclose(alt[2].cam_to_world, est[2].cam_to_world, atol=1e-9)
+    for rot_err, rot, dir_err in pose_errors(cams, alt):
+        assert rot_err < 0.15 * rot and dir_err < 10.0
+
+
 @pytest.mark.xfail(strict=True, reason="the issue's target (rotation within 1°, translation direction within 3°) "
                                        "is not met at 30° (1.5°): the tracks drift, and the bundle adjustment "
                                        "fits the drifted tracks (runtime/stages/poses.py docstring)")

@@ -90,10 +90,9 @@ def _tracks(gray, cfg: PoseConfig) -> tuple[np.ndarray, np.ndarray]:
 
 
 def estimate_poses(rgb: np.ndarray, fov_y_deg: float = 40.0,
-                   config: PoseConfig = PoseConfig()) -> tuple[list[Camera] | None, dict]:
-    """Cameras of the frames ``[F, H, W, 3]`` (module docstring), or None with the reason in the record."""
-    import cv2
-
+                   config: PoseConfig = PoseConfig(), reference: int | None = None) -> tuple[list[Camera] | None, dict]:
+    """Cameras of the frames ``[F, H, W, 3]`` (module docstring), or None with the reason in the record.
+    ``reference``: the reference pair's second frame (default: step 2 of the module docstring)."""
     from diffren.runtime.stages.multiview import _gray8
 
     cfg = config
@@ -107,7 +106,17 @@ def estimate_poses(rgb: np.ndarray, fov_y_deg: float = 40.0,
     # the reference pair: frame 0 and the first frame whose tracked points moved enough
     flows = [float(np.median(np.linalg.norm(pos[j][alive[j]] - pos[0][alive[j]], axis=1))) if alive[j].any() else 0.0
              for j in range(F)]
+    if reference is not None:
+        return _from_reference(int(reference), pos, alive, flows, K, fov_y_deg, cfg, record)
     ref = next((j for j in range(1, F) if flows[j] >= cfg.min_flow_px), int(np.argmax(flows)))
+    return _from_reference(ref, pos, alive, flows, K, fov_y_deg, cfg, record)
+
+
+def _from_reference(ref: int, pos, alive, flows, K, fov_y_deg: float, cfg: PoseConfig, record: dict):
+    """Steps 2–5 of the module docstring with frame ``ref`` as the reference pair's second frame."""
+    import cv2
+
+    F = len(pos)
     record["reference_frame"], record["reference_flow_px"] = int(ref), flows[ref]
     p0, p1 = pos[0][alive[ref]], pos[ref][alive[ref]]
     ids = np.nonzero(alive[ref])[0]
