@@ -106,9 +106,10 @@ def estimate_poses(rgb: np.ndarray, fov_y_deg: float = 40.0,
     # the reference pair: frame 0 and the first frame whose tracked points moved enough
     flows = [float(np.median(np.linalg.norm(pos[j][alive[j]] - pos[0][alive[j]], axis=1))) if alive[j].any() else 0.0
              for j in range(F)]
-    if reference is not None:
-        return _from_reference(int(reference), pos, alive, flows, K, fov_y_deg, cfg, record)
-    ref = next((j for j in range(1, F) if flows[j] >= cfg.min_flow_px), int(np.argmax(flows)))
+    if reference is not None and not 1 <= int(reference) < F:
+        raise ValueError(f"reference frame {reference}: expected 1 … {F - 1}")
+    ref = int(reference) if reference is not None else next(
+        (j for j in range(1, F) if flows[j] >= cfg.min_flow_px), int(np.argmax(flows)))
     return _from_reference(ref, pos, alive, flows, K, fov_y_deg, cfg, record)
 
 
